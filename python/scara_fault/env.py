@@ -1,0 +1,299 @@
+"""``ScaraFault-v0``: the single-environment Gymnasium interface to the Rust kernel."""
+
+from __future__ import annotations
+
+from typing import Any, Literal, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from scara_fault._core import OBS_BOUND, CoreEnv
+
+__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "CONTROLLER_OBS_NAMES"]
+
+_J = ("q1", "q2", "q3")
+SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
+    *(f"residual_{j}" for j in _J),
+    *(f"threshold_{j}" for j in _J),
+    *(f"position_error_{j}" for j in _J),
+    *(f"velocity_error_{j}" for j in _J),
+    *(f"peak_residual_{j}" for j in _J),
+    *(f"peak_ratio_{j}" for j in _J),
+    "engaged",
+)
+CONTROLLER_OBS_NAMES: tuple[str, ...] = (
+    *SUPERVISOR_OBS_NAMES[:12],
+    *(f"h_estimate_{j}" for j in _J),
+    *(f"f_hat_{j}" for j in _J),
+    *(f"nominal_torque_{j}" for j in _J),
+    "approximating",
+)
+
+_OPTION_KEYS = ("faults", "healthy")
+
+
+class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
+    r"""
+    ## Description
+    A three-link RRP SCARA arm (two revolute joints about vertical axes, then a
+    vertical prismatic joint, ``q3`` positive downward) tracks a reference trajectory
+    under computed-torque control with a nominal model, while faults are injected at
+    random: friction (viscous, Coulomb, Stribeck), misbalance, actuator faults (loss
+    of effectiveness, bias, lock-in-place, reduced saturation) and sensor faults
+    (bias, drift, stuck, noise bursts), with abrupt, incipient, intermittent or
+    state-activated profiles. A velocity-level RBF-network observer produces
+    residuals ``e0 = v_hat - q'``; once accommodation engages, its adaptive laws
+    learn the fault and the controller switches to ``tau = (I - diag H)^-1 (tau0 +
+    f_hat)`` (Khireddine & Ouarhlent, eqs. 16-17, made consistent as in DESIGN.md).
+    The plant is integrated with RK4 at ``dt`` (default 1 ms); one ``step`` is
+    ``frame_skip`` physics steps (default 10, i.e. 10 ms) with the action held.
+
+    ## Action Space
+    ``role="supervisor"`` (default): ``Discrete(2)``. ``0`` = keep monitoring,
+    ``1`` = engage accommodation (adaptive laws + eq. 17). Engagement latches until
+    the next reset.
+
+    ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
+    the nominal controller's output, scaled by ``action_scale`` (default
+    ``(20 N m, 20 N m, 10 N)``). The observer's adaptive laws start at the kernel's
+    own alarm, so its fault estimates appear in the observation.
+
+    ## Observation Space
+    ``Box(low, high, (19,), float64)`` (supervisor) or ``(22,)`` (controller), with
+    every entry clipped to ``±1e6`` (flags in ``[0, 1]``, thresholds and peaks ``>= 0``); the
+    names are in ``SUPERVISOR_OBS_NAMES`` / ``CONTROLLER_OBS_NAMES``. Never the
+    ground-truth fault.
+
+    | Num   | Observation (per joint q1, q2, q3)                          | Unit           |
+    |-------|-------------------------------------------------------------|----------------|
+    | 0-2   | residual ``e0 = v_hat - q'_measured``                       | rad/s, m/s     |
+    | 3-5   | adaptive threshold ``e0_bar``                               | rad/s, m/s     |
+    | 6-8   | position error ``q_measured - q_d``                         | rad, m         |
+    | 9-11  | velocity error ``q'_measured - q_d'``                       | rad/s, m/s     |
+    | 12-14 | supervisor: largest ``|e0|`` during the last step           | rad/s, m/s     |
+    | 15-17 | supervisor: largest ``|e0| / e0_bar`` during the last step  | 1              |
+    | 18    | supervisor: accommodation engaged (0/1)                     | 1              |
+    | 12-14 | controller: actuator-fault estimate ``H``                   | 1              |
+    | 15-17 | controller: state-fault estimate ``f_hat``                  | N m, N         |
+    | 18-20 | controller: nominal computed torque ``tau0``                | N m, N         |
+    | 21    | controller: adaptive laws running (0/1)                     | 1              |
+
+    ## Rewards
+    ``reward = tracking + false_alarm + delay + control``, each term in ``info``:
+
+    - ``reward_tracking = -reward_tracking_weight * min(sum_j mean((q_j - q_dj)^2) /
+      tol_j^2, 10)`` over the step's physics steps (true state; ``tol = (0.01 rad,
+      0.01 rad, 0.005 m)``);
+    - ``reward_false_alarm = -20`` once, when accommodation engages before any fault
+      has begun (including any engagement in a healthy episode);
+    - ``reward_delay = -10 * (seconds of this step during which a fault had begun and
+      accommodation was not engaged)``;
+    - ``reward_control = -0.01 * mean(action^2)`` (controller role).
+
+    ## Starting State
+    The arm starts on the reference at ``t = 0`` plus a uniform offset of up to
+    ``initial_offset`` per joint (0.01 in ``paper``, 0.02 in ``randomized``); the
+    observer starts at the measured velocity in the detection stage.
+
+    ## Episode End
+    - Truncation: ``max_episode_steps`` (500 steps = 5 s by default, via
+      ``gymnasium.make``).
+    - Termination: the simulation diverged (non-finite state or a joint speed above
+      ``max_speed``); ``info["termination_reason"] == "diverged"``. The observation is
+      then the last finite one, never NaN.
+
+    ## Arguments
+    ```python
+    import gymnasium as gym
+    import scara_fault
+    env = gym.make("ScaraFault-v0", role="supervisor", preset="randomized")
+    ```
+
+    | Parameter          | Type    | Default        | Description |
+    |--------------------|---------|----------------|-------------|
+    | ``role``           | str     | ``"supervisor"`` | ``"supervisor"`` or ``"controller"`` |
+    | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
+    | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators |
+    | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
+    | ``dt``             | float   | ``0.001``      | physics step (s), in (0, 0.01] |
+    | ``threshold``      | str     | ``"adaptive"`` | which threshold raises the kernel's alarm (``info["alarm_time"]``; controller-role adaptation start): ``"adaptive"`` or ``"fixed"`` |
+    | ``fixed_threshold``| float or 3 floats | ``0.02`` | fixed threshold (rad/s, rad/s, m/s) |
+    | ``kp``, ``kd``     | float or 3 floats | ``100``, ``20`` | computed-torque gain magnitudes (the paper's ``Kp = -kp``) |
+    | ``healthy_prob``   | float   | preset         | probability of a fault-free episode |
+    | ``fault_kinds``    | list[str] | preset       | kinds to sample, from ``scara_fault.FAULT_KINDS`` |
+    | ``**kernel_options`` |       |                | any other kernel setting: ``l1 l2 l3 m1 m2 m3 g`` (nominal arm), ``tau_max``, ``max_speed``, ``observer_centres`` (7), ``observer_width`` (1.0), ``observer_gamma`` (20), ``gain_h`` (2), ``gain_l`` (20), ``gain_s`` (20), ``dead_zone`` (0), ``threshold_rho`` (0.05), ``threshold_safety`` (1), ``threshold_noise_sigmas`` (4), ``threshold_floor`` (0.005), ``fault_profiles``, ``max_faults``, ``extra_fault_prob``, ``onset``, ``magnitude_scale``, ``mass_mismatch``, ``length_mismatch``, ``payload``, ``friction_viscous``, ``friction_coulomb``, ``disturbance``, ``noise_q``, ``noise_qd``, ``random_reference``, ``initial_offset``, ``reward_tracking``, ``reward_false_alarm``, ``reward_delay``, ``reward_control``, ``tracking_tol``, ``action_scale`` |
+
+    Every argument is validated; a bad one raises ``ValueError`` (out of range, unknown
+    name) or ``TypeError`` (wrong type) naming the parameter and its allowed range.
+
+    ``reset(seed=..., options=...)`` accepts ``options={"faults": [...]}`` (a list of
+    up to 4 fault dicts ``{"kind", "joint", "magnitude", "onset", "profile", ...}``;
+    ``[]`` gives a healthy episode) and ``options={"healthy": bool}``; the plant,
+    uncertainty and reference are still drawn from the seed.
+
+    ## Info
+    ``reward_*`` terms, ``time``, ground truth (``healthy``, ``faults``,
+    ``fault_onset``, ``fault_active``, ``fault_joints``, ``true_fault_torque``),
+    detection (``alarm_time``, ``alarm_joints``, ``alarm_time_adaptive``,
+    ``alarm_time_fixed``, ``detection_delay``), accommodation (``engaged``,
+    ``engage_time``, ``false_alarm``, ``adapt_time``, ``h_estimate``,
+    ``estimated_fault_torque``), the true ``q``, ``qd``, ``q_ref``, ``qd_ref``,
+    ``position_error``, ``velocity_error``, ``residual``, ``threshold``, ``torque``,
+    ``nominal_torque`` and ``termination_reason``.
+
+    ## Version History
+    - v0: initial release.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}
+
+    def __init__(
+        self,
+        role: Literal["supervisor", "controller"] = "supervisor",
+        preset: Literal["randomized", "paper"] = "randomized",
+        render_mode: str | None = None,
+        *,
+        frame_skip: int = 10,
+        dt: float = 1e-3,
+        threshold: Literal["adaptive", "fixed"] = "adaptive",
+        fixed_threshold: float | tuple[float, float, float] = 0.02,
+        kp: float | tuple[float, float, float] = 100.0,
+        kd: float | tuple[float, float, float] = 20.0,
+        healthy_prob: float | None = None,
+        fault_kinds: list[str] | None = None,
+        **kernel_options: Any,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode = {render_mode!r} is not supported: expected None or one of "
+                f"{self.metadata['render_modes']}"
+            )
+        self._core = CoreEnv(
+            role=role,
+            preset=preset,
+            frame_skip=frame_skip,
+            dt=dt,
+            threshold=threshold,
+            fixed_threshold=fixed_threshold,
+            kp=kp,
+            kd=kd,
+            healthy_prob=healthy_prob,
+            fault_kinds=fault_kinds,
+            **kernel_options,
+        )
+        self.role = role
+        self.preset = preset
+        self.render_mode = render_mode
+        self.period = float(self._core.period)
+        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.period)}
+        n = int(self._core.obs_dim)
+        low = np.full(n, -OBS_BOUND)
+        high = np.full(n, OBS_BOUND)
+        low[3:6] = 0.0  # thresholds
+        if role == "supervisor":
+            low[12:18] = 0.0  # peaks
+            low[18], high[18] = 0.0, 1.0
+        else:
+            low[21], high[21] = 0.0, 1.0
+        self.observation_space = spaces.Box(low, high, dtype=np.float64)
+        if role == "supervisor":
+            self.action_space: spaces.Space[Any] = spaces.Discrete(2)
+        else:
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self._seeded = False
+        self._info: dict[str, Any] = {}
+        self._renderer: Any = None
+
+    # ------------------------------------------------------------------ API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        faults, healthy = _parse_options(options)
+        if seed is not None:
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+                raise ValueError(f"seed = {seed!r} must be a non-negative int")
+            core_seed: int | None = int(seed)
+        elif not self._seeded:
+            core_seed = int(self.np_random.integers(0, 2**63 - 1))
+        else:
+            core_seed = None
+        self._seeded = True
+        obs = self._core.reset(seed=core_seed, faults=faults, healthy=healthy)
+        self._info = self._core.info()
+        return obs, dict(self._info)
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self.role == "supervisor":
+            obs, reward, terminated = self._core.step_supervisor(_discrete_action(action))
+        else:
+            obs, reward, terminated = self._core.step_controller(_box_action(action))
+        self._info = self._core.info()
+        return obs, float(reward), bool(terminated), False, dict(self._info)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from scara_fault.render import render_frame
+
+        if not self._info:
+            self._info = self._core.info()
+        return render_frame(self._info, self._core.arm_lengths())
+
+    def close(self) -> None:
+        self._renderer = None
+
+
+def _discrete_action(action: Any) -> bool:
+    if isinstance(action, np.ndarray):
+        if action.shape not in ((), (1,)):
+            raise ValueError(f"action must be a scalar 0 or 1, got an array of shape {action.shape}")
+        action = action.reshape(()).item()
+    if isinstance(action, (bool, np.bool_)):
+        return bool(action)
+    if isinstance(action, (int, np.integer)):
+        if action not in (0, 1):
+            raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
+        return bool(action)
+    if isinstance(action, (float, np.floating)):
+        if action in (0.0, 1.0):
+            return bool(action)
+        raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
+    raise TypeError(f"action must be an int 0 or 1, got {type(action).__name__}")
+
+
+def _box_action(action: Any) -> np.ndarray:
+    if isinstance(action, (str, bytes)) or action is None:
+        raise TypeError(f"action must be an array of 3 floats, got {type(action).__name__}")
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"action must be an array of 3 floats, got {type(action).__name__}") from exc
+    if a.shape != (3,):
+        raise ValueError(f"action must have shape (3,), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action = {a.tolist()} must be finite")
+    if np.any(np.abs(a) > 1.0 + 1e-6):
+        raise ValueError(f"action = {a.tolist()} is out of range: each entry must be in [-1, 1]")
+    return np.ascontiguousarray(np.clip(a, -1.0, 1.0))
+
+
+def _parse_options(options: dict[str, Any] | None) -> tuple[list[dict[str, Any]] | None, bool | None]:
+    if options is None:
+        return None, None
+    if not isinstance(options, dict):
+        raise TypeError(f"options must be a dict, got {type(options).__name__}")
+    unknown = set(options) - set(_OPTION_KEYS)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(_OPTION_KEYS)}")
+    faults = options.get("faults")
+    healthy = options.get("healthy")
+    if healthy is not None and not isinstance(healthy, (bool, np.bool_)):
+        raise TypeError(f"options['healthy'] must be a bool, got {type(healthy).__name__}")
+    if faults is not None and healthy is not None and bool(healthy) == bool(faults):
+        raise ValueError("options['healthy'] contradicts options['faults']")
+    if faults is not None and not isinstance(faults, (list, tuple)):
+        raise TypeError(f"options['faults'] must be a list of fault dicts, got {type(faults).__name__}")
+    return (list(faults) if faults is not None else None), (None if healthy is None else bool(healthy))

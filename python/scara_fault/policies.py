@@ -1,0 +1,160 @@
+"""Baseline policies, used exactly like a trained agent (SB3-style ``predict``).
+
+All three take the environment (or its spaces) at construction and map
+observations to actions; batched observations (shape ``(n, obs_dim)``) give batched
+actions.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["AnalyticFTC", "NoFTC", "RandomPolicy"]
+
+_RESIDUAL = slice(0, 3)
+_PEAK_RESIDUAL = slice(12, 15)
+_PEAK_RATIO = slice(15, 18)
+_ENGAGED = 18
+_H = slice(12, 15)
+_F_HAT = slice(15, 18)
+_TAU0 = slice(18, 21)
+
+
+def _core_of(env: Any) -> Any:
+    base = getattr(env, "unwrapped", env)
+    core = getattr(base, "_core", None)
+    if core is None:
+        raise TypeError(f"expected a ScaraFault-v0 environment, got {type(env).__name__}")
+    return core
+
+
+class AnalyticFTC:
+    """The analytic fault-tolerant controller of the paper, as a policy.
+
+    Supervisor role: engage accommodation as soon as a residual crossed its threshold
+    during the last step (``|e0_j| > e0_bar_j`` for ``threshold="adaptive"``, or
+    ``|e0_j| > fixed_threshold_j`` for ``threshold="fixed"``), and stay engaged.
+
+    Controller role: output the eq. 17 correction
+    ``(I - diag H)^-1 (tau0 + f_hat) - tau0`` from the observer's estimates in the
+    observation, normalised by ``action_scale`` and clipped to ``[-1, 1]``. The
+    correction is held over the step, so this is a sampled version of what the
+    supervisor role applies every physics step.
+
+    Args:
+        env: a ``ScaraFault-v0`` env (wrapped or not); role, action scale and fixed
+            threshold are read from it. ``None`` requires ``role``.
+        threshold: ``"adaptive"`` (default) or ``"fixed"``.
+        fixed_threshold: per-joint fixed threshold; default the env's (0.02).
+        role: override or give the role when ``env`` is ``None``.
+        action_scale: override or give the controller action scale.
+    """
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        threshold: Literal["adaptive", "fixed"] = "adaptive",
+        fixed_threshold: float | np.ndarray | None = None,
+        role: Literal["supervisor", "controller"] | None = None,
+        action_scale: np.ndarray | None = None,
+    ) -> None:
+        if threshold not in ("adaptive", "fixed"):
+            raise ValueError(f"threshold = {threshold!r}: expected 'adaptive' or 'fixed'")
+        core = _core_of(env) if env is not None else None
+        self.role = role or (core.role if core is not None else None)
+        if self.role not in ("supervisor", "controller"):
+            raise ValueError(f"role = {self.role!r}: expected 'supervisor' or 'controller' (or pass env)")
+        self.threshold = threshold
+        if fixed_threshold is None:
+            fixed_threshold = core.fixed_threshold if core is not None else 0.02
+        self.fixed_threshold = np.broadcast_to(np.asarray(fixed_threshold, dtype=np.float64), (3,)).copy()
+        if np.any(~np.isfinite(self.fixed_threshold)) or np.any(self.fixed_threshold <= 0):
+            raise ValueError(f"fixed_threshold = {self.fixed_threshold.tolist()} must be finite and > 0")
+        if action_scale is None:
+            action_scale = core.action_scale if core is not None else (20.0, 20.0, 10.0)
+        self.action_scale = np.asarray(action_scale, dtype=np.float64)
+
+    def alarm(self, obs: np.ndarray) -> np.ndarray:
+        """Whether each observation shows a threshold crossing (supervisor obs)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.threshold == "adaptive":
+            return np.any(obs[..., _PEAK_RATIO] > 1.0, axis=-1)
+        return np.any(obs[..., _PEAK_RESIDUAL] > self.fixed_threshold, axis=-1)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.role == "supervisor":
+            engage = (obs[..., _ENGAGED] > 0.5) | self.alarm(obs)
+            action = engage.astype(np.int64)
+            return (int(action) if action.ndim == 0 else action), state
+        h = obs[..., _H]
+        f_hat = obs[..., _F_HAT]
+        tau0 = obs[..., _TAU0]
+        correction = (tau0 + f_hat) / (1.0 - h) - tau0
+        return np.clip(correction / self.action_scale, -1.0, 1.0).astype(np.float32), state
+
+
+class NoFTC:
+    """Never accommodate: action 0 (supervisor) or a zero correction (controller)."""
+
+    def __init__(self, env: Any = None, *, role: Literal["supervisor", "controller"] | None = None) -> None:
+        self.role = role or _core_of(env).role
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        obs = np.asarray(observation)
+        batch = obs.shape[:-1]
+        if self.role == "supervisor":
+            return (0 if not batch else np.zeros(batch, dtype=np.int64)), state
+        return np.zeros((*batch, 3), dtype=np.float32), state
+
+
+class RandomPolicy:
+    """Random actions, seeded. Supervisor: engage with probability ``engage_prob`` per
+    step (a random supervisor raises false alarms); controller: uniform in ``[-1, 1]³``.
+    """
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        seed: int | None = 0,
+        engage_prob: float = 0.01,
+        role: Literal["supervisor", "controller"] | None = None,
+    ) -> None:
+        if not 0.0 <= engage_prob <= 1.0:
+            raise ValueError(f"engage_prob = {engage_prob} is out of range: must be in [0, 1]")
+        self.role = role or _core_of(env).role
+        self.engage_prob = engage_prob
+        self.rng = np.random.default_rng(seed)
+        self._space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[Any, Any]:
+        obs = np.asarray(observation)
+        batch = obs.shape[:-1]
+        if self.role == "supervisor":
+            engaged = obs[..., _ENGAGED] > 0.5
+            action = (engaged | (self.rng.random(batch) < self.engage_prob)).astype(np.int64)
+            return (int(action) if not batch else action), state
+        return self.rng.uniform(-1.0, 1.0, (*batch, 3)).astype(np.float32), state

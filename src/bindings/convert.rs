@@ -1,0 +1,190 @@
+//! Conversions from Python values to core values, with errors that name the parameter.
+
+use nalgebra::Vector3;
+use numpy::PyReadonlyArray1;
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyBool, PyDict, PyString};
+
+use crate::{Fault, FaultKind, Profile, RegionVar};
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
+}
+
+/// A finite float (ints accepted, bools and strings rejected).
+pub fn float(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<f64> {
+    if obj.is_instance_of::<PyBool>() || obj.is_instance_of::<PyString>() {
+        return Err(PyTypeError::new_err(format!("{name} must be a float, got {}", type_name(obj))));
+    }
+    let v: f64 =
+        obj.extract().map_err(|_| PyTypeError::new_err(format!("{name} must be a float, got {}", type_name(obj))))?;
+    if !v.is_finite() {
+        return Err(PyValueError::new_err(format!("{name} = {v} must be finite")));
+    }
+    Ok(v)
+}
+
+/// A non-negative integer.
+pub fn count(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<usize> {
+    if obj.is_instance_of::<PyBool>() {
+        return Err(PyTypeError::new_err(format!("{name} must be an int, got bool")));
+    }
+    let v: i64 =
+        obj.extract().map_err(|_| PyTypeError::new_err(format!("{name} must be an int, got {}", type_name(obj))))?;
+    usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{name} = {v} is out of range: must be >= 0")))
+}
+
+/// A bool.
+pub fn boolean(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<bool> {
+    obj.extract::<bool>().map_err(|_| PyTypeError::new_err(format!("{name} must be a bool, got {}", type_name(obj))))
+}
+
+/// A string.
+pub fn string(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<String> {
+    obj.extract::<String>().map_err(|_| PyTypeError::new_err(format!("{name} must be a str, got {}", type_name(obj))))
+}
+
+/// A list of floats of any length.
+pub fn floats(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
+    if let Ok(arr) = obj.extract::<PyReadonlyArray1<'_, f64>>() {
+        let v = arr.as_slice().map(|s| s.to_vec()).unwrap_or_else(|_| arr.as_array().to_vec());
+        return check_finite(v, name);
+    }
+    if obj.is_instance_of::<PyString>() {
+        return Err(PyTypeError::new_err(format!("{name} must be a sequence of floats, got str")));
+    }
+    let items: Vec<Bound<'_, PyAny>> = obj
+        .try_iter()
+        .map_err(|_| PyTypeError::new_err(format!("{name} must be a sequence of floats, got {}", type_name(obj))))?
+        .collect::<PyResult<_>>()?;
+    let v = items.iter().enumerate().map(|(i, x)| float(x, &format!("{name}[{i}]"))).collect::<PyResult<Vec<_>>>()?;
+    Ok(v)
+}
+
+fn check_finite(v: Vec<f64>, name: &str) -> PyResult<Vec<f64>> {
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(PyValueError::new_err(format!("{name}[{i}] = {} must be finite", v[i])));
+    }
+    Ok(v)
+}
+
+/// Exactly three finite floats (a joint-space vector).
+pub fn vec3(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vector3<f64>> {
+    if let Ok(arr) = obj.extract::<PyReadonlyArray1<'_, f64>>() {
+        let a = arr.as_array();
+        if a.len() != 3 {
+            return Err(PyValueError::new_err(format!("{name} must have shape (3,), got ({},)", a.len())));
+        }
+        let v = Vector3::new(a[0], a[1], a[2]);
+        check_finite(v.as_slice().to_vec(), name)?;
+        return Ok(v);
+    }
+    if let Ok(shape) = obj.getattr("shape") {
+        if let Ok(shape) = shape.extract::<Vec<usize>>() {
+            if shape != [3] {
+                return Err(PyValueError::new_err(format!("{name} must have shape (3,), got {shape:?}")));
+            }
+        }
+    }
+    let v = floats(obj, name)?;
+    if v.len() != 3 {
+        return Err(PyValueError::new_err(format!("{name} must have 3 entries, got {}", v.len())));
+    }
+    Ok(Vector3::new(v[0], v[1], v[2]))
+}
+
+/// A scalar (broadcast to all joints) or three floats.
+pub fn scalar_or_vec3(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vector3<f64>> {
+    if let Ok(v) = float(obj, name) {
+        return Ok(Vector3::repeat(v));
+    }
+    vec3(obj, name)
+}
+
+/// A `(lo, hi)` pair.
+pub fn pair(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(f64, f64)> {
+    let v = floats(obj, name)?;
+    if v.len() != 2 {
+        return Err(PyValueError::new_err(format!("{name} must be a pair (low, high), got {} entries", v.len())));
+    }
+    Ok((v[0], v[1]))
+}
+
+/// Parse one fault from a dict:
+/// `{"kind": str, "joint": int, "magnitude": float, "onset": float, "profile": str,
+///   "kappa": float, "period": float, "duty": float, "region_var": "speed"|"position",
+///   "region": (lo, hi)}` (only `kind` and `joint` are required).
+pub fn fault(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Fault> {
+    let d = obj
+        .cast::<PyDict>()
+        .map_err(|_| PyTypeError::new_err(format!("{name} must be a dict, got {}", type_name(obj))))?;
+    const KEYS: &[&str] =
+        &["kind", "joint", "magnitude", "onset", "profile", "kappa", "period", "duty", "region_var", "region"];
+    for (k, _) in d.iter() {
+        let k = string(&k, &format!("{name} key"))?;
+        if !KEYS.contains(&k.as_str()) {
+            return Err(PyValueError::new_err(format!(
+                "{name} has unknown key {k:?}; allowed keys: {}",
+                KEYS.join(", ")
+            )));
+        }
+    }
+    let get = |k: &str| d.get_item(k);
+    let kind_obj = get("kind")?.ok_or_else(|| PyValueError::new_err(format!("{name} needs a 'kind'")))?;
+    let kind = FaultKind::from_name(&string(&kind_obj, &format!("{name}.kind"))?).map_err(super::to_py_err)?;
+    let joint_obj =
+        get("joint")?.ok_or_else(|| PyValueError::new_err(format!("{name} needs a 'joint' (0, 1 or 2)")))?;
+    let joint = count(&joint_obj, &format!("{name}.joint"))?;
+    let magnitude = match get("magnitude")? {
+        Some(m) => float(&m, &format!("{name}.magnitude"))?,
+        None => {
+            let (lo, hi) = kind.default_magnitude();
+            0.5 * (lo + hi)
+        }
+    };
+    let onset = match get("onset")? {
+        Some(o) => float(&o, &format!("{name}.onset"))?,
+        None => 1.0,
+    };
+    let pname = match get("profile")? {
+        Some(p) => string(&p, &format!("{name}.profile"))?,
+        None => "abrupt".into(),
+    };
+    let mut profile = Profile::from_name(&pname).map_err(super::to_py_err)?;
+    match &mut profile {
+        Profile::Incipient { kappa } => {
+            if let Some(k) = get("kappa")? {
+                *kappa = float(&k, &format!("{name}.kappa"))?;
+            }
+        }
+        Profile::Intermittent { period, duty } => {
+            if let Some(p) = get("period")? {
+                *period = float(&p, &format!("{name}.period"))?;
+            }
+            if let Some(x) = get("duty")? {
+                *duty = float(&x, &format!("{name}.duty"))?;
+            }
+        }
+        Profile::Region { var, lo, hi } => {
+            if let Some(v) = get("region_var")? {
+                *var = match string(&v, &format!("{name}.region_var"))?.as_str() {
+                    "speed" => RegionVar::Speed,
+                    "position" => RegionVar::Position,
+                    other => {
+                        return Err(PyValueError::new_err(format!(
+                            "{name}.region_var = {other:?}: expected 'speed' or 'position'"
+                        )))
+                    }
+                };
+            }
+            if let Some(r) = get("region")? {
+                (*lo, *hi) = pair(&r, &format!("{name}.region"))?;
+            }
+        }
+        Profile::Abrupt => {}
+    }
+    let f = Fault { kind, joint, magnitude, onset, profile };
+    f.validate().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
+    Ok(f)
+}

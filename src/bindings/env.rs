@@ -1,0 +1,430 @@
+//! `CoreEnv`: one environment of the kernel, driven by the Python `ScaraFaultEnv`.
+
+use numpy::{PyArray1, PyReadonlyArray1};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
+
+use super::convert::{boolean, count, fault, float, pair, scalar_or_vec3, string, vec3};
+use super::to_py_err;
+use crate::{
+    Action, Env, EnvConfig, FaultKind, FaultSet, PeriodReport, Preset, Profile, Role, SamplerConfig, StepOutcome,
+    ThresholdKind,
+};
+
+/// Keyword arguments accepted by `CoreEnv(**config)`.
+pub const CONFIG_KEYS: &[&str] = &[
+    "role",
+    "preset",
+    "dt",
+    "frame_skip",
+    "kp",
+    "kd",
+    "tau_max",
+    "max_speed",
+    "l1",
+    "l2",
+    "l3",
+    "m1",
+    "m2",
+    "m3",
+    "g",
+    "observer_centres",
+    "observer_width",
+    "observer_gamma",
+    "gain_h",
+    "gain_l",
+    "gain_s",
+    "dead_zone",
+    "threshold",
+    "fixed_threshold",
+    "threshold_rho",
+    "threshold_safety",
+    "threshold_noise_sigmas",
+    "threshold_floor",
+    "healthy_prob",
+    "fault_kinds",
+    "fault_profiles",
+    "max_faults",
+    "extra_fault_prob",
+    "onset",
+    "magnitude_scale",
+    "mass_mismatch",
+    "length_mismatch",
+    "payload",
+    "friction_viscous",
+    "friction_coulomb",
+    "disturbance",
+    "noise_q",
+    "noise_qd",
+    "random_reference",
+    "initial_offset",
+    "reward_tracking",
+    "reward_false_alarm",
+    "reward_delay",
+    "reward_control",
+    "tracking_tol",
+    "action_scale",
+];
+
+fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig> {
+    let get = |k: &str| -> PyResult<Option<Bound<'_, PyAny>>> {
+        match kw {
+            Some(d) => Ok(d.get_item(k)?.filter(|v| !v.is_none())),
+            None => Ok(None),
+        }
+    };
+    if let Some(d) = kw {
+        for (k, _) in d.iter() {
+            let k = string(&k, "config key")?;
+            if !CONFIG_KEYS.contains(&k.as_str()) {
+                return Err(PyTypeError::new_err(format!("unexpected keyword argument {k:?}")));
+            }
+        }
+    }
+    let mut cfg = EnvConfig::default();
+    if let Some(v) = get("role")? {
+        cfg.role = Role::from_name(&string(&v, "role")?).map_err(to_py_err)?;
+    }
+    let preset = match get("preset")? {
+        Some(v) => Preset::from_name(&string(&v, "preset")?).map_err(to_py_err)?,
+        None => Preset::Randomized,
+    };
+    cfg.sampler = SamplerConfig::preset(preset);
+    macro_rules! set {
+        ($key:literal, $conv:ident, $($field:tt)+) => {
+            if let Some(v) = get($key)? {
+                cfg.$($field)+ = $conv(&v, $key)?;
+            }
+        };
+    }
+    set!("dt", float, sim.dt);
+    set!("frame_skip", count, sim.frame_skip);
+    set!("kp", scalar_or_vec3, sim.control.kp);
+    set!("kd", scalar_or_vec3, sim.control.kd);
+    set!("tau_max", scalar_or_vec3, sim.control.tau_max);
+    set!("max_speed", float, sim.max_speed);
+    set!("l1", float, sampler.nominal.l1);
+    set!("l2", float, sampler.nominal.l2);
+    set!("l3", float, sampler.nominal.l3);
+    set!("m1", float, sampler.nominal.m1);
+    set!("m2", float, sampler.nominal.m2);
+    set!("m3", float, sampler.nominal.m3);
+    set!("g", float, sampler.nominal.g);
+    set!("observer_centres", count, sim.observer.centres);
+    set!("observer_width", float, sim.observer.width);
+    set!("observer_gamma", scalar_or_vec3, sim.observer.gamma);
+    set!("gain_h", float, sim.observer.gain_h);
+    set!("gain_l", float, sim.observer.gain_l);
+    set!("gain_s", float, sim.observer.gain_s);
+    set!("dead_zone", float, sim.observer.dead_zone);
+    if let Some(v) = get("threshold")? {
+        cfg.sim.threshold.kind = ThresholdKind::from_name(&string(&v, "threshold")?).map_err(to_py_err)?;
+    }
+    set!("fixed_threshold", scalar_or_vec3, sim.threshold.fixed);
+    set!("threshold_rho", float, sim.threshold.rho);
+    set!("threshold_safety", float, sim.threshold.safety);
+    set!("threshold_noise_sigmas", float, sim.threshold.noise_sigmas);
+    set!("threshold_floor", float, sim.threshold.floor);
+    set!("healthy_prob", float, sampler.healthy_prob);
+    if let Some(v) = get("fault_kinds")? {
+        let mut mask = 0u32;
+        for item in v.try_iter().map_err(|_| PyTypeError::new_err("fault_kinds must be a sequence of str"))? {
+            let name = string(&item?, "fault_kinds[]")?;
+            mask |= 1 << FaultKind::from_name(&name).map_err(to_py_err)?.index();
+        }
+        cfg.sampler.kinds = mask;
+    }
+    if let Some(v) = get("fault_profiles")? {
+        let mut mask = 0u32;
+        for item in v.try_iter().map_err(|_| PyTypeError::new_err("fault_profiles must be a sequence of str"))? {
+            let name = string(&item?, "fault_profiles[]")?;
+            let p = Profile::from_name(&name).map_err(to_py_err)?;
+            mask |= 1 << Profile::NAMES.iter().position(|n| *n == p.name()).unwrap_or(0);
+        }
+        cfg.sampler.profiles = mask;
+    }
+    set!("max_faults", count, sampler.max_faults);
+    set!("extra_fault_prob", float, sampler.extra_fault_prob);
+    set!("onset", pair, sampler.onset);
+    set!("magnitude_scale", pair, sampler.magnitude_scale);
+    set!("mass_mismatch", float, sampler.mass_mismatch);
+    set!("length_mismatch", float, sampler.length_mismatch);
+    set!("payload", pair, sampler.payload);
+    set!("friction_viscous", float, sampler.viscous);
+    set!("friction_coulomb", float, sampler.coulomb);
+    set!("disturbance", float, sampler.disturbance);
+    set!("noise_q", float, sampler.noise_q);
+    set!("noise_qd", float, sampler.noise_qd);
+    set!("random_reference", boolean, sampler.random_reference);
+    set!("initial_offset", float, sampler.initial_offset);
+    set!("reward_tracking", float, reward.tracking);
+    set!("reward_false_alarm", float, reward.false_alarm);
+    set!("reward_delay", float, reward.delay);
+    set!("reward_control", float, reward.control);
+    set!("tracking_tol", scalar_or_vec3, reward.tracking_tol);
+    set!("action_scale", scalar_or_vec3, action_scale);
+    cfg.validate().map_err(to_py_err)?;
+    // The reference must fit the nominal stroke.
+    crate::Reference::default().validate(cfg.sampler.nominal.l3).map_err(|_| {
+        PyValueError::new_err(format!(
+            "l3 = {} m is too short for the default reference (needs >= 0.4 m)",
+            cfg.sampler.nominal.l3
+        ))
+    })?;
+    Ok(cfg)
+}
+
+/// One kernel environment. Private: use `scara_fault.ScaraFaultEnv`.
+#[pyclass(module = "scara_fault._core")]
+pub struct CoreEnv {
+    env: Env,
+    last: PeriodReport,
+    outcome: StepOutcome,
+}
+
+fn obs_array<'py>(py: Python<'py>, env: &Env, last: &PeriodReport) -> Bound<'py, PyArray1<f64>> {
+    let n = env.config().role.obs_dim();
+    let mut buf = [0.0f64; 32];
+    env.write_obs(&mut buf[..n], last);
+    PyArray1::from_slice(py, &buf[..n])
+}
+
+#[pymethods]
+impl CoreEnv {
+    #[new]
+    #[pyo3(signature = (**config))]
+    fn new(config: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let cfg = build_config(config)?;
+        let env = Env::new(cfg).map_err(to_py_err)?;
+        let last = env.reset_report();
+        Ok(Self { env, last, outcome: StepOutcome::default() })
+    }
+
+    /// Observation length.
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.env.config().role.obs_dim()
+    }
+
+    /// `"supervisor"` or `"controller"`.
+    #[getter]
+    fn role(&self) -> &'static str {
+        match self.env.config().role {
+            Role::Supervisor => "supervisor",
+            Role::Controller => "controller",
+        }
+    }
+
+    /// Control period (s).
+    #[getter]
+    fn period(&self) -> f64 {
+        let s = &self.env.config().sim;
+        s.dt * s.frame_skip as f64
+    }
+
+    /// Fixed threshold per joint.
+    #[getter]
+    fn fixed_threshold(&self) -> Vec<f64> {
+        self.env.config().sim.threshold.fixed.as_slice().to_vec()
+    }
+
+    /// Action scale per joint (controller role).
+    #[getter]
+    fn action_scale(&self) -> Vec<f64> {
+        self.env.config().action_scale.as_slice().to_vec()
+    }
+
+    /// Start an episode; returns the first observation.
+    ///
+    /// `faults`: a list of fault dicts replacing the sampled faults (`[]` = healthy);
+    /// `healthy`: force a healthy or a faulty draw.
+    #[pyo3(signature = (seed=None, faults=None, healthy=None))]
+    fn reset<'py>(
+        &mut self,
+        py: Python<'py>,
+        seed: Option<u64>,
+        faults: Option<&Bound<'py, PyAny>>,
+        healthy: Option<bool>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let set = match faults {
+            None => None,
+            Some(obj) => {
+                let list = obj
+                    .cast::<PyList>()
+                    .map(|l| l.iter().collect::<Vec<_>>())
+                    .or_else(|_| obj.cast::<PyTuple>().map(|t| t.iter().collect::<Vec<_>>()))
+                    .map_err(|_| PyTypeError::new_err("options['faults'] must be a list of fault dicts"))?;
+                if list.len() > crate::MAX_FAULTS {
+                    return Err(PyValueError::new_err(format!(
+                        "options['faults'] has {} faults, at most {} are allowed",
+                        list.len(),
+                        crate::MAX_FAULTS
+                    )));
+                }
+                let parsed = list
+                    .iter()
+                    .enumerate()
+                    .map(|(i, f)| fault(f, &format!("options['faults'][{i}]")))
+                    .collect::<PyResult<Vec<_>>>()?;
+                Some(FaultSet::new(&parsed).map_err(to_py_err)?)
+            }
+        };
+        self.env.reset(seed, set, healthy).map_err(to_py_err)?;
+        self.last = self.env.reset_report();
+        self.outcome = StepOutcome::default();
+        Ok(obs_array(py, &self.env, &self.last))
+    }
+
+    /// Supervisor step: returns `(obs, reward, terminated)`.
+    fn step_supervisor<'py>(
+        &mut self,
+        py: Python<'py>,
+        engage: bool,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
+        if self.env.config().role != Role::Supervisor {
+            return Err(PyValueError::new_err("step_supervisor called on a controller-role env"));
+        }
+        self.apply(py, Action::Engage(engage))
+    }
+
+    /// Controller step with a normalised action in `[-1, 1]³`: returns `(obs, reward, terminated)`.
+    fn step_controller<'py>(
+        &mut self,
+        py: Python<'py>,
+        action: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
+        if self.env.config().role != Role::Controller {
+            return Err(PyValueError::new_err("step_controller called on a supervisor-role env"));
+        }
+        let a = vec3(action.as_any(), "action")?;
+        if a.iter().any(|x| x.abs() > 1.0) {
+            return Err(PyValueError::new_err(format!(
+                "action = {:?} is out of range: each entry must be in [-1, 1]",
+                a.as_slice()
+            )));
+        }
+        self.apply(py, Action::Correction(a))
+    }
+
+    /// Ground truth and diagnostics of the last step, as a dict of Python values.
+    fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let s = self.env.sim();
+        let r = &self.outcome.reward;
+        let arr = |v: &nalgebra::Vector3<f64>| PyArray1::from_slice(py, v.as_slice());
+        d.set_item("reward_tracking", r.tracking)?;
+        d.set_item("reward_false_alarm", r.false_alarm)?;
+        d.set_item("reward_delay", r.delay)?;
+        d.set_item("reward_control", r.control)?;
+        d.set_item("time", s.time())?;
+        let faults = s.scenario().faults;
+        let onset = faults.first_onset();
+        d.set_item("healthy", faults.is_empty())?;
+        d.set_item("fault_onset", onset)?;
+        d.set_item("fault_active", onset.is_some_and(|t0| s.time() >= t0))?;
+        d.set_item("fault_joints", faults.onset_mask(f64::INFINITY).to_vec())?;
+        let fl = PyList::empty(py);
+        for f in faults.iter() {
+            let fd = PyDict::new(py);
+            fd.set_item("kind", f.kind.name())?;
+            fd.set_item("joint", f.joint)?;
+            fd.set_item("magnitude", f.magnitude)?;
+            fd.set_item("onset", f.onset)?;
+            fd.set_item("profile", f.profile.name())?;
+            fl.append(fd)?;
+        }
+        d.set_item("faults", fl)?;
+        let (engaged, engage_time) = s.engaged();
+        d.set_item("engaged", engaged)?;
+        d.set_item("engage_time", engage_time)?;
+        d.set_item("false_alarm", self.outcome.false_alarm)?;
+        d.set_item("adapt_time", s.adapt_time())?;
+        d.set_item("alarm_time", s.alarm().time)?;
+        d.set_item("alarm_joints", s.alarm().joints.to_vec())?;
+        d.set_item("alarm_time_adaptive", s.alarm_adaptive().time)?;
+        d.set_item("alarm_time_fixed", s.alarm_fixed().time)?;
+        d.set_item(
+            "detection_delay",
+            match (onset, s.alarm().time) {
+                (Some(t0), Some(ta)) if ta >= t0 => Some(ta - t0),
+                _ => None,
+            },
+        )?;
+        d.set_item("residual", arr(s.residual()))?;
+        d.set_item("threshold", arr(s.adaptive_threshold()))?;
+        d.set_item("true_fault_torque", arr(s.true_fault_torque()))?;
+        d.set_item("estimated_fault_torque", arr(&s.estimated_fault_torque()))?;
+        d.set_item("h_estimate", arr(&s.observer().h))?;
+        d.set_item("torque", arr(s.commanded_torque()))?;
+        d.set_item("nominal_torque", arr(s.nominal_torque_now()))?;
+        let (qr, vr, _) = s.reference_now();
+        d.set_item("q", arr(&s.state().q))?;
+        d.set_item("qd", arr(&s.state().qd))?;
+        d.set_item("q_ref", arr(&qr))?;
+        d.set_item("qd_ref", arr(&vr))?;
+        d.set_item("position_error", arr(&(s.state().q - qr)))?;
+        d.set_item("velocity_error", arr(&(s.state().qd - vr)))?;
+        d.set_item("tracking_sq", arr(&self.last.track_sq))?;
+        d.set_item("termination_reason", s.termination().map(|t| t.name()))?;
+        Ok(d)
+    }
+
+    /// The nominal arm parameters (what the controller knows), for rendering.
+    fn arm_lengths(&self) -> (f64, f64, f64) {
+        let p = self.env.sim().scenario().model;
+        (p.l1, p.l2, p.l3)
+    }
+
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
+        let ctor = slf.get_type().getattr("_from_state")?;
+        let env = slf.borrow();
+        let mut blob = env.env.to_bytes();
+        blob.extend_from_slice(&report_bytes(&env.last));
+        Ok((ctor, (PyBytes::new(py, &blob),)))
+    }
+
+    /// Rebuild from `__reduce__`'s bytes.
+    #[staticmethod]
+    fn _from_state(state: &[u8]) -> PyResult<Self> {
+        const TAIL: usize = 9 * 8;
+        if state.len() < TAIL {
+            return Err(PyValueError::new_err("state is too short to be a CoreEnv state"));
+        }
+        let (head, tail) = state.split_at(state.len() - TAIL);
+        let env = Env::from_bytes(head).map_err(to_py_err)?;
+        let mut v = [0.0f64; 9];
+        for (i, c) in tail.chunks_exact(8).enumerate() {
+            v[i] = f64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
+        }
+        let mut last = PeriodReport::default();
+        for j in 0..3 {
+            last.track_sq[j] = v[j];
+            last.peak_residual[j] = v[3 + j];
+            last.peak_ratio[j] = v[6 + j];
+        }
+        Ok(Self { env, last, outcome: StepOutcome::default() })
+    }
+}
+
+fn report_bytes(r: &PeriodReport) -> Vec<u8> {
+    let mut out = Vec::with_capacity(72);
+    for v in [&r.track_sq, &r.peak_residual, &r.peak_ratio] {
+        for x in v.iter() {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    out
+}
+
+impl CoreEnv {
+    fn apply<'py>(&mut self, py: Python<'py>, action: Action) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
+        let out = self.env.step(action);
+        self.last = out.report;
+        self.outcome = out;
+        Ok((obs_array(py, &self.env, &self.last), out.reward.total(), out.termination.is_some()))
+    }
+}

@@ -1,0 +1,33 @@
+//! PyO3 bindings: the private native module `scara_fault._core`.
+//!
+//! A thin layer: `#[pyclass]` wrappers hold core types, [`convert`] turns Python
+//! values into core values (with `TypeError`/`ValueError` that name the parameter),
+//! and [`to_py_err`] is the one place core errors become Python exceptions.
+
+mod arm;
+mod convert;
+mod env;
+
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+/// Map a core error to a Python exception (always `ValueError`: every core error is
+/// about a value the caller gave).
+pub(crate) fn to_py_err(e: crate::Error) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<arm::ScaraArm>()?;
+    m.add_class::<env::CoreEnv>()?;
+    m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
+    m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
+    m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
+    m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
+    m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
+    m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
+    m.add("OBS_BOUND", crate::OBS_BOUND)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

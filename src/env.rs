@@ -1,0 +1,334 @@
+//! The reinforcement-learning environment logic shared by the single and the batched
+//! Python environments: agent roles, observations, rewards, seeding and resets.
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{non_negative, positive, Error, Result};
+use crate::faults::FaultSet;
+use crate::scenario::{SamplerConfig, Scenario};
+use crate::sim::{Command, PeriodReport, Sim, SimConfig, Termination};
+
+/// The per-environment random number generator (PCG, 128-bit state; serialisable).
+pub type EnvRng = Pcg64Mcg;
+
+/// What the agent controls.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Role {
+    /// The kernel's controller tracks the reference and the observer runs; the agent
+    /// decides when accommodation (adaptive laws + eq. 17) engages. Action `Discrete(2)`.
+    Supervisor,
+    /// The agent adds a normalised torque correction in `[-1, 1]³` (scaled by
+    /// `action_scale`) to the nominal controller; the adaptive laws start at the
+    /// kernel's alarm so that the observer's fault estimates are observable.
+    Controller,
+}
+
+impl Role {
+    /// Parse `"supervisor"` or `"controller"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "supervisor" => Ok(Role::Supervisor),
+            "controller" => Ok(Role::Controller),
+            _ => Err(Error::Unknown { what: "role", given: name.into(), expected: "supervisor, controller".into() }),
+        }
+    }
+
+    /// Length of the observation vector.
+    pub fn obs_dim(self) -> usize {
+        match self {
+            Role::Supervisor => SUPERVISOR_OBS,
+            Role::Controller => CONTROLLER_OBS,
+        }
+    }
+}
+
+/// Bound on the magnitude of every observation entry.
+pub const OBS_BOUND: f64 = 1e6;
+
+/// Observation length in the supervisor role.
+pub const SUPERVISOR_OBS: usize = 19;
+/// Observation length in the controller role.
+pub const CONTROLLER_OBS: usize = 22;
+
+/// Reward weights. `Default`: tracking 1, tolerance (0.01 rad, 0.01 rad, 0.005 m),
+/// clip 10, false alarm 20, delay 10 per second, control 0.01.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RewardConfig {
+    /// Weight of the tracking cost `min(Σ_j mean((q_j - q_dj)²) / tol_j², clip)`.
+    pub tracking: f64,
+    /// Tracking tolerance per joint.
+    pub tracking_tol: Vector3<f64>,
+    /// Upper bound of the per-step tracking cost before weighting.
+    pub tracking_clip: f64,
+    /// One-off cost of engaging accommodation before any fault has begun.
+    pub false_alarm: f64,
+    /// Cost per second of a begun fault not yet accommodated.
+    pub delay: f64,
+    /// Weight of the mean squared normalised action (controller role).
+    pub control: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            tracking: 1.0,
+            tracking_tol: Vector3::new(0.01, 0.01, 0.005),
+            tracking_clip: 10.0,
+            false_alarm: 20.0,
+            delay: 10.0,
+            control: 0.01,
+        }
+    }
+}
+
+impl RewardConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        non_negative("reward_tracking", self.tracking)?;
+        for j in 0..3 {
+            positive(&format!("tracking_tol[{j}]"), self.tracking_tol[j])?;
+        }
+        positive("tracking_clip", self.tracking_clip)?;
+        non_negative("reward_false_alarm", self.false_alarm)?;
+        non_negative("reward_delay", self.delay)?;
+        non_negative("reward_control", self.control)
+    }
+}
+
+/// Everything that configures an environment.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvConfig {
+    /// Agent role.
+    pub role: Role,
+    /// Simulation loop.
+    pub sim: SimConfig,
+    /// Scenario distribution.
+    pub sampler: SamplerConfig,
+    /// Reward weights.
+    pub reward: RewardConfig,
+    /// Torque per unit of normalised action (controller role). Default (20, 20, 10).
+    pub action_scale: Vector3<f64>,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            role: Role::Supervisor,
+            sim: SimConfig::default(),
+            sampler: SamplerConfig::default(),
+            reward: RewardConfig::default(),
+            action_scale: Vector3::new(20.0, 20.0, 10.0),
+        }
+    }
+}
+
+impl EnvConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        self.sim.validate()?;
+        self.sampler.validate()?;
+        self.reward.validate()?;
+        for j in 0..3 {
+            positive(&format!("action_scale[{j}]"), self.action_scale[j])?;
+        }
+        Ok(())
+    }
+}
+
+/// An agent action.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Action {
+    /// Supervisor role: engage accommodation (true) or not yet (false).
+    Engage(bool),
+    /// Controller role: normalised correction in `[-1, 1]³`.
+    Correction(Vector3<f64>),
+}
+
+/// The reward of one step, term by term (each already weighted and signed).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RewardTerms {
+    /// Tracking term (<= 0).
+    pub tracking: f64,
+    /// False-alarm term (<= 0).
+    pub false_alarm: f64,
+    /// Detection-delay term (<= 0).
+    pub delay: f64,
+    /// Control-effort term (<= 0).
+    pub control: f64,
+}
+
+impl RewardTerms {
+    /// Sum of the terms.
+    pub fn total(&self) -> f64 {
+        self.tracking + self.false_alarm + self.delay + self.control
+    }
+}
+
+/// The outcome of one step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepOutcome {
+    /// Reward terms.
+    pub reward: RewardTerms,
+    /// The period's report.
+    pub report: PeriodReport,
+    /// Set when the episode ended (divergence).
+    pub termination: Option<Termination>,
+    /// True when this step engaged accommodation before any fault had begun.
+    pub false_alarm: bool,
+}
+
+/// One environment: a simulation, its RNG and its configuration.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Env {
+    cfg: EnvConfig,
+    sim: Sim,
+    rng: EnvRng,
+    episode_steps: u64,
+}
+
+impl Env {
+    /// A new environment, reset with seed 0 (call [`Env::reset`] before use).
+    pub fn new(cfg: EnvConfig) -> Result<Self> {
+        cfg.validate()?;
+        let mut rng = EnvRng::seed_from_u64(0);
+        let scenario = cfg.sampler.sample(&mut rng, None);
+        let sim = Sim::new(cfg.sim, scenario, &mut rng)?;
+        Ok(Self { cfg, sim, rng, episode_steps: 0 })
+    }
+
+    /// Start a new episode. `seed` reseeds the RNG (otherwise its stream continues).
+    /// The scenario is sampled from the config; `faults` replaces its faults (an empty
+    /// set gives a healthy episode), `healthy` forces a healthy (`Some(true)`) or a
+    /// faulty (`Some(false)`) draw instead of the config's `healthy_prob`.
+    pub fn reset(&mut self, seed: Option<u64>, faults: Option<FaultSet>, healthy: Option<bool>) -> Result<()> {
+        if let Some(s) = seed {
+            self.rng = EnvRng::seed_from_u64(s);
+        }
+        let healthy = if faults.is_some() { Some(true) } else { healthy };
+        let mut scenario = self.cfg.sampler.sample(&mut self.rng, healthy);
+        if let Some(f) = faults {
+            scenario.faults = f;
+        }
+        self.reset_to(scenario)
+    }
+
+    /// Start a new episode of an explicit scenario (the RNG stream continues; it
+    /// drives the measurement noise).
+    pub fn reset_to(&mut self, scenario: Scenario) -> Result<()> {
+        self.sim = Sim::new(self.cfg.sim, scenario, &mut self.rng)?;
+        self.episode_steps = 0;
+        Ok(())
+    }
+
+    /// Apply an action for one control period.
+    pub fn step(&mut self, action: Action) -> StepOutcome {
+        let role = self.cfg.role;
+        let mut cmd = Command::default();
+        let mut effort = 0.0;
+        match (role, action) {
+            (Role::Supervisor, Action::Engage(e)) => cmd.engage = e,
+            (Role::Controller, Action::Correction(a)) => {
+                cmd.adapt_on_alarm = true;
+                cmd.correction = a.component_mul(&self.cfg.action_scale);
+                effort = a.norm_squared() / 3.0;
+            }
+            _ => {}
+        }
+        let was_engaged = self.sim.engaged().0;
+        let t_start = self.sim.time();
+        let onset = self.sim.scenario().faults.first_onset();
+        let report = self.sim.step_period(&cmd, &mut self.rng);
+        self.episode_steps += 1;
+        let rw = &self.cfg.reward;
+        let cost: f64 = (0..3).map(|j| report.track_sq[j] / (rw.tracking_tol[j] * rw.tracking_tol[j])).sum();
+        let (engaged, engage_time) = self.sim.engaged();
+        let false_alarm = !was_engaged && engaged && onset.is_none_or(|t0| engage_time.unwrap_or(t_start) < t0);
+        let elapsed = self.sim.time() - t_start;
+        let pending = match onset {
+            Some(t0) if !engaged && self.sim.time() > t0 => (self.sim.time() - t0.max(t_start)).min(elapsed),
+            _ => 0.0,
+        };
+        let reward = RewardTerms {
+            tracking: -rw.tracking * cost.min(rw.tracking_clip),
+            false_alarm: if false_alarm { -rw.false_alarm } else { 0.0 },
+            delay: -rw.delay * pending,
+            control: -rw.control * effort,
+        };
+        StepOutcome { reward, report, termination: report.termination, false_alarm }
+    }
+
+    /// Write the observation (length [`Role::obs_dim`]) into `out`. Entries are
+    /// clipped to `±OBS_BOUND` so that they always lie in the observation space.
+    pub fn write_obs(&self, out: &mut [f64], last: &PeriodReport) {
+        self.write_obs_raw(out, last);
+        for x in out.iter_mut() {
+            *x = x.clamp(-OBS_BOUND, OBS_BOUND);
+        }
+    }
+
+    fn write_obs_raw(&self, out: &mut [f64], last: &PeriodReport) {
+        let s = &self.sim;
+        let (qr, vr, _) = s.reference_now();
+        let pos_err = s.q_measured() - qr;
+        let vel_err = s.qd_measured() - vr;
+        let put = |out: &mut [f64], at: usize, v: &Vector3<f64>| out[at..at + 3].copy_from_slice(v.as_slice());
+        put(out, 0, s.residual());
+        put(out, 3, s.adaptive_threshold());
+        put(out, 6, &pos_err);
+        put(out, 9, &vel_err);
+        match self.cfg.role {
+            Role::Supervisor => {
+                put(out, 12, &last.peak_residual);
+                put(out, 15, &last.peak_ratio);
+                out[18] = if s.engaged().0 { 1.0 } else { 0.0 };
+            }
+            Role::Controller => {
+                put(out, 12, &s.observer().h);
+                put(out, 15, s.f_hat());
+                put(out, 18, s.nominal_torque_now());
+                out[21] = if s.observer().adapting { 1.0 } else { 0.0 };
+            }
+        }
+    }
+
+    /// The initial-period report used for the observation right after a reset.
+    pub fn reset_report(&self) -> PeriodReport {
+        let s = &self.sim;
+        let mut r = PeriodReport::default();
+        for j in 0..3 {
+            r.peak_residual[j] = s.residual()[j].abs();
+            r.peak_ratio[j] = r.peak_residual[j] / s.adaptive_threshold()[j];
+        }
+        r
+    }
+
+    /// Configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// The simulation.
+    pub fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
+    /// Steps taken in this episode.
+    pub fn episode_steps(&self) -> u64 {
+        self.episode_steps
+    }
+
+    /// Serialise the whole environment (bit-exact, including the RNG).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        postcard::to_stdvec(self).unwrap_or_default()
+    }
+
+    /// Restore an environment saved with [`Env::to_bytes`].
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let env: Env = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
+        let sim = Sim::from_bytes(&postcard::to_stdvec(&env.sim).map_err(|e| Error::State(e.to_string()))?)?;
+        Ok(Self { sim, ..env })
+    }
+}

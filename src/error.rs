@@ -1,0 +1,89 @@
+//! The crate's single error type.
+
+use thiserror::Error;
+
+/// Everything that can go wrong in the kernel. Every variant names the offending
+/// parameter and, where it applies, the range it must lie in, so that the Python
+/// bindings can turn it into a `ValueError` a user can act on.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Error {
+    /// A numeric parameter is outside its allowed range (or is not finite).
+    #[error("{name} = {value} is out of range: must be {allowed}")]
+    OutOfRange {
+        /// Parameter name as the user spells it (e.g. `m1`, `observer.gamma[2]`).
+        name: String,
+        /// The value that was given.
+        value: f64,
+        /// Human-readable allowed range (e.g. `> 0`, `in [0, 1]`).
+        allowed: String,
+    },
+    /// A name (fault kind, preset, profile, role, ...) is not one the kernel knows.
+    #[error("unknown {what} {given:?}: expected one of {expected}")]
+    Unknown {
+        /// What kind of name it is (e.g. `fault kind`).
+        what: &'static str,
+        /// The name that was given.
+        given: String,
+        /// The accepted names, comma-separated.
+        expected: String,
+    },
+    /// An array argument has the wrong length.
+    #[error("{name} has length {got}, expected {expected}")]
+    Shape {
+        /// Parameter name.
+        name: String,
+        /// Length that was given.
+        got: usize,
+        /// Length required.
+        expected: usize,
+    },
+    /// An invalid combination of otherwise valid settings.
+    #[error("{0}")]
+    Invalid(String),
+    /// A saved state could not be decoded.
+    #[error("cannot restore state: {0}")]
+    State(String),
+}
+
+/// Shorthand for `Result<T, scara_fault::Error>`.
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Check that `value` is finite and `> 0`.
+pub(crate) fn positive(name: &str, value: f64) -> Result<()> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::OutOfRange { name: name.into(), value, allowed: "finite and > 0".into() })
+    }
+}
+
+/// Check that `value` is finite and `>= 0`.
+pub(crate) fn non_negative(name: &str, value: f64) -> Result<()> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::OutOfRange { name: name.into(), value, allowed: "finite and >= 0".into() })
+    }
+}
+
+/// Check that `value` lies in the closed interval `[lo, hi]`.
+pub(crate) fn in_range(name: &str, value: f64, lo: f64, hi: f64) -> Result<()> {
+    if value.is_finite() && value >= lo && value <= hi {
+        Ok(())
+    } else {
+        Err(Error::OutOfRange { name: name.into(), value, allowed: format!("in [{lo}, {hi}]") })
+    }
+}
+
+/// Check that `lo <= hi` for a sampling range, both finite.
+pub(crate) fn ordered(name: &str, lo: f64, hi: f64) -> Result<()> {
+    if lo.is_finite() && hi.is_finite() && lo <= hi {
+        Ok(())
+    } else {
+        Err(Error::OutOfRange {
+            name: format!("{name}[1]"),
+            value: hi,
+            allowed: format!("finite and >= {name}[0] = {lo}"),
+        })
+    }
+}

@@ -1,0 +1,460 @@
+//! Fault models: what goes wrong, on which joint, when, and how strongly.
+//!
+//! The paper's fault term (eqs. 2-6) is `beta(P - p) [f_theta(q, q') + f_tau(tau)]`,
+//! entering the plant as `M q'' + V + G + mu + F = tau`. Here a fault is one
+//! [`Fault`]: a [`FaultKind`] acting on one joint with a magnitude, switched on by a
+//! time/state [`Profile`] (`beta` in `[0, 1]`). Up to [`MAX_FAULTS`] act at once.
+//!
+//! | class | kinds | effect on joint `j` (`b` = profile, `a` = magnitude) |
+//! |---|---|---|
+//! | component | `viscous` | force `b a q'_j` |
+//! | component | `coulomb` | force `b a tanh(q'_j / 0.01)` (smoothed sign) |
+//! | component | `stribeck` | force `b (a + 0.5 a exp(-(q'_j/0.1)²)) tanh(q'_j / 0.01)` |
+//! | component | `misbalance` | force `b a cos(q_j)` (revolute), `b a` (prismatic) |
+//! | actuator | `actuator_gain` | applied torque `(1 - b a) tau_j`, `-1 < a < 1` (the paper's `f = a tau`) |
+//! | actuator | `actuator_bias` | applied torque `tau_j + b a` |
+//! | actuator | `actuator_lock` | applied torque blends to the value held at onset |
+//! | actuator | `actuator_saturation` | applied torque clipped to `a` times the torque limit |
+//! | sensor | `sensor_bias` | measured `q_j + b a` |
+//! | sensor | `sensor_drift` | measured `q_j + b a (t - onset)` |
+//! | sensor | `sensor_stuck` | measured `q_j`, `q'_j` frozen at onset |
+//! | sensor | `sensor_noise` | measured `q'_j` + Gaussian noise of std `b a` |
+
+use nalgebra::Vector3;
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{in_range, non_negative, positive, Error, Result};
+
+/// Maximum number of simultaneous faults in one scenario.
+pub const MAX_FAULTS: usize = 4;
+
+/// Velocity (rad/s or m/s) below which Coulomb-type friction is smoothed.
+pub const COULOMB_SMOOTHING: f64 = 0.01;
+
+/// Which part of the system a fault affects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FaultClass {
+    /// Extra joint force depending on the state (friction, misbalance).
+    Component,
+    /// A change between the commanded and the applied torque.
+    Actuator,
+    /// A change between the true and the measured state.
+    Sensor,
+}
+
+macro_rules! fault_kinds {
+    ($($variant:ident => $name:literal, $class:ident, $lo:expr, $hi:expr;)*) => {
+        /// The kind of a fault. Names (for Python and for scenarios) are snake_case.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+        pub enum FaultKind { $(#[doc = $name] $variant,)* }
+
+        impl FaultKind {
+            /// Every kind, in a fixed order (the order of the bit mask in [`crate::SamplerConfig`]).
+            pub const ALL: &'static [FaultKind] = &[$(FaultKind::$variant,)*];
+
+            /// The snake_case name.
+            pub fn name(self) -> &'static str {
+                match self { $(FaultKind::$variant => $name,)* }
+            }
+
+            /// The class this kind belongs to.
+            pub fn class(self) -> FaultClass {
+                match self { $(FaultKind::$variant => FaultClass::$class,)* }
+            }
+
+            /// The magnitude range sampled by the randomised scenario sampler (units of
+            /// the table in the module docs), for revolute joints; prismatic joint 3 uses
+            /// the same numbers in N and m.
+            pub fn default_magnitude(self) -> (f64, f64) {
+                match self { $(FaultKind::$variant => ($lo, $hi),)* }
+            }
+        }
+    };
+}
+
+fault_kinds! {
+    Viscous => "viscous", Component, 2.0, 6.0;
+    Coulomb => "coulomb", Component, 1.0, 4.0;
+    Stribeck => "stribeck", Component, 1.0, 3.0;
+    Misbalance => "misbalance", Component, 1.0, 4.0;
+    ActuatorGain => "actuator_gain", Actuator, 0.2, 0.6;
+    ActuatorBias => "actuator_bias", Actuator, 1.0, 4.0;
+    ActuatorLock => "actuator_lock", Actuator, 1.0, 1.0;
+    ActuatorSaturation => "actuator_saturation", Actuator, 0.05, 0.2;
+    SensorBias => "sensor_bias", Sensor, 0.01, 0.05;
+    SensorDrift => "sensor_drift", Sensor, 0.02, 0.1;
+    SensorStuck => "sensor_stuck", Sensor, 1.0, 1.0;
+    SensorNoise => "sensor_noise", Sensor, 0.05, 0.2;
+}
+
+impl FaultKind {
+    /// Parse a snake_case name.
+    pub fn from_name(name: &str) -> Result<Self> {
+        Self::ALL.iter().copied().find(|k| k.name() == name).ok_or_else(|| Error::Unknown {
+            what: "fault kind",
+            given: name.into(),
+            expected: Self::ALL.iter().map(|k| k.name()).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// Index of this kind in [`FaultKind::ALL`].
+    pub fn index(self) -> usize {
+        Self::ALL.iter().position(|&k| k == self).unwrap_or(0)
+    }
+
+    /// True for the kinds whose sign is meaningful and is randomised by the sampler.
+    pub fn signed(self) -> bool {
+        matches!(self, FaultKind::ActuatorBias | FaultKind::SensorBias | FaultKind::SensorDrift | FaultKind::Misbalance)
+    }
+}
+
+/// Which state variable a region-activated fault watches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RegionVar {
+    /// The joint position `q_j`.
+    Position,
+    /// The joint speed `|q'_j|`.
+    Speed,
+}
+
+/// The time/state profile `beta(t, q, q')` of a fault, zero before `onset`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Profile {
+    /// `beta = 1` from onset on.
+    Abrupt,
+    /// `beta = 1 - exp(-kappa (t - onset))` (kappa in 1/s, `> 0`).
+    Incipient {
+        /// Growth rate (1/s).
+        kappa: f64,
+    },
+    /// On for the first `duty` fraction of every `period` seconds after onset.
+    Intermittent {
+        /// Window length (s), `> 0`.
+        period: f64,
+        /// Fraction of the window the fault is on, in `(0, 1]`.
+        duty: f64,
+    },
+    /// The paper's general `beta(P - p)`: on while the watched variable lies in `[lo, hi]`.
+    Region {
+        /// Watched variable.
+        var: RegionVar,
+        /// Lower bound of the region.
+        lo: f64,
+        /// Upper bound of the region.
+        hi: f64,
+    },
+}
+
+impl Profile {
+    /// Names accepted by [`Profile::from_name`].
+    pub const NAMES: &'static [&'static str] = &["abrupt", "incipient", "intermittent", "region"];
+
+    /// A profile of the given name with default shape parameters
+    /// (incipient kappa = 2/s; intermittent 0.5 s at 50 %; region |q'| in [0.2, 10]).
+    pub fn from_name(name: &str) -> Result<Self> {
+        Ok(match name {
+            "abrupt" => Profile::Abrupt,
+            "incipient" => Profile::Incipient { kappa: 2.0 },
+            "intermittent" => Profile::Intermittent { period: 0.5, duty: 0.5 },
+            "region" => Profile::Region { var: RegionVar::Speed, lo: 0.2, hi: 10.0 },
+            _ => {
+                return Err(Error::Unknown {
+                    what: "fault profile",
+                    given: name.into(),
+                    expected: Self::NAMES.join(", "),
+                })
+            }
+        })
+    }
+
+    /// The snake_case name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Profile::Abrupt => "abrupt",
+            Profile::Incipient { .. } => "incipient",
+            Profile::Intermittent { .. } => "intermittent",
+            Profile::Region { .. } => "region",
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        match *self {
+            Profile::Abrupt => Ok(()),
+            Profile::Incipient { kappa } => positive("kappa", kappa),
+            Profile::Intermittent { period, duty } => {
+                positive("period", period)?;
+                in_range("duty", duty, f64::MIN_POSITIVE, 1.0)
+            }
+            Profile::Region { lo, hi, .. } => crate::error::ordered("region", lo, hi),
+        }
+    }
+}
+
+/// One fault: a kind on a joint with a magnitude, an onset time and a profile.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Fault {
+    /// What goes wrong.
+    pub kind: FaultKind,
+    /// Joint index 0, 1 or 2.
+    pub joint: usize,
+    /// Magnitude `a` (see the module table for units).
+    pub magnitude: f64,
+    /// Onset time (s), `>= 0`.
+    pub onset: f64,
+    /// Time/state profile.
+    pub profile: Profile,
+}
+
+impl Fault {
+    /// An abrupt fault.
+    pub fn abrupt(kind: FaultKind, joint: usize, magnitude: f64, onset: f64) -> Self {
+        Self { kind, joint, magnitude, onset, profile: Profile::Abrupt }
+    }
+
+    /// Check joint, onset, magnitude and profile.
+    pub fn validate(&self) -> Result<()> {
+        if self.joint > 2 {
+            return Err(Error::OutOfRange {
+                name: "joint".into(),
+                value: self.joint as f64,
+                allowed: "0, 1 or 2".into(),
+            });
+        }
+        non_negative("onset", self.onset)?;
+        match self.kind {
+            FaultKind::ActuatorGain => in_range("magnitude", self.magnitude, -0.99, 0.95)?,
+            FaultKind::ActuatorSaturation => in_range("magnitude", self.magnitude, 0.0, 1.0)?,
+            FaultKind::Viscous | FaultKind::Coulomb | FaultKind::Stribeck | FaultKind::SensorNoise => {
+                non_negative("magnitude", self.magnitude)?
+            }
+            _ => {
+                if !self.magnitude.is_finite() {
+                    return Err(Error::OutOfRange {
+                        name: "magnitude".into(),
+                        value: self.magnitude,
+                        allowed: "finite".into(),
+                    });
+                }
+            }
+        }
+        self.profile.validate()
+    }
+
+    /// The profile value `beta` in `[0, 1]` at time `t` and state `(q, q')`.
+    #[inline]
+    pub fn beta(&self, t: f64, q: &Vector3<f64>, qd: &Vector3<f64>) -> f64 {
+        if t < self.onset {
+            return 0.0;
+        }
+        match self.profile {
+            Profile::Abrupt => 1.0,
+            Profile::Incipient { kappa } => 1.0 - (-kappa * (t - self.onset)).exp(),
+            Profile::Intermittent { period, duty } => {
+                let phase = ((t - self.onset) / period).fract();
+                if phase < duty {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Profile::Region { var, lo, hi } => {
+                let p = match var {
+                    RegionVar::Position => q[self.joint],
+                    RegionVar::Speed => qd[self.joint].abs(),
+                };
+                if p >= lo && p <= hi {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+
+    /// The component force this fault adds on its joint (zero for other classes).
+    #[inline]
+    fn force(&self, q: f64, qd: f64) -> f64 {
+        let a = self.magnitude;
+        match self.kind {
+            FaultKind::Viscous => a * qd,
+            FaultKind::Coulomb => a * (qd / COULOMB_SMOOTHING).tanh(),
+            FaultKind::Stribeck => {
+                let s = qd / 0.1;
+                (a + 0.5 * a * (-s * s).exp()) * (qd / COULOMB_SMOOTHING).tanh()
+            }
+            FaultKind::Misbalance => {
+                if self.joint == 2 {
+                    a
+                } else {
+                    a * q.cos()
+                }
+            }
+            _ => 0.0,
+        }
+    }
+}
+
+/// Values a fault captured at its onset (the held torque of a lock, the frozen reading
+/// of a stuck sensor).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+struct Latch {
+    captured: bool,
+    a: f64,
+    b: f64,
+}
+
+/// Up to [`MAX_FAULTS`] faults, with the little state some of them keep.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FaultSet {
+    faults: [Option<Fault>; MAX_FAULTS],
+    latches: [Latch; MAX_FAULTS],
+}
+
+impl FaultSet {
+    /// No faults: a healthy plant.
+    pub fn healthy() -> Self {
+        Self::default()
+    }
+
+    /// Build from a list of faults, validating each.
+    pub fn new(faults: &[Fault]) -> Result<Self> {
+        if faults.len() > MAX_FAULTS {
+            return Err(Error::Shape { name: "faults".into(), got: faults.len(), expected: MAX_FAULTS });
+        }
+        let mut set = Self::default();
+        for (slot, f) in set.faults.iter_mut().zip(faults) {
+            f.validate()?;
+            *slot = Some(*f);
+        }
+        Ok(set)
+    }
+
+    /// The faults in this set.
+    pub fn iter(&self) -> impl Iterator<Item = &Fault> {
+        self.faults.iter().flatten()
+    }
+
+    /// Number of faults.
+    pub fn len(&self) -> usize {
+        self.iter().count()
+    }
+
+    /// True for a healthy scenario.
+    pub fn is_empty(&self) -> bool {
+        self.faults[0].is_none()
+    }
+
+    /// Forget latched onset values (at the start of an episode).
+    pub fn clear_latches(&mut self) {
+        self.latches = Default::default();
+    }
+
+    /// Earliest onset time, or `None` when healthy.
+    pub fn first_onset(&self) -> Option<f64> {
+        self.iter().map(|f| f.onset).reduce(f64::min)
+    }
+
+    /// Per-joint mask of faults whose onset has been reached at time `t`.
+    pub fn onset_mask(&self, t: f64) -> [bool; 3] {
+        let mut m = [false; 3];
+        for f in self.iter() {
+            if t >= f.onset {
+                m[f.joint] = true;
+            }
+        }
+        m
+    }
+
+    /// Sum of component forces at `(t, q, q')`.
+    #[inline]
+    pub fn component_force(&self, t: f64, q: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
+        let mut f = Vector3::zeros();
+        for fault in self.iter() {
+            if fault.kind.class() == FaultClass::Component {
+                let b = fault.beta(t, q, qd);
+                if b > 0.0 {
+                    let j = fault.joint;
+                    f[j] += b * fault.force(q[j], qd[j]);
+                }
+            }
+        }
+        f
+    }
+
+    /// The torque the actuators apply for the (already limited) command `tau`.
+    #[inline]
+    pub fn actuate(
+        &mut self,
+        t: f64,
+        q: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        tau: &Vector3<f64>,
+        tau_max: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        let mut out = *tau;
+        for (fault, latch) in self.faults.iter().zip(self.latches.iter_mut()) {
+            let Some(fault) = fault else { break };
+            if fault.kind.class() != FaultClass::Actuator {
+                continue;
+            }
+            let b = fault.beta(t, q, qd);
+            if b <= 0.0 {
+                continue;
+            }
+            let j = fault.joint;
+            let a = fault.magnitude;
+            out[j] = match fault.kind {
+                FaultKind::ActuatorGain => (1.0 - b * a) * out[j],
+                FaultKind::ActuatorBias => out[j] + b * a,
+                FaultKind::ActuatorLock => {
+                    if !latch.captured {
+                        *latch = Latch { captured: true, a: out[j], b: 0.0 };
+                    }
+                    (1.0 - b) * out[j] + b * latch.a
+                }
+                FaultKind::ActuatorSaturation => {
+                    let lim = a * tau_max[j];
+                    (1.0 - b) * out[j] + b * out[j].clamp(-lim, lim)
+                }
+                _ => out[j],
+            };
+        }
+        out
+    }
+
+    /// Apply sensor faults to a measurement `(q, q')` taken at time `t`.
+    #[inline]
+    pub fn sense<R: Rng + ?Sized>(&mut self, t: f64, q: &mut Vector3<f64>, qd: &mut Vector3<f64>, rng: &mut R) {
+        let (q_true, qd_true) = (*q, *qd);
+        for (fault, latch) in self.faults.iter().zip(self.latches.iter_mut()) {
+            let Some(fault) = fault else { break };
+            if fault.kind.class() != FaultClass::Sensor {
+                continue;
+            }
+            let b = fault.beta(t, &q_true, &qd_true);
+            if b <= 0.0 {
+                continue;
+            }
+            let j = fault.joint;
+            let a = fault.magnitude;
+            match fault.kind {
+                FaultKind::SensorBias => q[j] += b * a,
+                FaultKind::SensorDrift => q[j] += b * a * (t - fault.onset),
+                FaultKind::SensorStuck => {
+                    if !latch.captured {
+                        *latch = Latch { captured: true, a: q[j], b: qd[j] };
+                    }
+                    q[j] = (1.0 - b) * q[j] + b * latch.a;
+                    qd[j] = (1.0 - b) * qd[j] + b * latch.b;
+                }
+                FaultKind::SensorNoise => {
+                    let n: f64 = StandardNormal.sample(rng);
+                    qd[j] += b * a * n;
+                }
+                _ => {}
+            }
+        }
+    }
+}

@@ -1,0 +1,51 @@
+//! # scara-fault
+//!
+//! The simulation kernel of the `scara-fault` reinforcement-learning environment: a
+//! three-link RRP SCARA arm with randomised fault injection, the RBF-network
+//! detection/approximation observer, fixed and adaptive detection thresholds and the
+//! analytic fault-tolerant controller (computed torque + accommodation) of
+//! Khireddine & Ouarhlent, made physically consistent as described in `DESIGN.md`.
+//!
+//! Everything here is plain Rust, allocation-free per step and usable without Python;
+//! the PyO3 bindings live behind the `python` feature.
+//!
+//! ```
+//! use scara_fault::{Fault, FaultKind, FaultSet, Scenario, Sim, SimConfig, Command, EnvRng};
+//! use rand::SeedableRng;
+//! let faults = FaultSet::new(&[Fault::abrupt(FaultKind::Viscous, 0, 4.0, 0.5)]).unwrap();
+//! let mut rng = EnvRng::seed_from_u64(1);
+//! let mut sim = Sim::new(SimConfig::default(), Scenario::exact(faults), &mut rng).unwrap();
+//! for _ in 0..100 {
+//!     sim.step_period(&Command::default(), &mut rng);
+//! }
+//! let alarm = sim.alarm_adaptive().time.expect("fault detected");
+//! assert!(alarm >= 0.5 && alarm < 0.55);
+//! ```
+
+#![warn(missing_docs)]
+
+mod control;
+mod env;
+mod error;
+mod faults;
+mod observer;
+mod plant;
+mod reference;
+mod scenario;
+mod sim;
+
+#[cfg(feature = "python")]
+mod bindings;
+
+pub use control::{accommodate, saturate, ControlConfig};
+pub use env::{
+    Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, OBS_BOUND,
+    SUPERVISOR_OBS,
+};
+pub use error::{Error, Result};
+pub use faults::{Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS};
+pub use observer::{AdaptiveThreshold, Basis, Observer, ObserverConfig, ThresholdConfig, ThresholdKind, MAX_CENTRES};
+pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
+pub use reference::{Reference, WAYPOINTS};
+pub use scenario::{Preset, SamplerConfig, Scenario, Uncertainty, UncertaintyBounds};
+pub use sim::{Alarm, Command, PeriodReport, Sim, SimConfig, Termination};

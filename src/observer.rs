@@ -1,0 +1,379 @@
+//! The velocity-level RBF detection/approximation observer (paper eqs. 7-15 in the
+//! consistent form of Vemuri & Polycarpou; `DESIGN.md` section 3).
+//!
+//! ```text
+//! v̂' = M⁻¹ (tau - V - G - diag(H) tau - f̂) - gamma (v̂ - q')        residual e0 = v̂ - q'
+//! f̂  = Σ_i diag(L_i) Q_i(q) + diag(S_i) Z_i(q')
+//! H'  = Γ diag(tau) M⁻¹ e0,  L_i' = Ψ diag(Q_i) M⁻¹ e0,  S_i' = Y diag(Z_i) M⁻¹ e0
+//! ```
+//! with projection of `H` into `[h_min, h_max]` (so `I - diag H` stays invertible) and
+//! of the weights into `[-w_max, w_max]`, and an optional dead zone on `e0`.
+//! The observer integrates with the trapezoidal rule over each physics step (the
+//! torque is held constant over the step), which keeps the healthy residual of an
+//! exact model at the 1e-6 rad/s level.
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{non_negative, positive, Error, Result};
+use crate::plant::Terms;
+
+/// Largest number of RBF centres per joint and network.
+pub const MAX_CENTRES: usize = 16;
+
+/// Observer configuration. `Default` gives `DESIGN.md` section 5's values.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObserverConfig {
+    /// Centres per joint for each of the position and velocity networks (1..=16). Default 7.
+    pub centres: usize,
+    /// Span `[lo, hi]` of the position centres per joint. Default `[-pi, pi]`, `[-pi, pi]`, `[0, 0.6]`.
+    pub q_span: [[f64; 2]; 3],
+    /// Span of the velocity centres per joint. Default `[-3, 3]`, `[-3, 3]`, `[-1, 1]`.
+    pub qd_span: [[f64; 2]; 3],
+    /// Width factor: each width is `span / centres * width`. Default 1.0 (giving 2pi/7 and 6/7).
+    pub width: f64,
+    /// Observer gain `gamma` per joint (1/s). Default 20.
+    pub gamma: Vector3<f64>,
+    /// Adaptation gain `Γ` of `H`. Default 2.
+    pub gain_h: f64,
+    /// Adaptation gain `Ψ` of the position-network weights `L`. Default 20.
+    pub gain_l: f64,
+    /// Adaptation gain `Y` of the velocity-network weights `S`. Default 20.
+    pub gain_s: f64,
+    /// Projection interval of `H`. Default `[-0.95, 0.9]` (so `1 - H >= 0.1`).
+    pub h_bounds: [f64; 2],
+    /// Projection bound on each network weight. Default 50.
+    pub w_max: f64,
+    /// Dead zone on `|e0_j|` below which adaptation pauses (rad/s). Default 0.
+    pub dead_zone: f64,
+}
+
+impl Default for ObserverConfig {
+    fn default() -> Self {
+        let pi = std::f64::consts::PI;
+        Self {
+            centres: 7,
+            q_span: [[-pi, pi], [-pi, pi], [0.0, 0.6]],
+            qd_span: [[-3.0, 3.0], [-3.0, 3.0], [-1.0, 1.0]],
+            width: 1.0,
+            gamma: Vector3::repeat(20.0),
+            gain_h: 2.0,
+            gain_l: 20.0,
+            gain_s: 20.0,
+            h_bounds: [-0.95, 0.9],
+            w_max: 50.0,
+            dead_zone: 0.0,
+        }
+    }
+}
+
+impl ObserverConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.centres == 0 || self.centres > MAX_CENTRES {
+            return Err(Error::OutOfRange {
+                name: "observer_centres".into(),
+                value: self.centres as f64,
+                allowed: format!("an integer in [1, {MAX_CENTRES}]"),
+            });
+        }
+        for j in 0..3 {
+            crate::error::ordered(&format!("q_span[{j}]"), self.q_span[j][0], self.q_span[j][1])?;
+            crate::error::ordered(&format!("qd_span[{j}]"), self.qd_span[j][0], self.qd_span[j][1])?;
+            positive(&format!("observer_gamma[{j}]"), self.gamma[j])?;
+        }
+        positive("observer_width", self.width)?;
+        non_negative("gain_h", self.gain_h)?;
+        non_negative("gain_l", self.gain_l)?;
+        non_negative("gain_s", self.gain_s)?;
+        if !(self.h_bounds[0] > -1.0 && self.h_bounds[0] <= 0.0 && self.h_bounds[1] >= 0.0 && self.h_bounds[1] < 1.0) {
+            return Err(Error::Invalid(format!(
+                "h_bounds = {:?} must satisfy -1 < h_min <= 0 <= h_max < 1",
+                self.h_bounds
+            )));
+        }
+        positive("w_max", self.w_max)?;
+        non_negative("dead_zone", self.dead_zone)
+    }
+}
+
+/// RBF activations of both networks at one state.
+#[derive(Clone, Copy, Debug)]
+pub struct Basis {
+    /// `Q_ij(q_j)`, index `[j][i]`.
+    pub q: [[f64; MAX_CENTRES]; 3],
+    /// `Z_ij(q'_j)`, index `[j][i]`.
+    pub z: [[f64; MAX_CENTRES]; 3],
+}
+
+/// Observer state: velocity estimate, fault-parameter estimates and network weights.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observer {
+    cfg: ObserverConfig,
+    /// Velocity estimate `v̂`.
+    pub v_hat: Vector3<f64>,
+    /// Actuator-fault estimate `H`.
+    pub h: Vector3<f64>,
+    l: [[f64; MAX_CENTRES]; 3],
+    s: [[f64; MAX_CENTRES]; 3],
+    a: [[f64; MAX_CENTRES]; 3],
+    b: [[f64; MAX_CENTRES]; 3],
+    inv_sigma2: [f64; 3],
+    inv_omega2: [f64; 3],
+    /// Whether the adaptive laws run (approximation stage).
+    pub adapting: bool,
+}
+
+impl Observer {
+    /// A fresh observer (zero weights, detection stage).
+    pub fn new(cfg: ObserverConfig) -> Self {
+        let k = cfg.centres;
+        let mut a = [[0.0; MAX_CENTRES]; 3];
+        let mut b = [[0.0; MAX_CENTRES]; 3];
+        let mut inv_sigma2 = [0.0; 3];
+        let mut inv_omega2 = [0.0; 3];
+        let place = |span: [f64; 2], out: &mut [f64; MAX_CENTRES]| {
+            for (i, c) in out.iter_mut().take(k).enumerate() {
+                *c = if k == 1 {
+                    0.5 * (span[0] + span[1])
+                } else {
+                    span[0] + (span[1] - span[0]) * i as f64 / (k - 1) as f64
+                };
+            }
+        };
+        for j in 0..3 {
+            place(cfg.q_span[j], &mut a[j]);
+            place(cfg.qd_span[j], &mut b[j]);
+            let ws = ((cfg.q_span[j][1] - cfg.q_span[j][0]) / k as f64 * cfg.width).max(1e-9);
+            let wv = ((cfg.qd_span[j][1] - cfg.qd_span[j][0]) / k as f64 * cfg.width).max(1e-9);
+            inv_sigma2[j] = 1.0 / (ws * ws);
+            inv_omega2[j] = 1.0 / (wv * wv);
+        }
+        Self {
+            cfg,
+            v_hat: Vector3::zeros(),
+            h: Vector3::zeros(),
+            l: [[0.0; MAX_CENTRES]; 3],
+            s: [[0.0; MAX_CENTRES]; 3],
+            a,
+            b,
+            inv_sigma2,
+            inv_omega2,
+            adapting: false,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ObserverConfig {
+        &self.cfg
+    }
+
+    /// Restart at velocity `v0` with zero estimates, in the detection stage.
+    pub fn reset(&mut self, v0: Vector3<f64>) {
+        *self = Self::new(self.cfg);
+        self.v_hat = v0;
+    }
+
+    /// RBF activations at `(q, q')` (unused entries are left at zero).
+    #[inline]
+    pub fn basis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Basis {
+        let mut out = Basis { q: [[0.0; MAX_CENTRES]; 3], z: [[0.0; MAX_CENTRES]; 3] };
+        let k = self.cfg.centres;
+        for j in 0..3 {
+            for i in 0..k {
+                let dq = q[j] - self.a[j][i];
+                let dv = qd[j] - self.b[j][i];
+                out.q[j][i] = (-dq * dq * self.inv_sigma2[j]).exp();
+                out.z[j][i] = (-dv * dv * self.inv_omega2[j]).exp();
+            }
+        }
+        out
+    }
+
+    /// `f̂_theta` for given activations.
+    #[inline]
+    pub fn f_hat(&self, basis: &Basis) -> Vector3<f64> {
+        let k = self.cfg.centres;
+        let mut f = Vector3::zeros();
+        for j in 0..3 {
+            let mut acc = 0.0;
+            for i in 0..k {
+                acc += self.l[j][i] * basis.q[j][i] + self.s[j][i] * basis.z[j][i];
+            }
+            f[j] = acc;
+        }
+        f
+    }
+
+    /// The model acceleration `M⁻¹ (tau - diag(H) tau - V - G - f̂)`.
+    #[inline]
+    pub fn model_accel(&self, terms: &Terms, tau: &Vector3<f64>, f_hat: &Vector3<f64>) -> Vector3<f64> {
+        let applied = tau - self.h.component_mul(tau);
+        terms.solve(&(applied - terms.bias() - f_hat))
+    }
+
+    /// Advance `v̂` over one step of `dt` given the model accelerations at the start
+    /// (`g0`) and at the end (`g1`, same held torque) of the step and the residual at
+    /// the start. Returns nothing; read [`Observer::v_hat`].
+    #[inline]
+    pub fn integrate(&mut self, dt: f64, g0: &Vector3<f64>, g1: &Vector3<f64>, e0: &Vector3<f64>) {
+        let inj = self.cfg.gamma.component_mul(e0);
+        self.v_hat += ((g0 + g1) * 0.5 - inj) * dt;
+    }
+
+    /// One step of the adaptive laws with projection, given the residual `e0`, the
+    /// nominal terms and the activations at the same instant and the held torque.
+    #[inline]
+    pub fn adapt(&mut self, dt: f64, e0: &Vector3<f64>, terms: &Terms, basis: &Basis, tau: &Vector3<f64>) {
+        let mut e = *e0;
+        if self.cfg.dead_zone > 0.0 {
+            for j in 0..3 {
+                if e[j].abs() < self.cfg.dead_zone {
+                    e[j] = 0.0;
+                }
+            }
+        }
+        let me = terms.solve(&e);
+        let [hmin, hmax] = self.cfg.h_bounds;
+        let w = self.cfg.w_max;
+        let k = self.cfg.centres;
+        for j in 0..3 {
+            self.h[j] = (self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j]).clamp(hmin, hmax);
+            let gl = dt * self.cfg.gain_l * me[j];
+            let gs = dt * self.cfg.gain_s * me[j];
+            for i in 0..k {
+                self.l[j][i] = (self.l[j][i] + gl * basis.q[j][i]).clamp(-w, w);
+                self.s[j][i] = (self.s[j][i] + gs * basis.z[j][i]).clamp(-w, w);
+            }
+        }
+    }
+}
+
+/// Which threshold raises the kernel's alarm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ThresholdKind {
+    /// A constant per-joint threshold on `|e0_j|`.
+    Fixed,
+    /// The adaptive threshold of `DESIGN.md` section 4.
+    Adaptive,
+}
+
+impl ThresholdKind {
+    /// Parse `"fixed"` or `"adaptive"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "fixed" => Ok(Self::Fixed),
+            "adaptive" => Ok(Self::Adaptive),
+            _ => Err(Error::Unknown { what: "threshold", given: name.into(), expected: "adaptive, fixed".into() }),
+        }
+    }
+}
+
+/// Detection thresholds. `Default`: fixed 0.02 rad/s, adaptive with rho = 0.05,
+/// safety factor 1.0, noise factor 4 and floor 0.005.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ThresholdConfig {
+    /// Which threshold raises the kernel's alarm.
+    pub kind: ThresholdKind,
+    /// Fixed threshold per joint (rad/s, rad/s, m/s).
+    pub fixed: Vector3<f64>,
+    /// Initial value `rho` of the adaptive threshold (bound on the initial residual).
+    pub rho: f64,
+    /// Factor on the modelling-uncertainty bound `eta_bar`.
+    pub safety: f64,
+    /// Multiple of the velocity-noise standard deviation added to the threshold.
+    pub noise_sigmas: f64,
+    /// Constant floor added to the adaptive threshold (rad/s).
+    pub floor: f64,
+}
+
+impl Default for ThresholdConfig {
+    fn default() -> Self {
+        Self {
+            kind: ThresholdKind::Adaptive,
+            fixed: Vector3::repeat(0.02),
+            rho: 0.05,
+            safety: 1.0,
+            noise_sigmas: 4.0,
+            floor: 0.005,
+        }
+    }
+}
+
+impl ThresholdConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        for j in 0..3 {
+            positive(&format!("fixed_threshold[{j}]"), self.fixed[j])?;
+        }
+        non_negative("threshold_rho", self.rho)?;
+        non_negative("threshold_safety", self.safety)?;
+        non_negative("threshold_noise_sigmas", self.noise_sigmas)?;
+        non_negative("threshold_floor", self.floor)
+    }
+}
+
+/// The adaptive threshold `e0_bar_j(t) = ∫ exp(-gamma_j (t - s)) eta_bar_j(s) ds +
+/// rho exp(-gamma_j t)`, computed as an exactly discretised first-order filter, plus
+/// a noise term and a floor.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdaptiveThreshold {
+    filt: Vector3<f64>,
+}
+
+impl AdaptiveThreshold {
+    /// Start at `rho`.
+    pub fn new(rho: f64) -> Self {
+        Self { filt: Vector3::repeat(rho) }
+    }
+
+    /// The bound `eta_bar` on the effect of modelling uncertainty on each joint's
+    /// velocity equation, from the nominal terms, the held torque and the measured speed.
+    #[inline]
+    pub fn eta_bar(
+        terms: &Terms,
+        tau: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        b: &crate::scenario::UncertaintyBounds,
+    ) -> Vector3<f64> {
+        // True M = M_n (I + D), |D| <= d: M_t⁻¹ - M_n⁻¹ ≈ -D M_n⁻¹, so the acceleration
+        // error is bounded by d'|a_n| per block plus |M⁻¹|(d |V + G| + friction + disturbance).
+        let d = b.model_rel;
+        let dp = d / (1.0 - d).max(0.05);
+        let bias = terms.bias();
+        let a_n = terms.solve(&(tau - bias));
+        let blk = a_n[0].abs().max(a_n[1].abs());
+        let mut torque = Vector3::zeros();
+        for j in 0..3 {
+            torque[j] = d * bias[j].abs() + b.viscous[j] * qd[j].abs() + b.coulomb[j] + b.disturbance[j];
+        }
+        let acc = terms.abs_solve(&torque) * (1.0 + dp);
+        Vector3::new(dp * blk + acc[0], dp * blk + acc[1], dp * a_n[2].abs() + acc[2])
+    }
+
+    /// Advance over `dt` with input `eta` and return nothing; see [`AdaptiveThreshold::value`].
+    #[inline]
+    pub fn update(&mut self, dt: f64, gamma: &Vector3<f64>, eta: &Vector3<f64>) {
+        for j in 0..3 {
+            let a = (-gamma[j] * dt).exp();
+            self.filt[j] = a * self.filt[j] + (1.0 - a) / gamma[j] * eta[j];
+        }
+    }
+
+    /// The threshold value: filter state times the safety factor, plus noise term and floor.
+    #[inline]
+    pub fn value(
+        &self,
+        cfg: &ThresholdConfig,
+        b: &crate::scenario::UncertaintyBounds,
+        gamma: &Vector3<f64>,
+        dt: f64,
+    ) -> Vector3<f64> {
+        let mut out = Vector3::zeros();
+        for j in 0..3 {
+            let noise = cfg.noise_sigmas * b.noise_qd[j] * (1.0 + (0.5 * gamma[j] * dt).sqrt());
+            out[j] = cfg.safety * self.filt[j] + noise + cfg.floor;
+        }
+        out
+    }
+}

@@ -1,0 +1,232 @@
+//! The RRP SCARA arm: parameters, rigid-body dynamics and the RK4 integrator.
+//!
+//! Conventions (fixed; outside checks rely on them): `q1` is the absolute angle of
+//! link 1 about the vertical base axis, `q2` the angle of link 2 relative to link 1
+//! (same axis sense), `q3` the stroke of the prismatic joint, **positive downward**.
+//! The mass matrix is the Lagrangian one of `DESIGN.md` section 1; it differs from the
+//! paper's printed `D12`, which lacks the factor `l2²` and carries a sign that belongs
+//! to a joint-2 axis pointing the other way.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{non_negative, positive, Result};
+
+/// Physical parameters of the arm. `Default` gives the paper's values.
+///
+/// ```
+/// use scara_fault::ArmParams;
+/// use nalgebra::Vector3;
+/// let arm = ArmParams::default();
+/// let m = arm.mass_matrix(&Vector3::new(0.0, 0.3, 0.1));
+/// assert!((m[(2, 2)] - 0.5).abs() < 1e-12); // M33 = m3
+/// assert_eq!(m, m.transpose());
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ArmParams {
+    /// Length of link 1 (m). Default 1.0.
+    pub l1: f64,
+    /// Length of link 2 (m). Default 0.8.
+    pub l2: f64,
+    /// Stroke of the prismatic joint 3 (m): `0 <= q3 <= l3`. Default 0.6.
+    pub l3: f64,
+    /// Mass of link 1, a uniform rod (kg). Default 1.0.
+    pub m1: f64,
+    /// Mass of link 2, a uniform rod (kg). Default 0.8.
+    pub m2: f64,
+    /// Mass of link 3 (plus payload), a point mass at the tip of link 2 (kg). Default 0.5.
+    pub m3: f64,
+    /// Gravitational acceleration (m/s²), acting along +q3. Default 9.8.
+    pub g: f64,
+}
+
+impl Default for ArmParams {
+    fn default() -> Self {
+        Self { l1: 1.0, l2: 0.8, l3: 0.6, m1: 1.0, m2: 0.8, m3: 0.5, g: 9.8 }
+    }
+}
+
+/// The dynamics evaluated at one state: the 2x2 + 1x1 block-diagonal mass matrix,
+/// the Coriolis/centripetal vector `V` and gravity `G`. Solving with it costs a handful
+/// of flops because `M` is inverted in closed form.
+#[derive(Clone, Copy, Debug)]
+pub struct Terms {
+    /// `M11`.
+    pub m11: f64,
+    /// `M12 = M21`.
+    pub m12: f64,
+    /// `M22`.
+    pub m22: f64,
+    /// `M33 = m3`.
+    pub m33: f64,
+    /// `V(q, q')`.
+    pub v: Vector3<f64>,
+    /// `G(q)`.
+    pub g: Vector3<f64>,
+    inv_det: f64,
+}
+
+impl Terms {
+    /// `M⁻¹ x`.
+    #[inline]
+    pub fn solve(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(
+            (self.m22 * x[0] - self.m12 * x[1]) * self.inv_det,
+            (self.m11 * x[1] - self.m12 * x[0]) * self.inv_det,
+            x[2] / self.m33,
+        )
+    }
+
+    /// `M x`.
+    #[inline]
+    pub fn mul(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(self.m11 * x[0] + self.m12 * x[1], self.m12 * x[0] + self.m22 * x[1], self.m33 * x[2])
+    }
+
+    /// `V + G`.
+    #[inline]
+    pub fn bias(&self) -> Vector3<f64> {
+        self.v + self.g
+    }
+
+    /// Element-wise absolute value of `M⁻¹`, applied to a non-negative vector:
+    /// `|M⁻¹| x`. Used to propagate torque bounds into acceleration bounds.
+    #[inline]
+    pub fn abs_solve(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        let d = self.inv_det.abs();
+        Vector3::new(
+            (self.m22.abs() * x[0] + self.m12.abs() * x[1]) * d,
+            (self.m11.abs() * x[1] + self.m12.abs() * x[0]) * d,
+            x[2] / self.m33,
+        )
+    }
+
+    /// The full mass matrix.
+    pub fn mass_matrix(&self) -> Matrix3<f64> {
+        Matrix3::new(self.m11, self.m12, 0.0, self.m12, self.m22, 0.0, 0.0, 0.0, self.m33)
+    }
+}
+
+impl ArmParams {
+    /// Check every parameter: lengths and masses finite and `> 0`, `g` finite and `>= 0`.
+    pub fn validate(&self) -> Result<()> {
+        positive("l1", self.l1)?;
+        positive("l2", self.l2)?;
+        positive("l3", self.l3)?;
+        positive("m1", self.m1)?;
+        positive("m2", self.m2)?;
+        positive("m3", self.m3)?;
+        non_negative("g", self.g)
+    }
+
+    /// `M`, `V` and `G` at `(q, q')`.
+    #[inline]
+    pub fn terms(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Terms {
+        let (s2, c2) = q[1].sin_cos();
+        let a = self.l1 * self.l1 * (self.m1 / 3.0 + self.m2 + self.m3);
+        let b = self.l1 * self.l2 * (self.m2 + 2.0 * self.m3);
+        let c = self.l2 * self.l2 * (self.m2 / 3.0 + self.m3);
+        let k = self.l1 * self.l2 * (self.m2 / 2.0 + self.m3);
+        let m11 = a + b * c2 + c;
+        let m12 = c + k * c2;
+        let m22 = c;
+        let h = k * s2;
+        let v = Vector3::new(-h * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], 0.0);
+        let g = Vector3::new(0.0, 0.0, -self.m3 * self.g);
+        Terms { m11, m12, m22, m33: self.m3, v, g, inv_det: 1.0 / (m11 * m22 - m12 * m12) }
+    }
+
+    /// The mass matrix `M(q)` (symmetric positive definite for all `q`).
+    pub fn mass_matrix(&self, q: &Vector3<f64>) -> Matrix3<f64> {
+        self.terms(q, &Vector3::zeros()).mass_matrix()
+    }
+
+    /// The Coriolis/centripetal vector `V(q, q')`.
+    pub fn coriolis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
+        self.terms(q, qd).v
+    }
+
+    /// The gravity vector `G(q) = [0, 0, -m3 g]`.
+    pub fn gravity(&self) -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, -self.m3 * self.g)
+    }
+
+    /// `q'' = M⁻¹ (tau - V - G)` for a net generalised force `tau`.
+    #[inline]
+    pub fn forward_dynamics(&self, q: &Vector3<f64>, qd: &Vector3<f64>, tau: &Vector3<f64>) -> Vector3<f64> {
+        let t = self.terms(q, qd);
+        t.solve(&(tau - t.bias()))
+    }
+
+    /// Total energy `½ q'ᵀ M q' - m3 g q3` (the potential of gravity along +q3).
+    pub fn energy(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> f64 {
+        let t = self.terms(q, qd);
+        0.5 * qd.dot(&t.mul(qd)) - self.m3 * self.g * q[2]
+    }
+
+    /// Cartesian positions (x, y) of the elbow and of the tip of link 2, top view.
+    pub fn forward_kinematics(&self, q: &Vector3<f64>) -> [[f64; 2]; 2] {
+        let (s1, c1) = q[0].sin_cos();
+        let (s12, c12) = (q[0] + q[1]).sin_cos();
+        let elbow = [self.l1 * c1, self.l1 * s1];
+        [elbow, [elbow[0] + self.l2 * c12, elbow[1] + self.l2 * s12]]
+    }
+}
+
+/// Joint positions and velocities of the true plant.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    /// Joint positions `[q1, q2, q3]` (rad, rad, m).
+    pub q: Vector3<f64>,
+    /// Joint velocities (rad/s, rad/s, m/s).
+    pub qd: Vector3<f64>,
+}
+
+impl State {
+    /// True when every entry is finite.
+    pub fn is_finite(&self) -> bool {
+        self.q.iter().chain(self.qd.iter()).all(|x| x.is_finite())
+    }
+}
+
+/// One classical RK4 step of `q'' = accel(t, q, q')` over `dt`.
+///
+/// `accel` receives the stage time offset in `[0, dt]` and the stage state; the
+/// caller closes over a zero-order-hold torque and any state-dependent forces.
+#[inline]
+pub fn rk4_step<F>(s: &State, dt: f64, mut accel: F) -> State
+where
+    F: FnMut(f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>,
+{
+    let h2 = 0.5 * dt;
+    let k1v = accel(0.0, &s.q, &s.qd);
+    let k1q = s.qd;
+    let q2 = s.q + k1q * h2;
+    let v2 = s.qd + k1v * h2;
+    let k2v = accel(h2, &q2, &v2);
+    let q3 = s.q + v2 * h2;
+    let v3 = s.qd + k2v * h2;
+    let k3v = accel(h2, &q3, &v3);
+    let q4 = s.q + v3 * dt;
+    let v4 = s.qd + k3v * dt;
+    let k4v = accel(dt, &q4, &v4);
+    let w = dt / 6.0;
+    State { q: s.q + (k1q + v2 * 2.0 + v3 * 2.0 + v4) * w, qd: s.qd + (k1v + k2v * 2.0 + k3v * 2.0 + k4v) * w }
+}
+
+/// Enforce the prismatic joint's end stops `0 <= q3 <= l3` (perfectly inelastic).
+/// Returns true if a stop was hit.
+#[inline]
+pub fn apply_stops(s: &mut State, l3: f64) -> bool {
+    if s.q[2] < 0.0 {
+        s.q[2] = 0.0;
+        s.qd[2] = s.qd[2].max(0.0);
+        true
+    } else if s.q[2] > l3 {
+        s.q[2] = l3;
+        s.qd[2] = s.qd[2].min(0.0);
+        true
+    } else {
+        false
+    }
+}

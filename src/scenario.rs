@@ -1,0 +1,456 @@
+//! Scenarios (true plant, nominal model, modelling uncertainty, faults, reference)
+//! and the seeded sampler that draws them.
+
+use nalgebra::Vector3;
+use rand::{Rng, RngExt};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{in_range, non_negative, ordered, Error, Result};
+use crate::faults::{Fault, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS};
+use crate::plant::ArmParams;
+use crate::reference::{Reference, WAYPOINTS};
+
+/// The modelling uncertainty `mu` of the true plant: what the nominal model leaves out.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Uncertainty {
+    /// Always-present viscous friction per joint (N m s/rad, N s/m).
+    pub viscous: Vector3<f64>,
+    /// Always-present Coulomb friction per joint (N m, N).
+    pub coulomb: Vector3<f64>,
+    /// Amplitude of the bounded disturbance torque `amp sin(omega t + phase)`.
+    pub disturbance: Vector3<f64>,
+    /// Disturbance angular frequency (rad/s).
+    pub disturbance_omega: Vector3<f64>,
+    /// Disturbance phase (rad).
+    pub disturbance_phase: Vector3<f64>,
+    /// Standard deviation of the position measurement noise (rad, m).
+    pub noise_q: Vector3<f64>,
+    /// Standard deviation of the velocity measurement noise (rad/s, m/s).
+    pub noise_qd: Vector3<f64>,
+}
+
+impl Uncertainty {
+    /// The generalised force `mu(t, q')` of friction and disturbance.
+    #[inline]
+    pub fn force(&self, t: f64, qd: &Vector3<f64>) -> Vector3<f64> {
+        let mut f = Vector3::zeros();
+        for j in 0..3 {
+            f[j] = self.viscous[j] * qd[j]
+                + self.coulomb[j] * (qd[j] / COULOMB_SMOOTHING).tanh()
+                + self.disturbance[j] * (self.disturbance_omega[j] * t + self.disturbance_phase[j]).sin();
+        }
+        f
+    }
+
+    /// Add measurement noise to `(q, q')`.
+    #[inline]
+    pub fn add_noise<R: Rng + ?Sized>(&self, q: &mut Vector3<f64>, qd: &mut Vector3<f64>, rng: &mut R) {
+        for j in 0..3 {
+            if self.noise_q[j] > 0.0 {
+                let n: f64 = StandardNormal.sample(rng);
+                q[j] += self.noise_q[j] * n;
+            }
+            if self.noise_qd[j] > 0.0 {
+                let n: f64 = StandardNormal.sample(rng);
+                qd[j] += self.noise_qd[j] * n;
+            }
+        }
+    }
+}
+
+/// Known bounds on the modelling uncertainty, as used by the adaptive threshold
+/// (Zhang, Parisini & Polycarpou 2002): the designer knows *how large* `mu` can be,
+/// not what it is.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyBounds {
+    /// Bound on the relative error of the nominal `M`, `V` and `G`.
+    pub model_rel: f64,
+    /// Bound on the unmodelled viscous friction coefficient per joint.
+    pub viscous: Vector3<f64>,
+    /// Bound on the unmodelled Coulomb friction per joint.
+    pub coulomb: Vector3<f64>,
+    /// Bound on the disturbance torque per joint.
+    pub disturbance: Vector3<f64>,
+    /// Standard deviation of the velocity measurement noise per joint.
+    pub noise_qd: Vector3<f64>,
+    /// Standard deviation of the position measurement noise per joint.
+    pub noise_q: Vector3<f64>,
+}
+
+/// Everything that defines one episode's world.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Scenario {
+    /// The true plant.
+    pub plant: ArmParams,
+    /// The nominal model used by the controller and the observer.
+    pub model: ArmParams,
+    /// Modelling uncertainty of the true plant.
+    pub uncertainty: Uncertainty,
+    /// The bounds the adaptive threshold assumes.
+    pub bounds: UncertaintyBounds,
+    /// Faults (empty for a healthy episode).
+    pub faults: FaultSet,
+    /// Reference trajectory.
+    pub reference: Reference,
+    /// Initial offset of the true state from the reference, `q(0) = q_d(0) + offset`.
+    pub initial_offset: Vector3<f64>,
+}
+
+impl Scenario {
+    /// A scenario with the paper's arm, an exact nominal model, no uncertainty, the
+    /// default reference and the given faults.
+    pub fn exact(faults: FaultSet) -> Self {
+        Self {
+            plant: ArmParams::default(),
+            model: ArmParams::default(),
+            uncertainty: Uncertainty::default(),
+            bounds: UncertaintyBounds::default(),
+            faults,
+            reference: Reference::default(),
+            initial_offset: Vector3::zeros(),
+        }
+    }
+
+    /// Validate every part.
+    pub fn validate(&self) -> Result<()> {
+        self.plant.validate()?;
+        self.model.validate()?;
+        self.reference.validate(self.plant.l3)?;
+        for f in self.faults.iter() {
+            f.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// The named presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// The paper's set-up: exact nominal model, no uncertainty, one abrupt viscous,
+    /// Coulomb or actuator-gain fault per episode.
+    Paper,
+    /// Domain-randomised plant, modelling uncertainty, the whole fault library,
+    /// healthy episodes: false alarms are a real concern.
+    Randomized,
+}
+
+impl Preset {
+    /// Names accepted by [`Preset::from_name`].
+    pub const NAMES: &'static [&'static str] = &["randomized", "paper"];
+
+    /// Parse a preset name.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Preset::Paper),
+            "randomized" => Ok(Preset::Randomized),
+            _ => Err(Error::Unknown { what: "preset", given: name.into(), expected: Self::NAMES.join(", ") }),
+        }
+    }
+
+    /// The preset's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Randomized => "randomized",
+        }
+    }
+}
+
+/// Distribution of scenarios. `Copy`; see [`SamplerConfig::paper`] and
+/// [`SamplerConfig::randomized`] for the two presets' values.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SamplerConfig {
+    /// Nominal arm (the model the controller knows); the true plant is drawn around it.
+    pub nominal: ArmParams,
+    /// Probability of a healthy (fault-free) episode, in `[0, 1]`.
+    pub healthy_prob: f64,
+    /// Bit mask over [`FaultKind::ALL`] of the kinds to draw.
+    pub kinds: u32,
+    /// Bit mask over [`Profile::NAMES`] of the profiles to draw.
+    pub profiles: u32,
+    /// Maximum number of simultaneous faults (1..=4).
+    pub max_faults: usize,
+    /// Probability of each additional fault after the first, in `[0, 1]`.
+    pub extra_fault_prob: f64,
+    /// Onset time range (s).
+    pub onset: (f64, f64),
+    /// Scale applied to each kind's default magnitude range.
+    pub magnitude_scale: (f64, f64),
+    /// Relative mass mismatch of the true plant, uniform in `±mass_mismatch`.
+    pub mass_mismatch: f64,
+    /// Relative length mismatch of the true plant, uniform in `±length_mismatch`.
+    pub length_mismatch: f64,
+    /// Unmodelled payload added to `m3` (kg), uniform in this range.
+    pub payload: (f64, f64),
+    /// Maximum unmodelled viscous friction per joint.
+    pub viscous: f64,
+    /// Maximum unmodelled Coulomb friction per joint.
+    pub coulomb: f64,
+    /// Maximum disturbance amplitude per joint.
+    pub disturbance: f64,
+    /// Position measurement noise std (rad, m).
+    pub noise_q: f64,
+    /// Velocity measurement noise std (rad/s, m/s).
+    pub noise_qd: f64,
+    /// Draw random references (otherwise the default sinusoid).
+    pub random_reference: bool,
+    /// Maximum initial offset from the reference per joint (rad, rad, m).
+    pub initial_offset: f64,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        Self::randomized()
+    }
+}
+
+impl SamplerConfig {
+    /// Bit mask of every fault kind.
+    pub const ALL_KINDS: u32 = (1 << 12) - 1;
+
+    /// The `paper` preset: exact model, no uncertainty, one abrupt fault per episode
+    /// among viscous, Coulomb and actuator gain, onset in [1, 2] s, default reference.
+    pub fn paper() -> Self {
+        let mask = |k: FaultKind| 1u32 << k.index();
+        Self {
+            nominal: ArmParams::default(),
+            healthy_prob: 0.0,
+            kinds: mask(FaultKind::Viscous) | mask(FaultKind::Coulomb) | mask(FaultKind::ActuatorGain),
+            profiles: 1,
+            max_faults: 1,
+            extra_fault_prob: 0.0,
+            onset: (1.0, 2.0),
+            magnitude_scale: (1.0, 1.0),
+            mass_mismatch: 0.0,
+            length_mismatch: 0.0,
+            payload: (0.0, 0.0),
+            viscous: 0.0,
+            coulomb: 0.0,
+            disturbance: 0.0,
+            noise_q: 0.0,
+            noise_qd: 0.0,
+            random_reference: false,
+            initial_offset: 0.01,
+        }
+    }
+
+    /// The `randomized` preset: ±5 % masses, ±2 % lengths, payload up to 50 g, small
+    /// friction and disturbance, measurement noise, 25 % healthy episodes, every kind
+    /// and profile, up to two faults, onset in [0.5, 4] s, random references.
+    pub fn randomized() -> Self {
+        Self {
+            nominal: ArmParams::default(),
+            healthy_prob: 0.25,
+            kinds: Self::ALL_KINDS,
+            profiles: 0b1111,
+            max_faults: 2,
+            extra_fault_prob: 0.2,
+            onset: (0.5, 4.0),
+            magnitude_scale: (1.0, 1.0),
+            mass_mismatch: 0.05,
+            length_mismatch: 0.02,
+            payload: (0.0, 0.05),
+            viscous: 0.1,
+            coulomb: 0.1,
+            disturbance: 0.2,
+            noise_q: 1e-4,
+            noise_qd: 1e-3,
+            random_reference: true,
+            initial_offset: 0.02,
+        }
+    }
+
+    /// The configuration of a preset.
+    pub fn preset(p: Preset) -> Self {
+        match p {
+            Preset::Paper => Self::paper(),
+            Preset::Randomized => Self::randomized(),
+        }
+    }
+
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        self.nominal.validate()?;
+        in_range("healthy_prob", self.healthy_prob, 0.0, 1.0)?;
+        if self.kinds == 0 || self.kinds & !Self::ALL_KINDS != 0 {
+            return Err(Error::Invalid("fault_kinds must name at least one known fault kind".into()));
+        }
+        if self.profiles == 0 || self.profiles > 0b1111 {
+            return Err(Error::Invalid("fault_profiles must name at least one known profile".into()));
+        }
+        if self.max_faults == 0 || self.max_faults > MAX_FAULTS {
+            return Err(Error::OutOfRange {
+                name: "max_faults".into(),
+                value: self.max_faults as f64,
+                allowed: format!("an integer in [1, {MAX_FAULTS}]"),
+            });
+        }
+        in_range("extra_fault_prob", self.extra_fault_prob, 0.0, 1.0)?;
+        non_negative("onset[0]", self.onset.0)?;
+        ordered("onset", self.onset.0, self.onset.1)?;
+        non_negative("magnitude_scale[0]", self.magnitude_scale.0)?;
+        ordered("magnitude_scale", self.magnitude_scale.0, self.magnitude_scale.1)?;
+        in_range("mass_mismatch", self.mass_mismatch, 0.0, 0.5)?;
+        in_range("length_mismatch", self.length_mismatch, 0.0, 0.5)?;
+        non_negative("payload[0]", self.payload.0)?;
+        ordered("payload", self.payload.0, self.payload.1)?;
+        for (n, v) in [
+            ("friction_viscous", self.viscous),
+            ("friction_coulomb", self.coulomb),
+            ("disturbance", self.disturbance),
+            ("noise_q", self.noise_q),
+            ("noise_qd", self.noise_qd),
+            ("initial_offset", self.initial_offset),
+        ] {
+            non_negative(n, v)?;
+        }
+        Ok(())
+    }
+
+    /// The uncertainty bounds implied by this distribution (what the adaptive threshold
+    /// may assume).
+    pub fn bounds(&self) -> UncertaintyBounds {
+        let m = 1.0 + self.mass_mismatch + self.payload.1 / (self.nominal.m3 * (1.0 - self.mass_mismatch));
+        let l = 1.0 + self.length_mismatch;
+        let model_rel = m * l * l - 1.0;
+        UncertaintyBounds {
+            model_rel,
+            viscous: Vector3::repeat(self.viscous),
+            coulomb: Vector3::repeat(self.coulomb),
+            disturbance: Vector3::repeat(self.disturbance),
+            noise_qd: Vector3::repeat(self.noise_qd),
+            noise_q: Vector3::repeat(self.noise_q),
+        }
+    }
+
+    /// Draw a scenario. With `healthy = Some(true)` the episode is fault-free, with
+    /// `Some(false)` it has at least one fault, with `None` the config decides.
+    pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R, healthy: Option<bool>) -> Scenario {
+        let nominal = self.nominal;
+        let u = |rng: &mut R, a: f64, b: f64| if b > a { rng.random_range(a..b) } else { a };
+        let pm = |rng: &mut R, w: f64| if w > 0.0 { rng.random_range(-w..w) } else { 0.0 };
+
+        let mut plant = nominal;
+        plant.m1 *= 1.0 + pm(rng, self.mass_mismatch);
+        plant.m2 *= 1.0 + pm(rng, self.mass_mismatch);
+        plant.m3 = plant.m3 * (1.0 + pm(rng, self.mass_mismatch)) + u(rng, self.payload.0, self.payload.1);
+        plant.l1 *= 1.0 + pm(rng, self.length_mismatch);
+        plant.l2 *= 1.0 + pm(rng, self.length_mismatch);
+
+        let mut unc = Uncertainty::default();
+        for j in 0..3 {
+            unc.viscous[j] = u(rng, 0.0, self.viscous);
+            unc.coulomb[j] = u(rng, 0.0, self.coulomb);
+            unc.disturbance[j] = u(rng, 0.0, self.disturbance);
+            unc.disturbance_omega[j] = u(rng, 0.5, 5.0);
+            unc.disturbance_phase[j] = u(rng, 0.0, std::f64::consts::TAU);
+        }
+        unc.noise_q = Vector3::repeat(self.noise_q);
+        unc.noise_qd = Vector3::repeat(self.noise_qd);
+
+        let reference = if self.random_reference { self.sample_reference(rng) } else { Reference::default() };
+        let mut initial_offset = Vector3::zeros();
+        for j in 0..3 {
+            initial_offset[j] = pm(rng, self.initial_offset);
+        }
+
+        let healthy = healthy.unwrap_or_else(|| rng.random::<f64>() < self.healthy_prob);
+        let mut faults = [None; MAX_FAULTS];
+        if !healthy {
+            faults[0] = Some(self.sample_fault(rng, &faults));
+            let mut n = 1;
+            while n < self.max_faults && rng.random::<f64>() < self.extra_fault_prob {
+                faults[n] = Some(self.sample_fault(rng, &faults));
+                n += 1;
+            }
+        }
+        let list: Vec<Fault> = faults.iter().flatten().copied().collect();
+        let faults = FaultSet::new(&list).unwrap_or_default();
+        let mut s = Scenario {
+            plant,
+            model: nominal,
+            uncertainty: unc,
+            bounds: self.bounds(),
+            faults,
+            reference,
+            initial_offset,
+        };
+        // Keep the start inside the stroke.
+        let (q0, _, _) = s.reference.eval(0.0);
+        s.initial_offset[2] = s.initial_offset[2].clamp(-q0[2], plant.l3 - q0[2]);
+        s
+    }
+
+    fn sample_reference<R: Rng + ?Sized>(&self, rng: &mut R) -> Reference {
+        let l3 = self.nominal.l3;
+        if rng.random::<bool>() {
+            let amp3 = rng.random_range(0.02..0.15 * l3 / 0.6);
+            Reference::Sinusoid {
+                center: Vector3::new(
+                    rng.random_range(-0.5..0.5),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(amp3..l3 - amp3),
+                ),
+                amp: Vector3::new(rng.random_range(0.2..1.0), rng.random_range(0.2..0.8), amp3),
+                omega: Vector3::new(rng.random_range(0.5..2.0), rng.random_range(0.5..2.0), rng.random_range(0.5..3.0)),
+                phase: Vector3::new(
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                ),
+            }
+        } else {
+            let mut waypoints = [Vector3::zeros(); WAYPOINTS];
+            for w in waypoints.iter_mut() {
+                *w = Vector3::new(
+                    rng.random_range(-1.2..1.2),
+                    rng.random_range(-1.5..1.5),
+                    rng.random_range(0.05 * l3..0.95 * l3),
+                );
+            }
+            Reference::PointToPoint { waypoints, segment: rng.random_range(1.0..2.5) }
+        }
+    }
+
+    fn sample_fault<R: Rng + ?Sized>(&self, rng: &mut R, taken: &[Option<Fault>; MAX_FAULTS]) -> Fault {
+        let kinds: Vec<FaultKind> =
+            FaultKind::ALL.iter().copied().filter(|k| self.kinds & (1 << k.index()) != 0).collect();
+        let kind = kinds[rng.random_range(0..kinds.len())];
+        // Prefer a joint no other fault sits on.
+        let free: Vec<usize> = (0..3).filter(|j| !taken.iter().flatten().any(|f| f.joint == *j)).collect();
+        let joint = if free.is_empty() { rng.random_range(0..3) } else { free[rng.random_range(0..free.len())] };
+        let (lo, hi) = kind.default_magnitude();
+        let scale = if self.magnitude_scale.1 > self.magnitude_scale.0 {
+            rng.random_range(self.magnitude_scale.0..self.magnitude_scale.1)
+        } else {
+            self.magnitude_scale.0
+        };
+        let mut magnitude = if hi > lo { rng.random_range(lo..hi) } else { lo };
+        if !matches!(kind, FaultKind::ActuatorLock | FaultKind::SensorStuck) {
+            magnitude *= scale;
+        }
+        if kind.signed() && rng.random::<bool>() {
+            magnitude = -magnitude;
+        }
+        if kind == FaultKind::ActuatorGain {
+            magnitude = magnitude.clamp(-0.99, 0.95);
+        }
+        if kind == FaultKind::ActuatorSaturation {
+            magnitude = magnitude.clamp(0.0, 1.0);
+        }
+        let names: Vec<&str> =
+            Profile::NAMES.iter().enumerate().filter(|(i, _)| self.profiles & (1 << i) != 0).map(|(_, n)| *n).collect();
+        let profile = match names[rng.random_range(0..names.len())] {
+            "incipient" => Profile::Incipient { kappa: rng.random_range(0.5..5.0) },
+            "intermittent" => {
+                Profile::Intermittent { period: rng.random_range(0.2..1.0), duty: rng.random_range(0.3..0.7) }
+            }
+            "region" => Profile::Region { var: RegionVar::Speed, lo: rng.random_range(0.05..0.3), hi: 100.0 },
+            _ => Profile::Abrupt,
+        };
+        let onset =
+            if self.onset.1 > self.onset.0 { rng.random_range(self.onset.0..self.onset.1) } else { self.onset.0 };
+        Fault { kind, joint, magnitude, onset, profile }
+    }
+}

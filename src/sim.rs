@@ -1,0 +1,446 @@
+//! One simulation: plant + faults + uncertainty + observer + thresholds + controller,
+//! advanced one physics step at a time, or one control period (`frame_skip` physics
+//! steps) at a time with a held supervisor/agent command.
+
+use nalgebra::Vector3;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::control::{accommodate, saturate, ControlConfig};
+use crate::error::{positive, Error, Result};
+use crate::observer::{AdaptiveThreshold, Observer, ObserverConfig, ThresholdConfig, ThresholdKind};
+use crate::plant::{apply_stops, rk4_step, State, Terms};
+use crate::scenario::Scenario;
+
+/// Settings of the simulation loop. `Default`: 1 ms physics steps, 10 per control
+/// period, and the defaults of the parts.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimConfig {
+    /// Physics (and inner control/observer) step (s), in `(0, 0.01]`. Default 0.001.
+    pub dt: f64,
+    /// Physics steps per control period (agent step), `>= 1`. Default 10.
+    pub frame_skip: usize,
+    /// Controller gains and torque limits.
+    pub control: ControlConfig,
+    /// Observer.
+    pub observer: ObserverConfig,
+    /// Detection thresholds.
+    pub threshold: ThresholdConfig,
+    /// Any joint speed above this ends the episode as diverged (rad/s, m/s). Default 50.
+    pub max_speed: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            dt: 1e-3,
+            frame_skip: 10,
+            control: ControlConfig::default(),
+            observer: ObserverConfig::default(),
+            threshold: ThresholdConfig::default(),
+            max_speed: 50.0,
+        }
+    }
+}
+
+impl SimConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        positive("dt", self.dt)?;
+        if self.dt > 0.01 {
+            return Err(Error::OutOfRange { name: "dt".into(), value: self.dt, allowed: "in (0, 0.01] s".into() });
+        }
+        if self.frame_skip == 0 || self.frame_skip > 10_000 {
+            return Err(Error::OutOfRange {
+                name: "frame_skip".into(),
+                value: self.frame_skip as f64,
+                allowed: "an integer in [1, 10000]".into(),
+            });
+        }
+        for j in 0..3 {
+            if self.observer.gamma[j] * self.dt >= 1.0 {
+                return Err(Error::Invalid(format!(
+                    "observer_gamma[{j}] * dt = {} must be < 1 for a stable discrete observer",
+                    self.observer.gamma[j] * self.dt
+                )));
+            }
+        }
+        positive("max_speed", self.max_speed)?;
+        self.control.validate()?;
+        self.observer.validate()?;
+        self.threshold.validate()
+    }
+}
+
+/// What the supervisor/agent asks for over one control period.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Command {
+    /// Engage accommodation: start the adaptive laws and apply eq. 17. Latching: once
+    /// engaged, a simulation stays engaged until reset.
+    pub engage: bool,
+    /// Start the adaptive laws (without eq. 17) when the kernel's alarm fires.
+    pub adapt_on_alarm: bool,
+    /// Torque added to the controller's output before saturation.
+    pub correction: Vector3<f64>,
+}
+
+/// Why a simulation stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Termination {
+    /// The state became non-finite or a speed exceeded `max_speed`.
+    Diverged,
+}
+
+impl Termination {
+    /// A short name for `info["termination_reason"]`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Termination::Diverged => "diverged",
+        }
+    }
+}
+
+/// What happened during one control period.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PeriodReport {
+    /// Mean over the period of the squared true position error per joint.
+    pub track_sq: Vector3<f64>,
+    /// Largest `|e0_j|` during the period.
+    pub peak_residual: Vector3<f64>,
+    /// Largest `|e0_j| / e0_bar_j` (adaptive threshold) during the period.
+    pub peak_ratio: Vector3<f64>,
+    /// Set when the simulation diverged during the period.
+    pub termination: Option<Termination>,
+}
+
+/// Time and joints of the first threshold crossing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Alarm {
+    /// Time of the first crossing (s).
+    pub time: Option<f64>,
+    /// Joints whose residual crossed at that instant.
+    pub joints: [bool; 3],
+}
+
+/// The whole simulation state. `Clone` gives an independent copy that continues
+/// bit-identically; [`Sim::to_bytes`]/[`Sim::from_bytes`] do the same across processes.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Sim {
+    cfg: SimConfig,
+    scenario: Scenario,
+    t: f64,
+    steps: u64,
+    state: State,
+    q_m: Vector3<f64>,
+    qd_m: Vector3<f64>,
+    observer: Observer,
+    threshold: AdaptiveThreshold,
+    #[serde(skip, default = "placeholder_terms")]
+    terms: Terms,
+    f_hat: Vector3<f64>,
+    e0: Vector3<f64>,
+    thr: Vector3<f64>,
+    tau0: Vector3<f64>,
+    tau: Vector3<f64>,
+    fault_torque: Vector3<f64>,
+    engaged: bool,
+    engage_time: Option<f64>,
+    adapt_time: Option<f64>,
+    alarm_fixed: Alarm,
+    alarm_adaptive: Alarm,
+    termination: Option<Termination>,
+}
+
+fn placeholder_terms() -> Terms {
+    crate::plant::ArmParams::default().terms(&Vector3::zeros(), &Vector3::zeros())
+}
+
+impl Sim {
+    /// Start a simulation of `scenario` at time 0 on the reference (plus the
+    /// scenario's initial offset), observer in the detection stage.
+    pub fn new<R: Rng + ?Sized>(cfg: SimConfig, scenario: Scenario, rng: &mut R) -> Result<Self> {
+        cfg.validate()?;
+        scenario.validate()?;
+        let (q0, v0, _) = scenario.reference.eval(0.0);
+        let mut state = State { q: q0 + scenario.initial_offset, qd: v0 };
+        apply_stops(&mut state, scenario.plant.l3);
+        let mut sim = Self {
+            cfg,
+            scenario,
+            t: 0.0,
+            steps: 0,
+            state,
+            q_m: state.q,
+            qd_m: state.qd,
+            observer: Observer::new(cfg.observer),
+            threshold: AdaptiveThreshold::new(cfg.threshold.rho),
+            terms: placeholder_terms(),
+            f_hat: Vector3::zeros(),
+            e0: Vector3::zeros(),
+            thr: Vector3::zeros(),
+            tau0: Vector3::zeros(),
+            tau: Vector3::zeros(),
+            fault_torque: Vector3::zeros(),
+            engaged: false,
+            engage_time: None,
+            adapt_time: None,
+            alarm_fixed: Alarm::default(),
+            alarm_adaptive: Alarm::default(),
+            termination: None,
+        };
+        sim.scenario.faults.clear_latches();
+        sim.measure(rng);
+        sim.observer.reset(sim.qd_m);
+        sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
+        sim.thr = sim.threshold.value(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
+        sim.tau0 = sim.nominal_torque();
+        Ok(sim)
+    }
+
+    fn measure<R: Rng + ?Sized>(&mut self, rng: &mut R) {
+        let mut q = self.state.q;
+        let mut qd = self.state.qd;
+        self.scenario.uncertainty.add_noise(&mut q, &mut qd, rng);
+        self.scenario.faults.sense(self.t, &mut q, &mut qd, rng);
+        self.q_m = q;
+        self.qd_m = qd;
+    }
+
+    fn nominal_torque(&self) -> Vector3<f64> {
+        let (qr, vr, ar) = self.scenario.reference.eval(self.t);
+        self.cfg.control.computed_torque(&self.terms, &(self.q_m - qr), &(self.qd_m - vr), &ar)
+    }
+
+    /// Advance one physics step with the command held.
+    #[inline]
+    pub fn physics_step<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) {
+        if self.termination.is_some() {
+            return;
+        }
+        let dt = self.cfg.dt;
+        if cmd.engage && !self.engaged {
+            self.engaged = true;
+            self.engage_time = Some(self.t);
+            self.start_adaptation();
+        }
+        // Controller at the measured state.
+        let tau0 = self.nominal_torque();
+        let mut tau = if self.engaged { accommodate(&tau0, &self.observer.h, &self.f_hat) } else { tau0 };
+        tau += cmd.correction;
+        let tau = saturate(&tau, &self.cfg.control.tau_max);
+        self.tau0 = tau0;
+        self.tau = tau;
+        let g0 = self.observer.model_accel(&self.terms, &tau, &self.f_hat);
+        let eta = AdaptiveThreshold::eta_bar(&self.terms, &tau, &self.qd_m, &self.scenario.bounds);
+
+        // True plant over [t, t + dt] with the torque held.
+        let t0 = self.t;
+        let plant = self.scenario.plant;
+        let unc = self.scenario.uncertainty;
+        let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
+        let faults = self.scenario.faults;
+        let prev = self.state;
+        let mut next = rk4_step(&self.state, dt, |s, q, qd| {
+            let f = faults.component_force(t0 + s, q, qd) + unc.force(t0 + s, qd);
+            plant.forward_dynamics(q, qd, &(tau_app - f))
+        });
+        apply_stops(&mut next, plant.l3);
+        self.steps += 1;
+        self.t = self.steps as f64 * dt;
+        if !next.is_finite() || next.qd.amax() > self.cfg.max_speed {
+            self.state = prev;
+            self.termination = Some(Termination::Diverged);
+            return;
+        }
+        self.state = next;
+        self.fault_torque = (tau - tau_app) + faults.component_force(self.t, &next.q, &next.qd);
+
+        // Measure and update the observer (trapezoidal rule, torque held).
+        let e_prev = self.e0;
+        self.measure(rng);
+        let terms1 = self.scenario.model.terms(&self.q_m, &self.qd_m);
+        if self.observer.adapting {
+            let basis = self.observer.basis(&self.q_m, &self.qd_m);
+            let f_old = self.observer.f_hat(&basis);
+            let g1 = self.observer.model_accel(&terms1, &tau, &f_old);
+            self.observer.integrate(dt, &g0, &g1, &e_prev);
+            self.e0 = self.observer.v_hat - self.qd_m;
+            self.observer.adapt(dt, &self.e0, &terms1, &basis, &tau);
+            self.f_hat = self.observer.f_hat(&basis);
+        } else {
+            let g1 = self.observer.model_accel(&terms1, &tau, &self.f_hat);
+            self.observer.integrate(dt, &g0, &g1, &e_prev);
+            self.e0 = self.observer.v_hat - self.qd_m;
+        }
+        self.terms = terms1;
+        if !self.e0.iter().all(|x| x.is_finite()) {
+            self.termination = Some(Termination::Diverged);
+            self.e0 = e_prev;
+            return;
+        }
+
+        // Thresholds and alarms.
+        let gamma = self.cfg.observer.gamma;
+        self.threshold.update(dt, &gamma, &eta);
+        self.thr = self.threshold.value(&self.cfg.threshold, &self.scenario.bounds, &gamma, dt);
+        let fixed = self.cfg.threshold.fixed;
+        let (e0, thr, t) = (self.e0, self.thr, self.t);
+        raise(&mut self.alarm_adaptive, t, |j| e0[j].abs() > thr[j]);
+        raise(&mut self.alarm_fixed, t, |j| e0[j].abs() > fixed[j]);
+        if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm().time.is_some() {
+            self.start_adaptation();
+        }
+    }
+
+    fn start_adaptation(&mut self) {
+        if !self.observer.adapting {
+            self.observer.adapting = true;
+            self.adapt_time = Some(self.t);
+        }
+    }
+
+    /// Advance one control period (`frame_skip` physics steps) with the command held.
+    pub fn step_period<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) -> PeriodReport {
+        let mut rep = PeriodReport::default();
+        let n = self.cfg.frame_skip;
+        let mut done = 0usize;
+        for _ in 0..n {
+            self.physics_step(cmd, rng);
+            if self.termination.is_some() {
+                rep.termination = self.termination;
+                break;
+            }
+            done += 1;
+            let (qr, _, _) = self.scenario.reference.eval(self.t);
+            let err = self.state.q - qr;
+            rep.track_sq += err.component_mul(&err);
+            for j in 0..3 {
+                let r = self.e0[j].abs();
+                rep.peak_residual[j] = rep.peak_residual[j].max(r);
+                rep.peak_ratio[j] = rep.peak_ratio[j].max(r / self.thr[j]);
+            }
+        }
+        if done > 0 {
+            rep.track_sq /= done as f64;
+        }
+        self.tau0 = self.nominal_torque();
+        rep
+    }
+
+    /// The kernel's alarm for the configured threshold kind.
+    pub fn alarm(&self) -> &Alarm {
+        match self.cfg.threshold.kind {
+            ThresholdKind::Fixed => &self.alarm_fixed,
+            ThresholdKind::Adaptive => &self.alarm_adaptive,
+        }
+    }
+
+    /// Serialise the whole state (bit-exact).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        postcard::to_stdvec(self).unwrap_or_default()
+    }
+
+    /// Restore a state saved with [`Sim::to_bytes`].
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let mut sim: Sim = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
+        sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
+        Ok(sim)
+    }
+}
+
+fn raise(alarm: &mut Alarm, t: f64, crossed: impl Fn(usize) -> bool) {
+    if alarm.time.is_none() {
+        let joints = [crossed(0), crossed(1), crossed(2)];
+        if joints.iter().any(|&b| b) {
+            *alarm = Alarm { time: Some(t), joints };
+        }
+    }
+}
+
+/// Read access to the simulation state.
+impl Sim {
+    /// Configuration.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+    /// The scenario being simulated.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+    /// Simulated time (s).
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+    /// Physics steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+    /// True state of the plant.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+    /// Measured positions.
+    pub fn q_measured(&self) -> &Vector3<f64> {
+        &self.q_m
+    }
+    /// Measured velocities.
+    pub fn qd_measured(&self) -> &Vector3<f64> {
+        &self.qd_m
+    }
+    /// The observer.
+    pub fn observer(&self) -> &Observer {
+        &self.observer
+    }
+    /// Residual `e0 = v̂ - q'_measured`.
+    pub fn residual(&self) -> &Vector3<f64> {
+        &self.e0
+    }
+    /// Current adaptive threshold `e0_bar`.
+    pub fn adaptive_threshold(&self) -> &Vector3<f64> {
+        &self.thr
+    }
+    /// Current estimate `f̂_theta`.
+    pub fn f_hat(&self) -> &Vector3<f64> {
+        &self.f_hat
+    }
+    /// The observer's estimate of the total fault torque, `diag(H) tau + f̂`.
+    pub fn estimated_fault_torque(&self) -> Vector3<f64> {
+        self.observer.h.component_mul(&self.tau) + self.f_hat
+    }
+    /// The true fault torque of the last step: `(tau - tau_applied) + component force`.
+    pub fn true_fault_torque(&self) -> &Vector3<f64> {
+        &self.fault_torque
+    }
+    /// Nominal computed torque `tau0` at the current measured state.
+    pub fn nominal_torque_now(&self) -> &Vector3<f64> {
+        &self.tau0
+    }
+    /// Torque commanded in the last step (after accommodation, correction, saturation).
+    pub fn commanded_torque(&self) -> &Vector3<f64> {
+        &self.tau
+    }
+    /// Reference `(q_d, q_d', q_d'')` now.
+    pub fn reference_now(&self) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        self.scenario.reference.eval(self.t)
+    }
+    /// Whether accommodation is engaged, and since when.
+    pub fn engaged(&self) -> (bool, Option<f64>) {
+        (self.engaged, self.engage_time)
+    }
+    /// When the adaptive laws started.
+    pub fn adapt_time(&self) -> Option<f64> {
+        self.adapt_time
+    }
+    /// Fixed-threshold alarm.
+    pub fn alarm_fixed(&self) -> &Alarm {
+        &self.alarm_fixed
+    }
+    /// Adaptive-threshold alarm.
+    pub fn alarm_adaptive(&self) -> &Alarm {
+        &self.alarm_adaptive
+    }
+    /// Why the simulation stopped, if it did.
+    pub fn termination(&self) -> Option<Termination> {
+        self.termination
+    }
+}
