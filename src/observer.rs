@@ -34,7 +34,7 @@ pub struct ObserverConfig {
     pub width: f64,
     /// Observer gain `gamma` per joint (1/s). Default 20.
     pub gamma: Vector3<f64>,
-    /// Adaptation gain `Γ` of `H`. Default 2.
+    /// Adaptation gain `Γ` of `H`. Default 50 (DESIGN.md starts from 2; with the networks adapting too, 2 leaves H far from the fault after 20 s).
     pub gain_h: f64,
     /// Adaptation gain `Ψ` of the position-network weights `L`. Default 20.
     pub gain_l: f64,
@@ -57,7 +57,7 @@ impl Default for ObserverConfig {
             qd_span: [[-3.0, 3.0], [-3.0, 3.0], [-1.0, 1.0]],
             width: 1.0,
             gamma: Vector3::repeat(20.0),
-            gain_h: 2.0,
+            gain_h: 50.0,
             gain_l: 20.0,
             gain_s: 20.0,
             h_bounds: [-0.95, 0.9],

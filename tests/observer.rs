@@ -1,0 +1,216 @@
+//! Observer, thresholds and the analytic FTC in the kernel, without Python.
+
+use rand::SeedableRng;
+use scara_fault::{
+    Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, Profile, Role, SamplerConfig, Scenario, Sim, SimConfig,
+};
+
+fn sim(faults: &[Fault]) -> (Sim, EnvRng) {
+    let mut rng = EnvRng::seed_from_u64(5);
+    let s = Sim::new(SimConfig::default(), Scenario::exact(FaultSet::new(faults).unwrap()), &mut rng).unwrap();
+    (s, rng)
+}
+
+#[test]
+fn healthy_exact_model_has_tiny_residuals_and_no_alarm() {
+    let cfg = SamplerConfig::paper();
+    let mut rng = EnvRng::seed_from_u64(1);
+    // The default reference and random references (sinusoids and point-to-point).
+    let mut scenarios = vec![Scenario::exact(FaultSet::healthy())];
+    let random = SamplerConfig { random_reference: true, ..cfg };
+    for _ in 0..6 {
+        scenarios.push(random.sample(&mut rng, Some(true)));
+    }
+    for sc in scenarios {
+        let mut s = Sim::new(SimConfig::default(), sc, &mut rng).unwrap();
+        let mut worst: f64 = 0.0;
+        for _ in 0..10_000 {
+            s.physics_step(&Command::default(), &mut rng);
+            worst = worst.max(s.residual().amax());
+        }
+        assert!(worst < 1e-3, "healthy residual reached {worst}");
+        assert!(s.alarm_adaptive().time.is_none() && s.alarm_fixed().time.is_none());
+    }
+}
+
+#[test]
+fn h_converges_to_an_actuator_fault() {
+    for (joint, alpha) in [(2usize, 0.4), (0, 0.3), (1, -0.3)] {
+        let (mut s, mut rng) = sim(&[Fault::abrupt(FaultKind::ActuatorGain, joint, alpha, 0.5)]);
+        for _ in 0..20_000 {
+            let engage = s.alarm_adaptive().time.is_some();
+            s.physics_step(&Command { engage, ..Default::default() }, &mut rng);
+        }
+        let h = s.observer().h[joint];
+        assert!((h - alpha).abs() < 0.1 * alpha.abs(), "joint {joint}: H = {h}, fault alpha = {alpha}");
+    }
+}
+
+#[test]
+fn h_converges_exactly_when_only_h_adapts() {
+    // With the RBF networks frozen, the actuator fault is the only explanation of the
+    // residual, and H converges to it to within 1 %.
+    for (joint, alpha) in [(2usize, 0.4), (0, 0.3), (1, -0.3)] {
+        let mut cfg = SimConfig::default();
+        cfg.observer.gain_l = 0.0;
+        cfg.observer.gain_s = 0.0;
+        let mut rng = EnvRng::seed_from_u64(5);
+        let f = FaultSet::new(&[Fault::abrupt(FaultKind::ActuatorGain, joint, alpha, 0.5)]).unwrap();
+        let mut s = Sim::new(cfg, Scenario::exact(f), &mut rng).unwrap();
+        for _ in 0..20_000 {
+            let engage = s.alarm_adaptive().time.is_some();
+            s.physics_step(&Command { engage, ..Default::default() }, &mut rng);
+        }
+        let h = s.observer().h[joint];
+        assert!((h - alpha).abs() < 0.01 * alpha.abs(), "joint {joint}: H = {h}, fault alpha = {alpha}");
+    }
+}
+
+fn rmse_after(faults: &[Fault], engage: bool, onset: f64) -> ([f64; 3], Option<f64>) {
+    let (mut s, mut rng) = sim(faults);
+    let mut sq = [0.0; 3];
+    let mut n = 0.0;
+    for _ in 0..5000 {
+        let cmd = Command { engage: engage && s.alarm_adaptive().time.is_some(), ..Default::default() };
+        s.physics_step(&cmd, &mut rng);
+        if s.time() >= onset {
+            let (qr, _, _) = s.reference_now();
+            let e = s.state().q - qr;
+            for j in 0..3 {
+                sq[j] += e[j] * e[j];
+            }
+            n += 1.0;
+        }
+    }
+    (sq.map(|x| (x / n).sqrt()), s.engaged().1)
+}
+
+#[test]
+fn analytic_ftc_detects_paper_faults_fast_and_cuts_rmse() {
+    for kind in [FaultKind::Viscous, FaultKind::Coulomb, FaultKind::ActuatorGain] {
+        for joint in 0..3 {
+            let mag = match kind {
+                FaultKind::Viscous => 4.0,
+                FaultKind::Coulomb => 2.0,
+                _ => 0.5,
+            };
+            let f = [Fault::abrupt(kind, joint, mag, 1.0)];
+            let (with, engaged) = rmse_after(&f, true, 1.0);
+            let (without, _) = rmse_after(&f, false, 1.0);
+            let delay = engaged.expect("engaged") - 1.0;
+            assert!((0.0..0.05).contains(&delay), "{kind:?} on joint {joint}: delay {delay}");
+            let ratio = without[joint] / with[joint];
+            assert!(ratio > 5.0, "{kind:?} on joint {joint}: RMSE ratio {ratio} ({with:?} vs {without:?})");
+        }
+    }
+}
+
+#[test]
+fn every_fault_kind_and_profile_runs_finite() {
+    for &kind in FaultKind::ALL {
+        for profile in [
+            Profile::Abrupt,
+            Profile::Incipient { kappa: 2.0 },
+            Profile::Intermittent { period: 0.3, duty: 0.5 },
+            Profile::Region { var: scara_fault::RegionVar::Speed, lo: 0.1, hi: 10.0 },
+        ] {
+            let (lo, hi) = kind.default_magnitude();
+            let f = Fault { kind, joint: 1, magnitude: 0.5 * (lo + hi), onset: 0.3, profile };
+            let (mut s, mut rng) = sim(&[f]);
+            for _ in 0..2000 {
+                let engage = s.alarm_adaptive().time.is_some();
+                s.physics_step(&Command { engage, ..Default::default() }, &mut rng);
+            }
+            // A stuck position/velocity sensor blinds the loop: the arm runs away and
+            // the episode ends as diverged. Every other kind keeps the loop stable.
+            if kind != FaultKind::SensorStuck {
+                assert!(s.termination().is_none(), "{kind:?} {profile:?} diverged");
+            }
+            assert!(s.state().is_finite() && s.residual().iter().all(|x| x.is_finite()));
+        }
+    }
+}
+
+#[test]
+fn state_roundtrip_continues_bit_identically() {
+    let cfg = EnvConfig::default();
+    let mut a = Env::new(cfg).unwrap();
+    a.reset(Some(9), None, Some(false)).unwrap();
+    for i in 0..150 {
+        a.step(scara_fault::Action::Engage(i > 100));
+    }
+    let mut b = Env::from_bytes(&a.to_bytes()).unwrap();
+    let mut c = a.clone();
+    let mut oa = [0.0; 19];
+    let mut ob = [0.0; 19];
+    let mut oc = [0.0; 19];
+    for i in 0..200 {
+        let act = scara_fault::Action::Engage(i > 20);
+        let ra = a.step(act);
+        let rb = b.step(act);
+        let rc = c.step(act);
+        a.write_obs(&mut oa, &ra.report);
+        b.write_obs(&mut ob, &rb.report);
+        c.write_obs(&mut oc, &rc.report);
+        assert_eq!(oa.map(f64::to_bits), ob.map(f64::to_bits));
+        assert_eq!(oa.map(f64::to_bits), oc.map(f64::to_bits));
+        assert_eq!(ra.reward.total().to_bits(), rb.reward.total().to_bits());
+    }
+}
+
+#[test]
+fn same_seed_same_rollout_different_seed_different() {
+    let roll = |seed: u64| {
+        let mut e = Env::new(EnvConfig { role: Role::Controller, ..Default::default() }).unwrap();
+        e.reset(Some(seed), None, None).unwrap();
+        let mut out = Vec::new();
+        let mut o = [0.0; 22];
+        for _ in 0..300 {
+            let r = e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0)));
+            e.write_obs(&mut o, &r.report);
+            out.extend(o.iter().map(|x| x.to_bits()));
+        }
+        out
+    };
+    assert_eq!(roll(4), roll(4));
+    assert_ne!(roll(4), roll(5));
+}
+
+#[test]
+fn invalid_parameters_are_typed_errors() {
+    let mut cfg = EnvConfig::default();
+    cfg.sim.dt = -1.0;
+    let e = Env::new(cfg).unwrap_err();
+    assert!(e.to_string().contains("dt"), "{e}");
+    let mut cfg = EnvConfig::default();
+    cfg.sampler.nominal.m2 = 0.0;
+    assert!(Env::new(cfg).unwrap_err().to_string().contains("m2"));
+    let mut cfg = EnvConfig::default();
+    cfg.sim.control.kp[1] = -3.0;
+    assert!(Env::new(cfg).unwrap_err().to_string().contains("kp[1]"));
+    assert!(FaultKind::from_name("gremlins").unwrap_err().to_string().contains("viscous"));
+    let bad = Fault::abrupt(FaultKind::ActuatorGain, 0, 1.5, 0.0);
+    assert!(FaultSet::new(&[bad]).unwrap_err().to_string().contains("magnitude"));
+    let bad = Fault::abrupt(FaultKind::Viscous, 3, 1.0, 0.0);
+    assert!(FaultSet::new(&[bad]).unwrap_err().to_string().contains("joint"));
+    assert!(Env::from_bytes(&[1, 2, 3]).is_err());
+}
+
+#[test]
+fn a_diverging_simulation_terminates_with_finite_state() {
+    let mut cfg = SimConfig::default();
+    cfg.dt = 0.01;
+    cfg.observer.gamma = nalgebra::Vector3::repeat(20.0);
+    cfg.control.kp = nalgebra::Vector3::repeat(1e5);
+    cfg.control.kd = nalgebra::Vector3::repeat(1e4);
+    cfg.control.tau_max = nalgebra::Vector3::repeat(1e9);
+    let mut rng = EnvRng::seed_from_u64(0);
+    let mut sc = Scenario::exact(FaultSet::healthy());
+    sc.initial_offset = nalgebra::Vector3::new(0.1, 0.1, 0.0);
+    let mut s = Sim::new(cfg, sc, &mut rng).unwrap();
+    for _ in 0..1000 {
+        s.physics_step(&Command::default(), &mut rng);
+    }
+    assert_eq!(s.termination(), Some(scara_fault::Termination::Diverged));
+    assert!(s.state().is_finite() && s.residual().iter().all(|x| x.is_finite()));
+}
