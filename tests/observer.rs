@@ -198,9 +198,7 @@ fn invalid_parameters_are_typed_errors() {
 
 #[test]
 fn a_diverging_simulation_terminates_with_finite_state() {
-    let mut cfg = SimConfig::default();
-    cfg.dt = 0.01;
-    cfg.observer.gamma = nalgebra::Vector3::repeat(20.0);
+    let mut cfg = SimConfig { dt: 0.01, ..Default::default() };
     cfg.control.kp = nalgebra::Vector3::repeat(1e5);
     cfg.control.kd = nalgebra::Vector3::repeat(1e4);
     cfg.control.tau_max = nalgebra::Vector3::repeat(1e9);
