@@ -270,7 +270,7 @@ impl ThresholdKind {
 }
 
 /// Detection thresholds. `Default`: fixed 0.02 rad/s, adaptive with rho = 0.05,
-/// safety factor 1.0, noise factor 4 and floor 0.005.
+/// safety factor 0.5, noise factor 4 and floor 0.005.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ThresholdConfig {
     /// Which threshold raises the kernel's alarm.
@@ -293,7 +293,7 @@ impl Default for ThresholdConfig {
             kind: ThresholdKind::Adaptive,
             fixed: Vector3::repeat(0.02),
             rho: 0.05,
-            safety: 1.0,
+            safety: 0.5,
             noise_sigmas: 4.0,
             floor: 0.005,
         }

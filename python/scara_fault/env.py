@@ -209,12 +209,16 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        faults, healthy = _parse_options(options)
         if seed is not None:
-            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-                raise ValueError(f"seed = {seed!r} must be a non-negative int")
-            core_seed: int | None = int(seed)
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+                raise TypeError(f"seed must be an int or None, got {type(seed).__name__}")
+            if not 0 <= seed < 2**64:
+                raise ValueError(f"seed = {seed} is out of range: must be in [0, 2**64)")
+            seed = int(seed)
+        faults, healthy = _parse_options(options)
+        super().reset(seed=seed)
+        if seed is not None:
+            core_seed: int | None = seed
         elif not self._seeded:
             core_seed = int(self.np_random.integers(0, 2**63 - 1))
         else:

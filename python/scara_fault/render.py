@@ -29,17 +29,20 @@ def render_frame(info: dict[str, Any], lengths: tuple[float, float, float]) -> n
         t = (e[0] + l2 * np.cos(q[0] + q[1]), e[1] + l2 * np.sin(q[0] + q[1]))
         return [to_px(0.0, 0.0), to_px(*e), to_px(*t)]
 
-    d.ellipse([cx - reach * scale, cy - reach * scale, cx + reach * scale, cy + reach * scale],
-              outline=(210, 210, 210), width=1)
+    d.ellipse(
+        [cx - reach * scale, cy - reach * scale, cx + reach * scale, cy + reach * scale],
+        outline=(210, 210, 210),
+        width=1,
+    )
     q = np.asarray(info["q"])
     q_ref = np.asarray(info["q_ref"])
     d.line(chain(q_ref), fill=(90, 140, 230, 110), width=6, joint="curve")
     pts = chain(q)
     fault_joints = info.get("fault_joints", [False] * 3) if info.get("fault_active") else [False] * 3
-    for j, (a, b) in enumerate(zip(pts[:-1], pts[1:])):
+    for j, (a, b) in enumerate(zip(pts[:-1], pts[1:], strict=True)):
         color = (210, 50, 40) if fault_joints[j] else (60, 60, 70)
         d.line([a, b], fill=color, width=10)
-    for j, p in enumerate(pts[:-1]):
+    for p in pts[:-1]:
         d.ellipse([p[0] - 9, p[1] - 9, p[0] + 9, p[1] + 9], fill=(240, 240, 240), outline=(40, 40, 40), width=2)
     # Tool: radius grows with the stroke q3 (positive downward, toward the viewer's floor).
     tip = pts[-1]
@@ -59,8 +62,7 @@ def render_frame(info: dict[str, Any], lengths: tuple[float, float, float]) -> n
         frac = float(np.clip(residual[j] / full, 0.0, 1.0))
         d.rectangle([bx, top, bx + 25, top + bar_h], outline=(120, 120, 120))
         over = residual[j] > thr[j]
-        d.rectangle([bx, top + bar_h * (1 - frac), bx + 25, top + bar_h],
-                    fill=(220, 60, 50) if over else (70, 150, 90))
+        d.rectangle([bx, top + bar_h * (1 - frac), bx + 25, top + bar_h], fill=(220, 60, 50) if over else (70, 150, 90))
         ty = top + bar_h * 0.5
         d.line([bx - 4, ty, bx + 29, ty], fill=(0, 0, 0), width=2)
         d.text((bx + 4, top + bar_h + 6), f"e{j + 1}", fill=(0, 0, 0), font=font)

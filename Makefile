@@ -1,0 +1,49 @@
+# scara-fault: set-up, demo, tests, lints.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+OUT    ?= out
+
+.PHONY: setup build demo test test-rust test-python lint fmt clean
+
+## Create the virtualenv, install the pinned tools and build the kernel (release).
+setup: $(VENV)/.installed build
+
+$(VENV)/.installed: requirements-dev.txt pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet -r requirements-dev.txt
+	touch $@
+
+## Build the native module in release mode into the virtualenv (editable install).
+build: $(VENV)/.installed
+	$(VENV)/bin/maturin develop --release --quiet
+
+## The paper's scenario with AnalyticFTC vs NoFTC, the threshold study, one figure.
+demo: setup
+	$(PY) examples/demo.py --out $(OUT)
+
+## cargo test (no Python needed) and pytest.
+test: setup test-rust test-python
+
+test-rust:
+	cargo test --quiet
+
+test-python:
+	$(PY) -m pytest -q
+
+## cargo fmt --check, clippy -D warnings (kernel and bindings), ruff.
+lint: setup
+	cargo fmt --check
+	cargo clippy --quiet --all-targets -- -D warnings
+	cargo clippy --quiet --features python -- -D warnings
+	$(VENV)/bin/ruff check python tests examples
+	$(VENV)/bin/ruff format --check python tests examples
+
+fmt:
+	cargo fmt
+	$(VENV)/bin/ruff format python tests examples
+
+clean:
+	rm -rf target $(VENV) $(OUT)

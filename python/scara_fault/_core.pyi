@@ -1,0 +1,71 @@
+"""Type stubs for the native kernel module ``scara_fault._core`` (private)."""
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+SUPERVISOR_OBS: int
+CONTROLLER_OBS: int
+OBS_BOUND: float
+MAX_FAULTS: int
+FAULT_KINDS: list[str]
+FAULT_PROFILES: list[str]
+PRESETS: list[str]
+
+_Vec = npt.ArrayLike
+
+class ScaraArm:
+    """Rigid-body dynamics of the RRP SCARA arm; keywords default to the paper's values."""
+
+    def __init__(
+        self,
+        *,
+        l1: float = 1.0,
+        l2: float = 0.8,
+        l3: float = 0.6,
+        m1: float = 1.0,
+        m2: float = 0.8,
+        m3: float = 0.5,
+        g: float = 9.8,
+    ) -> None: ...
+    def mass_matrix(self, q: _Vec) -> npt.NDArray[np.float64]:
+        """``M(q)``, shape (3, 3)."""
+    def coriolis(self, q: _Vec, qd: _Vec) -> npt.NDArray[np.float64]:
+        """``V(q, q')``, shape (3,)."""
+    def gravity(self, q: _Vec) -> npt.NDArray[np.float64]:
+        """``G(q) = [0, 0, -m3 g]``, shape (3,)."""
+    def forward_dynamics(self, q: _Vec, qd: _Vec, tau: _Vec) -> npt.NDArray[np.float64]:
+        """``q'' = M^-1 (tau - V - G)``, shape (3,)."""
+    def energy(self, q: _Vec, qd: _Vec) -> float:
+        """``1/2 q'^T M q' - m3 g q3``."""
+    def params(self) -> dict[str, float]: ...
+
+class CoreEnv:
+    """One kernel environment (use ``scara_fault.ScaraFaultEnv``)."""
+
+    def __init__(self, **config: Any) -> None: ...
+    @property
+    def obs_dim(self) -> int: ...
+    @property
+    def role(self) -> str: ...
+    @property
+    def period(self) -> float: ...
+    @property
+    def fixed_threshold(self) -> list[float]: ...
+    @property
+    def action_scale(self) -> list[float]: ...
+    def reset(
+        self,
+        seed: int | None = None,
+        faults: list[dict[str, Any]] | None = None,
+        healthy: bool | None = None,
+    ) -> npt.NDArray[np.float64]: ...
+    def step_supervisor(self, engage: bool) -> tuple[npt.NDArray[np.float64], float, bool]: ...
+    def step_controller(self, action: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
+    def info(self) -> dict[str, Any]: ...
+    def arm_lengths(self) -> tuple[float, float, float]: ...
+    @staticmethod
+    def _from_state(state: bytes) -> CoreEnv: ...
+    def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...

@@ -1,0 +1,7 @@
+import pytest
+import scara_fault  # noqa: F401  (registers ScaraFault-v0)
+
+
+@pytest.fixture(params=["supervisor", "controller"])
+def role(request):
+    return request.param

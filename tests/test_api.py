@@ -1,0 +1,74 @@
+"""The low-level dynamics API and the package surface."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scara_fault
+from scara_fault import ScaraArm
+
+
+def test_public_surface():
+    for name in scara_fault.__all__:
+        assert hasattr(scara_fault, name)
+    assert "viscous" in scara_fault.FAULT_KINDS and "sensor_stuck" in scara_fault.FAULT_KINDS
+    assert set(scara_fault.PRESETS) == {"paper", "randomized"}
+
+
+def test_make_without_import_in_a_fresh_interpreter():
+    code = "import gymnasium as gym; e = gym.make('scara_fault:ScaraFault-v0'); print(e.reset(seed=0)[0].shape)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "(19,)"
+
+
+def test_mass_matrix_matches_design_and_is_spd():
+    arm = ScaraArm()
+    rng = np.random.default_rng(0)
+    l1, l2, m1, m2, m3 = 1.0, 0.8, 1.0, 0.8, 0.5
+    for _ in range(200):
+        q = rng.uniform([-np.pi, -np.pi, 0], [np.pi, np.pi, 0.6])
+        m = arm.mass_matrix(q)
+        assert m.shape == (3, 3) and m.dtype == np.float64
+        c2 = np.cos(q[1])
+        m22 = l2**2 * (m2 / 3 + m3)
+        assert m[0, 0] == pytest.approx(l1**2 * (m1 / 3 + m2 + m3) + l1 * l2 * (m2 + 2 * m3) * c2 + m22)
+        assert m[0, 1] == pytest.approx(m22 + l1 * l2 * (m2 / 2 + m3) * c2)
+        assert m[1, 1] == pytest.approx(m22) and m[2, 2] == pytest.approx(m3)
+        np.testing.assert_array_equal(m, m.T)
+        assert np.all(np.linalg.eigvalsh(m) > 0)
+
+
+def test_dynamics_are_consistent():
+    arm = ScaraArm(m3=0.7, g=9.81)
+    q, qd, tau = np.array([0.2, 0.9, 0.3]), np.array([0.5, -1.0, 0.2]), np.array([1.0, -2.0, -3.0])
+    assert arm.gravity(q).tolist() == pytest.approx([0.0, 0.0, -0.7 * 9.81])
+    v = arm.coriolis(q, qd)
+    assert v.shape == (3,) and v[2] == 0.0
+    qdd = arm.forward_dynamics(q, qd, tau)
+    np.testing.assert_allclose(arm.mass_matrix(q) @ qdd + v + arm.gravity(q), tau, atol=1e-12)
+    # Lists work as well as arrays.
+    np.testing.assert_allclose(arm.forward_dynamics(list(q), list(qd), list(tau)), qdd)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"m1": 0.0}, "m1"), ({"l2": -1.0}, "l2"), ({"g": -9.8}, "g"), ({"m3": float("nan")}, "m3")],
+)
+def test_arm_rejects_bad_parameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ScaraArm(**kwargs)
+
+
+def test_arm_rejects_bad_arrays():
+    arm = ScaraArm()
+    with pytest.raises(ValueError, match=r"q must have"):
+        arm.mass_matrix([1.0, 2.0])
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        arm.mass_matrix(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        arm.coriolis([0.0, np.nan, 0.0], [0.0, 0.0, 0.0])
+    with pytest.raises(TypeError, match="qd"):
+        arm.coriolis([0.0, 0.0, 0.0], "abc")
+    with pytest.raises(TypeError):
+        ScaraArm(1.0)  # keywords only

@@ -1,0 +1,248 @@
+"""ScaraFault-v0 through gymnasium.make: API conformance, determinism, copies, errors."""
+
+import copy
+import functools
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv
+
+make = functools.partial(gym.make, "ScaraFault-v0")
+
+
+def rollout(env, policy, seed, steps=200, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    out = [obs.copy()]
+    rewards = []
+    for _ in range(steps):
+        a, _ = policy.predict(obs)
+        obs, r, term, trunc, info = env.step(a)
+        out.append(obs.copy())
+        rewards.append(r)
+        if term or trunc:
+            break
+    return np.array(out), np.array(rewards), info
+
+
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+def test_check_env_passes_without_warnings(role, render_mode):
+    env = gym.make("ScaraFault-v0", role=role, render_mode=render_mode)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+    env.close()
+    env.close()
+
+
+def test_spaces_and_step_types(role):
+    env = make(role=role)
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert obs.dtype == np.float64 and obs.shape == ((19,) if role == "supervisor" else (22,))
+    obs, r, term, trunc, info = env.step(env.action_space.sample())
+    assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)
+    terms = info["reward_tracking"] + info["reward_false_alarm"] + info["reward_delay"] + info["reward_control"]
+    assert r == pytest.approx(terms)
+    for key in ("true_fault_torque", "estimated_fault_torque", "fault_active", "alarm_time", "engage_time", "faults"):
+        assert key in info
+
+
+def test_truncation_at_max_episode_steps():
+    env = make(max_episode_steps=30)
+    env.reset(seed=0)
+    flags = [env.step(0)[2:4] for _ in range(30)]
+    assert flags[-1] == (False, True) and all(f == (False, False) for f in flags[:-1])
+
+
+def test_same_seed_bit_identical_different_seed_different(role):
+    pol_env = make(role=role)
+    policy = RandomPolicy(pol_env, seed=1) if role == "controller" else AnalyticFTC(pol_env)
+    a_obs, a_r, _ = rollout(make(role=role), policy, seed=42)
+    policy = RandomPolicy(pol_env, seed=1) if role == "controller" else AnalyticFTC(pol_env)
+    b_obs, b_r, _ = rollout(make(role=role), policy, seed=42)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    np.testing.assert_array_equal(a_r, b_r)
+    policy = RandomPolicy(pol_env, seed=1) if role == "controller" else AnalyticFTC(pol_env)
+    c_obs, _, _ = rollout(make(role=role), policy, seed=43)
+    assert not np.array_equal(a_obs[0], c_obs[0])
+
+
+def test_unseeded_reset_continues_the_stream():
+    env = make()
+    first, _ = env.reset(seed=5)
+    second, _ = env.reset()
+    assert not np.array_equal(first, second)
+    again = make()
+    again.reset(seed=5)
+    np.testing.assert_array_equal(again.reset()[0], second)
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_copy_mid_episode_continues_bit_identically(role, how):
+    env = make(role=role, preset="randomized")
+    obs, _ = env.reset(seed=7, options={"healthy": False})
+    act = (lambda i: int(i > 60)) if role == "supervisor" else (lambda i: np.full(3, 0.05 * np.sin(i), np.float32))
+    for i in range(80):
+        obs, *_ = env.step(act(i))
+    twin = pickle.loads(pickle.dumps(env)) if how == "pickle" else copy.deepcopy(env)
+    for i in range(80, 200):
+        a = env.step(act(i))
+        b = twin.step(act(i))
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1] == b[1] and a[2:4] == b[2:4]
+        np.testing.assert_array_equal(a[4]["true_fault_torque"], b[4]["true_fault_torque"])
+
+
+def test_options_force_faults_and_healthy():
+    env = make(preset="randomized")
+    _, info = env.reset(seed=1, options={"faults": PAPER_SCENARIOS["combined"]})
+    assert [f["kind"] for f in info["faults"]] == ["actuator_gain", "viscous", "coulomb"]
+    assert info["fault_onset"] == 1.0
+    _, info = env.reset(seed=1, options={"healthy": True})
+    assert info["healthy"] and info["faults"] == []
+    _, info = env.reset(seed=1, options={"faults": []})
+    assert info["healthy"]
+    for seed in range(5):
+        _, info = env.reset(seed=seed, options={"healthy": False})
+        assert not info["healthy"]
+    fault = {"kind": "sensor_drift", "joint": 2, "magnitude": 0.05, "onset": 0.2, "profile": "incipient", "kappa": 3}
+    _, info = env.reset(seed=2, options={"faults": [fault]})
+    assert info["faults"][0]["profile"] == "incipient"
+
+
+def test_false_alarm_is_charged_once_and_delay_accrues():
+    env = make(preset="paper")
+    env.reset(seed=0, options={"healthy": True})
+    _, r, *_, info = env.step(1)
+    assert info["false_alarm"] and info["reward_false_alarm"] == -20.0
+    _, r, *_, info = env.step(1)
+    assert info["reward_false_alarm"] == 0.0
+    env.reset(seed=0, options={"faults": PAPER_SCENARIOS["viscous"]})
+    delays = [env.step(0)[4]["reward_delay"] for _ in range(120)]
+    assert delays[0] == 0.0 and delays[-1] == pytest.approx(-0.1)
+
+
+def test_render_rgb_array_shows_fault_state():
+    env = make(render_mode="rgb_array", preset="paper")
+    env.reset(seed=0, options={"faults": PAPER_SCENARIOS["viscous"]})
+    before = env.render()
+    assert before.shape == (480, 640, 3) and before.dtype == np.uint8
+    policy = NoFTC(env)
+    obs = None
+    for _ in range(110):
+        obs, *_ = env.step(policy.predict(obs)[0] if obs is not None else 0)
+    after = env.render()
+    assert not np.array_equal(before, after)
+    assert (after[:, :, 0] > 200).sum() > (before[:, :, 0] > 200).sum() * 0.5
+
+
+def test_divergence_terminates_with_reason_and_finite_obs():
+    env = make(dt=0.01, kp=1e5, kd=1e4, tau_max=1e9, initial_offset=0.1, observer_gamma=20.0, preset="paper")
+    env.reset(seed=0, options={"healthy": True})
+    for _ in range(100):
+        obs, r, term, trunc, info = env.step(0)
+        assert np.all(np.isfinite(obs)) and np.isfinite(r)
+        if term:
+            break
+    assert term and info["termination_reason"] == "diverged"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        ({"dt": 0.0}, ValueError, "dt"),
+        ({"dt": 0.5}, ValueError, "dt"),
+        ({"m1": -1.0}, ValueError, "m1"),
+        ({"m3": 0.0}, ValueError, "m3"),
+        ({"preset": "nope"}, ValueError, "preset"),
+        ({"role": "pilot"}, ValueError, "role"),
+        ({"kp": -1.0}, ValueError, r"kp\[0\]"),
+        ({"kd": [20.0, -1.0, 20.0]}, ValueError, r"kd\[1\]"),
+        ({"gain_l": -2.0}, ValueError, "gain_l"),
+        ({"observer_gamma": 0.0}, ValueError, "observer_gamma"),
+        ({"frame_skip": 0}, ValueError, "frame_skip"),
+        ({"fault_kinds": ["gremlins"]}, ValueError, "fault kind"),
+        ({"healthy_prob": 1.5}, ValueError, "healthy_prob"),
+        ({"threshold": "magic"}, ValueError, "threshold"),
+        ({"dt": "fast"}, TypeError, "dt"),
+        ({"frame_skip": 2.5}, TypeError, "frame_skip"),
+        ({"kp": [1.0, 2.0]}, ValueError, "kp"),
+        ({"no_such_option": 1}, TypeError, "no_such_option"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        gym.make("ScaraFault-v0", **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("action", "exc", "match"),
+    [
+        (2, ValueError, "0 or 1"),
+        (-1, ValueError, "0 or 1"),
+        ("go", TypeError, "int"),
+        (np.zeros(2), ValueError, "scalar"),
+    ],
+)
+def test_bad_supervisor_actions(action, exc, match):
+    env = make().unwrapped
+    env.reset(seed=0)
+    with pytest.raises(exc, match=match):
+        env.step(action)
+
+
+@pytest.mark.parametrize(
+    ("action", "exc", "match"),
+    [
+        (np.array([np.nan, 0, 0]), ValueError, "finite"),
+        (np.zeros(4), ValueError, r"shape \(3,\)"),
+        (np.array([0.0, 1.5, 0.0]), ValueError, r"\[-1, 1\]"),
+        ("abc", TypeError, "3 floats"),
+        (None, TypeError, "3 floats"),
+    ],
+)
+def test_bad_controller_actions(action, exc, match):
+    env = make(role="controller").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(exc, match=match):
+        env.step(action)
+
+
+@pytest.mark.parametrize(
+    ("options", "exc", "match"),
+    [
+        ({"fautls": []}, ValueError, "fautls"),
+        ({"faults": [{"kind": "gremlins", "joint": 0}]}, ValueError, "fault kind"),
+        ({"faults": [{"kind": "viscous", "joint": 5}]}, ValueError, "joint"),
+        ({"faults": [{"kind": "viscous", "joint": 0, "magnitude": float("nan")}]}, ValueError, "magnitude"),
+        ({"faults": [{"kind": "actuator_gain", "joint": 0, "magnitude": 2.0}]}, ValueError, "magnitude"),
+        ({"faults": [{"kind": "viscous", "joint": 0, "onset": -1.0}]}, ValueError, "onset"),
+        ({"faults": [{"kind": "viscous", "joint": 0, "colour": "red"}]}, ValueError, "colour"),
+        ({"faults": [{"kind": "viscous", "joint": 0, "profile": "sometimes"}]}, ValueError, "profile"),
+        ({"faults": [{"kind": "viscous", "joint": 0}] * 5}, ValueError, "at most 4"),
+        ({"faults": "viscous"}, TypeError, "list"),
+        ({"healthy": "yes"}, TypeError, "healthy"),
+        ({"healthy": True, "faults": [{"kind": "viscous", "joint": 0}]}, ValueError, "contradicts"),
+    ],
+)
+def test_bad_reset_options(options, exc, match):
+    env = make()
+    with pytest.raises(exc, match=match):
+        env.reset(seed=0, options=options)
+    # The env stays usable.
+    obs, _ = env.reset(seed=0)
+    assert np.all(np.isfinite(obs))
+
+
+def test_bad_seed_and_render_mode():
+    env = make().unwrapped
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=-3)
+    with pytest.raises(TypeError, match="seed"):
+        env.reset(seed=1.5)
+    with pytest.raises(ValueError, match="render_mode"):
+        ScaraFaultEnv(render_mode="human")

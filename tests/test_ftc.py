@@ -1,0 +1,51 @@
+"""The analytic FTC measurably works, through gymnasium.make."""
+
+import functools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scara_fault import AnalyticFTC, NoFTC
+from scara_fault.evaluation import run_episode, threshold_comparison
+
+make = functools.partial(gym.make, "ScaraFault-v0")
+
+MAGNITUDE = {"viscous": 4.0, "coulomb": 2.0, "actuator_gain": 0.5}
+
+
+@pytest.mark.parametrize("kind", ["viscous", "coulomb", "actuator_gain"])
+@pytest.mark.parametrize("joint", [0, 1, 2])
+def test_paper_faults_detected_within_50ms_and_rmse_cut_5x(kind, joint):
+    env = make(preset="paper")
+    options = {"faults": [{"kind": kind, "joint": joint, "magnitude": MAGNITUDE[kind], "onset": 1.0}]}
+    ftc = run_episode(env, AnalyticFTC(env), seed=0, options=options)
+    noftc = run_episode(env, NoFTC(env), seed=0, options=options)
+    assert ftc.detection_delay is not None and 0.0 <= ftc.detection_delay <= 0.05, ftc
+    assert not ftc.false_alarm and noftc.engage_time is None
+    ratio = noftc.rmse_post[joint] / ftc.rmse_post[joint]
+    assert ratio >= 5.0, (ratio, ftc.rmse_post, noftc.rmse_post)
+    total = np.sqrt(np.sum(noftc.rmse_post**2)) / np.sqrt(np.sum(ftc.rmse_post**2))
+    assert total >= 5.0
+
+
+def test_fixed_threshold_analytic_ftc_also_detects():
+    env = make(preset="paper")
+    options = {"faults": [{"kind": "viscous", "joint": 1, "magnitude": 4.0, "onset": 1.5}]}
+    r = run_episode(env, AnalyticFTC(env, threshold="fixed"), seed=1, options=options)
+    assert r.detection_delay is not None and r.detection_delay <= 0.05
+
+
+def test_paper_preset_healthy_episodes_raise_no_alarm():
+    env = make(preset="paper")
+    for seed in range(5):
+        r = run_episode(env, AnalyticFTC(env), seed=seed, options={"healthy": True})
+        assert r.alarm_time is None and r.engage_time is None
+
+
+def test_adaptive_threshold_beats_best_fixed_at_equal_detection_rate():
+    # Evaluation seeds 700000+ are disjoint from the 10000-series used while tuning.
+    c = threshold_comparison(episodes=150, seed=700_000)
+    print("\n" + c.table())
+    assert c.faulty > 80
+    assert c.adaptive_detection_rate > 0.5
+    assert c.adaptive_dominates, c.table()
