@@ -8,8 +8,8 @@
 //! | class | kinds | effect on joint `j` (`b` = profile, `a` = magnitude) |
 //! |---|---|---|
 //! | component | `viscous` | force `b a q'_j` |
-//! | component | `coulomb` | force `b a tanh(q'_j / 0.01)` (smoothed sign) |
-//! | component | `stribeck` | force `b (a + 0.5 a exp(-(q'_j/0.1)²)) tanh(q'_j / 0.01)` |
+//! | component | `coulomb` | force `b a sgn_s(q'_j)` (smoothed sign, see [`smooth_sign`]) |
+//! | component | `stribeck` | force `b (a + 0.5 a exp(-(q'_j/0.1)²)) sgn_s(q'_j)` |
 //! | component | `misbalance` | force `b a cos(q_j)` (revolute), `b a` (prismatic) |
 //! | actuator | `actuator_gain` | applied torque `(1 - b a) tau_j`, `-1 < a < 1` (the paper's `f = a tau`) |
 //! | actuator | `actuator_bias` | applied torque `tau_j + b a` |
@@ -32,6 +32,13 @@ pub const MAX_FAULTS: usize = 4;
 
 /// Velocity (rad/s or m/s) below which Coulomb-type friction is smoothed.
 pub const COULOMB_SMOOTHING: f64 = 0.01;
+
+/// The smoothed sign `v / sqrt(v² + eps²)` with `eps = COULOMB_SMOOTHING`: odd,
+/// monotone, `±1` far from zero, slope `1/eps` at zero (no chattering).
+#[inline]
+pub fn smooth_sign(v: f64) -> f64 {
+    v / (v * v + COULOMB_SMOOTHING * COULOMB_SMOOTHING).sqrt()
+}
 
 /// Which part of the system a fault affects.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -279,10 +286,10 @@ impl Fault {
         let a = self.magnitude;
         match self.kind {
             FaultKind::Viscous => a * qd,
-            FaultKind::Coulomb => a * (qd / COULOMB_SMOOTHING).tanh(),
+            FaultKind::Coulomb => a * smooth_sign(qd),
             FaultKind::Stribeck => {
                 let s = qd / 0.1;
-                (a + 0.5 * a * (-s * s).exp()) * (qd / COULOMB_SMOOTHING).tanh()
+                (a + 0.5 * a * (-s * s).exp()) * smooth_sign(qd)
             }
             FaultKind::Misbalance => {
                 if self.joint == 2 {

@@ -24,6 +24,7 @@
 
 #![warn(missing_docs)]
 
+mod batch;
 mod control;
 mod env;
 mod error;
@@ -37,13 +38,16 @@ mod sim;
 #[cfg(feature = "python")]
 mod bindings;
 
+pub use batch::{Actions, Autoreset, BatchEnv, Buffers, Pool, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM};
 pub use control::{accommodate, saturate, ControlConfig};
 pub use env::{
     Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, OBS_BOUND,
     SUPERVISOR_OBS,
 };
 pub use error::{Error, Result};
-pub use faults::{Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS};
+pub use faults::{
+    smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
+};
 pub use observer::{AdaptiveThreshold, Basis, Observer, ObserverConfig, ThresholdConfig, ThresholdKind, MAX_CENTRES};
 pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
 pub use reference::{Reference, WAYPOINTS};

@@ -116,10 +116,8 @@ pub struct Observer {
     pub h: Vector3<f64>,
     l: [[f64; MAX_CENTRES]; 3],
     s: [[f64; MAX_CENTRES]; 3],
-    a: [[f64; MAX_CENTRES]; 3],
-    b: [[f64; MAX_CENTRES]; 3],
-    inv_sigma2: [f64; 3],
-    inv_omega2: [f64; 3],
+    rbf_q: [Grid; 3],
+    rbf_z: [Grid; 3],
     /// Whether the adaptive laws run (approximation stage).
     pub adapting: bool,
 }
@@ -128,37 +126,16 @@ impl Observer {
     /// A fresh observer (zero weights, detection stage).
     pub fn new(cfg: ObserverConfig) -> Self {
         let k = cfg.centres;
-        let mut a = [[0.0; MAX_CENTRES]; 3];
-        let mut b = [[0.0; MAX_CENTRES]; 3];
-        let mut inv_sigma2 = [0.0; 3];
-        let mut inv_omega2 = [0.0; 3];
-        let place = |span: [f64; 2], out: &mut [f64; MAX_CENTRES]| {
-            for (i, c) in out.iter_mut().take(k).enumerate() {
-                *c = if k == 1 {
-                    0.5 * (span[0] + span[1])
-                } else {
-                    span[0] + (span[1] - span[0]) * i as f64 / (k - 1) as f64
-                };
-            }
-        };
-        for j in 0..3 {
-            place(cfg.q_span[j], &mut a[j]);
-            place(cfg.qd_span[j], &mut b[j]);
-            let ws = ((cfg.q_span[j][1] - cfg.q_span[j][0]) / k as f64 * cfg.width).max(1e-9);
-            let wv = ((cfg.qd_span[j][1] - cfg.qd_span[j][0]) / k as f64 * cfg.width).max(1e-9);
-            inv_sigma2[j] = 1.0 / (ws * ws);
-            inv_omega2[j] = 1.0 / (wv * wv);
-        }
+        let rbf_q = [0, 1, 2].map(|j| Grid::new(cfg.q_span[j], k, cfg.width));
+        let rbf_z = [0, 1, 2].map(|j| Grid::new(cfg.qd_span[j], k, cfg.width));
         Self {
             cfg,
             v_hat: Vector3::zeros(),
             h: Vector3::zeros(),
             l: [[0.0; MAX_CENTRES]; 3],
             s: [[0.0; MAX_CENTRES]; 3],
-            a,
-            b,
-            inv_sigma2,
-            inv_omega2,
+            rbf_q,
+            rbf_z,
             adapting: false,
         }
     }
@@ -180,12 +157,8 @@ impl Observer {
         let mut out = Basis { q: [[0.0; MAX_CENTRES]; 3], z: [[0.0; MAX_CENTRES]; 3] };
         let k = self.cfg.centres;
         for j in 0..3 {
-            for i in 0..k {
-                let dq = q[j] - self.a[j][i];
-                let dv = qd[j] - self.b[j][i];
-                out.q[j][i] = (-dq * dq * self.inv_sigma2[j]).exp();
-                out.z[j][i] = (-dv * dv * self.inv_omega2[j]).exp();
-            }
+            self.rbf_q[j].eval(q[j], k, &mut out.q[j]);
+            self.rbf_z[j].eval(qd[j], k, &mut out.z[j]);
         }
         out
     }
@@ -244,6 +217,52 @@ impl Observer {
             for i in 0..k {
                 self.l[j][i] = (self.l[j][i] + gl * basis.q[j][i]).clamp(-w, w);
                 self.s[j][i] = (self.s[j][i] + gs * basis.z[j][i]).clamp(-w, w);
+            }
+        }
+    }
+}
+
+/// Equally spaced Gaussian centres `c_i = c0 + i delta` of common width, evaluated
+/// with two exponentials and a recurrence instead of one exponential per centre:
+/// `g_i = g_{i-1} r s_i` with `r = exp(2 u delta w)`, `s_i = exp(-(2i - 1) delta² w)`,
+/// `u = x - c0`, `w = 1 / width²`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+struct Grid {
+    c0: f64,
+    delta: f64,
+    w: f64,
+    s1: f64,
+    rho: f64,
+}
+
+impl Grid {
+    fn new(span: [f64; 2], k: usize, width: f64) -> Self {
+        let (c0, delta) =
+            if k == 1 { (0.5 * (span[0] + span[1]), 0.0) } else { (span[0], (span[1] - span[0]) / (k - 1) as f64) };
+        let sigma = ((span[1] - span[0]) / k as f64 * width).max(1e-9);
+        let w = 1.0 / (sigma * sigma);
+        Self { c0, delta, w, s1: (-delta * delta * w).exp(), rho: (-2.0 * delta * delta * w).exp() }
+    }
+
+    #[inline]
+    fn eval(&self, x: f64, k: usize, out: &mut [f64; MAX_CENTRES]) {
+        let u = x - self.c0;
+        let g0 = (-u * u * self.w).exp();
+        let r = (2.0 * u * self.delta * self.w).exp();
+        if g0 > 1e-250 && r < 1e250 {
+            let mut g = g0;
+            let mut s = self.s1;
+            out[0] = g;
+            for o in out.iter_mut().take(k).skip(1) {
+                g *= r * s;
+                s *= self.rho;
+                *o = g;
+            }
+        } else {
+            // Far outside the span: evaluate each centre directly (no underflow trap).
+            for (i, o) in out.iter_mut().take(k).enumerate() {
+                let d = u - i as f64 * self.delta;
+                *o = (-d * d * self.w).exp();
             }
         }
     }
@@ -314,17 +333,30 @@ impl ThresholdConfig {
 }
 
 /// The adaptive threshold `e0_bar_j(t) = ∫ exp(-gamma_j (t - s)) eta_bar_j(s) ds +
-/// rho exp(-gamma_j t)`, computed as an exactly discretised first-order filter, plus
-/// a noise term and a floor.
+/// rho exp(-gamma_j t)`, computed as an exactly discretised first-order filter, times
+/// the safety factor, plus a noise term and a floor.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdaptiveThreshold {
     filt: Vector3<f64>,
+    decay: Vector3<f64>,
+    gain: Vector3<f64>,
+    safety: f64,
+    offset: Vector3<f64>,
 }
 
 impl AdaptiveThreshold {
-    /// Start at `rho`.
-    pub fn new(rho: f64) -> Self {
-        Self { filt: Vector3::repeat(rho) }
+    /// Start at `rho` for observer gains `gamma`, step `dt`, the given config and bounds.
+    pub fn new(cfg: &ThresholdConfig, b: &crate::scenario::UncertaintyBounds, gamma: &Vector3<f64>, dt: f64) -> Self {
+        let mut decay = Vector3::zeros();
+        let mut gain = Vector3::zeros();
+        let mut offset = Vector3::zeros();
+        for j in 0..3 {
+            decay[j] = (-gamma[j] * dt).exp();
+            gain[j] = (1.0 - decay[j]) / gamma[j];
+            // Velocity noise enters e0 directly and, filtered, through the injection term.
+            offset[j] = cfg.noise_sigmas * b.noise_qd[j] * (1.0 + (0.5 * gamma[j] * dt).sqrt()) + cfg.floor;
+        }
+        Self { filt: Vector3::repeat(cfg.rho), decay, gain, safety: cfg.safety, offset }
     }
 
     /// The bound `eta_bar` on the effect of modelling uncertainty on each joint's
@@ -351,29 +383,15 @@ impl AdaptiveThreshold {
         Vector3::new(dp * blk + acc[0], dp * blk + acc[1], dp * a_n[2].abs() + acc[2])
     }
 
-    /// Advance over `dt` with input `eta` and return nothing; see [`AdaptiveThreshold::value`].
+    /// Advance one step with input `eta`.
     #[inline]
-    pub fn update(&mut self, dt: f64, gamma: &Vector3<f64>, eta: &Vector3<f64>) {
-        for j in 0..3 {
-            let a = (-gamma[j] * dt).exp();
-            self.filt[j] = a * self.filt[j] + (1.0 - a) / gamma[j] * eta[j];
-        }
+    pub fn update(&mut self, eta: &Vector3<f64>) {
+        self.filt = self.decay.component_mul(&self.filt) + self.gain.component_mul(eta);
     }
 
-    /// The threshold value: filter state times the safety factor, plus noise term and floor.
+    /// The threshold value.
     #[inline]
-    pub fn value(
-        &self,
-        cfg: &ThresholdConfig,
-        b: &crate::scenario::UncertaintyBounds,
-        gamma: &Vector3<f64>,
-        dt: f64,
-    ) -> Vector3<f64> {
-        let mut out = Vector3::zeros();
-        for j in 0..3 {
-            let noise = cfg.noise_sigmas * b.noise_qd[j] * (1.0 + (0.5 * gamma[j] * dt).sqrt());
-            out[j] = cfg.safety * self.filt[j] + noise + cfg.floor;
-        }
-        out
+    pub fn value(&self) -> Vector3<f64> {
+        self.filt * self.safety + self.offset
     }
 }

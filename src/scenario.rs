@@ -7,7 +7,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, non_negative, ordered, Error, Result};
-use crate::faults::{Fault, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS};
+use crate::faults::{smooth_sign, Fault, FaultKind, FaultSet, Profile, RegionVar, MAX_FAULTS};
 use crate::plant::ArmParams;
 use crate::reference::{Reference, WAYPOINTS};
 
@@ -31,16 +31,31 @@ pub struct Uncertainty {
 }
 
 impl Uncertainty {
-    /// The generalised force `mu(t, q')` of friction and disturbance.
+    /// The friction force of `mu` at speed `q'`.
     #[inline]
-    pub fn force(&self, t: f64, qd: &Vector3<f64>) -> Vector3<f64> {
+    pub fn friction(&self, qd: &Vector3<f64>) -> Vector3<f64> {
         let mut f = Vector3::zeros();
         for j in 0..3 {
-            f[j] = self.viscous[j] * qd[j]
-                + self.coulomb[j] * (qd[j] / COULOMB_SMOOTHING).tanh()
-                + self.disturbance[j] * (self.disturbance_omega[j] * t + self.disturbance_phase[j]).sin();
+            f[j] = self.viscous[j] * qd[j] + self.coulomb[j] * smooth_sign(qd[j]);
         }
         f
+    }
+
+    /// The disturbance torque `amp sin(omega t + phase)` at time `t`.
+    #[inline]
+    pub fn disturbance_at(&self, t: f64) -> Vector3<f64> {
+        let mut f = Vector3::zeros();
+        for j in 0..3 {
+            if self.disturbance[j] != 0.0 {
+                f[j] = self.disturbance[j] * (self.disturbance_omega[j] * t + self.disturbance_phase[j]).sin();
+            }
+        }
+        f
+    }
+
+    /// True when the plant has unmodelled friction.
+    pub fn has_friction(&self) -> bool {
+        self.viscous.iter().chain(self.coulomb.iter()).any(|&c| c != 0.0)
     }
 
     /// Add measurement noise to `(q, q')`.

@@ -135,6 +135,7 @@ pub struct Sim {
     qd_m: Vector3<f64>,
     observer: Observer,
     threshold: AdaptiveThreshold,
+    reference: (Vector3<f64>, Vector3<f64>, Vector3<f64>),
     #[serde(skip, default = "placeholder_terms")]
     terms: Terms,
     f_hat: Vector3<f64>,
@@ -173,7 +174,8 @@ impl Sim {
             q_m: state.q,
             qd_m: state.qd,
             observer: Observer::new(cfg.observer),
-            threshold: AdaptiveThreshold::new(cfg.threshold.rho),
+            threshold: AdaptiveThreshold::new(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt),
+            reference: scenario.reference.eval(0.0),
             terms: placeholder_terms(),
             f_hat: Vector3::zeros(),
             e0: Vector3::zeros(),
@@ -192,7 +194,7 @@ impl Sim {
         sim.measure(rng);
         sim.observer.reset(sim.qd_m);
         sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
-        sim.thr = sim.threshold.value(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
+        sim.thr = sim.threshold.value();
         sim.tau0 = sim.nominal_torque();
         Ok(sim)
     }
@@ -207,8 +209,8 @@ impl Sim {
     }
 
     fn nominal_torque(&self) -> Vector3<f64> {
-        let (qr, vr, ar) = self.scenario.reference.eval(self.t);
-        self.cfg.control.computed_torque(&self.terms, &(self.q_m - qr), &(self.qd_m - vr), &ar)
+        let (qr, vr, ar) = &self.reference;
+        self.cfg.control.computed_torque(&self.terms, &(self.q_m - qr), &(self.qd_m - vr), ar)
     }
 
     /// Advance one physics step with the command held.
@@ -235,25 +237,32 @@ impl Sim {
 
         // True plant over [t, t + dt] with the torque held.
         let t0 = self.t;
-        let plant = self.scenario.plant;
-        let unc = self.scenario.uncertainty;
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
-        let faults = self.scenario.faults;
+        let plant = &self.scenario.plant;
+        let unc = &self.scenario.uncertainty;
+        let faults = &self.scenario.faults;
+        // The disturbance is held over the step like the torque (evaluated at its midpoint).
+        let drive = tau_app - unc.disturbance_at(t0 + 0.5 * dt);
+        let friction = unc.has_friction();
         let prev = self.state;
         let mut next = rk4_step(&self.state, dt, |s, q, qd| {
-            let f = faults.component_force(t0 + s, q, qd) + unc.force(t0 + s, qd);
-            plant.forward_dynamics(q, qd, &(tau_app - f))
+            let mut f = faults.component_force(t0 + s, q, qd);
+            if friction {
+                f += unc.friction(qd);
+            }
+            plant.forward_dynamics(q, qd, &(drive - f))
         });
         apply_stops(&mut next, plant.l3);
         self.steps += 1;
         self.t = self.steps as f64 * dt;
+        self.reference = self.scenario.reference.eval(self.t);
         if !next.is_finite() || next.qd.amax() > self.cfg.max_speed {
             self.state = prev;
             self.termination = Some(Termination::Diverged);
             return;
         }
         self.state = next;
-        self.fault_torque = (tau - tau_app) + faults.component_force(self.t, &next.q, &next.qd);
+        self.fault_torque = (tau - tau_app) + self.scenario.faults.component_force(self.t, &next.q, &next.qd);
 
         // Measure and update the observer (trapezoidal rule, torque held).
         let e_prev = self.e0;
@@ -280,9 +289,8 @@ impl Sim {
         }
 
         // Thresholds and alarms.
-        let gamma = self.cfg.observer.gamma;
-        self.threshold.update(dt, &gamma, &eta);
-        self.thr = self.threshold.value(&self.cfg.threshold, &self.scenario.bounds, &gamma, dt);
+        self.threshold.update(&eta);
+        self.thr = self.threshold.value();
         let fixed = self.cfg.threshold.fixed;
         let (e0, thr, t) = (self.e0, self.thr, self.t);
         raise(&mut self.alarm_adaptive, t, |j| e0[j].abs() > thr[j]);
@@ -311,8 +319,7 @@ impl Sim {
                 break;
             }
             done += 1;
-            let (qr, _, _) = self.scenario.reference.eval(self.t);
-            let err = self.state.q - qr;
+            let err = self.state.q - self.reference.0;
             rep.track_sq += err.component_mul(&err);
             for j in 0..3 {
                 let r = self.e0[j].abs();
@@ -421,7 +428,7 @@ impl Sim {
     }
     /// Reference `(q_d, q_d', q_d'')` now.
     pub fn reference_now(&self) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
-        self.scenario.reference.eval(self.t)
+        self.reference
     }
     /// Whether accommodation is engaged, and since when.
     pub fn engaged(&self) -> (bool, Option<f64>) {

@@ -212,3 +212,29 @@ fn a_diverging_simulation_terminates_with_finite_state() {
     assert_eq!(s.termination(), Some(scara_fault::Termination::Diverged));
     assert!(s.state().is_finite() && s.residual().iter().all(|x| x.is_finite()));
 }
+
+#[test]
+fn rbf_recurrence_matches_direct_gaussians() {
+    let obs = scara_fault::Observer::new(scara_fault::ObserverConfig::default());
+    let cfg = *obs.config();
+    let k = cfg.centres;
+    for x in [-40.0, -7.0, -3.1, -1.0, -0.2, 0.0, 0.33, 1.7, 3.0, 5.5, 25.0, 80.0] {
+        let q = nalgebra::Vector3::new(x, -x, 0.3 + 0.01 * x);
+        let qd = nalgebra::Vector3::new(0.5 * x, x, -0.1 * x);
+        let b = obs.basis(&q, &qd);
+        for j in 0..3 {
+            for (span, val, row) in [(cfg.q_span[j], q[j], &b.q[j]), (cfg.qd_span[j], qd[j], &b.z[j])] {
+                let delta = (span[1] - span[0]) / (k - 1) as f64;
+                let sigma = (span[1] - span[0]) / k as f64 * cfg.width;
+                for (i, &got) in row.iter().take(k).enumerate() {
+                    let c = span[0] + i as f64 * delta;
+                    let want = (-(val - c) * (val - c) / (sigma * sigma)).exp();
+                    assert!(
+                        (got - want).abs() <= 1e-12 * want.max(1e-300) + 1e-300,
+                        "x={x} j={j} i={i}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}

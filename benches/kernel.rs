@@ -1,0 +1,62 @@
+//! Criterion benchmarks of the kernel: one physics step (plant alone, and plant +
+//! faults + observer + controller, before and after accommodation engages) and one
+//! env step (10 physics steps).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use scara_fault::{
+    rk4_step, Action, ArmParams, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, SamplerConfig, Scenario,
+    Sim, SimConfig, State,
+};
+use std::hint::black_box;
+
+fn kernel(c: &mut Criterion) {
+    let arm = ArmParams::default();
+    let tau = Vector3::new(1.0, -0.5, -4.9);
+    let mut s = State { q: Vector3::new(0.1, 0.5, 0.3), qd: Vector3::new(0.2, -0.1, 0.0) };
+    c.bench_function("plant_rk4_step", |b| {
+        b.iter(|| {
+            s = rk4_step(black_box(&s), 1e-3, |_, q, qd| arm.forward_dynamics(q, qd, &tau));
+        })
+    });
+
+    let mut rng = EnvRng::seed_from_u64(0);
+    let sc = SamplerConfig::randomized().sample(&mut rng, Some(true));
+    let mut sim = Sim::new(SimConfig::default(), sc, &mut rng).unwrap();
+    c.bench_function("physics_step_detecting", |b| {
+        b.iter(|| {
+            sim.physics_step(black_box(&Command::default()), &mut rng);
+            if sim.time() > 5.0 {
+                sim = Sim::new(SimConfig::default(), sc, &mut rng).unwrap();
+            }
+        })
+    });
+
+    let faults = FaultSet::new(&[Fault::abrupt(FaultKind::Viscous, 0, 4.0, 0.0)]).unwrap();
+    let sc = Scenario { faults, ..sc };
+    let mut sim = Sim::new(SimConfig::default(), sc, &mut rng).unwrap();
+    let engage = Command { engage: true, ..Default::default() };
+    c.bench_function("physics_step_accommodating", |b| {
+        b.iter(|| {
+            sim.physics_step(black_box(&engage), &mut rng);
+            if sim.time() > 5.0 {
+                sim = Sim::new(SimConfig::default(), sc, &mut rng).unwrap();
+            }
+        })
+    });
+
+    let mut env = Env::new(EnvConfig::default()).unwrap();
+    env.reset(Some(1), None, None).unwrap();
+    c.bench_function("env_step_10_physics_steps", |b| {
+        b.iter(|| {
+            black_box(env.step(Action::Engage(false)));
+            if env.episode_steps() >= 500 {
+                env.reset(None, None, None).unwrap();
+            }
+        })
+    });
+}
+
+criterion_group!(benches, kernel);
+criterion_main!(benches);

@@ -1,0 +1,455 @@
+//! Many environments stepped in one call into caller-owned buffers, on persistent
+//! worker threads (EnvPool-style). Sub-env `i` is exactly the single [`Env`] with the
+//! same seed and actions, whatever the thread count.
+
+mod pool;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+pub use pool::Pool;
+
+use crate::env::{Action, Env, EnvConfig, Role};
+use crate::error::{Error, Result};
+use crate::faults::FaultSet;
+
+/// What happens to a sub-env whose episode ended (Gymnasium's `AutoresetMode`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Autoreset {
+    /// The step after the end resets the sub-env (reward 0, not done).
+    NextStep,
+    /// The ending step resets the sub-env and returns the first observation of the
+    /// next episode; the final observation goes to `final_obs`.
+    SameStep,
+    /// No automatic reset: call [`BatchEnv::reset`] with a mask.
+    Disabled,
+}
+
+impl Autoreset {
+    /// Parse `"next_step"`, `"same_step"` or `"disabled"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "next_step" => Ok(Self::NextStep),
+            "same_step" => Ok(Self::SameStep),
+            "disabled" => Ok(Self::Disabled),
+            _ => Err(Error::Unknown {
+                what: "autoreset mode",
+                given: name.into(),
+                expected: "next_step, same_step, disabled".into(),
+            }),
+        }
+    }
+}
+
+/// Columns of the optional ground-truth buffer, in order.
+pub const TRUTH_COLUMNS: &[&str] = &[
+    "fault_active",
+    "fault_onset",
+    "alarm_time",
+    "engage_time",
+    "engaged",
+    "time",
+    "true_fault_torque_0",
+    "true_fault_torque_1",
+    "true_fault_torque_2",
+    "estimated_fault_torque_0",
+    "estimated_fault_torque_1",
+    "estimated_fault_torque_2",
+    "diverged",
+];
+/// Number of ground-truth columns.
+pub const TRUTH_DIM: usize = 13;
+/// Number of reward-term columns (tracking, false alarm, delay, control).
+pub const TERMS_DIM: usize = 4;
+
+/// Actions for all sub-envs.
+#[derive(Clone, Copy, Debug)]
+pub enum Actions<'a> {
+    /// Supervisor role: one 0/1 per sub-env.
+    Engage(&'a [i64]),
+    /// Controller role: three normalised entries per sub-env, row-major.
+    Correction(&'a [f64]),
+}
+
+/// Caller-owned output buffers (row-major, one row per sub-env).
+pub struct Buffers<'a> {
+    /// `N x obs_dim` observations.
+    pub obs: &'a mut [f64],
+    /// `N` rewards.
+    pub reward: &'a mut [f64],
+    /// `N` terminated flags.
+    pub terminated: &'a mut [bool],
+    /// `N` truncated flags.
+    pub truncated: &'a mut [bool],
+    /// `N x 4` reward terms.
+    pub terms: &'a mut [f64],
+    /// `N` flags: the sub-env was reset during this call (NEXT_STEP) or its episode
+    /// ended and it was reset (SAME_STEP).
+    pub reset: &'a mut [bool],
+    /// `N x obs_dim` final observations (written for SAME_STEP ends only).
+    pub final_obs: &'a mut [f64],
+    /// Optional `N x TRUTH_DIM` ground truth.
+    pub truth: Option<&'a mut [f64]>,
+}
+
+struct Slot {
+    env: Env,
+    needs_reset: bool,
+}
+
+/// The batched environment.
+pub struct BatchEnv {
+    slots: Vec<Slot>,
+    role: Role,
+    obs_dim: usize,
+    max_steps: u64,
+    autoreset: Autoreset,
+    pool: Option<Pool>,
+    serial_below: usize,
+    poisoned: Option<String>,
+    panic_at: Option<usize>,
+}
+
+struct Ptr<T>(*mut T);
+impl<T> Clone for Ptr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Ptr<T> {}
+// SAFETY: each chunk touches a disjoint range; `Pool::run` joins before returning.
+unsafe impl<T> Send for Ptr<T> {}
+unsafe impl<T> Sync for Ptr<T> {}
+
+impl<T> Ptr<T> {
+    /// # Safety
+    /// `start..start + len` must be in bounds and not aliased by another chunk.
+    unsafe fn slice<'a>(self, start: usize, len: usize) -> &'a mut [T] {
+        std::slice::from_raw_parts_mut(self.0.add(start), len)
+    }
+}
+
+fn nan_or(t: Option<f64>) -> f64 {
+    t.unwrap_or(f64::NAN)
+}
+
+fn write_truth(env: &Env, row: &mut [f64]) {
+    let s = env.sim();
+    let onset = s.scenario().faults.first_onset();
+    let (engaged, engage_time) = s.engaged();
+    row[0] = if onset.is_some_and(|t0| s.time() >= t0) { 1.0 } else { 0.0 };
+    row[1] = nan_or(onset);
+    row[2] = nan_or(s.alarm().time);
+    row[3] = nan_or(engage_time);
+    row[4] = if engaged { 1.0 } else { 0.0 };
+    row[5] = s.time();
+    row[6..9].copy_from_slice(s.true_fault_torque().as_slice());
+    row[9..12].copy_from_slice(s.estimated_fault_torque().as_slice());
+    row[12] = if s.termination().is_some() { 1.0 } else { 0.0 };
+}
+
+impl BatchEnv {
+    /// `num_envs` sub-envs of `cfg` on `num_threads` participants (1 = serial),
+    /// truncating at `max_steps` steps (0 = never).
+    pub fn new(
+        cfg: EnvConfig,
+        num_envs: usize,
+        num_threads: usize,
+        max_steps: u64,
+        autoreset: Autoreset,
+    ) -> Result<Self> {
+        if num_envs == 0 {
+            return Err(Error::OutOfRange { name: "num_envs".into(), value: 0.0, allowed: ">= 1".into() });
+        }
+        if num_threads == 0 || num_threads > 1024 {
+            return Err(Error::OutOfRange {
+                name: "num_threads".into(),
+                value: num_threads as f64,
+                allowed: "an integer in [1, 1024]".into(),
+            });
+        }
+        let proto = Env::new(cfg)?;
+        let mut slots = Vec::with_capacity(num_envs);
+        for _ in 0..num_envs {
+            slots.push(Slot { env: proto.clone(), needs_reset: false });
+        }
+        let threads = num_threads.min(num_envs);
+        Ok(Self {
+            slots,
+            role: cfg.role,
+            obs_dim: cfg.role.obs_dim(),
+            max_steps,
+            autoreset,
+            pool: (threads > 1).then(|| Pool::new(threads)),
+            serial_below: 32,
+            poisoned: None,
+            panic_at: None,
+        })
+    }
+
+    /// Number of sub-envs.
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Always false (a batch has at least one sub-env).
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// Observation length per sub-env.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Threads used (1 = serial).
+    pub fn threads(&self) -> usize {
+        self.pool.as_ref().map_or(1, Pool::threads)
+    }
+
+    /// Sub-env `i`.
+    pub fn env(&self, i: usize) -> Option<&Env> {
+        self.slots.get(i).map(|s| &s.env)
+    }
+
+    /// Testing aid: make the worker that steps sub-env `i` panic on the next step.
+    pub fn debug_panic_next_step(&mut self, i: usize) {
+        self.panic_at = Some(i);
+    }
+
+    /// Reset the sub-envs selected by `mask` (all when `None`), seeding sub-env `i`
+    /// with `seeds[i]` when given, and write their observations into `obs`.
+    pub fn reset(
+        &mut self,
+        seeds: Option<&[u64]>,
+        mask: Option<&[bool]>,
+        faults: Option<FaultSet>,
+        healthy: Option<bool>,
+        obs: &mut [f64],
+    ) -> Result<()> {
+        let n = self.len();
+        check_len("seeds", seeds.map(<[u64]>::len), n)?;
+        check_len("reset_mask", mask.map(<[bool]>::len), n)?;
+        check_len("obs", Some(obs.len()), n * self.obs_dim)?;
+        let d = self.obs_dim;
+        for (i, slot) in self.slots.iter_mut().enumerate() {
+            if mask.is_some_and(|m| !m[i]) {
+                continue;
+            }
+            slot.env.reset(seeds.map(|s| s[i]), faults, healthy)?;
+            slot.needs_reset = false;
+            let rep = slot.env.reset_report();
+            slot.env.write_obs(&mut obs[i * d..(i + 1) * d], &rep);
+        }
+        if mask.is_none() {
+            self.poisoned = None;
+        }
+        Ok(())
+    }
+
+    /// Write the ground truth of every sub-env into `truth` (`N x TRUTH_DIM`).
+    pub fn truth(&self, truth: &mut [f64]) -> Result<()> {
+        check_len("truth", Some(truth.len()), self.len() * TRUTH_DIM)?;
+        for (slot, row) in self.slots.iter().zip(truth.chunks_exact_mut(TRUTH_DIM)) {
+            write_truth(&slot.env, row);
+        }
+        Ok(())
+    }
+
+    /// Step every sub-env once.
+    pub fn step(&mut self, actions: Actions<'_>, out: Buffers<'_>) -> Result<()> {
+        if let Some(msg) = &self.poisoned {
+            return Err(Error::Invalid(format!(
+                "a worker thread panicked ({msg}); the vector env must be reset before stepping again"
+            )));
+        }
+        let n = self.len();
+        let d = self.obs_dim;
+        self.validate(actions)?;
+        check_len("obs", Some(out.obs.len()), n * d)?;
+        check_len("rewards", Some(out.reward.len()), n)?;
+        check_len("terminations", Some(out.terminated.len()), n)?;
+        check_len("truncations", Some(out.truncated.len()), n)?;
+        check_len("reward_terms", Some(out.terms.len()), n * TERMS_DIM)?;
+        check_len("reset_flags", Some(out.reset.len()), n)?;
+        check_len("final_obs", Some(out.final_obs.len()), n * d)?;
+        check_len("truth", out.truth.as_ref().map(|t| t.len()), n * TRUTH_DIM)?;
+
+        let has_truth = out.truth.is_some();
+        let ptrs = (
+            Ptr(self.slots.as_mut_ptr()),
+            Ptr(out.obs.as_mut_ptr()),
+            Ptr(out.reward.as_mut_ptr()),
+            Ptr(out.terminated.as_mut_ptr()),
+            Ptr(out.truncated.as_mut_ptr()),
+            Ptr(out.terms.as_mut_ptr()),
+            Ptr(out.reset.as_mut_ptr()),
+            Ptr(out.final_obs.as_mut_ptr()),
+            Ptr(out.truth.map_or(std::ptr::null_mut(), |t| t.as_mut_ptr())),
+        );
+        let (max_steps, autoreset, panic_at) = (self.max_steps, self.autoreset, self.panic_at.take());
+        let chunks = match &self.pool {
+            Some(p) if n >= self.serial_below => p.threads(),
+            _ => 1,
+        };
+        let size = n.div_ceil(chunks);
+        let job = move |c: usize| {
+            let start = (c * size).min(n);
+            let len = (n - start).min(size);
+            if len == 0 {
+                return;
+            }
+            // SAFETY: chunk `c` owns rows `start..start + len` of every buffer.
+            let (slots, obs, rew, term, trunc, terms, reset, fin, mut truth) = unsafe {
+                (
+                    ptrs.0.slice(start, len),
+                    ptrs.1.slice(start * d, len * d),
+                    ptrs.2.slice(start, len),
+                    ptrs.3.slice(start, len),
+                    ptrs.4.slice(start, len),
+                    ptrs.5.slice(start * TERMS_DIM, len * TERMS_DIM),
+                    ptrs.6.slice(start, len),
+                    ptrs.7.slice(start * d, len * d),
+                    if has_truth { Some(ptrs.8.slice(start * TRUTH_DIM, len * TRUTH_DIM)) } else { None },
+                )
+            };
+            for k in 0..len {
+                let i = start + k;
+                if panic_at == Some(i) {
+                    panic!("debug panic requested for sub-env {i}");
+                }
+                let action = match actions {
+                    Actions::Engage(a) => Action::Engage(a[i] != 0),
+                    Actions::Correction(a) => Action::Correction(Vector3::new(a[3 * i], a[3 * i + 1], a[3 * i + 2])),
+                };
+                step_slot(
+                    &mut slots[k],
+                    action,
+                    max_steps,
+                    autoreset,
+                    Row {
+                        obs: &mut obs[k * d..(k + 1) * d],
+                        reward: &mut rew[k],
+                        terminated: &mut term[k],
+                        truncated: &mut trunc[k],
+                        terms: &mut terms[k * TERMS_DIM..(k + 1) * TERMS_DIM],
+                        reset: &mut reset[k],
+                        final_obs: &mut fin[k * d..(k + 1) * d],
+                    },
+                );
+                if let Some(t) = truth.as_deref_mut() {
+                    write_truth(&slots[k].env, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
+                }
+            }
+        };
+        let result = match &self.pool {
+            Some(p) if chunks > 1 => p.run(&job),
+            _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(|e| {
+                e.downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default()
+            }),
+        };
+        result.map_err(|msg| {
+            self.poisoned = Some(msg.clone());
+            Error::Invalid(format!(
+                "a worker thread panicked ({msg}); the vector env must be reset before stepping again"
+            ))
+        })
+    }
+
+    fn validate(&self, actions: Actions<'_>) -> Result<()> {
+        let n = self.len();
+        match (self.role, actions) {
+            (Role::Supervisor, Actions::Engage(a)) => {
+                check_len("actions", Some(a.len()), n)?;
+                if let Some(i) = a.iter().position(|&x| x != 0 && x != 1) {
+                    return Err(Error::OutOfRange {
+                        name: format!("actions[{i}]"),
+                        value: a[i] as f64,
+                        allowed: "0 or 1 (Discrete(2))".into(),
+                    });
+                }
+            }
+            (Role::Controller, Actions::Correction(a)) => {
+                check_len("actions", Some(a.len()), 3 * n)?;
+                if let Some(k) = a.iter().position(|x| !x.is_finite() || x.abs() > 1.0) {
+                    return Err(Error::OutOfRange {
+                        name: format!("actions[{}, {}]", k / 3, k % 3),
+                        value: a[k],
+                        allowed: "finite and in [-1, 1]".into(),
+                    });
+                }
+            }
+            (Role::Supervisor, _) => return Err(Error::Invalid("supervisor-role actions must be integers".into())),
+            (Role::Controller, _) => return Err(Error::Invalid("controller-role actions must be floats".into())),
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Debug for BatchEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BatchEnv")
+            .field("num_envs", &self.len())
+            .field("role", &self.role)
+            .field("threads", &self.threads())
+            .field("max_steps", &self.max_steps)
+            .field("autoreset", &self.autoreset)
+            .finish()
+    }
+}
+
+fn check_len(name: &str, got: Option<usize>, expected: usize) -> Result<()> {
+    match got {
+        Some(g) if g != expected => Err(Error::Shape { name: name.into(), got: g, expected }),
+        _ => Ok(()),
+    }
+}
+
+struct Row<'a> {
+    obs: &'a mut [f64],
+    reward: &'a mut f64,
+    terminated: &'a mut bool,
+    truncated: &'a mut bool,
+    terms: &'a mut [f64],
+    reset: &'a mut bool,
+    final_obs: &'a mut [f64],
+}
+
+#[inline]
+fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autoreset, row: Row<'_>) {
+    if slot.needs_reset && autoreset == Autoreset::NextStep {
+        // Sampling a fresh scenario cannot fail: the config was validated at construction.
+        let _ = slot.env.reset(None, None, None);
+        slot.needs_reset = false;
+        slot.env.write_obs(row.obs, &slot.env.reset_report());
+        *row.reward = 0.0;
+        *row.terminated = false;
+        *row.truncated = false;
+        row.terms.fill(0.0);
+        *row.reset = true;
+        return;
+    }
+    let out = slot.env.step(action);
+    let terminated = out.termination.is_some();
+    let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
+    slot.env.write_obs(row.obs, &out.report);
+    *row.reward = out.reward.total();
+    *row.terminated = terminated;
+    *row.truncated = truncated;
+    row.terms.copy_from_slice(&[out.reward.tracking, out.reward.false_alarm, out.reward.delay, out.reward.control]);
+    *row.reset = false;
+    if terminated || truncated {
+        match autoreset {
+            Autoreset::SameStep => {
+                row.final_obs.copy_from_slice(row.obs);
+                let _ = slot.env.reset(None, None, None);
+                slot.env.write_obs(row.obs, &slot.env.reset_report());
+                *row.reset = true;
+            }
+            Autoreset::NextStep | Autoreset::Disabled => slot.needs_reset = true,
+        }
+    }
+}

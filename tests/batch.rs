@@ -1,0 +1,195 @@
+//! The batched env: sub-env i equals a single Env with the same seed and actions,
+//! for any thread count and autoreset mode; errors and worker panics are reported.
+
+use nalgebra::Vector3;
+use scara_fault::{Action, Actions, Autoreset, BatchEnv, Buffers, Env, EnvConfig, Role, TERMS_DIM, TRUTH_DIM};
+
+struct Out {
+    obs: Vec<f64>,
+    rew: Vec<f64>,
+    term: Vec<bool>,
+    trunc: Vec<bool>,
+    terms: Vec<f64>,
+    reset: Vec<bool>,
+    fin: Vec<f64>,
+    truth: Vec<f64>,
+}
+
+impl Out {
+    fn new(n: usize, d: usize) -> Self {
+        Self {
+            obs: vec![0.0; n * d],
+            rew: vec![0.0; n],
+            term: vec![false; n],
+            trunc: vec![false; n],
+            terms: vec![0.0; n * TERMS_DIM],
+            reset: vec![false; n],
+            fin: vec![0.0; n * d],
+            truth: vec![0.0; n * TRUTH_DIM],
+        }
+    }
+    fn bufs(&mut self) -> Buffers<'_> {
+        Buffers {
+            obs: &mut self.obs,
+            reward: &mut self.rew,
+            terminated: &mut self.term,
+            truncated: &mut self.trunc,
+            terms: &mut self.terms,
+            reset: &mut self.reset,
+            final_obs: &mut self.fin,
+            truth: Some(&mut self.truth),
+        }
+    }
+}
+
+fn action(role: Role, i: usize, t: usize) -> Action {
+    match role {
+        Role::Supervisor => Action::Engage((i + t) % 37 == 0 || t > 40),
+        Role::Controller => Action::Correction(Vector3::new(0.1 * ((i + t) as f64).sin(), -0.05, 0.02)),
+    }
+}
+
+/// Reference: a single Env per sub-env, reset without a seed after each episode end.
+fn run_single(cfg: EnvConfig, seed: u64, i: usize, steps: usize, max_steps: u64, mode: Autoreset) -> Vec<u64> {
+    let d = cfg.role.obs_dim();
+    let mut env = Env::new(cfg).unwrap();
+    env.reset(Some(seed + i as u64), None, None).unwrap();
+    let mut obs = vec![0.0; d];
+    let mut trace = Vec::new();
+    let mut pending = false;
+    for t in 0..steps {
+        let (rew, done) = if pending && mode == Autoreset::NextStep {
+            env.reset(None, None, None).unwrap();
+            pending = false;
+            env.write_obs(&mut obs, &env.reset_report());
+            (0.0, false)
+        } else {
+            let out = env.step(action(cfg.role, i, t));
+            env.write_obs(&mut obs, &out.report);
+            let done = out.termination.is_some() || env.episode_steps() >= max_steps;
+            if done && mode == Autoreset::SameStep {
+                env.reset(None, None, None).unwrap();
+                env.write_obs(&mut obs, &env.reset_report());
+            } else if done {
+                pending = true;
+            }
+            (out.reward.total(), done)
+        };
+        trace.extend(obs.iter().map(|x| x.to_bits()));
+        trace.push(rew.to_bits());
+        trace.push(done as u64);
+    }
+    trace
+}
+
+fn run_batch(
+    cfg: EnvConfig,
+    n: usize,
+    threads: usize,
+    seed: u64,
+    steps: usize,
+    max_steps: u64,
+    mode: Autoreset,
+) -> Vec<Vec<u64>> {
+    let d = cfg.role.obs_dim();
+    let mut b = BatchEnv::new(cfg, n, threads, max_steps, mode).unwrap();
+    assert_eq!(b.threads(), threads.min(n));
+    let mut out = Out::new(n, d);
+    let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
+    b.reset(Some(&seeds), None, None, None, &mut out.obs).unwrap();
+    let mut traces = vec![Vec::new(); n];
+    let mut ints = vec![0i64; n];
+    let mut floats = vec![0.0; 3 * n];
+    for t in 0..steps {
+        for i in 0..n {
+            match action(cfg.role, i, t) {
+                Action::Engage(e) => ints[i] = e as i64,
+                Action::Correction(a) => floats[3 * i..3 * i + 3].copy_from_slice(a.as_slice()),
+            }
+        }
+        let acts = match cfg.role {
+            Role::Supervisor => Actions::Engage(&ints),
+            Role::Controller => Actions::Correction(&floats),
+        };
+        b.step(acts, out.bufs()).unwrap();
+        for (i, tr) in traces.iter_mut().enumerate() {
+            tr.extend(out.obs[i * d..(i + 1) * d].iter().map(|x| x.to_bits()));
+            tr.push(out.rew[i].to_bits());
+            tr.push((out.term[i] || out.trunc[i]) as u64);
+        }
+    }
+    traces
+}
+
+#[test]
+fn sub_envs_match_single_envs_for_any_thread_count() {
+    for role in [Role::Supervisor, Role::Controller] {
+        for mode in [Autoreset::NextStep, Autoreset::SameStep] {
+            let cfg = EnvConfig { role, ..Default::default() };
+            let (n, steps, max_steps) = (40, 70, 25);
+            let singles: Vec<_> = (0..n).map(|i| run_single(cfg, 100, i, steps, max_steps, mode)).collect();
+            for threads in [1, 2, 3] {
+                let batch = run_batch(cfg, n, threads, 100, steps, max_steps, mode);
+                for i in 0..n {
+                    assert!(batch[i] == singles[i], "{role:?} {mode:?} threads={threads}: sub-env {i} differs");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn reset_mask_resets_only_selected_sub_envs() {
+    let cfg = EnvConfig::default();
+    let d = cfg.role.obs_dim();
+    let mut b = BatchEnv::new(cfg, 4, 1, 0, Autoreset::Disabled).unwrap();
+    let mut out = Out::new(4, d);
+    b.reset(Some(&[1, 2, 3, 4]), None, None, None, &mut out.obs).unwrap();
+    b.step(Actions::Engage(&[0; 4]), out.bufs()).unwrap();
+    let before = out.obs.clone();
+    b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), None, None, &mut out.obs).unwrap();
+    assert_eq!(before[..d], out.obs[..d]);
+    assert_ne!(before[d..2 * d], out.obs[d..2 * d]);
+    assert_eq!(before[2 * d..], out.obs[2 * d..]);
+    assert_eq!(b.env(1).unwrap().episode_steps(), 0);
+    assert_eq!(b.env(0).unwrap().episode_steps(), 1);
+}
+
+#[test]
+fn bad_batches_are_errors() {
+    let cfg = EnvConfig::default();
+    assert!(BatchEnv::new(cfg, 0, 1, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_envs"));
+    assert!(BatchEnv::new(cfg, 2, 0, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_threads"));
+    let mut b = BatchEnv::new(cfg, 3, 1, 0, Autoreset::NextStep).unwrap();
+    let mut out = Out::new(3, cfg.role.obs_dim());
+    let e = b.step(Actions::Engage(&[0, 2, 0]), out.bufs()).unwrap_err();
+    assert!(e.to_string().contains("actions[1]"), "{e}");
+    let e = b.step(Actions::Engage(&[0, 1]), out.bufs()).unwrap_err();
+    assert!(e.to_string().contains("actions"), "{e}");
+    let e = b.step(Actions::Correction(&[0.0; 9]), out.bufs()).unwrap_err();
+    assert!(e.to_string().contains("integers"), "{e}");
+    let e = b.reset(Some(&[1, 2]), None, None, None, &mut out.obs).unwrap_err();
+    assert!(e.to_string().contains("seeds"), "{e}");
+    let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
+    let mut b = BatchEnv::new(cfg, 2, 1, 0, Autoreset::NextStep).unwrap();
+    let mut out = Out::new(2, cfg.role.obs_dim());
+    let e = b.step(Actions::Correction(&[0.0, 0.0, 0.0, 0.0, f64::NAN, 0.0]), out.bufs()).unwrap_err();
+    assert!(e.to_string().contains("actions[1, 1]"), "{e}");
+}
+
+#[test]
+fn a_worker_panic_poisons_until_reset() {
+    let cfg = EnvConfig::default();
+    let d = cfg.role.obs_dim();
+    for threads in [1, 2] {
+        let mut b = BatchEnv::new(cfg, 64, threads, 0, Autoreset::NextStep).unwrap();
+        let mut out = Out::new(64, d);
+        b.reset(None, None, None, None, &mut out.obs).unwrap();
+        b.debug_panic_next_step(63);
+        let e = b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap_err();
+        assert!(e.to_string().contains("must be reset"), "{e}");
+        assert!(b.step(Actions::Engage(&[0; 64]), out.bufs()).is_err());
+        b.reset(None, None, None, None, &mut out.obs).unwrap();
+        b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap();
+    }
+}
