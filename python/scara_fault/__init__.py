@@ -19,6 +19,7 @@ from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, PRESETS, ScaraArm, __
 from scara_fault.env import ScaraFaultEnv
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.scenarios import PAPER_SCENARIOS
+from scara_fault.vector import ScaraFaultVectorEnv
 
 __all__ = [
     "FAULT_KINDS",
@@ -30,6 +31,7 @@ __all__ = [
     "RandomPolicy",
     "ScaraArm",
     "ScaraFaultEnv",
+    "ScaraFaultVectorEnv",
     "__version__",
 ]
 
@@ -39,5 +41,6 @@ if ENV_ID not in gymnasium.registry:
     gymnasium.register(
         id=ENV_ID,
         entry_point="scara_fault.env:ScaraFaultEnv",
+        vector_entry_point="scara_fault.vector:ScaraFaultVectorEnv",
         max_episode_steps=500,
     )

@@ -13,6 +13,8 @@ MAX_FAULTS: int
 FAULT_KINDS: list[str]
 FAULT_PROFILES: list[str]
 PRESETS: list[str]
+TRUTH_COLUMNS: list[str]
+ENV_SIZE_BYTES: int
 
 _Vec = npt.ArrayLike
 
@@ -69,3 +71,36 @@ class CoreEnv:
     @staticmethod
     def _from_state(state: bytes) -> CoreEnv: ...
     def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...
+
+class CoreBatch:
+    """Many kernel environments stepped in one call (use ``scara_fault.ScaraFaultVectorEnv``)."""
+
+    def __init__(
+        self, num_envs: int, num_threads: int, max_episode_steps: int, autoreset: str, **config: Any
+    ) -> None: ...
+    @property
+    def obs_dim(self) -> int: ...
+    @property
+    def threads(self) -> int: ...
+    def reset(
+        self,
+        obs: npt.NDArray[np.float64],
+        seeds: npt.NDArray[np.uint64] | None = None,
+        mask: npt.NDArray[np.bool_] | None = None,
+        faults: list[dict[str, Any]] | None = None,
+        healthy: bool | None = None,
+    ) -> None: ...
+    def step(
+        self,
+        actions: npt.NDArray[np.int64] | npt.NDArray[np.float64],
+        obs: npt.NDArray[np.float64],
+        reward: npt.NDArray[np.float64],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+        terms: npt.NDArray[np.float64],
+        reset: npt.NDArray[np.bool_],
+        final_obs: npt.NDArray[np.float64],
+        truth: npt.NDArray[np.float64] | None = None,
+    ) -> None: ...
+    def truth(self, out: npt.NDArray[np.float64]) -> None: ...
+    def _debug_panic_next_step(self, i: int) -> None: ...

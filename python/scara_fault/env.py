@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from scara_fault._core import OBS_BOUND, CoreEnv
 
-__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "CONTROLLER_OBS_NAMES"]
+__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "CONTROLLER_OBS_NAMES", "make_spaces"]
 
 _J = ("q1", "q2", "q3")
 SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
@@ -31,6 +31,30 @@ CONTROLLER_OBS_NAMES: tuple[str, ...] = (
 )
 
 _OPTION_KEYS = ("faults", "healthy")
+
+
+def make_spaces(role: str, obs_dim: int) -> tuple[spaces.Box, spaces.Space[Any]]:
+    """The single-env observation and action spaces of a role."""
+    low = np.full(obs_dim, -OBS_BOUND)
+    high = np.full(obs_dim, OBS_BOUND)
+    low[3:6] = 0.0  # thresholds
+    if role == "supervisor":
+        low[12:18] = 0.0  # peaks
+        low[18], high[18] = 0.0, 1.0
+        action: spaces.Space[Any] = spaces.Discrete(2)
+    else:
+        low[21], high[21] = 0.0, 1.0
+        action = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+    return spaces.Box(low, high, dtype=np.float64), action
+
+
+def seed_error(seed: Any, name: str = "seed") -> Exception | None:
+    """A TypeError/ValueError for an invalid seed, or None."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+        return TypeError(f"{name} must be an int or None, got {type(seed).__name__}")
+    if not 0 <= seed < 2**64:
+        return ValueError(f"{name} = {seed} is out of range: must be in [0, 2**64)")
+    return None
 
 
 class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
@@ -187,20 +211,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.render_mode = render_mode
         self.period = float(self._core.period)
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.period)}
-        n = int(self._core.obs_dim)
-        low = np.full(n, -OBS_BOUND)
-        high = np.full(n, OBS_BOUND)
-        low[3:6] = 0.0  # thresholds
-        if role == "supervisor":
-            low[12:18] = 0.0  # peaks
-            low[18], high[18] = 0.0, 1.0
-        else:
-            low[21], high[21] = 0.0, 1.0
-        self.observation_space = spaces.Box(low, high, dtype=np.float64)
-        if role == "supervisor":
-            self.action_space: spaces.Space[Any] = spaces.Discrete(2)
-        else:
-            self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim))
         self._seeded = False
         self._info: dict[str, Any] = {}
         self._renderer: Any = None
@@ -210,12 +221,11 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
-            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
-                raise TypeError(f"seed must be an int or None, got {type(seed).__name__}")
-            if not 0 <= seed < 2**64:
-                raise ValueError(f"seed = {seed} is out of range: must be in [0, 2**64)")
+            err = seed_error(seed)
+            if err is not None:
+                raise err
             seed = int(seed)
-        faults, healthy = _parse_options(options)
+        faults, healthy = parse_options(options)
         super().reset(seed=seed)
         if seed is not None:
             core_seed: int | None = seed
@@ -284,14 +294,17 @@ def _box_action(action: Any) -> np.ndarray:
     return np.ascontiguousarray(np.clip(a, -1.0, 1.0))
 
 
-def _parse_options(options: dict[str, Any] | None) -> tuple[list[dict[str, Any]] | None, bool | None]:
+def parse_options(
+    options: dict[str, Any] | None, extra: tuple[str, ...] = ()
+) -> tuple[list[dict[str, Any]] | None, bool | None]:
     if options is None:
         return None, None
     if not isinstance(options, dict):
         raise TypeError(f"options must be a dict, got {type(options).__name__}")
-    unknown = set(options) - set(_OPTION_KEYS)
+    allowed = (*_OPTION_KEYS, *extra)
+    unknown = set(options) - set(allowed)
     if unknown:
-        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(_OPTION_KEYS)}")
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(allowed)}")
     faults = options.get("faults")
     healthy = options.get("healthy")
     if healthy is not None and not isinstance(healthy, (bool, np.bool_)):

@@ -3,6 +3,7 @@
 //! thread works on chunk 0 itself.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
@@ -24,7 +25,15 @@ struct Shared {
     state: Mutex<State>,
     work: Condvar,
     done: Condvar,
+    /// Mirrors of `state.generation` / `state.remaining` for the spinning fast path.
+    generation: AtomicU64,
+    remaining: AtomicUsize,
 }
+
+/// Spin iterations before a thread parks on a condition variable. A batch step takes
+/// about a millisecond; spinning this long (tens of microseconds) saves the wake-up
+/// latency of a parked thread without burning a core between steps.
+const SPIN: u32 = 20_000;
 
 /// Persistent workers. `Pool::new(n)` has `n - 1` threads plus the caller.
 pub struct Pool {
@@ -46,6 +55,8 @@ impl Pool {
             state: Mutex::new(State { generation: 0, job: None, remaining: 0, panicked: None, shutdown: false }),
             work: Condvar::new(),
             done: Condvar::new(),
+            generation: AtomicU64::new(0),
+            remaining: AtomicUsize::new(0),
         });
         let handles = (1..threads.max(1))
             .map(|index| {
@@ -76,11 +87,19 @@ impl Pool {
             st.job = Some(ptr);
             st.remaining = workers;
             st.generation = st.generation.wrapping_add(1);
+            self.shared.remaining.store(workers, Ordering::Release);
+            self.shared.generation.store(st.generation, Ordering::Release);
             drop(st);
             self.shared.work.notify_all();
         }
         let mine = catch_unwind(AssertUnwindSafe(|| job(0))).map_err(panic_message);
         if workers > 0 {
+            for _ in 0..SPIN {
+                if self.shared.remaining.load(Ordering::Acquire) == 0 {
+                    break;
+                }
+                std::hint::spin_loop();
+            }
             let mut st = self.shared.state.lock().unwrap_or_else(|e| e.into_inner());
             while st.remaining > 0 {
                 st = self.shared.done.wait(st).unwrap_or_else(|e| e.into_inner());
@@ -97,6 +116,12 @@ impl Pool {
 fn worker(shared: &Shared, index: usize) {
     let mut seen = 0u64;
     loop {
+        for _ in 0..SPIN {
+            if shared.generation.load(Ordering::Acquire) != seen {
+                break;
+            }
+            std::hint::spin_loop();
+        }
         let job = {
             let mut st = shared.state.lock().unwrap_or_else(|e| e.into_inner());
             while st.generation == seen && !st.shutdown {
@@ -118,6 +143,7 @@ fn worker(shared: &Shared, index: usize) {
             st.panicked.get_or_insert(msg);
         }
         st.remaining -= 1;
+        shared.remaining.store(st.remaining, Ordering::Release);
         if st.remaining == 0 {
             shared.done.notify_one();
         }

@@ -4,9 +4,9 @@ use nalgebra::Vector3;
 use numpy::PyReadonlyArray1;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyBool, PyDict, PyString};
+use pyo3::types::{PyBool, PyDict, PyList, PyString, PyTuple};
 
-use crate::{Fault, FaultKind, Profile, RegionVar};
+use crate::{Fault, FaultKind, FaultSet, Profile, RegionVar};
 
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
@@ -187,4 +187,26 @@ pub fn fault(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Fault> {
     let f = Fault { kind, joint, magnitude, onset, profile };
     f.validate().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
     Ok(f)
+}
+
+/// Parse `options["faults"]`: a list (or tuple) of at most `MAX_FAULTS` fault dicts.
+pub fn parse_faults(obj: &Bound<'_, PyAny>) -> PyResult<FaultSet> {
+    let list = obj
+        .cast::<PyList>()
+        .map(|l| l.iter().collect::<Vec<_>>())
+        .or_else(|_| obj.cast::<PyTuple>().map(|t| t.iter().collect::<Vec<_>>()))
+        .map_err(|_| PyTypeError::new_err("options['faults'] must be a list of fault dicts"))?;
+    if list.len() > crate::MAX_FAULTS {
+        return Err(PyValueError::new_err(format!(
+            "options['faults'] has {} faults, at most {} are allowed",
+            list.len(),
+            crate::MAX_FAULTS
+        )));
+    }
+    let parsed = list
+        .iter()
+        .enumerate()
+        .map(|(i, f)| fault(f, &format!("options['faults'][{i}]")))
+        .collect::<PyResult<Vec<_>>>()?;
+    FaultSet::new(&parsed).map_err(super::to_py_err)
 }

@@ -3,13 +3,12 @@
 use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
+use pyo3::types::{PyBytes, PyDict, PyList};
 
-use super::convert::{boolean, count, fault, float, pair, scalar_or_vec3, string, vec3};
+use super::convert::{boolean, count, float, pair, parse_faults, scalar_or_vec3, string, vec3};
 use super::to_py_err;
 use crate::{
-    Action, Env, EnvConfig, FaultKind, FaultSet, PeriodReport, Preset, Profile, Role, SamplerConfig, StepOutcome,
-    ThresholdKind,
+    Action, Env, EnvConfig, FaultKind, PeriodReport, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind,
 };
 
 /// Keyword arguments accepted by `CoreEnv(**config)`.
@@ -67,7 +66,8 @@ pub const CONFIG_KEYS: &[&str] = &[
     "action_scale",
 ];
 
-fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig> {
+/// Build and validate an [`EnvConfig`] from keyword arguments.
+pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig> {
     let get = |k: &str| -> PyResult<Option<Bound<'_, PyAny>>> {
         match kw {
             Some(d) => Ok(d.get_item(k)?.filter(|v| !v.is_none())),
@@ -247,29 +247,7 @@ impl CoreEnv {
         faults: Option<&Bound<'py, PyAny>>,
         healthy: Option<bool>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let set = match faults {
-            None => None,
-            Some(obj) => {
-                let list = obj
-                    .cast::<PyList>()
-                    .map(|l| l.iter().collect::<Vec<_>>())
-                    .or_else(|_| obj.cast::<PyTuple>().map(|t| t.iter().collect::<Vec<_>>()))
-                    .map_err(|_| PyTypeError::new_err("options['faults'] must be a list of fault dicts"))?;
-                if list.len() > crate::MAX_FAULTS {
-                    return Err(PyValueError::new_err(format!(
-                        "options['faults'] has {} faults, at most {} are allowed",
-                        list.len(),
-                        crate::MAX_FAULTS
-                    )));
-                }
-                let parsed = list
-                    .iter()
-                    .enumerate()
-                    .map(|(i, f)| fault(f, &format!("options['faults'][{i}]")))
-                    .collect::<PyResult<Vec<_>>>()?;
-                Some(FaultSet::new(&parsed).map_err(to_py_err)?)
-            }
-        };
+        let set = faults.map(parse_faults).transpose()?;
         self.env.reset(seed, set, healthy).map_err(to_py_err)?;
         self.last = self.env.reset_report();
         self.outcome = StepOutcome::default();

@@ -5,6 +5,7 @@
 //! and [`to_py_err`] is the one place core errors become Python exceptions.
 
 mod arm;
+mod batch;
 mod convert;
 mod env;
 
@@ -21,6 +22,9 @@ pub(crate) fn to_py_err(e: crate::Error) -> PyErr {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<arm::ScaraArm>()?;
     m.add_class::<env::CoreEnv>()?;
+    m.add_class::<batch::CoreBatch>()?;
+    m.add("TRUTH_COLUMNS", crate::TRUTH_COLUMNS.to_vec())?;
+    m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
     m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;

@@ -1,0 +1,242 @@
+"""``ScaraFaultVectorEnv``: N sub-envs in the Rust kernel, one FFI call per step."""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Literal
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from scara_fault._core import TRUTH_COLUMNS, CoreBatch
+from scara_fault.env import make_spaces, parse_options, seed_error
+
+__all__ = ["ScaraFaultVectorEnv"]
+
+_TERMS = ("reward_tracking", "reward_false_alarm", "reward_delay", "reward_control")
+_MODES = {
+    AutoresetMode.NEXT_STEP: "next_step",
+    AutoresetMode.SAME_STEP: "same_step",
+    AutoresetMode.DISABLED: "disabled",
+}
+
+
+def _available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _positive_int(value: Any, name: str, allowed: str) -> int:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"{name} = {value} is out of range: must be {allowed}")
+    return int(value)
+
+
+class ScaraFaultVectorEnv(VectorEnv):
+    r"""``num_envs`` copies of ``ScaraFault-v0`` stepped natively in the Rust kernel.
+
+    Returned by ``gymnasium.make_vec("ScaraFault-v0", num_envs=N)``. Every sub-env is
+    bit-identical to a single ``ScaraFault-v0`` with the same seed and actions, for any
+    thread count. One call steps all sub-envs with the GIL released, on persistent
+    worker threads (a serial path below 32 envs), writing into preallocated buffers.
+
+    ## Arguments
+    | Parameter | Type | Default | Description |
+    |---|---|---|---|
+    | ``num_envs`` | int | 1 | number of sub-envs, >= 1 |
+    | ``role``, ``preset`` and every ``ScaraFault-v0`` argument | | | as for the single env |
+    | ``max_episode_steps`` | int or None | 500 | native truncation (None: never) |
+    | ``autoreset_mode`` | ``AutoresetMode`` or str | ``NEXT_STEP`` | also ``SAME_STEP`` and ``DISABLED`` |
+    | ``num_threads`` | int or None | available cores | worker threads, capped at ``num_envs`` |
+    | ``ground_truth`` | bool | False | add the ground truth to ``info`` every step |
+    | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
+
+    ## Reset
+    ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``; ``seed`` may also be a list of
+    ``num_envs`` ints. ``options``: ``reset_mask`` (bool array, resets a subset),
+    ``faults`` and ``healthy`` (as for the single env, applied to every reset sub-env).
+
+    ## Info
+    A dict of arrays, each with its boolean ``_key`` mask: the four reward terms (masked
+    out for sub-envs that were autoreset in this call); with ``ground_truth=True`` also
+    ``fault_active``, ``fault_onset``, ``alarm_time``, ``engage_time`` (NaN when none),
+    ``engaged``, ``time``, ``true_fault_torque``, ``estimated_fault_torque``,
+    ``diverged``. ``ground_truth()`` returns the same on demand. With ``SAME_STEP``,
+    ``final_obs`` (object array) and ``final_info`` appear when an episode ended.
+    """
+
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        role: Literal["supervisor", "controller"] = "supervisor",
+        preset: Literal["randomized", "paper"] = "randomized",
+        *,
+        max_episode_steps: int | None = 500,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        num_threads: int | None = None,
+        ground_truth: bool = False,
+        copy: bool = True,
+        render_mode: str | None = None,
+        **kernel_options: Any,
+    ) -> None:
+        num_envs = _positive_int(num_envs, "num_envs", ">= 1")
+        threads = _available_cores() if num_threads is None else _positive_int(num_threads, "num_threads", ">= 1")
+        if max_episode_steps is not None:
+            max_episode_steps = _positive_int(max_episode_steps, "max_episode_steps", ">= 1 (or None)")
+        by_name = {name: m for m, name in _MODES.items()}
+        try:
+            mode = by_name[autoreset_mode] if autoreset_mode in by_name else AutoresetMode(autoreset_mode)
+        except ValueError:
+            allowed = [*by_name, *(m.value for m in AutoresetMode)]
+            raise ValueError(f"autoreset_mode = {autoreset_mode!r} is not one of {allowed}") from None
+        if render_mode is not None:
+            raise ValueError(f"render_mode = {render_mode!r}: the vector env does not render (use ScaraFault-v0)")
+        self._core = CoreBatch(
+            num_envs, threads, max_episode_steps or 0, _MODES[mode], role=role, preset=preset, **kernel_options
+        )
+        self.num_envs = num_envs
+        self.role = role
+        self.num_threads = int(self._core.threads)
+        self.copy = bool(copy)
+        self.ground_truth_in_info = bool(ground_truth)
+        self.render_mode = None
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        d = int(self._core.obs_dim)
+        self.single_observation_space, self.single_action_space = make_spaces(role, d)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        n = num_envs
+        self._obs = np.zeros((n, d), dtype=np.float64)
+        self._final_obs = np.zeros((n, d), dtype=np.float64)
+        self._rew = np.zeros(n, dtype=np.float64)
+        self._term = np.zeros(n, dtype=np.bool_)
+        self._trunc = np.zeros(n, dtype=np.bool_)
+        self._terms = np.zeros((n, len(_TERMS)), dtype=np.float64)
+        self._reset = np.zeros(n, dtype=np.bool_)
+        self._truth = np.zeros((n, len(TRUTH_COLUMNS)), dtype=np.float64)
+        self._all = np.ones(n, dtype=np.bool_)
+        self._seeded = False
+        self._closed = False
+
+    # ------------------------------------------------------------------ API
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        faults, healthy = parse_options(options, extra=("reset_mask",))
+        mask = None
+        if options is not None and options.get("reset_mask") is not None:
+            mask = np.asarray(options["reset_mask"])
+            if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
+                raise ValueError(
+                    f"options['reset_mask'] must be a bool array of shape ({self.num_envs},), "
+                    f"got {mask.dtype} {mask.shape}"
+                )
+        seeds = self._seeds(seed)
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
+        if seeds is None and not self._seeded:
+            base = int(self.np_random.integers(0, 2**63 - 1))
+            seeds = np.arange(self.num_envs, dtype=np.uint64) + np.uint64(base)
+        if mask is None:
+            self._seeded = True
+        self._core.reset(self._obs, seeds=seeds, mask=mask, faults=faults, healthy=healthy)
+        self._reset[:] = False if mask is None else mask
+        info: dict[str, Any] = {}
+        if self.ground_truth_in_info:
+            self._add_truth(info)
+        return (self._obs.copy() if self.copy else self._obs), info
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        a = self._actions(actions)
+        truth = self._truth if self.ground_truth_in_info else None
+        self._core.step(
+            a, self._obs, self._rew, self._term, self._trunc, self._terms, self._reset, self._final_obs, truth
+        )
+        c = self.copy
+        terms = self._terms.copy() if c else self._terms
+        reset = self._reset.copy() if c else self._reset
+        mode = self.metadata["autoreset_mode"]
+        mask = ~reset if mode == AutoresetMode.NEXT_STEP else self._all
+        info: dict[str, Any] = {}
+        for k, name in enumerate(_TERMS):
+            info[name] = terms[:, k]
+            info["_" + name] = mask
+        if mode == AutoresetMode.SAME_STEP and reset.any():
+            final = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(reset):
+                final[i] = self._final_obs[i].copy()
+            info["final_obs"] = final
+            info["_final_obs"] = reset
+            info["final_info"] = {name: terms[:, k] for k, name in enumerate(_TERMS)}
+            info["final_info"].update({"_" + name: reset for name in _TERMS})
+            info["_final_info"] = reset
+        if truth is not None:
+            self._add_truth(info, fetch=False)
+        if c:
+            return self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(), info
+        return self._obs, self._rew, self._term, self._trunc, info
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """The ground truth of every sub-env now (not part of the hot path)."""
+        out: dict[str, Any] = {}
+        self._add_truth(out)
+        return {k: v for k, v in out.items() if not k.startswith("_")}
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._closed = True
+
+    # --------------------------------------------------------------- helpers
+    def _seeds(self, seed: Any) -> np.ndarray | None:
+        if seed is None:
+            return None
+        if isinstance(seed, (list, tuple, np.ndarray)):
+            if len(seed) != self.num_envs:
+                raise ValueError(f"seed has {len(seed)} entries, expected num_envs = {self.num_envs}")
+            for i, s in enumerate(seed):
+                err = seed_error(s, f"seed[{i}]")
+                if err is not None:
+                    raise err
+            return np.asarray([int(s) for s in seed], dtype=np.uint64)
+        err = seed_error(seed)
+        if err is not None:
+            raise err
+        if int(seed) + self.num_envs > 2**64:
+            raise ValueError(f"seed = {seed} is out of range: seed + num_envs must be <= 2**64")
+        return np.arange(self.num_envs, dtype=np.uint64) + np.uint64(seed)
+
+    def _actions(self, actions: Any) -> np.ndarray:
+        if isinstance(actions, (str, bytes)) or actions is None:
+            raise TypeError(f"actions must be an array, got {type(actions).__name__}")
+        a = np.asarray(actions)
+        if self.role == "supervisor":
+            if a.shape != (self.num_envs,):
+                raise ValueError(f"actions must have shape ({self.num_envs},), got {a.shape}")
+            if a.dtype.kind not in "iub":
+                raise TypeError(f"supervisor actions must be integers 0/1, got dtype {a.dtype}")
+            return np.ascontiguousarray(a, dtype=np.int64)
+        if a.shape != (self.num_envs, 3):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {a.shape}")
+        if a.dtype.kind not in "fiu":
+            raise TypeError(f"controller actions must be floats, got dtype {a.dtype}")
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    def _add_truth(self, info: dict[str, Any], fetch: bool = True) -> None:
+        if fetch:
+            self._core.truth(self._truth)
+        t = self._truth.copy() if self.copy else self._truth
+        cols = {name: k for k, name in enumerate(TRUTH_COLUMNS)}
+        for name in ("fault_active", "engaged", "diverged"):
+            info[name] = t[:, cols[name]] > 0.5
+        for name in ("fault_onset", "alarm_time", "engage_time", "time"):
+            info[name] = t[:, cols[name]]
+        info["true_fault_torque"] = t[:, 6:9]
+        info["estimated_fault_torque"] = t[:, 9:12]
+        for name in list(info):
+            if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
+                info["_" + name] = self._all

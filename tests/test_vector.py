@@ -1,0 +1,172 @@
+"""The native vector env: make_vec, equivalence with the single env, autoreset, errors."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+from scara_fault import ScaraFaultVectorEnv
+
+
+def actions_for(role, n, t):
+    if role == "supervisor":
+        return ((np.arange(n) + t) % 29 == 0).astype(np.int64) | (t > 30)
+    return np.stack([0.2 * np.sin(np.arange(n) + t), np.full(n, -0.1), np.full(n, 0.05)], axis=1)
+
+
+def single_trace(role, seed, i, steps, max_steps, mode, **kw):
+    env = gym.make("ScaraFault-v0", role=role, max_episode_steps=max_steps, **kw)
+    obs, _ = env.reset(seed=seed + i)
+    out, pending = [], False
+    for t in range(steps):
+        if pending and mode == AutoresetMode.NEXT_STEP:
+            obs, _ = env.reset()
+            r, done, pending = 0.0, False, False
+        else:
+            a = actions_for(role, 1 if role == "controller" else 100, t)
+            a = a[i] if role == "supervisor" else np.asarray([0.2 * np.sin(i + t), -0.1, 0.05], dtype=np.float64)
+            obs, r, term, trunc, _ = env.step(a)
+            done = term or trunc
+            if done and mode == AutoresetMode.SAME_STEP:
+                obs, _ = env.reset()
+            elif done:
+                pending = True
+        out.append((obs.copy(), r, done))
+    return out
+
+
+@pytest.mark.parametrize("role", ["supervisor", "controller"])
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_sub_env_i_equals_single_env_with_seed_plus_i(role, mode):
+    n, steps, max_steps, seed = 6, 45, 20, 1234
+    singles = [single_trace(role, seed, i, steps, max_steps, mode) for i in range(n)]
+    for threads in (1, 2):
+        venv = gym.make_vec(
+            "ScaraFault-v0",
+            num_envs=n,
+            role=role,
+            max_episode_steps=max_steps,
+            vector_kwargs={},
+            autoreset_mode=mode,
+            num_threads=threads,
+        )
+        assert isinstance(venv, ScaraFaultVectorEnv) and venv.metadata["autoreset_mode"] == mode
+        obs, _ = venv.reset(seed=seed)
+        for t in range(steps):
+            a = actions_for(role, n, t) if role == "controller" else actions_for(role, 100, t)[:n]
+            obs, r, term, trunc, info = venv.step(a)
+            for i in range(n):
+                s_obs, s_r, s_done = singles[i][t]
+                np.testing.assert_array_equal(obs[i], s_obs, err_msg=f"threads={threads} t={t} env {i}")
+                assert r[i] == s_r and bool(term[i] or trunc[i]) == s_done
+        venv.close()
+
+
+def test_make_vec_spaces_info_masks_and_truncation():
+    venv = gym.make_vec("ScaraFault-v0", num_envs=8, max_episode_steps=5)
+    assert venv.num_envs == 8
+    assert venv.single_observation_space.shape == (19,) and venv.observation_space.shape == (8, 19)
+    assert venv.action_space.shape == (8,)
+    obs, info = venv.reset(seed=0)
+    assert venv.observation_space.contains(obs)
+    for _ in range(5):
+        obs, r, term, trunc, info = venv.step(np.zeros(8, dtype=np.int64))
+    assert trunc.all() and not term.any()
+    assert set(info) >= {"reward_tracking", "_reward_tracking", "reward_delay", "_reward_delay"}
+    np.testing.assert_allclose(
+        r, info["reward_tracking"] + info["reward_false_alarm"] + info["reward_delay"] + info["reward_control"]
+    )
+    obs, r, term, trunc, info = venv.step(np.zeros(8, dtype=np.int64))  # NEXT_STEP autoreset
+    assert not info["_reward_tracking"].any() and (r == 0).all() and not (term | trunc).any()
+
+
+def test_same_step_final_obs_and_disabled_reset_mask():
+    venv = ScaraFaultVectorEnv(num_envs=3, max_episode_steps=4, autoreset_mode="same_step")
+    venv.reset(seed=3)
+    for _ in range(4):
+        obs, r, term, trunc, info = venv.step(np.zeros(3, dtype=np.int64))
+    assert trunc.all() and info["_final_obs"].all()
+    assert info["final_obs"][0].shape == (19,) and not np.array_equal(info["final_obs"][0], obs[0])
+    venv = ScaraFaultVectorEnv(num_envs=3, max_episode_steps=4, autoreset_mode=AutoresetMode.DISABLED)
+    venv.reset(seed=3)
+    for _ in range(4):
+        obs, *_ = venv.step(np.zeros(3, dtype=np.int64))
+    before = obs.copy()
+    obs, _ = venv.reset(seed=9, options={"reset_mask": np.array([False, True, False])})
+    np.testing.assert_array_equal(obs[0], before[0])
+    assert not np.array_equal(obs[1], before[1])
+
+
+def test_ground_truth_in_info_and_on_demand():
+    faults = [{"kind": "viscous", "joint": 0, "magnitude": 4.0, "onset": 0.05}]
+    venv = ScaraFaultVectorEnv(num_envs=4, preset="paper", ground_truth=True)
+    _, info = venv.reset(seed=0, options={"faults": faults})
+    assert not info["fault_active"].any() and np.all(info["fault_onset"] == 0.05)
+    for _ in range(10):
+        _, _, _, _, info = venv.step(np.ones(4, dtype=np.int64))
+    assert info["fault_active"].all() and info["engaged"].all() and info["_true_fault_torque"].all()
+    assert info["true_fault_torque"].shape == (4, 3) and np.all(np.abs(info["true_fault_torque"][:, 0]) > 0)
+    plain = ScaraFaultVectorEnv(num_envs=4, preset="paper")
+    plain.reset(seed=0, options={"faults": faults})
+    _, _, _, _, info = plain.step(np.zeros(4, dtype=np.int64))
+    assert "fault_active" not in info
+    gt = plain.ground_truth()
+    assert np.all(np.isnan(gt["alarm_time"])) or np.all(gt["alarm_time"] >= 0.05)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        ({"num_envs": 0}, ValueError, "num_envs"),
+        ({"num_envs": 2.5}, TypeError, "num_envs"),
+        ({"num_envs": 2, "num_threads": 0}, ValueError, "num_threads"),
+        ({"num_envs": 2, "max_episode_steps": 0}, ValueError, "max_episode_steps"),
+        ({"num_envs": 2, "autoreset_mode": "sometimes"}, ValueError, "autoreset_mode"),
+        ({"num_envs": 2, "m2": -1.0}, ValueError, "m2"),
+        ({"num_envs": 2, "render_mode": "rgb_array"}, ValueError, "render"),
+    ],
+)
+def test_bad_vector_constructor_arguments(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        ScaraFaultVectorEnv(**kwargs)
+
+
+def test_bad_vector_actions_seeds_and_masks():
+    venv = ScaraFaultVectorEnv(num_envs=3)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        venv.step(np.zeros(4, dtype=np.int64))
+    with pytest.raises(TypeError, match="integers"):
+        venv.step(np.zeros(3))
+    with pytest.raises(ValueError, match=r"actions\[1\]"):
+        venv.step(np.array([0, 5, 0]))
+    with pytest.raises(ValueError, match="seed has 2 entries"):
+        venv.reset(seed=[1, 2])
+    with pytest.raises(ValueError, match="reset_mask"):
+        venv.reset(options={"reset_mask": np.array([True, False])})
+    with pytest.raises(ValueError, match="seed"):
+        venv.reset(seed=-1)
+    cont = ScaraFaultVectorEnv(num_envs=2, role="controller")
+    cont.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions\[0, 2\]"):
+        cont.step(np.array([[0.0, 0.0, np.nan], [0.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"actions\[1, 0\]"):
+        cont.step(np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        cont.step(np.zeros((2, 2)))
+    # Still usable after every error.
+    obs, *_ = cont.step(np.zeros((2, 3), dtype=np.float32))
+    assert np.all(np.isfinite(obs))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_worker_panic_becomes_an_exception_and_reset_recovers(threads):
+    venv = ScaraFaultVectorEnv(num_envs=64, num_threads=threads)
+    venv.reset(seed=0)
+    venv._core._debug_panic_next_step(63)
+    with pytest.raises(RuntimeError, match="must be reset"):
+        venv.step(np.zeros(64, dtype=np.int64))
+    with pytest.raises(RuntimeError, match="must be reset"):
+        venv.step(np.zeros(64, dtype=np.int64))
+    venv.reset(seed=0)
+    obs, *_ = venv.step(np.zeros(64, dtype=np.int64))
+    assert np.all(np.isfinite(obs))
