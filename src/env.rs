@@ -1,6 +1,8 @@
 //! The reinforcement-learning environment logic shared by the single and the batched
 //! Python environments: agent roles, observations, rewards, seeding and resets.
 
+use std::sync::Arc;
+
 use nalgebra::Vector3;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -183,7 +185,8 @@ pub struct StepOutcome {
 /// One environment: a simulation, its RNG and its configuration.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Env {
-    cfg: EnvConfig,
+    cfg: Arc<EnvConfig>,
+    sim_cfg: Arc<SimConfig>,
     sim: Sim,
     rng: EnvRng,
     episode_steps: u64,
@@ -195,8 +198,9 @@ impl Env {
         cfg.validate()?;
         let mut rng = EnvRng::seed_from_u64(0);
         let scenario = cfg.sampler.sample(&mut rng, None);
-        let sim = Sim::new(cfg.sim, scenario, &mut rng)?;
-        Ok(Self { cfg, sim, rng, episode_steps: 0 })
+        let sim_cfg = Arc::new(cfg.sim);
+        let sim = Sim::with_config(Arc::clone(&sim_cfg), scenario, &mut rng)?;
+        Ok(Self { cfg: Arc::new(cfg), sim_cfg, sim, rng, episode_steps: 0 })
     }
 
     /// Start a new episode. `seed` reseeds the RNG (otherwise its stream continues).
@@ -218,7 +222,7 @@ impl Env {
     /// Start a new episode of an explicit scenario (the RNG stream continues; it
     /// drives the measurement noise).
     pub fn reset_to(&mut self, scenario: Scenario) -> Result<()> {
-        self.sim = Sim::new(self.cfg.sim, scenario, &mut self.rng)?;
+        self.sim = Sim::with_config(Arc::clone(&self.sim_cfg), scenario, &mut self.rng)?;
         self.episode_steps = 0;
         Ok(())
     }
@@ -327,8 +331,10 @@ impl Env {
 
     /// Restore an environment saved with [`Env::to_bytes`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let env: Env = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
-        let sim = Sim::from_bytes(&postcard::to_stdvec(&env.sim).map_err(|e| Error::State(e.to_string()))?)?;
-        Ok(Self { sim, ..env })
+        let mut env: Env = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
+        env.cfg.validate()?;
+        env.sim_cfg.validate()?;
+        env.sim.restore_caches()?;
+        Ok(env)
     }
 }

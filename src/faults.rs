@@ -338,6 +338,11 @@ impl FaultSet {
         Ok(set)
     }
 
+    /// Build from slots sampled by the crate (each already valid).
+    pub(crate) fn from_slots(faults: [Option<Fault>; MAX_FAULTS]) -> Self {
+        Self { faults, latches: Default::default() }
+    }
+
     /// The faults in this set.
     pub fn iter(&self) -> impl Iterator<Item = &Fault> {
         self.faults.iter().flatten()

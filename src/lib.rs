@@ -25,6 +25,7 @@
 #![warn(missing_docs)]
 
 mod batch;
+mod bench;
 mod control;
 mod env;
 mod error;
@@ -39,6 +40,7 @@ mod sim;
 mod bindings;
 
 pub use batch::{Actions, Autoreset, BatchEnv, Buffers, Pool, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM};
+pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};
 pub use env::{
     Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, OBS_BOUND,

@@ -19,12 +19,12 @@ use crate::error::{non_negative, positive, Error, Result};
 use crate::plant::Terms;
 
 /// Largest number of RBF centres per joint and network.
-pub const MAX_CENTRES: usize = 16;
+pub const MAX_CENTRES: usize = 12;
 
 /// Observer configuration. `Default` gives `DESIGN.md` section 5's values.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ObserverConfig {
-    /// Centres per joint for each of the position and velocity networks (1..=16). Default 7.
+    /// Centres per joint for each of the position and velocity networks (1..=12). Default 7.
     pub centres: usize,
     /// Span `[lo, hi]` of the position centres per joint. Default `[-pi, pi]`, `[-pi, pi]`, `[0, 0.6]`.
     pub q_span: [[f64; 2]; 3],

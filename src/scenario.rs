@@ -380,8 +380,7 @@ impl SamplerConfig {
                 n += 1;
             }
         }
-        let list: Vec<Fault> = faults.iter().flatten().copied().collect();
-        let faults = FaultSet::new(&list).unwrap_or_default();
+        let faults = FaultSet::from_slots(faults);
         let mut s = Scenario {
             plant,
             model: nominal,
@@ -429,12 +428,19 @@ impl SamplerConfig {
     }
 
     fn sample_fault<R: Rng + ?Sized>(&self, rng: &mut R, taken: &[Option<Fault>; MAX_FAULTS]) -> Fault {
-        let kinds: Vec<FaultKind> =
-            FaultKind::ALL.iter().copied().filter(|k| self.kinds & (1 << k.index()) != 0).collect();
-        let kind = kinds[rng.random_range(0..kinds.len())];
+        // Uniform over the kinds in the mask, without allocating.
+        let in_mask = |k: &FaultKind| self.kinds & (1 << k.index()) != 0;
+        let pick = rng.random_range(0..FaultKind::ALL.iter().filter(|k| in_mask(k)).count().max(1));
+        let kind = FaultKind::ALL.iter().copied().filter(in_mask).nth(pick).unwrap_or(FaultKind::Viscous);
         // Prefer a joint no other fault sits on.
-        let free: Vec<usize> = (0..3).filter(|j| !taken.iter().flatten().any(|f| f.joint == *j)).collect();
-        let joint = if free.is_empty() { rng.random_range(0..3) } else { free[rng.random_range(0..free.len())] };
+        let free = |j: &usize| !taken.iter().flatten().any(|f| f.joint == *j);
+        let n_free = (0..3).filter(free).count();
+        let joint = if n_free == 0 {
+            rng.random_range(0..3)
+        } else {
+            let pick = rng.random_range(0..n_free);
+            (0..3).filter(free).nth(pick).unwrap_or(0)
+        };
         let (lo, hi) = kind.default_magnitude();
         let scale = if self.magnitude_scale.1 > self.magnitude_scale.0 {
             rng.random_range(self.magnitude_scale.0..self.magnitude_scale.1)
@@ -454,9 +460,10 @@ impl SamplerConfig {
         if kind == FaultKind::ActuatorSaturation {
             magnitude = magnitude.clamp(0.0, 1.0);
         }
-        let names: Vec<&str> =
-            Profile::NAMES.iter().enumerate().filter(|(i, _)| self.profiles & (1 << i) != 0).map(|(_, n)| *n).collect();
-        let profile = match names[rng.random_range(0..names.len())] {
+        let in_set = |i: &usize| self.profiles & (1 << i) != 0;
+        let pick = rng.random_range(0..(0..Profile::NAMES.len()).filter(in_set).count().max(1));
+        let which = (0..Profile::NAMES.len()).filter(in_set).nth(pick).unwrap_or(0);
+        let profile = match Profile::NAMES[which] {
             "incipient" => Profile::Incipient { kappa: rng.random_range(0.5..5.0) },
             "intermittent" => {
                 Profile::Intermittent { period: rng.random_range(0.2..1.0), duty: rng.random_range(0.3..0.7) }

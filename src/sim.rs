@@ -2,6 +2,8 @@
 //! advanced one physics step at a time, or one control period (`frame_skip` physics
 //! steps) at a time with a held supervisor/agent command.
 
+use std::sync::Arc;
+
 use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -126,7 +128,7 @@ pub struct Alarm {
 /// bit-identically; [`Sim::to_bytes`]/[`Sim::from_bytes`] do the same across processes.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Sim {
-    cfg: SimConfig,
+    cfg: Arc<SimConfig>,
     scenario: Scenario,
     t: f64,
     steps: u64,
@@ -161,10 +163,18 @@ impl Sim {
     /// scenario's initial offset), observer in the detection stage.
     pub fn new<R: Rng + ?Sized>(cfg: SimConfig, scenario: Scenario, rng: &mut R) -> Result<Self> {
         cfg.validate()?;
+        Self::with_config(Arc::new(cfg), scenario, rng)
+    }
+
+    /// As [`Sim::new`] with a shared configuration that was already validated (no
+    /// allocation: environments reset through this).
+    pub(crate) fn with_config<R: Rng + ?Sized>(cfg: Arc<SimConfig>, scenario: Scenario, rng: &mut R) -> Result<Self> {
         scenario.validate()?;
         let (q0, v0, _) = scenario.reference.eval(0.0);
         let mut state = State { q: q0 + scenario.initial_offset, qd: v0 };
         apply_stops(&mut state, scenario.plant.l3);
+        let observer = Observer::new(cfg.observer);
+        let threshold = AdaptiveThreshold::new(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
         let mut sim = Self {
             cfg,
             scenario,
@@ -173,8 +183,8 @@ impl Sim {
             state,
             q_m: state.q,
             qd_m: state.qd,
-            observer: Observer::new(cfg.observer),
-            threshold: AdaptiveThreshold::new(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt),
+            observer,
+            threshold,
             reference: scenario.reference.eval(0.0),
             terms: placeholder_terms(),
             f_hat: Vector3::zeros(),
@@ -350,8 +360,17 @@ impl Sim {
     /// Restore a state saved with [`Sim::to_bytes`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let mut sim: Sim = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
-        sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
+        sim.cfg.validate()?;
+        sim.restore_caches()?;
         Ok(sim)
+    }
+
+    /// Validate a deserialised state and rebuild what serialisation skips.
+    pub(crate) fn restore_caches(&mut self) -> Result<()> {
+        self.scenario.validate()?;
+        self.observer.config().validate()?;
+        self.terms = self.scenario.model.terms(&self.q_m, &self.qd_m);
+        Ok(())
     }
 }
 

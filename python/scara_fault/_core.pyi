@@ -18,6 +18,9 @@ ENV_SIZE_BYTES: int
 
 _Vec = npt.ArrayLike
 
+def bench_physics(kind: str, steps: int) -> float:
+    """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``)."""
+
 class ScaraArm:
     """Rigid-body dynamics of the RRP SCARA arm; keywords default to the paper's values."""
 

@@ -18,9 +18,18 @@ pub(crate) fn to_py_err(e: crate::Error) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
 
+/// Physics steps per second of the kernel on this thread (`"plant"`, `"detecting"` or
+/// `"accommodating"`), timed in Rust with the GIL released.
+#[pyfunction]
+fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
+    let kind = crate::BenchKind::from_name(kind).map_err(to_py_err)?;
+    Ok(py.detach(|| crate::physics_steps_per_second(kind, steps)))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<arm::ScaraArm>()?;
+    m.add_function(wrap_pyfunction!(bench_physics, m)?)?;
     m.add_class::<env::CoreEnv>()?;
     m.add_class::<batch::CoreBatch>()?;
     m.add("TRUTH_COLUMNS", crate::TRUTH_COLUMNS.to_vec())?;

@@ -1,0 +1,88 @@
+//! Throughput measurements for `make bench`, timed inside Rust so that no FFI call
+//! sits in the measured loop.
+
+use std::time::Instant;
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+
+use crate::env::EnvRng;
+use crate::error::{Error, Result};
+use crate::faults::{Fault, FaultKind, FaultSet};
+use crate::plant::{apply_stops, rk4_step, ArmParams, State};
+use crate::scenario::{SamplerConfig, Scenario};
+use crate::sim::{Command, Sim, SimConfig};
+
+/// What a physics step includes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BenchKind {
+    /// RK4 of the rigid-body dynamics with a held torque and the end stops.
+    Plant,
+    /// Plant + uncertainty + faults + observer + thresholds + computed torque, healthy
+    /// randomised scenarios (detection stage).
+    Detecting,
+    /// As `Detecting` with a fault and accommodation engaged (adaptive laws + eq. 17).
+    Accommodating,
+}
+
+impl BenchKind {
+    /// Parse `"plant"`, `"detecting"` or `"accommodating"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "plant" => Ok(Self::Plant),
+            "detecting" => Ok(Self::Detecting),
+            "accommodating" => Ok(Self::Accommodating),
+            _ => Err(Error::Unknown {
+                what: "bench kind",
+                given: name.into(),
+                expected: "plant, detecting, accommodating".into(),
+            }),
+        }
+    }
+}
+
+/// Physics steps per second on the calling thread over `steps` steps (1 ms each);
+/// simulations restart every 5 s of simulated time, as episodes would.
+pub fn physics_steps_per_second(kind: BenchKind, steps: u64) -> f64 {
+    let mut rng = EnvRng::seed_from_u64(12345);
+    let start;
+    match kind {
+        BenchKind::Plant => {
+            let arm = ArmParams::default();
+            let mut s = State { q: Vector3::new(0.1, 0.5, 0.3), qd: Vector3::new(0.5, -0.3, 0.0) };
+            let tau = Vector3::new(0.5, -0.2, -4.9);
+            start = Instant::now();
+            for _ in 0..steps {
+                s = rk4_step(&s, 1e-3, |_, q, qd| arm.forward_dynamics(q, qd, &tau));
+                apply_stops(&mut s, arm.l3);
+            }
+            std::hint::black_box(s);
+        }
+        BenchKind::Detecting | BenchKind::Accommodating => {
+            let sampler = SamplerConfig::randomized();
+            let engage = kind == BenchKind::Accommodating;
+            let scenario = |rng: &mut EnvRng| {
+                let sc = sampler.sample(rng, Some(true));
+                if engage {
+                    let f = FaultSet::new(&[Fault::abrupt(FaultKind::Viscous, 0, 4.0, 0.0)]).unwrap_or_default();
+                    Scenario { faults: f, ..sc }
+                } else {
+                    sc
+                }
+            };
+            let cmd = Command { engage, ..Default::default() };
+            let mut sim = Sim::new(SimConfig::default(), scenario(&mut rng), &mut rng).ok();
+            start = Instant::now();
+            for k in 0..steps {
+                if k % 5000 == 4999 {
+                    sim = Sim::new(SimConfig::default(), scenario(&mut rng), &mut rng).ok();
+                }
+                if let Some(s) = sim.as_mut() {
+                    s.physics_step(&cmd, &mut rng);
+                }
+            }
+            std::hint::black_box(&sim);
+        }
+    }
+    steps as f64 / start.elapsed().as_secs_f64()
+}

@@ -1,0 +1,61 @@
+//! No heap allocation on the hot path: stepping a batch (with autoresets, faults,
+//! accommodation and both roles) allocates nothing. A counting global allocator
+//! watches this test binary.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, Role, TERMS_DIM, TRUTH_DIM};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn stepping_a_batch_does_not_allocate() {
+    for (role, mode) in [(Role::Supervisor, Autoreset::NextStep), (Role::Controller, Autoreset::SameStep)] {
+        let cfg = EnvConfig { role, ..Default::default() };
+        let n = 16;
+        let d = role.obs_dim();
+        let mut b = BatchEnv::new(cfg, n, 1, 30, mode).unwrap();
+        let (mut obs, mut rew, mut term, mut trunc) = (vec![0.0; n * d], vec![0.0; n], vec![false; n], vec![false; n]);
+        let (mut terms, mut reset, mut fin) = (vec![0.0; n * TERMS_DIM], vec![false; n], vec![0.0; n * d]);
+        let mut truth = vec![0.0; n * TRUTH_DIM];
+        let seeds: Vec<u64> = (0..n as u64).collect();
+        b.reset(Some(&seeds), None, None, None, &mut obs).unwrap();
+        let engage: Vec<i64> = (0..n as i64).map(|i| i % 2).collect();
+        let correction = vec![0.05; 3 * n];
+        let before = ALLOCS.load(Ordering::Relaxed);
+        for _ in 0..200 {
+            let actions = match role {
+                Role::Supervisor => Actions::Engage(&engage),
+                Role::Controller => Actions::Correction(&correction),
+            };
+            let bufs = Buffers {
+                obs: &mut obs,
+                reward: &mut rew,
+                terminated: &mut term,
+                truncated: &mut trunc,
+                terms: &mut terms,
+                reset: &mut reset,
+                final_obs: &mut fin,
+                truth: Some(&mut truth),
+            };
+            b.step(actions, bufs).unwrap();
+        }
+        let after = ALLOCS.load(Ordering::Relaxed);
+        assert_eq!(after - before, 0, "{role:?}: {} allocations in 200 batch steps", after - before);
+    }
+}
