@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 OUT    ?= out
 
-.PHONY: setup build demo test test-rust test-python lint fmt clean
+.PHONY: setup build demo bench bench-kernel test test-rust test-python lint fmt clean
 
 ## Create the virtualenv, install the pinned tools and build the kernel (release).
 setup: $(VENV)/.installed build
@@ -24,6 +24,18 @@ build: $(VENV)/.installed
 demo: setup
 	$(PY) examples/demo.py --out $(OUT)
 
+## Throughput against MuJoCo, CartPole and SyncVectorEnv, measured in one run (writes $(OUT)/bench.md).
+bench: setup $(VENV)/.bench-installed
+	$(PY) benchmarks/bench.py --out $(OUT)
+
+$(VENV)/.bench-installed: requirements-bench.txt
+	$(PIP) install --quiet -r requirements-bench.txt
+	touch $@
+
+## Criterion benchmarks of the kernel step alone (no Python).
+bench-kernel:
+	cargo bench --bench kernel
+
 ## cargo test (no Python needed) and pytest.
 test: setup test-rust test-python
 
@@ -38,12 +50,12 @@ lint: setup
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings
 	cargo clippy --quiet --features python -- -D warnings
-	$(VENV)/bin/ruff check python tests examples
-	$(VENV)/bin/ruff format --check python tests examples
+	$(VENV)/bin/ruff check python tests examples benchmarks
+	$(VENV)/bin/ruff format --check python tests examples benchmarks
 
 fmt:
 	cargo fmt
-	$(VENV)/bin/ruff format python tests examples
+	$(VENV)/bin/ruff format python tests examples benchmarks
 
 clean:
 	rm -rf target $(VENV) $(OUT)

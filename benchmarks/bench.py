@@ -121,14 +121,20 @@ def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = N
 
 
 MEMORY_PROBE = r"""
-import resource, sys, numpy as np, scara_fault
+import sys, numpy as np, scara_fault
+
+def status(key):
+    # VmHWM is this process's own peak RSS (ru_maxrss would inherit the parent's across exec).
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) * 1024
+
 n = int(sys.argv[1])
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+before = status("VmRSS")
 venv = scara_fault.ScaraFaultVectorEnv(num_envs=n)
 venv.reset(seed=0)
 venv.step(np.zeros(n, dtype=np.int64))
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print((after - before) * 1024 / n)
+print((status("VmHWM") - before) / n)
 """
 
 
