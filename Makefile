@@ -7,8 +7,10 @@ OUT    ?= out
 
 .PHONY: setup build demo bench bench-kernel test test-rust test-python lint fmt clean
 
+RUST_SRC := $(shell find src -name '*.rs') Cargo.toml Cargo.lock
+
 ## Create the virtualenv, install the pinned tools and build the kernel (release).
-setup: $(VENV)/.installed build
+setup: $(VENV)/.installed $(VENV)/.built
 
 $(VENV)/.installed: requirements-dev.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +19,11 @@ $(VENV)/.installed: requirements-dev.txt pyproject.toml
 	touch $@
 
 ## Build the native module in release mode into the virtualenv (editable install).
-build: $(VENV)/.installed
+build: $(VENV)/.built
+
+$(VENV)/.built: $(VENV)/.installed $(RUST_SRC)
 	$(VENV)/bin/maturin develop --release --quiet
+	touch $@
 
 ## The paper's scenario with AnalyticFTC vs NoFTC, the threshold study, one figure.
 demo: setup
