@@ -1,6 +1,6 @@
 //! Thread scaling of the batched kernel (no Python): env steps/s at N = 1024 for
 //! 1 and 2 threads. `cargo run --release --example batch_scaling`
-use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, TERMS_DIM};
+use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, ResetFaults, TERMS_DIM};
 use std::time::Instant;
 
 fn main() {
@@ -12,7 +12,7 @@ fn main() {
         let (mut obs, mut rew, mut term, mut trunc) = (vec![0.0; n * d], vec![0.0; n], vec![false; n], vec![false; n]);
         let (mut terms, mut reset, mut fin) = (vec![0.0; n * TERMS_DIM], vec![false; n], vec![0.0; n * d]);
         let seeds: Vec<u64> = (0..n as u64).collect();
-        b.reset(Some(&seeds), None, None, None, &mut obs).unwrap();
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut obs).unwrap();
         let acts = vec![0i64; n];
         let mut run = |steps: usize| {
             let t = Instant::now();

@@ -26,6 +26,9 @@ pub enum Role {
     /// `action_scale`) to the nominal controller; the adaptive laws start at the
     /// kernel's alarm so that the observer's fault estimates are observable.
     Controller,
+    /// As `Supervisor`, but the action names the faulty joint(s): `MultiBinary(3)`;
+    /// accommodation engages on the named joints only (the set only grows).
+    Isolator,
 }
 
 impl Role {
@@ -34,7 +37,12 @@ impl Role {
         match name {
             "supervisor" => Ok(Role::Supervisor),
             "controller" => Ok(Role::Controller),
-            _ => Err(Error::Unknown { what: "role", given: name.into(), expected: "supervisor, controller".into() }),
+            "isolator" => Ok(Role::Isolator),
+            _ => Err(Error::Unknown {
+                what: "role",
+                given: name.into(),
+                expected: "supervisor, controller, isolator".into(),
+            }),
         }
     }
 
@@ -43,6 +51,16 @@ impl Role {
         match self {
             Role::Supervisor => SUPERVISOR_OBS,
             Role::Controller => CONTROLLER_OBS,
+            Role::Isolator => ISOLATOR_OBS,
+        }
+    }
+
+    /// The role's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Supervisor => "supervisor",
+            Role::Controller => "controller",
+            Role::Isolator => "isolator",
         }
     }
 }
@@ -54,6 +72,9 @@ pub const OBS_BOUND: f64 = 1e6;
 pub const SUPERVISOR_OBS: usize = 19;
 /// Observation length in the controller role.
 pub const CONTROLLER_OBS: usize = 22;
+/// Observation length in the isolator role (the supervisor's, with the engaged flag
+/// per joint).
+pub const ISOLATOR_OBS: usize = 21;
 
 /// Reward weights. `Default`: tracking 1, tolerance (0.01 rad, 0.01 rad, 0.005 m),
 /// clip 10, false alarm 20, delay 10 per second, control 0.01.
@@ -147,6 +168,8 @@ pub enum Action {
     Engage(bool),
     /// Controller role: normalised correction in `[-1, 1]³`.
     Correction(Vector3<f64>),
+    /// Isolator role: engage accommodation on these joints.
+    Isolate([bool; 3]),
 }
 
 /// The reward of one step, term by term (each already weighted and signed).
@@ -234,6 +257,7 @@ impl Env {
         let mut effort = 0.0;
         match (role, action) {
             (Role::Supervisor, Action::Engage(e)) => cmd.engage = e,
+            (Role::Isolator, Action::Isolate(j)) => cmd.engage_joints = j,
             (Role::Controller, Action::Correction(a)) => {
                 cmd.adapt_on_alarm = true;
                 cmd.correction = a.component_mul(&self.cfg.action_scale);
@@ -288,6 +312,14 @@ impl Env {
                 put(out, 12, &last.peak_residual);
                 put(out, 15, &last.peak_ratio);
                 out[18] = if s.engaged().0 { 1.0 } else { 0.0 };
+            }
+            Role::Isolator => {
+                put(out, 12, &last.peak_residual);
+                put(out, 15, &last.peak_ratio);
+                let joints = s.engaged_joints();
+                for j in 0..3 {
+                    out[18 + j] = if joints[j] { 1.0 } else { 0.0 };
+                }
             }
             Role::Controller => {
                 put(out, 12, &s.observer().h);

@@ -39,12 +39,12 @@ mod sim;
 #[cfg(feature = "python")]
 mod bindings;
 
-pub use batch::{Actions, Autoreset, BatchEnv, Buffers, Pool, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM};
+pub use batch::{Actions, Autoreset, BatchEnv, Buffers, Pool, ResetFaults, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM};
 pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};
 pub use env::{
-    Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, OBS_BOUND,
-    SUPERVISOR_OBS,
+    Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, ISOLATOR_OBS,
+    OBS_BOUND, SUPERVISOR_OBS,
 };
 pub use error::{Error, Result};
 pub use faults::{

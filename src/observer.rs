@@ -120,6 +120,9 @@ pub struct Observer {
     rbf_z: [Grid; 3],
     /// Whether the adaptive laws run (approximation stage).
     pub adapting: bool,
+    /// Joints whose fault parameters adapt (all by default; an isolating supervisor
+    /// names a subset).
+    pub mask: [bool; 3],
 }
 
 impl Observer {
@@ -137,6 +140,7 @@ impl Observer {
             rbf_q,
             rbf_z,
             adapting: false,
+            mask: [true; 3],
         }
     }
 
@@ -211,6 +215,9 @@ impl Observer {
         let w = self.cfg.w_max;
         let k = self.cfg.centres;
         for j in 0..3 {
+            if !self.mask[j] {
+                continue;
+            }
             self.h[j] = (self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j]).clamp(hmin, hmax);
             let gl = dt * self.cfg.gain_l * me[j];
             let gs = dt * self.cfg.gain_s * me[j];

@@ -77,9 +77,12 @@ impl SimConfig {
 /// What the supervisor/agent asks for over one control period.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Command {
-    /// Engage accommodation: start the adaptive laws and apply eq. 17. Latching: once
-    /// engaged, a simulation stays engaged until reset.
+    /// Engage accommodation on every joint: start the adaptive laws and apply eq. 17.
+    /// Latching: once engaged, a simulation stays engaged until reset.
     pub engage: bool,
+    /// Engage accommodation on the named joints only (an isolating supervisor); the
+    /// set only grows. Ignored when `engage` is set.
+    pub engage_joints: [bool; 3],
     /// Start the adaptive laws (without eq. 17) when the kernel's alarm fires.
     pub adapt_on_alarm: bool,
     /// Torque added to the controller's output before saturation.
@@ -147,6 +150,7 @@ pub struct Sim {
     tau: Vector3<f64>,
     fault_torque: Vector3<f64>,
     engaged: bool,
+    engaged_joints: [bool; 3],
     engage_time: Option<f64>,
     adapt_time: Option<f64>,
     alarm_fixed: Alarm,
@@ -194,6 +198,7 @@ impl Sim {
             tau: Vector3::zeros(),
             fault_torque: Vector3::zeros(),
             engaged: false,
+            engaged_joints: [false; 3],
             engage_time: None,
             adapt_time: None,
             alarm_fixed: Alarm::default(),
@@ -230,9 +235,17 @@ impl Sim {
             return;
         }
         let dt = self.cfg.dt;
-        if cmd.engage && !self.engaged {
-            self.engaged = true;
-            self.engage_time = Some(self.t);
+        let want = if cmd.engage { [true; 3] } else { cmd.engage_joints };
+        if want.iter().zip(&self.engaged_joints).any(|(w, e)| *w && !*e) {
+            if !self.engaged {
+                self.engaged = true;
+                self.engage_time = Some(self.t);
+                self.observer.mask = [false; 3];
+            }
+            for (j, w) in want.iter().enumerate() {
+                self.engaged_joints[j] |= *w;
+                self.observer.mask[j] = self.engaged_joints[j];
+            }
             self.start_adaptation();
         }
         // Controller at the measured state.
@@ -452,6 +465,10 @@ impl Sim {
     /// Whether accommodation is engaged, and since when.
     pub fn engaged(&self) -> (bool, Option<f64>) {
         (self.engaged, self.engage_time)
+    }
+    /// The joints accommodation is engaged on.
+    pub fn engaged_joints(&self) -> [bool; 3] {
+        self.engaged_joints
     }
     /// When the adaptive laws started.
     pub fn adapt_time(&self) -> Option<f64> {

@@ -5,7 +5,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, Role, TERMS_DIM, TRUTH_DIM};
+use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, ResetFaults, Role, TERMS_DIM, TRUTH_DIM};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
@@ -25,7 +25,11 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn stepping_a_batch_does_not_allocate() {
-    for (role, mode) in [(Role::Supervisor, Autoreset::NextStep), (Role::Controller, Autoreset::SameStep)] {
+    for (role, mode) in [
+        (Role::Supervisor, Autoreset::NextStep),
+        (Role::Controller, Autoreset::SameStep),
+        (Role::Isolator, Autoreset::NextStep),
+    ] {
         let cfg = EnvConfig { role, ..Default::default() };
         let n = 16;
         let d = role.obs_dim();
@@ -34,14 +38,16 @@ fn stepping_a_batch_does_not_allocate() {
         let (mut terms, mut reset, mut fin) = (vec![0.0; n * TERMS_DIM], vec![false; n], vec![0.0; n * d]);
         let mut truth = vec![0.0; n * TRUTH_DIM];
         let seeds: Vec<u64> = (0..n as u64).collect();
-        b.reset(Some(&seeds), None, None, None, &mut obs).unwrap();
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut obs).unwrap();
         let engage: Vec<i64> = (0..n as i64).map(|i| i % 2).collect();
         let correction = vec![0.05; 3 * n];
+        let isolate: Vec<i64> = (0..3 * n as i64).map(|i| (i % 5 == 0) as i64).collect();
         let before = ALLOCS.load(Ordering::Relaxed);
         for _ in 0..200 {
             let actions = match role {
                 Role::Supervisor => Actions::Engage(&engage),
                 Role::Controller => Actions::Correction(&correction),
+                Role::Isolator => Actions::Isolate(&isolate),
             };
             let bufs = Buffers {
                 obs: &mut obs,

@@ -2,7 +2,9 @@
 //! for any thread count and autoreset mode; errors and worker panics are reported.
 
 use nalgebra::Vector3;
-use scara_fault::{Action, Actions, Autoreset, BatchEnv, Buffers, Env, EnvConfig, Role, TERMS_DIM, TRUTH_DIM};
+use scara_fault::{
+    Action, Actions, Autoreset, BatchEnv, Buffers, Env, EnvConfig, ResetFaults, Role, TERMS_DIM, TRUTH_DIM,
+};
 
 struct Out {
     obs: Vec<f64>,
@@ -46,6 +48,7 @@ fn action(role: Role, i: usize, t: usize) -> Action {
     match role {
         Role::Supervisor => Action::Engage((i + t) % 37 == 0 || t > 40),
         Role::Controller => Action::Correction(Vector3::new(0.1 * ((i + t) as f64).sin(), -0.05, 0.02)),
+        Role::Isolator => Action::Isolate([t > 30, (i + t) % 7 == 0, t > 50]),
     }
 }
 
@@ -96,20 +99,27 @@ fn run_batch(
     assert_eq!(b.threads(), threads.min(n));
     let mut out = Out::new(n, d);
     let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
-    b.reset(Some(&seeds), None, None, None, &mut out.obs).unwrap();
+    b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
     let mut traces = vec![Vec::new(); n];
     let mut ints = vec![0i64; n];
     let mut floats = vec![0.0; 3 * n];
+    let mut bits = vec![0i64; 3 * n];
     for t in 0..steps {
         for i in 0..n {
             match action(cfg.role, i, t) {
                 Action::Engage(e) => ints[i] = e as i64,
                 Action::Correction(a) => floats[3 * i..3 * i + 3].copy_from_slice(a.as_slice()),
+                Action::Isolate(b) => {
+                    for j in 0..3 {
+                        bits[3 * i + j] = b[j] as i64;
+                    }
+                }
             }
         }
         let acts = match cfg.role {
             Role::Supervisor => Actions::Engage(&ints),
             Role::Controller => Actions::Correction(&floats),
+            Role::Isolator => Actions::Isolate(&bits),
         };
         b.step(acts, out.bufs()).unwrap();
         for (i, tr) in traces.iter_mut().enumerate() {
@@ -123,7 +133,7 @@ fn run_batch(
 
 #[test]
 fn sub_envs_match_single_envs_for_any_thread_count() {
-    for role in [Role::Supervisor, Role::Controller] {
+    for role in [Role::Supervisor, Role::Controller, Role::Isolator] {
         for mode in [Autoreset::NextStep, Autoreset::SameStep] {
             let cfg = EnvConfig { role, ..Default::default() };
             let (n, steps, max_steps) = (40, 70, 25);
@@ -144,10 +154,10 @@ fn reset_mask_resets_only_selected_sub_envs() {
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, 4, 1, 0, Autoreset::Disabled).unwrap();
     let mut out = Out::new(4, d);
-    b.reset(Some(&[1, 2, 3, 4]), None, None, None, &mut out.obs).unwrap();
+    b.reset(Some(&[1, 2, 3, 4]), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
     b.step(Actions::Engage(&[0; 4]), out.bufs()).unwrap();
     let before = out.obs.clone();
-    b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), None, None, &mut out.obs).unwrap();
+    b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), ResetFaults::Sample, None, &mut out.obs).unwrap();
     assert_eq!(before[..d], out.obs[..d]);
     assert_ne!(before[d..2 * d], out.obs[d..2 * d]);
     assert_eq!(before[2 * d..], out.obs[2 * d..]);
@@ -168,7 +178,7 @@ fn bad_batches_are_errors() {
     assert!(e.to_string().contains("actions"), "{e}");
     let e = b.step(Actions::Correction(&[0.0; 9]), out.bufs()).unwrap_err();
     assert!(e.to_string().contains("integers"), "{e}");
-    let e = b.reset(Some(&[1, 2]), None, None, None, &mut out.obs).unwrap_err();
+    let e = b.reset(Some(&[1, 2]), None, ResetFaults::Sample, None, &mut out.obs).unwrap_err();
     assert!(e.to_string().contains("seeds"), "{e}");
     let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
     let mut b = BatchEnv::new(cfg, 2, 1, 0, Autoreset::NextStep).unwrap();
@@ -184,12 +194,12 @@ fn a_worker_panic_poisons_until_reset() {
     for threads in [1, 2] {
         let mut b = BatchEnv::new(cfg, 64, threads, 0, Autoreset::NextStep).unwrap();
         let mut out = Out::new(64, d);
-        b.reset(None, None, None, None, &mut out.obs).unwrap();
+        b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
         b.debug_panic_next_step(63);
         let e = b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap_err();
         assert!(e.to_string().contains("must be reset"), "{e}");
         assert!(b.step(Actions::Engage(&[0; 64]), out.bufs()).is_err());
-        b.reset(None, None, None, None, &mut out.obs).unwrap();
+        b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
         b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap();
     }
 }

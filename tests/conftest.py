@@ -2,6 +2,6 @@ import pytest
 import scara_fault  # noqa: F401  (registers ScaraFault-v0)
 
 
-@pytest.fixture(params=["supervisor", "controller"])
+@pytest.fixture(params=["supervisor", "isolator", "controller"])
 def role(request):
     return request.param

@@ -238,3 +238,33 @@ fn rbf_recurrence_matches_direct_gaussians() {
         }
     }
 }
+
+#[test]
+fn isolating_the_faulty_joint_beats_naming_a_wrong_joint() {
+    let f = [Fault::abrupt(FaultKind::Viscous, 0, 4.0, 1.0)];
+    let run = |joints: Option<[bool; 3]>| {
+        let (mut s, mut rng) = sim(&f);
+        let mut sq = 0.0;
+        for _ in 0..5000 {
+            let cmd = match joints {
+                Some(j) if s.alarm_adaptive().time.is_some() => Command { engage_joints: j, ..Default::default() },
+                _ => Command::default(),
+            };
+            s.physics_step(&cmd, &mut rng);
+            if s.time() >= 1.0 {
+                let (qr, _, _) = s.reference_now();
+                sq += (s.state().q[0] - qr[0]).powi(2);
+            }
+        }
+        (sq.sqrt(), s.observer().h, *s.f_hat(), s.engaged_joints())
+    };
+    let (none, ..) = run(None);
+    let (right, ..) = run(Some([true, false, false]));
+    let (wrong, h, f_hat, joints) = run(Some([false, true, false]));
+    assert!(none / right > 5.0, "right isolation: {none} vs {right}");
+    // Through the coupling of M, accommodating joint 1 alone still offsets part of a
+    // joint-0 fault, but naming the faulty joint does clearly better.
+    assert!(wrong > 2.0 * right, "wrong isolation {wrong} should be worse than right {right}");
+    assert_eq!(joints, [false, true, false]);
+    assert_eq!((h[0], f_hat[0]), (0.0, 0.0), "joint 0 must not adapt when not named");
+}

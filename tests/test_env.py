@@ -42,7 +42,7 @@ def test_spaces_and_step_types(role):
     env = make(role=role)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs.dtype == np.float64 and obs.shape == ((19,) if role == "supervisor" else (22,))
+    assert obs.dtype == np.float64 and obs.shape == {"supervisor": (19,), "isolator": (21,), "controller": (22,)}[role]
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)
     terms = info["reward_tracking"] + info["reward_false_alarm"] + info["reward_delay"] + info["reward_control"]
@@ -85,7 +85,12 @@ def test_unseeded_reset_continues_the_stream():
 def test_copy_mid_episode_continues_bit_identically(role, how):
     env = make(role=role, preset="randomized")
     obs, _ = env.reset(seed=7, options={"healthy": False})
-    act = (lambda i: int(i > 60)) if role == "supervisor" else (lambda i: np.full(3, 0.05 * np.sin(i), np.float32))
+    acts = {
+        "supervisor": lambda i: int(i > 60),
+        "isolator": lambda i: np.array([i > 60, 0, i > 90], dtype=np.int8),
+        "controller": lambda i: np.full(3, 0.05 * np.sin(i), np.float32),
+    }
+    act = acts[role]
     for i in range(80):
         obs, *_ = env.step(act(i))
     twin = pickle.loads(pickle.dumps(env)) if how == "pickle" else copy.deepcopy(env)
@@ -190,6 +195,22 @@ def test_bad_constructor_arguments(kwargs, exc, match):
 )
 def test_bad_supervisor_actions(action, exc, match):
     env = make().unwrapped
+    env.reset(seed=0)
+    with pytest.raises(exc, match=match):
+        env.step(action)
+
+
+@pytest.mark.parametrize(
+    ("action", "exc", "match"),
+    [
+        (np.array([0, 2, 0]), ValueError, "0 or 1"),
+        (np.array([1, 0]), ValueError, r"shape \(3,\)"),
+        (np.array([0.5, 0.0, 0.0]), TypeError, "integers"),
+        ("abc", TypeError, "0/1"),
+    ],
+)
+def test_bad_isolator_actions(action, exc, match):
+    env = make(role="isolator").unwrapped
     env.reset(seed=0)
     with pytest.raises(exc, match=match):
         env.step(action)

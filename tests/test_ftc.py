@@ -49,3 +49,14 @@ def test_adaptive_threshold_beats_best_fixed_at_equal_detection_rate():
     assert c.faulty > 80
     assert c.adaptive_detection_rate > 0.5
     assert c.adaptive_dominates, c.table()
+
+
+def test_analytic_ftc_isolates_the_faulty_joint():
+    env = make(preset="paper", role="isolator")
+    for joint in range(3):
+        options = {"faults": [{"kind": "viscous", "joint": joint, "magnitude": 4.0, "onset": 1.0}]}
+        r = run_episode(env, AnalyticFTC(env), seed=0, options=options)
+        info = env.unwrapped._info
+        assert r.detection_delay is not None and r.detection_delay <= 0.05
+        named = [j for j, e in enumerate(info["engaged_joints"]) if e]
+        assert joint in named, (joint, named)

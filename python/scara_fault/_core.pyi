@@ -8,6 +8,7 @@ import numpy.typing as npt
 __version__: str
 SUPERVISOR_OBS: int
 CONTROLLER_OBS: int
+ISOLATOR_OBS: int
 OBS_BOUND: float
 MAX_FAULTS: int
 FAULT_KINDS: list[str]
@@ -69,6 +70,7 @@ class CoreEnv:
     ) -> npt.NDArray[np.float64]: ...
     def step_supervisor(self, engage: bool) -> tuple[npt.NDArray[np.float64], float, bool]: ...
     def step_controller(self, action: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
+    def step_isolator(self, joints: list[bool]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
     def info(self) -> dict[str, Any]: ...
     def arm_lengths(self) -> tuple[float, float, float]: ...
     @staticmethod
@@ -92,6 +94,7 @@ class CoreBatch:
         mask: npt.NDArray[np.bool_] | None = None,
         faults: list[dict[str, Any]] | None = None,
         healthy: bool | None = None,
+        faults_per_env: list[list[dict[str, Any]] | None] | None = None,
     ) -> None: ...
     def step(
         self,

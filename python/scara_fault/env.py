@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from scara_fault._core import OBS_BOUND, CoreEnv
 
-__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "CONTROLLER_OBS_NAMES", "make_spaces"]
+__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "ISOLATOR_OBS_NAMES", "CONTROLLER_OBS_NAMES", "make_spaces"]
 
 _J = ("q1", "q2", "q3")
 SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
@@ -21,6 +21,10 @@ SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
     *(f"peak_residual_{j}" for j in _J),
     *(f"peak_ratio_{j}" for j in _J),
     "engaged",
+)
+ISOLATOR_OBS_NAMES: tuple[str, ...] = (
+    *SUPERVISOR_OBS_NAMES[:18],
+    *(f"engaged_{j}" for j in _J),
 )
 CONTROLLER_OBS_NAMES: tuple[str, ...] = (
     *SUPERVISOR_OBS_NAMES[:12],
@@ -42,6 +46,10 @@ def make_spaces(role: str, obs_dim: int) -> tuple[spaces.Box, spaces.Space[Any]]
         low[12:18] = 0.0  # peaks
         low[18], high[18] = 0.0, 1.0
         action: spaces.Space[Any] = spaces.Discrete(2)
+    elif role == "isolator":
+        low[12:18] = 0.0
+        low[18:21], high[18:21] = 0.0, 1.0
+        action = spaces.MultiBinary(3)
     else:
         low[21], high[21] = 0.0, 1.0
         action = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
@@ -77,6 +85,11 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ``role="supervisor"`` (default): ``Discrete(2)``. ``0`` = keep monitoring,
     ``1`` = engage accommodation (adaptive laws + eq. 17). Engagement latches until
     the next reset.
+
+    ``role="isolator"``: ``MultiBinary(3)``: the supervisor's decision with the faulty
+    joint(s) named; accommodation (adaptive laws + eq. 17) engages on the named joints
+    only, and the set only grows. The observation is the supervisor's with the engaged
+    flag per joint (21 entries, ``ISOLATOR_OBS_NAMES``).
 
     ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
     the nominal controller's output, scaled by ``action_scale`` (default
@@ -136,7 +149,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     | Parameter          | Type    | Default        | Description |
     |--------------------|---------|----------------|-------------|
-    | ``role``           | str     | ``"supervisor"`` | ``"supervisor"`` or ``"controller"`` |
+    | ``role``           | str     | ``"supervisor"`` | ``"supervisor"``, ``"isolator"`` or ``"controller"`` |
     | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
@@ -174,7 +187,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     def __init__(
         self,
-        role: Literal["supervisor", "controller"] = "supervisor",
+        role: Literal["supervisor", "isolator", "controller"] = "supervisor",
         preset: Literal["randomized", "paper"] = "randomized",
         render_mode: str | None = None,
         *,
@@ -241,6 +254,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         if self.role == "supervisor":
             obs, reward, terminated = self._core.step_supervisor(_discrete_action(action))
+        elif self.role == "isolator":
+            obs, reward, terminated = self._core.step_isolator(_multibinary_action(action))
         else:
             obs, reward, terminated = self._core.step_controller(_box_action(action))
         self._info = self._core.info()
@@ -276,6 +291,19 @@ def _discrete_action(action: Any) -> bool:
             return bool(action)
         raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
     raise TypeError(f"action must be an int 0 or 1, got {type(action).__name__}")
+
+
+def _multibinary_action(action: Any) -> list[bool]:
+    if isinstance(action, (str, bytes)) or action is None:
+        raise TypeError(f"action must be three 0/1 flags, got {type(action).__name__}")
+    a = np.asarray(action)
+    if a.shape != (3,):
+        raise ValueError(f"action must have shape (3,) (MultiBinary(3)), got {a.shape}")
+    if a.dtype.kind not in "biu":
+        raise TypeError(f"action must be three 0/1 integers, got dtype {a.dtype}")
+    if np.any((a != 0) & (a != 1)):
+        raise ValueError(f"action = {a.tolist()} is out of range: each entry must be 0 or 1")
+    return [bool(x) for x in a]
 
 
 def _box_action(action: Any) -> np.ndarray:

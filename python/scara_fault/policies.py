@@ -66,8 +66,8 @@ class AnalyticFTC:
             raise ValueError(f"threshold = {threshold!r}: expected 'adaptive' or 'fixed'")
         core = _core_of(env) if env is not None else None
         self.role = role or (core.role if core is not None else None)
-        if self.role not in ("supervisor", "controller"):
-            raise ValueError(f"role = {self.role!r}: expected 'supervisor' or 'controller' (or pass env)")
+        if self.role not in ("supervisor", "isolator", "controller"):
+            raise ValueError(f"role = {self.role!r}: expected 'supervisor', 'isolator' or 'controller' (or pass env)")
         self.threshold = threshold
         if fixed_threshold is None:
             fixed_threshold = core.fixed_threshold if core is not None else 0.02
@@ -85,6 +85,13 @@ class AnalyticFTC:
             return np.any(obs[..., _PEAK_RATIO] > 1.0, axis=-1)
         return np.any(obs[..., _PEAK_RESIDUAL] > self.fixed_threshold, axis=-1)
 
+    def joint_alarms(self, obs: np.ndarray) -> np.ndarray:
+        """Per-joint threshold crossings (isolation from per-joint residuals)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.threshold == "adaptive":
+            return obs[..., _PEAK_RATIO] > 1.0
+        return obs[..., _PEAK_RESIDUAL] > self.fixed_threshold
+
     def predict(
         self,
         observation: np.ndarray,
@@ -97,6 +104,8 @@ class AnalyticFTC:
             engage = (obs[..., _ENGAGED] > 0.5) | self.alarm(obs)
             action = engage.astype(np.int64)
             return (int(action) if action.ndim == 0 else action), state
+        if self.role == "isolator":
+            return ((obs[..., 18:21] > 0.5) | self.joint_alarms(obs)).astype(np.int8), state
         h = obs[..., _H]
         f_hat = obs[..., _F_HAT]
         tau0 = obs[..., _TAU0]
@@ -121,6 +130,8 @@ class NoFTC:
         batch = obs.shape[:-1]
         if self.role == "supervisor":
             return (0 if not batch else np.zeros(batch, dtype=np.int64)), state
+        if self.role == "isolator":
+            return np.zeros((*batch, 3), dtype=np.int8), state
         return np.zeros((*batch, 3), dtype=np.float32), state
 
 
@@ -157,4 +168,7 @@ class RandomPolicy:
             engaged = obs[..., _ENGAGED] > 0.5
             action = (engaged | (self.rng.random(batch) < self.engage_prob)).astype(np.int64)
             return (int(action) if not batch else action), state
+        if self.role == "isolator":
+            engaged = obs[..., 18:21] > 0.5
+            return (engaged | (self.rng.random((*batch, 3)) < self.engage_prob)).astype(np.int8), state
         return self.rng.uniform(-1.0, 1.0, (*batch, 3)).astype(np.float32), state

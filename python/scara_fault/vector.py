@@ -75,7 +75,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     def __init__(
         self,
         num_envs: int = 1,
-        role: Literal["supervisor", "controller"] = "supervisor",
+        role: Literal["supervisor", "isolator", "controller"] = "supervisor",
         preset: Literal["randomized", "paper"] = "randomized",
         *,
         max_episode_steps: int | None = 500,
@@ -214,6 +214,12 @@ class ScaraFaultVectorEnv(VectorEnv):
         if isinstance(actions, (str, bytes)) or actions is None:
             raise TypeError(f"actions must be an array, got {type(actions).__name__}")
         a = np.asarray(actions)
+        if self.role == "isolator":
+            if a.shape != (self.num_envs, 3):
+                raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {a.shape}")
+            if a.dtype.kind not in "iub":
+                raise TypeError(f"isolator actions must be integers 0/1, got dtype {a.dtype}")
+            return np.ascontiguousarray(a, dtype=np.int64)
         if self.role == "supervisor":
             if a.shape != (self.num_envs,):
                 raise ValueError(f"actions must have shape ({self.num_envs},), got {a.shape}")
@@ -237,6 +243,9 @@ class ScaraFaultVectorEnv(VectorEnv):
             info[name] = t[:, cols[name]]
         info["true_fault_torque"] = t[:, 6:9]
         info["estimated_fault_torque"] = t[:, 9:12]
+        info["tracking_sq"] = t[:, 13:16]
+        info["engaged_joints"] = t[:, 16:19] > 0.5
+        info["fault_joints"] = t[:, 19:22] > 0.5
         for name in list(info):
             if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
                 info["_" + name] = self._all

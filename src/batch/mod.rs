@@ -12,6 +12,7 @@ pub use pool::Pool;
 use crate::env::{Action, Env, EnvConfig, Role};
 use crate::error::{Error, Result};
 use crate::faults::FaultSet;
+use crate::sim::PeriodReport;
 
 /// What happens to a sub-env whose episode ended (Gymnasium's `AutoresetMode`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -56,9 +57,18 @@ pub const TRUTH_COLUMNS: &[&str] = &[
     "estimated_fault_torque_1",
     "estimated_fault_torque_2",
     "diverged",
+    "tracking_sq_0",
+    "tracking_sq_1",
+    "tracking_sq_2",
+    "engaged_joint_0",
+    "engaged_joint_1",
+    "engaged_joint_2",
+    "fault_joint_0",
+    "fault_joint_1",
+    "fault_joint_2",
 ];
 /// Number of ground-truth columns.
-pub const TRUTH_DIM: usize = 13;
+pub const TRUTH_DIM: usize = 22;
 /// Number of reward-term columns (tracking, false alarm, delay, control).
 pub const TERMS_DIM: usize = 4;
 
@@ -69,6 +79,19 @@ pub enum Actions<'a> {
     Engage(&'a [i64]),
     /// Controller role: three normalised entries per sub-env, row-major.
     Correction(&'a [f64]),
+    /// Isolator role: three 0/1 entries per sub-env, row-major.
+    Isolate(&'a [i64]),
+}
+
+/// Which faults the reset sub-envs get.
+#[derive(Clone, Copy, Debug)]
+pub enum ResetFaults<'a> {
+    /// Sampled from each sub-env's scenario distribution.
+    Sample,
+    /// The same faults for every reset sub-env (an empty set: healthy).
+    Same(&'a FaultSet),
+    /// Per sub-env (`None`: sampled), one entry per sub-env.
+    PerEnv(&'a [Option<FaultSet>]),
 }
 
 /// Caller-owned output buffers (row-major, one row per sub-env).
@@ -94,6 +117,7 @@ pub struct Buffers<'a> {
 
 struct Slot {
     env: Env,
+    last: PeriodReport,
     needs_reset: bool,
 }
 
@@ -133,7 +157,7 @@ fn nan_or(t: Option<f64>) -> f64 {
     t.unwrap_or(f64::NAN)
 }
 
-fn write_truth(env: &Env, row: &mut [f64]) {
+fn write_truth(env: &Env, last: &PeriodReport, row: &mut [f64]) {
     let s = env.sim();
     let onset = s.scenario().faults.first_onset();
     let (engaged, engage_time) = s.engaged();
@@ -146,6 +170,13 @@ fn write_truth(env: &Env, row: &mut [f64]) {
     row[6..9].copy_from_slice(s.true_fault_torque().as_slice());
     row[9..12].copy_from_slice(s.estimated_fault_torque().as_slice());
     row[12] = if s.termination().is_some() { 1.0 } else { 0.0 };
+    row[13..16].copy_from_slice(last.track_sq.as_slice());
+    let engaged = s.engaged_joints();
+    let faulty = s.scenario().faults.onset_mask(f64::INFINITY);
+    for j in 0..3 {
+        row[16 + j] = if engaged[j] { 1.0 } else { 0.0 };
+        row[19 + j] = if faulty[j] { 1.0 } else { 0.0 };
+    }
 }
 
 impl BatchEnv {
@@ -171,7 +202,7 @@ impl BatchEnv {
         let proto = Env::new(cfg)?;
         let mut slots = Vec::with_capacity(num_envs);
         for _ in 0..num_envs {
-            slots.push(Slot { env: proto.clone(), needs_reset: false });
+            slots.push(Slot { env: proto.clone(), last: PeriodReport::default(), needs_reset: false });
         }
         let threads = num_threads.min(num_envs);
         Ok(Self {
@@ -223,12 +254,15 @@ impl BatchEnv {
         &mut self,
         seeds: Option<&[u64]>,
         mask: Option<&[bool]>,
-        faults: Option<FaultSet>,
+        faults: ResetFaults<'_>,
         healthy: Option<bool>,
         obs: &mut [f64],
     ) -> Result<()> {
         let n = self.len();
         check_len("seeds", seeds.map(<[u64]>::len), n)?;
+        if let ResetFaults::PerEnv(f) = faults {
+            check_len("faults", Some(f.len()), n)?;
+        }
         check_len("reset_mask", mask.map(<[bool]>::len), n)?;
         check_len("obs", Some(obs.len()), n * self.obs_dim)?;
         let d = self.obs_dim;
@@ -236,8 +270,14 @@ impl BatchEnv {
             if mask.is_some_and(|m| !m[i]) {
                 continue;
             }
-            slot.env.reset(seeds.map(|s| s[i]), faults, healthy)?;
+            let f = match faults {
+                ResetFaults::Sample => None,
+                ResetFaults::Same(f) => Some(*f),
+                ResetFaults::PerEnv(f) => f[i],
+            };
+            slot.env.reset(seeds.map(|s| s[i]), f, healthy)?;
             slot.needs_reset = false;
+            slot.last = PeriodReport::default();
             let rep = slot.env.reset_report();
             slot.env.write_obs(&mut obs[i * d..(i + 1) * d], &rep);
         }
@@ -251,7 +291,7 @@ impl BatchEnv {
     pub fn truth(&self, truth: &mut [f64]) -> Result<()> {
         check_len("truth", Some(truth.len()), self.len() * TRUTH_DIM)?;
         for (slot, row) in self.slots.iter().zip(truth.chunks_exact_mut(TRUTH_DIM)) {
-            write_truth(&slot.env, row);
+            write_truth(&slot.env, &slot.last, row);
         }
         Ok(())
     }
@@ -321,6 +361,7 @@ impl BatchEnv {
                 let action = match actions {
                     Actions::Engage(a) => Action::Engage(a[i] != 0),
                     Actions::Correction(a) => Action::Correction(Vector3::new(a[3 * i], a[3 * i + 1], a[3 * i + 2])),
+                    Actions::Isolate(a) => Action::Isolate([a[3 * i] != 0, a[3 * i + 1] != 0, a[3 * i + 2] != 0]),
                 };
                 step_slot(
                     &mut slots[k],
@@ -338,7 +379,7 @@ impl BatchEnv {
                     },
                 );
                 if let Some(t) = truth.as_deref_mut() {
-                    write_truth(&slots[k].env, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
+                    write_truth(&slots[k].env, &slots[k].last, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
                 }
             }
         };
@@ -382,6 +423,19 @@ impl BatchEnv {
                     });
                 }
             }
+            (Role::Isolator, Actions::Isolate(a)) => {
+                check_len("actions", Some(a.len()), 3 * n)?;
+                if let Some(k) = a.iter().position(|&x| x != 0 && x != 1) {
+                    return Err(Error::OutOfRange {
+                        name: format!("actions[{}, {}]", k / 3, k % 3),
+                        value: a[k] as f64,
+                        allowed: "0 or 1 (MultiBinary(3))".into(),
+                    });
+                }
+            }
+            (Role::Isolator, _) => {
+                return Err(Error::Invalid("isolator-role actions must be 0/1 integers of shape (num_envs, 3)".into()))
+            }
             (Role::Supervisor, _) => return Err(Error::Invalid("supervisor-role actions must be integers".into())),
             (Role::Controller, _) => return Err(Error::Invalid("controller-role actions must be floats".into())),
         }
@@ -424,6 +478,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         // Sampling a fresh scenario cannot fail: the config was validated at construction.
         let _ = slot.env.reset(None, None, None);
         slot.needs_reset = false;
+        slot.last = PeriodReport::default();
         slot.env.write_obs(row.obs, &slot.env.reset_report());
         *row.reward = 0.0;
         *row.terminated = false;
@@ -433,6 +488,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         return;
     }
     let out = slot.env.step(action);
+    slot.last = out.report;
     let terminated = out.termination.is_some();
     let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
     slot.env.write_obs(row.obs, &out.report);

@@ -8,7 +8,7 @@ use pyo3::types::PyDict;
 use super::convert::parse_faults;
 use super::env::build_config;
 use super::to_py_err;
-use crate::{Actions, Autoreset, BatchEnv, Buffers, Role};
+use crate::{Actions, Autoreset, BatchEnv, Buffers, ResetFaults, Role};
 
 /// Many kernel environments stepped in one call (private; use the vector env).
 #[pyclass(module = "scara_fault._core")]
@@ -68,7 +68,12 @@ impl CoreBatch {
     }
 
     /// Reset the masked sub-envs (all when `mask` is None) into `obs`.
-    #[pyo3(signature = (obs, seeds=None, mask=None, faults=None, healthy=None))]
+    ///
+    /// `faults` (a list of fault dicts) applies to every reset sub-env;
+    /// `faults_per_env` (a list of `num_envs` entries, each None or a list of fault
+    /// dicts) gives each its own.
+    #[pyo3(signature = (obs, seeds=None, mask=None, faults=None, healthy=None, faults_per_env=None))]
+    #[allow(clippy::too_many_arguments)]
     fn reset(
         &mut self,
         py: Python<'_>,
@@ -77,13 +82,37 @@ impl CoreBatch {
         mask: Option<PyReadonlyArray1<'_, bool>>,
         faults: Option<&Bound<'_, PyAny>>,
         healthy: Option<bool>,
+        faults_per_env: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
+        let per_env: Option<Vec<Option<crate::FaultSet>>> = match faults_per_env {
+            None => None,
+            Some(obj) => {
+                let items: Vec<Bound<'_, PyAny>> = obj
+                    .try_iter()
+                    .map_err(|_| PyTypeError::new_err("faults_per_env must be a list of num_envs entries"))?
+                    .collect::<PyResult<_>>()?;
+                Some(
+                    items
+                        .iter()
+                        .map(|f| if f.is_none() { Ok(None) } else { parse_faults(f).map(Some) })
+                        .collect::<PyResult<_>>()?,
+                )
+            }
+        };
+        if faults.is_some() && per_env.is_some() {
+            return Err(PyValueError::new_err("give either faults or faults_per_env, not both"));
+        }
         let set = faults.map(parse_faults).transpose()?;
+        let rf = match (&per_env, &set) {
+            (Some(p), _) => ResetFaults::PerEnv(p),
+            (None, Some(s)) => ResetFaults::Same(s),
+            (None, None) => ResetFaults::Sample,
+        };
         let seeds_v = seeds.as_ref().map(|s| s.as_array().to_vec());
         let mask_v = mask.as_ref().map(|m| m.as_array().to_vec());
         let obs = slice2_mut(&mut obs, "obs")?;
         let inner = &mut self.inner;
-        py.detach(|| inner.reset(seeds_v.as_deref(), mask_v.as_deref(), set, healthy, obs)).map_err(to_py_err)
+        py.detach(|| inner.reset(seeds_v.as_deref(), mask_v.as_deref(), rf, healthy, obs)).map_err(to_py_err)
     }
 
     /// Step all sub-envs, writing into the given buffers. The GIL is released.
@@ -124,6 +153,13 @@ impl CoreBatch {
                 })?;
                 let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
                 py.detach(|| inner.step(Actions::Correction(a), bufs))
+            }
+            Some(Role::Isolator) => {
+                let a: PyReadonlyArray2<'_, i64> = actions.extract().map_err(|_| {
+                    PyTypeError::new_err("isolator actions must be an int64 array of shape (num_envs, 3)")
+                })?;
+                let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
+                py.detach(|| inner.step(Actions::Isolate(a), bufs))
             }
             _ => {
                 let a: PyReadonlyArray1<'_, i64> = actions.extract().map_err(|_| {

@@ -210,10 +210,7 @@ impl CoreEnv {
     /// `"supervisor"` or `"controller"`.
     #[getter]
     fn role(&self) -> &'static str {
-        match self.env.config().role {
-            Role::Supervisor => "supervisor",
-            Role::Controller => "controller",
-        }
+        self.env.config().role.name()
     }
 
     /// Control period (s).
@@ -261,9 +258,22 @@ impl CoreEnv {
         engage: bool,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
         if self.env.config().role != Role::Supervisor {
-            return Err(PyValueError::new_err("step_supervisor called on a controller-role env"));
+            return Err(PyValueError::new_err("step_supervisor called on an env whose role is not 'supervisor'"));
         }
         self.apply(py, Action::Engage(engage))
+    }
+
+    /// Isolator step: `joints` are three 0/1 flags naming the faulty joints; returns
+    /// `(obs, reward, terminated)`.
+    fn step_isolator<'py>(
+        &mut self,
+        py: Python<'py>,
+        joints: [bool; 3],
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
+        if self.env.config().role != Role::Isolator {
+            return Err(PyValueError::new_err("step_isolator called on an env whose role is not 'isolator'"));
+        }
+        self.apply(py, Action::Isolate(joints))
     }
 
     /// Controller step with a normalised action in `[-1, 1]³`: returns `(obs, reward, terminated)`.
@@ -273,7 +283,7 @@ impl CoreEnv {
         action: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
         if self.env.config().role != Role::Controller {
-            return Err(PyValueError::new_err("step_controller called on a supervisor-role env"));
+            return Err(PyValueError::new_err("step_controller called on an env whose role is not 'controller'"));
         }
         let a = vec3(action.as_any(), "action")?;
         if a.iter().any(|x| x.abs() > 1.0) {
@@ -316,6 +326,7 @@ impl CoreEnv {
         let (engaged, engage_time) = s.engaged();
         d.set_item("engaged", engaged)?;
         d.set_item("engage_time", engage_time)?;
+        d.set_item("engaged_joints", s.engaged_joints().to_vec())?;
         d.set_item("false_alarm", self.outcome.false_alarm)?;
         d.set_item("adapt_time", s.adapt_time())?;
         d.set_item("alarm_time", s.alarm().time)?;

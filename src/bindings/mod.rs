@@ -36,6 +36,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
     m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
+    m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
