@@ -73,8 +73,8 @@ pub const SUPERVISOR_OBS: usize = 19;
 /// Observation length in the controller role.
 pub const CONTROLLER_OBS: usize = 22;
 /// Observation length in the isolator role (the supervisor's, with the engaged flag
-/// per joint).
-pub const ISOLATOR_OBS: usize = 21;
+/// per joint and the torque-space residual).
+pub const ISOLATOR_OBS: usize = 24;
 
 /// Reward weights. `Default`: tracking 1, tolerance (0.01 rad, 0.01 rad, 0.005 m),
 /// clip 10, false alarm 20, delay 10 per second, control 0.01.
@@ -320,6 +320,7 @@ impl Env {
                 for j in 0..3 {
                     out[18 + j] = if joints[j] { 1.0 } else { 0.0 };
                 }
+                put(out, 21, &s.torque_residual());
             }
             Role::Controller => {
                 put(out, 12, &s.observer().h);

@@ -434,6 +434,12 @@ impl Sim {
     pub fn residual(&self) -> &Vector3<f64> {
         &self.e0
     }
+    /// The residual mapped to torque space, `gamma ∘ (M e0)` with the nominal `M` at the
+    /// measured state: in quasi-steady state this estimates the unexplained joint
+    /// torque, which localises a fault that `e0` spreads over coupled joints.
+    pub fn torque_residual(&self) -> Vector3<f64> {
+        self.terms.mul(&self.e0).component_mul(&self.cfg.observer.gamma)
+    }
     /// Current adaptive threshold `e0_bar`.
     pub fn adaptive_threshold(&self) -> &Vector3<f64> {
         &self.thr

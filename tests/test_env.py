@@ -42,7 +42,7 @@ def test_spaces_and_step_types(role):
     env = make(role=role)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs.dtype == np.float64 and obs.shape == {"supervisor": (19,), "isolator": (21,), "controller": (22,)}[role]
+    assert obs.dtype == np.float64 and obs.shape == {"supervisor": (19,), "isolator": (24,), "controller": (22,)}[role]
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)
     terms = info["reward_tracking"] + info["reward_false_alarm"] + info["reward_delay"] + info["reward_control"]

@@ -59,4 +59,4 @@ def test_analytic_ftc_isolates_the_faulty_joint():
         info = env.unwrapped._info
         assert r.detection_delay is not None and r.detection_delay <= 0.05
         named = [j for j, e in enumerate(info["engaged_joints"]) if e]
-        assert joint in named, (joint, named)
+        assert named == [joint], (joint, named)

@@ -25,6 +25,7 @@ SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
 ISOLATOR_OBS_NAMES: tuple[str, ...] = (
     *SUPERVISOR_OBS_NAMES[:18],
     *(f"engaged_{j}" for j in _J),
+    *(f"torque_residual_{j}" for j in _J),
 )
 CONTROLLER_OBS_NAMES: tuple[str, ...] = (
     *SUPERVISOR_OBS_NAMES[:12],
@@ -89,7 +90,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ``role="isolator"``: ``MultiBinary(3)``: the supervisor's decision with the faulty
     joint(s) named; accommodation (adaptive laws + eq. 17) engages on the named joints
     only, and the set only grows. The observation is the supervisor's with the engaged
-    flag per joint (21 entries, ``ISOLATOR_OBS_NAMES``).
+    flag per joint and the torque-space residual ``gamma (M e0)`` (which localises a
+    fault that ``e0`` spreads over the coupled joints 1 and 2): 24 entries,
+    ``ISOLATOR_OBS_NAMES``.
 
     ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
     the nominal controller's output, scaled by ``action_scale`` (default

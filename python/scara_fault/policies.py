@@ -105,7 +105,12 @@ class AnalyticFTC:
             action = engage.astype(np.int64)
             return (int(action) if action.ndim == 0 else action), state
         if self.role == "isolator":
-            return ((obs[..., 18:21] > 0.5) | self.joint_alarms(obs)).astype(np.int8), state
+            # On an alarm, name the joints whose torque-space residual is at least
+            # half the largest one (e0 itself spreads a fault over coupled joints).
+            torque = np.abs(obs[..., 21:24])
+            dominant = torque >= 0.5 * np.max(torque, axis=-1, keepdims=True)
+            named = dominant & self.alarm(obs)[..., None]
+            return ((obs[..., 18:21] > 0.5) | named).astype(np.int8), state
         h = obs[..., _H]
         f_hat = obs[..., _F_HAT]
         tau0 = obs[..., _TAU0]
