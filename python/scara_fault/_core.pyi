@@ -13,6 +13,7 @@ OBS_BOUND: float
 MAX_FAULTS: int
 FAULT_KINDS: list[str]
 FAULT_PROFILES: list[str]
+FAULT_MAGNITUDES: dict[str, tuple[float, float]]
 PRESETS: list[str]
 TRUTH_COLUMNS: list[str]
 ENV_SIZE_BYTES: int

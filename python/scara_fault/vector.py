@@ -59,7 +59,9 @@ class ScaraFaultVectorEnv(VectorEnv):
     ## Reset
     ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``; ``seed`` may also be a list of
     ``num_envs`` ints. ``options``: ``reset_mask`` (bool array, resets a subset),
-    ``faults`` and ``healthy`` (as for the single env, applied to every reset sub-env).
+    ``faults`` and ``healthy`` (as for the single env, applied to every reset sub-env),
+    ``faults_per_env`` (``num_envs`` entries, each ``None`` = sampled or a list of fault
+    dicts, ``[]`` = healthy).
 
     ## Info
     A dict of arrays, each with its boolean ``_key`` mask: the four reward terms (masked
@@ -129,7 +131,14 @@ class ScaraFaultVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        faults, healthy = parse_options(options, extra=("reset_mask",))
+        faults, healthy = parse_options(options, extra=("reset_mask", "faults_per_env"))
+        per_env = None if options is None else options.get("faults_per_env")
+        if per_env is not None:
+            if faults is not None:
+                raise ValueError("give options['faults'] or options['faults_per_env'], not both")
+            if not isinstance(per_env, (list, tuple)) or len(per_env) != self.num_envs:
+                raise ValueError(f"options['faults_per_env'] must be a list of num_envs = {self.num_envs} entries")
+            per_env = [None if f is None else list(f) for f in per_env]
         mask = None
         if options is not None and options.get("reset_mask") is not None:
             mask = np.asarray(options["reset_mask"])
@@ -145,7 +154,7 @@ class ScaraFaultVectorEnv(VectorEnv):
             seeds = np.arange(self.num_envs, dtype=np.uint64) + np.uint64(base)
         if mask is None:
             self._seeded = True
-        self._core.reset(self._obs, seeds=seeds, mask=mask, faults=faults, healthy=healthy)
+        self._core.reset(self._obs, seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
         self._reset[:] = False if mask is None else mask
         info: dict[str, Any] = {}
         if self.ground_truth_in_info:

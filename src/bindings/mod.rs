@@ -39,6 +39,13 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
+    m.add(
+        "FAULT_MAGNITUDES",
+        crate::FaultKind::ALL
+            .iter()
+            .map(|k| (k.name(), k.default_magnitude()))
+            .collect::<std::collections::BTreeMap<_, _>>(),
+    )?;
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
     m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
     m.add("OBS_BOUND", crate::OBS_BOUND)?;

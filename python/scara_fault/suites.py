@@ -1,0 +1,171 @@
+"""Versioned, seeded scenario suites for benchmarking supervisors.
+
+A suite is one environment configuration and a fixed list of episodes, each a seed
+and the faults to force (``None``: healthy). The list is generated from the suite's
+own seed, so ``get_suite("standard")`` is the same on every machine; bump the
+version when a definition changes.
+
+Evaluation seeds are ``EVAL_SEED_BASE + index`` (>= 10**9); training seeds must be
+below ``EVAL_SEED_BASE`` (``scara-fault train`` enforces it), so evaluation episodes
+never appear in training.
+
+| suite | version | env | episodes |
+|---|---|---|---|
+| ``paper`` | 1 | ``preset="paper"`` | the paper's viscous, Coulomb and actuator-gain faults x 3 joints x 2 magnitudes, plus 6 healthy |
+| ``standard`` | 1 | ``preset="randomized"`` (modelling uncertainty) | 48 healthy + every fault kind x joint x profile x magnitude band (low, high): 336 |
+| ``hard`` | 1 | randomized with 10 % mass and 5 % length mismatch, 3x noise, 0.5 N m disturbance | 48 healthy, 60 small faults (0.3-0.5 of the low band), 30 incipient faults, 36 episodes with 2-3 simultaneous faults, 24 sensor faults: 198 |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES
+
+__all__ = ["EVAL_SEED_BASE", "SUITES", "Episode", "Suite", "get_suite"]
+
+#: First evaluation seed; training seeds must be smaller.
+EVAL_SEED_BASE = 10**9
+
+_SIGNED = {"actuator_bias", "sensor_bias", "sensor_drift", "misbalance"}
+_SENSOR = [k for k in FAULT_KINDS if k.startswith("sensor_")]
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One benchmark episode: the reset seed and the forced faults (``[]`` = healthy)."""
+
+    seed: int
+    faults: tuple[dict[str, Any], ...]
+
+    @property
+    def healthy(self) -> bool:
+        return not self.faults
+
+    @property
+    def label(self) -> str:
+        """``healthy`` or the first fault's kind (with ``+`` for several)."""
+        if not self.faults:
+            return "healthy"
+        return self.faults[0]["kind"] + ("+" if len(self.faults) > 1 else "")
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A named, versioned list of episodes and the env configuration they run in."""
+
+    name: str
+    version: int
+    env_kwargs: dict[str, Any] = field(hash=False)
+    episodes: tuple[Episode, ...] = field(hash=False)
+    max_episode_steps: int = 500
+
+    @property
+    def id(self) -> str:
+        return f"{self.name}-v{self.version}"
+
+
+def _magnitude(kind: str, band: str, rng: np.random.Generator, scale: float = 1.0) -> float:
+    lo, hi = FAULT_MAGNITUDES[kind]
+    m = (lo if band == "low" else hi) * scale
+    if kind in ("actuator_lock", "sensor_stuck"):
+        m = 1.0
+    if kind in _SIGNED and rng.random() < 0.5:
+        m = -m
+    return float(m)
+
+
+def _fault(kind: str, joint: int, magnitude: float, onset: float, profile: str, rng: np.random.Generator) -> dict:
+    f: dict[str, Any] = {"kind": kind, "joint": joint, "magnitude": magnitude, "onset": onset, "profile": profile}
+    if profile == "incipient":
+        f["kappa"] = float(rng.uniform(1.0, 4.0))
+    elif profile == "intermittent":
+        f["period"], f["duty"] = float(rng.uniform(0.3, 0.8)), float(rng.uniform(0.4, 0.7))
+    elif profile == "region":
+        f["region_var"], f["region"] = "speed", (float(rng.uniform(0.05, 0.2)), 100.0)
+    return f
+
+
+def _paper() -> Suite:
+    rng = np.random.default_rng(1)
+    eps: list[tuple[dict, ...]] = [()] * 6
+    for kind in ("viscous", "coulomb", "actuator_gain"):
+        for joint in range(3):
+            for band in ("low", "high"):
+                onset = float(rng.uniform(1.0, 3.0))
+                eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, "abrupt", rng),))
+    return Suite("paper", 1, {"preset": "paper"}, _number(eps, 0))
+
+
+def _standard() -> Suite:
+    rng = np.random.default_rng(2)
+    eps: list[tuple[dict, ...]] = [()] * 48
+    for kind in FAULT_KINDS:
+        for joint in range(3):
+            for profile in FAULT_PROFILES:
+                for band in ("low", "high"):
+                    onset = float(rng.uniform(1.0, 3.0))
+                    eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, profile, rng),))
+    return Suite("standard", 1, {"preset": "randomized"}, _number(eps, 100_000))
+
+
+def _hard() -> Suite:
+    rng = np.random.default_rng(3)
+    eps: list[tuple[dict, ...]] = [()] * 48
+    kinds = [k for k in FAULT_KINDS if k not in ("actuator_lock", "sensor_stuck")]
+    for kind in kinds:  # small faults
+        for joint in range(3):
+            for _ in range(2):
+                onset = float(rng.uniform(1.0, 3.0))
+                m = _magnitude(kind, "low", rng, float(rng.uniform(0.3, 0.5)))
+                eps.append((_fault(kind, joint, m, onset, "abrupt", rng),))
+    for kind in kinds:  # incipient faults
+        for joint in range(3):
+            onset = float(rng.uniform(0.5, 2.0))
+            eps.append((_fault(kind, joint, _magnitude(kind, "low", rng), onset, "incipient", rng),))
+    for _ in range(36):  # several faults at once
+        n = int(rng.integers(2, 4))
+        joints = rng.permutation(3)[:n]
+        fs = []
+        for joint in joints:
+            kind = str(rng.choice(FAULT_KINDS))
+            profile = str(rng.choice(FAULT_PROFILES))
+            fs.append(
+                _fault(kind, int(joint), _magnitude(kind, "low", rng), float(rng.uniform(1.0, 3.5)), profile, rng)
+            )
+        eps.append(tuple(fs))
+    for kind in _SENSOR:  # sensor faults
+        for joint in range(3):
+            for band in ("low", "high"):
+                profile = str(rng.choice(FAULT_PROFILES))
+                eps.append(
+                    (_fault(kind, joint, _magnitude(kind, band, rng), float(rng.uniform(1.0, 3.0)), profile, rng),)
+                )
+    env = {
+        "preset": "randomized",
+        "mass_mismatch": 0.10,
+        "length_mismatch": 0.05,
+        "noise_q": 3e-4,
+        "noise_qd": 3e-3,
+        "disturbance": 0.5,
+    }
+    return Suite("hard", 1, env, _number(eps, 200_000))
+
+
+def _number(faults: list[tuple[dict, ...]], offset: int) -> tuple[Episode, ...]:
+    return tuple(Episode(EVAL_SEED_BASE + offset + i, f) for i, f in enumerate(faults))
+
+
+_BUILDERS = {"paper": _paper, "standard": _standard, "hard": _hard}
+#: The suite names.
+SUITES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def get_suite(name: str) -> Suite:
+    """The suite called ``name`` (``paper``, ``standard`` or ``hard``)."""
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown suite {name!r}: expected one of {list(SUITES)}")
+    return _BUILDERS[name]()
