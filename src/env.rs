@@ -76,8 +76,12 @@ pub const CONTROLLER_OBS: usize = 22;
 /// per joint and the torque-space residual).
 pub const ISOLATOR_OBS: usize = 24;
 
-/// Reward weights. `Default`: tracking 1, tolerance (0.01 rad, 0.01 rad, 0.005 m),
-/// clip 10, false alarm 20, delay 10 per second, control 0.01.
+/// Reward weights. `Default`: tracking 1, tolerance (0.05 rad, 0.05 rad, 0.025 m),
+/// clip 10, false alarm 100, delay 10 per second, control 0.01.
+///
+/// The false-alarm cost is set so that engaging at the start of a healthy episode
+/// (which, under modelling uncertainty, improves tracking because the networks learn
+/// the mismatch) costs more than it gains: detection, not always-on adaptation, pays.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RewardConfig {
     /// Weight of the tracking cost `min(Σ_j mean((q_j - q_dj)²) / tol_j², clip)`.
@@ -98,9 +102,9 @@ impl Default for RewardConfig {
     fn default() -> Self {
         Self {
             tracking: 1.0,
-            tracking_tol: Vector3::new(0.01, 0.01, 0.005),
+            tracking_tol: Vector3::new(0.05, 0.05, 0.025),
             tracking_clip: 10.0,
-            false_alarm: 20.0,
+            false_alarm: 100.0,
             delay: 10.0,
             control: 0.01,
         }

@@ -123,7 +123,7 @@ def test_false_alarm_is_charged_once_and_delay_accrues():
     env = make(preset="paper")
     env.reset(seed=0, options={"healthy": True})
     _, r, *_, info = env.step(1)
-    assert info["false_alarm"] and info["reward_false_alarm"] == -20.0
+    assert info["false_alarm"] and info["reward_false_alarm"] == -100.0
     _, r, *_, info = env.step(1)
     assert info["reward_false_alarm"] == 0.0
     env.reset(seed=0, options={"faults": PAPER_SCENARIOS["viscous"]})

@@ -123,10 +123,12 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ``reward = tracking + false_alarm + delay + control``, each term in ``info``:
 
     - ``reward_tracking = -reward_tracking_weight * min(sum_j mean((q_j - q_dj)^2) /
-      tol_j^2, 10)`` over the step's physics steps (true state; ``tol = (0.01 rad,
-      0.01 rad, 0.005 m)``);
-    - ``reward_false_alarm = -20`` once, when accommodation engages before any fault
-      has begun (including any engagement in a healthy episode);
+      tol_j^2, 10)`` over the step's physics steps (true state; ``tol = (0.05 rad,
+      0.05 rad, 0.025 m)``);
+    - ``reward_false_alarm = -100`` once, when accommodation engages before any fault
+      has begun (including any engagement in a healthy episode). Under modelling
+      uncertainty, accommodation also improves healthy tracking; the cost is set so
+      that engaging without a fault still does not pay;
     - ``reward_delay = -10 * (seconds of this step during which a fault had begun and
       accommodation was not engaged)``;
     - ``reward_control = -0.01 * mean(action^2)`` (controller role).

@@ -61,6 +61,24 @@ impl CoreBatch {
         self.inner.obs_dim()
     }
 
+    /// The agent role of every sub-env.
+    #[getter]
+    fn role(&self) -> &'static str {
+        self.inner.env(0).map_or("supervisor", |e| e.config().role.name())
+    }
+
+    /// Fixed threshold per joint.
+    #[getter]
+    fn fixed_threshold(&self) -> Vec<f64> {
+        self.inner.env(0).map_or(vec![0.02; 3], |e| e.config().sim.threshold.fixed.as_slice().to_vec())
+    }
+
+    /// Action scale per joint (controller role).
+    #[getter]
+    fn action_scale(&self) -> Vec<f64> {
+        self.inner.env(0).map_or(vec![1.0; 3], |e| e.config().action_scale.as_slice().to_vec())
+    }
+
     /// Threads in use.
     #[getter]
     fn threads(&self) -> usize {

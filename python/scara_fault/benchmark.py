@@ -1,0 +1,548 @@
+"""Benchmark supervisors against the analytic FTC on a scenario suite.
+
+``evaluate(policy, suite)`` runs every episode of a suite (``scara_fault.suites``)
+through the native vector env and returns one :class:`EpisodeMetrics` per episode;
+``summarize`` aggregates them with 95 % bootstrap confidence intervals;
+``run_benchmark`` does both for several policies and writes CSV, Markdown and plots.
+The console script ``scara-fault benchmark`` wraps ``run_benchmark``.
+
+Per episode (first-alarm semantics: the supervisor's first engagement is its alarm):
+
+- faulty episodes end ``detected`` (engaged at or after the first onset), ``false_alarm``
+  (engaged before it) or ``missed`` (never engaged); healthy ones ``false_alarm`` or
+  ``correct``;
+- ``delay`` = engagement time - onset (detected only);
+- ``isolated`` = the named joints equal the faulty joints (isolator role, detected only);
+- ``rmse`` = per-joint RMS of the true position error from the onset (healthy: from 0)
+  to the episode end, from the kernel's 1 ms tracking error;
+- ``score`` = 100 for a correct healthy episode, ``100 exp(-delay / 0.25 s)`` for a
+  detected fault, 0 otherwise. The **composite score** is the mean episode score over
+  healthy episodes and over faulty ones, averaged with equal weight (0-100, higher is
+  better): it rewards fast detection and punishes false alarms and misses alike.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import io
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
+from scara_fault.suites import Suite, get_suite
+from scara_fault.vector import ScaraFaultVectorEnv
+
+__all__ = [
+    "EpisodeMetrics",
+    "Summary",
+    "evaluate",
+    "load_policy",
+    "run_benchmark",
+    "summarize",
+    "BASELINES",
+    "DELAY_SCALE",
+]
+
+#: Delay (s) at which a detection's episode score has fallen to 100/e.
+DELAY_SCALE = 0.25
+#: Threshold (rad/s) of the ``analytic-fixed`` baseline per suite. With modelling
+#: uncertainty (``standard``, ``hard``) it is 0.2, about the fixed threshold with the
+#: highest detection rate in ``threshold_comparison`` (randomized preset, seeds
+#: 700000+, disjoint from every suite seed): the kernel default 0.02 raises an alarm in
+#: nearly every such episode. With the exact model (``paper``) it is the kernel default.
+DEFAULT_FIXED_THRESHOLD = {"paper": 0.02, "standard": 0.2, "hard": 0.2}
+#: Baseline policy specs understood by :func:`load_policy`.
+BASELINES = ("analytic-adaptive", "analytic-fixed", "noftc", "random")
+
+
+@dataclass
+class EpisodeMetrics:
+    """Metrics of one benchmark episode (see the module docstring)."""
+
+    policy: str
+    suite: str
+    index: int
+    seed: int
+    label: str
+    healthy: bool
+    onset: float
+    engage_time: float
+    alarm_time: float
+    outcome: str
+    delay: float
+    isolated: float
+    rmse_q1: float
+    rmse_q2: float
+    rmse_q3: float
+    episode_return: float
+    diverged: bool
+    score: float
+
+
+def _episode_score(healthy: bool, outcome: str, delay: float) -> float:
+    if healthy:
+        return 100.0 if outcome == "correct" else 0.0
+    return float(100.0 * np.exp(-delay / DELAY_SCALE)) if outcome == "detected" else 0.0
+
+
+class _Callable:
+    """Adapt a plain ``fn(obs) -> actions`` to the ``predict`` interface."""
+
+    def __init__(self, fn: Callable[[np.ndarray], Any], role: str) -> None:
+        self.fn = fn
+        self.role = role
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        return self.fn(observation), state
+
+
+def load_policy(spec: Any, role: str = "supervisor", env: Any = None, suite: str = "standard") -> tuple[str, Any]:
+    """Resolve a policy spec to ``(name, policy)``.
+
+    ``spec`` may be an object with ``predict``, a callable ``fn(obs) -> actions``, a
+    baseline name (``analytic-adaptive``, ``analytic-fixed`` or ``analytic-fixed:0.05``,
+    ``noftc``, ``random``), a stable-baselines3 model file (``.zip``, PPO or DQN;
+    needs the ``train`` extra) or ``"package.module:attribute"``.
+    """
+    if hasattr(spec, "predict"):
+        return getattr(spec, "name", type(spec).__name__), spec
+    if callable(spec):
+        return getattr(spec, "__name__", "callable"), _Callable(spec, role)
+    if not isinstance(spec, str):
+        raise TypeError(f"policy must be a name, a path, a callable or have predict(), got {type(spec).__name__}")
+    if spec == "analytic-adaptive":
+        return spec, AnalyticFTC(env, role=role, threshold="adaptive")
+    if spec.startswith("analytic-fixed"):
+        _, _, value = spec.partition(":")
+        try:
+            thr = float(value) if value else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)
+        except ValueError:
+            raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+        return spec, AnalyticFTC(env, role=role, threshold="fixed", fixed_threshold=thr)
+    if spec == "noftc":
+        return spec, NoFTC(env, role=role)
+    if spec == "random":
+        return spec, RandomPolicy(env, role=role, seed=0)
+    if spec.endswith(".zip") or os.sep in spec or spec.endswith(".npz"):
+        path = Path(spec)
+        if not path.is_file():
+            raise FileNotFoundError(f"policy file {spec!r} does not exist")
+        if path.suffix == ".npz":
+            from scara_fault.mlp import MLPPolicy
+
+            return path.stem, MLPPolicy.load(path, role=role)
+        return path.stem, _load_sb3(path)
+    if ":" in spec:
+        module, _, attr = spec.partition(":")
+        try:
+            obj = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ValueError(f"cannot import policy {spec!r}: {exc}") from exc
+        if isinstance(obj, type):
+            obj = obj(env) if env is not None else obj()
+        return attr, load_policy(obj, role, env)[1]
+    raise ValueError(
+        f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+    )
+
+
+class _SB3Policy:
+    """An SB3 model with the observation normalisation it was trained with (a
+    ``vecnormalize.pkl`` next to the model file, when present)."""
+
+    def __init__(self, model: Any, norm: Any = None) -> None:
+        self.model = model
+        self.norm = norm
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.norm is not None:
+            rms = self.norm.obs_rms
+            obs = np.clip(
+                (obs - rms.mean) / np.sqrt(rms.var + self.norm.epsilon), -self.norm.clip_obs, self.norm.clip_obs
+            )
+        return self.model.predict(
+            obs.astype(np.float32), state=state, episode_start=episode_start, deterministic=deterministic
+        )
+
+
+def _load_sb3(path: Path) -> Any:
+    try:
+        import stable_baselines3 as sb3
+    except ImportError as exc:
+        raise ImportError(f"loading {path} needs stable-baselines3: pip install 'scara-fault[train]'") from exc
+    errors = []
+    for algo in (sb3.PPO, sb3.DQN, sb3.A2C):
+        try:
+            model = algo.load(path, device="cpu")
+            break
+        except Exception as exc:  # noqa: BLE001 - try the next algorithm
+            errors.append(f"{algo.__name__}: {exc}")
+    else:
+        raise ValueError(f"{path} is not a PPO, DQN or A2C model: {'; '.join(errors)}")
+    norm = None
+    stats = path.with_name("vecnormalize.pkl")
+    if stats.is_file():
+        import pickle
+
+        with stats.open("rb") as fh:
+            norm = pickle.load(fh)  # noqa: S301 - a file written by scara-fault train
+    return _SB3Policy(model, norm)
+
+
+def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    want = (n,) if role == "supervisor" else (n, 3)
+    if a.shape != want:
+        raise ValueError(f"policy {name!r} returned actions of shape {a.shape}; the {role} role needs {want}")
+    if a.dtype.kind not in "biu" and not (a.dtype.kind == "f" and np.all(np.isin(a, (0.0, 1.0)))):
+        raise ValueError(f"policy {name!r} returned {a.dtype} actions; the {role} role needs 0/1 integers")
+    if np.any((a != 0) & (a != 1)):
+        raise ValueError(f"policy {name!r} returned actions outside {{0, 1}} for the {role} role")
+    return a.astype(np.int64)
+
+
+def evaluate(
+    policy: Any,
+    suite: str | Suite = "standard",
+    *,
+    role: str = "supervisor",
+    num_envs: int = 128,
+    num_threads: int | None = None,
+    progress: Any = None,
+    name: str | None = None,
+) -> list[EpisodeMetrics]:
+    """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
+
+    ``progress`` is an optional callable ``progress(episodes_done)``.
+    """
+    if role not in ("supervisor", "isolator"):
+        raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
+    s = get_suite(suite) if isinstance(suite, str) else suite
+    n = max(1, min(int(num_envs), len(s.episodes)))
+    env = ScaraFaultVectorEnv(
+        num_envs=n,
+        role=role,
+        max_episode_steps=s.max_episode_steps,
+        autoreset_mode="disabled",
+        ground_truth=True,
+        num_threads=num_threads,
+        **s.env_kwargs,
+    )
+    pname, pol = load_policy(policy, role, env, s.name)
+    pname = name or pname
+    out: list[EpisodeMetrics] = []
+    try:
+        for start in range(0, len(s.episodes), n):
+            batch = s.episodes[start : start + n]
+            k = len(batch)
+            padded = list(batch) + [batch[-1]] * (n - k)
+            obs, info = env.reset(
+                seed=[e.seed for e in padded], options={"faults_per_env": [list(e.faults) for e in padded]}
+            )
+            onset = np.nan_to_num(info["fault_onset"], nan=0.0)
+            alive = np.ones(n, dtype=bool)
+            sq = np.zeros((n, 3))
+            cnt = np.zeros(n)
+            ret = np.zeros(n)
+            for _ in range(s.max_episode_steps):
+                action, _ = pol.predict(obs, deterministic=True)
+                obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, pname))
+                ret += np.where(alive, rew, 0.0)
+                post = alive & (info["time"] > onset)
+                sq += info["tracking_sq"] * post[:, None]
+                cnt += post
+                alive &= ~(term | trunc)
+                if not alive.any():
+                    break
+            gt = env.ground_truth()
+            for i, ep in enumerate(batch):
+                eng = float(gt["engage_time"][i])
+                t0 = float(gt["fault_onset"][i])
+                if ep.healthy:
+                    outcome = "correct" if np.isnan(eng) else "false_alarm"
+                elif np.isnan(eng):
+                    outcome = "missed"
+                else:
+                    outcome = "detected" if eng >= t0 else "false_alarm"
+                delay = eng - t0 if outcome == "detected" else float("nan")
+                isolated = float("nan")
+                if role == "isolator" and outcome == "detected":
+                    isolated = float(np.array_equal(gt["engaged_joints"][i], gt["fault_joints"][i]))
+                rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
+                out.append(
+                    EpisodeMetrics(
+                        policy=pname,
+                        suite=s.id,
+                        index=start + i,
+                        seed=ep.seed,
+                        label=ep.label,
+                        healthy=ep.healthy,
+                        onset=t0,
+                        engage_time=eng,
+                        alarm_time=float(gt["alarm_time"][i]),
+                        outcome=outcome,
+                        delay=delay,
+                        isolated=isolated,
+                        rmse_q1=float(rmse[0]),
+                        rmse_q2=float(rmse[1]),
+                        rmse_q3=float(rmse[2]),
+                        episode_return=float(ret[i]),
+                        diverged=bool(gt["diverged"][i]),
+                        score=_episode_score(ep.healthy, outcome, delay),
+                    )
+                )
+            if progress is not None:
+                progress(len(out))
+    finally:
+        env.close()
+    return out
+
+
+@dataclass
+class Summary:
+    """Aggregate metrics of one policy on one suite: ``{metric: (value, ci_low, ci_high)}``."""
+
+    policy: str
+    suite: str
+    episodes: int
+    metrics: dict[str, tuple[float, float, float]]
+
+
+def _bootstrap(values: np.ndarray, stat: Callable[[np.ndarray], float], rng: np.random.Generator, n: int) -> tuple:
+    values = np.asarray(values, dtype=np.float64)
+    values = values[~np.isnan(values)]
+    if values.size == 0:
+        return (float("nan"),) * 3
+    point = stat(values)
+    idx = rng.integers(0, values.size, size=(n, values.size))
+    boots = np.array([stat(values[row]) for row in idx])
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(point), float(lo), float(hi)
+
+
+def summarize(metrics: Sequence[EpisodeMetrics], resamples: int = 2000, seed: int = 0) -> Summary:
+    """Aggregate episodes of one policy on one suite, with 95 % bootstrap CIs."""
+    if not metrics:
+        raise ValueError("no episodes to summarize")
+    rng = np.random.default_rng(seed)
+    healthy = np.array([m.healthy for m in metrics])
+    outcome = np.array([m.outcome for m in metrics])
+    faulty = ~healthy
+    delay = np.array([m.delay for m in metrics])
+    score = np.array([m.score for m in metrics])
+    res: dict[str, tuple[float, float, float]] = {}
+
+    def b(name: str, values: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean) -> None:
+        res[name] = _bootstrap(values, stat, rng, resamples)
+
+    b("detection_rate", (outcome[faulty] == "detected").astype(float))
+    b("false_alarm_rate", (outcome == "false_alarm").astype(float))
+    b("missed_rate", (outcome[faulty] == "missed").astype(float))
+    b("mean_delay", delay[faulty])
+    b("median_delay", delay[faulty], np.median)
+    b("isolation_accuracy", np.array([m.isolated for m in metrics]))
+    for j in (1, 2, 3):
+        b(f"rmse_q{j}", np.array([getattr(m, f"rmse_q{j}") for m in metrics if not m.healthy]))
+    b("return", np.array([m.episode_return for m in metrics]))
+    # Composite: equal weight to the healthy and the faulty class, resampled within each.
+    sh, sf = score[healthy], score[faulty]
+
+    def composite(h: np.ndarray, f: np.ndarray) -> float:
+        parts = [x.mean() for x in (h, f) if x.size]
+        return float(np.mean(parts))
+
+    point = composite(sh, sf)
+    boots = [
+        composite(
+            sh[rng.integers(0, sh.size, sh.size)] if sh.size else sh,
+            sf[rng.integers(0, sf.size, sf.size)] if sf.size else sf,
+        )
+        for _ in range(resamples)
+    ]
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    res["score"] = (point, float(lo), float(hi))
+    return Summary(metrics[0].policy, metrics[0].suite, len(metrics), res)
+
+
+_TABLE_METRICS = (
+    ("score", "score", "{:.1f}"),
+    ("detection_rate", "detection", "{:.3f}"),
+    ("false_alarm_rate", "false alarm", "{:.3f}"),
+    ("missed_rate", "missed", "{:.3f}"),
+    ("mean_delay", "mean delay (s)", "{:.3f}"),
+    ("median_delay", "median delay (s)", "{:.3f}"),
+    ("isolation_accuracy", "isolation", "{:.3f}"),
+    ("rmse_q1", "RMSE q1", "{:.2e}"),
+    ("rmse_q2", "RMSE q2", "{:.2e}"),
+    ("rmse_q3", "RMSE q3", "{:.2e}"),
+    ("return", "return", "{:.1f}"),
+)
+
+
+def markdown_table(summaries: Sequence[Summary], with_ci: bool = True) -> str:
+    """A Markdown table, one row per policy: value [95 % CI]."""
+    head = "| suite | policy | " + " | ".join(label for _, label, _ in _TABLE_METRICS) + " |"
+    rows = [head, "|" + "---|" * (len(_TABLE_METRICS) + 2)]
+    for s in summaries:
+        cells = []
+        for key, _, fmt in _TABLE_METRICS:
+            v, lo, hi = s.metrics[key]
+            if np.isnan(v):
+                cells.append("-")
+            elif with_ci:
+                cells.append(f"{fmt.format(v)} [{fmt.format(lo)}, {fmt.format(hi)}]")
+            else:
+                cells.append(fmt.format(v))
+        rows.append(f"| {s.suite} | {s.policy} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def _csv_text(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+def tradeoff_curve(
+    suite: str | Suite, thresholds: Sequence[float], role: str = "supervisor", num_envs: int = 128
+) -> list[tuple[float, float, float]]:
+    """``(threshold, false_alarm_rate, mean_delay)`` of the fixed-threshold analytic FTC."""
+    out = []
+    for thr in thresholds:
+        s = summarize(evaluate(f"analytic-fixed:{thr}", suite, role=role, num_envs=num_envs), resamples=10)
+        out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
+    return out
+
+
+def _plots(tmp: Path, summaries: list[Summary], episodes: list[EpisodeMetrics], curve: list | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = sorted({s.suite for s in summaries})
+    fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
+    for ax, suite in zip(axes[0], suites, strict=True):
+        ss = [s for s in summaries if s.suite == suite]
+        v = np.array([s.metrics["score"] for s in ss])
+        ax.bar(range(len(ss)), v[:, 0], yerr=[v[:, 0] - v[:, 1], v[:, 2] - v[:, 0]], capsize=4, color="tab:blue")
+        ax.set_xticks(range(len(ss)), [s.policy for s in ss], rotation=30, ha="right", fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{suite}: composite score (95 % CI)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(tmp / "scores.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
+    for ax, suite in zip(axes[0], suites, strict=True):
+        for pol in sorted({e.policy for e in episodes if e.suite == suite}):
+            d = [e.delay for e in episodes if e.suite == suite and e.policy == pol and e.outcome == "detected"]
+            if d:
+                ax.hist(np.asarray(d) * 1000, bins=np.linspace(0, 1000, 41), histtype="step", label=pol)
+        ax.set_xlabel("detection delay (ms)")
+        ax.set_title(f"{suite}: detection delays", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(tmp / "delays.png", dpi=110)
+    plt.close(fig)
+
+    if curve:
+        fig, ax = plt.subplots(figsize=(5, 3.8))
+        c = np.array(curve)
+        ax.plot(c[:, 1], c[:, 2], "o-", color="grey", label="analytic FTC, fixed thresholds")
+        for thr, fa, dl in curve[:: max(1, len(curve) // 5)]:
+            ax.annotate(f"{thr:g}", (fa, dl), fontsize=6)
+        first = suites[0]
+        for s in summaries:
+            if s.suite == first:
+                ax.plot(s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0], "*", ms=10, label=s.policy)
+        ax.set_xlabel("false-alarm rate")
+        ax.set_ylabel("mean detection delay (s)")
+        ax.set_title(f"{first}: false alarms vs delay", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(tmp / "tradeoff.png", dpi=110)
+        plt.close(fig)
+
+
+def run_benchmark(
+    policies: Sequence[Any] = BASELINES,
+    suites: Sequence[str] = ("standard",),
+    out: str | Path | None = None,
+    *,
+    role: str = "supervisor",
+    num_envs: int = 128,
+    plots: bool = True,
+    tradeoff_thresholds: Sequence[float] | None = (0.05, 0.08, 0.12, 0.16, 0.2, 0.25, 0.3, 0.4),
+    progress: bool = False,
+) -> tuple[list[Summary], list[EpisodeMetrics]]:
+    """Evaluate every policy on every suite; with ``out``, write ``episodes.csv``,
+    ``summary.csv``, ``summary.md`` and the plots. Files appear only once everything
+    has run: an interrupted run leaves no partial results in ``out``."""
+    for s in suites:
+        get_suite(s)
+    total = sum(len(get_suite(s).episodes) for s in suites) * len(policies)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="episode", desc="benchmark")
+    summaries: list[Summary] = []
+    episodes: list[EpisodeMetrics] = []
+    try:
+        for suite in suites:
+            for policy in policies:
+                done = [0]
+
+                def tick(n: int, done: list[int] = done) -> None:
+                    if bar is not None:
+                        bar.update(n - done[0])
+                    done[0] = n
+
+                eps = evaluate(policy, suite, role=role, num_envs=num_envs, progress=tick)
+                episodes.extend(eps)
+                summaries.append(summarize(eps))
+    finally:
+        if bar is not None:
+            bar.close()
+    if out is not None:
+        curve = (
+            tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs) if (plots and tradeoff_thresholds) else None
+        )
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+        try:
+            (tmp / "episodes.csv").write_text(_csv_text([asdict(e) for e in episodes]))
+            rows = []
+            for s in summaries:
+                row: dict[str, Any] = {"suite": s.suite, "policy": s.policy, "episodes": s.episodes}
+                for k, (v, lo, hi) in s.metrics.items():
+                    row[k], row[k + "_ci_low"], row[k + "_ci_high"] = v, lo, hi
+                rows.append(row)
+            (tmp / "summary.csv").write_text(_csv_text(rows))
+            (tmp / "summary.md").write_text(markdown_table(summaries) + "\n")
+            if plots:
+                _plots(tmp, summaries, episodes, curve)
+            for f in tmp.iterdir():
+                os.replace(f, out / f.name)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return summaries, episodes

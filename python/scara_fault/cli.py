@@ -1,0 +1,91 @@
+"""The ``scara-fault`` command: ``benchmark`` and ``train``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from scara_fault.benchmark import BASELINES, markdown_table, run_benchmark
+from scara_fault.suites import SUITES
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    policies = args.policy or list(BASELINES)
+    summaries, _ = run_benchmark(
+        policies,
+        args.suite or ["standard"],
+        out=args.out,
+        role=args.role,
+        num_envs=args.num_envs,
+        plots=not args.no_plots,
+        progress=not args.quiet,
+    )
+    print(markdown_table(summaries))
+    if args.out:
+        print(f"\nwrote {args.out}/summary.md, summary.csv, episodes.csv" + ("" if args.no_plots else " and plots"))
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from scara_fault.train import train
+
+    out = train(
+        args.algo,
+        role=args.role,
+        timesteps=args.timesteps,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        out=args.out,
+        preset=args.preset,
+        tensorboard=not args.no_tensorboard,
+        verbose=0 if args.quiet else 1,
+    )
+    print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("benchmark", help="evaluate policies on scenario suites")
+    b.add_argument(
+        "--policy",
+        action="append",
+        help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR), "
+        "a .zip/.npz model file or module:attribute; repeatable (default: the baselines)",
+    )
+    b.add_argument("--suite", action="append", choices=SUITES, help="repeatable (default: standard)")
+    b.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
+    b.add_argument("--out", default=None, help="folder for CSV, Markdown and plots")
+    b.add_argument("--num-envs", type=int, default=128)
+    b.add_argument("--no-plots", action="store_true")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_benchmark)
+
+    t = sub.add_parser("train", help="train a supervisor with stable-baselines3 (needs the train extra)")
+    t.add_argument("--algo", default="ppo", choices=("ppo", "dqn"))
+    t.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
+    t.add_argument("--timesteps", type=int, default=200_000)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--num-envs", type=int, default=16)
+    t.add_argument("--preset", default="randomized", choices=("randomized", "paper"))
+    t.add_argument("--out", default="runs/supervisor")
+    t.add_argument("--no-tensorboard", action="store_true")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_train)
+
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ValueError, TypeError, FileNotFoundError, ImportError) as exc:
+        print(f"scara-fault {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"scara-fault {args.command}: interrupted; no results were written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
