@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 OUT    ?= out
 
-.PHONY: setup build demo bench bench-kernel test test-rust test-python lint fmt clean
+.PHONY: setup setup-train build demo bench bench-kernel test test-rust test-python lint fmt clean
 
 RUST_SRC := $(shell find src -name '*.rs') Cargo.toml Cargo.lock
 
@@ -16,6 +16,13 @@ $(VENV)/.installed: requirements-dev.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet -r requirements-dev.txt
+	touch $@
+
+## The train extra: stable-baselines3, torch (large: ~5 GB with its CUDA libraries), TensorBoard.
+setup-train: setup $(VENV)/.train-installed
+
+$(VENV)/.train-installed: requirements-train.txt
+	$(PIP) install --quiet -r requirements-train.txt
 	touch $@
 
 ## Build the native module in release mode into the virtualenv (editable install).

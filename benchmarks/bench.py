@@ -23,6 +23,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+
 import scara_fault
 from scara_fault import _core
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import matplotlib
+
 import scara_fault
 from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC
 from scara_fault.evaluation import run_episode, threshold_comparison

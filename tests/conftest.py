@@ -1,4 +1,5 @@
 import pytest
+
 import scara_fault  # noqa: F401  (registers ScaraFault-v0)
 
 

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+
 import scara_fault
 from scara_fault import ScaraArm
 

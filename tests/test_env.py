@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+
 from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv
 
 make = functools.partial(gym.make, "ScaraFault-v0")

@@ -5,6 +5,7 @@ import functools
 import gymnasium as gym
 import numpy as np
 import pytest
+
 from scara_fault import AnalyticFTC, NoFTC
 from scara_fault.evaluation import run_episode, threshold_comparison
 

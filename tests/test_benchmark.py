@@ -1,0 +1,108 @@
+"""The benchmark harness: suites, metrics, determinism, errors, atomic output, CLI."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from scara_fault.benchmark import evaluate, markdown_table, run_benchmark, summarize
+from scara_fault.cli import main
+from scara_fault.suites import EVAL_SEED_BASE, SUITES, get_suite
+
+
+def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
+    for name in SUITES:
+        a, b = get_suite(name), get_suite(name)
+        assert a.id.endswith("-v1") and a.episodes == b.episodes
+        seeds = [e.seed for e in a.episodes]
+        assert min(seeds) >= EVAL_SEED_BASE and len(set(seeds)) == len(seeds)
+        assert any(e.healthy for e in a.episodes) and any(not e.healthy for e in a.episodes)
+    std = get_suite("standard")
+    kinds = {e.faults[0]["kind"] for e in std.episodes if e.faults}
+    profiles = {e.faults[0]["profile"] for e in std.episodes if e.faults}
+    assert len(kinds) == 12 and profiles == {"abrupt", "incipient", "intermittent", "region"}
+    assert any(len(e.faults) > 1 for e in get_suite("hard").episodes)
+    with pytest.raises(ValueError, match="unknown suite"):
+        get_suite("impossible")
+
+
+def test_baselines_on_standard_are_deterministic_fast_and_ordered():
+    t0 = time.perf_counter()
+    first, _ = run_benchmark(suites=("standard",), plots=False)
+    elapsed = time.perf_counter() - t0
+    second, _ = run_benchmark(suites=("standard",), plots=False)
+    assert markdown_table(first) == markdown_table(second)
+    assert elapsed < 120.0, elapsed
+    score = {s.policy: s.metrics["score"][0] for s in first}
+    assert score["analytic-adaptive"] > score["noftc"] > score["random"]
+    adaptive = {s.policy: s for s in first}["analytic-adaptive"].metrics
+    assert adaptive["detection_rate"][1] <= adaptive["detection_rate"][0] <= adaptive["detection_rate"][2]
+    assert adaptive["false_alarm_rate"][0] < 0.05
+
+
+def test_episode_metrics_follow_first_alarm_semantics():
+    eps = evaluate("analytic-adaptive", "paper")
+    assert len(eps) == len(get_suite("paper").episodes)
+    for e in eps:
+        if e.healthy:
+            assert e.outcome == "correct" and e.score == 100.0
+        else:
+            assert e.outcome == "detected" and 0.0 <= e.delay <= 0.05 and e.score > 80.0
+    never = evaluate("noftc", "paper")
+    assert {e.outcome for e in never if not e.healthy} == {"missed"}
+    assert summarize(never).metrics["score"][0] == pytest.approx(50.0)
+
+
+def test_isolator_role_reports_isolation_accuracy():
+    s = summarize(evaluate("analytic-adaptive", "paper", role="isolator"))
+    acc = s.metrics["isolation_accuracy"][0]
+    assert 0.7 <= acc <= 1.0, acc
+
+
+def test_bad_policies_and_suites_get_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluate(str(tmp_path / "missing.zip"), "paper")
+    with pytest.raises(ValueError, match="unknown policy"):
+        evaluate("telepathy", "paper")
+    with pytest.raises(ValueError, match="unknown suite"):
+        evaluate("noftc", "nope")
+    with pytest.raises(ValueError, match="shape"):
+        evaluate(lambda obs: np.zeros((obs.shape[0], 2), dtype=np.int64), "paper")
+    with pytest.raises(ValueError, match="0/1"):
+        evaluate(lambda obs: np.full(obs.shape[0], 0.5), "paper")
+    with pytest.raises(ValueError, match="outside"):
+        evaluate(lambda obs: np.full(obs.shape[0], 3), "paper")
+
+
+def test_interrupted_benchmark_leaves_no_results(tmp_path):
+    calls = [0]
+
+    def flaky(obs):
+        calls[0] += 1
+        if calls[0] > 50:
+            raise KeyboardInterrupt
+        return np.zeros(obs.shape[0], dtype=np.int64)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark(["noftc", flaky], suites=("paper",), out=tmp_path, plots=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_benchmark_writes_csv_markdown_and_plots(tmp_path):
+    run_benchmark(["analytic-adaptive", "noftc"], suites=("paper",), out=tmp_path, tradeoff_thresholds=(0.01, 0.05))
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"episodes.csv", "summary.csv", "summary.md", "scores.png", "delays.png", "tradeoff.png"} <= names
+    assert not any(n.startswith(".partial") for n in names)
+    assert "analytic-adaptive" in (tmp_path / "summary.md").read_text()
+
+
+def test_cli(tmp_path):
+    code = main(["benchmark", "--suite", "paper", "--policy", "noftc", "--out", str(tmp_path), "--no-plots", "--quiet"])
+    assert code == 0 and (tmp_path / "summary.csv").is_file()
+    assert main(["benchmark", "--suite", "paper", "--policy", str(tmp_path / "nope.zip"), "--quiet"]) == 2
+    out = subprocess.run(
+        [sys.executable, "-m", "scara_fault.cli", "benchmark", "--suite", "bogus"], capture_output=True
+    )
+    assert out.returncode == 2 and b"invalid choice" in out.stderr

@@ -1,0 +1,75 @@
+"""stable-baselines3: check_env, PPO on the single env and on the native vector env,
+and the train -> benchmark pipeline end to end. Skipped without the train extra,
+unless SCARA_FAULT_REQUIRE_TRAIN=1 (CI sets it), where a missing extra fails."""
+
+import os
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+if os.environ.get("SCARA_FAULT_REQUIRE_TRAIN") == "1":
+    import stable_baselines3 as sb3
+else:
+    sb3 = pytest.importorskip("stable_baselines3")
+
+from stable_baselines3.common.env_checker import check_env  # noqa: E402
+
+import scara_fault  # noqa: E402,F401
+from scara_fault.benchmark import evaluate, summarize  # noqa: E402
+from scara_fault.mlp import MLPPolicy  # noqa: E402
+from scara_fault.sb3 import ScaraFaultSB3VecEnv  # noqa: E402
+from scara_fault.train import train  # noqa: E402
+
+
+@pytest.mark.parametrize("role", ["supervisor", "isolator", "controller"])
+def test_sb3_check_env_passes(role):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(gym.make("ScaraFault-v0", role=role).unwrapped)
+
+
+def test_ppo_trains_on_the_single_env_unmodified():
+    env = gym.make("ScaraFault-v0", max_episode_steps=50)
+    model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(128)
+    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(int(action))
+
+
+def test_sb3_vecenv_adapter_semantics():
+    venv = ScaraFaultSB3VecEnv(4, max_episode_steps=3)
+    venv.seed(5)
+    obs = venv.reset()
+    assert obs.shape == (4, 19)
+    for _ in range(3):
+        obs, rew, dones, infos = venv.step(np.zeros(4, dtype=np.int64))
+    assert dones.all() and rew.dtype == np.float32
+    assert all(i["TimeLimit.truncated"] and i["terminal_observation"].shape == (19,) for i in infos)
+    assert not np.array_equal(infos[0]["terminal_observation"], obs[0])  # obs is the next episode's first
+    venv.close()
+
+
+def test_train_then_benchmark_end_to_end(tmp_path):
+    out = train("ppo", timesteps=2048, num_envs=8, seed=3, out=tmp_path / "run", tensorboard=True)
+    for name in ("model.zip", "policy.npz", "vecnormalize.pkl", "train.json"):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").iterdir())
+    a = evaluate(str(out / "policy.npz"), "paper")
+    b = evaluate(str(out / "model.zip"), "paper")
+    # The torch-free export acts exactly like the SB3 model on every episode.
+    np.testing.assert_array_equal([e.engage_time for e in a], [e.engage_time for e in b])
+    assert 0.0 <= summarize(a).metrics["score"][0] <= 100.0
+    assert MLPPolicy.load(out / "policy.npz").role == "supervisor"
+    with pytest.raises(ValueError, match="training seeds"):
+        train("ppo", timesteps=10, seed=10**9, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match="Discrete"):
+        train("dqn", role="isolator", timesteps=10, out=tmp_path / "bad")
+
+
+def test_dqn_recipe_runs(tmp_path):
+    out = train("dqn", timesteps=1200, num_envs=4, seed=1, out=tmp_path / "dqn", tensorboard=False)
+    pol = MLPPolicy.load(out / "policy.npz")
+    a, _ = pol.predict(np.zeros((2, 19)))
+    assert a.shape == (2,) and set(np.unique(a)) <= {0, 1}
