@@ -2,8 +2,9 @@
 
 Prints detection times and per-joint post-fault tracking RMSE for the paper's faults
 (Section 4: viscous and Coulomb component faults, an actuator fault, and all three at
-once), the adaptive-vs-fixed threshold comparison under modelling uncertainty, and
-writes a figure laid out like the paper's Figs. 1-9 (residuals, position errors and
+once), the adaptive-vs-fixed threshold comparison under modelling uncertainty, the
+benchmark of the shipped PPO supervisor against the baselines on the ``standard`` and
+``hard`` suites, and writes a figure laid out like the paper's Figs. 1-9 (residuals, position errors and
 velocity errors of the three joints).
 
     python examples/demo.py --out out
@@ -20,12 +21,14 @@ import matplotlib
 
 import scara_fault
 from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC
+from scara_fault.benchmark import BASELINES, markdown_table, run_benchmark
 from scara_fault.evaluation import run_episode, threshold_comparison
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 JOINTS = ("q1", "q2", "q3")
+MODEL = Path(__file__).resolve().parent.parent / "models" / "ppo-supervisor" / "policy.npz"
 
 
 def fmt_t(t: float | None) -> str:
@@ -115,10 +118,22 @@ def main() -> None:
     print(comparison.table())
     print("\nDetection by fault kind (adaptive threshold, same episodes):\n")
     print(comparison.kind_table())
+    policies = ([str(MODEL)] if MODEL.is_file() else []) + list(BASELINES)
+    print("\nBenchmark on the standard and hard suites (value [95 % bootstrap CI]):\n")
+    summaries, _ = run_benchmark(policies, ("standard", "hard"), plots=False)
+    bench = markdown_table(summaries)
+    print(bench)
     fig_path = args.out / "paper_figure.png"
     figure(fig_path, args.seed)
     report = args.out / "demo_results.md"
-    parts = ["# scara-fault demo", table, comparison.table(), comparison.kind_table(), "![figure](paper_figure.png)"]
+    parts = [
+        "# scara-fault demo",
+        table,
+        comparison.table(),
+        comparison.kind_table(),
+        bench,
+        "![figure](paper_figure.png)",
+    ]
     report.write_text("\n\n".join(parts) + "\n")
     print(f"\nwrote {fig_path} and {report} in {time.perf_counter() - t0:.1f} s")
 

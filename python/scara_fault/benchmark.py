@@ -137,11 +137,13 @@ def load_policy(spec: Any, role: str = "supervisor", env: Any = None, suite: str
         path = Path(spec)
         if not path.is_file():
             raise FileNotFoundError(f"policy file {spec!r} does not exist")
+        # `runs/ppo-supervisor/policy.npz` is called `ppo-supervisor (npz)`.
+        label = f"{path.parent.name or path.stem} ({path.suffix[1:]})"
         if path.suffix == ".npz":
             from scara_fault.mlp import MLPPolicy
 
-            return path.stem, MLPPolicy.load(path, role=role)
-        return path.stem, _load_sb3(path)
+            return label, MLPPolicy.load(path, role=role)
+        return label, _load_sb3(path)
     if ":" in spec:
         module, _, attr = spec.partition(":")
         try:
