@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 OUT    ?= out
 
-.PHONY: setup setup-train build demo bench bench-kernel test test-rust test-python lint fmt clean
+.PHONY: setup setup-train setup-ray build demo bench bench-kernel test test-rust test-python lint fmt clean
 
 RUST_SRC := $(shell find src -name '*.rs') Cargo.toml Cargo.lock
 
@@ -23,6 +23,13 @@ setup-train: setup $(VENV)/.train-installed
 
 $(VENV)/.train-installed: requirements-train.txt
 	$(PIP) install --quiet -r requirements-train.txt
+	touch $@
+
+## The ray extra: the study's Ray backend.
+setup-ray: setup $(VENV)/.ray-installed
+
+$(VENV)/.ray-installed: requirements-ray.txt
+	$(PIP) install --quiet -r requirements-ray.txt
 	touch $@
 
 ## Build the native module in release mode into the virtualenv (editable install).

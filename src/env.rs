@@ -246,6 +246,22 @@ impl Env {
         self.reset_to(scenario)
     }
 
+    /// Replace the configuration (validated; the role must stay the same). It takes
+    /// effect at the next reset.
+    pub fn reconfigure(&mut self, cfg: EnvConfig) -> Result<()> {
+        cfg.validate()?;
+        if cfg.role != self.cfg.role {
+            return Err(Error::Invalid(format!(
+                "cannot change the role from {} to {} by reconfiguring",
+                self.cfg.role.name(),
+                cfg.role.name()
+            )));
+        }
+        self.sim_cfg = Arc::new(cfg.sim);
+        self.cfg = Arc::new(cfg);
+        Ok(())
+    }
+
     /// Start a new episode of an explicit scenario (the RNG stream continues; it
     /// drives the measurement noise).
     pub fn reset_to(&mut self, scenario: Scenario) -> Result<()> {

@@ -45,6 +45,31 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study(args: argparse.Namespace) -> int:
+    from scara_fault.study import load_spec, run_study
+
+    spec = load_spec(args.spec)
+    status = run_study(spec, args.out, backend=args.backend, address=args.address, progress=not args.quiet)
+    eps = spec.study["episodes"]
+    if status["status"] == "already complete":
+        print(f"{args.out}: study already complete ({eps} episodes, {status['chunks']} chunks); nothing recomputed")
+    else:
+        rate = eps / status["seconds"] if status["seconds"] > 0 and status["computed"] == status["chunks"] else None
+        extra = f", {rate:.0f} episodes/s" if rate else ""
+        print(
+            f"{args.out}: complete: {status['computed']} of {status['chunks']} chunks computed in "
+            f"{status['seconds']:.1f} s{extra}"
+        )
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from scara_fault.report import make_report
+
+    print(f"wrote {make_report(args.dir)}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -75,6 +100,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_train)
+
+    st = sub.add_parser("study", help="run (or resume) a domain-randomised fault study from a TOML spec")
+    st.add_argument("spec", help="the study spec (TOML); see examples/studies/")
+    st.add_argument("--out", required=True, help="results folder (Parquet chunks); rerun to resume")
+    st.add_argument("--backend", default="local", choices=("local", "ray"))
+    st.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    st.add_argument("--quiet", action="store_true")
+    st.set_defaults(func=_study)
+
+    r = sub.add_parser("report", help="tables and plots from a study folder")
+    r.add_argument("dir")
+    r.set_defaults(func=_report)
 
     args = parser.parse_args(argv)
     try:

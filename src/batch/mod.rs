@@ -243,6 +243,17 @@ impl BatchEnv {
         self.slots.get(i).map(|s| &s.env)
     }
 
+    /// Give sub-env `i` its own configuration (same role), used from its next reset.
+    pub fn reconfigure(&mut self, i: usize, cfg: EnvConfig) -> Result<()> {
+        let n = self.len();
+        let slot = self.slots.get_mut(i).ok_or_else(|| Error::OutOfRange {
+            name: "index".into(),
+            value: i as f64,
+            allowed: format!("in [0, {n})"),
+        })?;
+        slot.env.reconfigure(cfg)
+    }
+
     /// Testing aid: make the worker that steps sub-env `i` panic on the next step.
     pub fn debug_panic_next_step(&mut self, i: usize) {
         self.panic_at = Some(i);

@@ -193,6 +193,33 @@ impl CoreBatch {
         })
     }
 
+    /// Give each sub-env its own configuration: a list of `num_envs` entries, each
+    /// None (keep) or a dict of `ScaraFault-v0` keyword arguments. Used from the next reset.
+    fn configure(&mut self, configs: &Bound<'_, PyAny>) -> PyResult<()> {
+        let items: Vec<Bound<'_, PyAny>> = configs
+            .try_iter()
+            .map_err(|_| PyTypeError::new_err("configs must be a list of num_envs entries"))?
+            .collect::<PyResult<_>>()?;
+        if items.len() != self.inner.len() {
+            return Err(PyValueError::new_err(format!(
+                "configs has {} entries, expected num_envs = {}",
+                items.len(),
+                self.inner.len()
+            )));
+        }
+        for (i, item) in items.iter().enumerate() {
+            if item.is_none() {
+                continue;
+            }
+            let d = item
+                .cast::<PyDict>()
+                .map_err(|_| PyTypeError::new_err(format!("configs[{i}] must be a dict or None")))?;
+            let cfg = build_config(Some(d)).map_err(|e| PyValueError::new_err(format!("configs[{i}]: {e}")))?;
+            self.inner.reconfigure(i, cfg).map_err(to_py_err)?;
+        }
+        Ok(())
+    }
+
     /// Write the ground truth (`num_envs x TRUTH_DIM`).
     fn truth(&self, mut out: PyReadwriteArray2<'_, f64>) -> PyResult<()> {
         self.inner.truth(slice2_mut(&mut out, "truth")?).map_err(to_py_err)

@@ -1,0 +1,142 @@
+"""Fault studies: spec validation with key paths, resume after SIGKILL, Ray = local."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from scara_fault.study import SpecError, parse_spec, read_results, run_study
+
+SMALL = """
+[study]
+name = "t"
+episodes = {episodes}
+seed = 3
+chunk_size = {chunk}
+policies = ["analytic-adaptive", "noftc"]
+num_envs = 32
+max_episode_steps = 150
+
+[plant]
+mass_mismatch = {{uniform = [0.0, 0.1]}}
+
+[uncertainty]
+noise_qd = {{choice = [1e-3, 3e-3]}}
+
+[faults]
+healthy_prob = 0.3
+kind = {{choice = ["viscous", "coulomb", "actuator_gain", "sensor_noise"]}}
+magnitude_scale = {{loguniform = [0.1, 2.0]}}
+onset = {{uniform = [0.3, 1.0]}}
+profile = {{choice = ["abrupt", "incipient"]}}
+"""
+
+
+def assert_same(a, b):
+    """Tables equal column by column, NaN equal to NaN (bit-identical floats)."""
+    assert a.schema == b.schema and a.num_rows == b.num_rows
+    for name in a.column_names:
+        x, y = a.column(name).to_numpy(zero_copy_only=False), b.column(name).to_numpy(zero_copy_only=False)
+        if x.dtype.kind == "f":
+            np.testing.assert_array_equal(x.view(np.int64), y.view(np.int64), err_msg=name)
+        else:
+            assert x.tolist() == y.tolist(), name
+
+
+def spec_text(episodes=96, chunk=24):
+    return SMALL.format(episodes=episodes, chunk=chunk)
+
+
+@pytest.mark.parametrize(
+    ("patch", "path"),
+    [
+        (("[faults]", "[faults]\ncolour = 1"), "faults.colour"),
+        (("[plant]", "[planet]"), "planet"),
+        (("episodes = 96", "episodes = -5"), "study.episodes"),
+        (("episodes = 96", 'episodes = "many"'), "study.episodes"),
+        (("{uniform = [0.0, 0.1]}", "{uniform = [0.2, 0.1]}"), "plant.mass_mismatch.uniform"),
+        (("{uniform = [0.0, 0.1]}", "{uniform = [0.0, 0.1, 0.3]}"), "plant.mass_mismatch.uniform"),
+        (("{uniform = [0.0, 0.1]}", "{gaussian = [0.0, 0.1]}"), "plant.mass_mismatch"),
+        (("{loguniform = [0.1, 2.0]}", "{loguniform = [0.0, 2.0]}"), "faults.magnitude_scale.loguniform"),
+        (('"sensor_noise"]', '"gremlins"]'), "faults.kind.choice[3]"),
+        (("healthy_prob = 0.3", "healthy_prob = 1.5"), "faults.healthy_prob"),
+        (('"noftc"]', '"telepathy"]'), "study.policies[1]"),
+        (("chunk_size = 24", "chunk_size = 0"), "study.chunk_size"),
+    ],
+)
+def test_malformed_specs_are_rejected_with_the_key_path(patch, path):
+    text = spec_text().replace(*patch)
+    with pytest.raises(SpecError) as err:
+        parse_spec(text)
+    assert str(err.value).startswith(path), str(err.value)
+
+
+def test_missing_episodes_and_bad_toml():
+    with pytest.raises(SpecError, match="study.episodes"):
+        parse_spec("[study]\nseed = 1\n")
+    with pytest.raises(SpecError, match="TOML"):
+        parse_spec("[study\n")
+
+
+def test_finished_study_recomputes_nothing_and_refuses_another_spec(tmp_path):
+    spec = parse_spec(spec_text(48, 24))
+    first = run_study(spec, tmp_path, progress=False)
+    assert first["status"] == "complete" and first["computed"] == 2
+    mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "chunks").iterdir()}
+    again = run_study(spec, tmp_path, progress=False)
+    assert again["status"] == "already complete" and again["computed"] == 0
+    assert mtimes == {p: p.stat().st_mtime_ns for p in (tmp_path / "chunks").iterdir()}
+    rows = read_results(tmp_path)
+    assert rows.num_rows == 96 and {"mass_mismatch", "noise_qd", "fault_kind", "outcome", "delay"} <= set(
+        rows.column_names
+    )
+    with pytest.raises(ValueError, match="different study"):
+        run_study(parse_spec(spec_text(48, 24).replace("seed = 3", "seed = 4")), tmp_path, progress=False)
+
+
+def test_sigkill_then_restart_equals_an_uninterrupted_run(tmp_path):
+    text = spec_text(160, 20)
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text(text)
+    ref = tmp_path / "ref"
+    run_study(parse_spec(text), ref, progress=False)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "scara_fault.cli", "study", str(spec_file), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        done = list((out / "chunks").glob("chunk-*.parquet")) if (out / "chunks").exists() else []
+        if len(done) >= 2:
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = len(list((out / "chunks").glob("chunk-*.parquet")))
+    assert 2 <= partial < 8 and not (out / "DONE").exists(), partial
+    status = run_study(parse_spec(text), out, progress=False)
+    assert status["computed"] == 8 - partial
+    assert_same(read_results(out), read_results(ref))
+
+
+def test_ray_backend_gives_the_same_results_as_local(tmp_path):
+    if os.environ.get("SCARA_FAULT_REQUIRE_RAY") != "1":
+        pytest.importorskip("ray")
+    text = spec_text(48, 12)
+    run_study(parse_spec(text), tmp_path / "local", progress=False)
+    run_study(parse_spec(text), tmp_path / "ray", backend="ray", progress=False)
+    assert_same(read_results(tmp_path / "ray"), read_results(tmp_path / "local"))
+
+
+def test_report_writes_markdown_and_plots(tmp_path):
+    from scara_fault.report import make_report
+
+    run_study(parse_spec(spec_text(96, 48)), tmp_path, progress=False)
+    path = make_report(tmp_path)
+    text = path.read_text()
+    assert "Detection vs fault magnitude" in text and "False-alarm rate vs" in text and "RMSE improvement" in text
+    for png in ("detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png", "rmse_improvement.png"):
+        assert (tmp_path / png).stat().st_size > 1000
