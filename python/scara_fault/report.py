@@ -27,6 +27,9 @@ def _bins(x: np.ndarray, n: int = 6) -> np.ndarray:
     x = x[np.isfinite(x)]
     if x.size == 0 or x.min() == x.max():
         return np.array([x.min() if x.size else 0.0, (x.max() if x.size else 0.0) + 1e-12])
+    lo, hi = float(x.min()), float(x.max())
+    if lo > 0 and hi / lo > 10 and np.median(x) < lo + 0.25 * (hi - lo):  # log-spread (loguniform): geometric bins
+        return np.geomspace(x.min(), x.max(), n + 1)
     return np.linspace(x.min(), x.max(), n + 1)
 
 
@@ -34,7 +37,9 @@ def _rate_by_bin(x: np.ndarray, hit: np.ndarray, edges: np.ndarray) -> list[tupl
     out = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         m = (x >= lo) & ((x < hi) | (hi == edges[-1]) & (x <= hi))
-        out.append((0.5 * (lo + hi), float(hit[m].mean()) if m.any() else float("nan"), int(m.sum())))
+        geometric = edges[0] > 0 and np.allclose(edges[1:] / edges[:-1], edges[1] / edges[0])
+        centre = float(np.sqrt(lo * hi)) if geometric and len(edges) > 2 else 0.5 * (lo + hi)
+        out.append((centre, float(hit[m].mean()) if m.any() else float("nan"), int(m.sum())))
     return out
 
 
