@@ -250,67 +250,86 @@ def evaluate(
     try:
         for start in range(0, len(s.episodes), n):
             batch = s.episodes[start : start + n]
-            k = len(batch)
-            padded = list(batch) + [batch[-1]] * (n - k)
-            obs, info = env.reset(
-                seed=[e.seed for e in padded], options={"faults_per_env": [list(e.faults) for e in padded]}
+            results = rollout_batch(
+                env, pol, pname, [e.seed for e in batch], [list(e.faults) for e in batch], s.max_episode_steps
             )
-            onset = np.nan_to_num(info["fault_onset"], nan=0.0)
-            alive = np.ones(n, dtype=bool)
-            sq = np.zeros((n, 3))
-            cnt = np.zeros(n)
-            ret = np.zeros(n)
-            for _ in range(s.max_episode_steps):
-                action, _ = pol.predict(obs, deterministic=True)
-                obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, pname))
-                ret += np.where(alive, rew, 0.0)
-                post = alive & (info["time"] > onset)
-                sq += info["tracking_sq"] * post[:, None]
-                cnt += post
-                alive &= ~(term | trunc)
-                if not alive.any():
-                    break
-            gt = env.ground_truth()
-            for i, ep in enumerate(batch):
-                eng = float(gt["engage_time"][i])
-                t0 = float(gt["fault_onset"][i])
-                if ep.healthy:
-                    outcome = "correct" if np.isnan(eng) else "false_alarm"
-                elif np.isnan(eng):
-                    outcome = "missed"
-                else:
-                    outcome = "detected" if eng >= t0 else "false_alarm"
-                delay = eng - t0 if outcome == "detected" else float("nan")
-                isolated = float("nan")
-                if role == "isolator" and outcome == "detected":
-                    isolated = float(np.array_equal(gt["engaged_joints"][i], gt["fault_joints"][i]))
-                rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
-                out.append(
-                    EpisodeMetrics(
-                        policy=pname,
-                        suite=s.id,
-                        index=start + i,
-                        seed=ep.seed,
-                        label=ep.label,
-                        healthy=ep.healthy,
-                        onset=t0,
-                        engage_time=eng,
-                        alarm_time=float(gt["alarm_time"][i]),
-                        outcome=outcome,
-                        delay=delay,
-                        isolated=isolated,
-                        rmse_q1=float(rmse[0]),
-                        rmse_q2=float(rmse[1]),
-                        rmse_q3=float(rmse[2]),
-                        episode_return=float(ret[i]),
-                        diverged=bool(gt["diverged"][i]),
-                        score=_episode_score(ep.healthy, outcome, delay),
-                    )
-                )
+            for i, (ep, r) in enumerate(zip(batch, results, strict=True)):
+                out.append(EpisodeMetrics(pname, s.id, start + i, ep.seed, ep.label, **r))
             if progress is not None:
                 progress(len(out))
     finally:
         env.close()
+    return out
+
+
+def rollout_batch(
+    env: ScaraFaultVectorEnv,
+    policy: Any,
+    name: str,
+    seeds: Sequence[int],
+    faults: Sequence[list[dict[str, Any]]],
+    max_steps: int,
+    configs: Sequence[dict[str, Any]] | None = None,
+) -> list[dict[str, Any]]:
+    """Run one batch of episodes (at most ``env.num_envs``; the rest of the sub-envs
+    repeat the last episode and are ignored) to their end and score each: the fields of
+    :class:`EpisodeMetrics` from ``healthy`` on. ``configs`` gives each its env kwargs."""
+    n, k = env.num_envs, len(seeds)
+    pad = [k - 1] * (n - k)
+    idx = list(range(k)) + pad
+    if configs is not None:
+        env._core.configure([configs[i] for i in idx])
+    obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
+    role = env.role
+    onset = np.nan_to_num(info["fault_onset"], nan=0.0)
+    alive = np.ones(n, dtype=bool)
+    sq = np.zeros((n, 3))
+    cnt = np.zeros(n)
+    ret = np.zeros(n)
+    for _ in range(max_steps):
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
+        ret += np.where(alive, rew, 0.0)
+        post = alive & (info["time"] > onset)
+        sq += info["tracking_sq"] * post[:, None]
+        cnt += post
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    gt = env.ground_truth()
+    out = []
+    for i in range(k):
+        healthy = not faults[i]
+        eng = float(gt["engage_time"][i])
+        t0 = float(gt["fault_onset"][i])
+        if healthy:
+            outcome = "correct" if np.isnan(eng) else "false_alarm"
+        elif np.isnan(eng):
+            outcome = "missed"
+        else:
+            outcome = "detected" if eng >= t0 else "false_alarm"
+        delay = eng - t0 if outcome == "detected" else float("nan")
+        isolated = float("nan")
+        if role == "isolator" and outcome == "detected":
+            isolated = float(np.array_equal(gt["engaged_joints"][i], gt["fault_joints"][i]))
+        rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
+        out.append(
+            {
+                "healthy": healthy,
+                "onset": t0,
+                "engage_time": eng,
+                "alarm_time": float(gt["alarm_time"][i]),
+                "outcome": outcome,
+                "delay": delay,
+                "isolated": isolated,
+                "rmse_q1": float(rmse[0]),
+                "rmse_q2": float(rmse[1]),
+                "rmse_q3": float(rmse[2]),
+                "episode_return": float(ret[i]),
+                "diverged": bool(gt["diverged"][i]),
+                "score": _episode_score(healthy, outcome, delay),
+            }
+        )
     return out
 
 

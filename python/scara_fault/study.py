@@ -340,17 +340,16 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
 
 def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> list[dict[str, Any]]:
     """All rows of chunk ``chunk`` (deterministic: the same wherever it runs)."""
-    from scara_fault.benchmark import EpisodeMetrics, _check_actions, _episode_score, load_policy
+    from scara_fault.benchmark import load_policy, rollout_batch
     from scara_fault.vector import ScaraFaultVectorEnv
 
     s = spec.study
     first = chunk * s["chunk_size"]
     eps = [sample_episode(spec, i) for i in range(first, min(first + s["chunk_size"], s["episodes"]))]
     n = max(1, min(s["num_envs"], len(eps)))
-    role = s["role"]
     env = ScaraFaultVectorEnv(
         num_envs=n,
-        role=role,
+        role=s["role"],
         preset=s["preset"],
         max_episode_steps=s["max_episode_steps"],
         autoreset_mode="disabled",
@@ -360,81 +359,21 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     rows: list[dict[str, Any]] = []
     try:
         for pspec in s["policies"]:
-            pname, pol = load_policy(pspec, role, env)
+            pname, pol = load_policy(pspec, s["role"], env)
             for start in range(0, len(eps), n):
                 batch = eps[start : start + n]
-                padded = batch + [batch[-1]] * (n - len(batch))
-                env._core.configure([e["env"] for e in padded])
-                obs, info = env.reset(
-                    seed=[e["row"]["episode_seed"] for e in padded],
-                    options={"faults_per_env": [e["faults"] for e in padded]},
+                results = rollout_batch(
+                    env,
+                    pol,
+                    pname,
+                    [e["row"]["episode_seed"] for e in batch],
+                    [e["faults"] for e in batch],
+                    s["max_episode_steps"],
+                    configs=[e["env"] for e in batch],
                 )
-                onset = np.nan_to_num(info["fault_onset"], nan=0.0)
-                alive = np.ones(n, dtype=bool)
-                sq, cnt, ret = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
-                for _ in range(s["max_episode_steps"]):
-                    a, _ = pol.predict(obs, deterministic=True)
-                    obs, rew, term, trunc, info = env.step(_check_actions(a, role, n, pname))
-                    ret += np.where(alive, rew, 0.0)
-                    post = alive & (info["time"] > onset)
-                    sq += info["tracking_sq"] * post[:, None]
-                    cnt += post
-                    alive &= ~(term | trunc)
-                    if not alive.any():
-                        break
-                gt = env.ground_truth()
-                for i, e in enumerate(batch):
-                    healthy = e["row"]["healthy"]
-                    eng, t0 = float(gt["engage_time"][i]), float(gt["fault_onset"][i])
-                    if healthy:
-                        outcome = "correct" if np.isnan(eng) else "false_alarm"
-                    elif np.isnan(eng):
-                        outcome = "missed"
-                    else:
-                        outcome = "detected" if eng >= t0 else "false_alarm"
-                    delay = eng - t0 if outcome == "detected" else float("nan")
-                    iso = float("nan")
-                    if role == "isolator" and outcome == "detected":
-                        iso = float(np.array_equal(gt["engaged_joints"][i], gt["fault_joints"][i]))
-                    rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
-                    m = EpisodeMetrics(
-                        pname,
-                        spec.study["name"],
-                        e["row"]["episode"],
-                        e["row"]["episode_seed"],
-                        e["row"]["fault_kind"] or "healthy",
-                        healthy,
-                        t0,
-                        eng,
-                        float(gt["alarm_time"][i]),
-                        outcome,
-                        delay,
-                        iso,
-                        float(rmse[0]),
-                        float(rmse[1]),
-                        float(rmse[2]),
-                        float(ret[i]),
-                        bool(gt["diverged"][i]),
-                        _episode_score(healthy, outcome, delay),
-                    )
-                    rows.append(
-                        {
-                            **e["row"],
-                            "policy": pname,
-                            "outcome": m.outcome,
-                            "onset": m.onset,
-                            "engage_time": m.engage_time,
-                            "alarm_time": m.alarm_time,
-                            "delay": m.delay,
-                            "isolated": m.isolated,
-                            "rmse_q1": m.rmse_q1,
-                            "rmse_q2": m.rmse_q2,
-                            "rmse_q3": m.rmse_q3,
-                            "episode_return": m.episode_return,
-                            "diverged": m.diverged,
-                            "score": m.score,
-                        }
-                    )
+                for e, r in zip(batch, results, strict=True):
+                    r.pop("healthy")
+                    rows.append({**e["row"], "policy": pname, **r})
     finally:
         env.close()
     return rows
