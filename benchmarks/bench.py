@@ -91,9 +91,8 @@ def kernel_rates(steps: int, repeats: int) -> dict[str, float]:
 def single_env_rate(env_id: str, seconds: float, **kwargs) -> float:
     env = gym.make(env_id, **kwargs)
     env.reset(seed=0)
-    rng = np.random.default_rng(0)
+    env.action_space.seed(0)
     actions = [env.action_space.sample() for _ in range(64)]
-    _ = rng
 
     def run(k):
         for i in range(k):

@@ -61,3 +61,18 @@ def test_analytic_ftc_isolates_the_faulty_joint():
         assert r.detection_delay is not None and r.detection_delay <= 0.05
         named = [j for j, e in enumerate(info["engaged_joints"]) if e]
         assert named == [joint], (joint, named)
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    demo = Path(__file__).resolve().parent.parent / "examples" / "demo.py"
+    out = subprocess.run(
+        [sys.executable, str(demo), "--out", str(tmp_path), "--episodes", "20"], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "NoFTC / AnalyticFTC" in out.stdout and "ppo-supervisor (npz)" in out.stdout
+    assert (tmp_path / "paper_figure.png").stat().st_size > 10_000
+    assert "analytic-adaptive" in (tmp_path / "demo_results.md").read_text()

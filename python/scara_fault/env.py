@@ -232,7 +232,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim))
         self._seeded = False
         self._info: dict[str, Any] = {}
-        self._renderer: Any = None
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -277,7 +276,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         return render_frame(self._info, self._core.arm_lengths())
 
     def close(self) -> None:
-        self._renderer = None
+        # Nothing to release: rendering draws each frame afresh, the kernel is plain memory.
+        self._info = {}
 
 
 def _discrete_action(action: Any) -> bool:
