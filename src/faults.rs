@@ -250,7 +250,7 @@ impl Fault {
     }
 
     /// The profile value `beta` in `[0, 1]` at time `t` and state `(q, q')`.
-    #[inline]
+    #[inline(always)]
     pub fn beta(&self, t: f64, q: &Vector3<f64>, qd: &Vector3<f64>) -> f64 {
         if t < self.onset {
             return 0.0;
@@ -380,7 +380,7 @@ impl FaultSet {
     }
 
     /// Sum of component forces at `(t, q, q')`.
-    #[inline]
+    #[inline(always)]
     pub fn component_force(&self, t: f64, q: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
         let mut f = Vector3::zeros();
         for fault in self.iter() {

@@ -148,7 +148,7 @@ pub struct Sim {
     thr: Vector3<f64>,
     tau0: Vector3<f64>,
     tau: Vector3<f64>,
-    fault_torque: Vector3<f64>,
+    actuator_delta: Vector3<f64>,
     engaged: bool,
     engaged_joints: [bool; 3],
     engage_time: Option<f64>,
@@ -196,7 +196,7 @@ impl Sim {
             thr: Vector3::zeros(),
             tau0: Vector3::zeros(),
             tau: Vector3::zeros(),
-            fault_torque: Vector3::zeros(),
+            actuator_delta: Vector3::zeros(),
             engaged: false,
             engaged_joints: [false; 3],
             engage_time: None,
@@ -285,7 +285,7 @@ impl Sim {
             return;
         }
         self.state = next;
-        self.fault_torque = (tau - tau_app) + self.scenario.faults.component_force(self.t, &next.q, &next.qd);
+        self.actuator_delta = tau - tau_app;
 
         // Measure and update the observer (trapezoidal rule, torque held).
         let e_prev = self.e0;
@@ -452,9 +452,10 @@ impl Sim {
     pub fn estimated_fault_torque(&self) -> Vector3<f64> {
         self.observer.h.component_mul(&self.tau) + self.f_hat
     }
-    /// The true fault torque of the last step: `(tau - tau_applied) + component force`.
-    pub fn true_fault_torque(&self) -> &Vector3<f64> {
-        &self.fault_torque
+    /// The true fault torque now: `(tau - tau_applied)` of the last step plus the
+    /// component force at the current state (computed on demand, off the hot path).
+    pub fn true_fault_torque(&self) -> Vector3<f64> {
+        self.actuator_delta + self.scenario.faults.component_force(self.t, &self.state.q, &self.state.qd)
     }
     /// Nominal computed torque `tau0` at the current measured state.
     pub fn nominal_torque_now(&self) -> &Vector3<f64> {

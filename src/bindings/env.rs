@@ -342,7 +342,7 @@ impl CoreEnv {
         )?;
         d.set_item("residual", arr(s.residual()))?;
         d.set_item("threshold", arr(s.adaptive_threshold()))?;
-        d.set_item("true_fault_torque", arr(s.true_fault_torque()))?;
+        d.set_item("true_fault_torque", arr(&s.true_fault_torque()))?;
         d.set_item("estimated_fault_torque", arr(&s.estimated_fault_torque()))?;
         d.set_item("h_estimate", arr(&s.observer().h))?;
         d.set_item("torque", arr(s.commanded_torque()))?;
