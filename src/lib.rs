@@ -39,7 +39,9 @@ mod sim;
 #[cfg(feature = "python")]
 mod bindings;
 
-pub use batch::{Actions, Autoreset, BatchEnv, Buffers, Pool, ResetFaults, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM};
+pub use batch::{
+    Actions, Autoreset, BatchEnv, Buffers, OwnedBuffers, Pool, ResetFaults, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM,
+};
 pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};
 pub use env::{

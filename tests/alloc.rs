@@ -5,7 +5,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use scara_fault::{Actions, Autoreset, BatchEnv, Buffers, EnvConfig, ResetFaults, Role, TERMS_DIM, TRUTH_DIM};
+use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFaults, Role};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
@@ -32,13 +32,10 @@ fn stepping_a_batch_does_not_allocate() {
     ] {
         let cfg = EnvConfig { role, ..Default::default() };
         let n = 16;
-        let d = role.obs_dim();
         let mut b = BatchEnv::new(cfg, n, 1, 30, mode).unwrap();
-        let (mut obs, mut rew, mut term, mut trunc) = (vec![0.0; n * d], vec![0.0; n], vec![false; n], vec![false; n]);
-        let (mut terms, mut reset, mut fin) = (vec![0.0; n * TERMS_DIM], vec![false; n], vec![0.0; n * d]);
-        let mut truth = vec![0.0; n * TRUTH_DIM];
+        let mut out = OwnedBuffers::for_env(&b, true);
         let seeds: Vec<u64> = (0..n as u64).collect();
-        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut obs).unwrap();
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
         let engage: Vec<i64> = (0..n as i64).map(|i| i % 2).collect();
         let correction = vec![0.05; 3 * n];
         let isolate: Vec<i64> = (0..3 * n as i64).map(|i| (i % 5 == 0) as i64).collect();
@@ -49,17 +46,7 @@ fn stepping_a_batch_does_not_allocate() {
                 Role::Controller => Actions::Correction(&correction),
                 Role::Isolator => Actions::Isolate(&isolate),
             };
-            let bufs = Buffers {
-                obs: &mut obs,
-                reward: &mut rew,
-                terminated: &mut term,
-                truncated: &mut trunc,
-                terms: &mut terms,
-                reset: &mut reset,
-                final_obs: &mut fin,
-                truth: Some(&mut truth),
-            };
-            b.step(actions, bufs).unwrap();
+            b.step(actions, out.buffers()).unwrap();
         }
         let after = ALLOCS.load(Ordering::Relaxed);
         assert_eq!(after - before, 0, "{role:?}: {} allocations in 200 batch steps", after - before);

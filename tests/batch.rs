@@ -2,47 +2,7 @@
 //! for any thread count and autoreset mode; errors and worker panics are reported.
 
 use nalgebra::Vector3;
-use scara_fault::{
-    Action, Actions, Autoreset, BatchEnv, Buffers, Env, EnvConfig, ResetFaults, Role, TERMS_DIM, TRUTH_DIM,
-};
-
-struct Out {
-    obs: Vec<f64>,
-    rew: Vec<f64>,
-    term: Vec<bool>,
-    trunc: Vec<bool>,
-    terms: Vec<f64>,
-    reset: Vec<bool>,
-    fin: Vec<f64>,
-    truth: Vec<f64>,
-}
-
-impl Out {
-    fn new(n: usize, d: usize) -> Self {
-        Self {
-            obs: vec![0.0; n * d],
-            rew: vec![0.0; n],
-            term: vec![false; n],
-            trunc: vec![false; n],
-            terms: vec![0.0; n * TERMS_DIM],
-            reset: vec![false; n],
-            fin: vec![0.0; n * d],
-            truth: vec![0.0; n * TRUTH_DIM],
-        }
-    }
-    fn bufs(&mut self) -> Buffers<'_> {
-        Buffers {
-            obs: &mut self.obs,
-            reward: &mut self.rew,
-            terminated: &mut self.term,
-            truncated: &mut self.trunc,
-            terms: &mut self.terms,
-            reset: &mut self.reset,
-            final_obs: &mut self.fin,
-            truth: Some(&mut self.truth),
-        }
-    }
-}
+use scara_fault::{Action, Actions, Autoreset, BatchEnv, Env, EnvConfig, OwnedBuffers, ResetFaults, Role};
 
 fn action(role: Role, i: usize, t: usize) -> Action {
     match role {
@@ -97,7 +57,7 @@ fn run_batch(
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, n, threads, max_steps, mode).unwrap();
     assert_eq!(b.threads(), threads.min(n));
-    let mut out = Out::new(n, d);
+    let mut out = OwnedBuffers::for_env(&b, true);
     let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
     b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
     let mut traces = vec![Vec::new(); n];
@@ -121,11 +81,11 @@ fn run_batch(
             Role::Controller => Actions::Correction(&floats),
             Role::Isolator => Actions::Isolate(&bits),
         };
-        b.step(acts, out.bufs()).unwrap();
+        b.step(acts, out.buffers()).unwrap();
         for (i, tr) in traces.iter_mut().enumerate() {
             tr.extend(out.obs[i * d..(i + 1) * d].iter().map(|x| x.to_bits()));
-            tr.push(out.rew[i].to_bits());
-            tr.push((out.term[i] || out.trunc[i]) as u64);
+            tr.push(out.reward[i].to_bits());
+            tr.push((out.terminated[i] || out.truncated[i]) as u64);
         }
     }
     traces
@@ -153,9 +113,9 @@ fn reset_mask_resets_only_selected_sub_envs() {
     let cfg = EnvConfig::default();
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, 4, 1, 0, Autoreset::Disabled).unwrap();
-    let mut out = Out::new(4, d);
+    let mut out = OwnedBuffers::for_env(&b, true);
     b.reset(Some(&[1, 2, 3, 4]), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-    b.step(Actions::Engage(&[0; 4]), out.bufs()).unwrap();
+    b.step(Actions::Engage(&[0; 4]), out.buffers()).unwrap();
     let before = out.obs.clone();
     b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), ResetFaults::Sample, None, &mut out.obs).unwrap();
     assert_eq!(before[..d], out.obs[..d]);
@@ -171,35 +131,34 @@ fn bad_batches_are_errors() {
     assert!(BatchEnv::new(cfg, 0, 1, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_envs"));
     assert!(BatchEnv::new(cfg, 2, 0, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_threads"));
     let mut b = BatchEnv::new(cfg, 3, 1, 0, Autoreset::NextStep).unwrap();
-    let mut out = Out::new(3, cfg.role.obs_dim());
-    let e = b.step(Actions::Engage(&[0, 2, 0]), out.bufs()).unwrap_err();
+    let mut out = OwnedBuffers::for_env(&b, true);
+    let e = b.step(Actions::Engage(&[0, 2, 0]), out.buffers()).unwrap_err();
     assert!(e.to_string().contains("actions[1]"), "{e}");
-    let e = b.step(Actions::Engage(&[0, 1]), out.bufs()).unwrap_err();
+    let e = b.step(Actions::Engage(&[0, 1]), out.buffers()).unwrap_err();
     assert!(e.to_string().contains("actions"), "{e}");
-    let e = b.step(Actions::Correction(&[0.0; 9]), out.bufs()).unwrap_err();
+    let e = b.step(Actions::Correction(&[0.0; 9]), out.buffers()).unwrap_err();
     assert!(e.to_string().contains("integers"), "{e}");
     let e = b.reset(Some(&[1, 2]), None, ResetFaults::Sample, None, &mut out.obs).unwrap_err();
     assert!(e.to_string().contains("seeds"), "{e}");
     let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
     let mut b = BatchEnv::new(cfg, 2, 1, 0, Autoreset::NextStep).unwrap();
-    let mut out = Out::new(2, cfg.role.obs_dim());
-    let e = b.step(Actions::Correction(&[0.0, 0.0, 0.0, 0.0, f64::NAN, 0.0]), out.bufs()).unwrap_err();
+    let mut out = OwnedBuffers::for_env(&b, true);
+    let e = b.step(Actions::Correction(&[0.0, 0.0, 0.0, 0.0, f64::NAN, 0.0]), out.buffers()).unwrap_err();
     assert!(e.to_string().contains("actions[1, 1]"), "{e}");
 }
 
 #[test]
 fn a_worker_panic_poisons_until_reset() {
     let cfg = EnvConfig::default();
-    let d = cfg.role.obs_dim();
     for threads in [1, 2] {
         let mut b = BatchEnv::new(cfg, 64, threads, 0, Autoreset::NextStep).unwrap();
-        let mut out = Out::new(64, d);
+        let mut out = OwnedBuffers::for_env(&b, true);
         b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
         b.debug_panic_next_step(63);
-        let e = b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap_err();
+        let e = b.step(Actions::Engage(&[0; 64]), out.buffers()).unwrap_err();
         assert!(e.to_string().contains("must be reset"), "{e}");
-        assert!(b.step(Actions::Engage(&[0; 64]), out.bufs()).is_err());
+        assert!(b.step(Actions::Engage(&[0; 64]), out.buffers()).is_err());
         b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-        b.step(Actions::Engage(&[0; 64]), out.bufs()).unwrap();
+        b.step(Actions::Engage(&[0; 64]), out.buffers()).unwrap();
     }
 }

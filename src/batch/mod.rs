@@ -115,6 +115,59 @@ pub struct Buffers<'a> {
     pub truth: Option<&'a mut [f64]>,
 }
 
+/// Owned output buffers for Rust callers of [`BatchEnv::step`] (the Python env
+/// passes NumPy arrays instead).
+#[derive(Clone, Debug, Default)]
+pub struct OwnedBuffers {
+    /// `N x obs_dim` observations.
+    pub obs: Vec<f64>,
+    /// `N` rewards.
+    pub reward: Vec<f64>,
+    /// `N` terminated flags.
+    pub terminated: Vec<bool>,
+    /// `N` truncated flags.
+    pub truncated: Vec<bool>,
+    /// `N x TERMS_DIM` reward terms.
+    pub terms: Vec<f64>,
+    /// `N` reset flags.
+    pub reset: Vec<bool>,
+    /// `N x obs_dim` final observations.
+    pub final_obs: Vec<f64>,
+    /// `N x TRUTH_DIM` ground truth (empty when not requested).
+    pub truth: Vec<f64>,
+}
+
+impl OwnedBuffers {
+    /// Zeroed buffers for `env`, with a ground-truth buffer when `truth` is set.
+    pub fn for_env(env: &BatchEnv, truth: bool) -> Self {
+        let (n, d) = (env.len(), env.obs_dim());
+        Self {
+            obs: vec![0.0; n * d],
+            reward: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            terms: vec![0.0; n * TERMS_DIM],
+            reset: vec![false; n],
+            final_obs: vec![0.0; n * d],
+            truth: if truth { vec![0.0; n * TRUTH_DIM] } else { Vec::new() },
+        }
+    }
+
+    /// Borrow as the [`Buffers`] that [`BatchEnv::step`] writes into.
+    pub fn buffers(&mut self) -> Buffers<'_> {
+        Buffers {
+            obs: &mut self.obs,
+            reward: &mut self.reward,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+            terms: &mut self.terms,
+            reset: &mut self.reset,
+            final_obs: &mut self.final_obs,
+            truth: if self.truth.is_empty() { None } else { Some(&mut self.truth) },
+        }
+    }
+}
+
 struct Slot {
     env: Env,
     last: PeriodReport,
