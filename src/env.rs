@@ -215,6 +215,9 @@ pub struct Env {
     cfg: Arc<EnvConfig>,
     sim_cfg: Arc<SimConfig>,
     sim: Sim,
+    /// The last period's report (after a reset: the initial residuals); the peak
+    /// entries of the observation come from it.
+    last: PeriodReport,
     rng: EnvRng,
     episode_steps: u64,
 }
@@ -227,7 +230,9 @@ impl Env {
         let scenario = cfg.sampler.sample(&mut rng, None);
         let sim_cfg = Arc::new(cfg.sim);
         let sim = Sim::with_config(Arc::clone(&sim_cfg), scenario, &mut rng)?;
-        Ok(Self { cfg: Arc::new(cfg), sim_cfg, sim, rng, episode_steps: 0 })
+        let mut env = Self { cfg: Arc::new(cfg), sim_cfg, sim, last: PeriodReport::default(), rng, episode_steps: 0 };
+        env.last = env.initial_report();
+        Ok(env)
     }
 
     /// Start a new episode. `seed` reseeds the RNG (otherwise its stream continues).
@@ -266,6 +271,7 @@ impl Env {
     /// drives the measurement noise).
     pub fn reset_to(&mut self, scenario: Scenario) -> Result<()> {
         self.sim = Sim::with_config(Arc::clone(&self.sim_cfg), scenario, &mut self.rng)?;
+        self.last = self.initial_report();
         self.episode_steps = 0;
         Ok(())
     }
@@ -289,6 +295,7 @@ impl Env {
         let t_start = self.sim.time();
         let onset = self.sim.scenario().faults.first_onset();
         let report = self.sim.step_period(&cmd, &mut self.rng);
+        self.last = report;
         self.episode_steps += 1;
         let rw = &self.cfg.reward;
         let cost: f64 = (0..3).map(|j| report.track_sq[j] / (rw.tracking_tol[j] * rw.tracking_tol[j])).sum();
@@ -310,8 +317,8 @@ impl Env {
 
     /// Write the observation (length [`Role::obs_dim`]) into `out`. Entries are
     /// clipped to `±OBS_BOUND` so that they always lie in the observation space.
-    pub fn write_obs(&self, out: &mut [f64], last: &PeriodReport) {
-        self.write_obs_raw(out, last);
+    pub fn write_obs(&self, out: &mut [f64]) {
+        self.write_obs_raw(out, &self.last);
         for x in out.iter_mut() {
             *x = x.clamp(-OBS_BOUND, OBS_BOUND);
         }
@@ -351,8 +358,13 @@ impl Env {
         }
     }
 
-    /// The initial-period report used for the observation right after a reset.
-    pub fn reset_report(&self) -> PeriodReport {
+    /// The report of the last period (after a reset: the initial residuals).
+    pub fn last_report(&self) -> &PeriodReport {
+        &self.last
+    }
+
+    /// The report standing for the period before the first step of an episode.
+    fn initial_report(&self) -> PeriodReport {
         let s = &self.sim;
         let mut r = PeriodReport::default();
         for j in 0..3 {

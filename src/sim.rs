@@ -106,7 +106,7 @@ impl Termination {
 }
 
 /// What happened during one control period.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PeriodReport {
     /// Mean over the period of the squared true position error per joint.
     pub track_sq: Vector3<f64>,

@@ -24,15 +24,15 @@ fn run_single(cfg: EnvConfig, seed: u64, i: usize, steps: usize, max_steps: u64,
         let (rew, done) = if pending && mode == Autoreset::NextStep {
             env.reset(None, None, None).unwrap();
             pending = false;
-            env.write_obs(&mut obs, &env.reset_report());
+            env.write_obs(&mut obs);
             (0.0, false)
         } else {
             let out = env.step(action(cfg.role, i, t));
-            env.write_obs(&mut obs, &out.report);
+            env.write_obs(&mut obs);
             let done = out.termination.is_some() || env.episode_steps() >= max_steps;
             if done && mode == Autoreset::SameStep {
                 env.reset(None, None, None).unwrap();
-                env.write_obs(&mut obs, &env.reset_report());
+                env.write_obs(&mut obs);
             } else if done {
                 pending = true;
             }

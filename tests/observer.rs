@@ -148,10 +148,10 @@ fn state_roundtrip_continues_bit_identically() {
         let act = scara_fault::Action::Engage(i > 20);
         let ra = a.step(act);
         let rb = b.step(act);
-        let rc = c.step(act);
-        a.write_obs(&mut oa, &ra.report);
-        b.write_obs(&mut ob, &rb.report);
-        c.write_obs(&mut oc, &rc.report);
+        c.step(act);
+        a.write_obs(&mut oa);
+        b.write_obs(&mut ob);
+        c.write_obs(&mut oc);
         assert_eq!(oa.map(f64::to_bits), ob.map(f64::to_bits));
         assert_eq!(oa.map(f64::to_bits), oc.map(f64::to_bits));
         assert_eq!(ra.reward.total().to_bits(), rb.reward.total().to_bits());
@@ -166,8 +166,8 @@ fn same_seed_same_rollout_different_seed_different() {
         let mut out = Vec::new();
         let mut o = [0.0; 22];
         for _ in 0..300 {
-            let r = e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0)));
-            e.write_obs(&mut o, &r.report);
+            e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0)));
+            e.write_obs(&mut o);
             out.extend(o.iter().map(|x| x.to_bits()));
         }
         out

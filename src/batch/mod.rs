@@ -12,7 +12,6 @@ pub use pool::Pool;
 use crate::env::{Action, Env, EnvConfig, Role};
 use crate::error::{Error, Result};
 use crate::faults::FaultSet;
-use crate::sim::PeriodReport;
 
 /// What happens to a sub-env whose episode ended (Gymnasium's `AutoresetMode`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -170,7 +169,6 @@ impl OwnedBuffers {
 
 struct Slot {
     env: Env,
-    last: PeriodReport,
     needs_reset: bool,
 }
 
@@ -210,7 +208,7 @@ fn nan_or(t: Option<f64>) -> f64 {
     t.unwrap_or(f64::NAN)
 }
 
-fn write_truth(env: &Env, last: &PeriodReport, row: &mut [f64]) {
+fn write_truth(env: &Env, row: &mut [f64]) {
     let s = env.sim();
     let onset = s.scenario().faults.first_onset();
     let (engaged, engage_time) = s.engaged();
@@ -223,7 +221,7 @@ fn write_truth(env: &Env, last: &PeriodReport, row: &mut [f64]) {
     row[6..9].copy_from_slice(s.true_fault_torque().as_slice());
     row[9..12].copy_from_slice(s.estimated_fault_torque().as_slice());
     row[12] = if s.termination().is_some() { 1.0 } else { 0.0 };
-    row[13..16].copy_from_slice(last.track_sq.as_slice());
+    row[13..16].copy_from_slice(env.last_report().track_sq.as_slice());
     let engaged = s.engaged_joints();
     let faulty = s.scenario().faults.onset_mask(f64::INFINITY);
     for j in 0..3 {
@@ -255,7 +253,7 @@ impl BatchEnv {
         let proto = Env::new(cfg)?;
         let mut slots = Vec::with_capacity(num_envs);
         for _ in 0..num_envs {
-            slots.push(Slot { env: proto.clone(), last: PeriodReport::default(), needs_reset: false });
+            slots.push(Slot { env: proto.clone(), needs_reset: false });
         }
         let threads = num_threads.min(num_envs);
         Ok(Self {
@@ -341,9 +339,7 @@ impl BatchEnv {
             };
             slot.env.reset(seeds.map(|s| s[i]), f, healthy)?;
             slot.needs_reset = false;
-            slot.last = PeriodReport::default();
-            let rep = slot.env.reset_report();
-            slot.env.write_obs(&mut obs[i * d..(i + 1) * d], &rep);
+            slot.env.write_obs(&mut obs[i * d..(i + 1) * d]);
         }
         if mask.is_none() {
             self.poisoned = None;
@@ -355,7 +351,7 @@ impl BatchEnv {
     pub fn truth(&self, truth: &mut [f64]) -> Result<()> {
         check_len("truth", Some(truth.len()), self.len() * TRUTH_DIM)?;
         for (slot, row) in self.slots.iter().zip(truth.chunks_exact_mut(TRUTH_DIM)) {
-            write_truth(&slot.env, &slot.last, row);
+            write_truth(&slot.env, row);
         }
         Ok(())
     }
@@ -443,7 +439,7 @@ impl BatchEnv {
                     },
                 );
                 if let Some(t) = truth.as_deref_mut() {
-                    write_truth(&slots[k].env, &slots[k].last, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
+                    write_truth(&slots[k].env, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
                 }
             }
         };
@@ -542,8 +538,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         // Sampling a fresh scenario cannot fail: the config was validated at construction.
         let _ = slot.env.reset(None, None, None);
         slot.needs_reset = false;
-        slot.last = PeriodReport::default();
-        slot.env.write_obs(row.obs, &slot.env.reset_report());
+        slot.env.write_obs(row.obs);
         *row.reward = 0.0;
         *row.terminated = false;
         *row.truncated = false;
@@ -552,10 +547,9 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         return;
     }
     let out = slot.env.step(action);
-    slot.last = out.report;
     let terminated = out.termination.is_some();
     let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
-    slot.env.write_obs(row.obs, &out.report);
+    slot.env.write_obs(row.obs);
     *row.reward = out.reward.total();
     *row.terminated = terminated;
     *row.truncated = truncated;
@@ -566,7 +560,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
             Autoreset::SameStep => {
                 row.final_obs.copy_from_slice(row.obs);
                 let _ = slot.env.reset(None, None, None);
-                slot.env.write_obs(row.obs, &slot.env.reset_report());
+                slot.env.write_obs(row.obs);
                 *row.reset = true;
             }
             Autoreset::NextStep | Autoreset::Disabled => slot.needs_reset = true,

@@ -7,9 +7,7 @@ use pyo3::types::{PyBytes, PyDict, PyList};
 
 use super::convert::{boolean, count, float, pair, parse_faults, scalar_or_vec3, string, vec3};
 use super::to_py_err;
-use crate::{
-    Action, Env, EnvConfig, FaultKind, PeriodReport, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind,
-};
+use crate::{Action, Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
 
 /// Keyword arguments accepted by `CoreEnv(**config)`.
 pub const CONFIG_KEYS: &[&str] = &[
@@ -179,14 +177,13 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
 #[pyclass(module = "scara_fault._core")]
 pub struct CoreEnv {
     env: Env,
-    last: PeriodReport,
     outcome: StepOutcome,
 }
 
-fn obs_array<'py>(py: Python<'py>, env: &Env, last: &PeriodReport) -> Bound<'py, PyArray1<f64>> {
+fn obs_array<'py>(py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
     let n = env.config().role.obs_dim();
     let mut buf = [0.0f64; 32];
-    env.write_obs(&mut buf[..n], last);
+    env.write_obs(&mut buf[..n]);
     PyArray1::from_slice(py, &buf[..n])
 }
 
@@ -197,8 +194,7 @@ impl CoreEnv {
     fn new(config: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
         let cfg = build_config(config)?;
         let env = Env::new(cfg).map_err(to_py_err)?;
-        let last = env.reset_report();
-        Ok(Self { env, last, outcome: StepOutcome::default() })
+        Ok(Self { env, outcome: StepOutcome::default() })
     }
 
     /// Observation length.
@@ -246,9 +242,8 @@ impl CoreEnv {
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let set = faults.map(parse_faults).transpose()?;
         self.env.reset(seed, set, healthy).map_err(to_py_err)?;
-        self.last = self.env.reset_report();
         self.outcome = StepOutcome::default();
-        Ok(obs_array(py, &self.env, &self.last))
+        Ok(obs_array(py, &self.env))
     }
 
     /// Supervisor step: returns `(obs, reward, terminated)`.
@@ -354,7 +349,7 @@ impl CoreEnv {
         d.set_item("qd_ref", arr(&vr))?;
         d.set_item("position_error", arr(&(s.state().q - qr)))?;
         d.set_item("velocity_error", arr(&(s.state().qd - vr)))?;
-        d.set_item("tracking_sq", arr(&self.last.track_sq))?;
+        d.set_item("tracking_sq", arr(&self.env.last_report().track_sq))?;
         d.set_item("termination_reason", s.termination().map(|t| t.name()))?;
         Ok(d)
     }
@@ -370,50 +365,22 @@ impl CoreEnv {
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
         let ctor = slf.get_type().getattr("_from_state")?;
-        let env = slf.borrow();
-        let mut blob = env.env.to_bytes();
-        blob.extend_from_slice(&report_bytes(&env.last));
+        let blob = slf.borrow().env.to_bytes();
         Ok((ctor, (PyBytes::new(py, &blob),)))
     }
 
     /// Rebuild from `__reduce__`'s bytes.
     #[staticmethod]
     fn _from_state(state: &[u8]) -> PyResult<Self> {
-        const TAIL: usize = 9 * 8;
-        if state.len() < TAIL {
-            return Err(PyValueError::new_err("state is too short to be a CoreEnv state"));
-        }
-        let (head, tail) = state.split_at(state.len() - TAIL);
-        let env = Env::from_bytes(head).map_err(to_py_err)?;
-        let mut v = [0.0f64; 9];
-        for (i, c) in tail.chunks_exact(8).enumerate() {
-            v[i] = f64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
-        }
-        let mut last = PeriodReport::default();
-        for j in 0..3 {
-            last.track_sq[j] = v[j];
-            last.peak_residual[j] = v[3 + j];
-            last.peak_ratio[j] = v[6 + j];
-        }
-        Ok(Self { env, last, outcome: StepOutcome::default() })
+        let env = Env::from_bytes(state).map_err(to_py_err)?;
+        Ok(Self { env, outcome: StepOutcome::default() })
     }
-}
-
-fn report_bytes(r: &PeriodReport) -> Vec<u8> {
-    let mut out = Vec::with_capacity(72);
-    for v in [&r.track_sq, &r.peak_residual, &r.peak_ratio] {
-        for x in v.iter() {
-            out.extend_from_slice(&x.to_le_bytes());
-        }
-    }
-    out
 }
 
 impl CoreEnv {
     fn apply<'py>(&mut self, py: Python<'py>, action: Action) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
         let out = self.env.step(action);
-        self.last = out.report;
         self.outcome = out;
-        Ok((obs_array(py, &self.env, &self.last), out.reward.total(), out.termination.is_some()))
+        Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
     }
 }
