@@ -9,7 +9,8 @@ use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{non_negative, positive, Error, Result};
-use crate::faults::FaultSet;
+use crate::faults::{FaultClass, FaultSet};
+use crate::obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS};
 use crate::scenario::{SamplerConfig, Scenario};
 use crate::sim::{Command, PeriodReport, Sim, SimConfig, Termination};
 
@@ -67,14 +68,6 @@ impl Role {
 
 /// Bound on the magnitude of every observation entry.
 pub const OBS_BOUND: f64 = 1e6;
-
-/// Observation length in the supervisor role.
-pub const SUPERVISOR_OBS: usize = 19;
-/// Observation length in the controller role.
-pub const CONTROLLER_OBS: usize = 22;
-/// Observation length in the isolator role (the supervisor's, with the engaged flag
-/// per joint and the torque-space residual).
-pub const ISOLATOR_OBS: usize = 24;
 
 /// Reward weights. `Default`: tracking 1, tolerance (0.05 rad, 0.05 rad, 0.025 m),
 /// clip 10, false alarm 100, delay 10 per second, control 0.01.
@@ -327,34 +320,47 @@ impl Env {
     fn write_obs_raw(&self, out: &mut [f64], last: &PeriodReport) {
         let s = &self.sim;
         let (qr, vr, _) = s.reference_now();
-        let pos_err = s.q_measured() - qr;
-        let vel_err = s.qd_measured() - vr;
-        let put = |out: &mut [f64], at: usize, v: &Vector3<f64>| out[at..at + 3].copy_from_slice(v.as_slice());
-        put(out, 0, s.residual());
-        put(out, 3, s.adaptive_threshold());
-        put(out, 6, &pos_err);
-        put(out, 9, &vel_err);
-        match self.cfg.role {
-            Role::Supervisor => {
-                put(out, 12, &last.peak_residual);
-                put(out, 15, &last.peak_ratio);
-                out[18] = if s.engaged().0 { 1.0 } else { 0.0 };
-            }
-            Role::Isolator => {
-                put(out, 12, &last.peak_residual);
-                put(out, 15, &last.peak_ratio);
-                let joints = s.engaged_joints();
-                for j in 0..3 {
-                    out[18 + j] = if joints[j] { 1.0 } else { 0.0 };
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        let mask = |m: [bool; 3]| nalgebra::Vector3::new(flag(m[0]), flag(m[1]), flag(m[2]));
+        let d = s.decision();
+        let mut at = 0;
+        for &field in obs_fields(self.cfg.role) {
+            let v: Vector3<f64> = match field {
+                ObsField::Residual => *s.residual(),
+                ObsField::Threshold => *s.adaptive_threshold(),
+                ObsField::PositionError => s.q_measured() - qr,
+                ObsField::VelocityError => s.qd_measured() - vr,
+                ObsField::KinematicResidual => *s.kinematic_residual(),
+                ObsField::KinematicThreshold => *s.kinematic_threshold(),
+                ObsField::TorqueResidual => *s.bank().torque_residual(),
+                ObsField::TorqueThreshold => *s.bank().torque_threshold(),
+                ObsField::PeakResidual => last.peak_residual,
+                ObsField::PeakRatio => last.peak_ratio,
+                ObsField::PeakTorqueRatio => last.peak_torque_ratio,
+                ObsField::PeakKinematicRatio => last.peak_kinematic_ratio,
+                ObsField::ExcludedJoints => mask(s.bank().excluded_joints()),
+                ObsField::IsolatedJoint => mask([0, 1, 2].map(|j| d.joint == Some(j))),
+                ObsField::IsolatedCategory => mask(
+                    [FaultClass::Actuator, FaultClass::Component, FaultClass::Sensor]
+                        .map(|c| d.joint.is_some() && d.category == Some(c)),
+                ),
+                ObsField::EngagedJoints => mask(s.engaged_joints()),
+                ObsField::HEstimate => s.observer().h,
+                ObsField::FHat => *s.f_hat(),
+                ObsField::NominalTorque => *s.nominal_torque_now(),
+                ObsField::Engaged => {
+                    out[at] = flag(s.engaged().0);
+                    at += 1;
+                    continue;
                 }
-                put(out, 21, &s.torque_residual());
-            }
-            Role::Controller => {
-                put(out, 12, &s.observer().h);
-                put(out, 15, s.f_hat());
-                put(out, 18, s.nominal_torque_now());
-                out[21] = if s.observer().adapting { 1.0 } else { 0.0 };
-            }
+                ObsField::Adapting => {
+                    out[at] = flag(s.observer().adapting);
+                    at += 1;
+                    continue;
+                }
+            };
+            out[at..at + 3].copy_from_slice(v.as_slice());
+            at += 3;
         }
     }
 
@@ -370,6 +376,8 @@ impl Env {
         for j in 0..3 {
             r.peak_residual[j] = s.residual()[j].abs();
             r.peak_ratio[j] = r.peak_residual[j] / s.adaptive_threshold()[j];
+            r.peak_torque_ratio[j] = s.bank().torque_residual()[j].abs() / s.bank().torque_threshold()[j];
+            r.peak_kinematic_ratio[j] = s.kinematic_residual()[j].abs() / s.kinematic_threshold()[j];
         }
         r
     }

@@ -51,6 +51,15 @@ pub enum FaultClass {
     Sensor,
 }
 
+/// The snake_case name of a fault class (`"component"`, `"actuator"`, `"sensor"`).
+pub fn class_name(c: FaultClass) -> &'static str {
+    match c {
+        FaultClass::Component => "component",
+        FaultClass::Actuator => "actuator",
+        FaultClass::Sensor => "sensor",
+    }
+}
+
 macro_rules! fault_kinds {
     ($($variant:ident => $name:literal, $class:ident, $lo:expr, $hi:expr;)*) => {
         /// The kind of a fault. Names (for Python and for scenarios) are snake_case.

@@ -30,11 +30,14 @@ mod control;
 mod env;
 mod error;
 mod faults;
+mod isolation;
+mod obs;
 mod observer;
 mod plant;
 mod reference;
 mod scenario;
 mod sim;
+mod threshold;
 
 #[cfg(feature = "python")]
 mod bindings;
@@ -44,16 +47,19 @@ pub use batch::{
 };
 pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};
-pub use env::{
-    Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, CONTROLLER_OBS, ISOLATOR_OBS,
-    OBS_BOUND, SUPERVISOR_OBS,
-};
+pub use env::{Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, OBS_BOUND};
 pub use error::{Error, Result};
 pub use faults::{
-    smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
+    class_name, smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
 };
-pub use observer::{AdaptiveThreshold, Basis, Observer, ObserverConfig, ThresholdConfig, ThresholdKind, MAX_CENTRES};
+pub use isolation::{BankInput, Decision, IsolationBank, FIT_DELAY, FIT_MEMORY, SETTLE_TIME};
+pub use obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS};
+pub use observer::{Basis, Observer, ObserverConfig, MAX_CENTRES};
 pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
 pub use reference::{Reference, WAYPOINTS};
 pub use scenario::{Preset, SamplerConfig, Scenario, Uncertainty, UncertaintyBounds};
 pub use sim::{Alarm, Command, PeriodReport, Sim, SimConfig, Termination};
+pub use threshold::{
+    base_params, kinematic_noise_std, plant_box, velocity_noise_std, AdaptiveThreshold, KinematicObserver, ModelBound,
+    ThresholdConfig, ThresholdKind,
+};

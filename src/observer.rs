@@ -36,9 +36,11 @@ pub struct ObserverConfig {
     pub gamma: Vector3<f64>,
     /// Adaptation gain `Γ` of `H`. Default 50 (DESIGN.md starts from 2; with the networks adapting too, 2 leaves H far from the fault after 20 s).
     pub gain_h: f64,
-    /// Adaptation gain `Ψ` of the position-network weights `L`. Default 20.
+    /// Adaptation gain `Ψ` of the position-network weights `L`. Default 60 (DESIGN.md
+    /// starts from 20; with only the networks adapting on a diagnosed component fault,
+    /// 20 leaves the prismatic joint's faults under-compensated).
     pub gain_l: f64,
-    /// Adaptation gain `Y` of the velocity-network weights `S`. Default 20.
+    /// Adaptation gain `Y` of the velocity-network weights `S`. Default 60.
     pub gain_s: f64,
     /// Projection interval of `H`. Default `[-0.95, 0.9]` (so `1 - H >= 0.1`).
     pub h_bounds: [f64; 2],
@@ -58,8 +60,8 @@ impl Default for ObserverConfig {
             width: 1.0,
             gamma: Vector3::repeat(20.0),
             gain_h: 50.0,
-            gain_l: 20.0,
-            gain_s: 20.0,
+            gain_l: 60.0,
+            gain_s: 60.0,
             h_bounds: [-0.95, 0.9],
             w_max: 50.0,
             dead_zone: 0.0,
@@ -120,9 +122,11 @@ pub struct Observer {
     rbf_z: [Grid; 3],
     /// Whether the adaptive laws run (approximation stage).
     pub adapting: bool,
-    /// Joints whose fault parameters adapt (all by default; an isolating supervisor
-    /// names a subset).
-    pub mask: [bool; 3],
+    /// Joints whose actuator-fault estimate `H_j` adapts (all by default; the
+    /// diagnosis narrows it to the isolated class).
+    pub mask_h: [bool; 3],
+    /// Joints whose network weights (component-fault estimate) adapt.
+    pub mask_w: [bool; 3],
 }
 
 impl Observer {
@@ -140,7 +144,8 @@ impl Observer {
             rbf_q,
             rbf_z,
             adapting: false,
-            mask: [true; 3],
+            mask_h: [true; 3],
+            mask_w: [true; 3],
         }
     }
 
@@ -215,10 +220,12 @@ impl Observer {
         let w = self.cfg.w_max;
         let k = self.cfg.centres;
         for j in 0..3 {
-            if !self.mask[j] {
+            if self.mask_h[j] {
+                self.h[j] = (self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j]).clamp(hmin, hmax);
+            }
+            if !self.mask_w[j] {
                 continue;
             }
-            self.h[j] = (self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j]).clamp(hmin, hmax);
             let gl = dt * self.cfg.gain_l * me[j];
             let gs = dt * self.cfg.gain_s * me[j];
             for i in 0..k {
@@ -226,6 +233,22 @@ impl Observer {
                 self.s[j][i] = (self.s[j][i] + gs * basis.z[j][i]).clamp(-w, w);
             }
         }
+    }
+}
+
+impl Observer {
+    /// Stop adapting `H_j` and forget it (the diagnosis says joint `j` has no
+    /// actuator fault).
+    pub fn drop_h(&mut self, j: usize) {
+        self.mask_h[j] = false;
+        self.h[j] = 0.0;
+    }
+
+    /// Stop adapting joint `j`'s network weights and forget them.
+    pub fn drop_weights(&mut self, j: usize) {
+        self.mask_w[j] = false;
+        self.l[j] = [0.0; MAX_CENTRES];
+        self.s[j] = [0.0; MAX_CENTRES];
     }
 }
 
@@ -272,133 +295,5 @@ impl Grid {
                 *o = (-d * d * self.w).exp();
             }
         }
-    }
-}
-
-/// Which threshold raises the kernel's alarm.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum ThresholdKind {
-    /// A constant per-joint threshold on `|e0_j|`.
-    Fixed,
-    /// The adaptive threshold of `DESIGN.md` section 4.
-    Adaptive,
-}
-
-impl ThresholdKind {
-    /// Parse `"fixed"` or `"adaptive"`.
-    pub fn from_name(name: &str) -> Result<Self> {
-        match name {
-            "fixed" => Ok(Self::Fixed),
-            "adaptive" => Ok(Self::Adaptive),
-            _ => Err(Error::Unknown { what: "threshold", given: name.into(), expected: "adaptive, fixed".into() }),
-        }
-    }
-}
-
-/// Detection thresholds. `Default`: fixed 0.02 rad/s, adaptive with rho = 0.05,
-/// safety factor 0.5, noise factor 4 and floor 0.005.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ThresholdConfig {
-    /// Which threshold raises the kernel's alarm.
-    pub kind: ThresholdKind,
-    /// Fixed threshold per joint (rad/s, rad/s, m/s).
-    pub fixed: Vector3<f64>,
-    /// Initial value `rho` of the adaptive threshold (bound on the initial residual).
-    pub rho: f64,
-    /// Factor on the modelling-uncertainty bound `eta_bar`.
-    pub safety: f64,
-    /// Multiple of the velocity-noise standard deviation added to the threshold.
-    pub noise_sigmas: f64,
-    /// Constant floor added to the adaptive threshold (rad/s).
-    pub floor: f64,
-}
-
-impl Default for ThresholdConfig {
-    fn default() -> Self {
-        Self {
-            kind: ThresholdKind::Adaptive,
-            fixed: Vector3::repeat(0.02),
-            rho: 0.05,
-            safety: 0.5,
-            noise_sigmas: 4.0,
-            floor: 0.005,
-        }
-    }
-}
-
-impl ThresholdConfig {
-    /// Check every field.
-    pub fn validate(&self) -> Result<()> {
-        for j in 0..3 {
-            positive(&format!("fixed_threshold[{j}]"), self.fixed[j])?;
-        }
-        non_negative("threshold_rho", self.rho)?;
-        non_negative("threshold_safety", self.safety)?;
-        non_negative("threshold_noise_sigmas", self.noise_sigmas)?;
-        non_negative("threshold_floor", self.floor)
-    }
-}
-
-/// The adaptive threshold `e0_bar_j(t) = ∫ exp(-gamma_j (t - s)) eta_bar_j(s) ds +
-/// rho exp(-gamma_j t)`, computed as an exactly discretised first-order filter, times
-/// the safety factor, plus a noise term and a floor.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct AdaptiveThreshold {
-    filt: Vector3<f64>,
-    decay: Vector3<f64>,
-    gain: Vector3<f64>,
-    safety: f64,
-    offset: Vector3<f64>,
-}
-
-impl AdaptiveThreshold {
-    /// Start at `rho` for observer gains `gamma`, step `dt`, the given config and bounds.
-    pub fn new(cfg: &ThresholdConfig, b: &crate::scenario::UncertaintyBounds, gamma: &Vector3<f64>, dt: f64) -> Self {
-        let mut decay = Vector3::zeros();
-        let mut gain = Vector3::zeros();
-        let mut offset = Vector3::zeros();
-        for j in 0..3 {
-            decay[j] = (-gamma[j] * dt).exp();
-            gain[j] = (1.0 - decay[j]) / gamma[j];
-            // Velocity noise enters e0 directly and, filtered, through the injection term.
-            offset[j] = cfg.noise_sigmas * b.noise_qd[j] * (1.0 + (0.5 * gamma[j] * dt).sqrt()) + cfg.floor;
-        }
-        Self { filt: Vector3::repeat(cfg.rho), decay, gain, safety: cfg.safety, offset }
-    }
-
-    /// The bound `eta_bar` on the effect of modelling uncertainty on each joint's
-    /// velocity equation, from the nominal terms, the held torque and the measured speed.
-    #[inline]
-    pub fn eta_bar(
-        terms: &Terms,
-        tau: &Vector3<f64>,
-        qd: &Vector3<f64>,
-        b: &crate::scenario::UncertaintyBounds,
-    ) -> Vector3<f64> {
-        // True M = M_n (I + D), |D| <= d: M_t⁻¹ - M_n⁻¹ ≈ -D M_n⁻¹, so the acceleration
-        // error is bounded by d'|a_n| per block plus |M⁻¹|(d |V + G| + friction + disturbance).
-        let d = b.model_rel;
-        let dp = d / (1.0 - d).max(0.05);
-        let bias = terms.bias();
-        let a_n = terms.solve(&(tau - bias));
-        let blk = a_n[0].abs().max(a_n[1].abs());
-        let mut torque = Vector3::zeros();
-        for j in 0..3 {
-            torque[j] = d * bias[j].abs() + b.viscous[j] * qd[j].abs() + b.coulomb[j] + b.disturbance[j];
-        }
-        let acc = terms.abs_solve(&torque) * (1.0 + dp);
-        Vector3::new(dp * blk + acc[0], dp * blk + acc[1], dp * a_n[2].abs() + acc[2])
-    }
-
-    /// Advance one step with input `eta`.
-    #[inline]
-    pub fn update(&mut self, eta: &Vector3<f64>) {
-        self.filt = self.decay.component_mul(&self.filt) + self.gain.component_mul(eta);
-    }
-
-    /// The threshold value.
-    #[inline]
-    pub fn value(&self) -> Vector3<f64> {
-        self.filt * self.safety + self.offset
     }
 }

@@ -63,6 +63,12 @@ pub struct Terms {
     pub v: Vector3<f64>,
     /// `G(q)`.
     pub g: Vector3<f64>,
+    /// `sin q2` at the state the terms were evaluated at.
+    pub s2: f64,
+    /// `cos q2` at the state the terms were evaluated at.
+    pub c2: f64,
+    /// `θb = l1 l2 (m2/2 + m3)`: `dM11/dq2 = -2 θb sin q2`, `dM12/dq2 = -θb sin q2`.
+    pub k: f64,
     inv_det: f64,
 }
 
@@ -81,6 +87,13 @@ impl Terms {
     #[inline]
     pub fn mul(&self, x: &Vector3<f64>) -> Vector3<f64> {
         Vector3::new(self.m11 * x[0] + self.m12 * x[1], self.m12 * x[0] + self.m22 * x[1], self.m33 * x[2])
+    }
+
+    /// `(dM/dt) x` for joint-2 speed `qd2`.
+    #[inline]
+    pub fn mdot_mul(&self, qd2: f64, x: &Vector3<f64>) -> Vector3<f64> {
+        let r = -self.k * self.s2 * qd2;
+        Vector3::new(r * (2.0 * x[0] + x[1]), r * x[0], 0.0)
     }
 
     /// `V + G`.
@@ -133,7 +146,7 @@ impl ArmParams {
         let h = k * s2;
         let v = Vector3::new(-h * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], 0.0);
         let g = Vector3::new(0.0, 0.0, -self.m3 * self.g);
-        Terms { m11, m12, m22, m33: self.m3, v, g, inv_det: 1.0 / (m11 * m22 - m12 * m12) }
+        Terms { m11, m12, m22, m33: self.m3, v, g, s2, c2, k, inv_det: 1.0 / (m11 * m22 - m12 * m12) }
     }
 
     /// The mass matrix `M(q)` (symmetric positive definite for all `q`).

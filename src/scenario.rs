@@ -11,6 +11,10 @@ use crate::faults::{smooth_sign, Fault, FaultKind, FaultSet, Profile, RegionVar,
 use crate::plant::ArmParams;
 use crate::reference::{Reference, WAYPOINTS};
 
+/// Fraction of the prismatic stroke kept clear of the end stops by sampled references
+/// and initial offsets (healthy episodes never touch a stop).
+pub const STOP_MARGIN: f64 = 0.05;
+
 /// The modelling uncertainty `mu` of the true plant: what the nominal model leaves out.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Uncertainty {
@@ -79,8 +83,12 @@ impl Uncertainty {
 /// not what it is.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct UncertaintyBounds {
-    /// Bound on the relative error of the nominal `M`, `V` and `G`.
-    pub model_rel: f64,
+    /// Relative bound on each true mass `m1`, `m2`, `m3` around the nominal one.
+    pub mass_rel: f64,
+    /// Relative bound on each true length `l1`, `l2` around the nominal one.
+    pub length_rel: f64,
+    /// Range `[lo, hi]` of the unmodelled payload added to `m3` (kg).
+    pub payload: [f64; 2],
     /// Bound on the unmodelled viscous friction coefficient per joint.
     pub viscous: Vector3<f64>,
     /// Bound on the unmodelled Coulomb friction per joint.
@@ -326,11 +334,10 @@ impl SamplerConfig {
     /// The uncertainty bounds implied by this distribution (what the adaptive threshold
     /// may assume).
     pub fn bounds(&self) -> UncertaintyBounds {
-        let m = 1.0 + self.mass_mismatch + self.payload.1 / (self.nominal.m3 * (1.0 - self.mass_mismatch));
-        let l = 1.0 + self.length_mismatch;
-        let model_rel = m * l * l - 1.0;
         UncertaintyBounds {
-            model_rel,
+            mass_rel: self.mass_mismatch,
+            length_rel: self.length_mismatch,
+            payload: [self.payload.0, self.payload.1],
             viscous: Vector3::repeat(self.viscous),
             coulomb: Vector3::repeat(self.coulomb),
             disturbance: Vector3::repeat(self.disturbance),
@@ -392,7 +399,10 @@ impl SamplerConfig {
         };
         // Keep the start inside the stroke.
         let (q0, _, _) = s.reference.eval(0.0);
-        s.initial_offset[2] = s.initial_offset[2].clamp(-q0[2], plant.l3 - q0[2]);
+        // Keep the start inside the stroke with a margin: an end-stop contact is a force
+        // no model here knows, outside the premise of the detection thresholds.
+        let margin = STOP_MARGIN * plant.l3;
+        s.initial_offset[2] = s.initial_offset[2].clamp(margin - q0[2], plant.l3 - margin - q0[2]);
         s
     }
 
@@ -404,7 +414,7 @@ impl SamplerConfig {
                 center: Vector3::new(
                     rng.random_range(-0.5..0.5),
                     rng.random_range(-1.0..1.0),
-                    rng.random_range(amp3..l3 - amp3),
+                    rng.random_range(amp3 + STOP_MARGIN * l3..l3 - amp3 - STOP_MARGIN * l3),
                 ),
                 amp: Vector3::new(rng.random_range(0.2..1.0), rng.random_range(0.2..0.8), amp3),
                 omega: Vector3::new(rng.random_range(0.5..2.0), rng.random_range(0.5..2.0), rng.random_range(0.5..3.0)),

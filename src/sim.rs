@@ -10,9 +10,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
-use crate::observer::{AdaptiveThreshold, Observer, ObserverConfig, ThresholdConfig, ThresholdKind};
+use crate::faults::FaultClass;
+use crate::isolation::{BankInput, Decision, IsolationBank};
+use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, State, Terms};
 use crate::scenario::Scenario;
+use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
 
 /// Settings of the simulation loop. `Default`: 1 ms physics steps, 10 per control
 /// period, and the defaults of the parts.
@@ -80,8 +83,9 @@ pub struct Command {
     /// Engage accommodation on every joint: start the adaptive laws and apply eq. 17.
     /// Latching: once engaged, a simulation stays engaged until reset.
     pub engage: bool,
-    /// Engage accommodation on the named joints only (an isolating supervisor); the
-    /// set only grows. Ignored when `engage` is set.
+    /// Engage accommodation on the named joints only (an isolating supervisor): the
+    /// named set replaces the previous one (it may shrink as the diagnosis narrows);
+    /// the first non-empty set marks the engagement time. Ignored when `engage` is set.
     pub engage_joints: [bool; 3],
     /// Start the adaptive laws (without eq. 17) when the kernel's alarm fires.
     pub adapt_on_alarm: bool,
@@ -114,6 +118,10 @@ pub struct PeriodReport {
     pub peak_residual: Vector3<f64>,
     /// Largest `|e0_j| / e0_bar_j` (adaptive threshold) during the period.
     pub peak_ratio: Vector3<f64>,
+    /// Largest `|ζ_j| / ζ_bound_j` (torque residual over its healthy bound) during the period.
+    pub peak_torque_ratio: Vector3<f64>,
+    /// Largest `|r_j| / r_bar_j` (kinematic residual over its threshold) during the period.
+    pub peak_kinematic_ratio: Vector3<f64>,
     /// Set when the simulation diverged during the period.
     pub termination: Option<Termination>,
 }
@@ -137,9 +145,15 @@ pub struct Sim {
     steps: u64,
     state: State,
     q_m: Vector3<f64>,
+    q_raw: Vector3<f64>,
     qd_m: Vector3<f64>,
     observer: Observer,
     threshold: AdaptiveThreshold,
+    kinematic: KinematicObserver,
+    bank: IsolationBank,
+    kin_thr: Vector3<f64>,
+    sensor_fix: [bool; 3],
+    engage_all: bool,
     reference: (Vector3<f64>, Vector3<f64>, Vector3<f64>),
     #[serde(skip, default = "placeholder_terms")]
     terms: Terms,
@@ -155,6 +169,8 @@ pub struct Sim {
     adapt_time: Option<f64>,
     alarm_fixed: Alarm,
     alarm_adaptive: Alarm,
+    alarm_kinematic: Alarm,
+    alarm_torque: Alarm,
     termination: Option<Termination>,
 }
 
@@ -178,7 +194,9 @@ impl Sim {
         let mut state = State { q: q0 + scenario.initial_offset, qd: v0 };
         apply_stops(&mut state, scenario.plant.l3);
         let observer = Observer::new(cfg.observer);
-        let threshold = AdaptiveThreshold::new(&cfg.threshold, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
+        let threshold =
+            AdaptiveThreshold::new(&cfg.threshold, &scenario.model, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
+        let kinematic = KinematicObserver::new(&cfg.threshold, &scenario.bounds, cfg.dt, &state.q);
         let mut sim = Self {
             cfg,
             scenario,
@@ -186,9 +204,15 @@ impl Sim {
             steps: 0,
             state,
             q_m: state.q,
+            q_raw: state.q,
             qd_m: state.qd,
             observer,
             threshold,
+            kinematic,
+            bank: IsolationBank::new(&state.qd),
+            kin_thr: Vector3::zeros(),
+            sensor_fix: [false; 3],
+            engage_all: false,
             reference: scenario.reference.eval(0.0),
             terms: placeholder_terms(),
             f_hat: Vector3::zeros(),
@@ -203,13 +227,18 @@ impl Sim {
             adapt_time: None,
             alarm_fixed: Alarm::default(),
             alarm_adaptive: Alarm::default(),
+            alarm_kinematic: Alarm::default(),
+            alarm_torque: Alarm::default(),
             termination: None,
         };
         sim.scenario.faults.clear_latches();
         sim.measure(rng);
         sim.observer.reset(sim.qd_m);
+        sim.kinematic = KinematicObserver::new(&sim.cfg.threshold, &sim.scenario.bounds, sim.cfg.dt, &sim.q_m);
+        sim.bank = IsolationBank::new(&sim.qd_m);
         sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
         sim.thr = sim.threshold.value();
+        sim.kin_thr = sim.kinematic.threshold();
         sim.tau0 = sim.nominal_torque();
         Ok(sim)
     }
@@ -219,8 +248,48 @@ impl Sim {
         let mut qd = self.state.qd;
         self.scenario.uncertainty.add_noise(&mut q, &mut qd, rng);
         self.scenario.faults.sense(self.t, &mut q, &mut qd, rng);
+        self.q_raw = q;
         self.q_m = q;
         self.qd_m = qd;
+    }
+
+    /// Replace the positions of distrusted sensors by the kinematic observer's dead
+    /// reckoning over the step that just ended (velocities `v0` -> current).
+    fn correct_sensors(&mut self, v0: &Vector3<f64>) {
+        for j in 0..3 {
+            if self.sensor_fix[j] {
+                self.q_m[j] = self.kinematic.estimate()[j] + 0.5 * self.cfg.dt * (v0[j] + self.qd_m[j]);
+            }
+        }
+    }
+
+    /// Narrow the adaptive laws to the diagnosed class: `H` for an actuator fault, the
+    /// networks for a component fault, neither (and dead reckoning of the position)
+    /// for a sensor fault; undecided classes keep both laws. Estimates of a law that
+    /// is switched off are forgotten (they absorbed a fault they do not describe).
+    fn apply_diagnosis(&mut self) {
+        let d = *self.bank.decision();
+        for j in 0..3 {
+            let on = if self.engage_all || !self.engaged {
+                d.joint.is_none_or(|dj| dj == j)
+            } else {
+                self.engaged_joints[j]
+            };
+            let cat = if d.joint == Some(j) { d.category } else { None };
+            let h_ok = on && matches!(cat, None | Some(FaultClass::Actuator));
+            let w_ok = on && matches!(cat, None | Some(FaultClass::Component));
+            if !h_ok && self.observer.mask_h[j] {
+                self.observer.drop_h(j);
+            }
+            if !w_ok && self.observer.mask_w[j] {
+                self.observer.drop_weights(j);
+            }
+            self.observer.mask_h[j] = h_ok;
+            self.observer.mask_w[j] = w_ok;
+            if on && cat == Some(FaultClass::Sensor) && self.engaged {
+                self.sensor_fix[j] = true;
+            }
+        }
     }
 
     fn nominal_torque(&self) -> Vector3<f64> {
@@ -235,18 +304,20 @@ impl Sim {
             return;
         }
         let dt = self.cfg.dt;
-        let want = if cmd.engage { [true; 3] } else { cmd.engage_joints };
-        if want.iter().zip(&self.engaged_joints).any(|(w, e)| *w && !*e) {
-            if !self.engaged {
-                self.engaged = true;
-                self.engage_time = Some(self.t);
-                self.observer.mask = [false; 3];
+        if cmd.engage {
+            if !self.engage_all {
+                self.engage_all = true;
+                self.engaged_joints = [true; 3];
+                self.engage_now();
             }
-            for (j, w) in want.iter().enumerate() {
-                self.engaged_joints[j] |= *w;
-                self.observer.mask[j] = self.engaged_joints[j];
+        } else if !self.engage_all && cmd.engage_joints != self.engaged_joints {
+            self.engaged_joints = cmd.engage_joints;
+            if cmd.engage_joints.iter().any(|&w| w) {
+                self.engage_now();
             }
-            self.start_adaptation();
+        }
+        if self.observer.adapting {
+            self.apply_diagnosis();
         }
         // Controller at the measured state.
         let tau0 = self.nominal_torque();
@@ -256,7 +327,9 @@ impl Sim {
         self.tau0 = tau0;
         self.tau = tau;
         let g0 = self.observer.model_accel(&self.terms, &tau, &self.f_hat);
-        let eta = AdaptiveThreshold::eta_bar(&self.terms, &tau, &self.qd_m, &self.scenario.bounds);
+        let bound = *self.threshold.bound();
+        let (w0, a0) = bound.torque_bound(&self.terms, &tau, &self.qd_m);
+        let eta0 = bound.eta_from_torque(&w0, &self.terms);
 
         // True plant over [t, t + dt] with the torque held.
         let t0 = self.t;
@@ -289,7 +362,9 @@ impl Sim {
 
         // Measure and update the observer (trapezoidal rule, torque held).
         let e_prev = self.e0;
+        let qd_prev = self.qd_m;
         self.measure(rng);
+        self.correct_sensors(&qd_prev);
         let terms1 = self.scenario.model.terms(&self.q_m, &self.qd_m);
         if self.observer.adapting {
             let basis = self.observer.basis(&self.q_m, &self.qd_m);
@@ -304,23 +379,66 @@ impl Sim {
             self.observer.integrate(dt, &g0, &g1, &e_prev);
             self.e0 = self.observer.v_hat - self.qd_m;
         }
+        let (w1, a1) = bound.torque_bound(&terms1, &tau, &self.qd_m);
+        let eta1 = bound.eta_from_torque(&w1, &terms1);
         self.terms = terms1;
         if !self.e0.iter().all(|x| x.is_finite()) {
             self.termination = Some(Termination::Diverged);
             self.e0 = e_prev;
             return;
         }
+        let trust = [!self.sensor_fix[0], !self.sensor_fix[1], !self.sensor_fix[2]];
+        self.kinematic.update(dt, &qd_prev, &self.qd_m, &a0, &a1, &self.q_raw, trust);
 
         // Thresholds and alarms.
-        self.threshold.update(&eta);
+        self.threshold.update(&eta0.sup(&eta1));
         self.thr = self.threshold.value();
+        self.kin_thr = self.kinematic.threshold();
         let fixed = self.cfg.threshold.fixed;
         let (e0, thr, t) = (self.e0, self.thr, self.t);
-        raise(&mut self.alarm_adaptive, t, |j| e0[j].abs() > thr[j]);
+        let (r, rthr) = (*self.kinematic.residual(), self.kin_thr);
+        let vel_now = [0, 1, 2].map(|j| e0[j].abs() > thr[j]);
+        let kin_now = [0, 1, 2].map(|j| r[j].abs() > rthr[j]);
+        raise(&mut self.alarm_adaptive, t, |j| vel_now[j]);
         raise(&mut self.alarm_fixed, t, |j| e0[j].abs() > fixed[j]);
+        raise(&mut self.alarm_kinematic, t, |j| kin_now[j]);
+        if let Some(ta) = self.alarm().time {
+            self.bank.start(ta);
+        }
+        let input = BankInput {
+            t,
+            dt,
+            gamma: &self.cfg.observer.gamma,
+            terms: &self.terms,
+            a0: &a0,
+            a1: &a1,
+            w: &w0.sup(&w1),
+            noise_qd: &self.scenario.bounds.noise_qd,
+            noise_sigmas: self.cfg.threshold.noise_sigmas,
+            torque_filter: self.cfg.threshold.torque_filter,
+            torque_floor: self.cfg.threshold.torque_floor,
+            tau: &tau,
+            q: &self.q_m,
+            qd: &self.qd_m,
+        };
+        self.bank.update(&input, &bound, vel_now, kin_now);
+        let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
+        raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
+        if self.alarm_torque.time == Some(t) {
+            // The bank starts on the torque alarm too; give it this step's data.
+            self.bank.start(t);
+        }
         if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm().time.is_some() {
             self.start_adaptation();
         }
+    }
+
+    fn engage_now(&mut self) {
+        if !self.engaged {
+            self.engaged = true;
+            self.engage_time = Some(self.t);
+        }
+        self.start_adaptation();
     }
 
     fn start_adaptation(&mut self) {
@@ -348,6 +466,10 @@ impl Sim {
                 let r = self.e0[j].abs();
                 rep.peak_residual[j] = rep.peak_residual[j].max(r);
                 rep.peak_ratio[j] = rep.peak_ratio[j].max(r / self.thr[j]);
+                let k = self.kinematic.residual()[j].abs() / self.kin_thr[j];
+                rep.peak_kinematic_ratio[j] = rep.peak_kinematic_ratio[j].max(k);
+                let z = self.bank.torque_residual()[j].abs() / self.bank.torque_threshold()[j];
+                rep.peak_torque_ratio[j] = rep.peak_torque_ratio[j].max(z);
             }
         }
         if done > 0 {
@@ -357,11 +479,14 @@ impl Sim {
         rep
     }
 
-    /// The kernel's alarm for the configured threshold kind.
-    pub fn alarm(&self) -> &Alarm {
+    /// The kernel's alarm: the first crossing of any of its residuals: the velocity
+    /// residual over the configured threshold kind, and (adaptive kind only) the
+    /// torque-space residual over its bound and the kinematic residual over its
+    /// threshold. Joints of every residual crossing at that instant.
+    pub fn alarm(&self) -> Alarm {
         match self.cfg.threshold.kind {
-            ThresholdKind::Fixed => &self.alarm_fixed,
-            ThresholdKind::Adaptive => &self.alarm_adaptive,
+            ThresholdKind::Fixed => self.alarm_fixed,
+            ThresholdKind::Adaptive => first_alarm(&[self.alarm_adaptive, self.alarm_torque, self.alarm_kinematic]),
         }
     }
 
@@ -385,6 +510,19 @@ impl Sim {
         self.terms = self.scenario.model.terms(&self.q_m, &self.qd_m);
         Ok(())
     }
+}
+
+fn first_alarm(alarms: &[Alarm]) -> Alarm {
+    let t = alarms.iter().filter_map(|a| a.time).reduce(f64::min);
+    let mut out = Alarm { time: t, joints: [false; 3] };
+    for a in alarms {
+        if a.time.is_some() && a.time == t {
+            for j in 0..3 {
+                out.joints[j] |= a.joints[j];
+            }
+        }
+    }
+    out
 }
 
 fn raise(alarm: &mut Alarm, t: f64, crossed: impl Fn(usize) -> bool) {
@@ -485,9 +623,37 @@ impl Sim {
     pub fn alarm_fixed(&self) -> &Alarm {
         &self.alarm_fixed
     }
-    /// Adaptive-threshold alarm.
+    /// Adaptive-threshold alarm (velocity residual).
     pub fn alarm_adaptive(&self) -> &Alarm {
         &self.alarm_adaptive
+    }
+    /// Torque-residual alarm (the isolation bank's `ζ` over its healthy bound).
+    pub fn alarm_torque(&self) -> &Alarm {
+        &self.alarm_torque
+    }
+    /// Kinematic-residual alarm.
+    pub fn alarm_kinematic(&self) -> &Alarm {
+        &self.alarm_kinematic
+    }
+    /// Kinematic residual `r = q_m - q̂` (raw measured position minus its estimate).
+    pub fn kinematic_residual(&self) -> &Vector3<f64> {
+        self.kinematic.residual()
+    }
+    /// Kinematic threshold `r_bar`.
+    pub fn kinematic_threshold(&self) -> &Vector3<f64> {
+        &self.kin_thr
+    }
+    /// The isolation bank.
+    pub fn bank(&self) -> &IsolationBank {
+        &self.bank
+    }
+    /// The isolation bank's decision.
+    pub fn decision(&self) -> &Decision {
+        self.bank.decision()
+    }
+    /// Joints whose position sensor is replaced by dead reckoning.
+    pub fn sensor_fix(&self) -> [bool; 3] {
+        self.sensor_fix
     }
     /// Why the simulation stopped, if it did.
     pub fn termination(&self) -> Option<Termination> {

@@ -65,9 +65,12 @@ pub const TRUTH_COLUMNS: &[&str] = &[
     "fault_joint_0",
     "fault_joint_1",
     "fault_joint_2",
+    "isolated_joint",
+    "isolated_category",
+    "isolation_time",
 ];
 /// Number of ground-truth columns.
-pub const TRUTH_DIM: usize = 22;
+pub const TRUTH_DIM: usize = TRUTH_COLUMNS.len();
 /// Number of reward-term columns (tracking, false alarm, delay, control).
 pub const TERMS_DIM: usize = 4;
 
@@ -228,6 +231,10 @@ fn write_truth(env: &Env, row: &mut [f64]) {
         row[16 + j] = if engaged[j] { 1.0 } else { 0.0 };
         row[19 + j] = if faulty[j] { 1.0 } else { 0.0 };
     }
+    let d = s.decision();
+    row[22] = d.joint.map_or(f64::NAN, |j| j as f64);
+    row[23] = f64::from(d.category_code());
+    row[24] = nan_or(d.joint_time);
 }
 
 impl BatchEnv {

@@ -39,6 +39,10 @@ pub const CONFIG_KEYS: &[&str] = &[
     "threshold_safety",
     "threshold_noise_sigmas",
     "threshold_floor",
+    "kinematic_gain",
+    "kinematic_floor",
+    "torque_filter",
+    "torque_floor",
     "healthy_prob",
     "fault_kinds",
     "fault_profiles",
@@ -124,6 +128,10 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
     set!("threshold_safety", float, sim.threshold.safety);
     set!("threshold_noise_sigmas", float, sim.threshold.noise_sigmas);
     set!("threshold_floor", float, sim.threshold.floor);
+    set!("kinematic_gain", float, sim.threshold.kinematic_gain);
+    set!("kinematic_floor", float, sim.threshold.kinematic_floor);
+    set!("torque_filter", float, sim.threshold.torque_filter);
+    set!("torque_floor", float, sim.threshold.torque_floor);
     set!("healthy_prob", float, sampler.healthy_prob);
     if let Some(v) = get("fault_kinds")? {
         let mut mask = 0u32;
@@ -311,6 +319,7 @@ impl CoreEnv {
         for f in faults.iter() {
             let fd = PyDict::new(py);
             fd.set_item("kind", f.kind.name())?;
+            fd.set_item("class", crate::class_name(f.kind.class()))?;
             fd.set_item("joint", f.joint)?;
             fd.set_item("magnitude", f.magnitude)?;
             fd.set_item("onset", f.onset)?;
@@ -328,6 +337,17 @@ impl CoreEnv {
         d.set_item("alarm_joints", s.alarm().joints.to_vec())?;
         d.set_item("alarm_time_adaptive", s.alarm_adaptive().time)?;
         d.set_item("alarm_time_fixed", s.alarm_fixed().time)?;
+        d.set_item("alarm_time_torque", s.alarm_torque().time)?;
+        d.set_item("alarm_time_kinematic", s.alarm_kinematic().time)?;
+        let dec = s.decision();
+        d.set_item("isolated_joint", dec.joint)?;
+        d.set_item("isolated_category", dec.category.filter(|_| dec.joint.is_some()).map(|c| crate::class_name(c)))?;
+        d.set_item("isolation_time", dec.joint_time)?;
+        d.set_item("excluded_joints", s.bank().excluded_joints().to_vec())?;
+        d.set_item("kinematic_residual", arr(s.kinematic_residual()))?;
+        d.set_item("kinematic_threshold", arr(s.kinematic_threshold()))?;
+        d.set_item("torque_residual", arr(s.bank().torque_residual()))?;
+        d.set_item("torque_threshold", arr(s.bank().torque_threshold()))?;
         d.set_item(
             "detection_delay",
             match (onset, s.alarm().time) {

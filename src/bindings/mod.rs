@@ -40,6 +40,24 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
     m.add(
+        "FAULT_CLASSES",
+        crate::FaultKind::ALL
+            .iter()
+            .map(|k| (k.name(), crate::class_name(k.class())))
+            .collect::<std::collections::BTreeMap<_, _>>(),
+    )?;
+    let fields = pyo3::types::PyDict::new(m.py());
+    for role in [crate::Role::Supervisor, crate::Role::Isolator, crate::Role::Controller] {
+        let mut at = 0;
+        let mut rows = Vec::new();
+        for f in crate::obs_fields(role) {
+            rows.push((f.name(), at, at + f.len(), f.unit(), f.doc()));
+            at += f.len();
+        }
+        fields.set_item(role.name(), rows)?;
+    }
+    m.add("OBS_FIELDS", fields)?;
+    m.add(
         "FAULT_MAGNITUDES",
         crate::FaultKind::ALL
             .iter()

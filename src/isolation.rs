@@ -1,0 +1,473 @@
+//! The fault-isolation bank (after Zhang, Parisini & Polycarpou, IEEE TAC 2002),
+//! started at the kernel's first alarm.
+//!
+//! Fault classes are a joint `j` times a category: actuator `A_j` (the applied torque
+//! differs from the command), component `C_j` (an extra state-dependent joint force)
+//! or sensor `S_j` (the measured state differs from the true one). Each test below
+//! excludes classes whose structure cannot explain what the residuals show; a class is
+//! never re-admitted, and the decision is the one class left, or *undecided*.
+//!
+//! 1. **Which joint** (dynamic classes). A non-adapting nominal velocity observer gives
+//!    the torque-space residual `ζ = γ ∘ (M_n ε)`, a filtered estimate of
+//!    `(I + E) (w + F)` with `w` the uncertainty torque (bounded by `W`,
+//!    [`ModelBound::torque_bound`]), `E = (M_n - M_t) M_t⁻¹` (bounded over the
+//!    uncertainty box) and `F` the fault torque. A fault on joint `j` alone has
+//!    `F = F_j e_j`, so every other row `k` obeys `|ζ_k| <= W̄_k + Σ_l |E_kl| W̄_l +
+//!    |E_kj| F̄_j`; the hypothesis "joint `j`" is excluded when a row breaks its bound.
+//! 2. **Which category** on the joint left. Two recursive least-squares fits of
+//!    `ζ_j` on filtered regressors of each category's fault structure: actuator
+//!    `[τ_j, 1]` (gain, bias, lock), component `[q'_j, sgn(q'_j), cos q_j]` (viscous,
+//!    Coulomb/Stribeck, misbalance). After a settling time a fit whose residual leaves
+//!    the uncertainty bound excludes its category.
+//! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
+//!    sensor fault on `j` ([`crate::KinematicObserver`]): it decides `S_j`. When both
+//!    dynamic categories of the joint left are excluded, or every joint hypothesis is
+//!    while one joint's velocity residual alone crossed (a velocity-sensor fault puts
+//!    `ζ` along a column of `M_n`, not along an axis), `S_j` is what remains.
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::faults::{smooth_sign, FaultClass};
+use crate::plant::Terms;
+use crate::threshold::ModelBound;
+
+/// Time after the first alarm before the category fits take data (s): three time
+/// constants of the residual filters, so that the fault-free past is forgotten.
+pub const FIT_DELAY: f64 = 0.15;
+/// Time after the fits start before they may exclude (s).
+pub const SETTLE_TIME: f64 = 0.3;
+/// Memory of the category fits (s): the forgetting factor is `1 - dt / FIT_MEMORY`.
+pub const FIT_MEMORY: f64 = 3.0;
+/// Time constant of the fits' residual statistic (an exponentially weighted RMS) (s).
+pub const RESIDUAL_WINDOW: f64 = 0.1;
+
+/// The bank's answer.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Decision {
+    /// The isolated joint, once decided.
+    pub joint: Option<usize>,
+    /// The isolated category on that joint, once decided.
+    pub category: Option<FaultClass>,
+    /// When the joint was decided (s).
+    pub joint_time: Option<f64>,
+    /// When the category was decided (s).
+    pub category_time: Option<f64>,
+}
+
+impl Decision {
+    /// Integer code of the category: 0 undecided, 1 actuator, 2 component, 3 sensor.
+    pub fn category_code(&self) -> u8 {
+        match self.category {
+            None => 0,
+            Some(FaultClass::Actuator) => 1,
+            Some(FaultClass::Component) => 2,
+            Some(FaultClass::Sensor) => 3,
+        }
+    }
+}
+
+/// Exponentially weighted least squares, `N` parameters (no allocation): the
+/// weighted normal equations `R θ = r` are accumulated and solved each step (small
+/// ridge term for directions the data have not excited yet).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+struct Rls<const N: usize> {
+    #[serde(with = "arr")]
+    theta: [f64; N],
+    #[serde(with = "mat")]
+    p: [[f64; N]; N],
+    #[serde(with = "arr")]
+    r: [f64; N],
+}
+
+impl<const N: usize> Rls<N> {
+    fn new() -> Self {
+        Self { theta: [0.0; N], p: [[0.0; N]; N], r: [0.0; N] }
+    }
+
+    fn predict(&self, phi: &[f64; N]) -> f64 {
+        self.theta.iter().zip(phi).map(|(t, x)| t * x).sum()
+    }
+
+    fn update(&mut self, phi: &[f64; N], y: f64, forget: f64) {
+        let mut trace = 0.0;
+        for i in 0..N {
+            for k in 0..N {
+                self.p[i][k] = forget * self.p[i][k] + phi[i] * phi[k];
+            }
+            self.r[i] = forget * self.r[i] + phi[i] * y;
+            trace += self.p[i][i];
+        }
+        // Solve (R + ridge I) θ = r by Gaussian elimination with partial pivoting.
+        let ridge = 1e-9 * trace + 1e-12;
+        let mut a = self.p;
+        let mut b = self.r;
+        for (i, row) in a.iter_mut().enumerate() {
+            row[i] += ridge;
+        }
+        for c in 0..N {
+            let piv = (c..N).max_by(|&x, &y| a[x][c].abs().total_cmp(&a[y][c].abs())).unwrap_or(c);
+            a.swap(c, piv);
+            b.swap(c, piv);
+            let d = a[c][c];
+            if d.abs() < 1e-300 {
+                return;
+            }
+            for r in c + 1..N {
+                let f = a[r][c] / d;
+                for k in c..N {
+                    a[r][k] -= f * a[c][k];
+                }
+                b[r] -= f * b[c];
+            }
+        }
+        let mut x = [0.0; N];
+        for c in (0..N).rev() {
+            let s: f64 = (c + 1..N).map(|k| a[c][k] * x[k]).sum();
+            x[c] = (b[c] - s) / a[c][c];
+        }
+        if x.iter().all(|v| v.is_finite()) {
+            self.theta = x;
+        }
+    }
+}
+
+mod arr {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+    pub fn serialize<S: Serializer, const N: usize>(a: &[f64; N], s: S) -> Result<S::Ok, S::Error> {
+        a.as_slice().serialize(s)
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        v.try_into().map_err(|_| serde::de::Error::custom("wrong array length"))
+    }
+}
+
+mod mat {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+    pub fn serialize<S: Serializer, const N: usize>(a: &[[f64; N]; N], s: S) -> Result<S::Ok, S::Error> {
+        a.iter().flat_map(|r| r.iter().copied()).collect::<Vec<f64>>().serialize(s)
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[[f64; N]; N], D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        if v.len() != N * N {
+            return Err(serde::de::Error::custom("wrong matrix size"));
+        }
+        let mut m = [[0.0; N]; N];
+        for (i, x) in v.into_iter().enumerate() {
+            m[i / N][i % N] = x;
+        }
+        Ok(m)
+    }
+}
+
+/// What the bank needs from one physics step.
+#[derive(Clone, Copy, Debug)]
+pub struct BankInput<'a> {
+    /// Time at the end of the step (s).
+    pub t: f64,
+    /// Physics step (s).
+    pub dt: f64,
+    /// Observer gains `γ`.
+    pub gamma: &'a Vector3<f64>,
+    /// Nominal terms at the end of the step (measured state).
+    pub terms: &'a Terms,
+    /// Nominal accelerations at the start and the end of the step (held torque).
+    pub a0: &'a Vector3<f64>,
+    /// See `a0`.
+    pub a1: &'a Vector3<f64>,
+    /// Torque-error bound `W` (larger of both ends of the step).
+    pub w: &'a Vector3<f64>,
+    /// Velocity-noise std per joint (from the uncertainty bounds).
+    pub noise_qd: &'a Vector3<f64>,
+    /// Noise factor `k` of the thresholds.
+    pub noise_sigmas: f64,
+    /// Rate `β` (1/s) of the torque residual's second filter stage.
+    pub torque_filter: f64,
+    /// Floor of the torque threshold (N m, N m, N).
+    pub torque_floor: f64,
+    /// Held torque of the step.
+    pub tau: &'a Vector3<f64>,
+    /// Measured position and velocity at the end of the step.
+    pub q: &'a Vector3<f64>,
+    /// See `q`.
+    pub qd: &'a Vector3<f64>,
+}
+
+/// The isolation bank's state.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IsolationBank {
+    v_hat: Vector3<f64>,
+    eps: Vector3<f64>,
+    y: Vector3<f64>,
+    zeta: Vector3<f64>,
+    zeta1: Vector3<f64>,
+    w_bar: Vector3<f64>,
+    u_bar: Vector3<f64>,
+    u_bar2: Vector3<f64>,
+    bound: Vector3<f64>,
+    phi_a1: [[f64; 2]; 3],
+    phi_c1: [[f64; 3]; 3],
+    phi_a: [[f64; 2]; 3],
+    phi_c: [[f64; 3]; 3],
+    fit_a: [Rls<2>; 3],
+    fit_c: [Rls<3>; 3],
+    fit_ms: [[f64; 2]; 3],
+    start: Option<f64>,
+    joint_out: [bool; 3],
+    cat_out: [[bool; 2]; 3],
+    decision: Decision,
+}
+
+impl IsolationBank {
+    /// A bank at rest, its observer at the measured velocity `qd`.
+    pub fn new(qd: &Vector3<f64>) -> Self {
+        Self {
+            v_hat: *qd,
+            eps: Vector3::zeros(),
+            y: Vector3::zeros(),
+            zeta: Vector3::zeros(),
+            zeta1: Vector3::zeros(),
+            w_bar: Vector3::zeros(),
+            u_bar: Vector3::zeros(),
+            u_bar2: Vector3::zeros(),
+            bound: Vector3::zeros(),
+            phi_a1: [[0.0; 2]; 3],
+            phi_c1: [[0.0; 3]; 3],
+            phi_a: [[0.0; 2]; 3],
+            phi_c: [[0.0; 3]; 3],
+            fit_a: [Rls::new(); 3],
+            fit_c: [Rls::new(); 3],
+            fit_ms: [[0.0; 2]; 3],
+            start: None,
+            joint_out: [false; 3],
+            cat_out: [[false; 2]; 3],
+            decision: Decision::default(),
+        }
+    }
+
+    /// The decision so far.
+    pub fn decision(&self) -> &Decision {
+        &self.decision
+    }
+
+    /// Whether the bank runs (after the first alarm).
+    pub fn active(&self) -> bool {
+        self.start.is_some()
+    }
+
+    /// The torque-space residual `ζ` (N m, N m, N).
+    pub fn torque_residual(&self) -> &Vector3<f64> {
+        &self.zeta
+    }
+
+    /// The healthy bound of each row of `ζ` (N m, N m, N): while the plant is inside
+    /// the uncertainty box and fault-free, `|ζ_j|` stays below it (the torque-space
+    /// detection threshold).
+    pub fn torque_threshold(&self) -> &Vector3<f64> {
+        &self.bound
+    }
+
+    /// RMS residual (exponentially weighted) of the actuator and component fits per
+    /// joint (N m, N m, N).
+    pub fn fit_rms(&self) -> [[f64; 2]; 3] {
+        self.fit_ms.map(|r| r.map(f64::sqrt))
+    }
+
+    /// Filtered actuator regressors per joint (debugging aid).
+    pub fn actuator_regressor(&self) -> [[f64; 2]; 3] {
+        self.phi_a
+    }
+
+    /// Actuator fit parameters per joint (debugging aid).
+    pub fn actuator_fit(&self) -> [[f64; 2]; 3] {
+        [self.fit_a[0].theta, self.fit_a[1].theta, self.fit_a[2].theta]
+    }
+
+    /// Joints whose single-joint hypothesis has been excluded.
+    pub fn excluded_joints(&self) -> [bool; 3] {
+        self.joint_out
+    }
+
+    /// Start isolating (at the first alarm, time `t`).
+    pub fn start(&mut self, t: f64) {
+        if self.start.is_none() {
+            self.start = Some(t);
+        }
+    }
+
+    /// One physics step. `velocity_alarm[j]`: the velocity residual of joint `j` is
+    /// above its threshold now; `kinematic_alarm[j]`: the kinematic residual is.
+    pub fn update(
+        &mut self,
+        inp: &BankInput<'_>,
+        bound: &ModelBound,
+        velocity_alarm: [bool; 3],
+        kinematic_alarm: [bool; 3],
+    ) {
+        let dt = inp.dt;
+        // Nominal, never-adapting velocity observer (trapezoid, as the detector).
+        // ζ = γ M ε + y with y' = -γ y - γ Ṁ ε is the unit-gain first-order filter of
+        // M (a_n - a_t), exactly, also while M changes with q2.
+        let mdot_eps = inp.terms.mdot_mul(inp.qd[1], &self.eps);
+        for j in 0..3 {
+            self.y[j] -= inp.gamma[j] * dt * (self.y[j] + mdot_eps[j]);
+        }
+        self.v_hat += ((inp.a0 + inp.a1) * 0.5 - inp.gamma.component_mul(&self.eps)) * dt;
+        self.eps = self.v_hat - inp.qd;
+        let zeta_raw = inp.terms.mul(&self.eps).component_mul(inp.gamma) + self.y;
+        // Coupling bounds |E| over the box.
+        let e = bound.coupling_bound(inp.terms);
+        // The second filter stage (rate β) passes slow fault torques and cuts the white
+        // velocity noise that ζ carries as -γ M n; its noise term is k times the std of
+        // what remains, plus a small floor for the discretisation.
+        let b = inp.torque_filter * dt;
+        let m = inp.terms;
+        let sv = inp.noise_qd;
+        let rows = [(m.m11 * sv[0]).hypot(m.m12 * sv[1]), (m.m12 * sv[0]).hypot(m.m22 * sv[1]), m.m33 * sv[2]];
+        for j in 0..3 {
+            let k = inp.gamma[j] * dt;
+            self.zeta1[j] = zeta_raw[j];
+            self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
+            self.w_bar[j] += k * (inp.w[j] - self.w_bar[j]);
+            // Healthy bound of row j: |(I + E) w|_j <= W_j + Σ_l |E_jl| W_l, filtered like ζ.
+            let u = inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>();
+            self.u_bar[j] += k * (u - self.u_bar[j]);
+            self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
+            let noise = inp.noise_sigmas * inp.gamma[j] * rows[j] * ((0.5 * b).sqrt() + (0.5 * k).sqrt());
+            self.bound[j] = self.u_bar2[j] + noise + inp.torque_floor;
+            let pa = [inp.tau[j], 1.0];
+            let pc = [inp.qd[j], smooth_sign(inp.qd[j]), if j == 2 { 1.0 } else { inp.q[j].cos() }];
+            for i in 0..2 {
+                self.phi_a1[j][i] += k * (pa[i] - self.phi_a1[j][i]);
+                self.phi_a[j][i] += b * (self.phi_a1[j][i] - self.phi_a[j][i]);
+            }
+            for i in 0..3 {
+                self.phi_c1[j][i] += k * (pc[i] - self.phi_c1[j][i]);
+                self.phi_c[j][i] += b * (self.phi_c1[j][i] - self.phi_c[j][i]);
+            }
+        }
+        let Some(t0) = self.start else { return };
+        let forget = 1.0 - dt / FIT_MEMORY;
+        let (z, hb) = (self.zeta, self.bound);
+        // What uncertainty alone can put into row k.
+        let base = |k: usize| hb[k];
+        // Largest fault torque on joint j consistent with row j.
+        let fault_on = |j: usize| {
+            let g = 1.0 - e[j][j];
+            if g <= 0.0 {
+                f64::INFINITY
+            } else {
+                (z[j].abs() + base(j)) / g
+            }
+        };
+        for j in 0..3 {
+            if self.joint_out[j] {
+                continue;
+            }
+            let fj = fault_on(j);
+            if (0..3).any(|k| k != j && z[k].abs() > base(k) + e[k][j] * fj) {
+                self.joint_out[j] = true;
+            }
+        }
+
+        // Category fits on every joint still in play, fed once the filters have
+        // forgotten the fault-free past (the regressors do not know the onset).
+        let since = inp.t - t0;
+        let settled = since >= FIT_DELAY + SETTLE_TIME;
+        for j in 0..3 {
+            if self.joint_out[j] || since < FIT_DELAY {
+                continue;
+            }
+            let y = z[j];
+            let ra = y - self.fit_a[j].predict(&self.phi_a[j]);
+            let rc = y - self.fit_c[j].predict(&self.phi_c[j]);
+            self.fit_a[j].update(&self.phi_a[j], y, forget);
+            self.fit_c[j].update(&self.phi_c[j], y, forget);
+            let kw = dt / RESIDUAL_WINDOW;
+            self.fit_ms[j][0] += kw * (ra * ra - self.fit_ms[j][0]);
+            self.fit_ms[j][1] += kw * (rc * rc - self.fit_ms[j][1]);
+            if settled {
+                let allow = base(j) + e[j][j] * y.abs();
+                for c in 0..2 {
+                    if self.fit_ms[j][c].sqrt() > allow {
+                        self.cat_out[j][c] = true;
+                    }
+                }
+            }
+        }
+        self.decide(inp.t, velocity_alarm, kinematic_alarm);
+    }
+
+    fn decide(&mut self, t: f64, velocity_alarm: [bool; 3], kinematic_alarm: [bool; 3]) {
+        let d = &mut self.decision;
+        // Sensor evidence settles it.
+        let kin: Vec3Mask = kinematic_alarm.into();
+        if let Some(j) = kin.single() {
+            if d.category != Some(FaultClass::Sensor) {
+                if d.joint != Some(j) {
+                    d.joint_time = Some(t);
+                }
+                d.joint = Some(j);
+                d.category = Some(FaultClass::Sensor);
+                d.category_time = Some(t);
+            }
+            return;
+        }
+        if d.category == Some(FaultClass::Sensor) {
+            return;
+        }
+        let left: Vec3Mask = [!self.joint_out[0], !self.joint_out[1], !self.joint_out[2]].into();
+        if d.joint.is_none() {
+            if let Some(j) = left.single() {
+                d.joint = Some(j);
+                d.joint_time = Some(t);
+            } else if left.count() == 0 {
+                // No single dynamic joint explains ζ: a velocity-sensor fault where
+                // one joint's velocity residual alone is off.
+                let vel: Vec3Mask = velocity_alarm.into();
+                if let Some(j) = vel.single() {
+                    d.joint = Some(j);
+                    d.joint_time = Some(t);
+                    d.category = Some(FaultClass::Sensor);
+                    d.category_time = Some(t);
+                }
+                return;
+            }
+        }
+        let Some(j) = d.joint else { return };
+        if d.category.is_none() {
+            let [a_out, c_out] = self.cat_out[j];
+            d.category = match (a_out, c_out) {
+                (false, true) => Some(FaultClass::Actuator),
+                (true, false) => Some(FaultClass::Component),
+                _ => None,
+            };
+            if d.category.is_some() {
+                d.category_time = Some(t);
+            }
+        }
+    }
+}
+
+/// A per-joint boolean mask with the two questions the bank asks of it.
+struct Vec3Mask([bool; 3]);
+
+impl From<[bool; 3]> for Vec3Mask {
+    fn from(m: [bool; 3]) -> Self {
+        Self(m)
+    }
+}
+
+impl Vec3Mask {
+    fn count(&self) -> usize {
+        self.0.iter().filter(|&&b| b).count()
+    }
+    fn single(&self) -> Option<usize> {
+        if self.count() == 1 {
+            self.0.iter().position(|&b| b)
+        } else {
+            None
+        }
+    }
+}

@@ -1,0 +1,148 @@
+//! The observation layout of every role, declared once. The Python package reads it
+//! through `_core.obs_fields(role)` (names, slices, units, descriptions), so the
+//! spaces, the docs and the policies' field lookups all derive from this table.
+
+use crate::env::Role;
+
+macro_rules! obs_fields {
+    ($($variant:ident => $name:literal, $len:literal, $unit:literal, $doc:literal;)*) => {
+        /// One named block of observation entries.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        pub enum ObsField { $(#[doc = $doc] $variant,)* }
+
+        impl ObsField {
+            /// Every field, in declaration order.
+            pub const ALL: &'static [ObsField] = &[$(ObsField::$variant,)*];
+            /// The snake_case name.
+            pub fn name(self) -> &'static str { match self { $(ObsField::$variant => $name,)* } }
+            /// Number of entries (3 = one per joint).
+            pub fn len(self) -> usize { match self { $(ObsField::$variant => $len,)* } }
+            /// Unit of the entries (per joint: revolute / revolute / prismatic).
+            pub fn unit(self) -> &'static str { match self { $(ObsField::$variant => $unit,)* } }
+            /// One-line description.
+            pub fn doc(self) -> &'static str { match self { $(ObsField::$variant => $doc,)* } }
+        }
+    };
+}
+
+obs_fields! {
+    Residual => "residual", 3, "rad/s, rad/s, m/s", "velocity residual e0 = v_hat - q'_measured";
+    Threshold => "threshold", 3, "rad/s, rad/s, m/s", "adaptive threshold e0_bar of the velocity residual";
+    PositionError => "position_error", 3, "rad, rad, m", "measured position minus reference";
+    VelocityError => "velocity_error", 3, "rad/s, rad/s, m/s", "measured velocity minus reference";
+    KinematicResidual => "kinematic_residual", 3, "rad, rad, m", "kinematic residual r = q_measured - q_hat (position vs integrated velocity)";
+    KinematicThreshold => "kinematic_threshold", 3, "rad, rad, m", "threshold r_bar of the kinematic residual";
+    TorqueResidual => "torque_residual", 3, "N m, N m, N", "torque-space residual zeta (filtered unexplained joint torque)";
+    TorqueThreshold => "torque_threshold", 3, "N m, N m, N", "healthy bound of the torque residual";
+    PeakResidual => "peak_residual", 3, "rad/s, rad/s, m/s", "largest |e0| during the last step";
+    PeakRatio => "peak_ratio", 3, "1", "largest |e0| / e0_bar during the last step";
+    PeakTorqueRatio => "peak_torque_ratio", 3, "1", "largest |zeta| / zeta_bound during the last step";
+    PeakKinematicRatio => "peak_kinematic_ratio", 3, "1", "largest |r| / r_bar during the last step";
+    ExcludedJoints => "excluded_joints", 3, "0/1", "isolation bank: joints whose single-joint fault hypothesis is excluded";
+    IsolatedJoint => "isolated_joint", 3, "0/1", "isolation bank: one-hot of the isolated joint (all 0 while undecided)";
+    IsolatedCategory => "isolated_category", 3, "0/1", "isolation bank: one-hot actuator / component / sensor (all 0 while undecided)";
+    Engaged => "engaged", 1, "0/1", "accommodation engaged";
+    EngagedJoints => "engaged_joints", 3, "0/1", "accommodation engaged per joint";
+    HEstimate => "h_estimate", 3, "1", "actuator-fault estimate H";
+    FHat => "f_hat", 3, "N m, N m, N", "component-fault estimate f_hat of the RBF networks";
+    NominalTorque => "nominal_torque", 3, "N m, N m, N", "nominal computed torque tau0 (eq. 16)";
+    Adapting => "adapting", 1, "0/1", "the adaptive laws run";
+}
+
+use ObsField::*;
+
+const SUPERVISOR: &[ObsField] = &[
+    Residual,
+    Threshold,
+    PositionError,
+    VelocityError,
+    KinematicResidual,
+    KinematicThreshold,
+    TorqueResidual,
+    TorqueThreshold,
+    PeakResidual,
+    PeakRatio,
+    PeakTorqueRatio,
+    PeakKinematicRatio,
+    ExcludedJoints,
+    IsolatedJoint,
+    IsolatedCategory,
+    Engaged,
+];
+
+const ISOLATOR: &[ObsField] = &[
+    Residual,
+    Threshold,
+    PositionError,
+    VelocityError,
+    KinematicResidual,
+    KinematicThreshold,
+    TorqueResidual,
+    TorqueThreshold,
+    PeakResidual,
+    PeakRatio,
+    PeakTorqueRatio,
+    PeakKinematicRatio,
+    ExcludedJoints,
+    IsolatedJoint,
+    IsolatedCategory,
+    EngagedJoints,
+];
+
+const CONTROLLER: &[ObsField] = &[
+    Residual,
+    Threshold,
+    PositionError,
+    VelocityError,
+    KinematicResidual,
+    KinematicThreshold,
+    TorqueResidual,
+    TorqueThreshold,
+    HEstimate,
+    FHat,
+    NominalTorque,
+    Adapting,
+];
+
+/// The fields of a role's observation, in order.
+pub fn obs_fields(role: Role) -> &'static [ObsField] {
+    match role {
+        Role::Supervisor => SUPERVISOR,
+        Role::Isolator => ISOLATOR,
+        Role::Controller => CONTROLLER,
+    }
+}
+
+/// Length of a role's observation.
+pub const fn obs_len(fields: &[ObsField]) -> usize {
+    let mut n = 0;
+    let mut i = 0;
+    while i < fields.len() {
+        n += match fields[i] {
+            Engaged | Adapting => 1,
+            _ => 3,
+        };
+        i += 1;
+    }
+    n
+}
+
+/// Observation length in the supervisor role.
+pub const SUPERVISOR_OBS: usize = obs_len(SUPERVISOR);
+/// Observation length in the isolator role.
+pub const ISOLATOR_OBS: usize = obs_len(ISOLATOR);
+/// Observation length in the controller role.
+pub const CONTROLLER_OBS: usize = obs_len(CONTROLLER);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lengths_agree_with_the_table() {
+        for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
+            let n: usize = obs_fields(role).iter().map(|f| f.len()).sum();
+            assert_eq!(n, role.obs_dim());
+        }
+    }
+}

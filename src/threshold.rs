@@ -1,0 +1,416 @@
+//! Detection thresholds: the fixed one, the adaptive one of Zhang, Parisini &
+//! Polycarpou (IEEE TAC 2002) built on a bound `eta_bar` that is valid over the whole
+//! uncertainty box, and the kinematic (position/velocity) residual that sees sensor
+//! faults. The derivation is in `docs/theory.md`; the short version:
+//!
+//! * **Velocity residual.** With the nominal acceleration `a_n = M_n⁻¹ (tau - V_n - G_n)`
+//!   and the true one `a_t`, the dynamics being linear in the base parameters
+//!   `θ = [θa, θb, θc, θd]` give `M_t (a_n - a_t) = Y(q, q', a_n) (θ_t - θ_n) + f + d`
+//!   (unmodelled friction `f`, disturbance `d`). So
+//!   `|eta_j| <= Σ_k max_box |M_t⁻¹|_jk (Σ_i |Y_ki| Δθ_i + f̄_k + d̄_k)`, where every
+//!   `θ_i` and `det M_t = l1² l2² P(m) + θb² sin² q2` are monotone in the physical
+//!   parameters, so their extremes over the box sit at its corners.
+//! * **Kinematic residual.** `q̂ ← q̂ + dt (q'_k + q'_{k+1}) / 2 - dt² (a_{k+1} - a_k) / 12
+//!   + L dt (q_m - q̂)` (trapezoid with its Euler-Maclaurin end correction from the
+//!   model acceleration), residual `r = q_m - q̂`. Healthy sensors keep `|r|` below a
+//!   filtered bound on the integration error plus a noise term; a position bias, drift
+//!   or stuck reading breaks the position/velocity consistency and crosses it.
+//! * **Noise.** Measurement noise makes both promises probabilistic: each threshold adds
+//!   `k σ` with `σ` the stationary standard deviation of the residual under white
+//!   noise; the design false-alarm probability per test is `erfc(k / √2)`
+//!   (5.7e-7 for the default `k = 5`).
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{non_negative, positive, Error, Result};
+use crate::plant::{ArmParams, Terms};
+use crate::scenario::UncertaintyBounds;
+
+/// Which threshold raises the kernel's alarm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ThresholdKind {
+    /// A constant per-joint threshold on `|e0_j|` (the kinematic residual still uses
+    /// its own adaptive threshold).
+    Fixed,
+    /// The adaptive threshold of `DESIGN.md` section 4.
+    Adaptive,
+}
+
+impl ThresholdKind {
+    /// Parse `"fixed"` or `"adaptive"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "fixed" => Ok(Self::Fixed),
+            "adaptive" => Ok(Self::Adaptive),
+            _ => Err(Error::Unknown { what: "threshold", given: name.into(), expected: "adaptive, fixed".into() }),
+        }
+    }
+}
+
+/// Detection thresholds. `Default`: fixed 0.02 rad/s; adaptive with rho = 0.05,
+/// safety factor 1 (the bound as derived), noise factor 5, floor 0.005 rad/s;
+/// kinematic observer gain 5 /s and floor 2e-5 rad;
+/// torque residual second stage 50 /s, floor 0.05 N m.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ThresholdConfig {
+    /// Which threshold raises the kernel's alarm on the velocity residual.
+    pub kind: ThresholdKind,
+    /// Fixed threshold per joint (rad/s, rad/s, m/s).
+    pub fixed: Vector3<f64>,
+    /// Initial value `rho` of the adaptive threshold (bound on the initial residual).
+    pub rho: f64,
+    /// Factor on the modelling-uncertainty part of the adaptive thresholds. Default 1;
+    /// below 1 the no-false-alarm guarantee is given up.
+    pub safety: f64,
+    /// Multiple `k` of the residuals' noise standard deviation added to the thresholds
+    /// (design false-alarm probability per test `erfc(k / √2)`). Default 5.
+    pub noise_sigmas: f64,
+    /// Constant floor of the velocity threshold (rad/s): covers the observer's
+    /// trapezoidal integration error. Default 0.005.
+    pub floor: f64,
+    /// Gain `L` (1/s) of the kinematic observer. Default 5.
+    pub kinematic_gain: f64,
+    /// Constant floor of the kinematic threshold (rad, m). Default 2e-5.
+    pub kinematic_floor: f64,
+    /// Rate `β` (1/s) of the second low-pass stage of the torque residual. Default 50.
+    pub torque_filter: f64,
+    /// Constant floor of the torque threshold (N m, N m, N). Default 0.05.
+    pub torque_floor: f64,
+}
+
+impl Default for ThresholdConfig {
+    fn default() -> Self {
+        Self {
+            kind: ThresholdKind::Adaptive,
+            fixed: Vector3::repeat(0.02),
+            rho: 0.05,
+            safety: 1.0,
+            noise_sigmas: 5.0,
+            floor: 0.005,
+            kinematic_gain: 5.0,
+            kinematic_floor: 2e-5,
+            torque_filter: 50.0,
+            torque_floor: 0.05,
+        }
+    }
+}
+
+impl ThresholdConfig {
+    /// Check every field.
+    pub fn validate(&self) -> Result<()> {
+        for j in 0..3 {
+            positive(&format!("fixed_threshold[{j}]"), self.fixed[j])?;
+        }
+        non_negative("threshold_rho", self.rho)?;
+        non_negative("threshold_safety", self.safety)?;
+        non_negative("threshold_noise_sigmas", self.noise_sigmas)?;
+        non_negative("threshold_floor", self.floor)?;
+        positive("kinematic_gain", self.kinematic_gain)?;
+        non_negative("kinematic_floor", self.kinematic_floor)?;
+        positive("torque_filter", self.torque_filter)?;
+        non_negative("torque_floor", self.torque_floor)
+    }
+}
+
+/// The base (regressor) parameters `θ = [θa, θb, θc, θd]` of an arm:
+/// `θa = l1² (m1/3 + m2 + m3)`, `θb = l1 l2 (m2/2 + m3)`, `θc = l2² (m2/3 + m3)`,
+/// `θd = m3`, so that `M11 = θa + 2 θb cos q2 + θc`, `M12 = θc + θb cos q2`,
+/// `M22 = θc`, `M33 = θd`, `h = θb sin q2`, `G3 = -θd g`.
+pub fn base_params(p: &ArmParams) -> [f64; 4] {
+    [
+        p.l1 * p.l1 * (p.m1 / 3.0 + p.m2 + p.m3),
+        p.l1 * p.l2 * (p.m2 / 2.0 + p.m3),
+        p.l2 * p.l2 * (p.m2 / 3.0 + p.m3),
+        p.m3,
+    ]
+}
+
+/// `det` of the revolute block at `cos q2 = ±1` divided by nothing: `θa θc - θb² =
+/// l1² l2² (m1 m2/9 + m1 m3/3 + m2²/12 + m2 m3/3)`, increasing in every parameter.
+fn det_floor(p: &ArmParams) -> f64 {
+    let (m1, m2, m3) = (p.m1, p.m2, p.m3);
+    p.l1 * p.l1 * p.l2 * p.l2 * (m1 * m2 / 9.0 + m1 * m3 / 3.0 + m2 * m2 / 12.0 + m2 * m3 / 3.0)
+}
+
+/// The corners of the parameter box `[lo, hi]` of the true plant around a nominal
+/// model, as described by `bounds`.
+pub fn plant_box(model: &ArmParams, b: &UncertaintyBounds) -> (ArmParams, ArmParams) {
+    let (mr, lr) = (b.mass_rel, b.length_rel);
+    let mut lo = *model;
+    let mut hi = *model;
+    lo.m1 *= 1.0 - mr;
+    hi.m1 *= 1.0 + mr;
+    lo.m2 *= 1.0 - mr;
+    hi.m2 *= 1.0 + mr;
+    lo.m3 = model.m3 * (1.0 - mr) + b.payload[0];
+    hi.m3 = model.m3 * (1.0 + mr) + b.payload[1];
+    lo.l1 *= 1.0 - lr;
+    hi.l1 *= 1.0 + lr;
+    lo.l2 *= 1.0 - lr;
+    hi.l2 *= 1.0 + lr;
+    (lo, hi)
+}
+
+/// A bound on the acceleration error `eta = a_n - a_t` (and on the torque error
+/// behind it) that holds for every true plant in the uncertainty box.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelBound {
+    dtheta: [f64; 4],
+    theta_lo: [f64; 4],
+    theta_hi: [f64; 4],
+    det0_lo: f64,
+    viscous: Vector3<f64>,
+    coulomb: Vector3<f64>,
+    disturbance: Vector3<f64>,
+    g: f64,
+}
+
+impl ModelBound {
+    /// The bound for the nominal `model` and the uncertainty `bounds`.
+    pub fn new(model: &ArmParams, bounds: &UncertaintyBounds) -> Self {
+        let (lo, hi) = plant_box(model, bounds);
+        let (tn, tlo, thi) = (base_params(model), base_params(&lo), base_params(&hi));
+        let mut dtheta = [0.0; 4];
+        for i in 0..4 {
+            dtheta[i] = (thi[i] - tn[i]).max(tn[i] - tlo[i]).max(0.0);
+        }
+        Self {
+            dtheta,
+            theta_lo: tlo,
+            theta_hi: thi,
+            det0_lo: det_floor(&lo),
+            viscous: bounds.viscous,
+            coulomb: bounds.coulomb,
+            disturbance: bounds.disturbance,
+            g: model.g,
+        }
+    }
+
+    /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the
+    /// nominal acceleration `a_n`, at the (measured) state of `terms` with torque `tau`.
+    #[inline]
+    pub fn torque_bound(&self, t: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let a = t.solve(&(tau - t.bias()));
+        let (s, c) = (t.s2, t.c2);
+        let d = &self.dtheta;
+        let sum12 = (a[0] + a[1]).abs();
+        let yb1 = 2.0 * c * a[0] + c * a[1] - s * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]);
+        let yb2 = c * a[0] + s * qd[0] * qd[0];
+        let unm = |j: usize| self.viscous[j] * qd[j].abs() + self.coulomb[j] + self.disturbance[j];
+        let w = Vector3::new(
+            a[0].abs() * d[0] + yb1.abs() * d[1] + sum12 * d[2] + unm(0),
+            yb2.abs() * d[1] + sum12 * d[2] + unm(1),
+            (a[2] - self.g).abs() * d[3] + unm(2),
+        );
+        (w, a)
+    }
+
+    /// Element-wise bounds `(n11, n12, n22, n33)` of `|M_t⁻¹|` over the box at `q2`
+    /// (given by its sine and cosine).
+    #[inline]
+    pub fn inverse_bound(&self, s: f64, c: f64) -> [f64; 4] {
+        let (tl, th) = (&self.theta_lo, &self.theta_hi);
+        let det = self.det0_lo + tl[1] * tl[1] * s * s;
+        let (bl, bh) = (tl[1] * c, th[1] * c);
+        let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
+        let n11 = th[2] / det;
+        let n12 = (th[2] + bc_hi).abs().max((tl[2] + bc_lo).abs()) / det;
+        let n22 = (th[0] + th[2] + 2.0 * bc_hi) / det;
+        [n11, n12, n22, 1.0 / tl[3]]
+    }
+
+    /// Element-wise bounds of `|E|`, `E = (M_n - M_t) M_t⁻¹`, over the box at the
+    /// nominal terms `t`. Written as `E det M_t = (M_n - M_t) adj M_t`, each entry is
+    /// linear in `Δθ = θ_t - θ_n` with nominal coefficients (plus, on the diagonal, a
+    /// second-order remainder), which keeps the cancellations an element-wise
+    /// `|ΔM| |M_t⁻¹|` bound loses.
+    #[inline]
+    pub fn coupling_bound(&self, t: &Terms) -> [[f64; 3]; 3] {
+        let d = &self.dtheta;
+        let (s, c) = (t.s2, t.c2);
+        let tl = &self.theta_lo;
+        let det = self.det0_lo + tl[1] * tl[1] * s * s;
+        let (m11, m12, m22) = (t.m11, t.m12, t.m22);
+        let d11 = d[0] + 2.0 * c.abs() * d[1] + d[2];
+        let d12 = c.abs() * d[1] + d[2];
+        let second = d11 * d[2] + d12 * d12;
+        let e00 = m22 * d[0] + (c * (m12 - 2.0 * m22)).abs() * d[1] + (m12 - m22).abs() * d[2] + second;
+        let e01 = m12.abs() * d[0] + (c * (2.0 * m12 - m11)).abs() * d[1] + (m12 - m11).abs() * d[2];
+        let e10 = c.abs() * m22 * d[1] + (m12 - m22).abs() * d[2];
+        let e11 = (c * m12).abs() * d[1] + (m12 - m11).abs() * d[2] + second;
+        [[e00 / det, e01 / det, 0.0], [e10 / det, e11 / det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
+    }
+
+    /// Element-wise bounds `(dm11, dm12, dm22, dm33)` of `|M_n - M_t|` over the box at
+    /// `cos q2 = c`.
+    #[inline]
+    pub fn mass_error_bound(&self, c: f64) -> [f64; 4] {
+        let d = &self.dtheta;
+        let c = c.abs();
+        [d[0] + 2.0 * c * d[1] + d[2], d[2] + c * d[1], d[2], d[3]]
+    }
+
+    /// The bound `eta_bar` on `|a_n - a_t|` per joint at the state of `terms`.
+    #[inline]
+    pub fn eta_bar(&self, t: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
+        let (w, _) = self.torque_bound(t, tau, qd);
+        self.eta_from_torque(&w, t)
+    }
+
+    /// `eta_bar` from a torque-error bound `w` ([`ModelBound::torque_bound`]) at `q2` of `terms`.
+    #[inline]
+    pub fn eta_from_torque(&self, w: &Vector3<f64>, t: &Terms) -> Vector3<f64> {
+        let [n11, n12, n22, n33] = self.inverse_bound(t.s2, t.c2);
+        Vector3::new(n11 * w[0] + n12 * w[1], n12 * w[0] + n22 * w[1], n33 * w[2])
+    }
+}
+
+/// Stationary standard deviation of the velocity residual `e0` under white velocity
+/// noise of std `sigma` for the discrete observer `v̂ ← v̂ + dt (a - gamma e0)`:
+/// `sigma sqrt(2 / (2 - gamma dt))`.
+pub fn velocity_noise_std(sigma: f64, gamma: f64, dt: f64) -> f64 {
+    sigma * (2.0 / (2.0 - gamma * dt)).sqrt()
+}
+
+/// Stationary standard deviation of the kinematic residual under white position noise
+/// `sq` and velocity noise `sv` (see `docs/theory.md`).
+pub fn kinematic_noise_std(sq: f64, sv: f64, gain: f64, dt: f64) -> f64 {
+    let a = 1.0 - gain * dt;
+    let x = ((gain * dt).powi(2) * sq * sq + dt * dt * sv * sv * (1.0 + a) / 2.0) / (1.0 - a * a);
+    (sq * sq + x).sqrt()
+}
+
+/// The adaptive threshold `e0_bar_j`: the discrete observer's error recursion
+/// `e_{k+1} = (1 - gamma dt) e_k + dt eta_k` driven by `eta_bar` (the larger of its
+/// values at the two ends of the step), started at `rho`, times the safety factor,
+/// plus the noise term and the floor.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdaptiveThreshold {
+    filt: Vector3<f64>,
+    decay: Vector3<f64>,
+    dt: f64,
+    safety: f64,
+    offset: Vector3<f64>,
+    bound: ModelBound,
+}
+
+impl AdaptiveThreshold {
+    /// Start at `rho` for observer gains `gamma` (with `gamma dt < 1`), step `dt`, the
+    /// config, the nominal model and the uncertainty bounds.
+    pub fn new(cfg: &ThresholdConfig, model: &ArmParams, b: &UncertaintyBounds, gamma: &Vector3<f64>, dt: f64) -> Self {
+        let mut decay = Vector3::zeros();
+        let mut offset = Vector3::zeros();
+        for j in 0..3 {
+            decay[j] = 1.0 - gamma[j] * dt;
+            offset[j] = cfg.noise_sigmas * velocity_noise_std(b.noise_qd[j], gamma[j], dt) + cfg.floor;
+        }
+        Self { filt: Vector3::repeat(cfg.rho), decay, dt, safety: cfg.safety, offset, bound: ModelBound::new(model, b) }
+    }
+
+    /// The model bound this threshold is built on.
+    pub fn bound(&self) -> &ModelBound {
+        &self.bound
+    }
+
+    /// `eta_bar` at the state of `terms` with torque `tau` and measured speed `qd`.
+    #[inline]
+    pub fn eta_bar(&self, terms: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
+        self.bound.eta_bar(terms, tau, qd)
+    }
+
+    /// Advance one step with input `eta`.
+    #[inline]
+    pub fn update(&mut self, eta: &Vector3<f64>) {
+        self.filt = self.decay.component_mul(&self.filt) + eta * self.dt;
+    }
+
+    /// The threshold value.
+    #[inline]
+    pub fn value(&self) -> Vector3<f64> {
+        self.filt * self.safety + self.offset
+    }
+
+    /// The constant part of the threshold (noise term plus floor).
+    #[inline]
+    pub fn offset(&self) -> &Vector3<f64> {
+        &self.offset
+    }
+}
+
+/// The kinematic observer `q̂` of the measured position from the measured velocity,
+/// its residual `r = q_m - q̂` and its adaptive threshold `r_bar`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KinematicObserver {
+    q_hat: Vector3<f64>,
+    r: Vector3<f64>,
+    filt: Vector3<f64>,
+    ldt: f64,
+    safety: f64,
+    offset: Vector3<f64>,
+}
+
+impl KinematicObserver {
+    /// A fresh observer at the measured position `q_m` (zero residual).
+    pub fn new(cfg: &ThresholdConfig, b: &UncertaintyBounds, dt: f64, q_m: &Vector3<f64>) -> Self {
+        let mut offset = Vector3::zeros();
+        for j in 0..3 {
+            offset[j] = cfg.noise_sigmas * kinematic_noise_std(b.noise_q[j], b.noise_qd[j], cfg.kinematic_gain, dt)
+                + cfg.kinematic_floor;
+        }
+        Self {
+            q_hat: *q_m,
+            r: Vector3::zeros(),
+            filt: Vector3::zeros(),
+            ldt: cfg.kinematic_gain * dt,
+            safety: cfg.safety,
+            offset,
+        }
+    }
+
+    /// One step: measured velocities before (`v0`) and after (`v1`) the step, model
+    /// accelerations `a0`, `a1` at both ends, and the new measured position `q_m`.
+    /// `trust[j] = false` stops the correction of joint `j` (dead reckoning from the
+    /// velocity once its position sensor is diagnosed faulty).
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    pub fn update(
+        &mut self,
+        dt: f64,
+        v0: &Vector3<f64>,
+        v1: &Vector3<f64>,
+        a0: &Vector3<f64>,
+        a1: &Vector3<f64>,
+        q_m: &Vector3<f64>,
+        trust: [bool; 3],
+    ) {
+        let k = dt * dt / 12.0;
+        for j in 0..3 {
+            let corr = if trust[j] { self.ldt * self.r[j] } else { 0.0 };
+            self.q_hat[j] += 0.5 * dt * (v0[j] + v1[j]) - k * (a1[j] - a0[j]) + corr;
+            // Integration error of the part of the velocity the model does not
+            // predict: at most half a step times its change when it is monotone.
+            let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
+            self.filt[j] = (1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss;
+            self.r[j] = q_m[j] - self.q_hat[j];
+        }
+    }
+
+    /// The residual `r = q_m - q̂`.
+    #[inline]
+    pub fn residual(&self) -> &Vector3<f64> {
+        &self.r
+    }
+
+    /// The position estimate `q̂`.
+    #[inline]
+    pub fn estimate(&self) -> &Vector3<f64> {
+        &self.q_hat
+    }
+
+    /// The threshold `r_bar`.
+    #[inline]
+    pub fn threshold(&self) -> Vector3<f64> {
+        self.filt * self.safety + self.offset
+    }
+}
