@@ -25,6 +25,8 @@
 //!    while one joint's velocity residual alone crossed (a velocity-sensor fault puts
 //!    `ζ` along a column of `M_n`, not along an axis), `S_j` is what remains.
 
+#![allow(clippy::needless_range_loop)] // small fixed-size numeric loops read best indexed
+
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 

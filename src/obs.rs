@@ -16,7 +16,7 @@ macro_rules! obs_fields {
             /// The snake_case name.
             pub fn name(self) -> &'static str { match self { $(ObsField::$variant => $name,)* } }
             /// Number of entries (3 = one per joint).
-            pub fn len(self) -> usize { match self { $(ObsField::$variant => $len,)* } }
+            pub fn width(self) -> usize { match self { $(ObsField::$variant => $len,)* } }
             /// Unit of the entries (per joint: revolute / revolute / prismatic).
             pub fn unit(self) -> &'static str { match self { $(ObsField::$variant => $unit,)* } }
             /// One-line description.
@@ -141,7 +141,7 @@ mod tests {
     #[test]
     fn lengths_agree_with_the_table() {
         for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
-            let n: usize = obs_fields(role).iter().map(|f| f.len()).sum();
+            let n: usize = obs_fields(role).iter().map(|f| f.width()).sum();
             assert_eq!(n, role.obs_dim());
         }
     }

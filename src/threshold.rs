@@ -10,9 +10,10 @@
 //!   `|eta_j| <= Σ_k max_box |M_t⁻¹|_jk (Σ_i |Y_ki| Δθ_i + f̄_k + d̄_k)`, where every
 //!   `θ_i` and `det M_t = l1² l2² P(m) + θb² sin² q2` are monotone in the physical
 //!   parameters, so their extremes over the box sit at its corners.
-//! * **Kinematic residual.** `q̂ ← q̂ + dt (q'_k + q'_{k+1}) / 2 - dt² (a_{k+1} - a_k) / 12
-//!   + L dt (q_m - q̂)` (trapezoid with its Euler-Maclaurin end correction from the
-//!   model acceleration), residual `r = q_m - q̂`. Healthy sensors keep `|r|` below a
+//! * **Kinematic residual.** The position estimate integrates the measured velocity,
+//!   `q̂ ← q̂ + dt (q'_k + q'_{k+1}) / 2 - dt² (a_{k+1} - a_k) / 12 + L dt (q_m - q̂)`
+//!   (trapezoid with its Euler-Maclaurin end correction from the model acceleration),
+//!   residual `r = q_m - q̂`. Healthy sensors keep `|r|` below a
 //!   filtered bound on the integration error plus a noise term; a position bias, drift
 //!   or stuck reading breaks the position/velocity consistency and crosses it.
 //! * **Noise.** Measurement noise makes both promises probabilistic: each threshold adds

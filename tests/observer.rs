@@ -141,9 +141,9 @@ fn state_roundtrip_continues_bit_identically() {
     }
     let mut b = Env::from_bytes(&a.to_bytes()).unwrap();
     let mut c = a.clone();
-    let mut oa = [0.0; 19];
-    let mut ob = [0.0; 19];
-    let mut oc = [0.0; 19];
+    let mut oa = [0.0; scara_fault::SUPERVISOR_OBS];
+    let mut ob = [0.0; scara_fault::SUPERVISOR_OBS];
+    let mut oc = [0.0; scara_fault::SUPERVISOR_OBS];
     for i in 0..200 {
         let act = scara_fault::Action::Engage(i > 20);
         let ra = a.step(act);
@@ -164,7 +164,7 @@ fn same_seed_same_rollout_different_seed_different() {
         let mut e = Env::new(EnvConfig { role: Role::Controller, ..Default::default() }).unwrap();
         e.reset(Some(seed), None, None).unwrap();
         let mut out = Vec::new();
-        let mut o = [0.0; 22];
+        let mut o = [0.0; scara_fault::CONTROLLER_OBS];
         for _ in 0..300 {
             e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0)));
             e.write_obs(&mut o);

@@ -51,8 +51,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         let mut at = 0;
         let mut rows = Vec::new();
         for f in crate::obs_fields(role) {
-            rows.push((f.name(), at, at + f.len(), f.unit(), f.doc()));
-            at += f.len();
+            rows.push((f.name(), at, at + f.width(), f.unit(), f.doc()));
+            at += f.width();
         }
         fields.set_item(role.name(), rows)?;
     }
