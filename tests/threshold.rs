@@ -201,7 +201,7 @@ fn position_sensor_faults_cross_the_kinematic_residual_and_are_isolated_as_senso
                 let f = Fault::abrupt(kind, joint, mag, 1.5);
                 let s = run(&[f], true, seed, true);
                 let t = s.alarm_kinematic().time.unwrap_or_else(|| panic!("{kind:?} on {joint}: no kinematic alarm"));
-                assert!(t >= 1.5 && t < 2.0, "{kind:?} on {joint}: kinematic alarm at {t}");
+                assert!((1.5..2.0).contains(&t), "{kind:?} on {joint}: kinematic alarm at {t}");
                 let d = s.decision();
                 assert_eq!((d.joint, d.category), (Some(joint), Some(FaultClass::Sensor)), "{kind:?} on {joint}");
             }
