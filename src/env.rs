@@ -12,7 +12,7 @@ use crate::error::{non_negative, positive, Error, Result};
 use crate::faults::{FaultClass, FaultSet};
 use crate::obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS};
 use crate::scenario::{SamplerConfig, Scenario};
-use crate::sim::{Command, PeriodReport, Sim, SimConfig, Termination};
+use crate::sim::{ratio, Command, PeriodReport, Sim, SimConfig, Termination};
 
 /// The per-environment random number generator (PCG, 128-bit state; serialisable).
 pub type EnvRng = Pcg64Mcg;
@@ -375,9 +375,9 @@ impl Env {
         let mut r = PeriodReport::default();
         for j in 0..3 {
             r.peak_residual[j] = s.residual()[j].abs();
-            r.peak_ratio[j] = r.peak_residual[j] / s.adaptive_threshold()[j];
-            r.peak_torque_ratio[j] = s.bank().torque_residual()[j].abs() / s.bank().torque_threshold()[j];
-            r.peak_kinematic_ratio[j] = s.kinematic_residual()[j].abs() / s.kinematic_threshold()[j];
+            r.peak_ratio[j] = ratio(r.peak_residual[j], s.adaptive_threshold()[j]);
+            r.peak_torque_ratio[j] = ratio(s.bank().torque_residual()[j].abs(), s.bank().torque_threshold()[j]);
+            r.peak_kinematic_ratio[j] = ratio(s.kinematic_residual()[j].abs(), s.kinematic_threshold()[j]);
         }
         r
     }

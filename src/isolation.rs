@@ -222,8 +222,9 @@ pub struct IsolationBank {
 }
 
 impl IsolationBank {
-    /// A bank at rest, its observer at the measured velocity `qd`.
-    pub fn new(qd: &Vector3<f64>) -> Self {
+    /// A bank at rest, its observer at the measured velocity `qd`, its torque
+    /// threshold at `floor` until the first step.
+    pub fn new(qd: &Vector3<f64>, floor: f64) -> Self {
         Self {
             v_hat: *qd,
             eps: Vector3::zeros(),
@@ -233,7 +234,7 @@ impl IsolationBank {
             w_bar: Vector3::zeros(),
             u_bar: Vector3::zeros(),
             u_bar2: Vector3::zeros(),
-            bound: Vector3::zeros(),
+            bound: Vector3::repeat(floor),
             phi_a1: [[0.0; 2]; 3],
             phi_c1: [[0.0; 3]; 3],
             phi_a: [[0.0; 2]; 3],

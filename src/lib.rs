@@ -53,7 +53,7 @@ pub use faults::{
     class_name, smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
 };
 pub use isolation::{BankInput, Decision, IsolationBank, FIT_DELAY, FIT_MEMORY, SETTLE_TIME};
-pub use obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS};
+pub use obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, MAX_OBS, SUPERVISOR_OBS};
 pub use observer::{Basis, Observer, ObserverConfig, MAX_CENTRES};
 pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
 pub use reference::{Reference, WAYPOINTS};

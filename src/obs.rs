@@ -34,10 +34,10 @@ obs_fields! {
     KinematicThreshold => "kinematic_threshold", 3, "rad, rad, m", "threshold r_bar of the kinematic residual";
     TorqueResidual => "torque_residual", 3, "N m, N m, N", "torque-space residual zeta (filtered unexplained joint torque)";
     TorqueThreshold => "torque_threshold", 3, "N m, N m, N", "healthy bound of the torque residual";
-    PeakResidual => "peak_residual", 3, "rad/s, rad/s, m/s", "largest |e0| during the last step";
-    PeakRatio => "peak_ratio", 3, "1", "largest |e0| / e0_bar during the last step";
-    PeakTorqueRatio => "peak_torque_ratio", 3, "1", "largest |zeta| / zeta_bound during the last step";
-    PeakKinematicRatio => "peak_kinematic_ratio", 3, "1", "largest |r| / r_bar during the last step";
+    PeakResidual => "peak_residual", 3, "rad/s, rad/s, m/s", "largest abs(e0) during the last step";
+    PeakRatio => "peak_ratio", 3, "1", "largest abs(e0) / e0_bar during the last step";
+    PeakTorqueRatio => "peak_torque_ratio", 3, "1", "largest abs(zeta) / zeta_bound during the last step";
+    PeakKinematicRatio => "peak_kinematic_ratio", 3, "1", "largest abs(r) / r_bar during the last step";
     ExcludedJoints => "excluded_joints", 3, "0/1", "isolation bank: joints whose single-joint fault hypothesis is excluded";
     IsolatedJoint => "isolated_joint", 3, "0/1", "isolation bank: one-hot of the isolated joint (all 0 while undecided)";
     IsolatedCategory => "isolated_category", 3, "0/1", "isolation bank: one-hot actuator / component / sensor (all 0 while undecided)";
@@ -133,6 +133,16 @@ pub const SUPERVISOR_OBS: usize = obs_len(SUPERVISOR);
 pub const ISOLATOR_OBS: usize = obs_len(ISOLATOR);
 /// Observation length in the controller role.
 pub const CONTROLLER_OBS: usize = obs_len(CONTROLLER);
+/// The longest observation of any role (for stack buffers).
+pub const MAX_OBS: usize = max(max(SUPERVISOR_OBS, ISOLATOR_OBS), CONTROLLER_OBS);
+
+const fn max(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
 
 #[cfg(test)]
 mod tests {

@@ -209,7 +209,7 @@ impl Sim {
             observer,
             threshold,
             kinematic,
-            bank: IsolationBank::new(&state.qd),
+            bank: IsolationBank::new(&state.qd, 0.0),
             kin_thr: Vector3::zeros(),
             sensor_fix: [false; 3],
             engage_all: false,
@@ -235,7 +235,7 @@ impl Sim {
         sim.measure(rng);
         sim.observer.reset(sim.qd_m);
         sim.kinematic = KinematicObserver::new(&sim.cfg.threshold, &sim.scenario.bounds, sim.cfg.dt, &sim.q_m);
-        sim.bank = IsolationBank::new(&sim.qd_m);
+        sim.bank = IsolationBank::new(&sim.qd_m, sim.cfg.threshold.torque_floor);
         sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
         sim.thr = sim.threshold.value();
         sim.kin_thr = sim.kinematic.threshold();
@@ -465,10 +465,10 @@ impl Sim {
             for j in 0..3 {
                 let r = self.e0[j].abs();
                 rep.peak_residual[j] = rep.peak_residual[j].max(r);
-                rep.peak_ratio[j] = rep.peak_ratio[j].max(r / self.thr[j]);
-                let k = self.kinematic.residual()[j].abs() / self.kin_thr[j];
+                rep.peak_ratio[j] = rep.peak_ratio[j].max(ratio(r, self.thr[j]));
+                let k = ratio(self.kinematic.residual()[j].abs(), self.kin_thr[j]);
                 rep.peak_kinematic_ratio[j] = rep.peak_kinematic_ratio[j].max(k);
-                let z = self.bank.torque_residual()[j].abs() / self.bank.torque_threshold()[j];
+                let z = ratio(self.bank.torque_residual()[j].abs(), self.bank.torque_threshold()[j]);
                 rep.peak_torque_ratio[j] = rep.peak_torque_ratio[j].max(z);
             }
         }
@@ -509,6 +509,19 @@ impl Sim {
         self.observer.config().validate()?;
         self.terms = self.scenario.model.terms(&self.q_m, &self.qd_m);
         Ok(())
+    }
+}
+
+/// `x / thr` for `x >= 0`, `thr >= 0`: 0 when both are 0 (a zero threshold with a zero
+/// residual has not been crossed), never NaN.
+#[inline]
+pub(crate) fn ratio(x: f64, thr: f64) -> f64 {
+    if thr > 0.0 {
+        x / thr
+    } else if x > 0.0 {
+        f64::INFINITY
+    } else {
+        0.0
     }
 }
 

@@ -19,7 +19,8 @@
 //! * **Noise.** Measurement noise makes both promises probabilistic: each threshold adds
 //!   `k σ` with `σ` the stationary standard deviation of the residual under white
 //!   noise; the design false-alarm probability per test is `erfc(k / √2)`
-//!   (5.7e-7 for the default `k = 5`).
+//!   (2.0e-9 for the default `k = 6`: over the 45 000 tests of a 5 s episode, three
+//!   residual families on three joints at 1 ms, a union bound of 9e-5 per episode).
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -50,7 +51,7 @@ impl ThresholdKind {
 }
 
 /// Detection thresholds. `Default`: fixed 0.02 rad/s; adaptive with rho = 0.05,
-/// safety factor 1 (the bound as derived), noise factor 5, floor 0.005 rad/s;
+/// safety factor 1 (the bound as derived), noise factor 6, floor 0.005 rad/s;
 /// kinematic observer gain 5 /s and floor 2e-5 rad;
 /// torque residual second stage 50 /s, floor 0.05 N m.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -65,7 +66,9 @@ pub struct ThresholdConfig {
     /// below 1 the no-false-alarm guarantee is given up.
     pub safety: f64,
     /// Multiple `k` of the residuals' noise standard deviation added to the thresholds
-    /// (design false-alarm probability per test `erfc(k / √2)`). Default 5.
+    /// (design false-alarm probability per test `erfc(k / √2)`). Default 6 (k = 5 gave
+    /// 10 false alarms in 1000 healthy `randomized` episodes, all from the kinematic
+    /// residual, as its union bound of 0.9 % predicts; k = 6 gave none).
     pub noise_sigmas: f64,
     /// Constant floor of the velocity threshold (rad/s): covers the observer's
     /// trapezoidal integration error. Default 0.005.
@@ -87,7 +90,7 @@ impl Default for ThresholdConfig {
             fixed: Vector3::repeat(0.02),
             rho: 0.05,
             safety: 1.0,
-            noise_sigmas: 5.0,
+            noise_sigmas: 6.0,
             floor: 0.005,
             kinematic_gain: 5.0,
             kinematic_floor: 2e-5,

@@ -8,6 +8,7 @@ import pytest
 
 import scara_fault
 from scara_fault import ScaraArm
+from scara_fault._core import SUPERVISOR_OBS
 
 
 def test_public_surface():
@@ -20,7 +21,7 @@ def test_public_surface():
 def test_make_without_import_in_a_fresh_interpreter():
     code = "import gymnasium as gym; e = gym.make('scara_fault:ScaraFault-v0'); print(e.reset(seed=0)[0].shape)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "(19,)"
+    assert out.stdout.strip() == f"({SUPERVISOR_OBS},)"
 
 
 def test_mass_matrix_matches_design_and_is_spd():

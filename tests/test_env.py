@@ -11,6 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv
+from scara_fault._core import CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS
+from scara_fault.layout import obs_fields, obs_names
 
 make = functools.partial(gym.make, "ScaraFault-v0")
 
@@ -43,7 +45,12 @@ def test_spaces_and_step_types(role):
     env = make(role=role)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs.dtype == np.float64 and obs.shape == {"supervisor": (19,), "isolator": (24,), "controller": (22,)}[role]
+    dims = {"supervisor": SUPERVISOR_OBS, "isolator": ISOLATOR_OBS, "controller": CONTROLLER_OBS}
+    assert obs.dtype == np.float64 and obs.shape == (dims[role],)
+    names = obs_names(role)
+    assert len(names) == dims[role] == len(set(names))
+    for f in obs_fields(role):  # the layout's fields tile the observation
+        assert obs[f.slice].shape == (f.stop - f.start,)
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)
     terms = info["reward_tracking"] + info["reward_false_alarm"] + info["reward_delay"] + info["reward_control"]

@@ -43,13 +43,19 @@ def test_paper_preset_healthy_episodes_raise_no_alarm():
         assert r.alarm_time is None and r.engage_time is None
 
 
-def test_adaptive_threshold_beats_best_fixed_at_equal_detection_rate():
+def test_kernel_alarm_is_free_of_false_alarms_and_beats_the_best_fixed_threshold():
     # Evaluation seeds 700000+ are disjoint from the 10000-series used while tuning.
     c = threshold_comparison(episodes=150, seed=700_000)
     print("\n" + c.table())
-    assert c.faulty > 80
-    assert c.adaptive_detection_rate > 0.5
-    assert c.adaptive_dominates, c.table()
+    assert c.faulty > 80 and c.healthy > 20
+    assert c.kernel_false_alarm_rate == 0.0 and c.kernel_premature_rate == 0.0, c.table()
+    # The torque and kinematic residuals add what the velocity residual misses ...
+    assert c.kernel_detection_rate > c.adaptive_detection_rate + 0.1, c.table()
+    # ... and beat even the fixed velocity threshold tuned on these very episodes.
+    assert c.kernel_detection_rate > c.matched_detection_rate, c.table()
+    by_kind = c.detection_by_kind()
+    for kind in ("sensor_bias", "sensor_drift"):
+        assert by_kind[kind][0] >= 0.9, c.kind_table()
 
 
 def test_analytic_ftc_isolates_the_faulty_joint():

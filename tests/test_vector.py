@@ -6,6 +6,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 from scara_fault import ScaraFaultVectorEnv
+from scara_fault._core import SUPERVISOR_OBS
 
 
 def actions_for(role, n, t):
@@ -65,7 +66,10 @@ def test_sub_env_i_equals_single_env_with_seed_plus_i(role, mode):
 def test_make_vec_spaces_info_masks_and_truncation():
     venv = gym.make_vec("ScaraFault-v0", num_envs=8, max_episode_steps=5)
     assert venv.num_envs == 8
-    assert venv.single_observation_space.shape == (19,) and venv.observation_space.shape == (8, 19)
+    assert venv.single_observation_space.shape == (SUPERVISOR_OBS,) and venv.observation_space.shape == (
+        8,
+        SUPERVISOR_OBS,
+    )
     assert venv.action_space.shape == (8,)
     obs, info = venv.reset(seed=0)
     assert venv.observation_space.contains(obs)
@@ -86,7 +90,7 @@ def test_same_step_final_obs_and_disabled_reset_mask():
     for _ in range(4):
         obs, r, term, trunc, info = venv.step(np.zeros(3, dtype=np.int64))
     assert trunc.all() and info["_final_obs"].all()
-    assert info["final_obs"][0].shape == (19,) and not np.array_equal(info["final_obs"][0], obs[0])
+    assert info["final_obs"][0].shape == (SUPERVISOR_OBS,) and not np.array_equal(info["final_obs"][0], obs[0])
     venv = ScaraFaultVectorEnv(num_envs=3, max_episode_steps=4, autoreset_mode=AutoresetMode.DISABLED)
     venv.reset(seed=3)
     for _ in range(4):

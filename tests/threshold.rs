@@ -167,14 +167,14 @@ fn healthy_noise_free_plants_inside_the_box_never_raise_an_alarm() {
 #[test]
 fn measurement_noise_false_alarms_stay_near_the_design_rate() {
     // Exact model, measurement noise only: every alarm is the noise term's. The design
-    // rate per test is erfc(5 / sqrt 2) = 5.7e-7; over the 15000 tests of an episode
-    // (three residual families share the noise, correlated) the union bound is ~0.03.
+    // rate per test is erfc(6 / sqrt 2) = 2.0e-9; over the 45 000 tests of an episode
+    // (three residual families on three joints) the union bound is 9e-5.
     let mut cfg = SamplerConfig::paper();
     cfg.noise_q = 1e-4;
     cfg.noise_qd = 1e-3;
     cfg.random_reference = true;
-    let n = healthy_alarm_count(&cfg, 200, 77);
-    assert!(n <= 6, "{n} of 200 noisy healthy episodes raised an alarm");
+    let n = healthy_alarm_count(&cfg, 300, 77);
+    assert!(n <= 1, "{n} of 300 noisy healthy episodes raised an alarm");
 }
 
 fn run(faults: &[Fault], randomized: bool, seed: u64, engage: bool) -> Sim {

@@ -8,51 +8,28 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scara_fault._core import OBS_BOUND, CoreEnv
+from scara_fault._core import CoreEnv
+from scara_fault.layout import obs_bounds, obs_names, obs_table
 
 __all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "ISOLATOR_OBS_NAMES", "CONTROLLER_OBS_NAMES", "make_spaces"]
 
-_J = ("q1", "q2", "q3")
-SUPERVISOR_OBS_NAMES: tuple[str, ...] = (
-    *(f"residual_{j}" for j in _J),
-    *(f"threshold_{j}" for j in _J),
-    *(f"position_error_{j}" for j in _J),
-    *(f"velocity_error_{j}" for j in _J),
-    *(f"peak_residual_{j}" for j in _J),
-    *(f"peak_ratio_{j}" for j in _J),
-    "engaged",
-)
-ISOLATOR_OBS_NAMES: tuple[str, ...] = (
-    *SUPERVISOR_OBS_NAMES[:18],
-    *(f"engaged_{j}" for j in _J),
-    *(f"torque_residual_{j}" for j in _J),
-)
-CONTROLLER_OBS_NAMES: tuple[str, ...] = (
-    *SUPERVISOR_OBS_NAMES[:12],
-    *(f"h_estimate_{j}" for j in _J),
-    *(f"f_hat_{j}" for j in _J),
-    *(f"nominal_torque_{j}" for j in _J),
-    "approximating",
-)
+SUPERVISOR_OBS_NAMES: tuple[str, ...] = obs_names("supervisor")
+ISOLATOR_OBS_NAMES: tuple[str, ...] = obs_names("isolator")
+CONTROLLER_OBS_NAMES: tuple[str, ...] = obs_names("controller")
 
 _OPTION_KEYS = ("faults", "healthy")
 
 
-def make_spaces(role: str, obs_dim: int) -> tuple[spaces.Box, spaces.Space[Any]]:
-    """The single-env observation and action spaces of a role."""
-    low = np.full(obs_dim, -OBS_BOUND)
-    high = np.full(obs_dim, OBS_BOUND)
-    low[3:6] = 0.0  # thresholds
+def make_spaces(role: str, obs_dim: int | None = None) -> tuple[spaces.Box, spaces.Space[Any]]:
+    """The single-env observation and action spaces of a role (from the kernel's layout)."""
+    low, high = obs_bounds(role)
+    if obs_dim is not None and obs_dim != low.shape[0]:
+        raise RuntimeError(f"the kernel's {role} observation has {obs_dim} entries, its layout {low.shape[0]}")
     if role == "supervisor":
-        low[12:18] = 0.0  # peaks
-        low[18], high[18] = 0.0, 1.0
         action: spaces.Space[Any] = spaces.Discrete(2)
     elif role == "isolator":
-        low[12:18] = 0.0
-        low[18:21], high[18:21] = 0.0, 1.0
         action = spaces.MultiBinary(3)
     else:
-        low[21], high[21] = 0.0, 1.0
         action = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
     return spaces.Box(low, high, dtype=np.float64), action
 
@@ -84,40 +61,41 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     ## Action Space
     ``role="supervisor"`` (default): ``Discrete(2)``. ``0`` = keep monitoring,
-    ``1`` = engage accommodation (adaptive laws + eq. 17). Engagement latches until
-    the next reset.
+    ``1`` = engage accommodation. Engagement latches until the next reset; the
+    adaptive laws then follow the kernel's isolation bank: ``H`` for an isolated
+    actuator fault, the RBF networks for a component fault, dead reckoning of the
+    position (no adaptation) for a sensor fault, every law on every joint while the
+    bank is undecided.
 
-    ``role="isolator"``: ``MultiBinary(3)``: the supervisor's decision with the faulty
-    joint(s) named; accommodation (adaptive laws + eq. 17) engages on the named joints
-    only, and the set only grows. The observation is the supervisor's with the engaged
-    flag per joint and the torque-space residual ``gamma (M e0)`` (which localises a
-    fault that ``e0`` spreads over the coupled joints 1 and 2): 24 entries,
-    ``ISOLATOR_OBS_NAMES``.
+    ``role="isolator"``: ``MultiBinary(3)``: the joint(s) to accommodate now. The
+    named set replaces the previous one each step (it may shrink as the diagnosis
+    narrows); the first non-empty set is the engagement (alarm) time. Accepts integer
+    0/1 arrays (``bool``, ``int8``, ``int64``...).
 
     ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
     the nominal controller's output, scaled by ``action_scale`` (default
     ``(20 N m, 20 N m, 10 N)``). The observer's adaptive laws start at the kernel's
-    own alarm, so its fault estimates appear in the observation.
+    own alarm (narrowed by the isolation bank as above), so its fault estimates appear
+    in the observation.
 
     ## Observation Space
-    ``Box(low, high, (19,), float64)`` (supervisor) or ``(22,)`` (controller), with
-    every entry clipped to ``±1e6`` (flags in ``[0, 1]``, thresholds and peaks ``>= 0``); the
-    names are in ``SUPERVISOR_OBS_NAMES`` / ``CONTROLLER_OBS_NAMES``. Never the
-    ground-truth fault.
+    ``Box(low, high, (n,), float64)`` with every entry clipped to ``±1e6`` (flags in
+    ``[0, 1]``, thresholds and peak ratios ``>= 0``). Never the ground-truth fault.
+    The layout is the kernel's (``src/obs.rs``); ``scara_fault.layout.obs_slice(role,
+    name)`` finds a field, ``SUPERVISOR_OBS_NAMES`` / ``ISOLATOR_OBS_NAMES`` /
+    ``CONTROLLER_OBS_NAMES`` name every entry. The residuals and their thresholds
+    (derivation in ``docs/theory.md``):
 
-    | Num   | Observation (per joint q1, q2, q3)                          | Unit           |
-    |-------|-------------------------------------------------------------|----------------|
-    | 0-2   | residual ``e0 = v_hat - q'_measured``                       | rad/s, m/s     |
-    | 3-5   | adaptive threshold ``e0_bar``                               | rad/s, m/s     |
-    | 6-8   | position error ``q_measured - q_d``                         | rad, m         |
-    | 9-11  | velocity error ``q'_measured - q_d'``                       | rad/s, m/s     |
-    | 12-14 | supervisor: largest ``|e0|`` during the last step           | rad/s, m/s     |
-    | 15-17 | supervisor: largest ``|e0| / e0_bar`` during the last step  | 1              |
-    | 18    | supervisor: accommodation engaged (0/1)                     | 1              |
-    | 12-14 | controller: actuator-fault estimate ``H``                   | 1              |
-    | 15-17 | controller: state-fault estimate ``f_hat``                  | N m, N         |
-    | 18-20 | controller: nominal computed torque ``tau0``                | N m, N         |
-    | 21    | controller: adaptive laws running (0/1)                     | 1              |
+    - ``residual`` / ``threshold``: velocity residual of the RBF observer and its
+      adaptive threshold, a bound valid over the whole uncertainty box;
+    - ``torque_residual`` / ``torque_threshold``: the same information in joint-torque
+      space (a filtered estimate of the unexplained torque) and its healthy bound;
+    - ``kinematic_residual`` / ``kinematic_threshold``: position vs integrated
+      velocity, which position-sensor faults break;
+    - ``excluded_joints``, ``isolated_joint``, ``isolated_category``: the isolation
+      bank's state (one-hot; all zero while undecided).
+
+    {observation_tables}
 
     ## Rewards
     ``reward = tracking + false_alarm + delay + control``, each term in ``info``:
@@ -164,7 +142,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``kp``, ``kd``     | float or 3 floats | ``100``, ``20`` | computed-torque gain magnitudes (the paper's ``Kp = -kp``) |
     | ``healthy_prob``   | float   | preset         | probability of a fault-free episode |
     | ``fault_kinds``    | list[str] | preset       | kinds to sample, from ``scara_fault.FAULT_KINDS`` |
-    | ``**kernel_options`` |       |                | any other kernel setting: ``l1 l2 l3 m1 m2 m3 g`` (nominal arm), ``tau_max``, ``max_speed``, ``observer_centres`` (7), ``observer_width`` (1.0), ``observer_gamma`` (20), ``gain_h`` (2), ``gain_l`` (20), ``gain_s`` (20), ``dead_zone`` (0), ``threshold_rho`` (0.05), ``threshold_safety`` (1), ``threshold_noise_sigmas`` (4), ``threshold_floor`` (0.005), ``fault_profiles``, ``max_faults``, ``extra_fault_prob``, ``onset``, ``magnitude_scale``, ``mass_mismatch``, ``length_mismatch``, ``payload``, ``friction_viscous``, ``friction_coulomb``, ``disturbance``, ``noise_q``, ``noise_qd``, ``random_reference``, ``initial_offset``, ``reward_tracking``, ``reward_false_alarm``, ``reward_delay``, ``reward_control``, ``tracking_tol``, ``action_scale`` |
+    | ``**kernel_options`` |       |                | any other kernel setting: ``l1 l2 l3 m1 m2 m3 g`` (nominal arm), ``tau_max``, ``max_speed``, ``observer_centres`` (7), ``observer_width`` (1.0), ``observer_gamma`` (20), ``gain_h`` (50), ``gain_l`` (60), ``gain_s`` (60), ``dead_zone`` (0), ``threshold_rho`` (0.05), ``threshold_safety`` (1; below 1 the no-false-alarm guarantee is given up), ``threshold_noise_sigmas`` (6: design false-alarm probability 2e-9 per test), ``threshold_floor`` (0.005 rad/s), ``kinematic_gain`` (5 /s), ``kinematic_floor`` (2e-5 rad), ``torque_filter`` (50 /s), ``torque_floor`` (0.05 N m), ``fault_profiles``, ``max_faults``, ``extra_fault_prob``, ``onset``, ``magnitude_scale``, ``mass_mismatch``, ``length_mismatch``, ``payload``, ``friction_viscous``, ``friction_coulomb``, ``disturbance``, ``noise_q``, ``noise_qd``, ``random_reference``, ``initial_offset``, ``reward_tracking``, ``reward_false_alarm``, ``reward_delay``, ``reward_control``, ``tracking_tol``, ``action_scale`` |
 
     Every argument is validated; a bad one raises ``ValueError`` (out of range, unknown
     name) or ``TypeError`` (wrong type) naming the parameter and its allowed range.
@@ -177,15 +155,21 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ## Info
     ``reward_*`` terms, ``time``, ground truth (``healthy``, ``faults``,
     ``fault_onset``, ``fault_active``, ``fault_joints``, ``true_fault_torque``),
-    detection (``alarm_time``, ``alarm_joints``, ``alarm_time_adaptive``,
-    ``alarm_time_fixed``, ``detection_delay``), accommodation (``engaged``,
+    detection (``alarm_time``: the first crossing of any residual, ``alarm_joints``,
+    ``alarm_time_adaptive``, ``alarm_time_torque``, ``alarm_time_kinematic``,
+    ``alarm_time_fixed``, ``detection_delay``), isolation (``isolated_joint``,
+    ``isolated_category``: ``"actuator"``, ``"component"``, ``"sensor"`` or None,
+    ``isolation_time``, ``excluded_joints``), the residuals (``kinematic_residual``,
+    ``kinematic_threshold``, ``torque_residual``, ``torque_threshold``), accommodation (``engaged``,
     ``engage_time``, ``false_alarm``, ``adapt_time``, ``h_estimate``,
     ``estimated_fault_torque``), the true ``q``, ``qd``, ``q_ref``, ``qd_ref``,
     ``position_error``, ``velocity_error``, ``residual``, ``threshold``, ``torque``,
     ``nominal_torque`` and ``termination_reason``.
 
     ## Version History
-    - v0: initial release.
+    - v0: initial release. Observation layout and detection semantics changed with
+      the valid threshold, the kinematic and torque residuals and the isolation bank
+      (benchmark suites ``-v2``).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}
@@ -347,3 +331,15 @@ def parse_options(
     if faults is not None and not isinstance(faults, (list, tuple)):
         raise TypeError(f"options['faults'] must be a list of fault dicts, got {type(faults).__name__}")
     return (list(faults) if faults is not None else None), (None if healthy is None else bool(healthy))
+
+
+def _observation_tables() -> str:
+    parts = []
+    for role in ("supervisor", "isolator", "controller"):
+        table = obs_table(role).replace("\n", "\n    ")
+        parts.append(f'``role="{role}"``:\n\n    {table}')
+    return "\n\n    ".join(parts)
+
+
+if ScaraFaultEnv.__doc__ is not None:
+    ScaraFaultEnv.__doc__ = ScaraFaultEnv.__doc__.replace("{observation_tables}", _observation_tables())

@@ -8,7 +8,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["EpisodeResult", "run_episode", "threshold_comparison", "ThresholdComparison"]
+from scara_fault.layout import obs_slice
+
+__all__ = ["EpisodeResult", "run_episode", "threshold_comparison", "ThresholdComparison", "alarm_rates"]
 
 
 @dataclass
@@ -31,6 +33,7 @@ class EpisodeResult:
     fault_kinds: list[str]
     peak_residual: np.ndarray = field(repr=False)
     peak_ratio: np.ndarray = field(repr=False)
+    alarm_ratio: np.ndarray = field(repr=False)
     times: np.ndarray = field(repr=False)
     trace: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
@@ -56,6 +59,7 @@ def run_episode(
     sq: list[np.ndarray] = []
     peaks: list[np.ndarray] = []
     ratios: list[np.ndarray] = []
+    alarm_ratios: list[np.ndarray] = []
     times: list[float] = []
     rec: dict[str, list[np.ndarray]] = {k: [] for k in ("residual", "threshold", "position_error", "velocity_error")}
     total = 0.0
@@ -67,9 +71,12 @@ def run_episode(
         steps += 1
         t = info["time"]
         times.append(t)
-        if obs.shape[0] >= 18 and env.unwrapped.role == "supervisor":
-            peaks.append(obs[12:15].copy())
-            ratios.append(obs[15:18].copy())
+        if env.unwrapped.role != "controller":
+            role = env.unwrapped.role
+            peaks.append(obs[obs_slice(role, "peak_residual")].copy())
+            ratios.append(obs[obs_slice(role, "peak_ratio")].copy())
+            fields = ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")
+            alarm_ratios.append(np.max([obs[obs_slice(role, f)] for f in fields], axis=0))
         if onset is None or t >= onset:
             sq.append(np.asarray(info["position_error"]) ** 2)
         if record:
@@ -90,6 +97,7 @@ def run_episode(
         fault_kinds=[f["kind"] for f in info["faults"]],
         peak_residual=np.asarray(peaks).reshape(-1, 3),
         peak_ratio=np.asarray(ratios).reshape(-1, 3),
+        alarm_ratio=np.asarray(alarm_ratios).reshape(-1, 3),
         times=np.asarray(times),
         trace={k: np.asarray(v) for k, v in rec.items()} if record else {},
     )
@@ -97,64 +105,92 @@ def run_episode(
 
 @dataclass
 class ThresholdComparison:
-    """Adaptive vs fixed threshold on the same episodes (first-alarm semantics).
+    """Adaptive vs fixed thresholds on the same episodes (no accommodation, so every
+    detector sees the same residuals; first-alarm semantics).
 
-    A false alarm is a first alarm before the onset (any alarm in a healthy
-    episode), counted over all episodes; a detection is a first alarm at or after the
-    onset, counted over faulty episodes.
+    Each rate is over the population it is about: the **false-alarm rate** over healthy
+    episodes (any alarm), the **premature-alarm rate** over faulty episodes (first alarm
+    before the onset) and the **detection rate** over faulty episodes (first alarm at
+    or after the onset). Detectors: the kernel's alarm (velocity, torque and kinematic
+    residuals over their adaptive thresholds), the adaptive velocity threshold alone,
+    and a fixed threshold on the velocity residual swept over ``fixed_grid`` (the
+    matched one: the lowest false-alarm rate among those detecting at least as much as
+    the adaptive velocity threshold, or else the highest detection rate).
     """
 
     episodes: int
     faulty: int
+    healthy: int
+    kernel_detection_rate: float
+    kernel_false_alarm_rate: float
+    kernel_premature_rate: float
     adaptive_detection_rate: float
     adaptive_false_alarm_rate: float
+    adaptive_premature_rate: float
     fixed_grid: np.ndarray
     fixed_detection_rate: np.ndarray
     fixed_false_alarm_rate: np.ndarray
+    fixed_premature_rate: np.ndarray
     matched_fixed_threshold: float
     matched_false_alarm_rate: float
+    matched_premature_rate: float
     matched_detection_rate: float
     matched_reaches: bool
     kinds: list[str | None] = field(default_factory=list, repr=False)
+    kernel_detected: list[bool] = field(default_factory=list, repr=False)
     adaptive_detected: list[bool] = field(default_factory=list, repr=False)
 
-    def detection_by_kind(self) -> dict[str, tuple[float, int]]:
-        """Adaptive-threshold detection rate and episode count per (first) fault kind."""
-        out: dict[str, list[bool]] = {}
-        for kind, hit in zip(self.kinds, self.adaptive_detected, strict=True):
+    def detection_by_kind(self) -> dict[str, tuple[float, float, int]]:
+        """Detection rate of the kernel's alarm and of the adaptive velocity threshold
+        alone, and the episode count, per (first) fault kind."""
+        out: dict[str, list[tuple[bool, bool]]] = {}
+        for kind, k, a in zip(self.kinds, self.kernel_detected, self.adaptive_detected, strict=True):
             if kind is not None:
-                out.setdefault(kind, []).append(hit)
-        return {k: (float(np.mean(v)), len(v)) for k, v in sorted(out.items())}
+                out.setdefault(kind, []).append((k, a))
+        return {
+            kind: (float(np.mean([k for k, _ in v])), float(np.mean([a for _, a in v])), len(v))
+            for kind, v in sorted(out.items())
+        }
 
     def kind_table(self) -> str:
         """A Markdown table of :meth:`detection_by_kind`."""
-        rows = ["| first fault kind | episodes | adaptive detection rate |", "|---|---|---|"]
-        rows += [f"| {k} | {n} | {rate:.2f} |" for k, (rate, n) in self.detection_by_kind().items()]
+        rows = [
+            "| first fault kind | episodes | kernel alarm (all residuals) | adaptive velocity threshold alone |",
+            "|---|---|---|---|",
+        ]
+        rows += [f"| {k} | {n} | {kr:.2f} | {ar:.2f} |" for k, (kr, ar, n) in self.detection_by_kind().items()]
         return "\n".join(rows)
 
     @property
     def adaptive_dominates(self) -> bool:
-        """True when the matched fixed threshold raises more false alarms (and, if it
-        cannot reach the adaptive detection rate, also detects less)."""
-        return self.matched_false_alarm_rate > self.adaptive_false_alarm_rate and (
-            self.matched_reaches or self.matched_detection_rate < self.adaptive_detection_rate
+        """True when the matched fixed threshold either raises more alarms where it
+        should not (healthy or premature) or cannot reach the adaptive detection rate."""
+        worse_alarms = (
+            self.matched_false_alarm_rate > self.adaptive_false_alarm_rate
+            or self.matched_premature_rate > self.adaptive_premature_rate
         )
+        return (not self.matched_reaches) or worse_alarms
 
     def table(self) -> str:
         """A Markdown table of the comparison."""
         rows = [
-            f"| detector ({self.episodes} episodes, {self.faulty} faulty) | detection rate | false-alarm rate |",
-            "|---|---|---|",
-            f"| adaptive threshold | {self.adaptive_detection_rate:.3f} | {self.adaptive_false_alarm_rate:.3f} |",
+            f"| detector ({self.healthy} healthy, {self.faulty} faulty episodes) | detection rate (faulty) "
+            "| false-alarm rate (healthy) | premature-alarm rate (faulty) |",
+            "|---|---|---|---|",
+            f"| kernel alarm: velocity, torque and kinematic residuals, adaptive thresholds "
+            f"| {self.kernel_detection_rate:.3f} | {self.kernel_false_alarm_rate:.3f} | {self.kernel_premature_rate:.3f} |",
+            f"| adaptive velocity threshold alone | {self.adaptive_detection_rate:.3f} "
+            f"| {self.adaptive_false_alarm_rate:.3f} | {self.adaptive_premature_rate:.3f} |",
         ]
         label = (
-            "best fixed threshold at >= the adaptive detection rate"
+            "fixed velocity threshold, lowest false alarms at >= the adaptive velocity detection rate"
             if self.matched_reaches
-            else "fixed threshold with the highest detection rate (none reaches the adaptive one)"
+            else "fixed velocity threshold with the highest detection rate (none reaches the adaptive one)"
         )
         rows.append(
             f"| {label}: {self.matched_fixed_threshold:.4g} rad/s "
-            f"| {self.matched_detection_rate:.3f} | {self.matched_false_alarm_rate:.3f} |"
+            f"| {self.matched_detection_rate:.3f} | {self.matched_false_alarm_rate:.3f} "
+            f"| {self.matched_premature_rate:.3f} |"
         )
         return "\n".join(rows)
 
@@ -164,6 +200,17 @@ def _first_alarm(flags: np.ndarray, times: np.ndarray) -> float | None:
     return float(times[idx[0]]) if idx.size else None
 
 
+def alarm_rates(first: list[float | None], onsets: list[float | None]) -> tuple[float, float, float]:
+    """``(detection over faulty, false alarm over healthy, premature over faulty)`` of
+    first-alarm times against onsets (None: no alarm / healthy)."""
+    healthy = [a for a, o in zip(first, onsets, strict=True) if o is None]
+    faulty = [(a, o) for a, o in zip(first, onsets, strict=True) if o is not None]
+    fa = sum(a is not None for a in healthy) / max(len(healthy), 1)
+    det = sum(a is not None and a >= o for a, o in faulty) / max(len(faulty), 1)
+    early = sum(a is not None and a < o for a, o in faulty) / max(len(faulty), 1)
+    return det, fa, early
+
+
 def threshold_comparison(
     episodes: int = 200,
     seed: int = 10_000,
@@ -171,8 +218,9 @@ def threshold_comparison(
     **env_kwargs: Any,
 ) -> ThresholdComparison:
     """Run ``episodes`` randomised episodes with no accommodation and compare the
-    adaptive threshold with every fixed threshold of ``fixed_grid`` (one value for all
-    joints) on exactly the same residuals (peaks over each 10 ms step, at 1 ms)."""
+    kernel's alarm, the adaptive velocity threshold alone and every fixed threshold of
+    ``fixed_grid`` (one value for all joints) on exactly the same residuals (peaks over
+    each 10 ms step, at 1 ms)."""
     from scara_fault.policies import NoFTC
 
     if episodes < 1:
@@ -181,6 +229,7 @@ def threshold_comparison(
     kwargs = {"preset": "randomized", **env_kwargs, "role": "supervisor"}
     env = gym.make("ScaraFault-v0", **kwargs)
     policy = NoFTC(env)
+    first_kernel: list[float | None] = []
     first_adaptive: list[float | None] = []
     peak_series: list[tuple[np.ndarray, np.ndarray]] = []
     onsets: list[float | None] = []
@@ -189,43 +238,49 @@ def threshold_comparison(
         r = run_episode(env, policy, seed=seed + i)
         onsets.append(r.onset)
         kinds.append(r.fault_kinds[0] if r.fault_kinds else None)
+        first_kernel.append(_first_alarm(np.any(r.alarm_ratio > 1.0, axis=1), r.times))
         first_adaptive.append(_first_alarm(np.any(r.peak_ratio > 1.0, axis=1), r.times))
         peak_series.append((np.max(r.peak_residual, axis=1), r.times))
     env.close()
 
-    def rates(first: list[float | None]) -> tuple[float, float]:
-        fa = sum(1 for a, o in zip(first, onsets, strict=True) if a is not None and (o is None or a < o))
-        faulty = [(a, o) for a, o in zip(first, onsets, strict=True) if o is not None]
-        det = sum(1 for a, o in faulty if a is not None and a >= o)
-        return det / max(len(faulty), 1), fa / episodes
-
-    ad, afa = rates(first_adaptive)
+    kd, kfa, kpre = alarm_rates(first_kernel, onsets)
+    ad, afa, apre = alarm_rates(first_adaptive, onsets)
     fdr = np.empty(grid.size)
     ffa = np.empty(grid.size)
+    fpre = np.empty(grid.size)
     for k, c in enumerate(grid):
-        fdr[k], ffa[k] = rates([_first_alarm(p > c, t) for p, t in peak_series])
+        fdr[k], ffa[k], fpre[k] = alarm_rates([_first_alarm(p > c, t) for p, t in peak_series], onsets)
     ok = np.flatnonzero(fdr >= ad)
     reaches = bool(ok.size)
     if reaches:
-        best = int(ok[np.argmin(ffa[ok])])
+        best = int(ok[np.lexsort((fpre[ok], ffa[ok]))[0]])
     else:
         top = np.flatnonzero(fdr == fdr.max())
         best = int(top[np.argmin(ffa[top])])
-    matched = (float(grid[best]), float(ffa[best]), float(fdr[best]))
+
+    def detected(first: list[float | None]) -> list[bool]:
+        return [a is not None and o is not None and a >= o for a, o in zip(first, onsets, strict=True)]
+
     return ThresholdComparison(
         episodes=episodes,
         faulty=sum(o is not None for o in onsets),
+        healthy=sum(o is None for o in onsets),
+        kernel_detection_rate=kd,
+        kernel_false_alarm_rate=kfa,
+        kernel_premature_rate=kpre,
         adaptive_detection_rate=ad,
         adaptive_false_alarm_rate=afa,
+        adaptive_premature_rate=apre,
         fixed_grid=grid,
         fixed_detection_rate=fdr,
         fixed_false_alarm_rate=ffa,
-        matched_fixed_threshold=matched[0],
-        matched_false_alarm_rate=matched[1],
-        matched_detection_rate=matched[2],
+        fixed_premature_rate=fpre,
+        matched_fixed_threshold=float(grid[best]),
+        matched_false_alarm_rate=float(ffa[best]),
+        matched_premature_rate=float(fpre[best]),
+        matched_detection_rate=float(fdr[best]),
         matched_reaches=reaches,
         kinds=kinds,
-        adaptive_detected=[
-            a is not None and o is not None and a >= o for a, o in zip(first_adaptive, onsets, strict=True)
-        ],
+        kernel_detected=detected(first_kernel),
+        adaptive_detected=detected(first_adaptive),
     )

@@ -12,15 +12,13 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from scara_fault.layout import obs_slice
+
 __all__ = ["AnalyticFTC", "NoFTC", "RandomPolicy"]
 
-_RESIDUAL = slice(0, 3)
-_PEAK_RESIDUAL = slice(12, 15)
-_PEAK_RATIO = slice(15, 18)
-_ENGAGED = 18
-_H = slice(12, 15)
-_F_HAT = slice(15, 18)
-_TAU0 = slice(18, 21)
+
+def _field(role: str, name: str) -> slice | int:
+    return obs_slice(role, name)
 
 
 def _core_of(env: Any) -> Any:
@@ -35,8 +33,14 @@ class AnalyticFTC:
     """The analytic fault-tolerant controller of the paper, as a policy.
 
     Supervisor role: engage accommodation as soon as a residual crossed its threshold
-    during the last step (``|e0_j| > e0_bar_j`` for ``threshold="adaptive"``, or
-    ``|e0_j| > fixed_threshold_j`` for ``threshold="fixed"``), and stay engaged.
+    during the last step (``threshold="adaptive"``: the velocity, torque or kinematic
+    residual over its adaptive threshold, which is the kernel's alarm;
+    ``threshold="fixed"``: ``|e0_j| > fixed_threshold_j``), and stay engaged; the
+    kernel narrows the adaptive laws to the isolation bank's diagnosis.
+
+    Isolator role: after the first alarm, name the joint the kernel's isolation bank
+    has isolated, and until it decides, the joints whose hypothesis it has not
+    excluded (a set that only shrinks).
 
     Controller role: output the eq. 17 correction
     ``(I - diag H)^-1 (tau0 + f_hat) - tau0`` from the observer's estimates in the
@@ -79,18 +83,20 @@ class AnalyticFTC:
         self.action_scale = np.asarray(action_scale, dtype=np.float64)
 
     def alarm(self, obs: np.ndarray) -> np.ndarray:
-        """Whether each observation shows a threshold crossing (supervisor obs)."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if self.threshold == "adaptive":
-            return np.any(obs[..., _PEAK_RATIO] > 1.0, axis=-1)
-        return np.any(obs[..., _PEAK_RESIDUAL] > self.fixed_threshold, axis=-1)
+        """Whether each observation shows a threshold crossing during the last step:
+        adaptive: any of the velocity, torque and kinematic residuals over its
+        threshold (the kernel's alarm); fixed: the velocity residual over the fixed
+        threshold."""
+        return np.any(self.joint_alarms(obs), axis=-1)
 
     def joint_alarms(self, obs: np.ndarray) -> np.ndarray:
-        """Per-joint threshold crossings (isolation from per-joint residuals)."""
+        """Per-joint threshold crossings during the last step."""
         obs = np.asarray(obs, dtype=np.float64)
+        role = self.role if self.role != "controller" else "supervisor"
         if self.threshold == "adaptive":
-            return obs[..., _PEAK_RATIO] > 1.0
-        return obs[..., _PEAK_RESIDUAL] > self.fixed_threshold
+            ratios = [obs[..., _field(role, f)] for f in ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")]
+            return np.any(np.stack(ratios, axis=-1) > 1.0, axis=-1)
+        return obs[..., _field(role, "peak_residual")] > self.fixed_threshold
 
     def predict(
         self,
@@ -101,19 +107,22 @@ class AnalyticFTC:
     ) -> tuple[Any, Any]:
         obs = np.asarray(observation, dtype=np.float64)
         if self.role == "supervisor":
-            engage = (obs[..., _ENGAGED] > 0.5) | self.alarm(obs)
+            engage = (obs[..., _field("supervisor", "engaged")] > 0.5) | self.alarm(obs)
             action = engage.astype(np.int64)
             return (int(action) if action.ndim == 0 else action), state
         if self.role == "isolator":
-            # On an alarm, name the joints whose torque-space residual is at least
-            # half the largest one (e0 itself spreads a fault over coupled joints).
-            torque = np.abs(obs[..., 21:24])
-            dominant = torque >= 0.5 * np.max(torque, axis=-1, keepdims=True)
-            named = dominant & self.alarm(obs)[..., None]
-            return ((obs[..., 18:21] > 0.5) | named).astype(np.int8), state
-        h = obs[..., _H]
-        f_hat = obs[..., _F_HAT]
-        tau0 = obs[..., _TAU0]
+            # After the first alarm, name the isolation bank's joint once it has decided,
+            # and until then every joint whose hypothesis it has not excluded (a set that
+            # only shrinks).
+            engaged = obs[..., _field("isolator", "engaged_joints")] > 0.5
+            alarmed = self.alarm(obs) | np.any(engaged, axis=-1)
+            decided = obs[..., _field("isolator", "isolated_joint")] > 0.5
+            candidates = obs[..., _field("isolator", "excluded_joints")] < 0.5
+            named = np.where(np.any(decided, axis=-1, keepdims=True), decided, candidates)
+            return (named & alarmed[..., None]).astype(np.int8), state
+        h = obs[..., _field("controller", "h_estimate")]
+        f_hat = obs[..., _field("controller", "f_hat")]
+        tau0 = obs[..., _field("controller", "nominal_torque")]
         correction = (tau0 + f_hat) / (1.0 - h) - tau0
         return np.clip(correction / self.action_scale, -1.0, 1.0).astype(np.float32), state
 
@@ -170,10 +179,10 @@ class RandomPolicy:
         obs = np.asarray(observation)
         batch = obs.shape[:-1]
         if self.role == "supervisor":
-            engaged = obs[..., _ENGAGED] > 0.5
+            engaged = obs[..., _field("supervisor", "engaged")] > 0.5
             action = (engaged | (self.rng.random(batch) < self.engage_prob)).astype(np.int64)
             return (int(action) if not batch else action), state
         if self.role == "isolator":
-            engaged = obs[..., 18:21] > 0.5
+            engaged = obs[..., _field("isolator", "engaged_joints")] > 0.5
             return (engaged | (self.rng.random((*batch, 3)) < self.engage_prob)).astype(np.int8), state
         return self.rng.uniform(-1.0, 1.0, (*batch, 3)).astype(np.float32), state

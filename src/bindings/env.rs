@@ -190,7 +190,7 @@ pub struct CoreEnv {
 
 fn obs_array<'py>(py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
     let n = env.config().role.obs_dim();
-    let mut buf = [0.0f64; 32];
+    let mut buf = [0.0f64; crate::MAX_OBS];
     env.write_obs(&mut buf[..n]);
     PyArray1::from_slice(py, &buf[..n])
 }

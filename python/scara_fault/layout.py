@@ -1,0 +1,97 @@
+"""Observation layouts, derived from the kernel's one table (``_core.OBS_FIELDS``).
+
+Every role's observation is a sequence of named fields (``residual``, ``threshold``,
+``torque_residual``, ...), most of them one entry per joint. Spaces, per-entry names,
+the docstring tables and the policies' lookups all come from here, so a field added in
+the kernel (``src/obs.rs``) appears everywhere without another edit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from scara_fault._core import OBS_BOUND, OBS_FIELDS
+
+__all__ = ["ObsField", "ROLES", "obs_fields", "obs_slice", "obs_names", "obs_bounds", "obs_table"]
+
+ROLES: tuple[str, ...] = ("supervisor", "isolator", "controller")
+_JOINTS = ("q1", "q2", "q3")
+# Fields whose entries are never negative, and 0/1 flags.
+_NON_NEGATIVE = {"threshold", "kinematic_threshold", "torque_threshold"}
+_NON_NEGATIVE_PREFIX = ("peak_",)
+_FLAGS_UNIT = "0/1"
+
+
+@dataclass(frozen=True)
+class ObsField:
+    """One named block of an observation: entries ``start:stop``."""
+
+    name: str
+    start: int
+    stop: int
+    unit: str
+    doc: str
+
+    @property
+    def slice(self) -> slice:
+        return slice(self.start, self.stop)
+
+
+def _check_role(role: str) -> str:
+    if role not in OBS_FIELDS:
+        raise ValueError(f"role = {role!r}: expected one of {list(ROLES)}")
+    return role
+
+
+@cache
+def obs_fields(role: str) -> tuple[ObsField, ...]:
+    """The fields of ``role``'s observation, in order."""
+    return tuple(ObsField(*row) for row in OBS_FIELDS[_check_role(role)])
+
+
+@cache
+def _by_name(role: str) -> dict[str, ObsField]:
+    return {f.name: f for f in obs_fields(role)}
+
+
+def obs_slice(role: str, name: str) -> slice | int:
+    """Where field ``name`` sits in ``role``'s observation (an int for a single entry)."""
+    f = _by_name(role).get(name)
+    if f is None:
+        raise KeyError(f"role {role!r} has no observation field {name!r}; fields: {list(_by_name(role))}")
+    return f.start if f.stop - f.start == 1 else f.slice
+
+
+@cache
+def obs_names(role: str) -> tuple[str, ...]:
+    """One name per entry: ``residual_q1``, ..., ``engaged``."""
+    out: list[str] = []
+    for f in obs_fields(role):
+        n = f.stop - f.start
+        out.extend([f.name] if n == 1 else [f"{f.name}_{j}" for j in _JOINTS[:n]])
+    return tuple(out)
+
+
+def obs_bounds(role: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` of ``role``'s observation space."""
+    n = obs_fields(role)[-1].stop
+    low = np.full(n, -OBS_BOUND)
+    high = np.full(n, OBS_BOUND)
+    for f in obs_fields(role):
+        if f.unit == _FLAGS_UNIT:
+            low[f.slice], high[f.slice] = 0.0, 1.0
+        elif f.name in _NON_NEGATIVE or f.name.startswith(_NON_NEGATIVE_PREFIX):
+            low[f.slice] = 0.0
+    return low, high
+
+
+def obs_table(role: str) -> str:
+    """A Markdown table of ``role``'s observation (for docstrings and docs)."""
+    rows = ["| Num | Field | Per joint q1, q2, q3 | Unit |", "|---|---|---|---|"]
+    for f in obs_fields(role):
+        num = str(f.start) if f.stop - f.start == 1 else f"{f.start}-{f.stop - 1}"
+        rows.append(f"| {num} | ``{f.name}`` | {f.doc} | {f.unit} |")
+    return "\n".join(rows)
