@@ -28,7 +28,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 JOINTS = ("q1", "q2", "q3")
-MODEL = Path(__file__).resolve().parent.parent / "models" / "ppo-supervisor" / "policy.npz"
 
 
 def fmt_t(t: float | None) -> str:
@@ -118,7 +117,7 @@ def main() -> None:
     print(comparison.table())
     print("\nDetection by fault kind (adaptive threshold, same episodes):\n")
     print(comparison.kind_table())
-    policies = ([str(MODEL)] if MODEL.is_file() else []) + list(BASELINES)
+    policies = list(BASELINES)
     print("\nBenchmark on the standard and hard suites (value [95 % bootstrap CI]):\n")
     summaries, _ = run_benchmark(policies, ("standard", "hard"), plots=False)
     bench = markdown_table(summaries)

@@ -7,15 +7,16 @@ import time
 import numpy as np
 import pytest
 
+from scara_fault._core import FAULT_KINDS
 from scara_fault.benchmark import evaluate, markdown_table, run_benchmark, summarize
 from scara_fault.cli import main
-from scara_fault.suites import EVAL_SEED_BASE, SUITES, get_suite
+from scara_fault.suites import EVAL_SEED_BASE, SUITE_IDS, SUITES, get_suite
 
 
 def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
-    for name in SUITES:
+    for name in (*SUITES, *SUITE_IDS):
         a, b = get_suite(name), get_suite(name)
-        assert a.id.endswith("-v1") and a.episodes == b.episodes
+        assert a.id == (name if "-v" in name else f"{name}-v2") and a.episodes == b.episodes
         seeds = [e.seed for e in a.episodes]
         assert min(seeds) >= EVAL_SEED_BASE and len(set(seeds)) == len(seeds)
         assert any(e.healthy for e in a.episodes) and any(not e.healthy for e in a.episodes)
@@ -26,6 +27,16 @@ def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
     assert any(len(e.faults) > 1 for e in get_suite("hard").episodes)
     with pytest.raises(ValueError, match="unknown suite"):
         get_suite("impossible")
+    with pytest.raises(ValueError, match="unknown suite"):
+        get_suite("standard-v3")
+    # v2 adds healthy episodes (a false-alarm rate of 0.01 becomes resolvable) and keeps
+    # every faulty episode of v1; the kinds are pinned, not read from the kernel.
+    for name in SUITES:
+        v1, v2 = get_suite(f"{name}-v1"), get_suite(f"{name}-v2")
+        assert sum(e.healthy for e in v2.episodes) > sum(e.healthy for e in v1.episodes)
+        assert [e for e in v1.episodes if not e.healthy] == [e for e in v2.episodes if not e.healthy]
+    assert sum(e.healthy for e in get_suite("standard").episodes) >= 100
+    assert kinds <= set(FAULT_KINDS)
 
 
 def test_baselines_on_standard_are_deterministic_fast_and_ordered():
@@ -58,7 +69,13 @@ def test_episode_metrics_follow_first_alarm_semantics():
 def test_isolator_role_reports_isolation_accuracy():
     s = summarize(evaluate("analytic-adaptive", "paper", role="isolator"))
     acc = s.metrics["isolation_accuracy"][0]
-    assert 0.7 <= acc <= 1.0, acc
+    assert 0.9 <= acc <= 1.0, acc
+    m = s.metrics
+    assert m["bank_joint_correct"][0] >= 0.9 and m["bank_joint_wrong"][0] == 0.0
+    assert m["bank_class_wrong"][0] <= 0.05
+    for what in ("correct", "wrong", "undecided"):  # the three add up
+        assert 0.0 <= m[f"isolation_{what}"][0] <= 1.0
+    assert sum(m[f"bank_class_{w}"][0] for w in ("correct", "wrong", "undecided")) == pytest.approx(1.0)
 
 
 def test_bad_policies_and_suites_get_clear_errors(tmp_path):

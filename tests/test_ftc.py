@@ -79,6 +79,6 @@ def test_demo_runs_end_to_end(tmp_path):
         [sys.executable, str(demo), "--out", str(tmp_path), "--episodes", "20"], capture_output=True, text=True
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "NoFTC / AnalyticFTC" in out.stdout and "ppo-supervisor (npz)" in out.stdout
+    assert "NoFTC / AnalyticFTC" in out.stdout and "analytic-adaptive" in out.stdout
     assert (tmp_path / "paper_figure.png").stat().st_size > 10_000
     assert "analytic-adaptive" in (tmp_path / "demo_results.md").read_text()

@@ -137,6 +137,7 @@ def test_report_writes_markdown_and_plots(tmp_path):
     run_study(parse_spec(spec_text(96, 48)), tmp_path, progress=False)
     path = make_report(tmp_path)
     text = path.read_text()
-    assert "Detection vs fault magnitude" in text and "False-alarm rate vs" in text and "RMSE improvement" in text
+    assert "Detection vs fault magnitude" in text and "RMSE improvement" in text
+    assert "False-alarm rate (over healthy episodes) vs" in text
     for png in ("detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png", "rmse_improvement.png"):
         assert (tmp_path / png).stat().st_size > 1000

@@ -8,11 +8,18 @@ The console script ``scara-fault benchmark`` wraps ``run_benchmark``.
 
 Per episode (first-alarm semantics: the supervisor's first engagement is its alarm):
 
-- faulty episodes end ``detected`` (engaged at or after the first onset), ``false_alarm``
+- faulty episodes end ``detected`` (engaged at or after the first onset), ``premature``
   (engaged before it) or ``missed`` (never engaged); healthy ones ``false_alarm`` or
-  ``correct``;
+  ``correct`` (:func:`episode_outcome`). Rates are over their own population: the
+  false-alarm rate over healthy episodes, detection, premature and missed rates over
+  faulty ones;
 - ``delay`` = engagement time - onset (detected only);
-- ``isolated`` = the named joints equal the faulty joints (isolator role, detected only);
+- ``isolation`` (isolator role, detected only): the final named joints ``correct``,
+  ``wrong`` or ``undecided`` (:func:`isolation_outcome`); ``isolated`` = 1 if correct;
+- ``bank_joint`` / ``bank_class`` (every role, on faulty episodes the kernel's alarm
+  detected): the kernel isolation bank's decision, a joint and a joint x category
+  (actuator, component, sensor), ``correct`` (it matches one of the episode's faults),
+  ``wrong`` or ``undecided``;
 - ``rmse`` = per-joint RMS of the true position error from the onset (healthy: from 0)
   to the episode end, from the kernel's 1 ms tracking error;
 - ``score`` = 100 for a correct healthy episode, ``100 exp(-delay / 0.25 s)`` for a
@@ -36,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from scara_fault._core import FAULT_CLASSES
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.suites import Suite, get_suite
 from scara_fault.vector import ScaraFaultVectorEnv
@@ -79,6 +87,9 @@ class EpisodeMetrics:
     outcome: str
     delay: float
     isolated: float
+    isolation: str
+    bank_joint: str
+    bank_class: str
     rmse_q1: float
     rmse_q2: float
     rmse_q3: float
@@ -302,26 +313,42 @@ def rollout_batch(
         healthy = not faults[i]
         eng = float(gt["engage_time"][i])
         t0 = float(gt["fault_onset"][i])
-        if healthy:
-            outcome = "correct" if np.isnan(eng) else "false_alarm"
-        elif np.isnan(eng):
-            outcome = "missed"
-        else:
-            outcome = "detected" if eng >= t0 else "false_alarm"
+        outcome = episode_outcome(healthy, eng, t0)
         delay = eng - t0 if outcome == "detected" else float("nan")
-        isolated = float("nan")
+        true_joints = {int(f["joint"]) for f in faults[i]}
+        true_classes = {(int(f["joint"]), FAULT_CLASSES[f["kind"]]) for f in faults[i]}
+        isolated, isolation = float("nan"), ""
         if role == "isolator" and outcome == "detected":
-            isolated = float(np.array_equal(gt["engaged_joints"][i], gt["fault_joints"][i]))
+            named = {j for j in range(3) if gt["engaged_joints"][i][j] > 0.5}
+            isolation = isolation_outcome(named, true_joints)
+            isolated = float(isolation == "correct")
+        # The kernel's isolation bank, on faulty episodes its alarm detected.
+        bank_joint = bank_class = ""
+        alarm = float(gt["alarm_time"][i])
+        if not healthy and not np.isnan(alarm) and alarm >= t0:
+            bj = gt["isolated_joint"][i]
+            cat = _CATEGORY[int(gt["isolated_category"][i])]
+            if np.isnan(bj):
+                bank_joint = bank_class = "undecided"
+            else:
+                bank_joint = "correct" if int(bj) in true_joints else "wrong"
+                if cat is None:
+                    bank_class = "undecided"
+                else:
+                    bank_class = "correct" if (int(bj), cat) in true_classes else "wrong"
         rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
         out.append(
             {
                 "healthy": healthy,
                 "onset": t0,
                 "engage_time": eng,
-                "alarm_time": float(gt["alarm_time"][i]),
+                "alarm_time": alarm,
                 "outcome": outcome,
                 "delay": delay,
                 "isolated": isolated,
+                "isolation": isolation,
+                "bank_joint": bank_joint,
+                "bank_class": bank_class,
                 "rmse_q1": float(rmse[0]),
                 "rmse_q2": float(rmse[1]),
                 "rmse_q3": float(rmse[2]),
@@ -331,6 +358,32 @@ def rollout_batch(
             }
         )
     return out
+
+
+_CATEGORY = (None, "actuator", "component", "sensor")
+
+
+def episode_outcome(healthy: bool, engage_time: float, onset: float) -> str:
+    """The one definition of an episode's detection outcome (first-alarm semantics):
+    healthy episodes are ``correct`` or ``false_alarm`` (any engagement); faulty ones
+    ``detected`` (first engagement at or after the first onset), ``premature`` (before
+    it) or ``missed`` (never). NaN means "never"."""
+    if healthy:
+        return "correct" if np.isnan(engage_time) else "false_alarm"
+    if np.isnan(engage_time):
+        return "missed"
+    return "detected" if engage_time >= onset else "premature"
+
+
+def isolation_outcome(named: set[int], faulty: set[int]) -> str:
+    """An isolator's final named joints against the faulty ones: ``correct`` (equal),
+    ``undecided`` (nothing named, or a strict superset: ambiguous but containing the
+    truth) or ``wrong`` (a faulty joint missing)."""
+    if named == faulty:
+        return "correct"
+    if not named or named > faulty:
+        return "undecided"
+    return "wrong"
 
 
 @dataclass
@@ -371,8 +424,14 @@ def summarize(metrics: Sequence[EpisodeMetrics], resamples: int = 2000, seed: in
         res[name] = _bootstrap(values, stat, rng, resamples)
 
     b("detection_rate", (outcome[faulty] == "detected").astype(float))
-    b("false_alarm_rate", (outcome == "false_alarm").astype(float))
+    b("false_alarm_rate", (outcome[healthy] == "false_alarm").astype(float))
+    b("premature_rate", (outcome[faulty] == "premature").astype(float))
     b("missed_rate", (outcome[faulty] == "missed").astype(float))
+    for key in ("bank_joint", "bank_class", "isolation"):
+        vals = np.array([getattr(m, key) for m in metrics])
+        vals = vals[vals != ""]
+        for what in ("correct", "wrong", "undecided"):
+            b(f"{key}_{what}", (vals == what).astype(float))
     b("mean_delay", delay[faulty])
     b("median_delay", delay[faulty], np.median)
     b("isolation_accuracy", np.array([m.isolated for m in metrics]))
@@ -401,12 +460,17 @@ def summarize(metrics: Sequence[EpisodeMetrics], resamples: int = 2000, seed: in
 
 _TABLE_METRICS = (
     ("score", "score", "{:.1f}"),
-    ("detection_rate", "detection", "{:.3f}"),
-    ("false_alarm_rate", "false alarm", "{:.3f}"),
+    ("detection_rate", "detection (faulty)", "{:.3f}"),
+    ("false_alarm_rate", "false alarm (healthy)", "{:.3f}"),
+    ("premature_rate", "premature (faulty)", "{:.3f}"),
     ("missed_rate", "missed", "{:.3f}"),
     ("mean_delay", "mean delay (s)", "{:.3f}"),
     ("median_delay", "median delay (s)", "{:.3f}"),
-    ("isolation_accuracy", "isolation", "{:.3f}"),
+    ("isolation_accuracy", "isolator correct", "{:.3f}"),
+    ("bank_joint_correct", "bank joint correct", "{:.3f}"),
+    ("bank_joint_wrong", "bank joint wrong", "{:.3f}"),
+    ("bank_class_correct", "bank class correct", "{:.3f}"),
+    ("bank_class_wrong", "bank class wrong", "{:.3f}"),
     ("rmse_q1", "RMSE q1", "{:.2e}"),
     ("rmse_q2", "RMSE q2", "{:.2e}"),
     ("rmse_q3", "RMSE q3", "{:.2e}"),

@@ -178,7 +178,8 @@ class ThresholdComparison:
             "| false-alarm rate (healthy) | premature-alarm rate (faulty) |",
             "|---|---|---|---|",
             f"| kernel alarm: velocity, torque and kinematic residuals, adaptive thresholds "
-            f"| {self.kernel_detection_rate:.3f} | {self.kernel_false_alarm_rate:.3f} | {self.kernel_premature_rate:.3f} |",
+            f"| {self.kernel_detection_rate:.3f} | {self.kernel_false_alarm_rate:.3f} "
+            f"| {self.kernel_premature_rate:.3f} |",
             f"| adaptive velocity threshold alone | {self.adaptive_detection_rate:.3f} "
             f"| {self.adaptive_false_alarm_rate:.3f} | {self.adaptive_premature_rate:.3f} |",
         ]

@@ -71,6 +71,12 @@ class MLPPolicy:
 
     def forward(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float64)
+        expected = self.weights[0].shape[1]
+        if x.shape[-1] != expected:
+            raise ValueError(
+                f"this policy takes observations of {expected} entries, got {x.shape[-1]}: it was trained "
+                "on another observation layout (scara_fault.layout) and must be retrained"
+            )
         if self.obs_mean is not None and self.obs_std is not None:
             x = (x - self.obs_mean) / self.obs_std
             if self.obs_clip is not None:

@@ -90,23 +90,23 @@ def make_report(out: str | Path) -> Path:
     # 2. False-alarm rate vs the most varied uncertainty parameter.
     spread = {k: float(np.ptp(cols[k])) / (abs(float(np.mean(cols[k]))) + 1e-12) for k in _UNCERTAINTY if k in cols}
     unc = max(spread, key=spread.get) if spread else "mass_mismatch"
-    fa = cols["outcome"] == "false_alarm"
+    fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
     edges = _bins(cols[unc])
     lines += [
         "",
-        f"## False-alarm rate vs {unc}",
+        f"## False-alarm rate (over healthy episodes) vs {unc}",
         "",
-        f"| policy | {unc} | episodes | false-alarm rate |",
+        f"| policy | {unc} | healthy episodes | false-alarm rate |",
         "|---|---|---|---|",
     ]
     fig, ax = plt.subplots(figsize=(6, 4))
     for pol in policies:
-        m = cols["policy"] == pol
+        m = (cols["policy"] == pol) & cols["healthy"]
         rates = _rate_by_bin(cols[unc][m], fa[m], edges)
         lines += [f"| {pol} | {c:.4g} | {k} | {r:.3f} |" for c, r, k in rates]
         ax.plot([r[0] for r in rates], [r[1] for r in rates], "o-", label=pol)
     ax.set_xlabel(unc)
-    ax.set_ylabel("false-alarm rate")
+    ax.set_ylabel("false-alarm rate (healthy episodes)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=110)

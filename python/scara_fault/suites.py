@@ -23,15 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES
+from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES  # noqa: F401 - checked in tests
 
-__all__ = ["EVAL_SEED_BASE", "SUITES", "Episode", "Suite", "get_suite"]
+__all__ = ["EVAL_SEED_BASE", "LATEST", "SUITES", "SUITE_IDS", "Episode", "Suite", "get_suite"]
 
 #: First evaluation seed; training seeds must be smaller.
 EVAL_SEED_BASE = 10**9
 
 _SIGNED = {"actuator_bias", "sensor_bias", "sensor_drift", "misbalance"}
-_SENSOR = [k for k in FAULT_KINDS if k.startswith("sensor_")]
 
 
 @dataclass(frozen=True)
@@ -89,33 +88,58 @@ def _fault(kind: str, joint: int, magnitude: float, onset: float, profile: str, 
     return f
 
 
-def _paper() -> Suite:
+#: The fault kinds of the suites, pinned (a kind added to the kernel does not change a
+#: versioned suite; a new suite version may add it).
+_KINDS = (
+    "viscous",
+    "coulomb",
+    "stribeck",
+    "misbalance",
+    "actuator_gain",
+    "actuator_bias",
+    "actuator_lock",
+    "actuator_saturation",
+    "sensor_bias",
+    "sensor_drift",
+    "sensor_stuck",
+    "sensor_noise",
+)
+_PROFILES = ("abrupt", "incipient", "intermittent", "region")
+_SENSOR = [k for k in _KINDS if k.startswith("sensor_")]
+#: Healthy episodes per suite and version: v2 has enough for a false-alarm rate of
+#: 0.01 to be resolved (one alarm in 144 healthy ``standard`` episodes is 0.007).
+_HEALTHY = {"paper": {1: 6, 2: 24}, "standard": {1: 48, 2: 144}, "hard": {1: 48, 2: 96}}
+#: The newest version of every suite (what a bare name means).
+LATEST = 2
+
+
+def _paper(version: int) -> Suite:
     rng = np.random.default_rng(1)
-    eps: list[tuple[dict, ...]] = [()] * 6
+    eps: list[tuple[dict, ...]] = [()] * _HEALTHY["paper"][version]
     for kind in ("viscous", "coulomb", "actuator_gain"):
         for joint in range(3):
             for band in ("low", "high"):
                 onset = float(rng.uniform(1.0, 3.0))
                 eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, "abrupt", rng),))
-    return Suite("paper", 1, {"preset": "paper"}, _number(eps, 0))
+    return Suite("paper", version, {"preset": "paper"}, _number(eps, 0, version))
 
 
-def _standard() -> Suite:
+def _standard(version: int) -> Suite:
     rng = np.random.default_rng(2)
-    eps: list[tuple[dict, ...]] = [()] * 48
-    for kind in FAULT_KINDS:
+    eps: list[tuple[dict, ...]] = [()] * _HEALTHY["standard"][version]
+    for kind in _KINDS:
         for joint in range(3):
-            for profile in FAULT_PROFILES:
+            for profile in _PROFILES:
                 for band in ("low", "high"):
                     onset = float(rng.uniform(1.0, 3.0))
                     eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, profile, rng),))
-    return Suite("standard", 1, {"preset": "randomized"}, _number(eps, 100_000))
+    return Suite("standard", version, {"preset": "randomized"}, _number(eps, 100_000, version))
 
 
-def _hard() -> Suite:
+def _hard(version: int) -> Suite:
     rng = np.random.default_rng(3)
-    eps: list[tuple[dict, ...]] = [()] * 48
-    kinds = [k for k in FAULT_KINDS if k not in ("actuator_lock", "sensor_stuck")]
+    eps: list[tuple[dict, ...]] = [()] * _HEALTHY["hard"][version]
+    kinds = [k for k in _KINDS if k not in ("actuator_lock", "sensor_stuck")]
     for kind in kinds:  # small faults
         for joint in range(3):
             for _ in range(2):
@@ -131,8 +155,8 @@ def _hard() -> Suite:
         joints = rng.permutation(3)[:n]
         fs = []
         for joint in joints:
-            kind = str(rng.choice(FAULT_KINDS))
-            profile = str(rng.choice(FAULT_PROFILES))
+            kind = str(rng.choice(_KINDS))
+            profile = str(rng.choice(_PROFILES))
             fs.append(
                 _fault(kind, int(joint), _magnitude(kind, "low", rng), float(rng.uniform(1.0, 3.5)), profile, rng)
             )
@@ -140,7 +164,7 @@ def _hard() -> Suite:
     for kind in _SENSOR:  # sensor faults
         for joint in range(3):
             for band in ("low", "high"):
-                profile = str(rng.choice(FAULT_PROFILES))
+                profile = str(rng.choice(_PROFILES))
                 eps.append(
                     (_fault(kind, joint, _magnitude(kind, band, rng), float(rng.uniform(1.0, 3.0)), profile, rng),)
                 )
@@ -152,20 +176,41 @@ def _hard() -> Suite:
         "noise_qd": 3e-3,
         "disturbance": 0.5,
     }
-    return Suite("hard", 1, env, _number(eps, 200_000))
+    return Suite("hard", version, env, _number(eps, 200_000, version))
 
 
-def _number(faults: list[tuple[dict, ...]], offset: int) -> tuple[Episode, ...]:
-    return tuple(Episode(EVAL_SEED_BASE + offset + i, f) for i, f in enumerate(faults))
+def _number(faults: list[tuple[dict, ...]], offset: int, version: int) -> tuple[Episode, ...]:
+    # v2's extra healthy episodes take fresh seeds after v1's range, so v1 and v2 share
+    # every faulty episode's seed.
+    extra = _HEALTHY_EXTRA.get((offset, version), 0)
+    out = []
+    for i, f in enumerate(faults):
+        if i < extra:
+            seed = EVAL_SEED_BASE + offset + 50_000 + i
+        else:
+            seed = EVAL_SEED_BASE + offset + i - extra
+        out.append(Episode(seed, f))
+    return tuple(out)
+
+
+_HEALTHY_EXTRA = {
+    (offset, 2): _HEALTHY[name][2] - _HEALTHY[name][1]
+    for name, offset in (("paper", 0), ("standard", 100_000), ("hard", 200_000))
+}
 
 
 _BUILDERS = {"paper": _paper, "standard": _standard, "hard": _hard}
 #: The suite names.
 SUITES: tuple[str, ...] = tuple(_BUILDERS)
+#: Every loadable suite id.
+SUITE_IDS: tuple[str, ...] = tuple(f"{n}-v{v}" for n in SUITES for v in (1, 2))
 
 
 def get_suite(name: str) -> Suite:
-    """The suite called ``name`` (``paper``, ``standard`` or ``hard``)."""
-    if name not in _BUILDERS:
-        raise ValueError(f"unknown suite {name!r}: expected one of {list(SUITES)}")
-    return _BUILDERS[name]()
+    """The suite called ``name``: ``paper``, ``standard`` or ``hard`` (the newest
+    version, v2) or an explicit ``paper-v1``, ``standard-v2``, ... (v1 kept loadable
+    for comparison; it runs on today's kernel)."""
+    base, _, ver = name.partition("-v")
+    if base not in _BUILDERS or (ver and ver not in ("1", "2")):
+        raise ValueError(f"unknown suite {name!r}: expected one of {list(SUITES) + list(SUITE_IDS)}")
+    return _BUILDERS[base](int(ver) if ver else LATEST)

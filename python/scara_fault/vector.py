@@ -15,6 +15,16 @@ from scara_fault.env import make_spaces, parse_options, seed_error
 __all__ = ["ScaraFaultVectorEnv"]
 
 _TERMS = ("reward_tracking", "reward_false_alarm", "reward_delay", "reward_control")
+# The kernel's ground-truth columns grouped by name (``x_0, x_1, x_2`` -> ``x``, a
+# per-joint array); the 0/1 ones become booleans.
+_TRUTH_GROUPS: dict[str, list[int]] = {}
+for _k, _name in enumerate(TRUTH_COLUMNS):
+    _base, _, _j = _name.rpartition("_")
+    _TRUTH_GROUPS.setdefault(_base if _j in ("0", "1", "2") else _name, []).append(_k)
+_TRUTH_FLAGS = {"fault_active", "engaged", "diverged", "engaged_joint", "fault_joint"}
+_RENAME = {"engaged_joint": "engaged_joints", "fault_joint": "fault_joints"}
+_TRUTH_GROUPS = {_RENAME.get(k, k): v for k, v in _TRUTH_GROUPS.items()}
+_TRUTH_FLAGS = {_RENAME.get(k, k) for k in _TRUTH_FLAGS}
 _MODES = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
@@ -245,16 +255,9 @@ class ScaraFaultVectorEnv(VectorEnv):
         if fetch:
             self._core.truth(self._truth)
         t = self._truth.copy() if self.copy else self._truth
-        cols = {name: k for k, name in enumerate(TRUTH_COLUMNS)}
-        for name in ("fault_active", "engaged", "diverged"):
-            info[name] = t[:, cols[name]] > 0.5
-        for name in ("fault_onset", "alarm_time", "engage_time", "time"):
-            info[name] = t[:, cols[name]]
-        info["true_fault_torque"] = t[:, 6:9]
-        info["estimated_fault_torque"] = t[:, 9:12]
-        info["tracking_sq"] = t[:, 13:16]
-        info["engaged_joints"] = t[:, 16:19] > 0.5
-        info["fault_joints"] = t[:, 19:22] > 0.5
+        for name, cols in _TRUTH_GROUPS.items():
+            v = t[:, cols[0]] if len(cols) == 1 else t[:, cols[0] : cols[-1] + 1]
+            info[name] = v > 0.5 if name in _TRUTH_FLAGS else v
         for name in list(info):
             if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
                 info["_" + name] = self._all
