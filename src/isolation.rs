@@ -20,7 +20,11 @@
 //!    Coulomb/Stribeck, misbalance). After a settling time a fit whose residual leaves
 //!    the uncertainty bound excludes its category.
 //! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
-//!    sensor fault on `j` ([`crate::KinematicObserver`]): it decides `S_j`. When both
+//!    sensor fault on `j` ([`crate::KinematicObserver`]): it decides `S_j`. So does a
+//!    *rough* velocity residual on one joint: its second difference above the noise
+//!    limit at most steps of a 50 ms window, which velocity-sensor noise produces and
+//!    a fault of the dynamics (a change of acceleration, smooth but at switching
+//!    instants) cannot. When both
 //!    dynamic categories of the joint left are excluded, or every joint hypothesis is
 //!    while one joint's velocity residual alone crossed (a velocity-sensor fault puts
 //!    `ζ` along a column of `M_n`, not along an axis), `S_j` is what remains.
@@ -41,6 +45,13 @@ pub const FIT_DELAY: f64 = 0.15;
 pub const SETTLE_TIME: f64 = 0.3;
 /// Memory of the category fits (s): the forgetting factor is `1 - dt / FIT_MEMORY`.
 pub const FIT_MEMORY: f64 = 3.0;
+/// Time constant (s) of the fraction of steps at which the velocity residual's second
+/// difference exceeds its healthy limit.
+pub const ROUGHNESS_WINDOW: f64 = 0.05;
+/// Floor (rad/s) of that limit (above the discretisation's step-to-step changes).
+pub const ROUGHNESS_FLOOR: f64 = 0.01;
+/// Fraction of rough steps that marks a velocity-sensor fault.
+pub const ROUGHNESS_FRACTION: f64 = 0.5;
 /// Time constant of the fits' residual statistic (an exponentially weighted RMS) (s).
 pub const RESIDUAL_WINDOW: f64 = 0.1;
 
@@ -202,6 +213,8 @@ pub struct IsolationBank {
     v_hat: Vector3<f64>,
     eps: Vector3<f64>,
     y: Vector3<f64>,
+    eps_prev2: Vector3<f64>,
+    rough: Vector3<f64>,
     zeta: Vector3<f64>,
     zeta1: Vector3<f64>,
     w_bar: Vector3<f64>,
@@ -229,6 +242,8 @@ impl IsolationBank {
             v_hat: *qd,
             eps: Vector3::zeros(),
             y: Vector3::zeros(),
+            eps_prev2: Vector3::zeros(),
+            rough: Vector3::zeros(),
             zeta: Vector3::zeros(),
             zeta1: Vector3::zeros(),
             w_bar: Vector3::zeros(),
@@ -317,7 +332,20 @@ impl IsolationBank {
             self.y[j] -= inp.gamma[j] * dt * (self.y[j] + mdot_eps[j]);
         }
         self.v_hat += ((inp.a0 + inp.a1) * 0.5 - inp.gamma.component_mul(&self.eps)) * dt;
+        let eps_prev = self.eps;
         self.eps = self.v_hat - inp.qd;
+        // Roughness of the velocity residual: its second difference is dt times the
+        // change of the acceleration error (small but at switching instants) plus the
+        // second difference of the velocity noise. A velocity-sensor noise fault makes
+        // it large at most steps; no fault of the dynamics can.
+        let kr = dt / ROUGHNESS_WINDOW;
+        for j in 0..3 {
+            let d2 = (self.eps[j] - 2.0 * eps_prev[j] + self.eps_prev2[j]).abs();
+            let limit = inp.noise_sigmas * 6f64.sqrt() * inp.noise_qd[j] + ROUGHNESS_FLOOR;
+            let hit = if d2 > limit { 1.0 } else { 0.0 };
+            self.rough[j] += kr * (hit - self.rough[j]);
+        }
+        self.eps_prev2 = eps_prev;
         let zeta_raw = inp.terms.mul(&self.eps).component_mul(inp.gamma) + self.y;
         // Coupling bounds |E| over the box.
         let e = bound.coupling_bound(inp.terms);
@@ -399,14 +427,17 @@ impl IsolationBank {
                 }
             }
         }
-        self.decide(inp.t, velocity_alarm, kinematic_alarm);
+        let rough = [0, 1, 2].map(|j| self.rough[j] > ROUGHNESS_FRACTION);
+        self.decide(inp.t, velocity_alarm, kinematic_alarm, rough);
     }
 
-    fn decide(&mut self, t: f64, velocity_alarm: [bool; 3], kinematic_alarm: [bool; 3]) {
+    fn decide(&mut self, t: f64, velocity_alarm: [bool; 3], kinematic_alarm: [bool; 3], rough: [bool; 3]) {
         let d = &mut self.decision;
-        // Sensor evidence settles it.
+        // Sensor evidence settles it: a kinematic crossing (position sensor) or a rough
+        // velocity residual (velocity sensor) on exactly one joint.
         let kin: Vec3Mask = kinematic_alarm.into();
-        if let Some(j) = kin.single() {
+        let rough: Vec3Mask = rough.into();
+        if let Some(j) = kin.single().or_else(|| if kin.count() == 0 { rough.single() } else { None }) {
             if d.category != Some(FaultClass::Sensor) {
                 if d.joint != Some(j) {
                     d.joint_time = Some(t);

@@ -52,7 +52,10 @@ pub use error::{Error, Result};
 pub use faults::{
     class_name, smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
 };
-pub use isolation::{BankInput, Decision, IsolationBank, FIT_DELAY, FIT_MEMORY, SETTLE_TIME};
+pub use isolation::{
+    BankInput, Decision, IsolationBank, FIT_DELAY, FIT_MEMORY, ROUGHNESS_FLOOR, ROUGHNESS_FRACTION, ROUGHNESS_WINDOW,
+    SETTLE_TIME,
+};
 pub use obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, MAX_OBS, SUPERVISOR_OBS};
 pub use observer::{Basis, Observer, ObserverConfig, MAX_CENTRES};
 pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
