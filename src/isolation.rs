@@ -52,6 +52,9 @@ pub const ROUGHNESS_WINDOW: f64 = 0.05;
 pub const ROUGHNESS_FLOOR: f64 = 0.01;
 /// Fraction of rough steps that marks a velocity-sensor fault.
 pub const ROUGHNESS_FRACTION: f64 = 0.5;
+/// The class left is named only while its own fit stays within this fraction of the
+/// exclusion bound (a positive confirmation, not just the other class's refutation).
+pub const CONFIRM_FRACTION: f64 = 0.5;
 /// Time constant of the fits' residual statistic (an exponentially weighted RMS) (s).
 pub const RESIDUAL_WINDOW: f64 = 0.1;
 
@@ -228,6 +231,7 @@ pub struct IsolationBank {
     fit_a: [Rls<2>; 3],
     fit_c: [Rls<3>; 3],
     fit_ms: [[f64; 2]; 3],
+    fit_good: [[bool; 2]; 3],
     start: Option<f64>,
     joint_out: [bool; 3],
     cat_out: [[bool; 2]; 3],
@@ -257,6 +261,7 @@ impl IsolationBank {
             fit_a: [Rls::new(); 3],
             fit_c: [Rls::new(); 3],
             fit_ms: [[0.0; 2]; 3],
+            fit_good: [[false; 2]; 3],
             start: None,
             joint_out: [false; 3],
             cat_out: [[false; 2]; 3],
@@ -421,9 +426,11 @@ impl IsolationBank {
             if settled {
                 let allow = base(j) + e[j][j] * y.abs();
                 for c in 0..2 {
-                    if self.fit_ms[j][c].sqrt() > allow {
+                    let rms = self.fit_ms[j][c].sqrt();
+                    if rms > allow {
                         self.cat_out[j][c] = true;
                     }
+                    self.fit_good[j][c] = rms <= CONFIRM_FRACTION * allow;
                 }
             }
         }
@@ -470,16 +477,19 @@ impl IsolationBank {
             }
         }
         let Some(j) = d.joint else { return };
-        if d.category.is_none() {
-            let [a_out, c_out] = self.cat_out[j];
-            d.category = match (a_out, c_out) {
-                (false, true) => Some(FaultClass::Actuator),
-                (true, false) => Some(FaultClass::Component),
-                _ => None,
-            };
-            if d.category.is_some() {
-                d.category_time = Some(t);
-            }
+        // The category is the one dynamic class left; once both are excluded no class of
+        // the bank explains the data (a time-varying profile, several faults) and the
+        // answer goes back to undecided rather than keep a refuted class.
+        let [a_out, c_out] = self.cat_out[j];
+        let [a_good, c_good] = self.fit_good[j];
+        let now = match (a_out, c_out) {
+            (false, true) if a_good => Some(FaultClass::Actuator),
+            (true, false) if c_good => Some(FaultClass::Component),
+            _ => None,
+        };
+        if now != d.category {
+            d.category = now;
+            d.category_time = now.map(|_| t);
         }
     }
 }

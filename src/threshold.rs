@@ -161,6 +161,10 @@ pub fn plant_box(model: &ArmParams, b: &UncertaintyBounds) -> (ArmParams, ArmPar
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelBound {
     dtheta: [f64; 4],
+    grad: [[f64; 5]; 4],
+    dp_lo: [f64; 5],
+    dp_hi: [f64; 5],
+    rem: [f64; 4],
     theta_lo: [f64; 4],
     theta_hi: [f64; 4],
     det0_lo: f64,
@@ -179,8 +183,38 @@ impl ModelBound {
         for i in 0..4 {
             dtheta[i] = (thi[i] - tn[i]).max(tn[i] - tlo[i]).max(0.0);
         }
+        // Linearisation in the physical parameters p = (m1, m2, m3, l1, l2): each θ_i is
+        // a polynomial with non-negative coefficients, so its Taylor remainder beyond the
+        // linear term is bounded by its value at the largest |Δp| (docs/theory.md).
+        let n = model;
+        let grad = [
+            [n.l1 * n.l1 / 3.0, n.l1 * n.l1, n.l1 * n.l1, 2.0 * n.l1 * (n.m1 / 3.0 + n.m2 + n.m3), 0.0],
+            [0.0, n.l1 * n.l2 / 2.0, n.l1 * n.l2, n.l2 * (n.m2 / 2.0 + n.m3), n.l1 * (n.m2 / 2.0 + n.m3)],
+            [0.0, n.l2 * n.l2 / 3.0, n.l2 * n.l2, 0.0, 2.0 * n.l2 * (n.m2 / 3.0 + n.m3)],
+            [0.0, 0.0, 1.0, 0.0, 0.0],
+        ];
+        let pv = |a: &ArmParams| [a.m1, a.m2, a.m3, a.l1, a.l2];
+        let (pn, pl, ph) = (pv(n), pv(&lo), pv(&hi));
+        let dp_lo = [0, 1, 2, 3, 4].map(|k| pl[k] - pn[k]);
+        let dp_hi = [0, 1, 2, 3, 4].map(|k| ph[k] - pn[k]);
+        let mut far = *n;
+        far.m1 += dp_lo[0].abs().max(dp_hi[0].abs());
+        far.m2 += dp_lo[1].abs().max(dp_hi[1].abs());
+        far.m3 += dp_lo[2].abs().max(dp_hi[2].abs());
+        far.l1 += dp_lo[3].abs().max(dp_hi[3].abs());
+        far.l2 += dp_lo[4].abs().max(dp_hi[4].abs());
+        let (pf, tf) = (pv(&far), base_params(&far));
+        let mut rem = [0.0; 4];
+        for i in 0..4 {
+            let lin: f64 = (0..5).map(|k| grad[i][k] * (pf[k] - pn[k])).sum();
+            rem[i] = (tf[i] - tn[i] - lin).max(0.0);
+        }
         Self {
             dtheta,
+            grad,
+            dp_lo,
+            dp_hi,
+            rem,
             theta_lo: tlo,
             theta_hi: thi,
             det0_lo: det_floor(&lo),
@@ -191,6 +225,29 @@ impl ModelBound {
         }
     }
 
+    /// `max |y · Δθ|` over the box: the smaller of the element-wise bound
+    /// `Σ |y_i| Δθ_i` and the linearised one `max_Δp |Σ_k (Σ_i y_i ∂θ_i/∂p_k) Δp_k| +
+    /// Σ |y_i| R_i`, which keeps the cancellations between parameters shared by several
+    /// `θ_i` (every `θ_i` grows with `m3`, three with the lengths).
+    #[inline]
+    pub fn linear_bound(&self, y: &[f64; 4]) -> f64 {
+        let mut hi = 0.0;
+        let mut lo = 0.0;
+        for k in 0..5 {
+            let c = y[0] * self.grad[0][k] + y[1] * self.grad[1][k] + y[2] * self.grad[2][k] + y[3] * self.grad[3][k];
+            let (a, b) = (c * self.dp_lo[k], c * self.dp_hi[k]);
+            hi += a.max(b);
+            lo += a.min(b);
+        }
+        let mut rem = 0.0;
+        let mut elem = 0.0;
+        for i in 0..4 {
+            rem += y[i].abs() * self.rem[i];
+            elem += y[i].abs() * self.dtheta[i];
+        }
+        (hi.max(-lo) + rem).min(elem)
+    }
+
     /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the
     /// nominal acceleration `a_n`, at the (measured) state of `terms` with torque `tau`.
     #[inline]
@@ -198,13 +255,13 @@ impl ModelBound {
         let a = t.solve(&(tau - t.bias()));
         let (s, c) = (t.s2, t.c2);
         let d = &self.dtheta;
-        let sum12 = (a[0] + a[1]).abs();
         let yb1 = 2.0 * c * a[0] + c * a[1] - s * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]);
         let yb2 = c * a[0] + s * qd[0] * qd[0];
         let unm = |j: usize| self.viscous[j] * qd[j].abs() + self.coulomb[j] + self.disturbance[j];
+        let sum = a[0] + a[1];
         let w = Vector3::new(
-            a[0].abs() * d[0] + yb1.abs() * d[1] + sum12 * d[2] + unm(0),
-            yb2.abs() * d[1] + sum12 * d[2] + unm(1),
+            self.linear_bound(&[a[0], yb1, sum, 0.0]) + unm(0),
+            self.linear_bound(&[0.0, yb2, sum, 0.0]) + unm(1),
             (a[2] - self.g).abs() * d[3] + unm(2),
         );
         (w, a)
@@ -239,10 +296,10 @@ impl ModelBound {
         let d11 = d[0] + 2.0 * c.abs() * d[1] + d[2];
         let d12 = c.abs() * d[1] + d[2];
         let second = d11 * d[2] + d12 * d12;
-        let e00 = m22 * d[0] + (c * (m12 - 2.0 * m22)).abs() * d[1] + (m12 - m22).abs() * d[2] + second;
-        let e01 = m12.abs() * d[0] + (c * (2.0 * m12 - m11)).abs() * d[1] + (m12 - m11).abs() * d[2];
-        let e10 = c.abs() * m22 * d[1] + (m12 - m22).abs() * d[2];
-        let e11 = (c * m12).abs() * d[1] + (m12 - m11).abs() * d[2] + second;
+        let e00 = self.linear_bound(&[-m22, c * (m12 - 2.0 * m22), m12 - m22, 0.0]) + second;
+        let e01 = self.linear_bound(&[m12, c * (2.0 * m12 - m11), m12 - m11, 0.0]);
+        let e10 = self.linear_bound(&[0.0, -c * m22, m12 - m22, 0.0]);
+        let e11 = self.linear_bound(&[0.0, c * m12, m12 - m11, 0.0]) + second;
         [[e00 / det, e01 / det, 0.0], [e10 / det, e11 / det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
     }
 
