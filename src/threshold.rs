@@ -205,6 +205,7 @@ impl ModelBound {
         far.l2 += dp_lo[4].abs().max(dp_hi[4].abs());
         let (pf, tf) = (pv(&far), base_params(&far));
         let mut rem = [0.0; 4];
+        #[allow(clippy::needless_range_loop)]
         for i in 0..4 {
             let lin: f64 = (0..5).map(|k| grad[i][k] * (pf[k] - pn[k])).sum();
             rem[i] = (tf[i] - tn[i] - lin).max(0.0);
@@ -230,6 +231,7 @@ impl ModelBound {
     /// Σ |y_i| R_i`, which keeps the cancellations between parameters shared by several
     /// `θ_i` (every `θ_i` grows with `m3`, three with the lengths).
     #[inline]
+    #[allow(clippy::needless_range_loop)]
     pub fn linear_bound(&self, y: &[f64; 4]) -> f64 {
         let mut hi = 0.0;
         let mut lo = 0.0;
