@@ -1,6 +1,7 @@
-"""Recompute the smaller figures quoted in the README (each printed with its source).
+"""Recompute the fault-diagnosis figures quoted in the README and docs/theory.md (each
+printed with its source).
 
-python examples/claims.py
+python examples/claims.py            # about 2 minutes on 2 cores
 """
 
 from __future__ import annotations
@@ -13,43 +14,108 @@ import numpy as np
 import scara_fault  # noqa: F401
 from scara_fault import AnalyticFTC
 from scara_fault.benchmark import evaluate, summarize
-from scara_fault.evaluation import run_episode, threshold_comparison
+from scara_fault.evaluation import run_episode
+from scara_fault.layout import obs_slice
 from scara_fault.suites import get_suite
+from scara_fault.vector import ScaraFaultVectorEnv
+
+_BOXES = {
+    "randomized": {},
+    "small mass box (1 %, nothing else)": {
+        "mass_mismatch": 0.01,
+        "length_mismatch": 0.0,
+        "payload": (0.0, 0.0),
+        "friction_viscous": 0.0,
+        "friction_coulomb": 0.0,
+        "disturbance": 0.0,
+    },
+    "hard box": {"mass_mismatch": 0.1, "length_mismatch": 0.05, "disturbance": 0.5},
+    "no friction, no disturbance": {"friction_viscous": 0.0, "friction_coulomb": 0.0, "disturbance": 0.0},
+    "large box (30 % / 10 % / 0.2 kg)": {"mass_mismatch": 0.3, "length_mismatch": 0.1, "payload": (0.0, 0.2)},
+}
 
 
-def h_after_20s(gain_h: float, joint: int, alpha: float) -> float:
-    env = gym.make("ScaraFault-v0", preset="paper", gain_h=gain_h, max_episode_steps=2000)
-    fault = {"kind": "actuator_gain", "joint": joint, "magnitude": alpha, "onset": 0.5}
+def healthy_alarms(episodes: int, seed: int, **kwargs: object) -> int:
+    """Healthy episodes (NoFTC, 5 s) in which the kernel raised an alarm."""
+    n = min(episodes, 256)
+    env = ScaraFaultVectorEnv(n, preset="randomized", healthy_prob=1.0, ground_truth=True, **kwargs)
+    alarms = 0
+    for start in range(0, episodes, n):
+        env.reset(seed=seed + start)
+        for _ in range(500):
+            env.step(np.zeros(n, dtype=np.int64))
+        alarms += int(np.sum(~np.isnan(env.ground_truth()["alarm_time"])))
+    env.close()
+    return alarms
+
+
+def h_after(kind: str, joint: int, magnitude: float, seconds: float = 20.0) -> float:
+    env = gym.make("ScaraFault-v0", preset="paper", max_episode_steps=int(seconds * 100))
+    fault = {"kind": kind, "joint": joint, "magnitude": magnitude, "onset": 0.5}
     run_episode(env, AnalyticFTC(env), seed=0, options={"faults": [fault]})
     return float(env.unwrapped._info["h_estimate"][joint])
 
 
-def main() -> None:
-    print("H after 20 s (actuator-gain fault at 0.5 s, paper preset, engaged at detection):")
-    for gain in (2.0, 50.0):
-        for joint, alpha in ((2, 0.4), (0, 0.3)):
-            print(
-                f"  gain_h = {gain:>4}: joint {joint + 1}, alpha = {alpha}: H = {h_after_20s(gain, joint, alpha):.3f}"
-            )
-
-    print("\nAdaptive threshold with safety factor 1.0 vs the default 0.5 (300 episodes, seeds 50000+):")
-    for safety in (1.0, 0.5):
-        c = threshold_comparison(300, seed=50_000, threshold_safety=safety)
-        det, fa = c.adaptive_detection_rate, c.adaptive_false_alarm_rate
-        print(f"  safety {safety}: detection {det:.3f}, false alarms {fa:.3f}")
-
-    print("\nHealthy standard-v1 episodes: return without engaging vs engaging at once (false alarm included):")
+def guaranteed_torques(episodes: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """Median torque threshold per joint and the largest diagonal coupling bound over
+    healthy standard-v2 episodes (NoFTC)."""
     std = get_suite("standard")
-    healthy = dataclasses.replace(std, episodes=tuple(e for e in std.episodes if e.healthy))
-    for pol in ("noftc", "analytic-fixed:0.000001"):
-        r = np.mean([m.episode_return for m in evaluate(pol, healthy)])
-        print(f"  {pol}: mean return {r:.1f}")
+    env = gym.make("ScaraFault-v0", **std.env_kwargs)
+    thr: list[np.ndarray] = []
+    e_diag = np.zeros(3)
+    for ep in [e for e in std.episodes if e.healthy][:episodes]:
+        obs, _ = env.reset(seed=ep.seed, options={"faults": []})
+        for k in range(500):
+            obs, *_ = env.step(0)
+            thr.append(obs[obs_slice("supervisor", "torque_threshold")])
+            if k % 10 == 0:
+                e = np.asarray(env.unwrapped._core.coupling_bound())
+                e_diag = np.maximum(e_diag, np.diag(e))
+    env.close()
+    return np.median(np.asarray(thr), axis=0), e_diag
 
-    print("\nAnalytic isolator, isolation accuracy [95 % CI]:")
-    for suite in ("paper", "standard"):
-        s = summarize(evaluate("analytic-adaptive", suite, role="isolator"))
-        v, lo, hi = s.metrics["isolation_accuracy"]
-        print(f"  {suite}: {v:.2f} [{lo:.2f}, {hi:.2f}]")
+
+def main() -> None:
+    print("Healthy noise-free episodes, true plant inside the assumed box, default settings")
+    print("(ScaraFaultVectorEnv, healthy_prob=1, noise off, 5 s each):")
+    total = 0
+    for i, (name, box) in enumerate(_BOXES.items()):
+        n = healthy_alarms(256, seed=3_000_000 + 10_000 * i, noise_q=0.0, noise_qd=0.0, **box)
+        total += 256
+        print(f"  {name}: {n} of 256 episodes raised an alarm")
+    print(f"  ({total} episodes in all)")
+
+    print("\nMeasurement noise (randomized preset, noise on), healthy episodes with an alarm:")
+    for k in (6.0, 5.0):
+        n = healthy_alarms(1024, seed=4_000_000, threshold_noise_sigmas=k)
+        print(f"  noise factor k = {k:g}: {n} of 1024 (design: union bound 9e-5 per episode for k = 6)")
+    n = healthy_alarms(1024, seed=4_000_000, threshold_safety=0.5)
+    print(f"  safety factor 0.5 (the bound halved, guarantee given up): {n} of 1024")
+
+    print("\nSafety factor on standard-v2 (analytic-adaptive): detection / false alarm (healthy)")
+    std = get_suite("standard")
+    for safety in (1.0, 0.5):
+        suite = dataclasses.replace(std, env_kwargs={**std.env_kwargs, "threshold_safety": safety})
+        m = summarize(evaluate("analytic-adaptive", suite)).metrics
+        print(f"  safety {safety}: detection {m['detection_rate'][0]:.3f}, false alarms {m['false_alarm_rate'][0]:.3f}")
+
+    print("\nH after 20 s (paper preset, AnalyticFTC engages at detection, laws follow the diagnosis):")
+    for kind, joint, mag in (
+        ("actuator_gain", 2, 0.4),
+        ("actuator_gain", 0, 0.3),
+        ("viscous", 0, 4.0),
+        ("viscous", 1, 4.0),
+        ("coulomb", 2, 2.0),
+    ):
+        print(f"  {kind} {mag} on q{joint + 1}: H = {h_after(kind, joint, mag):.3f}")
+
+    print("\nSmallest sustained fault torque the torque residual is guaranteed to detect,")
+    print("F_j > 2 bound_j / (1 - Ē_jj), from healthy standard-v2 episodes (median bound, largest Ē_jj):")
+    med, e_diag = guaranteed_torques()
+    for j in range(3):
+        unit = "N" if j == 2 else "N m"
+        f = 2 * med[j] / max(1e-9, 1 - e_diag[j])
+        print(f"  q{j + 1}: bound {med[j]:.2f} {unit}, Ē_jj <= {e_diag[j]:.2f}: F > {f:.2f} {unit}")
 
 
 if __name__ == "__main__":

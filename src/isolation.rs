@@ -52,6 +52,10 @@ pub const ROUGHNESS_WINDOW: f64 = 0.05;
 pub const ROUGHNESS_FLOOR: f64 = 0.01;
 /// Fraction of rough steps that marks a velocity-sensor fault.
 pub const ROUGHNESS_FRACTION: f64 = 0.5;
+/// Relative tolerance of the category fits: the filtered regressors and `ζ` sample a
+/// changing fault torque half a step apart, and the fits track drifting parameters
+/// with a lag.
+pub const FIT_TOLERANCE: f64 = 0.05;
 /// The class left is named only while its own fit stays within this fraction of the
 /// exclusion bound (a positive confirmation, not just the other class's refutation).
 pub const CONFIRM_FRACTION: f64 = 0.5;
@@ -416,15 +420,18 @@ impl IsolationBank {
                 continue;
             }
             let y = z[j];
-            let ra = y - self.fit_a[j].predict(&self.phi_a[j]);
-            let rc = y - self.fit_c[j].predict(&self.phi_c[j]);
+            // A-posteriori residuals: with seconds of data in the fit one sample has
+            // little leverage, and an ill-conditioned fit's extrapolation spikes (the
+            // a-priori residual when the trajectory enters a new region) do not count.
             self.fit_a[j].update(&self.phi_a[j], y, forget);
             self.fit_c[j].update(&self.phi_c[j], y, forget);
+            let ra = y - self.fit_a[j].predict(&self.phi_a[j]);
+            let rc = y - self.fit_c[j].predict(&self.phi_c[j]);
             let kw = dt / RESIDUAL_WINDOW;
             self.fit_ms[j][0] += kw * (ra * ra - self.fit_ms[j][0]);
             self.fit_ms[j][1] += kw * (rc * rc - self.fit_ms[j][1]);
             if settled {
-                let allow = base(j) + e[j][j] * y.abs();
+                let allow = base(j) + (e[j][j] + FIT_TOLERANCE) * y.abs();
                 for c in 0..2 {
                     let rms = self.fit_ms[j][c].sqrt();
                     if rms > allow {

@@ -17,6 +17,10 @@ FAULT_MAGNITUDES: dict[str, tuple[float, float]]
 PRESETS: list[str]
 TRUTH_COLUMNS: list[str]
 ENV_SIZE_BYTES: int
+FAULT_CLASSES: dict[str, str]
+MAX_OBS: int
+#: Per role: ``(name, start, stop, unit, description)`` of every observation field.
+OBS_FIELDS: dict[str, list[tuple[str, int, int, str, str]]]
 
 _Vec = npt.ArrayLike
 
@@ -74,6 +78,8 @@ class CoreEnv:
     def step_isolator(self, joints: list[bool]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
     def info(self) -> dict[str, Any]: ...
     def arm_lengths(self) -> tuple[float, float, float]: ...
+    def coupling_bound(self) -> list[list[float]]:
+        """``Ē >= |(M_n - M_t) M_t^-1|`` over the uncertainty box at the current state."""
     @staticmethod
     def _from_state(state: bytes) -> CoreEnv: ...
     def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...

@@ -157,9 +157,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ``fault_onset``, ``fault_active``, ``fault_joints``, ``true_fault_torque``),
     detection (``alarm_time``: the first crossing of any residual, ``alarm_joints``,
     ``alarm_time_adaptive``, ``alarm_time_torque``, ``alarm_time_kinematic``,
-    ``alarm_time_fixed``, ``detection_delay``), isolation (``isolated_joint``,
-    ``isolated_category``: ``"actuator"``, ``"component"``, ``"sensor"`` or None,
-    ``isolation_time``, ``excluded_joints``), the residuals (``kinematic_residual``,
+    ``alarm_time_fixed``, ``detection_delay``), isolation (``isolated_joint``: 0-2 or
+    -1 while undecided, ``isolated_category``: ``"actuator"``, ``"component"``,
+    ``"sensor"`` or ``"undecided"``, ``isolation_time``: NaN while undecided,
+    ``excluded_joints``), the residuals (``kinematic_residual``,
     ``kinematic_threshold``, ``torque_residual``, ``torque_threshold``), accommodation (``engaged``,
     ``engage_time``, ``false_alarm``, ``adapt_time``, ``h_estimate``,
     ``estimated_fault_torque``), the true ``q``, ``qd``, ``q_ref``, ``qd_ref``,

@@ -340,9 +340,11 @@ impl CoreEnv {
         d.set_item("alarm_time_torque", s.alarm_torque().time)?;
         d.set_item("alarm_time_kinematic", s.alarm_kinematic().time)?;
         let dec = s.decision();
-        d.set_item("isolated_joint", dec.joint)?;
-        d.set_item("isolated_category", dec.category.filter(|_| dec.joint.is_some()).map(|c| crate::class_name(c)))?;
-        d.set_item("isolation_time", dec.joint_time)?;
+        // Array-friendly: -1, "undecided" and NaN for "not yet" (vector wrappers stack them).
+        d.set_item("isolated_joint", dec.joint.map_or(-1, |j| j as i64))?;
+        let category = dec.category.filter(|_| dec.joint.is_some()).map_or("undecided", crate::class_name);
+        d.set_item("isolated_category", category)?;
+        d.set_item("isolation_time", dec.joint_time.unwrap_or(f64::NAN))?;
         d.set_item("excluded_joints", s.bank().excluded_joints().to_vec())?;
         d.set_item("kinematic_residual", arr(s.kinematic_residual()))?;
         d.set_item("kinematic_threshold", arr(s.kinematic_threshold()))?;
@@ -372,6 +374,16 @@ impl CoreEnv {
         d.set_item("tracking_sq", arr(&self.env.last_report().track_sq))?;
         d.set_item("termination_reason", s.termination().map(|t| t.name()))?;
         Ok(d)
+    }
+
+    /// The bound `Ē >= |(M_n - M_t) M_t⁻¹|` over the uncertainty box at the current
+    /// measured state (3x3 nested lists; docs/theory.md section 3). Off the hot path.
+    fn coupling_bound(&self) -> Vec<Vec<f64>> {
+        let s = self.env.sim();
+        let sc = s.scenario();
+        let bound = crate::ModelBound::new(&sc.model, &sc.bounds);
+        let terms = sc.model.terms(s.q_measured(), s.qd_measured());
+        bound.coupling_bound(&terms).iter().map(|r| r.to_vec()).collect()
     }
 
     /// The nominal arm parameters (what the controller knows), for rendering.

@@ -67,6 +67,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
     m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
     m.add("OBS_BOUND", crate::OBS_BOUND)?;
+    m.add("MAX_OBS", crate::MAX_OBS)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
