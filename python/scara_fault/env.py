@@ -159,7 +159,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ``alarm_time_adaptive``, ``alarm_time_torque``, ``alarm_time_kinematic``,
     ``alarm_time_fixed``, ``detection_delay``), isolation (``isolated_joint``: 0-2 or
     -1 while undecided, ``isolated_category``: ``"actuator"``, ``"component"``,
-    ``"sensor"`` or ``"undecided"``, ``isolation_time``: NaN while undecided,
+    ``"sensor"`` or ``"undecided"``, ``isolation_time``: None while undecided,
     ``excluded_joints``), the residuals (``kinematic_residual``,
     ``kinematic_threshold``, ``torque_residual``, ``torque_threshold``), accommodation (``engaged``,
     ``engage_time``, ``false_alarm``, ``adapt_time``, ``h_estimate``,

@@ -340,11 +340,12 @@ impl CoreEnv {
         d.set_item("alarm_time_torque", s.alarm_torque().time)?;
         d.set_item("alarm_time_kinematic", s.alarm_kinematic().time)?;
         let dec = s.decision();
-        // Array-friendly: -1, "undecided" and NaN for "not yet" (vector wrappers stack them).
+        // Array-friendly: -1 and "undecided" while undecided (vector wrappers stack them).
         d.set_item("isolated_joint", dec.joint.map_or(-1, |j| j as i64))?;
         let category = dec.category.filter(|_| dec.joint.is_some()).map_or("undecided", crate::class_name);
         d.set_item("isolated_category", category)?;
-        d.set_item("isolation_time", dec.joint_time.unwrap_or(f64::NAN))?;
+        // None like the other "not yet" times (Gymnasium's checker compares info with ==).
+        d.set_item("isolation_time", dec.joint_time)?;
         d.set_item("excluded_joints", s.bank().excluded_joints().to_vec())?;
         d.set_item("kinematic_residual", arr(s.kinematic_residual()))?;
         d.set_item("kinematic_threshold", arr(s.kinematic_threshold()))?;
