@@ -19,15 +19,14 @@
 //!    `[τ_j, 1]` (gain, bias, lock), component `[q'_j, sgn(q'_j), cos q_j]` (viscous,
 //!    Coulomb/Stribeck, misbalance). After a settling time a fit whose residual leaves
 //!    the uncertainty bound excludes its category.
+//!    When every joint hypothesis is refuted (also one isolated earlier, once a second
+//!    joint shows a fault) no single class explains the data: undecided, for good.
 //! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
 //!    sensor fault on `j` ([`crate::KinematicObserver`]): it decides `S_j`. So does a
 //!    *rough* velocity residual on one joint: its second difference above the noise
 //!    limit at most steps of a 50 ms window, which velocity-sensor noise produces and
 //!    a fault of the dynamics (a change of acceleration, smooth but at switching
-//!    instants) cannot. When both
-//!    dynamic categories of the joint left are excluded, or every joint hypothesis is
-//!    while one joint's velocity residual alone crossed (a velocity-sensor fault puts
-//!    `ζ` along a column of `M_n`, not along an axis), `S_j` is what remains.
+//!    instants) cannot.
 
 #![allow(clippy::needless_range_loop)] // small fixed-size numeric loops read best indexed
 
@@ -323,15 +322,9 @@ impl IsolationBank {
         }
     }
 
-    /// One physics step. `velocity_alarm[j]`: the velocity residual of joint `j` is
-    /// above its threshold now; `kinematic_alarm[j]`: the kinematic residual is.
-    pub fn update(
-        &mut self,
-        inp: &BankInput<'_>,
-        bound: &ModelBound,
-        velocity_alarm: [bool; 3],
-        kinematic_alarm: [bool; 3],
-    ) {
+    /// One physics step. `kinematic_alarm[j]`: the kinematic residual of joint `j` is
+    /// above its threshold now.
+    pub fn update(&mut self, inp: &BankInput<'_>, bound: &ModelBound, kinematic_alarm: [bool; 3]) {
         let dt = inp.dt;
         // Nominal, never-adapting velocity observer (trapezoid, as the detector).
         // ζ = γ M ε + y with y' = -γ y - γ Ṁ ε is the unit-gain first-order filter of
@@ -442,10 +435,10 @@ impl IsolationBank {
             }
         }
         let rough = [0, 1, 2].map(|j| self.rough[j] > ROUGHNESS_FRACTION);
-        self.decide(inp.t, velocity_alarm, kinematic_alarm, rough);
+        self.decide(inp.t, kinematic_alarm, rough);
     }
 
-    fn decide(&mut self, t: f64, velocity_alarm: [bool; 3], kinematic_alarm: [bool; 3], rough: [bool; 3]) {
+    fn decide(&mut self, t: f64, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
         let d = &mut self.decision;
         // Sensor evidence settles it: a kinematic crossing (position sensor) or a rough
         // velocity residual (velocity sensor) on exactly one joint.
@@ -466,21 +459,17 @@ impl IsolationBank {
             return;
         }
         let left: Vec3Mask = [!self.joint_out[0], !self.joint_out[1], !self.joint_out[2]].into();
+        if left.count() == 0 {
+            // Every single-joint hypothesis is refuted (also one isolated earlier, when a
+            // second joint's row later shows a torque it cannot explain): several faults.
+            // Undecided, for good.
+            *d = Decision::default();
+            return;
+        }
         if d.joint.is_none() {
             if let Some(j) = left.single() {
                 d.joint = Some(j);
                 d.joint_time = Some(t);
-            } else if left.count() == 0 {
-                // No single dynamic joint explains ζ: a velocity-sensor fault where
-                // one joint's velocity residual alone is off.
-                let vel: Vec3Mask = velocity_alarm.into();
-                if let Some(j) = vel.single() {
-                    d.joint = Some(j);
-                    d.joint_time = Some(t);
-                    d.category = Some(FaultClass::Sensor);
-                    d.category_time = Some(t);
-                }
-                return;
             }
         }
         let Some(j) = d.joint else { return };

@@ -421,7 +421,7 @@ impl Sim {
             q: &self.q_m,
             qd: &self.qd_m,
         };
-        self.bank.update(&input, &bound, vel_now, kin_now);
+        self.bank.update(&input, &bound, kin_now);
         let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
         raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
         if self.alarm_torque.time == Some(t) {

@@ -40,7 +40,8 @@ class AnalyticFTC:
 
     Isolator role: after the first alarm, name the joint the kernel's isolation bank
     has isolated, and until it decides, the joints whose hypothesis it has not
-    excluded (a set that only shrinks).
+    excluded (a set that only shrinks); every joint once all are excluded (several
+    faults).
 
     Controller role: output the eq. 17 correction
     ``(I - diag H)^-1 (tau0 + f_hat) - tau0`` from the observer's estimates in the
@@ -118,6 +119,8 @@ class AnalyticFTC:
             alarmed = self.alarm(obs) | np.any(engaged, axis=-1)
             decided = obs[..., _field("isolator", "isolated_joint")] > 0.5
             candidates = obs[..., _field("isolator", "excluded_joints")] < 0.5
+            # Every joint excluded means several faults: accommodate them all.
+            candidates = np.where(np.any(candidates, axis=-1, keepdims=True), candidates, True)
             named = np.where(np.any(decided, axis=-1, keepdims=True), decided, candidates)
             return (named & alarmed[..., None]).astype(np.int8), state
         h = obs[..., _field("controller", "h_estimate")]
