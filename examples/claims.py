@@ -56,23 +56,24 @@ def h_after(kind: str, joint: int, magnitude: float, seconds: float = 20.0) -> f
     return float(env.unwrapped._info["h_estimate"][joint])
 
 
-def guaranteed_torques(episodes: int = 48) -> tuple[np.ndarray, np.ndarray]:
-    """Median torque threshold per joint and the largest diagonal coupling bound over
-    healthy standard-v2 episodes (NoFTC)."""
+def healthy_thresholds(episodes: int = 48) -> dict[str, np.ndarray]:
+    """Medians over healthy standard-v2 episodes (NoFTC) of the torque threshold, the
+    diagonal coupling bound Ē_jj, the kinematic threshold, |q'| and |tau| per joint."""
     std = get_suite("standard")
     env = gym.make("ScaraFault-v0", **std.env_kwargs)
-    thr: list[np.ndarray] = []
-    e_diag = np.zeros(3)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
     for ep in [e for e in std.episodes if e.healthy][:episodes]:
         obs, _ = env.reset(seed=ep.seed, options={"faults": []})
         for k in range(500):
-            obs, *_ = env.step(0)
-            thr.append(obs[obs_slice("supervisor", "torque_threshold")])
+            obs, _, _, _, info = env.step(0)
+            rows["torque"].append(obs[obs_slice("supervisor", "torque_threshold")])
+            rows["kinematic"].append(obs[obs_slice("supervisor", "kinematic_threshold")])
+            rows["speed"].append(np.abs(info["qd"]))
+            rows["tau"].append(np.abs(info["torque"]))
             if k % 10 == 0:
-                e = np.asarray(env.unwrapped._core.coupling_bound())
-                e_diag = np.maximum(e_diag, np.diag(e))
+                rows["e_diag"].append(np.diag(np.asarray(env.unwrapped._core.coupling_bound())))
     env.close()
-    return np.median(np.asarray(thr), axis=0), e_diag
+    return {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
 
 
 def main() -> None:
@@ -109,13 +110,26 @@ def main() -> None:
     ):
         print(f"  {kind} {mag} on q{joint + 1}: H = {h_after(kind, joint, mag):.3f}")
 
-    print("\nSmallest sustained fault torque the torque residual is guaranteed to detect,")
-    print("F_j > 2 bound_j / (1 - Ē_jj), from healthy standard-v2 episodes (median bound, largest Ē_jj):")
-    med, e_diag = guaranteed_torques()
-    for j in range(3):
-        unit = "N" if j == 2 else "N m"
-        f = 2 * med[j] / max(1e-9, 1 - e_diag[j])
-        print(f"  q{j + 1}: bound {med[j]:.2f} {unit}, Ē_jj <= {e_diag[j]:.2f}: F > {f:.2f} {unit}")
+    print("\nWhat the thresholds guarantee to detect, at the median state of healthy standard-v2 episodes")
+    print("(docs/theory.md: a sustained fault torque F on joint j crosses the torque bound once")
+    print("F > 2 bound_j / (1 - Ē_jj); a position bias b crosses the kinematic threshold once b > 2 r_bar,")
+    print("a drift c once c > 2 L r_bar, L = 5 /s):")
+    h = healthy_thresholds()
+    f = 2 * h["torque"] / np.maximum(1e-9, 1 - h["e_diag"])
+    r = 2 * h["kinematic"]
+    print("| quantity | q1 | q2 | q3 |")
+    print("|---|---|---|---|")
+    print("| median torque bound (N m, N m, N) | " + " | ".join(f"{x:.2f}" for x in h["torque"]) + " |")
+    print("| median Ē_jj | " + " | ".join(f"{x:.2f}" for x in h["e_diag"]) + " |")
+    print("| guaranteed fault torque F (N m, N m, N) | " + " | ".join(f"{x:.2f}" for x in f) + " |")
+    print(
+        "| coulomb, stribeck, actuator_bias, misbalance on q3: magnitude | " + " | ".join(f"{x:.2f}" for x in f) + " |"
+    )
+    print("| viscous: magnitude at the median speed | " + " | ".join(f"{x:.1f}" for x in f / h["speed"]) + " |")
+    print("| actuator_gain: magnitude at the median torque | " + " | ".join(f"{x:.2f}" for x in f / h["tau"]) + " |")
+    print("| median kinematic threshold (rad, rad, m) | " + " | ".join(f"{x:.1e}" for x in h["kinematic"]) + " |")
+    print("| sensor_bias: magnitude | " + " | ".join(f"{x:.1e}" for x in r) + " |")
+    print("| sensor_drift: magnitude (per s) | " + " | ".join(f"{x:.1e}" for x in 5.0 * r) + " |")
 
 
 if __name__ == "__main__":

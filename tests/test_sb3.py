@@ -17,6 +17,7 @@ else:
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 
 import scara_fault  # noqa: E402,F401
+from scara_fault._core import SUPERVISOR_OBS  # noqa: E402
 from scara_fault.benchmark import evaluate, summarize  # noqa: E402
 from scara_fault.mlp import MLPPolicy  # noqa: E402
 from scara_fault.sb3 import ScaraFaultSB3VecEnv  # noqa: E402
@@ -42,11 +43,11 @@ def test_sb3_vecenv_adapter_semantics():
     venv = ScaraFaultSB3VecEnv(4, max_episode_steps=3)
     venv.seed(5)
     obs = venv.reset()
-    assert obs.shape == (4, 19)
+    assert obs.shape == (4, SUPERVISOR_OBS)
     for _ in range(3):
         obs, rew, dones, infos = venv.step(np.zeros(4, dtype=np.int64))
     assert dones.all() and rew.dtype == np.float32
-    assert all(i["TimeLimit.truncated"] and i["terminal_observation"].shape == (19,) for i in infos)
+    assert all(i["TimeLimit.truncated"] and i["terminal_observation"].shape == (SUPERVISOR_OBS,) for i in infos)
     assert not np.array_equal(infos[0]["terminal_observation"], obs[0])  # obs is the next episode's first
     venv.close()
 
@@ -71,5 +72,5 @@ def test_train_then_benchmark_end_to_end(tmp_path):
 def test_dqn_recipe_runs(tmp_path):
     out = train("dqn", timesteps=1200, num_envs=4, seed=1, out=tmp_path / "dqn", tensorboard=False)
     pol = MLPPolicy.load(out / "policy.npz")
-    a, _ = pol.predict(np.zeros((2, 19)))
+    a, _ = pol.predict(np.zeros((2, SUPERVISOR_OBS)))
     assert a.shape == (2,) and set(np.unique(a)) <= {0, 1}

@@ -54,6 +54,10 @@ __all__ = [
     "evaluate",
     "load_policy",
     "run_benchmark",
+    "kind_table",
+    "markdown_table",
+    "episode_outcome",
+    "isolation_outcome",
     "summarize",
     "BASELINES",
     "DELAY_SCALE",
@@ -478,6 +482,34 @@ _TABLE_METRICS = (
 )
 
 
+def kind_table(episodes: Sequence[EpisodeMetrics]) -> str:
+    """Per suite, policy and (first) fault kind: episodes, detection rate and the
+    kernel bank's isolation, joint and joint x category, as correct / wrong /
+    undecided over the detected episodes (a Markdown table)."""
+    groups: dict[tuple[str, str, str], list[EpisodeMetrics]] = {}
+    for e in episodes:
+        if not e.healthy:
+            groups.setdefault((e.suite, e.policy, e.label), []).append(e)
+    rows = [
+        "| suite | policy | first fault kind | episodes | detected | bank joint correct / wrong / undecided "
+        "| bank class correct / wrong / undecided |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def frac(es: list[EpisodeMetrics], key: str) -> str:
+        vals = [getattr(e, key) for e in es if getattr(e, key)]
+        if not vals:
+            return "-"
+        return " / ".join(f"{sum(v == w for v in vals) / len(vals):.2f}" for w in ("correct", "wrong", "undecided"))
+
+    for (suite, pol, label), es in sorted(groups.items()):
+        det = np.mean([e.outcome == "detected" for e in es])
+        rows.append(
+            f"| {suite} | {pol} | {label} | {len(es)} | {det:.2f} | {frac(es, 'bank_joint')} | {frac(es, 'bank_class')} |"
+        )
+    return "\n".join(rows)
+
+
 def markdown_table(summaries: Sequence[Summary], with_ci: bool = True) -> str:
     """A Markdown table, one row per policy: value [95 % CI]."""
     head = "| suite | policy | " + " | ".join(label for _, label, _ in _TABLE_METRICS) + " |"
@@ -623,7 +655,7 @@ def run_benchmark(
                     row[k], row[k + "_ci_low"], row[k + "_ci_high"] = v, lo, hi
                 rows.append(row)
             (tmp / "summary.csv").write_text(_csv_text(rows))
-            (tmp / "summary.md").write_text(markdown_table(summaries) + "\n")
+            (tmp / "summary.md").write_text(markdown_table(summaries) + "\n\n" + kind_table(episodes) + "\n")
             if plots:
                 _plots(tmp, summaries, episodes, curve)
             for f in tmp.iterdir():
