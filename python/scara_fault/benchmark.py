@@ -504,9 +504,8 @@ def kind_table(episodes: Sequence[EpisodeMetrics]) -> str:
 
     for (suite, pol, label), es in sorted(groups.items()):
         det = np.mean([e.outcome == "detected" for e in es])
-        rows.append(
-            f"| {suite} | {pol} | {label} | {len(es)} | {det:.2f} | {frac(es, 'bank_joint')} | {frac(es, 'bank_class')} |"
-        )
+        iso = f"{frac(es, 'bank_joint')} | {frac(es, 'bank_class')}"
+        rows.append(f"| {suite} | {pol} | {label} | {len(es)} | {det:.2f} | {iso} |")
     return "\n".join(rows)
 
 
