@@ -226,6 +226,7 @@ pub struct IsolationBank {
     w_bar: Vector3<f64>,
     u_bar: Vector3<f64>,
     u_bar2: Vector3<f64>,
+    init: Vector3<f64>,
     bound: Vector3<f64>,
     phi_a1: [[f64; 2]; 3],
     phi_c1: [[f64; 3]; 3],
@@ -256,6 +257,7 @@ impl IsolationBank {
             w_bar: Vector3::zeros(),
             u_bar: Vector3::zeros(),
             u_bar2: Vector3::zeros(),
+            init: Vector3::repeat(1.0),
             bound: Vector3::repeat(floor),
             phi_a1: [[0.0; 2]; 3],
             phi_c1: [[0.0; 3]; 3],
@@ -368,7 +370,11 @@ impl IsolationBank {
             self.u_bar[j] += k * (u - self.u_bar[j]);
             self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
             let noise = inp.noise_sigmas * inp.gamma[j] * rows[j] * ((0.5 * b).sqrt() + (0.5 * k).sqrt());
-            self.bound[j] = self.u_bar2[j] + noise + inp.torque_floor;
+            // The observer starts at the first (noisy) velocity measurement: that
+            // initial error decays at rate γ (the `rho` term of the torque residual).
+            self.init[j] *= 1.0 - k;
+            let init = inp.noise_sigmas * inp.gamma[j] * rows[j] * self.init[j];
+            self.bound[j] = self.u_bar2[j] + noise + init + inp.torque_floor;
             let pa = [inp.tau[j], 1.0];
             let pc = [inp.qd[j], smooth_sign(inp.qd[j]), if j == 2 { 1.0 } else { inp.q[j].cos() }];
             for i in 0..2 {

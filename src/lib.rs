@@ -4,7 +4,9 @@
 //! three-link RRP SCARA arm with randomised fault injection, the RBF-network
 //! detection/approximation observer, fixed and adaptive detection thresholds and the
 //! analytic fault-tolerant controller (computed torque + accommodation) of
-//! Khireddine & Ouarhlent, made physically consistent as described in `DESIGN.md`.
+//! Khireddine & Ouarhlent, made physically consistent (the README's "Deviations from the
+//! printed paper"), with detection thresholds that are bounds, a kinematic residual for
+//! sensor faults and an isolation bank (`docs/theory.md`).
 //!
 //! Everything here is plain Rust, allocation-free per step and usable without Python;
 //! the PyO3 bindings live behind the `python` feature.

@@ -70,6 +70,16 @@ impl SimConfig {
                 )));
             }
         }
+        for (name, rate) in
+            [("kinematic_gain", self.threshold.kinematic_gain), ("torque_filter", self.threshold.torque_filter)]
+        {
+            if rate * self.dt >= 1.0 {
+                return Err(Error::Invalid(format!(
+                    "{name} * dt = {} must be < 1 for a stable discrete filter",
+                    rate * self.dt
+                )));
+            }
+        }
         positive("max_speed", self.max_speed)?;
         self.control.validate()?;
         self.observer.validate()?;

@@ -408,6 +408,7 @@ pub struct KinematicObserver {
     q_hat: Vector3<f64>,
     r: Vector3<f64>,
     filt: Vector3<f64>,
+    init: Vector3<f64>,
     ldt: f64,
     safety: f64,
     offset: Vector3<f64>,
@@ -421,10 +422,14 @@ impl KinematicObserver {
             offset[j] = cfg.noise_sigmas * kinematic_noise_std(b.noise_q[j], b.noise_qd[j], cfg.kinematic_gain, dt)
                 + cfg.kinematic_floor;
         }
+        // The estimate starts at the first measurement, whose own noise (at most k σ_q)
+        // the correction forgets only at rate L: the Zhang et al. `rho` term.
+        let init = b.noise_q * cfg.noise_sigmas;
         Self {
             q_hat: *q_m,
             r: Vector3::zeros(),
             filt: Vector3::zeros(),
+            init,
             ldt: cfg.kinematic_gain * dt,
             safety: cfg.safety,
             offset,
@@ -455,6 +460,7 @@ impl KinematicObserver {
             // predict: at most half a step times its change when it is monotone.
             let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
             self.filt[j] = (1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss;
+            self.init[j] *= 1.0 - self.ldt;
             self.r[j] = q_m[j] - self.q_hat[j];
         }
     }
@@ -474,6 +480,6 @@ impl KinematicObserver {
     /// The threshold `r_bar`.
     #[inline]
     pub fn threshold(&self) -> Vector3<f64> {
-        self.filt * self.safety + self.offset
+        self.filt * self.safety + self.init + self.offset
     }
 }

@@ -177,6 +177,15 @@ fn measurement_noise_false_alarms_stay_near_the_design_rate() {
     assert!(n <= 1, "{n} of 300 noisy healthy episodes raised an alarm");
 }
 
+#[test]
+fn noisy_randomized_healthy_episodes_stay_quiet_including_the_start() {
+    // The initial estimates start at the first noisy measurement; the thresholds carry
+    // that start-up error (their `rho` terms). Without it, 9 of 20383 healthy episodes
+    // of the mass-mismatch study alarmed within 53 ms of the start.
+    let n = healthy_alarm_count(&SamplerConfig::randomized(), 2000, 4242);
+    assert!(n <= 1, "{n} of 2000 noisy healthy randomized episodes raised an alarm");
+}
+
 fn run(faults: &[Fault], randomized: bool, seed: u64, engage: bool) -> Sim {
     let mut rng = EnvRng::seed_from_u64(seed);
     let mut sc = if randomized {

@@ -53,9 +53,12 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     of effectiveness, bias, lock-in-place, reduced saturation) and sensor faults
     (bias, drift, stuck, noise bursts), with abrupt, incipient, intermittent or
     state-activated profiles. A velocity-level RBF-network observer produces
-    residuals ``e0 = v_hat - q'``; once accommodation engages, its adaptive laws
-    learn the fault and the controller switches to ``tau = (I - diag H)^-1 (tau0 +
-    f_hat)`` (Khireddine & Ouarhlent, eqs. 16-17, made consistent as in DESIGN.md).
+    residuals ``e0 = v_hat - q'``; a torque-space and a kinematic residual join it,
+    each with a threshold that is a bound valid over the whole uncertainty box, and an
+    isolation bank names the faulty joint and category (``docs/theory.md``). Once
+    accommodation engages, the adaptive laws of the diagnosed class learn the fault
+    and the controller switches to ``tau = (I - diag H)^-1 (tau0 + f_hat)``
+    (Khireddine & Ouarhlent, eqs. 16-17, made consistent as in the README).
     The plant is integrated with RK4 at ``dt`` (default 1 ms); one ``step`` is
     ``frame_skip`` physics steps (default 10, i.e. 10 ms) with the action held.
 

@@ -56,6 +56,30 @@ def make_report(out: str | Path) -> Path:
     policies = sorted(set(cols["policy"]))
     lines = [f"# Study report: {out}", "", f"{len(set(cols['episode']))} episodes, policies: {', '.join(policies)}", ""]
 
+    # 0. Rates over their own populations, and the kernel bank's isolation.
+    lines += [
+        "## Overall",
+        "",
+        "| policy | healthy episodes | false-alarm rate (healthy) | faulty episodes | detection (faulty) "
+        "| premature (faulty) | bank joint correct / wrong / undecided | bank class correct / wrong / undecided |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for pol in policies:
+        m = cols["policy"] == pol
+        h, f = m & cols["healthy"], m & ~cols["healthy"]
+        fa = float(np.mean(cols["outcome"][h] == "false_alarm")) if h.any() else float("nan")
+        det = float(np.mean(cols["outcome"][f] == "detected")) if f.any() else float("nan")
+        pre = float(np.mean(cols["outcome"][f] == "premature")) if f.any() else float("nan")
+        iso = []
+        for key in ("bank_joint", "bank_class"):
+            v = cols[key][f] if key in cols else np.array([])
+            v = v[v != ""]
+            iso.append(" / ".join(f"{np.mean(v == w):.2f}" for w in ("correct", "wrong", "undecided")) if v.size else "-")
+        lines.append(
+            f"| {pol} | {int(h.sum())} | {fa:.4f} | {int(f.sum())} | {det:.3f} | {pre:.4f} | {iso[0]} | {iso[1]} |"
+        )
+    lines.append("")
+
     # 1. Detection probability and delay vs magnitude, per kind and policy.
     faulty = ~cols["healthy"]
     kinds = sorted(set(cols["fault_kind"][faulty]))

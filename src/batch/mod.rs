@@ -68,6 +68,9 @@ pub const TRUTH_COLUMNS: &[&str] = &[
     "isolated_joint",
     "isolated_category",
     "isolation_time",
+    "alarm_time_velocity",
+    "alarm_time_torque",
+    "alarm_time_kinematic",
 ];
 /// Number of ground-truth columns.
 pub const TRUTH_DIM: usize = TRUTH_COLUMNS.len();
@@ -235,6 +238,9 @@ fn write_truth(env: &Env, row: &mut [f64]) {
     row[22] = d.joint.map_or(f64::NAN, |j| j as f64);
     row[23] = f64::from(d.category_code());
     row[24] = nan_or(d.joint_time);
+    row[25] = nan_or(s.alarm_adaptive().time);
+    row[26] = nan_or(s.alarm_torque().time);
+    row[27] = nan_or(s.alarm_kinematic().time);
 }
 
 impl BatchEnv {
