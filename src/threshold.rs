@@ -66,9 +66,8 @@ pub struct ThresholdConfig {
     /// below 1 the no-false-alarm guarantee is given up.
     pub safety: f64,
     /// Multiple `k` of the residuals' noise standard deviation added to the thresholds
-    /// (design false-alarm probability per test `erfc(k / √2)`). Default 6 (k = 5 gave
-    /// 10 false alarms in 1000 healthy `randomized` episodes, all from the kinematic
-    /// residual, as its union bound of 0.9 % predicts; k = 6 gave none).
+    /// (design false-alarm probability per test `erfc(k / √2)`). Default 6: a union
+    /// bound of 9e-5 per 5 s episode over its 45 000 tests (k = 5 would give 2.6 %).
     pub noise_sigmas: f64,
     /// Constant floor of the velocity threshold (rad/s): covers the observer's
     /// trapezoidal integration error. Default 0.005.
