@@ -213,7 +213,8 @@ def test_bad_supervisor_actions(action, exc, match):
     [
         (np.array([0, 2, 0]), ValueError, "0 or 1"),
         (np.array([1, 0]), ValueError, r"shape \(3,\)"),
-        (np.array([0.5, 0.0, 0.0]), TypeError, "integers"),
+        (np.array([0.5, 0.0, 0.0]), ValueError, "0 or 1"),
+        (np.array(["a", "b", "c"]), TypeError, "0/1"),
         ("abc", TypeError, "0/1"),
     ],
 )
@@ -222,6 +223,21 @@ def test_bad_isolator_actions(action, exc, match):
     env.reset(seed=0)
     with pytest.raises(exc, match=match):
         env.step(action)
+
+
+def test_isolator_accepts_what_its_space_contains():
+    # SB3, RLlib and PufferLib hand MultiBinary spaces float arrays.
+    env = make(role="isolator").unwrapped
+    env.reset(seed=0)
+    for action in (np.float32([1, 0, 1]), np.int8([0, 1, 0]), np.array([True, False, False]), [1, 0, 0]):
+        assert env.action_space.contains(np.asarray(action).astype(env.action_space.dtype))
+        env.step(action)
+
+
+def test_unknown_keyword_reads_like_cpython():
+    # TorchRL drops frameskip and retries only on CPython's own wording.
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'"):
+        make(frameskip=1)
 
 
 @pytest.mark.parametrize(

@@ -158,6 +158,12 @@ def test_bad_vector_actions_seeds_and_masks():
         cont.step(np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]))
     with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
         cont.step(np.zeros((2, 2)))
+    iso = ScaraFaultVectorEnv(num_envs=2, role="isolator")
+    iso.reset(seed=0)
+    iso.step(np.float32([[1, 0, 0], [0, 0, 1]]))  # what MultiBinary(3) contains
+    with pytest.raises(ValueError, match="0 or 1"):
+        iso.step(np.float32([[0.5, 0, 0], [0, 0, 1]]))
+    assert iso.autoreset_mode == iso.metadata["autoreset_mode"]
     # Still usable after every error.
     obs, *_ = cont.step(np.zeros((2, 3), dtype=np.float32))
     assert np.all(np.isfinite(obs))

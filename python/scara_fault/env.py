@@ -292,8 +292,10 @@ def _multibinary_action(action: Any) -> list[bool]:
     a = np.asarray(action)
     if a.shape != (3,):
         raise ValueError(f"action must have shape (3,) (MultiBinary(3)), got {a.shape}")
-    if a.dtype.kind not in "biu":
-        raise TypeError(f"action must be three 0/1 integers, got dtype {a.dtype}")
+    # Exactly what MultiBinary(3).contains accepts: any numeric dtype holding 0/1 (SB3,
+    # RLlib and PufferLib hand float arrays to MultiBinary spaces).
+    if a.dtype.kind not in "biuf":
+        raise TypeError(f"action must be three 0/1 numbers, got dtype {a.dtype}")
     if np.any((a != 0) & (a != 1)):
         raise ValueError(f"action = {a.tolist()} is out of range: each entry must be 0 or 1")
     return [bool(x) for x in a]

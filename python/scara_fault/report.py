@@ -74,7 +74,8 @@ def make_report(out: str | Path) -> Path:
         for key in ("bank_joint", "bank_class"):
             v = cols[key][f] if key in cols else np.array([])
             v = v[v != ""]
-            iso.append(" / ".join(f"{np.mean(v == w):.2f}" for w in ("correct", "wrong", "undecided")) if v.size else "-")
+            shares = " / ".join(f"{np.mean(v == w):.2f}" for w in ("correct", "wrong", "undecided"))
+            iso.append(shares if v.size else "-")
         lines.append(
             f"| {pol} | {int(h.sum())} | {fa:.4f} | {int(f.sum())} | {det:.3f} | {pre:.4f} | {iso[0]} | {iso[1]} |"
         )

@@ -229,6 +229,11 @@ class ScaraFaultVectorEnv(VectorEnv):
             raise ValueError(f"seed = {seed} is out of range: seed + num_envs must be <= 2**64")
         return np.arange(self.num_envs, dtype=np.uint64) + np.uint64(seed)
 
+    @property
+    def autoreset_mode(self) -> AutoresetMode:
+        """The autoreset mode (as Gymnasium's own vector envs expose it)."""
+        return self.metadata["autoreset_mode"]
+
     def _actions(self, actions: Any) -> np.ndarray:
         if isinstance(actions, (str, bytes)) or actions is None:
             raise TypeError(f"actions must be an array, got {type(actions).__name__}")
@@ -236,8 +241,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         if self.role == "isolator":
             if a.shape != (self.num_envs, 3):
                 raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {a.shape}")
-            if a.dtype.kind not in "iub":
-                raise TypeError(f"isolator actions must be integers 0/1, got dtype {a.dtype}")
+            # As MultiBinary(3).contains: any numeric dtype holding exactly 0/1.
+            if a.dtype.kind not in "iubf":
+                raise TypeError(f"isolator actions must be 0/1 numbers, got dtype {a.dtype}")
+            if np.any((a != 0) & (a != 1)):
+                raise ValueError("isolator actions must be 0 or 1 in every entry")
             return np.ascontiguousarray(a, dtype=np.int64)
         if self.role == "supervisor":
             if a.shape != (self.num_envs,):

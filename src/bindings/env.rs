@@ -80,7 +80,9 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
         for (k, _) in d.iter() {
             let k = string(&k, "config key")?;
             if !CONFIG_KEYS.contains(&k.as_str()) {
-                return Err(PyTypeError::new_err(format!("unexpected keyword argument {k:?}")));
+                // Worded like CPython's own (clients such as TorchRL retry without a
+                // keyword only when the message reads so).
+                return Err(PyTypeError::new_err(format!("__init__() got an unexpected keyword argument '{k}'")));
             }
         }
     }
