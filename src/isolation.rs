@@ -72,6 +72,9 @@ pub struct Decision {
     pub joint_time: Option<f64>,
     /// When the category was decided (s).
     pub category_time: Option<f64>,
+    /// For a sensor decision: the position reading is faulty (a kinematic crossing),
+    /// rather than the velocity reading alone (a rough velocity residual).
+    pub position_sensor: bool,
 }
 
 impl Decision {
@@ -302,14 +305,10 @@ impl IsolationBank {
         self.fit_ms.map(|r| r.map(f64::sqrt))
     }
 
-    /// Filtered actuator regressors per joint (debugging aid).
-    pub fn actuator_regressor(&self) -> [[f64; 2]; 3] {
-        self.phi_a
-    }
-
-    /// Actuator fit parameters per joint (debugging aid).
-    pub fn actuator_fit(&self) -> [[f64; 2]; 3] {
-        [self.fit_a[0].theta, self.fit_a[1].theta, self.fit_a[2].theta]
+    /// The fitted parameters per joint: actuator `[gain, bias]` and component
+    /// `[viscous, Coulomb, misbalance]` (in torque units per regressor unit).
+    pub fn fits(&self) -> ([[f64; 2]; 3], [[f64; 3]; 3]) {
+        (self.fit_a.map(|f| f.theta), self.fit_c.map(|f| f.theta))
     }
 
     /// Joints whose single-joint hypothesis has been excluded.
@@ -459,6 +458,7 @@ impl IsolationBank {
                 d.category = Some(FaultClass::Sensor);
                 d.category_time = Some(t);
             }
+            d.position_sensor |= kin.single() == Some(j);
             return;
         }
         if d.category == Some(FaultClass::Sensor) {

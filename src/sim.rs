@@ -296,7 +296,9 @@ impl Sim {
             }
             self.observer.mask_h[j] = h_ok;
             self.observer.mask_w[j] = w_ok;
-            if on && cat == Some(FaultClass::Sensor) && self.engaged {
+            // A faulty position reading is replaced by dead reckoning from the velocity; a
+            // noisy velocity reading leaves nothing better to integrate (no adaptation).
+            if on && cat == Some(FaultClass::Sensor) && d.position_sensor && self.engaged {
                 self.sensor_fix[j] = true;
             }
         }
