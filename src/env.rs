@@ -313,7 +313,9 @@ impl Env {
     pub fn write_obs(&self, out: &mut [f64]) {
         self.write_obs_raw(out, &self.last);
         for x in out.iter_mut() {
-            *x = x.clamp(-OBS_BOUND, OBS_BOUND);
+            // `clamp` lets NaN through; the kernel's bounds are capped, so a NaN here
+            // would be a bug: make it the upper bound rather than hand it to a network.
+            *x = if x.is_nan() { OBS_BOUND } else { x.clamp(-OBS_BOUND, OBS_BOUND) };
         }
     }
 

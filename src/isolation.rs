@@ -37,6 +37,9 @@ use crate::faults::{smooth_sign, FaultClass};
 use crate::plant::Terms;
 use crate::threshold::ModelBound;
 
+/// Largest value any bound takes (absurd configurations give infinite bounds; the cap
+/// keeps the filters finite, and such a bound never raises an alarm).
+pub const BOUND_CAP: f64 = 1e12;
 /// Time after the first alarm before the category fits take data (s): three time
 /// constants of the residual filters, so that the fault-free past is forgotten.
 pub const FIT_DELAY: f64 = 0.15;
@@ -365,7 +368,8 @@ impl IsolationBank {
             self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
             self.w_bar[j] += k * (inp.w[j] - self.w_bar[j]);
             // Healthy bound of row j: |(I + E) w|_j <= W_j + Σ_l |E_jl| W_l, filtered like ζ.
-            let u = inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>();
+            // `min` also maps a NaN (0 * inf for an absurd plant) to the cap.
+            let u = (inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>()).min(BOUND_CAP);
             self.u_bar[j] += k * (u - self.u_bar[j]);
             self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
             let noise = inp.noise_sigmas * inp.gamma[j] * rows[j] * ((0.5 * b).sqrt() + (0.5 * k).sqrt());

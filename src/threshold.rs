@@ -384,7 +384,11 @@ impl AdaptiveThreshold {
     /// Advance one step with input `eta`.
     #[inline]
     pub fn update(&mut self, eta: &Vector3<f64>) {
-        self.filt = self.decay.component_mul(&self.filt) + eta * self.dt;
+        for j in 0..3 {
+            // `min` also maps NaN to the cap.
+            let e = eta[j].min(crate::isolation::BOUND_CAP);
+            self.filt[j] = (self.decay[j] * self.filt[j] + e * self.dt).min(crate::isolation::BOUND_CAP);
+        }
     }
 
     /// The threshold value.
@@ -458,7 +462,7 @@ impl KinematicObserver {
             // Integration error of the part of the velocity the model does not
             // predict: at most half a step times its change when it is monotone.
             let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
-            self.filt[j] = (1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss;
+            self.filt[j] = ((1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss).min(crate::isolation::BOUND_CAP);
             self.init[j] *= 1.0 - self.ldt;
             self.r[j] = q_m[j] - self.q_hat[j];
         }

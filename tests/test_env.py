@@ -291,3 +291,28 @@ def test_bad_seed_and_render_mode():
         env.reset(seed=1.5)
     with pytest.raises(ValueError, match="render_mode"):
         ScaraFaultEnv(render_mode="human")
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"role": "isolator", "m1": 1e307, "l1": 10.0},
+        {"m3": 1e-300},
+        {"m3": 1e-300, "role": "controller"},
+        {"m1": 1e-300, "m2": 1e-300},
+        {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 1e6)},
+        {"noise_q": 1e200},
+        {"g": 1e300},
+        {"friction_viscous": 1e308},
+    ],
+)
+def test_absurd_plants_never_give_a_nan_observation(kwargs):
+    # The uncertainty bounds overflow for such plants; they are capped, never NaN.
+    env = make(**kwargs)
+    obs, _ = env.reset(seed=0)
+    assert np.all(np.isfinite(obs))
+    for k in range(60):
+        obs, reward, terminated, _, _ = env.step(env.action_space.sample())
+        assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+        if terminated:
+            break
