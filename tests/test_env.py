@@ -311,7 +311,7 @@ def test_absurd_plants_never_give_a_nan_observation(kwargs):
     env = make(**kwargs)
     obs, _ = env.reset(seed=0)
     assert np.all(np.isfinite(obs))
-    for k in range(60):
+    for _ in range(60):
         obs, reward, terminated, _, _ = env.step(env.action_space.sample())
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         if terminated:
