@@ -74,3 +74,13 @@ def test_dqn_recipe_runs(tmp_path):
     pol = MLPPolicy.load(out / "policy.npz")
     a, _ = pol.predict(np.zeros((2, SUPERVISOR_OBS)))
     assert a.shape == (2,) and set(np.unique(a)) <= {0, 1}
+
+
+def test_ppo_isolator_recipe_runs(tmp_path):
+    # SB3 hands MultiBinary float actions to the env; the isolator accepts them.
+    out = train("ppo", role="isolator", timesteps=1024, num_envs=4, seed=2, out=tmp_path / "iso", tensorboard=False)
+    pol = MLPPolicy.load(out / "policy.npz")
+    assert pol.role == "isolator"
+    eps = evaluate(str(out / "policy.npz"), "paper", role="isolator")
+    outcomes = {"correct", "false_alarm", "detected", "premature", "missed"}
+    assert eps and all(e.outcome in outcomes for e in eps)
