@@ -228,8 +228,6 @@ pub struct IsolationBank {
     eps_prev2: Vector3<f64>,
     rough: Vector3<f64>,
     zeta: Vector3<f64>,
-    zeta1: Vector3<f64>,
-    w_bar: Vector3<f64>,
     u_bar: Vector3<f64>,
     u_bar2: Vector3<f64>,
     init: Vector3<f64>,
@@ -259,8 +257,6 @@ impl IsolationBank {
             eps_prev2: Vector3::zeros(),
             rough: Vector3::zeros(),
             zeta: Vector3::zeros(),
-            zeta1: Vector3::zeros(),
-            w_bar: Vector3::zeros(),
             u_bar: Vector3::zeros(),
             u_bar2: Vector3::zeros(),
             init: Vector3::repeat(1.0),
@@ -364,9 +360,7 @@ impl IsolationBank {
         let rows = [(m.m11 * sv[0]).hypot(m.m12 * sv[1]), (m.m12 * sv[0]).hypot(m.m22 * sv[1]), m.m33 * sv[2]];
         for j in 0..3 {
             let k = inp.gamma[j] * dt;
-            self.zeta1[j] = zeta_raw[j];
             self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
-            self.w_bar[j] += k * (inp.w[j] - self.w_bar[j]);
             // Healthy bound of row j: |(I + E) w|_j <= W_j + Σ_l |E_jl| W_l, filtered like ζ.
             // `min` also maps a NaN (0 * inf for an absurd plant) to the cap.
             let u = (inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>()).min(BOUND_CAP);
