@@ -100,6 +100,12 @@ def main() -> None:
         m = summarize(evaluate("analytic-adaptive", suite)).metrics
         print(f"  safety {safety}: detection {m['detection_rate'][0]:.3f}, false alarms {m['false_alarm_rate'][0]:.3f}")
 
+    print("\nHealthy standard-v2 episodes: mean return without engaging vs engaging at once (false alarm included):")
+    healthy = dataclasses.replace(std, episodes=tuple(e for e in std.episodes if e.healthy))
+    for pol in ("noftc", "analytic-fixed:0.000001"):
+        r = np.mean([m.episode_return for m in evaluate(pol, healthy)])
+        print(f"  {pol}: {r:.1f}")
+
     print("\nH after 20 s (paper preset, AnalyticFTC engages at detection, laws follow the diagnosis):")
     for kind, joint, mag in (
         ("actuator_gain", 2, 0.4),
