@@ -72,5 +72,7 @@ def test_arm_rejects_bad_arrays():
         arm.coriolis([0.0, np.nan, 0.0], [0.0, 0.0, 0.0])
     with pytest.raises(TypeError, match="qd"):
         arm.coriolis([0.0, 0.0, 0.0], "abc")
+    with pytest.raises(TypeError, match="bytes"):  # not read as q = [97, 98, 99]
+        arm.mass_matrix(b"abc")
     with pytest.raises(TypeError):
         ScaraArm(1.0)  # keywords only

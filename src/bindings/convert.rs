@@ -51,8 +51,9 @@ pub fn floats(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
         let v = arr.as_slice().map(|s| s.to_vec()).unwrap_or_else(|_| arr.as_array().to_vec());
         return check_finite(v, name);
     }
-    if obj.is_instance_of::<PyString>() {
-        return Err(PyTypeError::new_err(format!("{name} must be a sequence of floats, got str")));
+    // str and bytes iterate too (bytes as integers): neither is a vector.
+    if obj.is_instance_of::<PyString>() || obj.is_instance_of::<pyo3::types::PyBytes>() {
+        return Err(PyTypeError::new_err(format!("{name} must be a sequence of floats, got {}", type_name(obj))));
     }
     let items: Vec<Bound<'_, PyAny>> = obj
         .try_iter()
