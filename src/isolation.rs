@@ -298,18 +298,6 @@ impl IsolationBank {
         &self.bound
     }
 
-    /// RMS residual (exponentially weighted) of the actuator and component fits per
-    /// joint (N m, N m, N).
-    pub fn fit_rms(&self) -> [[f64; 2]; 3] {
-        self.fit_ms.map(|r| r.map(f64::sqrt))
-    }
-
-    /// The fitted parameters per joint: actuator `[gain, bias]` and component
-    /// `[viscous, Coulomb, misbalance]` (in torque units per regressor unit).
-    pub fn fits(&self) -> ([[f64; 2]; 3], [[f64; 3]; 3]) {
-        (self.fit_a.map(|f| f.theta), self.fit_c.map(|f| f.theta))
-    }
-
     /// Joints whose single-joint hypothesis has been excluded.
     pub fn excluded_joints(&self) -> [bool; 3] {
         self.joint_out

@@ -16,7 +16,7 @@ macro_rules! obs_fields {
             /// The snake_case name.
             pub fn name(self) -> &'static str { match self { $(ObsField::$variant => $name,)* } }
             /// Number of entries (3 = one per joint).
-            pub fn width(self) -> usize { match self { $(ObsField::$variant => $len,)* } }
+            pub const fn width(self) -> usize { match self { $(ObsField::$variant => $len,)* } }
             /// Unit of the entries (per joint: revolute / revolute / prismatic).
             pub fn unit(self) -> &'static str { match self { $(ObsField::$variant => $unit,)* } }
             /// One-line description.
@@ -51,58 +51,43 @@ obs_fields! {
 
 use ObsField::*;
 
-const SUPERVISOR: &[ObsField] = &[
-    Residual,
-    Threshold,
-    PositionError,
-    VelocityError,
-    KinematicResidual,
-    KinematicThreshold,
-    TorqueResidual,
-    TorqueThreshold,
-    PeakResidual,
-    PeakRatio,
-    PeakTorqueRatio,
-    PeakKinematicRatio,
-    ExcludedJoints,
-    IsolatedJoint,
-    IsolatedCategory,
-    Engaged,
-];
+/// `&[...]` of the residuals and thresholds every role observes, then `$rest`.
+macro_rules! with_residuals {
+    ($($rest:ident),*) => {
+        &[
+            Residual,
+            Threshold,
+            PositionError,
+            VelocityError,
+            KinematicResidual,
+            KinematicThreshold,
+            TorqueResidual,
+            TorqueThreshold,
+            $($rest),*
+        ]
+    };
+}
 
-const ISOLATOR: &[ObsField] = &[
-    Residual,
-    Threshold,
-    PositionError,
-    VelocityError,
-    KinematicResidual,
-    KinematicThreshold,
-    TorqueResidual,
-    TorqueThreshold,
-    PeakResidual,
-    PeakRatio,
-    PeakTorqueRatio,
-    PeakKinematicRatio,
-    ExcludedJoints,
-    IsolatedJoint,
-    IsolatedCategory,
-    EngagedJoints,
-];
+/// The residuals, then what a supervising role sees of the last step and of the
+/// isolation bank, then `$rest`.
+macro_rules! with_diagnosis {
+    ($($rest:ident),*) => {
+        with_residuals!(
+            PeakResidual,
+            PeakRatio,
+            PeakTorqueRatio,
+            PeakKinematicRatio,
+            ExcludedJoints,
+            IsolatedJoint,
+            IsolatedCategory,
+            $($rest),*
+        )
+    };
+}
 
-const CONTROLLER: &[ObsField] = &[
-    Residual,
-    Threshold,
-    PositionError,
-    VelocityError,
-    KinematicResidual,
-    KinematicThreshold,
-    TorqueResidual,
-    TorqueThreshold,
-    HEstimate,
-    FHat,
-    NominalTorque,
-    Adapting,
-];
+const SUPERVISOR: &[ObsField] = with_diagnosis!(Engaged);
+const ISOLATOR: &[ObsField] = with_diagnosis!(EngagedJoints);
+const CONTROLLER: &[ObsField] = with_residuals!(HEstimate, FHat, NominalTorque, Adapting);
 
 /// The fields of a role's observation, in order.
 pub fn obs_fields(role: Role) -> &'static [ObsField] {
@@ -118,10 +103,7 @@ pub const fn obs_len(fields: &[ObsField]) -> usize {
     let mut n = 0;
     let mut i = 0;
     while i < fields.len() {
-        n += match fields[i] {
-            Engaged | Adapting => 1,
-            _ => 3,
-        };
+        n += fields[i].width();
         i += 1;
     }
     n

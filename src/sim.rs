@@ -668,6 +668,10 @@ impl Sim {
     pub fn kinematic_threshold(&self) -> &Vector3<f64> {
         &self.kin_thr
     }
+    /// The bound on the modelling uncertainty the adaptive thresholds are built on.
+    pub fn model_bound(&self) -> &crate::threshold::ModelBound {
+        self.threshold.bound()
+    }
     /// The isolation bank.
     pub fn bank(&self) -> &IsolationBank {
         &self.bank

@@ -304,15 +304,6 @@ impl ModelBound {
         [[e00 / det, e01 / det, 0.0], [e10 / det, e11 / det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
     }
 
-    /// Element-wise bounds `(dm11, dm12, dm22, dm33)` of `|M_n - M_t|` over the box at
-    /// `cos q2 = c`.
-    #[inline]
-    pub fn mass_error_bound(&self, c: f64) -> [f64; 4] {
-        let d = &self.dtheta;
-        let c = c.abs();
-        [d[0] + 2.0 * c * d[1] + d[2], d[2] + c * d[1], d[2], d[3]]
-    }
-
     /// The bound `eta_bar` on `|a_n - a_t|` per joint at the state of `terms`.
     #[inline]
     pub fn eta_bar(&self, t: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
@@ -375,12 +366,6 @@ impl AdaptiveThreshold {
         &self.bound
     }
 
-    /// `eta_bar` at the state of `terms` with torque `tau` and measured speed `qd`.
-    #[inline]
-    pub fn eta_bar(&self, terms: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
-        self.bound.eta_bar(terms, tau, qd)
-    }
-
     /// Advance one step with input `eta`.
     #[inline]
     pub fn update(&mut self, eta: &Vector3<f64>) {
@@ -395,12 +380,6 @@ impl AdaptiveThreshold {
     #[inline]
     pub fn value(&self) -> Vector3<f64> {
         self.filt * self.safety + self.offset
-    }
-
-    /// The constant part of the threshold (noise term plus floor).
-    #[inline]
-    pub fn offset(&self) -> &Vector3<f64> {
-        &self.offset
     }
 }
 

@@ -93,7 +93,7 @@ class AnalyticFTC:
     def joint_alarms(self, obs: np.ndarray) -> np.ndarray:
         """Per-joint threshold crossings during the last step."""
         obs = np.asarray(obs, dtype=np.float64)
-        role = self.role if self.role != "controller" else "supervisor"
+        role = self.role  # a controller observation has no peaks: obs_slice says so
         if self.threshold == "adaptive":
             ratios = [obs[..., _field(role, f)] for f in ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")]
             return np.any(np.stack(ratios, axis=-1) > 1.0, axis=-1)

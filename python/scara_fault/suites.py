@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES  # noqa: F401 - checked in tests
+from scara_fault._core import FAULT_MAGNITUDES
 
 __all__ = ["EVAL_SEED_BASE", "LATEST", "SUITES", "SUITE_IDS", "Episode", "Suite", "get_suite"]
 
@@ -121,7 +121,7 @@ def _paper(version: int) -> Suite:
             for band in ("low", "high"):
                 onset = float(rng.uniform(1.0, 3.0))
                 eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, "abrupt", rng),))
-    return Suite("paper", version, {"preset": "paper"}, _number(eps, 0, version))
+    return Suite("paper", version, {"preset": "paper"}, _number(eps, "paper", 0, version))
 
 
 def _standard(version: int) -> Suite:
@@ -133,7 +133,7 @@ def _standard(version: int) -> Suite:
                 for band in ("low", "high"):
                     onset = float(rng.uniform(1.0, 3.0))
                     eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, profile, rng),))
-    return Suite("standard", version, {"preset": "randomized"}, _number(eps, 100_000, version))
+    return Suite("standard", version, {"preset": "randomized"}, _number(eps, "standard", 100_000, version))
 
 
 def _hard(version: int) -> Suite:
@@ -176,13 +176,13 @@ def _hard(version: int) -> Suite:
         "noise_qd": 3e-3,
         "disturbance": 0.5,
     }
-    return Suite("hard", version, env, _number(eps, 200_000, version))
+    return Suite("hard", version, env, _number(eps, "hard", 200_000, version))
 
 
-def _number(faults: list[tuple[dict, ...]], offset: int, version: int) -> tuple[Episode, ...]:
-    # v2's extra healthy episodes take fresh seeds after v1's range, so v1 and v2 share
-    # every faulty episode's seed.
-    extra = _HEALTHY_EXTRA.get((offset, version), 0)
+def _number(faults: list[tuple[dict, ...]], name: str, offset: int, version: int) -> tuple[Episode, ...]:
+    # Healthy episodes a version adds over v1 take fresh seeds after v1's range, so
+    # every version shares every faulty episode's seed.
+    extra = _HEALTHY[name][version] - _HEALTHY[name][1]
     out = []
     for i, f in enumerate(faults):
         if i < extra:
@@ -191,12 +191,6 @@ def _number(faults: list[tuple[dict, ...]], offset: int, version: int) -> tuple[
             seed = EVAL_SEED_BASE + offset + i - extra
         out.append(Episode(seed, f))
     return tuple(out)
-
-
-_HEALTHY_EXTRA = {
-    (offset, 2): _HEALTHY[name][2] - _HEALTHY[name][1]
-    for name, offset in (("paper", 0), ("standard", 100_000), ("hard", 200_000))
-}
 
 
 _BUILDERS = {"paper": _paper, "standard": _standard, "hard": _hard}

@@ -383,10 +383,8 @@ impl CoreEnv {
     /// measured state (3x3 nested lists; docs/theory.md section 3). Off the hot path.
     fn coupling_bound(&self) -> Vec<Vec<f64>> {
         let s = self.env.sim();
-        let sc = s.scenario();
-        let bound = crate::ModelBound::new(&sc.model, &sc.bounds);
-        let terms = sc.model.terms(s.q_measured(), s.qd_measured());
-        bound.coupling_bound(&terms).iter().map(|r| r.to_vec()).collect()
+        let terms = s.scenario().model.terms(s.q_measured(), s.qd_measured());
+        s.model_bound().coupling_bound(&terms).iter().map(|r| r.to_vec()).collect()
     }
 
     /// The nominal arm parameters (what the controller knows), for rendering.
