@@ -1,8 +1,12 @@
 //! No heap allocation on the hot path: stepping a batch (with autoresets, faults,
-//! accommodation and both roles) allocates nothing. A counting global allocator
-//! watches this test binary.
+//! accommodation and every role) allocates nothing. A counting global allocator
+//! watches this test binary, and counts only on the thread that steps the batch: the
+//! batch is serial (one participant), so every step runs there, while the test
+//! harness's own threads (which allocate now and then while they wait on a loaded
+//! machine) are not what is being tested.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFaults, Role};
@@ -10,10 +14,24 @@ use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFa
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    /// Whether allocations on this thread are counted (const-initialised, so reading
+    /// it never allocates).
+    static WATCHED: Cell<bool> = const { Cell::new(false) };
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        if WATCHED.with(Cell::get) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
         System.alloc(layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if WATCHED.with(Cell::get) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        System.realloc(ptr, layout, new_size)
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         System.dealloc(ptr, layout)
@@ -25,6 +43,14 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn stepping_a_batch_does_not_allocate() {
+    // The counter sees an allocation on the watched thread (the test is not vacuous).
+    let before = ALLOCS.load(Ordering::Relaxed);
+    WATCHED.with(|w| w.set(true));
+    let v = std::hint::black_box(vec![1.0_f64; 8]);
+    WATCHED.with(|w| w.set(false));
+    assert_eq!(ALLOCS.load(Ordering::Relaxed) - before, 1, "the counter missed {v:?}");
+    drop(v);
+
     for (role, mode) in [
         (Role::Supervisor, Autoreset::NextStep),
         (Role::Controller, Autoreset::SameStep),
@@ -33,6 +59,7 @@ fn stepping_a_batch_does_not_allocate() {
         let cfg = EnvConfig { role, ..Default::default() };
         let n = 16;
         let mut b = BatchEnv::new(cfg, n, 1, 30, mode).unwrap();
+        assert_eq!(b.threads(), 1, "the watched thread must be the only participant");
         let mut out = OwnedBuffers::for_env(&b, true);
         let seeds: Vec<u64> = (0..n as u64).collect();
         b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
@@ -40,6 +67,7 @@ fn stepping_a_batch_does_not_allocate() {
         let correction = vec![0.05; 3 * n];
         let isolate: Vec<i64> = (0..3 * n as i64).map(|i| (i % 5 == 0) as i64).collect();
         let before = ALLOCS.load(Ordering::Relaxed);
+        WATCHED.with(|w| w.set(true));
         for _ in 0..200 {
             let actions = match role {
                 Role::Supervisor => Actions::Engage(&engage),
@@ -48,6 +76,7 @@ fn stepping_a_batch_does_not_allocate() {
             };
             b.step(actions, out.buffers()).unwrap();
         }
+        WATCHED.with(|w| w.set(false));
         let after = ALLOCS.load(Ordering::Relaxed);
         assert_eq!(after - before, 0, "{role:?}: {} allocations in 200 batch steps", after - before);
     }
