@@ -408,8 +408,32 @@ impl Env {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let mut env: Env = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
         env.cfg.validate()?;
-        env.sim_cfg.validate()?;
-        env.sim.restore_caches()?;
+        no_nan(&env)?;
+        // One configuration: the copies the env and its simulation saved are replaced by
+        // the validated one, whatever the bytes held for them.
+        env.sim_cfg = Arc::new(env.cfg.sim);
+        env.sim.restore(Arc::clone(&env.sim_cfg))?;
         Ok(env)
+    }
+}
+
+/// Refuse a decoded state with a NaN anywhere in it (the kernel never holds one: a
+/// non-finite state ends the episode as diverged before it is saved).
+fn no_nan(env: &Env) -> Result<()> {
+    use ciborium::value::Value;
+    fn walk(v: &Value, depth: usize) -> bool {
+        match v {
+            Value::Float(x) => !x.is_nan(),
+            Value::Array(items) => depth < 64 && items.iter().all(|x| walk(x, depth + 1)),
+            Value::Map(kv) => depth < 64 && kv.iter().all(|(k, x)| walk(k, depth + 1) && walk(x, depth + 1)),
+            Value::Tag(_, x) => depth < 64 && walk(x, depth + 1),
+            _ => true,
+        }
+    }
+    let tree = Value::serialized(env).map_err(|e| Error::State(e.to_string()))?;
+    if walk(&tree, 0) {
+        Ok(())
+    } else {
+        Err(Error::State("the state holds a NaN (a damaged or hand-made state)".into()))
     }
 }

@@ -8,7 +8,7 @@ use thiserror::Error;
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum Error {
     /// A numeric parameter is outside its allowed range (or is not finite).
-    #[error("{name} = {value} is out of range: must be {allowed}")]
+    #[error("{name} = {} is out of range: must be {allowed}", Num(*value))]
     OutOfRange {
         /// Parameter name as the user spells it (e.g. `m1`, `observer.gamma[2]`).
         name: String,
@@ -40,9 +40,37 @@ pub enum Error {
     /// An invalid combination of otherwise valid settings.
     #[error("{0}")]
     Invalid(String),
-    /// A saved state could not be decoded.
+    /// A saved state could not be decoded, or decodes to a state the kernel would not
+    /// reach (non-finite, out of range, inconsistent with its configuration).
     #[error("cannot restore state: {0}")]
     State(String),
+    /// The kernel panicked (a bug): the environment that was stepping is in an unknown
+    /// state and refuses to step until it is reset.
+    #[error("internal error in the scara-fault kernel ({0}); the env must be reset before stepping again (please report this)")]
+    Panicked(String),
+}
+
+/// The message of a caught panic.
+pub(crate) fn panic_message(e: Box<dyn std::any::Any + Send>) -> String {
+    e.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| e.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
+/// A number as a message shows it: plain for ordinary magnitudes, in exponent form for
+/// huge or tiny ones (`1e307`, not 308 digits).
+pub(crate) struct Num(pub(crate) f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a.is_finite() && a != 0.0 && !(1e-4..1e9).contains(&a) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
 }
 
 /// Shorthand for `Result<T, scara_fault::Error>`.

@@ -45,7 +45,8 @@ mod threshold;
 mod bindings;
 
 pub use batch::{
-    Actions, Autoreset, BatchEnv, Buffers, OwnedBuffers, Pool, ResetFaults, TERMS_DIM, TRUTH_COLUMNS, TRUTH_DIM,
+    Actions, Autoreset, BatchEnv, Buffers, OwnedBuffers, Pool, ResetFaults, MAX_ENVS, TERMS_DIM, TRUTH_COLUMNS,
+    TRUTH_DIM,
 };
 pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};

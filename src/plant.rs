@@ -10,7 +10,7 @@
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{non_negative, positive, Result};
+use crate::error::{in_range, Error, Result};
 
 /// Physical parameters of the arm. `Default` gives the paper's values.
 ///
@@ -120,16 +120,34 @@ impl Terms {
     }
 }
 
+/// The largest link length accepted (m).
+pub const MAX_LENGTH: f64 = 100.0;
+/// The largest link mass accepted (kg).
+pub const MAX_MASS: f64 = 1e6;
+
 impl ArmParams {
-    /// Check every parameter: lengths and masses finite and `> 0`, `g` finite and `>= 0`.
+    /// Check every parameter: lengths in `(0, 100]` m, masses in `(0, 1e6]` kg, `g` in `[0, 100]`.
     pub fn validate(&self) -> Result<()> {
-        positive("l1", self.l1)?;
-        positive("l2", self.l2)?;
-        positive("l3", self.l3)?;
-        positive("m1", self.m1)?;
-        positive("m2", self.m2)?;
-        positive("m3", self.m3)?;
-        non_negative("g", self.g)
+        // Physical ranges, generous for any arm (and far from where M's closed forms
+        // overflow: m l^2 stays below 1e10).
+        let within = |name: &str, v: f64, hi: f64, unit: &str| {
+            if v > 0.0 && v <= hi {
+                Ok(())
+            } else {
+                Err(Error::OutOfRange {
+                    name: name.into(),
+                    value: v,
+                    allowed: format!("in (0, {}] {unit}", crate::error::Num(hi)),
+                })
+            }
+        };
+        for (name, l) in [("l1", self.l1), ("l2", self.l2), ("l3", self.l3)] {
+            within(name, l, MAX_LENGTH, "m")?;
+        }
+        for (name, m) in [("m1", self.m1), ("m2", self.m2), ("m3", self.m3)] {
+            within(name, m, MAX_MASS, "kg")?;
+        }
+        in_range("g", self.g, 0.0, 100.0)
     }
 
     /// `M`, `V` and `G` at `(q, q')`.

@@ -511,14 +511,47 @@ impl Sim {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let mut sim: Sim = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
         sim.cfg.validate()?;
-        sim.restore_caches()?;
+        let cfg = Arc::clone(&sim.cfg);
+        sim.restore(cfg)?;
         Ok(sim)
     }
 
-    /// Validate a deserialised state and rebuild what serialisation skips.
-    pub(crate) fn restore_caches(&mut self) -> Result<()> {
+    /// After decoding a saved state: adopt the (validated) configuration `cfg`, check
+    /// that the state is one the kernel could have reached with it, and rebuild the
+    /// caches that are not saved. A state that fails is refused, never stepped.
+    pub(crate) fn restore(&mut self, cfg: Arc<SimConfig>) -> Result<()> {
+        let bad = |what: &str| Err(Error::State(format!("{what} (a damaged or hand-made state)")));
+        self.cfg = cfg;
         self.scenario.validate()?;
-        self.observer.config().validate()?;
+        if *self.observer.config() != self.cfg.observer {
+            return bad("the observer's configuration differs from the env's");
+        }
+        if !(self.t.is_finite() && self.t >= 0.0 && self.t <= 1e9) {
+            return bad(&format!("time = {} is not in [0, 1e9] s", self.t));
+        }
+        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+        let vectors = [
+            ("q", &self.state.q),
+            ("qd", &self.state.qd),
+            ("measured q", &self.q_m),
+            ("raw q", &self.q_raw),
+            ("measured qd", &self.qd_m),
+            ("reference", &self.reference.0),
+            ("reference velocity", &self.reference.1),
+            ("reference acceleration", &self.reference.2),
+        ];
+        for (name, v) in vectors {
+            if !finite(v) {
+                return bad(&format!("{name} = {:?} is not finite", v.as_slice()));
+            }
+        }
+        if self.bank.decision().joint.is_some_and(|j| j >= 3) {
+            return bad("the isolated joint is not 0, 1 or 2");
+        }
+        let times = [self.engage_time, self.adapt_time, self.alarm_fixed.time, self.alarm_adaptive.time];
+        if times.iter().flatten().any(|t| !t.is_finite() || *t < 0.0) {
+            return bad("an event time is not finite and >= 0");
+        }
         self.terms = self.scenario.model.terms(&self.q_m, &self.qd_m);
         Ok(())
     }

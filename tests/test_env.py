@@ -294,15 +294,24 @@ def test_bad_seed_and_render_mode():
 
 
 @pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [({"role": "isolator", "m1": 1e307, "l1": 10.0}, "m1"), ({"l2": 1e3}, "l2"), ({"g": 1e300}, "g")],
+)
+def test_unphysical_plants_are_refused_by_name(kwargs, name):
+    with pytest.raises(ValueError, match=rf"^{name} = .* is out of range"):
+        make(**kwargs)
+
+
+@pytest.mark.parametrize(
     "kwargs",
     [
-        {"role": "isolator", "m1": 1e307, "l1": 10.0},
+        {"role": "isolator", "m1": 1e6, "l1": 100.0, "l2": 100.0},
         {"m3": 1e-300},
         {"m3": 1e-300, "role": "controller"},
         {"m1": 1e-300, "m2": 1e-300},
         {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 1e6)},
         {"noise_q": 1e200},
-        {"g": 1e300},
+        {"g": 100.0},
         {"friction_viscous": 1e308},
     ],
 )

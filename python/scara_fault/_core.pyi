@@ -17,6 +17,7 @@ FAULT_MAGNITUDES: dict[str, tuple[float, float]]
 PRESETS: list[str]
 TRUTH_COLUMNS: list[str]
 ENV_SIZE_BYTES: int
+MAX_ENVS: int
 FAULT_CLASSES: dict[str, str]
 MAX_OBS: int
 #: Per role: ``(name, start, stop, unit, description)`` of every observation field.
@@ -92,6 +93,8 @@ class CoreBatch:
     ) -> None: ...
     @property
     def obs_dim(self) -> int: ...
+    @property
+    def period(self) -> float: ...
     @property
     def threads(self) -> int: ...
     @property

@@ -121,14 +121,102 @@ class _Callable:
         return self.fn(observation), state
 
 
-def load_policy(spec: Any, role: str = "supervisor", env: Any = None, suite: str = "standard") -> tuple[str, Any]:
+def check_count(name: str, value: Any, hi: int = 1 << 20) -> int:
+    """``value`` as an int in ``[1, hi]``, or a ValueError/TypeError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__} {value!r}")
+    if not 1 <= int(value) <= hi:
+        raise ValueError(f"{name} = {value} is out of range: must be an integer in [1, {hi}]")
+    return int(value)
+
+
+def _is_file_spec(spec: str) -> bool:
+    return spec.endswith((".zip", ".npz")) or os.sep in spec
+
+
+def policy_label(spec: Any) -> str:
+    """The name a policy spec is reported under, without loading anything:
+    ``runs/ppo-supervisor/policy.npz`` is ``ppo-supervisor (npz)``,
+    ``pkg.mod:Policy`` is ``Policy``."""
+    if not isinstance(spec, str):
+        return getattr(spec, "name", None) or getattr(spec, "__name__", None) or type(spec).__name__
+    if _is_file_spec(spec):
+        path = Path(spec)
+        return f"{path.parent.name or path.stem} ({path.suffix[1:]})"
+    if ":" in spec and not spec.startswith("analytic-fixed"):
+        return spec.partition(":")[2]
+    return spec
+
+
+def check_policy_spec(spec: str, role: str = "supervisor") -> None:
+    """Validate a policy spec string without importing or unpickling anything (the
+    study validates its specs with this): a baseline name, an existing model file or
+    a well-formed ``module:attribute``. Raises ValueError / FileNotFoundError."""
+    import re
+
+    if spec in BASELINES or spec.startswith("analytic-fixed"):
+        if spec.startswith("analytic-fixed:"):
+            try:
+                float(spec.partition(":")[2])
+            except ValueError:
+                raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+        return
+    if _is_file_spec(spec):
+        if not Path(spec).is_file():
+            raise FileNotFoundError(f"policy file {spec!r} does not exist")
+        return
+    name = r"[A-Za-z_][A-Za-z0-9_]*"
+    if re.fullmatch(rf"{name}(\.{name})*:{name}(\.{name})*", spec):
+        return
+    raise ValueError(
+        f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+    )
+
+
+def unique_labels(specs: Sequence[Any]) -> list[str]:
+    """The labels of ``specs``; raises ValueError naming both when two coincide (two
+    model files with the same folder name would otherwise share one row)."""
+    labels: dict[str, Any] = {}
+    for spec in specs:
+        label = policy_label(spec)
+        if label in labels:
+            raise ValueError(
+                f"policies {labels[label]!r} and {spec!r} would both be reported as {label!r}; "
+                "give one of them another file or folder name"
+            )
+        labels[label] = spec
+    return list(labels)
+
+
+VECNORMALIZE_CHOICES = ("load", "ignore")
+
+
+def load_policy(
+    spec: Any,
+    role: str = "supervisor",
+    env: Any = None,
+    suite: str = "standard",
+    *,
+    vecnormalize: str | None = None,
+) -> tuple[str, Any]:
     """Resolve a policy spec to ``(name, policy)``.
 
     ``spec`` may be an object with ``predict``, a callable ``fn(obs) -> actions``, a
     baseline name (``analytic-adaptive``, ``analytic-fixed`` or ``analytic-fixed:0.05``,
     ``noftc``, ``random``), a stable-baselines3 model file (``.zip``, PPO or DQN;
     needs the ``train`` extra) or ``"package.module:attribute"``.
+
+    Loading runs code for two kinds of spec, which is why both must be named
+    explicitly: ``module:attribute`` imports the module, and a ``.zip`` is unpickled
+    by stable-baselines3 (cloudpickle). A ``vecnormalize.pkl`` next to a ``.zip`` is a
+    pickle too: it is loaded only with ``vecnormalize="load"``, skipped with
+    ``"ignore"``, and with the default ``None`` its presence is an error (a policy
+    scored without the normalisation it was trained with scores nonsense). ``.npz``
+    policies are loaded with ``allow_pickle=False`` and run no code.
     """
+    if vecnormalize not in (None, *VECNORMALIZE_CHOICES):
+        raise ValueError(f"vecnormalize = {vecnormalize!r}: expected None, 'load' or 'ignore'")
     if hasattr(spec, "predict"):
         return getattr(spec, "name", type(spec).__name__), spec
     if callable(spec):
@@ -148,26 +236,28 @@ def load_policy(spec: Any, role: str = "supervisor", env: Any = None, suite: str
         return spec, NoFTC(env, role=role)
     if spec == "random":
         return spec, RandomPolicy(env, role=role, seed=0)
-    if spec.endswith(".zip") or os.sep in spec or spec.endswith(".npz"):
+    if _is_file_spec(spec):
         path = Path(spec)
         if not path.is_file():
             raise FileNotFoundError(f"policy file {spec!r} does not exist")
-        # `runs/ppo-supervisor/policy.npz` is called `ppo-supervisor (npz)`.
-        label = f"{path.parent.name or path.stem} ({path.suffix[1:]})"
+        label = policy_label(spec)
         if path.suffix == ".npz":
             from scara_fault.mlp import MLPPolicy
 
             return label, MLPPolicy.load(path, role=role)
-        return label, _load_sb3(path)
+        return label, _load_sb3(path, vecnormalize)
     if ":" in spec:
+        check_policy_spec(spec, role)
         module, _, attr = spec.partition(":")
         try:
-            obj = getattr(importlib.import_module(module), attr)
+            obj: Any = importlib.import_module(module)
+            for part in attr.split("."):
+                obj = getattr(obj, part)
         except (ImportError, AttributeError) as exc:
             raise ValueError(f"cannot import policy {spec!r}: {exc}") from exc
         if isinstance(obj, type):
             obj = obj(env) if env is not None else obj()
-        return attr, load_policy(obj, role, env)[1]
+        return policy_label(spec), load_policy(obj, role, env)[1]
     raise ValueError(
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
         "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
@@ -196,7 +286,7 @@ class _SB3Policy:
         )
 
 
-def _load_sb3(path: Path) -> Any:
+def _load_sb3(path: Path, vecnormalize: str | None = None) -> Any:
     try:
         import stable_baselines3 as sb3
     except ImportError as exc:
@@ -210,14 +300,29 @@ def _load_sb3(path: Path) -> Any:
             errors.append(f"{algo.__name__}: {exc}")
     else:
         raise ValueError(f"{path} is not a PPO, DQN or A2C model: {'; '.join(errors)}")
+    _check_finite_model(model, path)
     norm = None
     stats = path.with_name("vecnormalize.pkl")
-    if stats.is_file():
+    if stats.is_file() and vecnormalize is None:
+        raise ValueError(
+            f"{stats} sits next to {path.name}: it is a pickle (loading it can run code), so it is not "
+            "loaded unasked; pass --vecnormalize load to use it (a policy trained with it needs it) "
+            "or --vecnormalize ignore"
+        )
+    if stats.is_file() and vecnormalize == "load":
         import pickle
 
         with stats.open("rb") as fh:
-            norm = pickle.load(fh)  # noqa: S301 - a file written by scara-fault train
+            norm = pickle.load(fh)  # noqa: S301 - asked for explicitly (vecnormalize="load")
     return _SB3Policy(model, norm)
+
+
+def _check_finite_model(model: Any, path: Path) -> None:
+    """Refuse a model whose weights hold NaN or inf (it would act, and score, at random)."""
+    params = model.get_parameters().get("policy", {})
+    bad = [k for k, v in params.items() if not bool(np.all(np.isfinite(v.detach().cpu().numpy())))]
+    if bad:
+        raise ValueError(f"{path}: the model's weights are not finite ({', '.join(bad[:3])})")
 
 
 def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
@@ -241,15 +346,18 @@ def evaluate(
     num_threads: int | None = None,
     progress: Any = None,
     name: str | None = None,
+    vecnormalize: str | None = None,
 ) -> list[EpisodeMetrics]:
     """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
 
-    ``progress`` is an optional callable ``progress(episodes_done)``.
+    ``progress`` is an optional callable ``progress(episodes_done)``; ``vecnormalize``
+    is passed to :func:`load_policy`.
     """
     if role not in ("supervisor", "isolator"):
         raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
+    check_count("num_envs", num_envs)
     s = get_suite(suite) if isinstance(suite, str) else suite
-    n = max(1, min(int(num_envs), len(s.episodes)))
+    n = min(int(num_envs), len(s.episodes))
     env = ScaraFaultVectorEnv(
         num_envs=n,
         role=role,
@@ -259,7 +367,7 @@ def evaluate(
         num_threads=num_threads,
         **s.env_kwargs,
     )
-    pname, pol = load_policy(policy, role, env, s.name)
+    pname, pol = load_policy(policy, role, env, s.name, vecnormalize=vecnormalize)
     pname = name or pname
     out: list[EpisodeMetrics] = []
     try:
@@ -295,6 +403,8 @@ def rollout_batch(
     if configs is not None:
         env._core.configure([configs[i] for i in idx])
     obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
+    if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
+        policy.reset_episodes([seeds[i] for i in idx])
     role = env.role
     onset = np.nan_to_num(info["fault_onset"], nan=0.0)
     alive = np.ones(n, dtype=bool)
@@ -608,12 +718,29 @@ def run_benchmark(
     plots: bool = True,
     tradeoff_thresholds: Sequence[float] | None = (0.05, 0.08, 0.12, 0.16, 0.2, 0.25, 0.3, 0.4),
     progress: bool = False,
+    vecnormalize: str | None = None,
 ) -> tuple[list[Summary], list[EpisodeMetrics]]:
     """Evaluate every policy on every suite; with ``out``, write ``episodes.csv``,
     ``summary.csv``, ``summary.md`` and the plots. Files appear only once everything
-    has run: an interrupted run leaves no partial results in ``out``."""
+    has run: an interrupted run leaves no partial results in ``out``. Everything that
+    can be checked before the run is (policy labels, the output folder, matplotlib
+    when plots are asked for)."""
     for s in suites:
         get_suite(s)
+    check_count("num_envs", num_envs)
+    unique_labels(policies)
+    if out is not None:
+        if not str(out).strip():
+            raise ValueError(f"out = {out!r}: expected a folder path (not empty)")
+        if Path(out).exists() and not Path(out).is_dir():
+            raise ValueError(f"out = {str(out)!r} is a file; expected a folder")
+        if plots:
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                raise ImportError(
+                    "plots need matplotlib: pip install 'scara-fault[plot]', or pass --no-plots (plots=False)"
+                ) from None
     total = sum(len(get_suite(s).episodes) for s in suites) * len(policies)
     bar = None
     if progress:
@@ -632,7 +759,7 @@ def run_benchmark(
                         bar.update(n - done[0])
                     done[0] = n
 
-                eps = evaluate(policy, suite, role=role, num_envs=num_envs, progress=tick)
+                eps = evaluate(policy, suite, role=role, num_envs=num_envs, progress=tick, vecnormalize=vecnormalize)
                 episodes.extend(eps)
                 summaries.append(summarize(eps))
     finally:

@@ -20,6 +20,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         plots=not args.no_plots,
         progress=not args.quiet,
+        vecnormalize=args.vecnormalize,
     )
     print(markdown_table(summaries))
     if args.out:
@@ -50,6 +51,8 @@ def _study(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     status = run_study(spec, args.out, backend=args.backend, address=args.address, progress=not args.quiet)
+    for note in status.get("repaired", []):
+        print(f"{args.out}: {note}", file=sys.stderr)
     eps = spec.study["episodes"]
     if status["status"] == "already complete":
         print(f"{args.out}: study already complete ({eps} episodes, {status['chunks']} chunks); nothing recomputed")
@@ -70,6 +73,24 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _count(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is out of range: must be >= 1")
+    return value
+
+
+def _folder(text: str) -> str:
+    """argparse type: a non-empty path."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; name a folder")
+    return text
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -83,8 +104,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     b.add_argument("--suite", action="append", choices=SUITES, help="repeatable (default: standard)")
     b.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
-    b.add_argument("--out", default=None, help="folder for CSV, Markdown and plots")
-    b.add_argument("--num-envs", type=int, default=128)
+    b.add_argument("--out", default=None, type=_folder, help="folder for CSV, Markdown and plots")
+    b.add_argument("--num-envs", type=_count, default=128)
+    b.add_argument(
+        "--vecnormalize",
+        choices=("load", "ignore"),
+        default=None,
+        help="what to do with a vecnormalize.pkl next to a .zip policy: it is a pickle, which can run "
+        "code, so it is never loaded unasked (default: refuse to run while one is there)",
+    )
     b.add_argument("--no-plots", action="store_true")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_benchmark)
@@ -92,18 +120,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     t = sub.add_parser("train", help="train a supervisor with stable-baselines3 (needs the train extra)")
     t.add_argument("--algo", default="ppo", choices=("ppo", "dqn"))
     t.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
-    t.add_argument("--timesteps", type=int, default=200_000)
+    t.add_argument("--timesteps", type=_count, default=200_000)
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--num-envs", type=int, default=16)
+    t.add_argument("--num-envs", type=_count, default=16)
     t.add_argument("--preset", default="randomized", choices=("randomized", "paper"))
-    t.add_argument("--out", default="runs/supervisor")
+    t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_train)
 
     st = sub.add_parser("study", help="run (or resume) a domain-randomised fault study from a TOML spec")
     st.add_argument("spec", help="the study spec (TOML); see examples/studies/")
-    st.add_argument("--out", required=True, help="results folder (Parquet chunks); rerun to resume")
+    st.add_argument("--out", required=True, type=_folder, help="results folder (Parquet chunks); rerun to resume")
     st.add_argument("--backend", default="local", choices=("local", "ray"))
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
     st.add_argument("--quiet", action="store_true")
@@ -116,8 +144,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as exc:
+    except (ValueError, TypeError, ImportError, RuntimeError) as exc:
         print(f"scara-fault {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a missing or read-only path, a full disk, an unreachable cluster
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"scara-fault {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"scara-fault {args.command}: interrupted; no results were written", file=sys.stderr)

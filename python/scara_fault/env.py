@@ -194,6 +194,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         fault_kinds: list[str] | None = None,
         **kernel_options: Any,
     ) -> None:
+        check_role(role, preset)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode = {render_mode!r} is not supported: expected None or one of "
@@ -231,6 +232,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
                 raise err
             seed = int(seed)
         faults, healthy = parse_options(options)
+        limit = self.spec.max_episode_steps if self.spec is not None else None
+        check_onsets(faults, None if limit is None else limit * self.period)
         super().reset(seed=seed)
         if seed is not None:
             core_seed: int | None = seed
@@ -337,6 +340,32 @@ def parse_options(
     if faults is not None and not isinstance(faults, (list, tuple)):
         raise TypeError(f"options['faults'] must be a list of fault dicts, got {type(faults).__name__}")
     return (list(faults) if faults is not None else None), (None if healthy is None else bool(healthy))
+
+
+def check_onsets(faults: Any, horizon: float | None, key: str = "options['faults']") -> None:
+    """Refuse a fault whose onset is at or after the episode's end (``horizon`` s): such
+    an episode would be scored as faulty with a fault that never happens."""
+    if horizon is None or not faults:
+        return
+    for i, f in enumerate(faults):
+        onset = f.get("onset") if isinstance(f, dict) else None
+        if isinstance(onset, (int, float, np.integer, np.floating)) and float(onset) >= horizon:
+            raise ValueError(
+                f"{key}[{i}]['onset'] = {float(onset)} s is out of range: the episode ends at {horizon:g} s "
+                "(max_episode_steps x period); a fault must begin before the end"
+            )
+
+
+def check_role(role: Any, preset: Any) -> None:
+    """TypeError/ValueError naming ``role`` or ``preset`` before the kernel sees them."""
+    for name, value, allowed in (
+        ("role", role, ("supervisor", "isolator", "controller")),
+        ("preset", preset, ("randomized", "paper")),
+    ):
+        if not isinstance(value, str):
+            raise TypeError(f"{name} must be a str, one of {list(allowed)}; got {type(value).__name__} {value!r}")
+        if value not in allowed:
+            raise ValueError(f"{name} = {value!r} is not one of {list(allowed)}")
 
 
 def _observation_tables() -> str:

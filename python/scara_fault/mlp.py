@@ -48,13 +48,25 @@ class MLPPolicy:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"policy file {str(path)!r} does not exist")
-        with np.load(path, allow_pickle=False) as z:
-            n = int(z["layers"])
-            ws = [z[f"w{i}"] for i in range(n)]
-            bs = [z[f"b{i}"] for i in range(n)]
-            act = str(z["activation"])
-            saved_role = str(z["role"])
-            norm = {k: z[k] for k in ("obs_mean", "obs_std", "obs_clip") if k in z}
+        import zipfile
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                n = int(z["layers"])
+                if not 1 <= n <= 64:
+                    raise ValueError(f"layers = {n} is out of range: must be in [1, 64]")
+                ws = [np.asarray(z[f"w{i}"], dtype=np.float64) for i in range(n)]
+                bs = [np.asarray(z[f"b{i}"], dtype=np.float64) for i in range(n)]
+                act = str(z["activation"])
+                saved_role = str(z["role"])
+                norm = {k: np.asarray(z[k], dtype=np.float64) for k in ("obs_mean", "obs_std", "obs_clip") if k in z}
+        except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path} is not a readable scara-fault MLP policy (.npz): {exc}") from None
+        bad = [f"w{i}" for i, w in enumerate(ws) if not np.all(np.isfinite(w))]
+        bad += [f"b{i}" for i, b in enumerate(bs) if not np.all(np.isfinite(b))]
+        bad += [k for k, v in norm.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise ValueError(f"{path}: the policy's weights are not finite ({', '.join(bad)})")
         if role is not None and role != saved_role:
             raise ValueError(f"{path} is a {saved_role!r} policy, not a {role!r} one")
         clip = float(norm["obs_clip"]) if "obs_clip" in norm else None

@@ -155,6 +155,11 @@ class NoFTC:
 class RandomPolicy:
     """Random actions, seeded. Supervisor: engage with probability ``engage_prob`` per
     step (a random supervisor raises false alarms); controller: uniform in ``[-1, 1]³``.
+
+    The benchmark and the studies call :meth:`reset_episodes` with each sub-env's
+    episode seed, which gives every episode its own stream: its actions then depend on
+    ``(seed, episode seed)`` only, not on the batch size or on which episodes share a
+    batch. Without that call one stream serves the whole batch.
     """
 
     def __init__(
@@ -169,8 +174,21 @@ class RandomPolicy:
             raise ValueError(f"engage_prob = {engage_prob} is out of range: must be in [0, 1]")
         self.role = role or _core_of(env).role
         self.engage_prob = engage_prob
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+        self._streams: list[np.random.Generator] | None = None
         self._space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def reset_episodes(self, episode_seeds: Any) -> None:
+        """One stream per sub-env from here on, seeded by ``(seed, episode seed)``."""
+        base = [] if self.seed is None else [int(self.seed)]
+        self._streams = [np.random.default_rng([*base, int(s)]) for s in episode_seeds]
+
+    def _uniform(self, shape: tuple[int, ...]) -> np.ndarray:
+        streams = self._streams
+        if streams is None or not shape or shape[0] != len(streams):
+            return self.rng.random(shape)
+        return np.stack([g.random(shape[1:]) for g in streams])
 
     def predict(
         self,
@@ -183,9 +201,9 @@ class RandomPolicy:
         batch = obs.shape[:-1]
         if self.role == "supervisor":
             engaged = obs[..., _field("supervisor", "engaged")] > 0.5
-            action = (engaged | (self.rng.random(batch) < self.engage_prob)).astype(np.int64)
+            action = (engaged | (self._uniform(batch) < self.engage_prob)).astype(np.int64)
             return (int(action) if not batch else action), state
         if self.role == "isolator":
             engaged = obs[..., _field("isolator", "engaged_joints")] > 0.5
-            return (engaged | (self.rng.random((*batch, 3)) < self.engage_prob)).astype(np.int8), state
-        return self.rng.uniform(-1.0, 1.0, (*batch, 3)).astype(np.float32), state
+            return (engaged | (self._uniform((*batch, 3)) < self.engage_prob)).astype(np.int8), state
+        return (2.0 * self._uniform((*batch, 3)) - 1.0).astype(np.float32), state

@@ -70,7 +70,18 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["StudySpec", "load_spec", "parse_spec", "run_study", "read_results", "SpecError"]
+__all__ = [
+    "SpecError",
+    "StudyCheck",
+    "StudyIntegrityError",
+    "StudyLockedError",
+    "StudySpec",
+    "load_spec",
+    "parse_spec",
+    "read_results",
+    "run_study",
+    "verify_study",
+]
 
 
 class SpecError(ValueError):
@@ -83,7 +94,7 @@ _SIGNED = {"actuator_bias", "sensor_bias", "sensor_drift", "misbalance"}
 _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     "study": {
         "name": ("str", None),
-        "episodes": ("int", (1, None)),
+        "episodes": ("int", (1, 10**9)),
         "seed": ("int", (0, 2**32 - 1)),
         "chunk_size": ("int", (1, 1_000_000)),
         "policies": ("list[str]", None),
@@ -91,6 +102,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "max_episode_steps": ("int", (1, 100_000)),
         "preset": ("str", ("randomized", "paper")),
         "num_envs": ("int", (1, 100_000)),
+        "vecnormalize": ("str", ("load", "ignore")),
     },
     "plant": {
         "mass_mismatch": ("float", (0.0, 0.5)),
@@ -187,10 +199,12 @@ def _check_value(path: str, kind: str, check: Any, v: Any) -> None:
             return
         if kind not in ("float", "int"):
             raise SpecError(f"{p}: {dist} needs numbers; use choice for a {kind}")
+        if kind == "int" and dist == "loguniform":
+            raise SpecError(f"{p}: an integer takes {{uniform = [lo, hi]}} (both included) or {{choice = [...]}}")
         if len(arg) != 2:
             raise SpecError(f"{p}: expected [low, high], got {len(arg)} values")
         for i, x in enumerate(arg):
-            _check_scalar(f"{p}[{i}]", "float", check, x)
+            _check_scalar(f"{p}[{i}]", kind, check, x)
         if arg[0] > arg[1]:
             raise SpecError(f"{p}: low = {arg[0]} must be <= high = {arg[1]}")
         if dist == "loguniform" and arg[0] <= 0:
@@ -218,8 +232,12 @@ class StudySpec:
         return -(-self.study["episodes"] // self.study["chunk_size"])
 
 
-def parse_spec(text: str) -> StudySpec:
-    """Parse and validate a TOML spec; raises :class:`SpecError` naming the key path."""
+def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
+    """Parse and validate a TOML spec; raises :class:`SpecError` naming the key path.
+
+    Nothing is imported or unpickled: a ``module:attribute`` policy is checked for its
+    form only, a model file for its existence (``check_policies=False`` skips that,
+    for reading results whose model files have moved)."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -250,17 +268,49 @@ def parse_spec(text: str) -> StudySpec:
             else:
                 _check_value(path, kind, check, value)
                 params[section][key] = value
-    from scara_fault.benchmark import load_policy
+    from scara_fault.benchmark import check_policy_spec, unique_labels
 
     for i, p in enumerate(study["policies"]):
         try:
-            if p.endswith((".zip", ".npz")) and not Path(p).is_file():
-                raise FileNotFoundError(f"policy file {p!r} does not exist")
-            if not p.endswith((".zip", ".npz")):
-                load_policy(p, study["role"], None)
-        except (ValueError, FileNotFoundError, TypeError) as exc:
+            if check_policies or not p.endswith((".zip", ".npz")):
+                check_policy_spec(p, study["role"])
+        except (ValueError, FileNotFoundError) as exc:
             raise SpecError(f"study.policies[{i}]: {exc}") from None
+    try:
+        unique_labels(study["policies"])
+    except ValueError as exc:
+        raise SpecError(f"study.policies: {exc}") from None
+    chunks = -(-study["episodes"] // study["chunk_size"])
+    if chunks > 100_000:
+        raise SpecError(
+            f"study.chunk_size: {study['episodes']} episodes in chunks of {study['chunk_size']} make {chunks} "
+            "chunks; at most 100000 (raise chunk_size)"
+        )
+    period = _period(study["preset"], study["role"])
+    horizon = study["max_episode_steps"] * period
+    latest = _upper(params["faults"]["onset"])
+    if latest >= horizon:
+        raise SpecError(
+            f"faults.onset: onsets up to {latest} s but episodes end at {horizon:g} s "
+            f"(study.max_episode_steps = {study['max_episode_steps']} steps of {period:g} s): "
+            "a fault after the end would be counted as a missed fault"
+        )
     return StudySpec(study, params, text)
+
+
+def _period(preset: str, role: str) -> float:
+    """Seconds per env step of the kernel's preset."""
+    from scara_fault._core import CoreEnv
+
+    return float(CoreEnv(role=role, preset=preset).period)
+
+
+def _upper(v: Any) -> float:
+    """The largest value a spec value can take."""
+    if not isinstance(v, dict):
+        return float(v)
+    ((_, arg),) = v.items()
+    return float(max(arg))
 
 
 def load_spec(path: str | Path) -> StudySpec:
@@ -271,10 +321,13 @@ def load_spec(path: str | Path) -> StudySpec:
     return parse_spec(path.read_text())
 
 
-def _draw(rng: np.random.Generator, v: Any) -> Any:
+def _draw(rng: np.random.Generator, v: Any, integer: bool = False) -> Any:
+    """One draw of a spec value; for an integer key ``uniform = [lo, hi]`` includes both ends."""
     if not isinstance(v, dict):
         return v
     ((dist, arg),) = v.items()
+    if dist == "uniform" and integer:
+        return int(rng.integers(arg[0], arg[1] + 1))
     if dist == "uniform":
         return float(rng.uniform(arg[0], arg[1])) if arg[1] > arg[0] else float(arg[0])
     if dist == "loguniform":
@@ -294,7 +347,7 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
     row["random_reference"] = bool(_draw(rng, p["reference"]["random"]))
     f = p["faults"]
     healthy = bool(rng.random() < float(_draw(rng, f["healthy_prob"])))
-    kind, joint = str(_draw(rng, f["kind"])), int(_draw(rng, f["joint"]))
+    kind, joint = str(_draw(rng, f["kind"])), int(_draw(rng, f["joint"], integer=True))
     scale, onset, profile = (
         float(_draw(rng, f["magnitude_scale"])),
         float(_draw(rng, f["onset"])),
@@ -359,7 +412,7 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     rows: list[dict[str, Any]] = []
     try:
         for pspec in s["policies"]:
-            pname, pol = load_policy(pspec, s["role"], env)
+            pname, pol = load_policy(pspec, s["role"], env, vecnormalize=s.get("vecnormalize"))
             for start in range(0, len(eps), n):
                 batch = eps[start : start + n]
                 results = rollout_batch(
@@ -379,41 +432,317 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     return rows
 
 
-def _write_chunk(out: Path, chunk: int, rows: list[dict[str, Any]]) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+# ---------------------------------------------------------------------------------
+# The results folder: atomic files, a lock, and chunks that can be verified.
+# ---------------------------------------------------------------------------------
 
-    table = pa.Table.from_pylist(rows)
-    chunks = out / "chunks"
-    fd, tmp = tempfile.mkstemp(prefix=f".chunk-{chunk:06d}-", suffix=".tmp", dir=chunks)
-    os.close(fd)
+_FORMAT = 2
+_META_KEY = b"scara_fault.chunk"
+
+
+class StudyIntegrityError(ValueError):
+    """A study folder that is incomplete or inconsistent; ``problems`` lists why."""
+
+    def __init__(self, out: Path, problems: list[str]) -> None:
+        self.problems = problems
+        shown = "; ".join(problems[:5]) + (f"; and {len(problems) - 5} more" if len(problems) > 5 else "")
+        super().__init__(f"{out}: {shown}")
+
+
+class StudyLockedError(RuntimeError):
+    """Another run holds the results folder."""
+
+
+def _fsync_dir(path: Path) -> None:
     try:
-        pq.write_table(table, tmp)
-        with open(tmp, "rb") as fh:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, chunks / f"chunk-{chunk:06d}.parquet")
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
 
 
-def _prepare(spec: StudySpec, out: Path) -> list[int]:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "chunks").mkdir(exist_ok=True)
-    manifest = out / "study.json"
-    meta = {"digest": spec.digest, "chunks": spec.chunks, "episodes": spec.study["episodes"], "spec": spec.text}
-    if manifest.exists():
-        old = json.loads(manifest.read_text())
-        if old.get("digest") != spec.digest:
-            raise ValueError(
-                f"{out} holds a different study (digest {old.get('digest')}, this spec {spec.digest}); "
-                "use another --out"
-            )
-    else:
-        manifest.write_text(json.dumps(meta, indent=2) + "\n")
-    for stale in (out / "chunks").glob(".chunk-*.tmp"):
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _chunk_range(spec: StudySpec, chunk: int) -> tuple[int, int]:
+    first = chunk * spec.study["chunk_size"]
+    return first, min(first + spec.study["chunk_size"], spec.study["episodes"])
+
+
+def _chunk_name(chunk: int) -> str:
+    return f"chunk-{chunk:06d}.parquet"
+
+
+def _write_chunk(out: Path, spec: StudySpec, chunk: int, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Commit one chunk (Parquet with page checksums and its identity in the metadata);
+    returns its manifest entry."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    first, stop = _chunk_range(spec, chunk)
+    ident = {"digest": spec.digest, "chunk": chunk, "first": first, "stop": stop, "rows": len(rows)}
+    table = pa.Table.from_pylist(rows)
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), _META_KEY: json.dumps(ident).encode()})
+    chunks = out / "chunks"
+    fd, tmp = tempfile.mkstemp(prefix=f".chunk-{chunk:06d}-", suffix=".tmp", dir=chunks)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, write_page_checksum=True)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        entry = {**ident, "sha256": _sha256(Path(tmp)), "bytes": os.path.getsize(tmp)}
+        os.replace(tmp, chunks / _chunk_name(chunk))
+        _fsync_dir(chunks)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return entry
+
+
+def _read_json(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """``(content, None)``, or ``(None, why)`` when the file is absent or unreadable."""
+    if not path.exists():
+        return None, f"{path.name} is missing"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return None, f"{path.name} is unreadable ({exc.__class__.__name__}: {exc})"
+    if not isinstance(data, dict):
+        return None, f"{path.name} is not a JSON object"
+    return data, None
+
+
+def _check_chunk(spec: StudySpec, path: Path, chunk: int, entry: dict[str, Any] | None) -> tuple[str | None, str]:
+    """``(None, sha256)`` when ``path`` is exactly chunk ``chunk`` of ``spec``, else
+    ``(why, digest_seen)``. With a manifest entry the checksum decides; the content is
+    checked in every case (identity, row count, the episode range, the policies)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    name = path.name
+    if not path.is_file():
+        return f"{name} is missing", ""
+    size = path.stat().st_size
+    if size == 0:
+        return f"{name} is empty", ""
+    digest = _sha256(path)
+    if entry is not None and (entry.get("sha256") != digest or entry.get("bytes") != size):
+        return f"{name} does not match its checksum in manifest.json (changed or damaged)", ""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+        ident = json.loads(meta[_META_KEY]) if _META_KEY in meta else None
+    except (OSError, pa.ArrowException, ValueError) as exc:
+        return f"{name} is not a readable Parquet file ({exc})", ""
+    if not isinstance(ident, dict):
+        return f"{name} carries no chunk identity (written by an older version or another program)", ""
+    seen = str(ident.get("digest", ""))
+    if seen != spec.digest:
+        return f"{name} belongs to another study (digest {seen})", seen
+    first, stop = _chunk_range(spec, chunk)
+    npol = len(spec.study["policies"])
+    want = {"chunk": chunk, "first": first, "stop": stop, "rows": (stop - first) * npol}
+    got = {k: ident.get(k) for k in want}
+    if got != want:
+        return f"{name} holds {got}, expected {want} (a copied or swapped chunk)", seen
+    try:
+        table = pq.read_table(path, columns=["episode"], page_checksum_verification=True)
+    except (OSError, pa.ArrowException, ValueError) as exc:
+        return f"{name} is damaged ({exc})", seen
+    episodes = np.asarray(table.column("episode").to_numpy())
+    counts = np.bincount(episodes - first, minlength=stop - first) if episodes.size and episodes.min() >= first else None
+    if table.num_rows != want["rows"] or counts is None or counts.size != stop - first or np.any(counts != npol):
+        return f"{name} does not hold episodes {first}..{stop - 1} once per policy", seen
+    return None, digest
+
+
+@dataclass
+class StudyCheck:
+    """What :func:`verify_study` found in a results folder."""
+
+    good: dict[int, dict[str, Any]]
+    """The verified chunks and their manifest entries."""
+    problems: list[str]
+    """Every missing, damaged or foreign file, one sentence each."""
+    bad: list[Path]
+    """Files that are there but wrong (damaged, foreign, copied, unexpected)."""
+    missing: list[int]
+    """Chunks with no file at all."""
+    foreign: set[str]
+    """Digests of other studies seen in chunk metadata."""
+
+    @property
+    def complete(self) -> bool:
+        return not self.problems
+
+
+def verify_study(out: str | Path, spec: StudySpec | None = None) -> StudyCheck:
+    """Check every chunk of a results folder against ``spec`` (default: the spec
+    recorded in ``study.json``) without changing anything."""
+    out = Path(out)
+    manifest, _ = _read_json(out / "manifest.json")
+    if spec is None:
+        meta, why = _read_json(out / "study.json")
+        if meta is None or not isinstance(meta.get("spec"), str):
+            raise StudyIntegrityError(out, [why or "study.json has no spec"])
+        spec = parse_spec(meta["spec"], check_policies=False)
+    entries = manifest.get("chunks", {}) if manifest and manifest.get("digest") == spec.digest else {}
+    entries = entries if isinstance(entries, dict) else {}
+    check = StudyCheck({}, [], [], [], set())
+    expected = {_chunk_name(c) for c in range(spec.chunks)}
+    for c in range(spec.chunks):
+        path = out / "chunks" / _chunk_name(c)
+        entry = entries.get(str(c))
+        why, seen = _check_chunk(spec, path, c, entry if isinstance(entry, dict) else None)
+        if why is None:
+            check.good[c] = entry if isinstance(entry, dict) else _entry_from_file(spec, c, path, seen)
+            continue
+        check.problems.append(why)
+        if path.exists():
+            check.bad.append(path)
+            if seen and seen != spec.digest:
+                check.foreign.add(seen)
+        else:
+            check.missing.append(c)
+    for path in sorted((out / "chunks").glob("chunk-*.parquet")) if (out / "chunks").is_dir() else []:
+        if path.name not in expected:
+            check.problems.append(f"{path.name} is not a chunk of this study (it has {spec.chunks})")
+            check.bad.append(path)
+    return check
+
+
+def _entry_from_file(spec: StudySpec, chunk: int, path: Path, sha: str) -> dict[str, Any]:
+    first, stop = _chunk_range(spec, chunk)
+    rows = (stop - first) * len(spec.study["policies"])
+    return {"digest": spec.digest, "chunk": chunk, "first": first, "stop": stop, "rows": rows, "sha256": sha,
+            "bytes": path.stat().st_size}
+
+
+class _Folder:
+    """A results folder held by this process: an exclusive lock (``.lock``, via the
+    ``filelock`` package) for as long as the run lasts, so that a second run refuses
+    instead of touching the first one's files."""
+
+    def __init__(self, out: Path) -> None:
+        from filelock import FileLock, Timeout
+
+        self.out = out
+        self._lock = FileLock(str(out / ".lock"))
+        try:
+            self._lock.acquire(timeout=0)
+        except Timeout:
+            owner, _ = _read_json(out / ".owner.json")
+            who = f" (pid {owner.get('pid')} on {owner.get('host')}, since {owner.get('since')})" if owner else ""
+            raise StudyLockedError(
+                f"{out} is in use by another scara-fault run{who}; wait for it to finish or use another --out"
+            ) from None
+        import socket
+
+        _atomic_write(
+            out / ".owner.json",
+            json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%d %H:%M:%S")})
+            .encode(),
+        )
+
+    def release(self) -> None:
+        try:
+            (self.out / ".owner.json").unlink()
+        except OSError:
+            pass
+        self._lock.release()
+
+
+def _check_out(out: str | Path) -> Path:
+    if not isinstance(out, (str, os.PathLike)) or not str(out).strip():
+        raise ValueError(f"out = {out!r}: expected a folder path (not empty)")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out = {str(out)!r} is a file; expected a folder (new or a study's results)")
+    return out
+
+
+def _quarantine(out: Path, paths: list[Path]) -> list[str]:
+    """Move damaged or foreign files to ``OUT/quarantine/`` (nothing is deleted)."""
+    moved = []
+    if not paths:
+        return moved
+    q = out / "quarantine"
+    q.mkdir(exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for p in paths:
+        target = q / f"{p.name}.{stamp}"
+        k = 1
+        while target.exists():
+            target = q / f"{p.name}.{stamp}.{k}"
+            k += 1
+        os.replace(p, target)
+        moved.append(f"{p.name} -> quarantine/{target.name}")
+    return moved
+
+
+def _prepare(spec: StudySpec, out: Path) -> tuple[list[int], dict[int, dict[str, Any]], list[str]]:
+    """Under the lock: adopt or create the folder, verify what is there, set aside what
+    is wrong. Returns the chunks to compute, the verified manifest and what was repaired."""
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    meta, why = _read_json(out / "study.json")
+    if meta is not None and meta.get("digest") != spec.digest:
+        raise ValueError(
+            f"{out} holds a different study (digest {meta.get('digest')}, this spec {spec.digest}); use another --out"
+        )
+    for stale in (out / "chunks").glob(".chunk-*.tmp"):  # ours: the lock is held
         stale.unlink()
-    return [c for c in range(spec.chunks) if not (out / "chunks" / f"chunk-{c:06d}.parquet").exists()]
+    check = verify_study(out, spec)
+    if meta is None:
+        if check.foreign:
+            raise ValueError(
+                f"{out}: {why}, and its chunks belong to another study (digest {', '.join(sorted(check.foreign))}, "
+                f"this spec {spec.digest}); use another --out"
+            )
+        if check.good or check.bad:
+            notes.append(f"{why}; rewritten from this spec (its chunks carry the same digest)")
+    if meta is None or meta.get("format") != _FORMAT:
+        study_meta = {"format": _FORMAT, "digest": spec.digest, "chunks": spec.chunks,
+                      "episodes": spec.study["episodes"], "spec": spec.text}
+        _atomic_write(out / "study.json", (json.dumps(study_meta, indent=2) + "\n").encode())
+    if check.bad:
+        if (out / "DONE").exists():
+            (out / "DONE").unlink()
+        notes.extend(f"{p}; set aside and recomputed" for p in check.problems if not p.endswith("is missing"))
+        notes.extend(f"moved {m}" for m in _quarantine(out, check.bad))
+    missing = [c for c in range(spec.chunks) if c not in check.good]
+    if (out / "DONE").exists() and missing:
+        (out / "DONE").unlink()
+        notes.append(f"DONE was present but {len(missing)} chunk(s) are missing; recomputing them")
+    _write_manifest(out, spec, check.good)
+    return missing, dict(check.good), notes
+
+
+def _write_manifest(out: Path, spec: StudySpec, entries: dict[int, dict[str, Any]]) -> None:
+    body = {"format": _FORMAT, "digest": spec.digest, "chunks": {str(c): entries[c] for c in sorted(entries)}}
+    _atomic_write(out / "manifest.json", (json.dumps(body, indent=1) + "\n").encode())
 
 
 def run_study(
@@ -425,56 +754,106 @@ def run_study(
     progress: bool = True,
     num_threads: int | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) a study into ``out``; returns a small status dict."""
+    """Run (or resume) a study into ``out``; returns a small status dict.
+
+    Every start verifies the folder first (each chunk's checksum, identity, rows and
+    episode range): missing chunks are computed, damaged, copied or foreign ones are
+    moved to ``OUT/quarantine/`` and recomputed, and ``status["repaired"]`` says what
+    was found. The folder is locked for the run: a second run on it raises
+    :class:`StudyLockedError` and touches nothing.
+    """
     if not isinstance(spec, StudySpec):
         spec = load_spec(spec)
     if backend not in ("local", "ray"):
         raise ValueError(f"backend = {backend!r}: expected 'local' or 'ray'")
-    out = Path(out)
-    if (out / "DONE").exists():
-        _prepare(spec, out)
-        return {"status": "already complete", "chunks": spec.chunks, "computed": 0, "seconds": 0.0}
-    todo = _prepare(spec, out)
+    out = _check_out(out)
+    if backend == "ray":
+        _ray_module()
+    out.mkdir(parents=True, exist_ok=True)
+    folder = _Folder(out)
+    try:
+        return _run_locked(spec, out, backend, address, progress, num_threads)
+    finally:
+        folder.release()
+
+
+def _run_locked(
+    spec: StudySpec, out: Path, backend: str, address: str | None, progress: bool, num_threads: int | None
+) -> dict[str, Any]:
+    todo, entries, notes = _prepare(spec, out)
+    if not todo and (out / "DONE").exists():
+        return {"status": "already complete", "chunks": spec.chunks, "computed": 0, "seconds": 0.0, "repaired": notes}
     bar = None
-    if progress:
+    if progress and todo:
         from tqdm import tqdm
 
-        done = spec.chunks - len(todo)
         bar = tqdm(
             total=spec.study["episodes"],
-            initial=min(done * spec.study["chunk_size"], spec.study["episodes"]),
+            initial=sum(entries[c]["stop"] - entries[c]["first"] for c in entries),
             unit="episode",
             desc=spec.study["name"],
         )
     t0 = time.perf_counter()
-    size = spec.study["chunk_size"]
 
-    def advance(c: int) -> None:
+    def commit(c: int, rows: list[dict[str, Any]]) -> None:
+        entries[c] = _write_chunk(out, spec, c, rows)
+        _write_manifest(out, spec, entries)
         if bar is not None:
-            bar.update(min(size, spec.study["episodes"] - c * size))
+            first, stop = _chunk_range(spec, c)
+            bar.update(stop - first)
 
     try:
         if backend == "local":
             for c in todo:
-                _write_chunk(out, c, run_chunk(spec, c, num_threads))
-                advance(c)
+                commit(c, run_chunk(spec, c, num_threads))
         else:
-            _run_ray(spec, out, todo, address, advance)
+            _run_ray(spec, todo, address, commit)
     finally:
         if bar is not None:
             bar.close()
-    (out / "DONE").write_text(json.dumps({"digest": spec.digest, "chunks": spec.chunks}) + "\n")
+    check = verify_study(out, spec)
+    if not check.complete:  # pragma: no cover - only if the disk changed under the run
+        raise StudyIntegrityError(out, check.problems)
+    _atomic_write(out / "DONE", (json.dumps({"digest": spec.digest, "chunks": spec.chunks}) + "\n").encode())
     seconds = time.perf_counter() - t0
-    return {"status": "complete", "chunks": spec.chunks, "computed": len(todo), "seconds": seconds}
+    return {"status": "complete", "chunks": spec.chunks, "computed": len(todo), "seconds": seconds, "repaired": notes}
 
 
-def _run_ray(spec: StudySpec, out: Path, todo: list[int], address: str | None, advance: Any) -> None:
+def _ray_module() -> Any:
     try:
         import ray
     except ImportError as exc:
         raise ImportError("the ray backend needs Ray: pip install 'scara-fault[ray]'") from exc
+    return ray
+
+
+def _probe_ray(address: str, timeout: float = 10.0) -> None:
+    """Fail fast, naming the address, when nothing listens there (``ray.init`` would
+    otherwise wait for minutes without a word)."""
+    import socket
+
+    if address in ("auto", "local") or address.startswith("ray://"):
+        target = address[len("ray://") :] if address.startswith("ray://") else None
+    else:
+        target = address
+    if target is None:
+        return
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"address = {address!r}: expected HOST:PORT, ray://HOST:PORT or 'auto'")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ConnectionError(f"cannot reach a Ray cluster at {address} within {timeout:.0f} s: {exc}") from None
+
+
+def _run_ray(spec: StudySpec, todo: list[int], address: str | None, commit: Any) -> None:
+    ray = _ray_module()
     started = not ray.is_initialized()
     if started:
+        if address is not None:
+            _probe_ray(address)
         ray.init(
             address=address,
             include_dashboard=False,
@@ -488,20 +867,38 @@ def _run_ray(spec: StudySpec, out: Path, todo: list[int], address: str | None, a
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
                 c = pending.pop(ref)
-                _write_chunk(out, c, ray.get(ref))
-                advance(c)
+                commit(c, ray.get(ref))
     finally:
         if started:
             ray.shutdown()
 
 
-def read_results(out: str | Path) -> Any:
-    """All rows of a study folder as a pyarrow Table, sorted by (episode, policy)."""
+def read_results(out: str | Path, *, allow_incomplete: bool = False) -> Any:
+    """All rows of a study folder as a pyarrow Table, sorted by (episode, policy).
+
+    Every chunk is verified first (:func:`verify_study`); an incomplete or
+    inconsistent folder raises :class:`StudyIntegrityError` listing what is wrong,
+    unless ``allow_incomplete=True``, which returns the verified chunks only (with a
+    warning that says how many episodes are missing)."""
+    import warnings
+
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    files = sorted((Path(out) / "chunks").glob("chunk-*.parquet"))
-    if not files:
-        raise FileNotFoundError(f"{out} has no results (no chunks/chunk-*.parquet)")
+    out = Path(out)
+    if not (out / "study.json").exists() and not (out / "chunks").is_dir():
+        raise FileNotFoundError(f"{out} is not a study folder (no study.json, no chunks/)")
+    check = verify_study(out)
+    if not check.good:
+        raise StudyIntegrityError(out, check.problems or ["no chunks"])
+    if not check.complete:
+        if not allow_incomplete:
+            raise StudyIntegrityError(out, check.problems)
+        warnings.warn(
+            f"{out}: reading {len(check.good)} verified chunk(s) only: {'; '.join(check.problems[:3])}",
+            stacklevel=2,
+        )
+    files = [out / "chunks" / _chunk_name(c) for c in sorted(check.good)]
     table = pa.concat_tables([pq.read_table(f) for f in files])
+    table = table.replace_schema_metadata({k: v for k, v in (table.schema.metadata or {}).items() if k != _META_KEY})
     return table.sort_by([("episode", "ascending"), ("policy", "ascending")])

@@ -9,8 +9,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from scara_fault._core import TRUTH_COLUMNS, CoreBatch
-from scara_fault.env import make_spaces, parse_options, seed_error
+from scara_fault._core import MAX_ENVS, TRUTH_COLUMNS, CoreBatch
+from scara_fault.env import check_onsets, check_role, make_spaces, parse_options, seed_error
 
 __all__ = ["ScaraFaultVectorEnv"]
 
@@ -98,7 +98,10 @@ class ScaraFaultVectorEnv(VectorEnv):
         render_mode: str | None = None,
         **kernel_options: Any,
     ) -> None:
-        num_envs = _positive_int(num_envs, "num_envs", ">= 1")
+        check_role(role, preset)
+        num_envs = _positive_int(num_envs, "num_envs", f"an integer in [1, {MAX_ENVS}]")
+        if num_envs > MAX_ENVS:
+            raise ValueError(f"num_envs = {num_envs} is out of range: must be an integer in [1, {MAX_ENVS}]")
         threads = _available_cores() if num_threads is None else _positive_int(num_threads, "num_threads", ">= 1")
         if max_episode_steps is not None:
             max_episode_steps = _positive_int(max_episode_steps, "max_episode_steps", ">= 1 (or None)")
@@ -115,6 +118,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         )
         self.num_envs = num_envs
         self.role = role
+        self._horizon = None if not max_episode_steps else max_episode_steps * float(self._core.period)
         self.num_threads = int(self._core.threads)
         self.copy = bool(copy)
         self.ground_truth_in_info = bool(ground_truth)
@@ -149,6 +153,9 @@ class ScaraFaultVectorEnv(VectorEnv):
             if not isinstance(per_env, (list, tuple)) or len(per_env) != self.num_envs:
                 raise ValueError(f"options['faults_per_env'] must be a list of num_envs = {self.num_envs} entries")
             per_env = [None if f is None else list(f) for f in per_env]
+            for i, f in enumerate(per_env):
+                check_onsets(f, self._horizon, f"options['faults_per_env'][{i}]")
+        check_onsets(faults, self._horizon)
         mask = None
         if options is not None and options.get("reset_mask") is not None:
             mask = np.asarray(options["reset_mask"])

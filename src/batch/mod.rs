@@ -76,6 +76,9 @@ pub const TRUTH_COLUMNS: &[&str] = &[
 pub const TRUTH_DIM: usize = TRUTH_COLUMNS.len();
 /// Number of reward-term columns (tracking, false alarm, delay, control).
 pub const TERMS_DIM: usize = 4;
+/// The most sub-envs one batch holds (a bigger count is refused before anything is
+/// allocated, instead of aborting the process when the allocation fails).
+pub const MAX_ENVS: usize = 1 << 20;
 
 /// Actions for all sub-envs.
 #[derive(Clone, Copy, Debug)]
@@ -263,8 +266,20 @@ impl BatchEnv {
                 allowed: "an integer in [1, 1024]".into(),
             });
         }
+        if num_envs > MAX_ENVS {
+            return Err(Error::OutOfRange {
+                name: "num_envs".into(),
+                value: num_envs as f64,
+                allowed: format!("an integer in [1, {MAX_ENVS}]"),
+            });
+        }
         let proto = Env::new(cfg)?;
-        let mut slots = Vec::with_capacity(num_envs);
+        let mut slots = Vec::new();
+        slots.try_reserve_exact(num_envs).map_err(|_| Error::OutOfRange {
+            name: "num_envs".into(),
+            value: num_envs as f64,
+            allowed: format!("small enough to fit in memory ({} bytes per sub-env)", std::mem::size_of::<Slot>()),
+        })?;
         for _ in 0..num_envs {
             slots.push(Slot { env: proto.clone(), needs_reset: false });
         }
@@ -372,9 +387,7 @@ impl BatchEnv {
     /// Step every sub-env once.
     pub fn step(&mut self, actions: Actions<'_>, out: Buffers<'_>) -> Result<()> {
         if let Some(msg) = &self.poisoned {
-            return Err(Error::Invalid(format!(
-                "a worker thread panicked ({msg}); the vector env must be reset before stepping again"
-            )));
+            return Err(Error::Panicked(msg.clone()));
         }
         let n = self.len();
         let d = self.obs_dim;
@@ -458,18 +471,11 @@ impl BatchEnv {
         };
         let result = match &self.pool {
             Some(p) if chunks > 1 => p.run(&job),
-            _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(|e| {
-                e.downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
-                    .unwrap_or_default()
-            }),
+            _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(crate::error::panic_message),
         };
         result.map_err(|msg| {
             self.poisoned = Some(msg.clone());
-            Error::Invalid(format!(
-                "a worker thread panicked ({msg}); the vector env must be reset before stepping again"
-            ))
+            Error::Panicked(msg)
         })
     }
 

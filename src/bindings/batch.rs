@@ -1,7 +1,7 @@
 //! `CoreBatch`: the batched kernel behind `scara_fault.ScaraFaultVectorEnv`.
 
 use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1, PyReadwriteArray2};
-use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -35,8 +35,11 @@ impl CoreBatch {
         autoreset: &str,
         config: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
-        if num_envs < 1 {
-            return Err(PyValueError::new_err(format!("num_envs = {num_envs} is out of range: must be >= 1")));
+        if num_envs < 1 || num_envs as u64 > crate::MAX_ENVS as u64 {
+            return Err(PyValueError::new_err(format!(
+                "num_envs = {num_envs} is out of range: must be an integer in [1, {}]",
+                crate::MAX_ENVS
+            )));
         }
         if !(1..=1024).contains(&num_threads) {
             return Err(PyValueError::new_err(format!(
@@ -59,6 +62,15 @@ impl CoreBatch {
     #[getter]
     fn obs_dim(&self) -> usize {
         self.inner.obs_dim()
+    }
+
+    /// Control period of sub-env 0 (s); [`CoreBatch::configure`] may give others theirs.
+    #[getter]
+    fn period(&self) -> f64 {
+        self.inner.env(0).map_or(f64::NAN, |e| {
+            let s = &e.config().sim;
+            s.dt * s.frame_skip as f64
+        })
     }
 
     /// The agent role of every sub-env.
@@ -187,10 +199,7 @@ impl CoreBatch {
                 py.detach(|| inner.step(Actions::Engage(a), bufs))
             }
         };
-        result.map_err(|e| match e {
-            crate::Error::Invalid(msg) if msg.contains("panicked") => PyRuntimeError::new_err(msg),
-            other => to_py_err(other),
-        })
+        result.map_err(to_py_err)
     }
 
     /// Give each sub-env its own configuration: a list of `num_envs` entries, each

@@ -6,7 +6,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
 use super::convert::{boolean, count, float, pair, parse_faults, scalar_or_vec3, string, vec3};
-use super::to_py_err;
+use super::{guarded, to_py_err};
 use crate::{Action, Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
 
 /// Keyword arguments accepted by `CoreEnv(**config)`.
@@ -188,6 +188,8 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
 pub struct CoreEnv {
     env: Env,
     outcome: StepOutcome,
+    /// Set when a step or reset panicked: the env refuses to step until reset.
+    poisoned: Option<String>,
 }
 
 fn obs_array<'py>(py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
@@ -204,7 +206,7 @@ impl CoreEnv {
     fn new(config: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
         let cfg = build_config(config)?;
         let env = Env::new(cfg).map_err(to_py_err)?;
-        Ok(Self { env, outcome: StepOutcome::default() })
+        Ok(Self { env, outcome: StepOutcome::default(), poisoned: None })
     }
 
     /// Observation length.
@@ -251,7 +253,15 @@ impl CoreEnv {
         healthy: Option<bool>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let set = faults.map(parse_faults).transpose()?;
-        self.env.reset(seed, set, healthy).map_err(to_py_err)?;
+        let env = &mut self.env;
+        let done = guarded(|| env.reset(seed, set, healthy).map_err(to_py_err));
+        if let Err(e) = &done {
+            if e.is_instance_of::<pyo3::exceptions::PyRuntimeError>(py) {
+                self.poisoned = Some(e.to_string());
+            }
+            return Err(done.unwrap_err());
+        }
+        self.poisoned = None;
         self.outcome = StepOutcome::default();
         Ok(obs_array(py, &self.env))
     }
@@ -405,14 +415,24 @@ impl CoreEnv {
     /// Rebuild from `__reduce__`'s bytes.
     #[staticmethod]
     fn _from_state(state: &[u8]) -> PyResult<Self> {
-        let env = Env::from_bytes(state).map_err(to_py_err)?;
-        Ok(Self { env, outcome: StepOutcome::default() })
+        let env = guarded(|| Env::from_bytes(state).map_err(to_py_err))?;
+        Ok(Self { env, outcome: StepOutcome::default(), poisoned: None })
     }
 }
 
 impl CoreEnv {
     fn apply<'py>(&mut self, py: Python<'py>, action: Action) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-        let out = self.env.step(action);
+        if let Some(msg) = &self.poisoned {
+            return Err(pyo3::exceptions::PyRuntimeError::new_err(msg.clone()));
+        }
+        let env = &mut self.env;
+        let out = match guarded(|| Ok(env.step(action))) {
+            Ok(out) => out,
+            Err(e) => {
+                self.poisoned = Some(e.to_string());
+                return Err(e);
+            }
+        };
         self.outcome = out;
         Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
     }

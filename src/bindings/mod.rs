@@ -9,13 +9,26 @@ mod batch;
 mod convert;
 mod env;
 
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
-/// Map a core error to a Python exception (always `ValueError`: every core error is
-/// about a value the caller gave).
+/// Map a core error to a Python exception: `ValueError` for every error about a value
+/// the caller gave, `RuntimeError` for a kernel panic.
 pub(crate) fn to_py_err(e: crate::Error) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    match e {
+        crate::Error::Panicked(_) => PyRuntimeError::new_err(e.to_string()),
+        other => PyValueError::new_err(other.to_string()),
+    }
+}
+
+/// Run `f`, turning a kernel panic into [`crate::Error::Panicked`] (a RuntimeError in
+/// Python) instead of letting pyo3 raise `PanicException`, a BaseException that
+/// `except Exception` does not catch.
+pub(crate) fn guarded<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(payload) => Err(to_py_err(crate::Error::Panicked(crate::error::panic_message(payload)))),
+    }
 }
 
 /// Physics steps per second of the kernel on this thread (`"plant"`, `"detecting"` or
@@ -34,6 +47,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<batch::CoreBatch>()?;
     m.add("TRUTH_COLUMNS", crate::TRUTH_COLUMNS.to_vec())?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
+    m.add("MAX_ENVS", crate::MAX_ENVS)?;
     m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
     m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
     m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;
