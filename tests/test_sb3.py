@@ -58,11 +58,24 @@ def test_train_then_benchmark_end_to_end(tmp_path):
         assert (out / name).is_file(), name
     assert any((out / "tb").iterdir())
     a = evaluate(str(out / "policy.npz"), "paper")
-    b = evaluate(str(out / "model.zip"), "paper")
+    # The VecNormalize pickle next to the model is never loaded unasked.
+    with pytest.raises(ValueError, match="vecnormalize.pkl sits next to model.zip"):
+        evaluate(str(out / "model.zip"), "paper")
+    b = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")
     # The torch-free export acts exactly like the SB3 model on every episode.
     np.testing.assert_array_equal([e.engage_time for e in a], [e.engage_time for e in b])
     assert 0.0 <= summarize(a).metrics["score"][0] <= 100.0
     assert MLPPolicy.load(out / "policy.npz").role == "supervisor"
+    # A model whose weights hold NaN is refused instead of scoring at random.
+    import stable_baselines3 as sb3
+    import torch
+
+    model = sb3.PPO.load(out / "model.zip", device="cpu")
+    with torch.no_grad():
+        next(model.policy.parameters()).fill_(float("nan"))
+    model.save(tmp_path / "nan" / "model.zip")
+    with pytest.raises(ValueError, match="weights are not finite"):
+        evaluate(str(tmp_path / "nan" / "model.zip"), "paper")
     with pytest.raises(ValueError, match="training seeds"):
         train("ppo", timesteps=10, seed=10**9, out=tmp_path / "bad")
     with pytest.raises(ValueError, match="Discrete"):

@@ -66,6 +66,15 @@ def spec_text(episodes=96, chunk=24):
         (("healthy_prob = 0.3", "healthy_prob = 1.5"), "faults.healthy_prob"),
         (('"noftc"]', '"telepathy"]'), "study.policies[1]"),
         (("chunk_size = 24", "chunk_size = 0"), "study.chunk_size"),
+        (("episodes = 96", "episodes = 4611686018427387904"), "study.episodes"),
+        (("episodes = 96", "episodes = 900000000"), "study.chunk_size"),
+        (("onset = {uniform = [0.3, 1.0]}", "onset = {uniform = [0.3, 1.5]}"), "faults.onset"),
+        (("onset = {uniform = [0.3, 1.0]}", "onset = 9.0"), "faults.onset"),
+        (("kind = {choice", "joint = {loguniform = [1, 2]}\nkind = {choice"), "faults.joint.loguniform"),
+        (("kind = {choice", "joint = {uniform = [0.0, 2.0]}\nkind = {choice"), "faults.joint.uniform[0]"),
+        (('"noftc"]', '"a/model.zip"]'), "study.policies[1]"),
+        (('"noftc"]', '"not a module:x y"]'), "study.policies[1]"),
+        (('"noftc"]', '"noftc", "noftc"]'), "study.policies"),
     ],
 )
 def test_malformed_specs_are_rejected_with_the_key_path(patch, path):
@@ -141,3 +150,34 @@ def test_report_writes_markdown_and_plots(tmp_path):
     assert "False-alarm rate (over healthy episodes) vs" in text
     for png in ("detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png", "rmse_improvement.png"):
         assert (tmp_path / png).stat().st_size > 1000
+
+
+def test_spec_validation_imports_no_policy_module(tmp_path, monkeypatch):
+    (tmp_path / "booby_trap.py").write_text("raise SystemExit('imported while validating')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = parse_spec(spec_text().replace('"noftc"]', '"booby_trap:Policy"]'))
+    assert spec.study["policies"][1] == "booby_trap:Policy"
+    assert "booby_trap" not in sys.modules
+
+
+def test_an_integer_uniform_includes_both_ends():
+    from scara_fault.study import sample_episode
+
+    spec = parse_spec(
+        spec_text(400, 100).replace("healthy_prob = 0.3", "healthy_prob = 0.0\njoint = {uniform = [0, 2]}")
+    )
+    joints = {sample_episode(spec, i)["row"]["fault_joint"] for i in range(400)}
+    assert joints == {0, 1, 2}
+
+
+def test_the_random_policy_does_not_depend_on_batching(tmp_path):
+    base = spec_text(40, 20).replace('policies = ["analytic-adaptive", "noftc"]', 'policies = ["random"]')
+    a = run_study(parse_spec(base), tmp_path / "a", progress=False)
+    other = base.replace("chunk_size = 20", "chunk_size = 8").replace("num_envs = 32", "num_envs = 3")
+    b = run_study(parse_spec(other), tmp_path / "b", progress=False)
+    assert a["status"] == b["status"] == "complete"
+    ta, tb = read_results(tmp_path / "a"), read_results(tmp_path / "b")
+    for col in ("engage_time", "outcome", "return"):
+        if col in ta.column_names:
+            x, y = ta.column(col).to_pylist(), tb.column(col).to_pylist()
+            assert [repr(v) for v in x] == [repr(v) for v in y], col

@@ -18,6 +18,7 @@ PRESETS: list[str]
 TRUTH_COLUMNS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
+CONFIG_KEYS: list[str]
 FAULT_CLASSES: dict[str, str]
 MAX_OBS: int
 #: Per role: ``(name, start, stop, unit, description)`` of every observation field.

@@ -232,8 +232,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
                 raise err
             seed = int(seed)
         faults, healthy = parse_options(options)
-        limit = self.spec.max_episode_steps if self.spec is not None else None
-        check_onsets(faults, None if limit is None else limit * self.period)
         super().reset(seed=seed)
         if seed is not None:
             core_seed: int | None = seed

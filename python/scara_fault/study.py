@@ -12,6 +12,14 @@ chunks in flight; running the same command again resumes, and a finished study
 (``OUT/DONE``) recomputes nothing. ``backend="ray"`` runs chunks as Ray tasks (on a
 local instance or, with ``address``, an existing cluster) and produces the same bytes.
 
+The folder verifies itself: each chunk carries its identity (spec digest, index,
+episode range, rows) in its Parquet metadata and page checksums, and its sha256 in
+``OUT/manifest.json``; ``study.json``, ``manifest.json`` and ``DONE`` are written
+atomically. :func:`verify_study` checks all of it; :func:`run_study` moves whatever is
+wrong to ``OUT/quarantine/`` and recomputes it, :func:`read_results` refuses an
+incomplete folder (:class:`StudyIntegrityError`). A run holds an exclusive lock on the
+folder (:class:`StudyLockedError` for a second one).
+
 Spec (all sections optional except ``[study]``; a value is a constant or one of
 ``{uniform = [lo, hi]}``, ``{loguniform = [lo, hi]}``, ``{choice = [a, b, ...]}``)::
 
@@ -23,6 +31,7 @@ Spec (all sections optional except ``[study]``; a value is a constant or one of
     role = "supervisor"      # or "isolator"
     max_episode_steps = 500
     preset = "randomized"    # the base of every episode's env
+    vecnormalize = "load"    # or "ignore": a .zip policy's vecnormalize.pkl (a pickle)
 
     [plant]                  # the true plant is drawn around the nominal
     mass_mismatch = {uniform = [0.0, 0.1]}
@@ -39,7 +48,7 @@ Spec (all sections optional except ``[study]``; a value is a constant or one of
     [faults]
     healthy_prob = 0.2
     kind = {choice = ["viscous", "coulomb", "actuator_gain"]}
-    joint = {choice = [0, 1, 2]}
+    joint = {choice = [0, 1, 2]}                # an integer: uniform = [0, 2] includes both ends
     magnitude_scale = {uniform = [0.1, 2.0]}   # times the kind's mid-range magnitude
     onset = {uniform = [1.0, 3.0]}
     profile = "abrupt"
@@ -572,7 +581,9 @@ def _check_chunk(spec: StudySpec, path: Path, chunk: int, entry: dict[str, Any] 
     except (OSError, pa.ArrowException, ValueError) as exc:
         return f"{name} is damaged ({exc})", seen
     episodes = np.asarray(table.column("episode").to_numpy())
-    counts = np.bincount(episodes - first, minlength=stop - first) if episodes.size and episodes.min() >= first else None
+    counts = (
+        np.bincount(episodes - first, minlength=stop - first) if episodes.size and episodes.min() >= first else None
+    )
     if table.num_rows != want["rows"] or counts is None or counts.size != stop - first or np.any(counts != npol):
         return f"{name} does not hold episodes {first}..{stop - 1} once per policy", seen
     return None, digest
@@ -636,8 +647,15 @@ def verify_study(out: str | Path, spec: StudySpec | None = None) -> StudyCheck:
 def _entry_from_file(spec: StudySpec, chunk: int, path: Path, sha: str) -> dict[str, Any]:
     first, stop = _chunk_range(spec, chunk)
     rows = (stop - first) * len(spec.study["policies"])
-    return {"digest": spec.digest, "chunk": chunk, "first": first, "stop": stop, "rows": rows, "sha256": sha,
-            "bytes": path.stat().st_size}
+    return {
+        "digest": spec.digest,
+        "chunk": chunk,
+        "first": first,
+        "stop": stop,
+        "rows": rows,
+        "sha256": sha,
+        "bytes": path.stat().st_size,
+    }
 
 
 class _Folder:
@@ -662,8 +680,9 @@ class _Folder:
 
         _atomic_write(
             out / ".owner.json",
-            json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%d %H:%M:%S")})
-            .encode(),
+            json.dumps(
+                {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%d %H:%M:%S")}
+            ).encode(),
         )
 
     def release(self) -> None:
@@ -724,8 +743,13 @@ def _prepare(spec: StudySpec, out: Path) -> tuple[list[int], dict[int, dict[str,
         if check.good or check.bad:
             notes.append(f"{why}; rewritten from this spec (its chunks carry the same digest)")
     if meta is None or meta.get("format") != _FORMAT:
-        study_meta = {"format": _FORMAT, "digest": spec.digest, "chunks": spec.chunks,
-                      "episodes": spec.study["episodes"], "spec": spec.text}
+        study_meta = {
+            "format": _FORMAT,
+            "digest": spec.digest,
+            "chunks": spec.chunks,
+            "episodes": spec.study["episodes"],
+            "spec": spec.text,
+        }
         _atomic_write(out / "study.json", (json.dumps(study_meta, indent=2) + "\n").encode())
     if check.bad:
         if (out / "DONE").exists():

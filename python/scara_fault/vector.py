@@ -39,12 +39,16 @@ def _available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _positive_int(value: Any, name: str, allowed: str) -> int:
+def _positive_int(value: Any, name: str, hi: int, extra: str = "") -> int:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < 1:
-        raise ValueError(f"{name} = {value} is out of range: must be {allowed}")
+    if not 1 <= value <= hi:
+        raise ValueError(f"{name} = {value} is out of range: must be an integer in [1, {hi}]{extra}")
     return int(value)
+
+
+MAX_THREADS = 1024
+MAX_EPISODE_STEPS = 10**9
 
 
 class ScaraFaultVectorEnv(VectorEnv):
@@ -99,12 +103,10 @@ class ScaraFaultVectorEnv(VectorEnv):
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
-        num_envs = _positive_int(num_envs, "num_envs", f"an integer in [1, {MAX_ENVS}]")
-        if num_envs > MAX_ENVS:
-            raise ValueError(f"num_envs = {num_envs} is out of range: must be an integer in [1, {MAX_ENVS}]")
-        threads = _available_cores() if num_threads is None else _positive_int(num_threads, "num_threads", ">= 1")
+        num_envs = _positive_int(num_envs, "num_envs", MAX_ENVS)
+        threads = _available_cores() if num_threads is None else _positive_int(num_threads, "num_threads", MAX_THREADS)
         if max_episode_steps is not None:
-            max_episode_steps = _positive_int(max_episode_steps, "max_episode_steps", ">= 1 (or None)")
+            max_episode_steps = _positive_int(max_episode_steps, "max_episode_steps", MAX_EPISODE_STEPS, " (or None)")
         by_name = {name: m for m, name in _MODES.items()}
         try:
             mode = by_name[autoreset_mode] if autoreset_mode in by_name else AutoresetMode(autoreset_mode)

@@ -4,7 +4,7 @@ use nalgebra::Vector3;
 use numpy::PyReadonlyArray1;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyBool, PyDict, PyList, PyString, PyTuple};
+use pyo3::types::{PyBool, PyDict, PyInt, PyList, PyString, PyTuple};
 
 use crate::{Fault, FaultKind, FaultSet, Profile, RegionVar};
 
@@ -17,8 +17,13 @@ pub fn float(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<f64> {
     if obj.is_instance_of::<PyBool>() || obj.is_instance_of::<PyString>() {
         return Err(PyTypeError::new_err(format!("{name} must be a float, got {}", type_name(obj))));
     }
-    let v: f64 =
-        obj.extract().map_err(|_| PyTypeError::new_err(format!("{name} must be a float, got {}", type_name(obj))))?;
+    let v: f64 = obj.extract().map_err(|_| {
+        if obj.is_instance_of::<PyInt>() {
+            PyValueError::new_err(format!("{name} = {obj} is out of range: must be a finite float"))
+        } else {
+            PyTypeError::new_err(format!("{name} must be a float, got {}", type_name(obj)))
+        }
+    })?;
     if !v.is_finite() {
         return Err(PyValueError::new_err(format!("{name} = {v} must be finite")));
     }
@@ -30,8 +35,13 @@ pub fn count(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<usize> {
     if obj.is_instance_of::<PyBool>() {
         return Err(PyTypeError::new_err(format!("{name} must be an int, got bool")));
     }
-    let v: i64 =
-        obj.extract().map_err(|_| PyTypeError::new_err(format!("{name} must be an int, got {}", type_name(obj))))?;
+    let v: i64 = obj.extract().map_err(|_| {
+        if obj.is_instance_of::<PyInt>() {
+            PyValueError::new_err(format!("{name} = {obj} is out of range: must be an integer in [0, 2**63)"))
+        } else {
+            PyTypeError::new_err(format!("{name} must be an int, got {}", type_name(obj)))
+        }
+    })?;
     usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{name} = {v} is out of range: must be >= 0")))
 }
 

@@ -48,6 +48,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TRUTH_COLUMNS", crate::TRUTH_COLUMNS.to_vec())?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("MAX_ENVS", crate::MAX_ENVS)?;
+    m.add("CONFIG_KEYS", env::CONFIG_KEYS.to_vec())?;
     m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
     m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
     m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;

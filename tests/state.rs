@@ -1,0 +1,123 @@
+//! Saved states are untrusted input: a damaged or hand-made state either fails to
+//! restore with a typed error or restores to an env that steps without panicking and
+//! keeps its observations finite. Deterministic byte mutations (no Python needed).
+
+use nalgebra::Vector3;
+use scara_fault::{Action, Env, EnvConfig, Error, Role, MAX_OBS};
+
+fn actions(role: Role) -> Action {
+    match role {
+        Role::Supervisor => Action::Engage(true),
+        Role::Isolator => Action::Isolate([true, false, true]),
+        Role::Controller => Action::Correction(Vector3::new(0.3, -0.2, 0.1)),
+    }
+}
+
+/// A small deterministic generator (splitmix64) for the mutations.
+struct Mix(u64);
+impl Mix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+#[test]
+fn damaged_states_are_refused_or_step_finitely() {
+    let mut rng = Mix(7);
+    let (mut refused, mut restored) = (0, 0);
+    for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
+        let mut env = Env::new(EnvConfig { role, ..Default::default() }).unwrap();
+        env.reset(Some(11), None, Some(false)).unwrap();
+        for _ in 0..120 {
+            env.step(actions(role));
+        }
+        let blob = env.to_bytes();
+        for _ in 0..1500 {
+            let mut b = blob.clone();
+            for _ in 0..1 + rng.next() % 3 {
+                let at = (rng.next() % b.len() as u64) as usize;
+                b[at] = rng.next() as u8;
+            }
+            if rng.next() % 8 == 0 {
+                b.truncate((rng.next() % b.len() as u64) as usize);
+            }
+            match Env::from_bytes(&b) {
+                Err(e) => {
+                    // A typed error about the value, never a (caught) panic.
+                    assert!(!matches!(e, Error::Panicked(_)), "{e}");
+                    refused += 1;
+                }
+                Ok(mut e) => {
+                    restored += 1;
+                    let role = e.config().role;
+                    let mut obs = [0.0; MAX_OBS];
+                    for _ in 0..30 {
+                        let out = e.step(actions(role));
+                        e.write_obs(&mut obs[..role.obs_dim()]);
+                        assert!(obs[..role.obs_dim()].iter().all(|x| x.is_finite()));
+                        assert!(out.reward.total().is_finite());
+                        if out.termination.is_some() {
+                            e.reset(Some(1), None, None).unwrap();
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Both branches are exercised (the test is not vacuous).
+    assert!(refused > 100 && restored > 100, "refused {refused}, restored {restored}");
+}
+
+#[test]
+fn an_intact_state_round_trips_bit_for_bit() {
+    let mut env = Env::new(EnvConfig { role: Role::Isolator, ..Default::default() }).unwrap();
+    env.reset(Some(3), None, Some(false)).unwrap();
+    for _ in 0..80 {
+        env.step(actions(Role::Isolator));
+    }
+    let mut twin = Env::from_bytes(&env.to_bytes()).unwrap();
+    let (mut a, mut b) = ([0.0; MAX_OBS], [0.0; MAX_OBS]);
+    for _ in 0..50 {
+        env.step(actions(Role::Isolator));
+        twin.step(actions(Role::Isolator));
+        env.write_obs(&mut a);
+        twin.write_obs(&mut b);
+        assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits));
+    }
+}
+
+#[test]
+fn every_state_the_kernel_reaches_restores() {
+    // The checks on restore refuse only what the kernel never holds: states saved at
+    // every point of many randomised episodes (faults, accommodation, all roles) restore.
+    let mut rng = Mix(99);
+    for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
+        let mut env = Env::new(EnvConfig { role, ..Default::default() }).unwrap();
+        for episode in 0..40 {
+            env.reset(Some(episode), None, None).unwrap();
+            for k in 0..300 {
+                let a = match role {
+                    Role::Supervisor => Action::Engage(k > 150),
+                    Role::Isolator => Action::Isolate([k > 100, rng.next() % 2 == 0, false]),
+                    Role::Controller => {
+                        let u = |r: &mut Mix| (r.next() % 2001) as f64 / 1000.0 - 1.0;
+                        Action::Correction(Vector3::new(u(&mut rng), u(&mut rng), u(&mut rng)))
+                    }
+                };
+                let out = env.step(a);
+                if k % 37 == 0 || out.termination.is_some() {
+                    if let Err(e) = Env::from_bytes(&env.to_bytes()) {
+                        panic!("{role:?} episode {episode} step {k}: {e}");
+                    }
+                }
+                if out.termination.is_some() {
+                    break;
+                }
+            }
+        }
+    }
+}
