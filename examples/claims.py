@@ -44,7 +44,7 @@ def healthy_alarms(episodes: int, seed: int, **kwargs: object) -> int:
         env.reset(seed=seed + start)
         for _ in range(500):
             env.step(np.zeros(n, dtype=np.int64))
-        alarms += int(np.sum(~np.isnan(env.ground_truth()["alarm_time"])))
+        alarms += int(np.sum(np.isfinite(env.ground_truth()["alarm_time"])))
     env.close()
     return alarms
 

@@ -161,7 +161,7 @@ def test_divergence_terminates_with_reason_and_finite_obs():
         assert np.all(np.isfinite(obs)) and np.isfinite(r)
         if term:
             break
-    assert term and info["termination_reason"] == "diverged"
+    assert term and info["diverged"]
 
 
 @pytest.mark.parametrize(
@@ -198,14 +198,28 @@ def test_bad_constructor_arguments(kwargs, exc, match):
         (2, ValueError, "0 or 1"),
         (-1, ValueError, "0 or 1"),
         ("go", TypeError, "int"),
-        (np.zeros(2), ValueError, "scalar"),
+        (np.zeros(2, dtype=np.int64), TypeError, "shape"),
+        # As Discrete(2).contains: floats, NumPy bools and 1-element arrays are not in it.
+        (np.float32(1.0), TypeError, "dtype float32"),
+        (1.0, TypeError, "got float"),
+        (np.bool_(True), TypeError, "dtype bool"),
+        (np.array([1]), TypeError, "shape"),
     ],
 )
 def test_bad_supervisor_actions(action, exc, match):
+    assert not gym.spaces.Discrete(2).contains(action)
     env = make().unwrapped
     env.reset(seed=0)
     with pytest.raises(exc, match=match):
         env.step(action)
+
+
+@pytest.mark.parametrize("action", [0, 1, True, np.int64(1), np.uint8(0), np.array(1), np.int32(1)])
+def test_every_action_discrete_contains_is_accepted(action):
+    assert gym.spaces.Discrete(2).contains(action)
+    env = make().unwrapped
+    env.reset(seed=0)
+    env.step(action)
 
 
 @pytest.mark.parametrize(
@@ -325,3 +339,19 @@ def test_absurd_plants_never_give_a_nan_observation(kwargs):
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         if terminated:
             break
+
+
+def test_info_holds_numpy_values_that_stack(role):
+    # NumPy scalars and fixed-shape arrays only (TorchRL, tree utilities and vector
+    # wrappers stack them); the fault list is the one variable-length entry.
+    env = make(role=role)
+    _, first = env.reset(seed=2)
+    infos = [first] + [env.step(env.action_space.sample())[4] for _ in range(3)]
+    for k, v in first.items():
+        if k == "faults":
+            assert isinstance(v, list)
+            continue
+        assert isinstance(v, (np.generic, np.ndarray)), (k, type(v))
+        stacked = np.stack([np.asarray(i[k]) for i in infos])
+        assert stacked.shape == (4, *np.shape(v)) and stacked.dtype != object, k
+    assert np.isinf(first["engage_time"]) and np.isinf(first["alarm_time"]) and first["isolated_joint"] == -1

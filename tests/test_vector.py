@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
-from scara_fault import ScaraFaultVectorEnv
+from scara_fault import ScaraFaultEnv, ScaraFaultVectorEnv
 from scara_fault._core import SUPERVISOR_OBS
 
 
@@ -115,7 +115,7 @@ def test_ground_truth_in_info_and_on_demand():
     _, _, _, _, info = plain.step(np.zeros(4, dtype=np.int64))
     assert "fault_active" not in info
     gt = plain.ground_truth()
-    assert np.all(np.isnan(gt["alarm_time"])) or np.all(gt["alarm_time"] >= 0.05)
+    assert np.all(np.isinf(gt["alarm_time"])) or np.all(gt["alarm_time"] >= 0.05)
 
 
 @pytest.mark.parametrize(
@@ -181,3 +181,26 @@ def test_worker_panic_becomes_an_exception_and_reset_recovers(threads):
     venv.reset(seed=0)
     obs, *_ = venv.step(np.zeros(64, dtype=np.int64))
     assert np.all(np.isfinite(obs))
+
+
+def test_info_vocabulary_is_the_single_envs():
+    # Every ground-truth key of the vector env is a key of the single env's info with the
+    # same meaning, dtype and value (same seed, same actions); "never" is +inf in both.
+    faults = [{"kind": "viscous", "joint": 1, "magnitude": 3.0, "onset": 0.3}]
+    venv = ScaraFaultVectorEnv(num_envs=2, role="isolator", preset="paper", ground_truth=True)
+    _, vinfo = venv.reset(seed=[4, 4], options={"faults_per_env": [faults, []]})
+    singles = [ScaraFaultEnv(role="isolator", preset="paper") for _ in range(2)]
+    sinfos = [e.reset(seed=4, options={"faults": f})[1] for e, f in zip(singles, (faults, []), strict=True)]
+    for _ in range(60):
+        a = np.array([[0, 1, 0], [0, 0, 0]])
+        _, _, _, _, vinfo = venv.step(a)
+        sinfos = [e.step(a[i])[4] for i, e in enumerate(singles)]
+    shared = [k for k in vinfo if not k.startswith("_")]
+    assert len(shared) >= 20
+    for k in shared:
+        for i in range(2):
+            s, v = sinfos[i][k], vinfo[k][i]
+            assert np.asarray(s).dtype == np.asarray(v).dtype, k
+            np.testing.assert_array_equal(np.asarray(s), np.asarray(v), err_msg=k)
+    assert np.isinf(sinfos[1]["fault_onset"]) and np.isinf(vinfo["fault_onset"][1])
+    venv.close()

@@ -406,7 +406,7 @@ def rollout_batch(
     if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
         policy.reset_episodes([seeds[i] for i in idx])
     role = env.role
-    onset = np.nan_to_num(info["fault_onset"], nan=0.0)
+    onset = np.where(np.isfinite(info["fault_onset"]), info["fault_onset"], 0.0)  # healthy: all of it
     alive = np.ones(n, dtype=bool)
     sq = np.zeros((n, 3))
     cnt = np.zeros(n)
@@ -425,8 +425,9 @@ def rollout_batch(
     out = []
     for i in range(k):
         healthy = not faults[i]
-        eng = float(gt["engage_time"][i])
-        t0 = float(gt["fault_onset"][i])
+        # Tables (CSV, Parquet) say "never" with NaN, the envs' info with +inf.
+        eng = _missing_as_nan(gt["engage_time"][i])
+        t0 = _missing_as_nan(gt["fault_onset"][i])
         outcome = episode_outcome(healthy, eng, t0)
         delay = eng - t0 if outcome == "detected" else float("nan")
         true_joints = {int(f["joint"]) for f in faults[i]}
@@ -438,11 +439,11 @@ def rollout_batch(
             isolated = float(isolation == "correct")
         # The kernel's isolation bank, on faulty episodes its alarm detected.
         bank_joint = bank_class = ""
-        alarm = float(gt["alarm_time"][i])
+        alarm = _missing_as_nan(gt["alarm_time"][i])
         if not healthy and not np.isnan(alarm) and alarm >= t0:
-            bj = gt["isolated_joint"][i]
+            bj = int(gt["isolated_joint"][i])
             cat = _CATEGORY[int(gt["isolated_category"][i])]
-            if np.isnan(bj):
+            if bj < 0:
                 bank_joint = bank_class = "undecided"
             else:
                 bank_joint = "correct" if int(bj) in true_joints else "wrong"
@@ -477,14 +478,20 @@ def rollout_batch(
 _CATEGORY = (None, "actuator", "component", "sensor")
 
 
+def _missing_as_nan(t: Any) -> float:
+    t = float(t)
+    return t if np.isfinite(t) else float("nan")
+
+
 def episode_outcome(healthy: bool, engage_time: float, onset: float) -> str:
     """The one definition of an episode's detection outcome (first-alarm semantics):
     healthy episodes are ``correct`` or ``false_alarm`` (any engagement); faulty ones
     ``detected`` (first engagement at or after the first onset), ``premature`` (before
-    it) or ``missed`` (never). NaN means "never"."""
+    it) or ``missed`` (never). NaN (tables) or +inf (env info) mean "never"."""
+    never = not np.isfinite(engage_time)
     if healthy:
-        return "correct" if np.isnan(engage_time) else "false_alarm"
-    if np.isnan(engage_time):
+        return "correct" if never else "false_alarm"
+    if never:
         return "missed"
     return "detected" if engage_time >= onset else "premature"
 

@@ -270,21 +270,20 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
 
 def _discrete_action(action: Any) -> bool:
-    if isinstance(action, np.ndarray):
-        if action.shape not in ((), (1,)):
-            raise ValueError(f"action must be a scalar 0 or 1, got an array of shape {action.shape}")
-        action = action.reshape(()).item()
-    if isinstance(action, (bool, np.bool_)):
-        return bool(action)
-    if isinstance(action, (int, np.integer)):
-        if action not in (0, 1):
-            raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
-        return bool(action)
-    if isinstance(action, (float, np.floating)):
-        if action in (0.0, 1.0):
-            return bool(action)
+    """Exactly what ``Discrete(2).contains`` accepts: a Python int (bools included) or a
+    NumPy integer scalar / 0-d integer array, with value 0 or 1."""
+    if isinstance(action, (np.generic, np.ndarray)):
+        if not (np.issubdtype(action.dtype, np.integer) and action.shape == ()):
+            raise TypeError(
+                f"action must be an integer 0 or 1 (Discrete(2)), got {type(action).__name__} of dtype "
+                f"{action.dtype} and shape {action.shape}"
+            )
+        action = int(action)
+    elif not isinstance(action, int):
+        raise TypeError(f"action must be an integer 0 or 1 (Discrete(2)), got {type(action).__name__}")
+    if action not in (0, 1):
         raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
-    raise TypeError(f"action must be an int 0 or 1, got {type(action).__name__}")
+    return bool(action)
 
 
 def _multibinary_action(action: Any) -> list[bool]:

@@ -45,6 +45,11 @@ class EpisodeResult:
         return self.engage_time - self.onset
 
 
+def _event(t: Any) -> float | None:
+    """An info event time (``+inf`` = has not happened) as this module's ``None``."""
+    return float(t) if np.isfinite(t) else None
+
+
 def run_episode(
     env: gym.Env,
     policy: Any,
@@ -55,7 +60,7 @@ def run_episode(
 ) -> EpisodeResult:
     """Roll out one episode of ``policy`` (anything with SB3-style ``predict``)."""
     obs, info = env.reset(seed=seed, options=options)
-    onset = info["fault_onset"]
+    onset = _event(info["fault_onset"])
     sq: list[np.ndarray] = []
     peaks: list[np.ndarray] = []
     ratios: list[np.ndarray] = []
@@ -85,15 +90,16 @@ def run_episode(
         if terminated or truncated:
             break
     rmse = np.sqrt(np.mean(sq, axis=0)) if sq else np.zeros(3)
+    engage = _event(info["engage_time"])
     return EpisodeResult(
         onset=onset,
-        alarm_time=info["alarm_time"],
-        engage_time=info["engage_time"],
-        false_alarm=bool(info["engage_time"] is not None and (onset is None or info["engage_time"] < onset)),
+        alarm_time=_event(info["alarm_time"]),
+        engage_time=engage,
+        false_alarm=bool(engage is not None and (onset is None or engage < onset)),
         rmse_post=rmse,
         episode_return=total,
         steps=steps,
-        termination_reason=info["termination_reason"],
+        termination_reason="diverged" if info["diverged"] else None,
         fault_kinds=[f["kind"] for f in info["faults"]],
         peak_residual=np.asarray(peaks).reshape(-1, 3),
         peak_ratio=np.asarray(ratios).reshape(-1, 3),

@@ -69,7 +69,7 @@ def render_frame(info: dict[str, Any], lengths: tuple[float, float, float]) -> n
     y = top + bar_h + 30
     status = [
         ("FAULT", bool(info.get("fault_active")), (210, 50, 40)),
-        ("ALARM", info.get("alarm_time") is not None, (230, 150, 30)),
+        ("ALARM", bool(np.isfinite(info.get("alarm_time", np.inf))), (230, 150, 30)),
         ("ENGAGED", bool(info.get("engaged")), (40, 130, 60)),
     ]
     for name, on, color in status:

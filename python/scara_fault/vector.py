@@ -25,6 +25,7 @@ _TRUTH_FLAGS = {"fault_active", "engaged", "diverged", "engaged_joint", "fault_j
 _RENAME = {"engaged_joint": "engaged_joints", "fault_joint": "fault_joints"}
 _TRUTH_GROUPS = {_RENAME.get(k, k): v for k, v in _TRUTH_GROUPS.items()}
 _TRUTH_FLAGS = {_RENAME.get(k, k) for k in _TRUTH_FLAGS}
+_TRUTH_INTS = {"isolated_joint", "isolated_category"}
 _MODES = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
@@ -274,7 +275,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         t = self._truth.copy() if self.copy else self._truth
         for name, cols in _TRUTH_GROUPS.items():
             v = t[:, cols[0]] if len(cols) == 1 else t[:, cols[0] : cols[-1] + 1]
-            info[name] = v > 0.5 if name in _TRUTH_FLAGS else v
+            info[name] = v > 0.5 if name in _TRUTH_FLAGS else v.astype(np.int64) if name in _TRUTH_INTS else v
         for name in list(info):
             if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
                 info["_" + name] = self._all

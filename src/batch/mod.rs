@@ -41,7 +41,8 @@ impl Autoreset {
     }
 }
 
-/// Columns of the optional ground-truth buffer, in order.
+/// Columns of the optional ground-truth buffer, in order. Event times are `+inf` until
+/// the event happens; `isolated_joint` is -1 and `isolated_category` 0 while undecided.
 pub const TRUTH_COLUMNS: &[&str] = &[
     "fault_active",
     "fault_onset",
@@ -213,8 +214,9 @@ impl<T> Ptr<T> {
     }
 }
 
-fn nan_or(t: Option<f64>) -> f64 {
-    t.unwrap_or(f64::NAN)
+/// The time of an event, `+inf` while it has not happened (as in the single env's info).
+fn when(t: Option<f64>) -> f64 {
+    t.unwrap_or(f64::INFINITY)
 }
 
 fn write_truth(env: &Env, row: &mut [f64]) {
@@ -222,9 +224,9 @@ fn write_truth(env: &Env, row: &mut [f64]) {
     let onset = s.scenario().faults.first_onset();
     let (engaged, engage_time) = s.engaged();
     row[0] = if onset.is_some_and(|t0| s.time() >= t0) { 1.0 } else { 0.0 };
-    row[1] = nan_or(onset);
-    row[2] = nan_or(s.alarm().time);
-    row[3] = nan_or(engage_time);
+    row[1] = when(onset);
+    row[2] = when(s.alarm().time);
+    row[3] = when(engage_time);
     row[4] = if engaged { 1.0 } else { 0.0 };
     row[5] = s.time();
     row[6..9].copy_from_slice(s.true_fault_torque().as_slice());
@@ -238,12 +240,12 @@ fn write_truth(env: &Env, row: &mut [f64]) {
         row[19 + j] = if faulty[j] { 1.0 } else { 0.0 };
     }
     let d = s.decision();
-    row[22] = d.joint.map_or(f64::NAN, |j| j as f64);
-    row[23] = f64::from(d.category_code());
-    row[24] = nan_or(d.joint_time);
-    row[25] = nan_or(s.alarm_adaptive().time);
-    row[26] = nan_or(s.alarm_torque().time);
-    row[27] = nan_or(s.alarm_kinematic().time);
+    row[22] = d.joint.map_or(-1.0, |j| j as f64);
+    row[23] = if d.joint.is_some() { f64::from(d.category_code()) } else { 0.0 };
+    row[24] = when(d.joint_time);
+    row[25] = when(s.alarm_adaptive().time);
+    row[26] = when(s.alarm_torque().time);
+    row[27] = when(s.alarm_kinematic().time);
 }
 
 impl BatchEnv {

@@ -310,66 +310,72 @@ impl CoreEnv {
         self.apply(py, Action::Correction(a))
     }
 
-    /// Ground truth and diagnostics of the last step, as a dict of Python values.
+    /// Ground truth and diagnostics of the last step: NumPy scalars and fixed-shape
+    /// arrays only (stackable by vector wrappers, TorchRL and tree utilities), the time
+    /// of an event that has not happened `+inf`, plus the variable-length `faults` list.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
         let s = self.env.sim();
         let r = &self.outcome.reward;
         let arr = |v: &nalgebra::Vector3<f64>| PyArray1::from_slice(py, v.as_slice());
-        d.set_item("reward_tracking", r.tracking)?;
-        d.set_item("reward_false_alarm", r.false_alarm)?;
-        d.set_item("reward_delay", r.delay)?;
-        d.set_item("reward_control", r.control)?;
-        d.set_item("time", s.time())?;
+        let flags = |m: [bool; 3]| PyArray1::from_slice(py, &m);
+        let when = |t: Option<f64>| t.unwrap_or(f64::INFINITY);
         let faults = s.scenario().faults;
         let onset = faults.first_onset();
-        d.set_item("healthy", faults.is_empty())?;
-        d.set_item("fault_onset", onset)?;
-        d.set_item("fault_active", onset.is_some_and(|t0| s.time() >= t0))?;
-        d.set_item("fault_joints", faults.onset_mask(f64::INFINITY).to_vec())?;
-        let fl = PyList::empty(py);
-        for f in faults.iter() {
-            let fd = PyDict::new(py);
-            fd.set_item("kind", f.kind.name())?;
-            fd.set_item("class", crate::class_name(f.kind.class()))?;
-            fd.set_item("joint", f.joint)?;
-            fd.set_item("magnitude", f.magnitude)?;
-            fd.set_item("onset", f.onset)?;
-            fd.set_item("profile", f.profile.name())?;
-            fl.append(fd)?;
-        }
-        d.set_item("faults", fl)?;
         let (engaged, engage_time) = s.engaged();
-        d.set_item("engaged", engaged)?;
-        d.set_item("engage_time", engage_time)?;
-        d.set_item("engaged_joints", s.engaged_joints().to_vec())?;
-        d.set_item("false_alarm", self.outcome.false_alarm)?;
-        d.set_item("adapt_time", s.adapt_time())?;
-        d.set_item("alarm_time", s.alarm().time)?;
-        d.set_item("alarm_joints", s.alarm().joints.to_vec())?;
-        d.set_item("alarm_time_adaptive", s.alarm_adaptive().time)?;
-        d.set_item("alarm_time_fixed", s.alarm_fixed().time)?;
-        d.set_item("alarm_time_torque", s.alarm_torque().time)?;
-        d.set_item("alarm_time_kinematic", s.alarm_kinematic().time)?;
         let dec = s.decision();
-        // Array-friendly: -1 and "undecided" while undecided (vector wrappers stack them).
-        d.set_item("isolated_joint", dec.joint.map_or(-1, |j| j as i64))?;
-        let category = dec.category.filter(|_| dec.joint.is_some()).map_or("undecided", crate::class_name);
-        d.set_item("isolated_category", category)?;
-        // None like the other "not yet" times (Gymnasium's checker compares info with ==).
-        d.set_item("isolation_time", dec.joint_time)?;
-        d.set_item("excluded_joints", s.bank().excluded_joints().to_vec())?;
+        let detection_delay = match (onset, s.alarm().time) {
+            (Some(t0), Some(ta)) if ta >= t0 => ta - t0,
+            _ => f64::INFINITY,
+        };
+        // Scalars go through one array each so that they arrive as NumPy scalars.
+        let floats: [(&str, f64); 14] = [
+            ("reward_tracking", r.tracking),
+            ("reward_false_alarm", r.false_alarm),
+            ("reward_delay", r.delay),
+            ("reward_control", r.control),
+            ("time", s.time()),
+            ("fault_onset", when(onset)),
+            ("engage_time", when(engage_time)),
+            ("adapt_time", when(s.adapt_time())),
+            ("alarm_time", when(s.alarm().time)),
+            ("alarm_time_velocity", when(s.alarm_adaptive().time)),
+            ("alarm_time_fixed", when(s.alarm_fixed().time)),
+            ("alarm_time_torque", when(s.alarm_torque().time)),
+            ("alarm_time_kinematic", when(s.alarm_kinematic().time)),
+            ("isolation_time", when(dec.joint_time)),
+        ];
+        let values = PyArray1::from_iter(py, floats.iter().map(|(_, v)| *v));
+        for (i, (k, _)) in floats.iter().enumerate() {
+            d.set_item(*k, values.get_item(i)?)?;
+        }
+        d.set_item("detection_delay", PyArray1::from_slice(py, &[detection_delay]).get_item(0)?)?;
+        let bools: [(&str, bool); 5] = [
+            ("healthy", faults.is_empty()),
+            ("fault_active", onset.is_some_and(|t0| s.time() >= t0)),
+            ("engaged", engaged),
+            ("false_alarm", self.outcome.false_alarm),
+            ("diverged", s.termination().is_some()),
+        ];
+        let values = PyArray1::from_iter(py, bools.iter().map(|(_, v)| *v));
+        for (i, (k, _)) in bools.iter().enumerate() {
+            d.set_item(*k, values.get_item(i)?)?;
+        }
+        // -1 / 0 while undecided; the category codes are scara_fault.ISOLATED_CATEGORIES.
+        let ints = PyArray1::from_slice(
+            py,
+            &[dec.joint.map_or(-1, |j| j as i64), if dec.joint.is_some() { i64::from(dec.category_code()) } else { 0 }],
+        );
+        d.set_item("isolated_joint", ints.get_item(0)?)?;
+        d.set_item("isolated_category", ints.get_item(1)?)?;
+        d.set_item("fault_joints", flags(faults.onset_mask(f64::INFINITY)))?;
+        d.set_item("engaged_joints", flags(s.engaged_joints()))?;
+        d.set_item("alarm_joints", flags(s.alarm().joints))?;
+        d.set_item("excluded_joints", flags(s.bank().excluded_joints()))?;
         d.set_item("kinematic_residual", arr(s.kinematic_residual()))?;
         d.set_item("kinematic_threshold", arr(s.kinematic_threshold()))?;
         d.set_item("torque_residual", arr(s.bank().torque_residual()))?;
         d.set_item("torque_threshold", arr(s.bank().torque_threshold()))?;
-        d.set_item(
-            "detection_delay",
-            match (onset, s.alarm().time) {
-                (Some(t0), Some(ta)) if ta >= t0 => Some(ta - t0),
-                _ => None,
-            },
-        )?;
         d.set_item("residual", arr(s.residual()))?;
         d.set_item("threshold", arr(s.adaptive_threshold()))?;
         d.set_item("true_fault_torque", arr(&s.true_fault_torque()))?;
@@ -385,7 +391,19 @@ impl CoreEnv {
         d.set_item("position_error", arr(&(s.state().q - qr)))?;
         d.set_item("velocity_error", arr(&(s.state().qd - vr)))?;
         d.set_item("tracking_sq", arr(&self.env.last_report().track_sq))?;
-        d.set_item("termination_reason", s.termination().map(|t| t.name()))?;
+        // The one variable-length entry: the episode's faults (a list of dicts).
+        let fl = PyList::empty(py);
+        for f in faults.iter() {
+            let fd = PyDict::new(py);
+            fd.set_item("kind", f.kind.name())?;
+            fd.set_item("class", crate::class_name(f.kind.class()))?;
+            fd.set_item("joint", f.joint)?;
+            fd.set_item("magnitude", f.magnitude)?;
+            fd.set_item("onset", f.onset)?;
+            fd.set_item("profile", f.profile.name())?;
+            fl.append(fd)?;
+        }
+        d.set_item("faults", fl)?;
         Ok(d)
     }
 
