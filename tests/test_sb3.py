@@ -49,7 +49,16 @@ def test_sb3_vecenv_adapter_semantics():
     assert dones.all() and rew.dtype == np.float32
     assert all(i["TimeLimit.truncated"] and i["terminal_observation"].shape == (SUPERVISOR_OBS,) for i in infos)
     assert not np.array_equal(infos[0]["terminal_observation"], obs[0])  # obs is the next episode's first
+    total = sum(infos[0][k] for k in ("reward_tracking", "reward_false_alarm", "reward_delay", "reward_control"))
+    assert np.isclose(total, rew[0], rtol=1e-6)
+    assert "alarm_time" not in infos[0]
     venv.close()
+    truth = ScaraFaultSB3VecEnv(2, ground_truth=True)
+    truth.reset()
+    _, _, _, infos = truth.step(np.zeros(2, dtype=np.int64))
+    assert {"alarm_time", "fault_onset", "engaged_joints", "isolated_joint"} <= set(infos[1])
+    assert np.shape(infos[1]["engaged_joints"]) == (3,)
+    truth.close()
 
 
 def test_train_then_benchmark_end_to_end(tmp_path):

@@ -19,9 +19,11 @@ from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, PRESETS, ScaraArm, __
 from scara_fault.env import ScaraFaultEnv
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.scenarios import PAPER_SCENARIOS
+from scara_fault.suites import HARD_ENV
 from scara_fault.vector import ScaraFaultVectorEnv
 
 __all__ = [
+    "ENV_IDS",
     "FAULT_KINDS",
     "FAULT_PROFILES",
     "PAPER_SCENARIOS",
@@ -37,10 +39,23 @@ __all__ = [
 
 ENV_ID = "ScaraFault-v0"
 
-if ENV_ID not in gymnasium.registry:
-    gymnasium.register(
-        id=ENV_ID,
-        entry_point="scara_fault.env:ScaraFaultEnv",
-        vector_entry_point="scara_fault.vector:ScaraFaultVectorEnv",
-        max_episode_steps=500,
-    )
+ENV_IDS: dict[str, dict[str, object]] = {
+    ENV_ID: {},
+    "ScaraFaultIsolator-v0": {"role": "isolator"},
+    "ScaraFaultController-v0": {"role": "controller"},
+    "ScaraFaultPaper-v0": {"preset": "paper"},
+    "ScaraFaultHard-v0": dict(HARD_ENV),
+}
+"""Every registered id and the keyword arguments it bakes in, for clients that take only
+an id (CleanRL's ``--env-id``, RLlib and TorchRL strings); ``gym.make(id, **kw)``
+overrides them."""
+
+for _id, _kwargs in ENV_IDS.items():
+    if _id not in gymnasium.registry:
+        gymnasium.register(
+            id=_id,
+            entry_point="scara_fault.env:ScaraFaultEnv",
+            vector_entry_point="scara_fault.vector:ScaraFaultVectorEnv",
+            max_episode_steps=500,
+            kwargs=dict(_kwargs),
+        )

@@ -729,7 +729,8 @@ def run_benchmark(
 ) -> tuple[list[Summary], list[EpisodeMetrics]]:
     """Evaluate every policy on every suite; with ``out``, write ``episodes.csv``,
     ``summary.csv``, ``summary.md`` and the plots. Files appear only once everything
-    has run: an interrupted run leaves no partial results in ``out``. Everything that
+    has run: an interrupted run leaves no partial results in ``out``; the tables are
+    written before the plots, so a failing plot cannot lose them. Everything that
     can be checked before the run is (policy labels, the output folder, matplotlib
     when plots are asked for)."""
     for s in suites:
@@ -773,9 +774,6 @@ def run_benchmark(
         if bar is not None:
             bar.close()
     if out is not None:
-        curve = (
-            tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs) if (plots and tradeoff_thresholds) else None
-        )
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
@@ -789,10 +787,13 @@ def run_benchmark(
                 rows.append(row)
             (tmp / "summary.csv").write_text(_csv_text(rows))
             (tmp / "summary.md").write_text(markdown_table(summaries) + "\n\n" + kind_table(episodes) + "\n")
-            if plots:
-                _plots(tmp, summaries, episodes, curve)
-            for f in tmp.iterdir():
+            for f in tmp.iterdir():  # the tables land first: a failing plot cannot lose them
                 os.replace(f, out / f.name)
+            if plots:
+                curve = tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs) if tradeoff_thresholds else None
+                _plots(tmp, summaries, episodes, curve)
+                for f in tmp.iterdir():
+                    os.replace(f, out / f.name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return summaries, episodes

@@ -66,6 +66,24 @@ def _study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _examples(args: argparse.Namespace) -> int:
+    import shutil
+    from pathlib import Path
+
+    from scara_fault.study import packaged_specs
+
+    out = Path(args.out)
+    (out / "studies").mkdir(parents=True, exist_ok=True)
+    for name, path in sorted(packaged_specs().items()):
+        target = out / "studies" / f"{name}.toml"
+        if target.exists() and not args.force:
+            print(f"{target} exists; kept (--force overwrites)")
+            continue
+        shutil.copyfile(path, target)
+        print(f"wrote {target}")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from scara_fault.report import make_report
 
@@ -92,7 +110,10 @@ def _folder(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from scara_fault import __version__
+
     parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
+    parser.add_argument("--version", action="version", version=f"scara-fault {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("benchmark", help="evaluate policies on scenario suites")
@@ -130,12 +151,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     t.set_defaults(func=_train)
 
     st = sub.add_parser("study", help="run (or resume) a domain-randomised fault study from a TOML spec")
-    st.add_argument("spec", help="the study spec (TOML); see examples/studies/")
+    st.add_argument("spec", help="the study spec (TOML), or the name of a packaged example (small, mass_mismatch)")
     st.add_argument("--out", required=True, type=_folder, help="results folder (Parquet chunks); rerun to resume")
     st.add_argument("--backend", default="local", choices=("local", "ray"))
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=_study)
+
+    ex = sub.add_parser("examples", help="copy the packaged example study specs into a folder")
+    ex.add_argument("--out", default="scara-fault-examples", type=_folder)
+    ex.add_argument("--force", action="store_true", help="overwrite existing files")
+    ex.set_defaults(func=_examples)
 
     r = sub.add_parser("report", help="tables and plots from a study folder")
     r.add_argument("dir")

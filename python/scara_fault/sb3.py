@@ -18,8 +18,12 @@ class ScaraFaultSB3VecEnv(VecEnv):
     """SB3 semantics on :class:`ScaraFaultVectorEnv`: automatic reset in the ending
     step, ``infos[i]["terminal_observation"]`` and ``"TimeLimit.truncated"``.
 
-    ``VecEnv.seed(s)`` seeds sub-env ``i`` with ``s + i`` at the next ``reset()``;
-    keyword arguments go to ``ScaraFaultVectorEnv``.
+    Every ``infos[i]`` holds the step's reward terms (``reward_tracking``,
+    ``reward_false_alarm``, ``reward_delay``, ``reward_control``); with
+    ``ground_truth=True`` also the ground truth of the vector env's info (the same keys
+    and values as the single env's info; NumPy scalars and arrays). ``VecEnv.seed(s)``
+    seeds sub-env ``i`` with ``s + i`` at the next ``reset()``; keyword arguments go to
+    ``ScaraFaultVectorEnv``.
     """
 
     def __init__(self, num_envs: int = 8, **kwargs: Any) -> None:
@@ -45,7 +49,8 @@ class ScaraFaultSB3VecEnv(VecEnv):
             raise RuntimeError("step_wait called before step_async")
         obs, rew, term, trunc, info = self.venv.step(self._actions)
         dones = term | trunc
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        keys = [k for k in info if not k.startswith("_") and k not in ("final_obs", "final_info")]
+        infos: list[dict[str, Any]] = [{k: info[k][i] for k in keys} for i in range(self.num_envs)]
         if dones.any():
             final = info.get("final_obs")
             for i in np.flatnonzero(dones):

@@ -86,6 +86,7 @@ __all__ = [
     "StudyLockedError",
     "StudySpec",
     "load_spec",
+    "packaged_specs",
     "parse_spec",
     "read_results",
     "run_study",
@@ -322,11 +323,26 @@ def _upper(v: Any) -> float:
     return float(max(arg))
 
 
+def packaged_specs() -> dict[str, Path]:
+    """The example specs shipped in the wheel (``scara_fault/studies/*.toml``), by name."""
+    from importlib.resources import files
+
+    root = files("scara_fault") / "studies"
+    return {p.name[: -len(".toml")]: Path(str(p)) for p in root.iterdir() if p.name.endswith(".toml")}
+
+
 def load_spec(path: str | Path) -> StudySpec:
-    """Read and validate a spec file."""
+    """Read and validate a spec file; a bare name (``small``, ``mass_mismatch``) that is
+    not a file names one of :func:`packaged_specs`."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"study spec {str(path)!r} does not exist")
+        shipped = packaged_specs()
+        if str(path) in shipped:
+            path = shipped[str(path)]
+        else:
+            raise FileNotFoundError(
+                f"study spec {str(path)!r} does not exist (nor is it a packaged example: {sorted(shipped)})"
+            )
     return parse_spec(path.read_text())
 
 

@@ -136,6 +136,17 @@ def _standard(version: int) -> Suite:
     return Suite("standard", version, {"preset": "randomized"}, _number(eps, "standard", 100_000, version))
 
 
+HARD_ENV: dict[str, Any] = {
+    "preset": "randomized",
+    "mass_mismatch": 0.10,
+    "length_mismatch": 0.05,
+    "noise_q": 3e-4,
+    "noise_qd": 3e-3,
+    "disturbance": 0.5,
+}
+"""The env of the ``hard`` suite (and of ``ScaraFaultHard-v0``)."""
+
+
 def _hard(version: int) -> Suite:
     rng = np.random.default_rng(3)
     eps: list[tuple[dict, ...]] = [()] * _HEALTHY["hard"][version]
@@ -168,15 +179,7 @@ def _hard(version: int) -> Suite:
                 eps.append(
                     (_fault(kind, joint, _magnitude(kind, band, rng), float(rng.uniform(1.0, 3.0)), profile, rng),)
                 )
-    env = {
-        "preset": "randomized",
-        "mass_mismatch": 0.10,
-        "length_mismatch": 0.05,
-        "noise_q": 3e-4,
-        "noise_qd": 3e-3,
-        "disturbance": 0.5,
-    }
-    return Suite("hard", version, env, _number(eps, "hard", 200_000, version))
+    return Suite("hard", version, dict(HARD_ENV), _number(eps, "hard", 200_000, version))
 
 
 def _number(faults: list[tuple[dict, ...]], name: str, offset: int, version: int) -> tuple[Episode, ...]:
