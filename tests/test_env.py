@@ -304,7 +304,7 @@ def test_bad_seed_and_render_mode():
     with pytest.raises(TypeError, match="seed"):
         env.reset(seed=1.5)
     with pytest.raises(ValueError, match="render_mode"):
-        ScaraFaultEnv(render_mode="human")
+        ScaraFaultEnv(render_mode="ansi")
 
 
 @pytest.mark.parametrize(
@@ -355,3 +355,34 @@ def test_info_holds_numpy_values_that_stack(role):
         stacked = np.stack([np.asarray(i[k]) for i in infos])
         assert stacked.shape == (4, *np.shape(v)) and stacked.dtype != object, k
     assert np.isinf(first["engage_time"]) and np.isinf(first["alarm_time"]) and first["isolated_joint"] == -1
+
+
+def test_human_rendering_and_frame_size(monkeypatch):
+    pytest.importorskip("matplotlib")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    env = gym.make("ScaraFault-v0", render_mode="human", width=320, height=240)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(0)
+    assert env.render() is None and env.unwrapped._viewer is not None
+    env.close()
+    frame = ScaraFaultEnv(render_mode="rgb_array", width=200, height=100)
+    frame.reset(seed=0)
+    assert frame.render().shape == (100, 200, 3)
+    with pytest.raises(ValueError, match=r"width = 8 is out of range: must be an integer in \[16, 4096\]"):
+        ScaraFaultEnv(width=8)
+
+
+def test_record_video_writes_a_file(tmp_path):
+    pytest.importorskip("moviepy")
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(gym.make("ScaraFault-v0", render_mode="rgb_array", max_episode_steps=40), str(tmp_path))
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, term, trunc, _ = env.step(0)
+        done = term or trunc
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert videos and videos[0].stat().st_size > 1000

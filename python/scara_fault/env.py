@@ -137,7 +137,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     |--------------------|---------|----------------|-------------|
     | ``role``           | str     | ``"supervisor"`` | ``"supervisor"``, ``"isolator"`` or ``"controller"`` |
     | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
-    | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators |
+    | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
+    | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
     | ``dt``             | float   | ``0.001``      | physics step (s), in (0, 0.01] |
     | ``threshold``      | str     | ``"adaptive"`` | which threshold raises the kernel's alarm (``info["alarm_time"]``; controller-role adaptation start): ``"adaptive"`` or ``"fixed"`` |
@@ -176,7 +177,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
       (benchmark suites ``-v2``).
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
 
     def __init__(
         self,
@@ -192,9 +193,17 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         kd: float | tuple[float, float, float] = 20.0,
         healthy_prob: float | None = None,
         fault_kinds: list[str] | None = None,
+        width: int = 640,
+        height: int = 480,
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        for name, value in (("width", width), ("height", height)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+            if not 16 <= value <= 4096:
+                raise ValueError(f"{name} = {value} is out of range: must be an integer in [16, 4096] pixels")
+        self.width, self.height = int(width), int(height)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode = {render_mode!r} is not supported: expected None or one of "
@@ -221,6 +230,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim))
         self._seeded = False
         self._info: dict[str, Any] = {}
+        self._viewer: Any = None
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -242,6 +252,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self._seeded = True
         obs = self._core.reset(seed=core_seed, faults=faults, healthy=healthy)
         self._info = self._core.info()
+        if self.render_mode == "human":
+            self.render()
         return obs, dict(self._info)
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -252,20 +264,36 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         else:
             obs, reward, terminated = self._core.step_controller(_box_action(action))
         self._info = self._core.info()
+        if self.render_mode == "human":
+            self.render()
         return obs, float(reward), bool(terminated), False, dict(self._info)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
-        from scara_fault.render import render_frame
+        from scara_fault.render import HumanViewer, render_frame
 
         if not self._info:
             self._info = self._core.info()
-        return render_frame(self._info, self._core.arm_lengths())
+        frame = render_frame(self._info, self._core.arm_lengths(), self.width, self.height)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._viewer is None:
+            self._viewer = HumanViewer(self.metadata["render_fps"])
+        self._viewer.show(frame)
+        return None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_viewer"] = None  # a window is not part of the env's state
+        return state
 
     def close(self) -> None:
-        # Nothing to release: rendering draws each frame afresh, the kernel is plain memory.
+        # The kernel is plain memory; only a human-mode window needs closing.
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
         self._info = {}
 
 

@@ -11,8 +11,57 @@ WIDTH, HEIGHT = 640, 480
 _ARM_BOX = 480  # left square for the arm, right strip for the indicators
 
 
-def render_frame(info: dict[str, Any], lengths: tuple[float, float, float]) -> np.ndarray:
-    """Draw one frame from an env ``info`` dict; returns ``(480, 640, 3)`` uint8."""
+def render_frame(
+    info: dict[str, Any], lengths: tuple[float, float, float], width: int = WIDTH, height: int = HEIGHT
+) -> np.ndarray:
+    """Draw one frame from an env ``info`` dict; returns ``(height, width, 3)`` uint8
+    (drawn at 640 x 480 and resampled to another size)."""
+    frame = _draw(info, lengths)
+    if (width, height) != (WIDTH, HEIGHT):
+        frame = np.asarray(Image.fromarray(frame).resize((width, height), Image.Resampling.LANCZOS))
+    return frame
+
+
+class HumanViewer:
+    """``render_mode="human"``: a matplotlib window showing the frames in real time (the
+    ``plot`` extra). With a non-interactive backend (``MPLBACKEND=Agg``, CI) the frames
+    are drawn but nothing is shown."""
+
+    def __init__(self, fps: float, title: str = "ScaraFault") -> None:
+        try:
+            import matplotlib.pyplot as plt
+        except ImportError:
+            raise ImportError(
+                "render_mode='human' needs matplotlib: pip install 'scara-fault[plot]' (or use 'rgb_array')"
+            ) from None
+        self._plt = plt
+        self.period = 1.0 / fps
+        self._fig = plt.figure(title, figsize=(WIDTH / 100, HEIGHT / 100), dpi=100)
+        self._ax = self._fig.add_axes((0.0, 0.0, 1.0, 1.0))
+        self._ax.set_axis_off()
+        self._image: Any = None
+        self._last = 0.0
+
+    def show(self, frame: np.ndarray) -> None:
+        import time
+
+        if self._image is None:
+            self._image = self._ax.imshow(frame)
+            self._plt.show(block=False)
+        else:
+            self._image.set_data(frame)
+        self._fig.canvas.draw_idle()
+        self._fig.canvas.flush_events()
+        wait = self.period - (time.perf_counter() - self._last)
+        if wait > 0 and self._plt.get_backend().lower() != "agg":
+            time.sleep(wait)  # real time, as MuJoCo's human viewer
+        self._last = time.perf_counter()
+
+    def close(self) -> None:
+        self._plt.close(self._fig)
+
+
+def _draw(info: dict[str, Any], lengths: tuple[float, float, float]) -> np.ndarray:
     l1, l2, l3 = lengths
     img = Image.new("RGB", (WIDTH, HEIGHT), (250, 250, 248))
     d = ImageDraw.Draw(img, "RGBA")
