@@ -71,6 +71,8 @@ lint: setup
 	cargo clippy --quiet --features python -- -D warnings
 	$(VENV)/bin/ruff check python tests examples benchmarks
 	$(VENV)/bin/ruff format --check python tests examples benchmarks
+	$(VENV)/bin/python -m mypy -p scara_fault
+	$(VENV)/bin/python -m mypy.stubtest scara_fault._core
 
 fmt:
 	cargo fmt

@@ -1,9 +1,34 @@
 """Type stubs for the native kernel module ``scara_fault._core`` (private)."""
 
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import Self
+
+__all__ = [
+    "CONFIG_KEYS",
+    "CONTROLLER_OBS",
+    "ENV_SIZE_BYTES",
+    "FAULT_CLASSES",
+    "FAULT_KINDS",
+    "FAULT_MAGNITUDES",
+    "FAULT_PROFILES",
+    "ISOLATOR_OBS",
+    "MAX_ENVS",
+    "MAX_FAULTS",
+    "MAX_OBS",
+    "OBS_BOUND",
+    "OBS_FIELDS",
+    "PRESETS",
+    "SUPERVISOR_OBS",
+    "TRUTH_COLUMNS",
+    "CoreBatch",
+    "CoreEnv",
+    "ScaraArm",
+    "__version__",
+    "bench_physics",
+]
 
 __version__: str
 SUPERVISOR_OBS: int
@@ -29,11 +54,12 @@ _Vec = npt.ArrayLike
 def bench_physics(kind: str, steps: int) -> float:
     """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``)."""
 
+@final
 class ScaraArm:
     """Rigid-body dynamics of the RRP SCARA arm; keywords default to the paper's values."""
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         *,
         l1: float = 1.0,
         l2: float = 0.8,
@@ -42,7 +68,7 @@ class ScaraArm:
         m2: float = 0.8,
         m3: float = 0.5,
         g: float = 9.8,
-    ) -> None: ...
+    ) -> Self: ...
     def mass_matrix(self, q: _Vec) -> npt.NDArray[np.float64]:
         """``M(q)``, shape (3, 3)."""
     def coriolis(self, q: _Vec, qd: _Vec) -> npt.NDArray[np.float64]:
@@ -55,10 +81,11 @@ class ScaraArm:
         """``1/2 q'^T M q' - m3 g q3``."""
     def params(self) -> dict[str, float]: ...
 
+@final
 class CoreEnv:
     """One kernel environment (use ``scara_fault.ScaraFaultEnv``)."""
 
-    def __init__(self, **config: Any) -> None: ...
+    def __new__(cls, **config: Any) -> Self: ...
     @property
     def obs_dim(self) -> int: ...
     @property
@@ -86,12 +113,13 @@ class CoreEnv:
     def _from_state(state: bytes) -> CoreEnv: ...
     def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...
 
+@final
 class CoreBatch:
     """Many kernel environments stepped in one call (use ``scara_fault.ScaraFaultVectorEnv``)."""
 
-    def __init__(
-        self, num_envs: int, num_threads: int, max_episode_steps: int, autoreset: str, **config: Any
-    ) -> None: ...
+    def __new__(
+        cls, num_envs: int, num_threads: int, max_episode_steps: int, autoreset: str, **config: Any
+    ) -> Self: ...
     @property
     def obs_dim(self) -> int: ...
     @property

@@ -39,7 +39,7 @@ import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -73,6 +73,8 @@ DELAY_SCALE = 0.25
 DEFAULT_FIXED_THRESHOLD = {"paper": 0.02, "standard": 0.2, "hard": 0.2}
 #: Baseline policy specs understood by :func:`load_policy`.
 BASELINES = ("analytic-adaptive", "analytic-fixed", "noftc", "random")
+ScoredRole = Literal["supervisor", "isolator"]
+"""The roles the benchmark scores (the agent decides when to engage)."""
 
 
 @dataclass
@@ -341,7 +343,7 @@ def evaluate(
     policy: Any,
     suite: str | Suite = "standard",
     *,
-    role: str = "supervisor",
+    role: ScoredRole = "supervisor",
     num_envs: int = 128,
     num_threads: int | None = None,
     progress: Any = None,
@@ -654,7 +656,7 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 
 
 def tradeoff_curve(
-    suite: str | Suite, thresholds: Sequence[float], role: str = "supervisor", num_envs: int = 128
+    suite: str | Suite, thresholds: Sequence[float], role: ScoredRole = "supervisor", num_envs: int = 128
 ) -> list[tuple[float, float, float]]:
     """``(threshold, false_alarm_rate, mean_delay)`` of the fixed-threshold analytic FTC."""
     out = []
@@ -720,7 +722,7 @@ def run_benchmark(
     suites: Sequence[str] = ("standard",),
     out: str | Path | None = None,
     *,
-    role: str = "supervisor",
+    role: ScoredRole = "supervisor",
     num_envs: int = 128,
     plots: bool = True,
     tradeoff_thresholds: Sequence[float] | None = (0.05, 0.08, 0.12, 0.16, 0.2, 0.25, 0.3, 0.4),
@@ -780,9 +782,9 @@ def run_benchmark(
         try:
             (tmp / "episodes.csv").write_text(_csv_text([asdict(e) for e in episodes]))
             rows = []
-            for s in summaries:
-                row: dict[str, Any] = {"suite": s.suite, "policy": s.policy, "episodes": s.episodes}
-                for k, (v, lo, hi) in s.metrics.items():
+            for summary in summaries:
+                row: dict[str, Any] = {"suite": summary.suite, "policy": summary.policy, "episodes": summary.episodes}
+                for k, (v, lo, hi) in summary.metrics.items():
                     row[k], row[k + "_ci_low"], row[k + "_ci_high"] = v, lo, hi
                 rows.append(row)
             (tmp / "summary.csv").write_text(_csv_text(rows))

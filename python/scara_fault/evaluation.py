@@ -76,8 +76,8 @@ def run_episode(
         steps += 1
         t = info["time"]
         times.append(t)
-        if env.unwrapped.role != "controller":
-            role = env.unwrapped.role
+        role = getattr(env.unwrapped, "role", "supervisor")
+        if role != "controller":
             peaks.append(obs[obs_slice(role, "peak_residual")].copy())
             ratios.append(obs[obs_slice(role, "peak_ratio")].copy())
             fields = ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")

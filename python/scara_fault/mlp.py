@@ -3,6 +3,7 @@ supervisor ships as a few kilobytes of ``.npz`` and runs without torch."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +11,12 @@ import numpy as np
 
 __all__ = ["MLPPolicy", "export_sb3"]
 
-_ACT = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0)}
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+_ACT: dict[str, Callable[[np.ndarray], np.ndarray]] = {"tanh": np.tanh, "relu": _relu}
 
 
 class MLPPolicy:

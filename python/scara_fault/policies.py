@@ -17,8 +17,9 @@ from scara_fault.layout import obs_slice
 __all__ = ["AnalyticFTC", "NoFTC", "RandomPolicy"]
 
 
-def _field(role: str, name: str) -> slice | int:
-    return obs_slice(role, name)
+def _field(role: Any, name: str) -> Any:
+    """The index (a slice or an int) of field ``name`` in ``role``'s observation."""
+    return obs_slice(str(role), name)
 
 
 def _core_of(env: Any) -> Any:
@@ -64,8 +65,8 @@ class AnalyticFTC:
         *,
         threshold: Literal["adaptive", "fixed"] = "adaptive",
         fixed_threshold: float | np.ndarray | None = None,
-        role: Literal["supervisor", "controller"] | None = None,
-        action_scale: np.ndarray | None = None,
+        role: Literal["supervisor", "isolator", "controller"] | str | None = None,
+        action_scale: np.ndarray | tuple[float, float, float] | None = None,
     ) -> None:
         if threshold not in ("adaptive", "fixed"):
             raise ValueError(f"threshold = {threshold!r}: expected 'adaptive' or 'fixed'")
@@ -133,7 +134,9 @@ class AnalyticFTC:
 class NoFTC:
     """Never accommodate: action 0 (supervisor) or a zero correction (controller)."""
 
-    def __init__(self, env: Any = None, *, role: Literal["supervisor", "controller"] | None = None) -> None:
+    def __init__(
+        self, env: Any = None, *, role: Literal["supervisor", "isolator", "controller"] | str | None = None
+    ) -> None:
         self.role = role or _core_of(env).role
 
     def predict(
@@ -168,7 +171,7 @@ class RandomPolicy:
         *,
         seed: int | None = 0,
         engage_prob: float = 0.01,
-        role: Literal["supervisor", "controller"] | None = None,
+        role: Literal["supervisor", "isolator", "controller"] | str | None = None,
     ) -> None:
         if not 0.0 <= engage_prob <= 1.0:
             raise ValueError(f"engage_prob = {engage_prob} is out of range: must be in [0, 1]")

@@ -114,7 +114,7 @@ def make_report(out: str | Path) -> Path:
 
     # 2. False-alarm rate vs the most varied uncertainty parameter.
     spread = {k: float(np.ptp(cols[k])) / (abs(float(np.mean(cols[k]))) + 1e-12) for k in _UNCERTAINTY if k in cols}
-    unc = max(spread, key=spread.get) if spread else "mass_mismatch"
+    unc = max(spread, key=lambda k: spread[k]) if spread else "mass_mismatch"
     fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
     edges = _bins(cols[unc])
     lines += [
@@ -154,8 +154,8 @@ def make_report(out: str | Path) -> Path:
             ):
                 if p == pol and not h and (e,) in base and r > 0:
                     ratios.setdefault(k, []).append(base[(e,)] / r)
-            for k, v in sorted(ratios.items()):
-                lines.append(f"| {pol} | {k} | {len(v)} | {np.median(v):.2f} |")
+            for kind, v in sorted(ratios.items()):
+                lines.append(f"| {pol} | {kind} | {len(v)} | {np.median(v):.2f} |")
             allr = np.concatenate([np.asarray(v) for v in ratios.values()]) if ratios else np.array([])
             if allr.size:
                 ax.hist(np.log10(allr), bins=40, histtype="step", label=pol)

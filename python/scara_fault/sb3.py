@@ -34,7 +34,7 @@ class ScaraFaultSB3VecEnv(VecEnv):
 
     def reset(self) -> np.ndarray:
         seeds = [s for s in self._seeds if s is not None] if self._seeds else []
-        seed = int(self._seeds[0]) if seeds else None
+        seed = int(seeds[0]) if seeds else None
         options = self._options[0] if self._options and self._options[0] else None
         obs, _ = self.venv.reset(seed=seed, options=options)
         self._reset_seeds()
@@ -44,7 +44,7 @@ class ScaraFaultSB3VecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
 
-    def step_wait(self):
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         if self._actions is None:
             raise RuntimeError("step_wait called before step_async")
         obs, rew, term, trunc, info = self.venv.step(self._actions)

@@ -77,7 +77,7 @@ from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
-    import tomli as tomllib
+    import tomli as tomllib  # type: ignore[import-not-found, unused-ignore]
 
 __all__ = [
     "SpecError",
@@ -720,7 +720,7 @@ def _check_out(out: str | Path) -> Path:
 
 def _quarantine(out: Path, paths: list[Path]) -> list[str]:
     """Move damaged or foreign files to ``OUT/quarantine/`` (nothing is deleted)."""
-    moved = []
+    moved: list[str] = []
     if not paths:
         return moved
     q = out / "quarantine"

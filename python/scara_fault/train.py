@@ -60,10 +60,11 @@ def train(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    venv = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, **env_kwargs)
-    venv.seed(seed)
-    venv = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=True, clip_obs=10.0)
+    raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, **env_kwargs)
+    raw.seed(seed)
+    venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
+    model: Any
     if algo == "ppo":
         model = sb3.PPO(
             "MlpPolicy",
@@ -123,7 +124,8 @@ def _export_normalised(model: Any, venv: Any, path: Path, role: str) -> None:
     pol = MLPPolicy.load(path)
     mean = venv.obs_rms.mean.astype(np.float64)
     std = np.sqrt(venv.obs_rms.var.astype(np.float64) + venv.epsilon)
-    arrays = {f"w{i}": w for i, w in enumerate(pol.weights)} | {f"b{i}": b for i, b in enumerate(pol.biases)}
+    arrays: dict[str, Any] = {f"w{i}": w for i, w in enumerate(pol.weights)}
+    arrays |= {f"b{i}": b for i, b in enumerate(pol.biases)}
     arrays.update(
         layers=np.int64(len(pol.weights)),
         activation=np.str_(pol.activation),
