@@ -666,57 +666,6 @@ def tradeoff_curve(
     return out
 
 
-def _plots(tmp: Path, summaries: list[Summary], episodes: list[EpisodeMetrics], curve: list | None) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    suites = sorted({s.suite for s in summaries})
-    fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
-    for ax, suite in zip(axes[0], suites, strict=True):
-        ss = [s for s in summaries if s.suite == suite]
-        v = np.array([s.metrics["score"] for s in ss])
-        ax.bar(range(len(ss)), v[:, 0], yerr=[v[:, 0] - v[:, 1], v[:, 2] - v[:, 0]], capsize=4, color="tab:blue")
-        ax.set_xticks(range(len(ss)), [s.policy for s in ss], rotation=30, ha="right", fontsize=8)
-        ax.set_ylim(0, 100)
-        ax.set_title(f"{suite}: composite score (95 % CI)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(tmp / "scores.png", dpi=110)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
-    for ax, suite in zip(axes[0], suites, strict=True):
-        for pol in sorted({e.policy for e in episodes if e.suite == suite}):
-            d = [e.delay for e in episodes if e.suite == suite and e.policy == pol and e.outcome == "detected"]
-            if d:
-                ax.hist(np.asarray(d) * 1000, bins=np.linspace(0, 1000, 41), histtype="step", label=pol)
-        ax.set_xlabel("detection delay (ms)")
-        ax.set_title(f"{suite}: detection delays", fontsize=9)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(tmp / "delays.png", dpi=110)
-    plt.close(fig)
-
-    if curve:
-        fig, ax = plt.subplots(figsize=(5, 3.8))
-        c = np.array(curve)
-        ax.plot(c[:, 1], c[:, 2], "o-", color="grey", label="analytic FTC, fixed thresholds")
-        for thr, fa, dl in curve[:: max(1, len(curve) // 5)]:
-            ax.annotate(f"{thr:g}", (fa, dl), fontsize=6)
-        first = suites[0]
-        for s in summaries:
-            if s.suite == first:
-                ax.plot(s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0], "*", ms=10, label=s.policy)
-        ax.set_xlabel("false-alarm rate")
-        ax.set_ylabel("mean detection delay (s)")
-        ax.set_title(f"{first}: false alarms vs delay", fontsize=9)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(tmp / "tradeoff.png", dpi=110)
-        plt.close(fig)
-
-
 def run_benchmark(
     policies: Sequence[Any] = BASELINES,
     suites: Sequence[str] = ("standard",),
@@ -793,7 +742,9 @@ def run_benchmark(
                 os.replace(f, out / f.name)
             if plots:
                 curve = tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs) if tradeoff_thresholds else None
-                _plots(tmp, summaries, episodes, curve)
+                from scara_fault.plots import benchmark_plots
+
+                benchmark_plots(tmp, summaries, episodes, curve)
                 for f in tmp.iterdir():
                     os.replace(f, out / f.name)
         finally:

@@ -33,14 +33,53 @@ def _bins(x: np.ndarray, n: int = 6) -> np.ndarray:
     return np.linspace(x.min(), x.max(), n + 1)
 
 
+def _in_bin(x: np.ndarray, lo: float, hi: float, edges: np.ndarray) -> np.ndarray:
+    return (x >= lo) & ((x < hi) | (hi == edges[-1]) & (x <= hi))
+
+
 def _rate_by_bin(x: np.ndarray, hit: np.ndarray, edges: np.ndarray) -> list[tuple[float, float, int]]:
     out = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        m = (x >= lo) & ((x < hi) | (hi == edges[-1]) & (x <= hi))
+        m = _in_bin(x, lo, hi, edges)
         geometric = edges[0] > 0 and np.allclose(edges[1:] / edges[:-1], edges[1] / edges[0])
         centre = float(np.sqrt(lo * hi)) if geometric and len(edges) > 2 else 0.5 * (lo + hi)
         out.append((centre, float(hit[m].mean()) if m.any() else float("nan"), int(m.sum())))
     return out
+
+
+def wilson(hits: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (95 % by default); ``(nan, nan)`` for n = 0."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = hits / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def _log_ticks(ax: Any, edges: np.ndarray) -> None:
+    """A log axis labelled at the bin centres (log-spread data, geometric bins)."""
+    ax.set_xscale("log")
+    centres = np.sqrt(edges[:-1] * edges[1:])
+    ax.set_xticks(centres, [f"{c:.2g}" for c in centres])
+    ax.minorticks_off()
+
+
+def _geometric(edges: np.ndarray) -> bool:
+    return bool(edges[0] > 0 and len(edges) > 2 and np.allclose(edges[1:] / edges[:-1], edges[1] / edges[0]))
+
+
+def _rate_plot(ax: Any, rates: list[tuple[float, float, int]], hits: list[int], label: str, offset: float) -> None:
+    """Rates with Wilson 95 % intervals; bins with fewer than 10 episodes hollow."""
+    xs = np.array([r[0] for r in rates]) * offset
+    ys = np.array([r[1] for r in rates])
+    ci = np.array([wilson(h, r[2]) for h, r in zip(hits, rates, strict=True)])
+    err = np.abs(np.vstack([ys - ci[:, 0], ci[:, 1] - ys]))
+    line = ax.errorbar(xs, ys, yerr=err, fmt="-", capsize=2, lw=1.2, label=label)
+    color = line[0].get_color()
+    small = np.array([r[2] < 10 for r in rates])
+    ax.plot(xs[~small], ys[~small], "o", color=color, ms=4)
+    ax.plot(xs[small], ys[small], "o", mfc="white", color=color, ms=4)
 
 
 def make_report(out: str | Path) -> Path:
@@ -84,32 +123,49 @@ def make_report(out: str | Path) -> Path:
     # 1. Detection probability and delay vs magnitude, per kind and policy.
     faulty = ~cols["healthy"]
     kinds = sorted(set(cols["fault_kind"][faulty]))
-    fig, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
     lines += [
         "## Detection vs fault magnitude",
         "",
-        "| policy | kind | magnitude scale | episodes | detection probability | mean delay (s) |",
+        "| policy | kind | magnitude scale | episodes | detection probability [95 % Wilson] | mean delay (s) |",
         "|---|---|---|---|---|---|",
     ]
     edges = _bins(cols["magnitude_scale"][faulty])
-    for pol in policies:
-        for kind in kinds:
+    drawn = [p for p in policies if np.any((cols["policy"] == p) & faulty & (cols["outcome"] == "detected"))]
+    fig, axes = plt.subplots(2, len(drawn) or 1, figsize=(6.2 * max(1, len(drawn)), 6.6), sharex=True, squeeze=False)
+    for col, pol in enumerate(drawn or policies[:1]):
+        for i, kind in enumerate(kinds):
             m = faulty & (cols["policy"] == pol) & (cols["fault_kind"] == kind)
             x = cols["magnitude_scale"][m]
             det = cols["outcome"][m] == "detected"
             rates = _rate_by_bin(x, det, edges)
+            hits = [int(np.sum(det & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
             delays = _rate_by_bin(x[det], cols["delay"][m][det], edges) if det.any() else []
-            for (c, r, k), d in zip(rates, delays or [(0, float("nan"), 0)] * len(rates), strict=True):
-                lines.append(f"| {pol} | {kind} | {c:.2f} | {k} | {r:.3f} | {d[1]:.3f} |")
-            axes[0].plot([r[0] for r in rates], [r[1] for r in rates], "o-", label=f"{pol} / {kind}")
+            for (c, r, k), h, d in zip(rates, hits, delays or [(0, float("nan"), 0)] * len(rates), strict=True):
+                lo, hi = wilson(h, k)
+                lines.append(f"| {pol} | {kind} | {c:.2f} | {k} | {r:.3f} [{lo:.2f}, {hi:.2f}] | {d[1]:.3f} |")
+            if pol not in drawn:
+                continue
+            offset = 1.0 + 0.012 * (i - len(kinds) / 2)  # side by side, not on top of each other
+            _rate_plot(axes[0][col], rates, hits, kind, offset)
             if delays:
-                axes[1].plot([d[0] for d in delays], [d[1] for d in delays], "o-", label=f"{pol} / {kind}")
-    axes[0].set_ylabel("detection probability")
-    axes[1].set_ylabel("mean detection delay (s)")
-    axes[1].set_xlabel("fault magnitude (x the kind's mid-range)")
-    axes[0].legend(fontsize=6)
+                ok = [d for d in delays if d[2] >= 3]
+                axes[1][col].plot([d[0] * offset for d in ok], [d[1] for d in ok], "o-", ms=4, label=kind)
+        axes[0][col].set_title(f"{pol}", fontsize=9)
+        axes[0][col].set_ylim(-0.02, 1.02)
+        axes[1][col].set_xlabel("fault magnitude (x the kind's mid-range)")
+        if _geometric(edges):
+            _log_ticks(axes[1][col], edges)
+        for ax in (axes[0][col], axes[1][col]):
+            ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("detection probability\n(95 % Wilson; hollow: < 10 episodes)")
+    axes[1][0].set_ylabel("mean detection delay (s)\n(bins with >= 3 detections)")
+    never = [p for p in policies if p not in drawn]
+    title = f"never detects, not drawn: {', '.join(never)}" if never else None
+    axes[0][-1].legend(
+        fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, title=title, title_fontsize=7
+    )
     fig.tight_layout()
-    fig.savefig(out / "detection_vs_magnitude.png", dpi=110)
+    fig.savefig(out / "detection_vs_magnitude.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
 
     # 2. False-alarm rate vs the most varied uncertainty parameter.
@@ -124,17 +180,26 @@ def make_report(out: str | Path) -> Path:
         f"| policy | {unc} | healthy episodes | false-alarm rate |",
         "|---|---|---|---|",
     ]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for pol in policies:
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    for i, pol in enumerate(policies):
         m = (cols["policy"] == pol) & cols["healthy"]
-        rates = _rate_by_bin(cols[unc][m], fa[m], edges)
-        lines += [f"| {pol} | {c:.4g} | {k} | {r:.3f} |" for c, r, k in rates]
-        ax.plot([r[0] for r in rates], [r[1] for r in rates], "o-", label=pol)
-    ax.set_xlabel(unc)
-    ax.set_ylabel("false-alarm rate (healthy episodes)")
-    ax.legend(fontsize=7)
+        x = cols[unc][m]
+        rates = _rate_by_bin(x, fa[m], edges)
+        hits = [int(np.sum(fa[m] & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+        lines += [
+            f"| {pol} | {c:.4g} | {k} | {r:.3f} [{wilson(h, k)[0]:.3f}, {wilson(h, k)[1]:.3f}] |"
+            for (c, r, k), h in zip(rates, hits, strict=True)
+        ]
+        _rate_plot(ax, rates, hits, f"{pol} ({int(m.sum())} healthy)", 1.0 + 0.015 * (i - len(policies) / 2))
+    if _geometric(edges):
+        _log_ticks(ax, edges)
+    ax.set_xlabel(f"{unc} (bins of the sampled values)")
+    ax.set_ylabel("false-alarm rate, healthy episodes\n(95 % Wilson; hollow: < 10 episodes)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     fig.tight_layout()
-    fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=110)
+    fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
 
     # 3. RMSE improvement of accommodation, paired with noftc on the same episodes.
@@ -144,7 +209,7 @@ def make_report(out: str | Path) -> Path:
             (e,): r for e, r, p in zip(cols["episode"], _faulty_rmse(cols), cols["policy"], strict=True) if p == "noftc"
         }
         lines += ["| policy | kind | episodes | median RMSE(noftc) / RMSE(policy) |", "|---|---|---|---|"]
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(6.4, 4))
         for pol in policies:
             if pol == "noftc":
                 continue
@@ -158,11 +223,14 @@ def make_report(out: str | Path) -> Path:
                 lines.append(f"| {pol} | {kind} | {len(v)} | {np.median(v):.2f} |")
             allr = np.concatenate([np.asarray(v) for v in ratios.values()]) if ratios else np.array([])
             if allr.size:
-                ax.hist(np.log10(allr), bins=40, histtype="step", label=pol)
-        ax.set_xlabel("log10 RMSE(noftc) / RMSE(policy)")
-        ax.legend(fontsize=7)
+                ax.hist(np.log10(allr), bins=40, histtype="step", label=f"{pol} ({allr.size} faulty episodes)")
+        ax.axvline(0.0, color="black", lw=0.8, ls=":")
+        ax.set_xlabel("log10 RMSE(noftc) / RMSE(policy), faulty joint (> 0: accommodation helps)")
+        ax.set_ylabel("faulty episodes")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right", frameon=False)
         fig.tight_layout()
-        fig.savefig(out / "rmse_improvement.png", dpi=110)
+        fig.savefig(out / "rmse_improvement.png", dpi=120)
         plt.close(fig)
     else:
         lines.append("(needs `noftc` and another policy in the study)")
