@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 OUT    ?= out
 
-.PHONY: setup setup-train setup-ray build demo bench bench-kernel test test-rust test-python lint fmt clean
+.PHONY: setup setup-train setup-ray build demo bench bench-kernel test test-rust test-python lint fmt clean docs wheel-check
 
 RUST_SRC := $(shell find src -name '*.rs') Cargo.toml Cargo.lock
 
@@ -49,6 +49,14 @@ bench: setup $(VENV)/.bench-installed
 
 $(VENV)/.bench-installed: requirements-bench.txt
 	$(PIP) install --quiet -r requirements-bench.txt
+	touch $@
+
+## The documentation site (mkdocs-material + mkdocstrings) into site/; warnings are errors.
+docs: setup $(VENV)/.docs-installed
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+$(VENV)/.docs-installed: requirements-docs.txt
+	$(PIP) install --quiet -r requirements-docs.txt
 	touch $@
 
 ## Criterion benchmarks of the kernel step alone (no Python).

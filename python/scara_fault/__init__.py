@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import gymnasium
 
-from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, PRESETS, ScaraArm, __version__
+from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, ISOLATED_CATEGORIES, PRESETS, ScaraArm, __version__
 from scara_fault.env import ScaraFaultEnv
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.scenarios import PAPER_SCENARIOS
@@ -26,6 +26,7 @@ __all__ = [
     "ENV_IDS",
     "FAULT_KINDS",
     "FAULT_PROFILES",
+    "ISOLATED_CATEGORIES",
     "PAPER_SCENARIOS",
     "PRESETS",
     "AnalyticFTC",

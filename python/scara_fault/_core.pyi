@@ -14,6 +14,7 @@ __all__ = [
     "FAULT_KINDS",
     "FAULT_MAGNITUDES",
     "FAULT_PROFILES",
+    "ISOLATED_CATEGORIES",
     "ISOLATOR_OBS",
     "MAX_ENVS",
     "MAX_FAULTS",
@@ -44,6 +45,7 @@ TRUTH_COLUMNS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
 CONFIG_KEYS: list[str]
+ISOLATED_CATEGORIES: list[str]
 FAULT_CLASSES: dict[str, str]
 MAX_OBS: int
 #: Per role: ``(name, start, stop, unit, description)`` of every observation field.

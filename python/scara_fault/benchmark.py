@@ -43,7 +43,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from scara_fault._core import FAULT_CLASSES
+from scara_fault._core import FAULT_CLASSES, ISOLATED_CATEGORIES
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.suites import Suite, get_suite
 from scara_fault.vector import ScaraFaultVectorEnv
@@ -477,7 +477,7 @@ def rollout_batch(
     return out
 
 
-_CATEGORY = (None, "actuator", "component", "sensor")
+_CATEGORY = (None, *ISOLATED_CATEGORIES[1:])  # code 0 is "undecided"
 
 
 def _missing_as_nan(t: Any) -> float:

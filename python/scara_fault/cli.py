@@ -109,7 +109,8 @@ def _folder(text: str) -> str:
     return text
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The ``scara-fault`` argument parser (the docs' CLI reference is generated from it)."""
     from scara_fault import __version__
 
     parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
@@ -167,6 +168,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("dir")
     r.set_defaults(func=_report)
 
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))

@@ -72,8 +72,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     ``role="isolator"``: ``MultiBinary(3)``: the joint(s) to accommodate now. The
     named set replaces the previous one each step (it may shrink as the diagnosis
-    narrows); the first non-empty set is the engagement (alarm) time. Accepts integer
-    0/1 arrays (``bool``, ``int8``, ``int64``...).
+    narrows); the first non-empty set is the engagement (alarm) time. Accepts exactly
+    what ``MultiBinary(3).contains`` accepts: any numeric array of 0/1, floats included
+    (SB3, RLlib and PufferLib send those). The supervisor likewise accepts exactly what
+    ``Discrete(2).contains`` accepts.
 
     ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
     the nominal controller's output, scaled by ``action_scale`` (default
@@ -123,7 +125,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     - Truncation: ``max_episode_steps`` (500 steps = 5 s by default, via
       ``gymnasium.make``).
     - Termination: the simulation diverged (non-finite state or a joint speed above
-      ``max_speed``); ``info["termination_reason"] == "diverged"``. The observation is
+      ``max_speed``); ``info["diverged"]`` is True. The observation is
       then the last finite one, never NaN.
 
     ## Arguments
@@ -157,19 +159,25 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     uncertainty and reference are still drawn from the seed.
 
     ## Info
+    NumPy scalars and fixed-shape arrays only (vector wrappers, TorchRL and tree
+    utilities stack them), the same keys and values as the vector env's info with
+    ``ground_truth=True``. The time of an event that has not happened is ``+inf``
+    (``fault_onset`` of a healthy episode, ``alarm_time`` before any alarm, ...).
+    The one variable-length entry is ``faults``, the list of the episode's fault dicts.
+
     ``reward_*`` terms, ``time``, ground truth (``healthy``, ``faults``,
     ``fault_onset``, ``fault_active``, ``fault_joints``, ``true_fault_torque``),
     detection (``alarm_time``: the first crossing of any residual, ``alarm_joints``,
-    ``alarm_time_adaptive``, ``alarm_time_torque``, ``alarm_time_kinematic``,
+    ``alarm_time_velocity``, ``alarm_time_torque``, ``alarm_time_kinematic``,
     ``alarm_time_fixed``, ``detection_delay``), isolation (``isolated_joint``: 0-2 or
-    -1 while undecided, ``isolated_category``: ``"actuator"``, ``"component"``,
-    ``"sensor"`` or ``"undecided"``, ``isolation_time``: None while undecided,
+    -1 while undecided, ``isolated_category``: 0 undecided, 1 actuator, 2 component,
+    3 sensor (``scara_fault.ISOLATED_CATEGORIES``), ``isolation_time``,
     ``excluded_joints``), the residuals (``kinematic_residual``,
     ``kinematic_threshold``, ``torque_residual``, ``torque_threshold``), accommodation (``engaged``,
     ``engage_time``, ``false_alarm``, ``adapt_time``, ``h_estimate``,
     ``estimated_fault_torque``), the true ``q``, ``qd``, ``q_ref``, ``qd_ref``,
     ``position_error``, ``velocity_error``, ``residual``, ``threshold``, ``torque``,
-    ``nominal_torque`` and ``termination_reason``.
+    ``nominal_torque``, ``tracking_sq`` and ``diverged``.
 
     ## Version History
     - v0: initial release. Observation layout and detection semantics changed with

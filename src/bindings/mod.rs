@@ -49,6 +49,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("MAX_ENVS", crate::MAX_ENVS)?;
     m.add("CONFIG_KEYS", env::CONFIG_KEYS.to_vec())?;
+    // Index = `Decision::category_code` (info["isolated_category"]).
+    m.add("ISOLATED_CATEGORIES", vec!["undecided", "actuator", "component", "sensor"])?;
     m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
     m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
     m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;

@@ -1,0 +1,39 @@
+"""mkdocs hooks: the command-line reference is generated from the argparse parser, so
+that it cannot drift from the code (the one home of every option is ``cli.py``)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+from pathlib import Path
+from typing import Any
+
+MARKER = "<!-- cli-reference -->"
+
+
+def _help(parser: argparse.ArgumentParser) -> str:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        parser.print_help()
+    return buf.getvalue()
+
+
+def _cli_reference() -> str:
+    from scara_fault.cli import build_parser
+
+    parser = build_parser()
+    parts = ["```text", _help(parser).rstrip(), "```"]
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, p in sub.choices.items():
+        parts += ["", f"## `scara-fault {name}`", "", "```text", _help(p).rstrip(), "```"]
+    return "\n".join(parts)
+
+
+def on_page_markdown(markdown: str, page: Any, **kwargs: Any) -> str:
+    if MARKER in markdown:
+        markdown = markdown.replace(MARKER, _cli_reference())
+    if "<!-- readme -->" in markdown:  # the home page is the README (its links are relative to the repo root)
+        readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+        markdown = markdown.replace("<!-- readme -->", readme.replace("](docs/", "]("))
+    return markdown

@@ -1,0 +1,46 @@
+site_name: scara-fault
+site_description: A fault-tolerant-control RL environment on a Rust kernel
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+nav:
+  - Home: index.md
+  - The environment: env.md
+  - Theory: theory.md
+  - Benchmark protocol: benchmark.md
+  - Fault studies: studies.md
+  - Security: security.md
+  - Reference:
+      - Python API: reference/python.md
+      - Command line: reference/cli.md
+hooks:
+  - docs/hooks.py
+markdown_extensions:
+  - tables
+  - admonition
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [python]
+          options:
+            docstring_style: null
+            show_source: false
+            show_root_heading: true
+            show_signature_annotations: true
+            separate_signature: true
+            members_order: source
+            filters: ["!^_"]
+exclude_docs: |
+  hooks.py
