@@ -59,6 +59,10 @@ $(VENV)/.docs-installed: requirements-docs.txt
 	$(PIP) install --quiet -r requirements-docs.txt
 	touch $@
 
+## Build the wheel and drive it from a clean venv with third-party clients (SB3, TorchRL, moviepy).
+wheel-check: setup
+	bash scripts/wheel_check.sh
+
 ## Criterion benchmarks of the kernel step alone (no Python).
 bench-kernel:
 	cargo bench --bench kernel
@@ -77,8 +81,8 @@ lint: setup
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings
 	cargo clippy --quiet --features python -- -D warnings
-	$(VENV)/bin/ruff check python tests examples benchmarks
-	$(VENV)/bin/ruff format --check python tests examples benchmarks
+	$(VENV)/bin/ruff check python tests examples benchmarks scripts docs
+	$(VENV)/bin/ruff format --check python tests examples benchmarks scripts docs
 	$(VENV)/bin/python -m mypy -p scara_fault
 	$(VENV)/bin/python -m mypy.stubtest scara_fault._core
 

@@ -76,3 +76,36 @@ def test_arm_rejects_bad_arrays():
         arm.mass_matrix(b"abc")
     with pytest.raises(TypeError):
         ScaraArm(1.0)  # keywords only
+
+
+def test_every_registered_id_bakes_in_its_kwargs():
+    import gymnasium as gym
+
+    from scara_fault import ENV_IDS
+    from scara_fault.suites import get_suite
+
+    assert set(ENV_IDS) == {k for k in gym.registry if k.startswith("ScaraFault")}
+    for env_id, kwargs in ENV_IDS.items():
+        env = gym.make(env_id).unwrapped
+        assert env.role == kwargs.get("role", "supervisor") and env.preset == kwargs.get("preset", "randomized")
+        vec = gym.make_vec(env_id, num_envs=2)
+        assert vec.single_observation_space == env.observation_space, env_id
+        vec.close()
+    assert ENV_IDS["ScaraFaultHard-v0"] == get_suite("hard").env_kwargs  # one home: the suite's env
+    assert gym.make("ScaraFaultIsolator-v0", role="supervisor").unwrapped.role == "supervisor"  # kwargs override
+
+
+def test_cli_version_and_packaged_examples(tmp_path, capsys):
+    import scara_fault
+    from scara_fault.cli import main
+    from scara_fault.study import load_spec, packaged_specs
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and scara_fault.__version__ in capsys.readouterr().out
+    assert {"small", "mass_mismatch"} <= set(packaged_specs())
+    assert main(["examples", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "studies" / "small.toml").read_text() == packaged_specs()["small"].read_text()
+    assert load_spec("small").study["episodes"] == 400  # a packaged spec by name
+    with pytest.raises(FileNotFoundError, match="nor is it a packaged example"):
+        load_spec("no-such-spec")

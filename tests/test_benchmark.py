@@ -123,3 +123,16 @@ def test_cli(tmp_path):
         [sys.executable, "-m", "scara_fault.cli", "benchmark", "--suite", "bogus"], capture_output=True
     )
     assert out.returncode == 2 and b"invalid choice" in out.stderr
+
+
+def test_tables_are_written_before_the_plots(tmp_path, monkeypatch):
+    import scara_fault.plots
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a plot failed")
+
+    monkeypatch.setattr(scara_fault.plots, "benchmark_plots", broken)
+    with pytest.raises(RuntimeError, match="a plot failed"):
+        run_benchmark(["noftc"], ["paper"], out=tmp_path, tradeoff_thresholds=None)
+    for name in ("summary.md", "summary.csv", "episodes.csv"):
+        assert (tmp_path / name).is_file(), name

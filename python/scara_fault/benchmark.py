@@ -682,8 +682,8 @@ def run_benchmark(
     ``summary.csv``, ``summary.md`` and the plots. Files appear only once everything
     has run: an interrupted run leaves no partial results in ``out``; the tables are
     written before the plots, so a failing plot cannot lose them. Everything that
-    can be checked before the run is (policy labels, the output folder, matplotlib
-    when plots are asked for)."""
+    can be checked before the run is (policy labels, the output folder); without
+    matplotlib a warning says so before the run and only the tables are written."""
     for s in suites:
         get_suite(s)
     check_count("num_envs", num_envs)
@@ -696,10 +696,15 @@ def run_benchmark(
         if plots:
             try:
                 import matplotlib  # noqa: F401
-            except ImportError:
-                raise ImportError(
-                    "plots need matplotlib: pip install 'scara-fault[plot]', or pass --no-plots (plots=False)"
-                ) from None
+            except ImportError:  # said before the run; the tables are written all the same
+                import warnings
+
+                warnings.warn(
+                    "matplotlib is not installed: writing the tables only (pip install 'scara-fault[plot]' "
+                    "for the plots, or pass --no-plots to silence this)",
+                    stacklevel=2,
+                )
+                plots = False
     total = sum(len(get_suite(s).episodes) for s in suites) * len(policies)
     bar = None
     if progress:

@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import warnings
+
+    warnings.formatwarning = lambda message, *args, **kwargs: f"scara-fault: warning: {message}\n"
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

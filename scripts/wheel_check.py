@@ -1,0 +1,164 @@
+"""What a user gets from a plain ``pip install`` of the wheel, checked with clients nobody
+here wrote. Run by ``scripts/wheel_check.sh`` in a clean venv, from a folder outside the
+repository (so nothing of the checkout is importable).
+
+Stage ``core`` (the wheel and its own dependencies only, no matplotlib): every Python
+snippet of the README as written and its runnable shell commands; ``gym.make`` of
+every registered id; Gymnasium's ``check_env`` for every role; ``make_vec`` with
+Gymnasium's vector wrappers; ``scara-fault benchmark`` writing its tables without
+matplotlib.
+
+Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy``): SB3's
+``check_env`` for every role; a few thousand steps of SB3 PPO on the supervisor and the
+isolator and SAC on the controller; TorchRL ``GymEnv(id)`` with ``check_env_specs`` for
+every role; ``RecordVideo`` writing a file.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROLES = ("supervisor", "isolator", "controller")
+# README shell lines that need something a plain install does not have, or take long.
+SKIP = {
+    "train ": "2M timesteps (training is checked in the clients stage with a few thousand)",
+    "SPEC": "a placeholder",
+    "runs/ppo": "needs a trained model",
+    "my_pkg": "a placeholder module",
+    "mass_mismatch": "100000 episodes (the small study is run instead)",
+    "--suite hard --out": "the same command as the standard one, for two suites",
+}
+
+
+def step(name: str) -> None:
+    print(f"[wheel-check] {name}", flush=True)
+
+
+def readme_blocks(readme: Path, lang: str) -> list[str]:
+    return re.findall(rf"^```{lang}\n(.*?)^```", readme.read_text(), flags=re.S | re.M)
+
+
+def core(readme: Path) -> None:
+    import gymnasium as gym
+    import numpy as np
+    from gymnasium.utils.env_checker import check_env
+
+    import scara_fault
+
+    assert "site-packages" in scara_fault.__file__, f"not the installed wheel: {scara_fault.__file__}"
+    for i, block in enumerate(readme_blocks(readme, "python")):
+        step(f"README python snippet {i + 1}")
+        exec(compile(block, f"README.md python block {i + 1}", "exec"), {"__name__": "__readme__"})
+    for block in readme_blocks(readme, "sh"):
+        for line in block.splitlines():
+            cmd = line.split("#")[0].strip()
+            if not cmd.startswith("scara-fault "):
+                continue
+            why = next((w for k, w in SKIP.items() if k in cmd), None)
+            if why:
+                step(f"README command skipped ({why}): {cmd}")
+                continue
+            step(f"README command: {cmd}")
+            t0 = time.perf_counter()
+            subprocess.run(shlex.split(cmd), check=True)
+            print(f"    ok in {time.perf_counter() - t0:.1f} s")
+    step("scara-fault --version / examples")
+    subprocess.run(["scara-fault", "--version"], check=True)
+    subprocess.run(["scara-fault", "examples", "--out", "ex"], check=True)
+    assert Path("ex/studies/small.toml").is_file()
+    step("benchmark without matplotlib writes its tables")
+    try:
+        import matplotlib  # noqa: F401
+
+        raise AssertionError("matplotlib must not be installed in the core stage")
+    except ImportError:
+        pass
+    res = subprocess.run(
+        ["scara-fault", "benchmark", "--suite", "paper", "--out", "nomatplotlib", "--quiet"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "matplotlib is not installed" in res.stderr, res.stderr
+    for f in ("summary.md", "summary.csv", "episodes.csv"):
+        assert Path("nomatplotlib", f).is_file(), f
+    step("gym.make of every registered id; Gymnasium check_env for every role")
+    for env_id in scara_fault.ENV_IDS:
+        env = gym.make(env_id)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        check_env(env.unwrapped, skip_render_check=True)
+        env.close()
+    step("make_vec + Gymnasium vector wrappers")
+    from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
+
+    for env_id in scara_fault.ENV_IDS:
+        venv = RecordEpisodeStatistics(NormalizeObservation(gym.make_vec(env_id, num_envs=8)))
+        obs, _ = venv.reset(seed=1)
+        ended = 0
+        for _ in range(600):
+            obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
+            assert np.all(np.isfinite(obs)), env_id
+            ended += int(np.sum(info["_episode"])) if "episode" in info else 0
+        assert ended >= 8, (env_id, ended)  # every sub-env finished an episode, with statistics
+        venv.close()
+
+
+def clients() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    import scara_fault
+
+    step("SB3 check_env for every role")
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    for role in ROLES:
+        sb3_check(gym.make("ScaraFault-v0", role=role).unwrapped)
+    step("SB3 PPO (supervisor, isolator) and SAC (controller), a few thousand steps each")
+    for env_id, algo in (("ScaraFault-v0", PPO), ("ScaraFaultIsolator-v0", PPO), ("ScaraFaultController-v0", SAC)):
+        env = gym.make(env_id, max_episode_steps=200)
+        kwargs = {"n_steps": 512, "batch_size": 128} if algo is PPO else {"learning_starts": 200}
+        model = algo("MlpPolicy", env, seed=0, device="cpu", verbose=0, **kwargs)
+        model.learn(2048 if algo is PPO else 1000)
+        obs, _ = env.reset(seed=0)
+        action, _ = model.predict(obs, deterministic=True)
+        env.step(action)
+        print(f"    {env_id}: {algo.__name__} ok")
+    step("TorchRL GymEnv(id) + check_env_specs for every role")
+    from torchrl.envs import GymEnv
+    from torchrl.envs.utils import check_env_specs
+
+    for env_id in ("ScaraFault-v0", "ScaraFaultIsolator-v0", "ScaraFaultController-v0"):
+        env = GymEnv(env_id)
+        check_env_specs(env, seed=0)
+        td = env.rollout(20)
+        assert td.shape[-1] == 20, td.shape
+        print(f"    {env_id}: ok")
+    step("RecordVideo writes a file")
+    from gymnasium.wrappers import RecordVideo
+
+    with tempfile.TemporaryDirectory() as d:
+        env = RecordVideo(gym.make("ScaraFault-v0", render_mode="rgb_array", max_episode_steps=50), d)
+        env.reset(seed=0)
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step(0)
+            done = term or trunc
+        env.close()
+        videos = list(Path(d).glob("*.mp4"))
+        assert videos and videos[0].stat().st_size > 1000, videos
+    assert np.isfinite(scara_fault.ScaraFaultEnv().reset(seed=0)[0]).all()
+
+
+if __name__ == "__main__":
+    stage, readme = sys.argv[1], Path(sys.argv[2])
+    {"core": lambda: core(readme), "clients": clients}[stage]()
+    step(f"stage {stage}: all checks passed")

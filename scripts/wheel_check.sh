@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Build the wheel, install it into a clean venv (no checkout on the path) and run
+# scripts/wheel_check.py: first with the wheel alone, then with SB3, TorchRL and moviepy.
+set -euo pipefail
+repo="$(cd "$(dirname "$0")/.." && pwd)"
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+"$repo/.venv/bin/maturin" build --release --quiet --out "$work/dist" --manifest-path "$repo/Cargo.toml"
+python3 -m venv "$work/venv"
+pip="$work/venv/bin/pip"
+$pip install --quiet --upgrade pip
+$pip install --quiet "$work"/dist/*.whl
+cd "$work"
+PATH="$work/venv/bin:$PATH" "$work/venv/bin/python" "$repo/scripts/wheel_check.py" core "$repo/README.md"
+# The clients, pinned to the versions the project is tested with.
+$pip install --quiet -r "$repo/requirements-train.txt" -r "$repo/requirements-clients.txt"
+PATH="$work/venv/bin:$PATH" MPLBACKEND=Agg "$work/venv/bin/python" "$repo/scripts/wheel_check.py" clients "$repo/README.md"
