@@ -76,7 +76,7 @@ test-rust:
 test-python:
 	$(PY) -m pytest -q
 
-## cargo fmt --check, clippy -D warnings (kernel and bindings), ruff.
+## cargo fmt --check, clippy -D warnings (kernel and bindings), ruff, mypy and stubtest.
 lint: setup
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings

@@ -132,8 +132,9 @@ def clients() -> None:
         action, _ = model.predict(obs, deterministic=True)
         env.step(action)
         print(f"    {env_id}: {algo.__name__} ok")
-    step("TorchRL GymEnv(id) + check_env_specs for every role")
+    step("TorchRL GymEnv(id) + check_env_specs for every role, also reading the info")
     from torchrl.envs import GymEnv
+    from torchrl.envs.libs.gym import default_info_dict_reader
     from torchrl.envs.utils import check_env_specs
 
     for env_id in ("ScaraFault-v0", "ScaraFaultIsolator-v0", "ScaraFaultController-v0"):
@@ -141,7 +142,15 @@ def clients() -> None:
         check_env_specs(env, seed=0)
         td = env.rollout(20)
         assert td.shape[-1] == 20, td.shape
-        print(f"    {env_id}: ok")
+        # Every info entry, through TorchRL's own lazy reader (it infers the specs).
+        with_info = GymEnv(env_id)
+        with_info.set_info_dict_reader(default_info_dict_reader())
+        check_env_specs(with_info, seed=0)
+        td = with_info.rollout(20)
+        assert td["next", "alarm_time"].shape[0] == 20 and td["next", "engaged_joints"].shape == (20, 3)
+        assert td["next", "faults"].shape == (20, 4, 5)
+        n = len(gym.make(env_id).reset(seed=0)[1])
+        print(f"    {env_id}: ok (all {n} info keys read by TorchRL)")
     step("RecordVideo writes a file")
     from gymnasium.wrappers import RecordVideo
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv
+from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv, decode_faults
 from scara_fault._core import CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS
 from scara_fault.layout import obs_fields, obs_names
 
@@ -113,10 +113,10 @@ def test_copy_mid_episode_continues_bit_identically(role, how):
 def test_options_force_faults_and_healthy():
     env = make(preset="randomized")
     _, info = env.reset(seed=1, options={"faults": PAPER_SCENARIOS["combined"]})
-    assert [f["kind"] for f in info["faults"]] == ["actuator_gain", "viscous", "coulomb"]
+    assert [f["kind"] for f in decode_faults(info["faults"])] == ["actuator_gain", "viscous", "coulomb"]
     assert info["fault_onset"] == 1.0
     _, info = env.reset(seed=1, options={"healthy": True})
-    assert info["healthy"] and info["faults"] == []
+    assert info["healthy"] and decode_faults(info["faults"]) == []
     _, info = env.reset(seed=1, options={"faults": []})
     assert info["healthy"]
     for seed in range(5):
@@ -124,7 +124,7 @@ def test_options_force_faults_and_healthy():
         assert not info["healthy"]
     fault = {"kind": "sensor_drift", "joint": 2, "magnitude": 0.05, "onset": 0.2, "profile": "incipient", "kappa": 3}
     _, info = env.reset(seed=2, options={"faults": [fault]})
-    assert info["faults"][0]["profile"] == "incipient"
+    assert decode_faults(info["faults"])[0]["profile"] == "incipient"
 
 
 def test_false_alarm_is_charged_once_and_delay_accrues():
@@ -343,14 +343,11 @@ def test_absurd_plants_never_give_a_nan_observation(kwargs):
 
 def test_info_holds_numpy_values_that_stack(role):
     # NumPy scalars and fixed-shape arrays only (TorchRL, tree utilities and vector
-    # wrappers stack them); the fault list is the one variable-length entry.
+    # wrappers stack them), the fault list included (decode_faults reads it).
     env = make(role=role)
     _, first = env.reset(seed=2)
     infos = [first] + [env.step(env.action_space.sample())[4] for _ in range(3)]
     for k, v in first.items():
-        if k == "faults":
-            assert isinstance(v, list)
-            continue
         assert isinstance(v, (np.generic, np.ndarray)), (k, type(v))
         stacked = np.stack([np.asarray(i[k]) for i in infos])
         assert stacked.shape == (4, *np.shape(v)) and stacked.dtype != object, k
@@ -371,18 +368,3 @@ def test_human_rendering_and_frame_size(monkeypatch):
     assert frame.render().shape == (100, 200, 3)
     with pytest.raises(ValueError, match=r"width = 8 is out of range: must be an integer in \[16, 4096\]"):
         ScaraFaultEnv(width=8)
-
-
-def test_record_video_writes_a_file(tmp_path):
-    pytest.importorskip("moviepy")
-    from gymnasium.wrappers import RecordVideo
-
-    env = RecordVideo(gym.make("ScaraFault-v0", render_mode="rgb_array", max_episode_steps=40), str(tmp_path))
-    env.reset(seed=0)
-    done = False
-    while not done:
-        _, _, term, trunc, _ = env.step(0)
-        done = term or trunc
-    env.close()
-    videos = list(tmp_path.glob("*.mp4"))
-    assert videos and videos[0].stat().st_size > 1000

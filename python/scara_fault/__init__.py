@@ -16,7 +16,7 @@ from __future__ import annotations
 import gymnasium
 
 from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, ISOLATED_CATEGORIES, PRESETS, ScaraArm, __version__
-from scara_fault.env import ScaraFaultEnv
+from scara_fault.env import ScaraFaultEnv, decode_faults
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.scenarios import PAPER_SCENARIOS
 from scara_fault.suites import HARD_ENV
@@ -36,6 +36,7 @@ __all__ = [
     "ScaraFaultEnv",
     "ScaraFaultVectorEnv",
     "__version__",
+    "decode_faults",
 ]
 
 ENV_ID = "ScaraFault-v0"

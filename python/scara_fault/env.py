@@ -8,10 +8,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scara_fault._core import CoreEnv
+from scara_fault._core import FAULT_CLASSES, FAULT_KINDS, FAULT_PROFILES, CoreEnv
 from scara_fault.layout import obs_bounds, obs_names, obs_table
 
-__all__ = ["ScaraFaultEnv", "SUPERVISOR_OBS_NAMES", "ISOLATOR_OBS_NAMES", "CONTROLLER_OBS_NAMES", "make_spaces"]
+__all__ = [
+    "ScaraFaultEnv",
+    "SUPERVISOR_OBS_NAMES",
+    "ISOLATOR_OBS_NAMES",
+    "CONTROLLER_OBS_NAMES",
+    "decode_faults",
+    "make_spaces",
+]
 
 SUPERVISOR_OBS_NAMES: tuple[str, ...] = obs_names("supervisor")
 ISOLATOR_OBS_NAMES: tuple[str, ...] = obs_names("isolator")
@@ -163,7 +170,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     utilities stack them), the same keys and values as the vector env's info with
     ``ground_truth=True``. The time of an event that has not happened is ``+inf``
     (``fault_onset`` of a healthy episode, ``alarm_time`` before any alarm, ...).
-    The one variable-length entry is ``faults``, the list of the episode's fault dicts.
+    ``faults`` is fixed-shape too: one row ``[kind, joint, magnitude, onset, profile]``
+    per fault slot (codes index ``FAULT_KINDS`` / ``FAULT_PROFILES``; unused slots have
+    kind -1); ``scara_fault.decode_faults(info["faults"])`` gives the fault dicts.
 
     ``reward_*`` terms, ``time``, ground truth (``healthy``, ``faults``,
     ``fault_onset``, ``fault_active``, ``fault_joints``, ``true_fault_torque``),
@@ -373,6 +382,31 @@ def parse_options(
     if faults is not None and not isinstance(faults, (list, tuple)):
         raise TypeError(f"options['faults'] must be a list of fault dicts, got {type(faults).__name__}")
     return (list(faults) if faults is not None else None), (None if healthy is None else bool(healthy))
+
+
+def decode_faults(faults: Any) -> list[dict[str, Any]]:
+    """``info["faults"]`` (rows ``[kind, joint, magnitude, onset, profile]``, unused rows
+    with kind -1) as a list of fault dicts ``{"kind", "class", "joint", "magnitude",
+    "onset", "profile"}``; also accepts a batch ``(..., MAX_FAULTS, 5)`` row by row."""
+    a = np.asarray(faults, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 5:
+        raise ValueError(f"faults must have shape (MAX_FAULTS, 5), got {a.shape}")
+    out = []
+    for kind, joint, magnitude, onset, profile in a:
+        if kind < 0:
+            continue
+        name = FAULT_KINDS[int(kind)]
+        out.append(
+            {
+                "kind": name,
+                "class": FAULT_CLASSES[name],
+                "joint": int(joint),
+                "magnitude": float(magnitude),
+                "onset": float(onset),
+                "profile": FAULT_PROFILES[int(profile)],
+            }
+        )
+    return out
 
 
 def check_onsets(faults: Any, horizon: float | None, key: str = "options['faults']") -> None:

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from scara_fault.env import decode_faults
 from scara_fault.layout import obs_slice
 
 __all__ = ["EpisodeResult", "run_episode", "threshold_comparison", "ThresholdComparison", "alarm_rates"]
@@ -100,7 +101,7 @@ def run_episode(
         episode_return=total,
         steps=steps,
         termination_reason="diverged" if info["diverged"] else None,
-        fault_kinds=[f["kind"] for f in info["faults"]],
+        fault_kinds=[f["kind"] for f in decode_faults(info["faults"])],
         peak_residual=np.asarray(peaks).reshape(-1, 3),
         peak_ratio=np.asarray(ratios).reshape(-1, 3),
         alarm_ratio=np.asarray(alarm_ratios).reshape(-1, 3),

@@ -1,9 +1,9 @@
 //! `CoreEnv`: one environment of the kernel, driven by the Python `ScaraFaultEnv`.
 
-use numpy::{PyArray1, PyReadonlyArray1};
+use numpy::{PyArray1, PyArray2, PyReadonlyArray1};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyList};
+use pyo3::types::{PyBytes, PyDict};
 
 use super::convert::{boolean, count, float, pair, parse_faults, scalar_or_vec3, string, vec3};
 use super::{guarded, to_py_err};
@@ -391,19 +391,16 @@ impl CoreEnv {
         d.set_item("position_error", arr(&(s.state().q - qr)))?;
         d.set_item("velocity_error", arr(&(s.state().qd - vr)))?;
         d.set_item("tracking_sq", arr(&self.env.last_report().track_sq))?;
-        // The one variable-length entry: the episode's faults (a list of dicts).
-        let fl = PyList::empty(py);
-        for f in faults.iter() {
-            let fd = PyDict::new(py);
-            fd.set_item("kind", f.kind.name())?;
-            fd.set_item("class", crate::class_name(f.kind.class()))?;
-            fd.set_item("joint", f.joint)?;
-            fd.set_item("magnitude", f.magnitude)?;
-            fd.set_item("onset", f.onset)?;
-            fd.set_item("profile", f.profile.name())?;
-            fl.append(fd)?;
+        // The episode's faults, fixed-shape so that every client can stack the info:
+        // one row per fault slot `[kind, joint, magnitude, onset, profile]` (codes index
+        // FAULT_KINDS and FAULT_PROFILES), unused slots `[-1, -1, 0, inf, -1]`;
+        // scara_fault.decode_faults turns it into dicts.
+        let mut rows = [[-1.0, -1.0, 0.0, f64::INFINITY, -1.0]; crate::MAX_FAULTS];
+        for (row, f) in rows.iter_mut().zip(faults.iter()) {
+            let profile = Profile::NAMES.iter().position(|n| *n == f.profile.name()).unwrap_or(0);
+            *row = [f.kind.index() as f64, f.joint as f64, f.magnitude, f.onset, profile as f64];
         }
-        d.set_item("faults", fl)?;
+        d.set_item("faults", PyArray2::from_owned_array(py, ndarray_rows(&rows)))?;
         Ok(d)
     }
 
@@ -454,4 +451,8 @@ impl CoreEnv {
         self.outcome = out;
         Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
     }
+}
+
+fn ndarray_rows<const N: usize>(rows: &[[f64; N]]) -> numpy::ndarray::Array2<f64> {
+    numpy::ndarray::Array2::from_shape_fn((rows.len(), N), |(i, j)| rows[i][j])
 }
