@@ -138,6 +138,18 @@ print((status("VmHWM") - before) / n)
 """
 
 
+class busy_cpu:
+    """A competing CPU-bound process for the duration of a ``with`` block."""
+
+    def __enter__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.2)
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
 def memory_per_env(n: int) -> float:
     out = subprocess.run([sys.executable, "-c", MEMORY_PROBE, str(n)], capture_output=True, text=True, check=True)
     return float(out.stdout.strip())
@@ -196,7 +208,7 @@ def main() -> None:
         rows.append(
             (f"vector env N={n}, env steps/s (SyncVectorEnv)", f"{nat:.3g} ({syn:.3g})", f"{nat / syn:.1f}x Sync")
         )
-    for n in sizes[-2:]:
+    for n in sizes[1:]:
         one = vector_rate(n, sec, native=True, threads=1)
         two = vector_rate(n, sec, native=True, threads=2)
         vec[f"threads1_{n}"], vec[f"threads2_{n}"] = one, two
@@ -209,6 +221,19 @@ def main() -> None:
                 f"{per_thread:.0%} of kernel",
             )
         )
+    # The same on a busy machine: one competing CPU-bound process on the cores.
+    with busy_cpu():
+        for n in sizes[1:]:
+            one = vector_rate(n, sec, native=True, threads=1)
+            two = vector_rate(n, sec, native=True, threads=2)
+            vec[f"loaded_threads1_{n}"], vec[f"loaded_threads2_{n}"] = one, two
+            rows.append(
+                (
+                    f"vector env N={n}, 2 threads vs 1, with a competing CPU-bound process",
+                    f"{two:.3g} vs {one:.3g}",
+                    f"{two / one:.2f}x",
+                )
+            )
     res["vector"] = vec
 
     mem = memory_per_env(mem_n)

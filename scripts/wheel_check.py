@@ -95,7 +95,15 @@ def core(readme: Path) -> None:
         env.step(env.action_space.sample())
         check_env(env.unwrapped, skip_render_check=True)
         env.close()
-    step("make_vec + Gymnasium vector wrappers")
+    step("Gymnasium's own SyncVectorEnv stacks the info of every id")
+    for env_id in scara_fault.ENV_IDS:
+        sync = gym.make_vec(env_id, num_envs=3, vectorization_mode="sync")
+        sync.reset(seed=0)
+        for _ in range(5):
+            *_, info = sync.step(sync.action_space.sample())
+        assert info["alarm_time"].dtype == np.float64 and info["faults"].shape == (3, 4, 5), env_id
+        sync.close()
+        step("make_vec + Gymnasium vector wrappers")
     from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
 
     for env_id in scara_fault.ENV_IDS:

@@ -77,6 +77,9 @@ pub const TRUTH_COLUMNS: &[&str] = &[
 pub const TRUTH_DIM: usize = TRUTH_COLUMNS.len();
 /// Number of reward-term columns (tracking, false alarm, delay, control).
 pub const TERMS_DIM: usize = 4;
+/// The fewest sub-envs one chunk of a parallel step holds (a chunk costs tens of
+/// microseconds, well above the cost of claiming it).
+const MIN_CHUNK: usize = 8;
 /// The most sub-envs one batch holds (a bigger count is refused before anything is
 /// allocated, instead of aborting the process when the allocation fails).
 pub const MAX_ENVS: usize = 1 << 20;
@@ -417,10 +420,11 @@ impl BatchEnv {
         );
         let (max_steps, autoreset, panic_at) = (self.max_steps, self.autoreset, self.panic_at.take());
         let chunks = match &self.pool {
-            Some(p) if n >= self.serial_below => p.threads(),
+            Some(p) if n >= self.serial_below => p.chunks_for(n, MIN_CHUNK),
             _ => 1,
         };
         let size = n.div_ceil(chunks);
+        let chunks = n.div_ceil(size);
         let job = move |c: usize| {
             let start = (c * size).min(n);
             let len = (n - start).min(size);
@@ -472,7 +476,7 @@ impl BatchEnv {
             }
         };
         let result = match &self.pool {
-            Some(p) if chunks > 1 => p.run(&job),
+            Some(p) if chunks > 1 => p.run(chunks, &job),
             _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(crate::error::panic_message),
         };
         result.map_err(|msg| {

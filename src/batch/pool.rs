@@ -1,6 +1,15 @@
-//! A small pool of persistent worker threads that run one job over a fixed number of
-//! chunks and wait for all of them: no thread is spawned per step, and the calling
-//! thread works on chunk 0 itself.
+//! A small pool of persistent worker threads that run one job over many small chunks
+//! and wait for all of them: no thread is spawned per step, and the calling thread
+//! works too.
+//!
+//! Chunks are *claimed* from one atomic counter, by the workers and by the caller
+//! alike, so the work goes to whoever is running: on a busy machine a descheduled
+//! worker simply claims nothing and the caller finishes its share. The caller waits
+//! only for chunks that were claimed and are still running, never for a worker that
+//! has not woken up. Workers spin for a few microseconds, then park.
+//!
+//! The counter packs the job's generation with the next chunk index, so a worker that
+//! wakes up late for an old job can never claim a chunk of a newer one.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
@@ -12,30 +21,36 @@ use std::thread::JoinHandle;
 type Job = dyn Fn(usize) + Sync;
 
 struct State {
-    generation: u64,
+    generation: u32,
     job: Option<*const Job>,
-    remaining: usize,
+    chunks: usize,
     panicked: Option<String>,
     shutdown: bool,
 }
 
-// SAFETY: the job pointer is only dereferenced while `run` blocks the owner of the
-// job, which outlives every use (see `Pool::run`).
+// SAFETY: the job pointer is only dereferenced by a thread that claimed a chunk of its
+// generation, and `run` does not return (so the job stays alive) until every claimed
+// chunk has completed (see `Pool::run`).
 unsafe impl Send for State {}
 
 struct Shared {
     state: Mutex<State>,
     work: Condvar,
     done: Condvar,
-    /// Mirrors of `state.generation` / `state.remaining` for the spinning fast path.
+    /// `generation << 32 | next chunk`: claiming is one compare-and-swap.
+    claim: AtomicU64,
+    /// Chunks of the current job that have completed.
+    completed: AtomicUsize,
+    /// Mirrors `state.generation` for the spinning fast path.
     generation: AtomicU64,
-    remaining: AtomicUsize,
 }
 
-/// Spin iterations before a thread parks on a condition variable. A batch step takes
-/// about a millisecond; spinning this long (tens of microseconds) saves the wake-up
-/// latency of a parked thread without burning a core between steps.
-const SPIN: u32 = 20_000;
+/// Spin iterations before a thread parks (a few microseconds): enough to catch the
+/// next step of a tight loop, short enough not to steal a busy machine's core.
+const SPIN: u32 = 2_000;
+/// Chunks per participant: small chunks let a running thread take over the share of
+/// a descheduled one.
+const CHUNKS_PER_THREAD: usize = 8;
 
 /// Persistent workers. `Pool::new(n)` has `n - 1` threads plus the caller.
 pub struct Pool {
@@ -47,18 +62,19 @@ impl Pool {
     /// A pool of `threads` (>= 1) participants.
     pub fn new(threads: usize) -> Self {
         let shared = Arc::new(Shared {
-            state: Mutex::new(State { generation: 0, job: None, remaining: 0, panicked: None, shutdown: false }),
+            state: Mutex::new(State { generation: 0, job: None, chunks: 0, panicked: None, shutdown: false }),
             work: Condvar::new(),
             done: Condvar::new(),
+            claim: AtomicU64::new(0),
+            completed: AtomicUsize::new(0),
             generation: AtomicU64::new(0),
-            remaining: AtomicUsize::new(0),
         });
         let handles = (1..threads.max(1))
             .map(|index| {
                 let shared = Arc::clone(&shared);
                 std::thread::Builder::new()
                     .name(format!("scara-fault-{index}"))
-                    .spawn(move || worker(&shared, index))
+                    .spawn(move || worker(&shared))
                     .expect("spawn worker thread")
             })
             .collect();
@@ -70,77 +86,111 @@ impl Pool {
         self.handles.len() + 1
     }
 
-    /// Run `job(i)` for every participant `i` in `0..threads()`, `i = 0` on the
-    /// calling thread, and return when all have finished. A panic in any of them is
-    /// caught and returned as its message.
-    pub fn run(&self, job: &(dyn Fn(usize) + Sync)) -> Result<(), String> {
-        let workers = self.handles.len();
-        if workers > 0 {
-            // SAFETY: erase the lifetime; we wait below until no worker holds it.
-            let ptr: *const Job = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static Job>(job) };
-            let mut st = self.shared.state.lock().unwrap_or_else(|e| e.into_inner());
-            st.job = Some(ptr);
-            st.remaining = workers;
-            st.generation = st.generation.wrapping_add(1);
-            self.shared.remaining.store(workers, Ordering::Release);
-            self.shared.generation.store(st.generation, Ordering::Release);
-            drop(st);
-            self.shared.work.notify_all();
-        }
-        let mine = catch_unwind(AssertUnwindSafe(|| job(0))).map_err(panic_message);
-        if workers > 0 {
-            for _ in 0..SPIN {
-                if self.shared.remaining.load(Ordering::Acquire) == 0 {
-                    break;
-                }
-                std::hint::spin_loop();
-            }
-            let mut st = self.shared.state.lock().unwrap_or_else(|e| e.into_inner());
-            while st.remaining > 0 {
-                st = self.shared.done.wait(st).unwrap_or_else(|e| e.into_inner());
-            }
-            st.job = None;
-            if let Some(msg) = st.panicked.take() {
-                return Err(msg);
-            }
-        }
-        mine
+    /// How many chunks a job over `items` independent items should be cut into.
+    pub fn chunks_for(&self, items: usize, min_chunk: usize) -> usize {
+        let by_size = items.div_ceil(min_chunk.max(1));
+        (self.threads() * CHUNKS_PER_THREAD).min(by_size).max(1)
     }
-}
 
-fn worker(shared: &Shared, index: usize) {
-    let mut seen = 0u64;
-    loop {
+    /// Run `job(c)` for every chunk `c` in `0..chunks` on whichever participants are
+    /// running (the calling thread included), and return when all have completed. A
+    /// panic in any chunk is caught and returned as its message (the other chunks
+    /// still run).
+    pub fn run(&self, chunks: usize, job: &(dyn Fn(usize) + Sync)) -> Result<(), String> {
+        if chunks == 0 {
+            return Ok(());
+        }
+        let sh = &*self.shared;
+        // SAFETY: erase the lifetime; we wait below until no chunk of this job runs.
+        let ptr: *const Job = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static Job>(job) };
+        let generation = {
+            let mut st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
+            st.generation = st.generation.wrapping_add(1);
+            st.job = Some(ptr);
+            st.chunks = chunks;
+            st.panicked = None;
+            sh.completed.store(0, Ordering::Relaxed);
+            sh.claim.store(u64::from(st.generation) << 32, Ordering::Release);
+            sh.generation.store(u64::from(st.generation), Ordering::Release);
+            st.generation
+        };
+        sh.work.notify_all();
+        // The caller claims chunks like any worker.
+        let mut mine = Ok(());
+        while let Some(c) = claim(sh, generation, chunks) {
+            if let Err(msg) = catch_unwind(AssertUnwindSafe(|| job(c))).map_err(panic_message) {
+                mine = Err(msg);
+            }
+            sh.completed.fetch_add(1, Ordering::AcqRel);
+        }
+        // Wait for the chunks other threads claimed and are still running.
         for _ in 0..SPIN {
-            if shared.generation.load(Ordering::Acquire) != seen {
+            if sh.completed.load(Ordering::Acquire) == chunks {
                 break;
             }
             std::hint::spin_loop();
         }
-        let job = {
-            let mut st = shared.state.lock().unwrap_or_else(|e| e.into_inner());
+        let mut st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
+        while sh.completed.load(Ordering::Acquire) < chunks {
+            st = sh.done.wait(st).unwrap_or_else(|e| e.into_inner());
+        }
+        st.job = None;
+        match st.panicked.take() {
+            Some(msg) => Err(msg),
+            None => mine,
+        }
+    }
+}
+
+/// Claim the next chunk of job `generation`, if any is left.
+fn claim(sh: &Shared, generation: u32, chunks: usize) -> Option<usize> {
+    let mut v = sh.claim.load(Ordering::Acquire);
+    loop {
+        let (g, next) = ((v >> 32) as u32, (v & 0xFFFF_FFFF) as usize);
+        if g != generation || next >= chunks {
+            return None;
+        }
+        match sh.claim.compare_exchange_weak(v, v + 1, Ordering::AcqRel, Ordering::Acquire) {
+            Ok(_) => return Some(next),
+            Err(now) => v = now,
+        }
+    }
+}
+
+fn worker(sh: &Shared) {
+    let mut seen = 0u32;
+    loop {
+        for _ in 0..SPIN {
+            if sh.generation.load(Ordering::Acquire) != u64::from(seen) {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+        let (generation, job, chunks) = {
+            let mut st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
             while st.generation == seen && !st.shutdown {
-                st = shared.work.wait(st).unwrap_or_else(|e| e.into_inner());
+                st = sh.work.wait(st).unwrap_or_else(|e| e.into_inner());
             }
             if st.shutdown {
                 return;
             }
             seen = st.generation;
-            st.job
+            (st.generation, st.job, st.chunks)
         };
-        let result = match job {
-            // SAFETY: `run` keeps the job alive until `remaining` reaches zero.
-            Some(ptr) => catch_unwind(AssertUnwindSafe(|| unsafe { (*ptr)(index) })).map_err(panic_message),
-            None => Ok(()),
-        };
-        let mut st = shared.state.lock().unwrap_or_else(|e| e.into_inner());
-        if let Err(msg) = result {
-            st.panicked.get_or_insert(msg);
-        }
-        st.remaining -= 1;
-        shared.remaining.store(st.remaining, Ordering::Release);
-        if st.remaining == 0 {
-            shared.done.notify_one();
+        let Some(ptr) = job else { continue };
+        while let Some(c) = claim(sh, generation, chunks) {
+            // SAFETY: a chunk of `generation` was claimed, so `run` for that job is
+            // still waiting for it to complete and the job is alive.
+            let result = catch_unwind(AssertUnwindSafe(|| unsafe { (*ptr)(c) })).map_err(panic_message);
+            if let Err(msg) = result {
+                sh.state.lock().unwrap_or_else(|e| e.into_inner()).panicked.get_or_insert(msg);
+            }
+            if sh.completed.fetch_add(1, Ordering::AcqRel) + 1 == chunks {
+                // Under the lock, so that the caller cannot miss the wake-up between its
+                // check and its wait.
+                let _st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
+                sh.done.notify_one();
+            }
         }
     }
 }
@@ -161,23 +211,54 @@ mod tests {
     use std::sync::atomic::{AtomicUsize, Ordering};
 
     #[test]
-    fn every_participant_runs_once_per_job() {
+    fn every_chunk_runs_exactly_once_per_job() {
         let pool = Pool::new(3);
-        let hits = [AtomicUsize::new(0), AtomicUsize::new(0), AtomicUsize::new(0)];
-        for _ in 0..100 {
-            pool.run(&|i| {
-                hits[i].fetch_add(1, Ordering::Relaxed);
+        let hits: Vec<AtomicUsize> = (0..24).map(|_| AtomicUsize::new(0)).collect();
+        for round in 0..2000 {
+            let chunks = 1 + round % 24;
+            pool.run(chunks, &|c| {
+                hits[c].fetch_add(1, Ordering::Relaxed);
             })
             .unwrap();
         }
-        assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 100));
+        let total: usize = hits.iter().map(|h| h.load(Ordering::Relaxed)).sum();
+        assert_eq!(total, (0..2000).map(|r| 1 + r % 24).sum::<usize>());
+        // Chunk c ran once in every job that had more than c chunks.
+        for (c, h) in hits.iter().enumerate() {
+            assert_eq!(h.load(Ordering::Relaxed), (0..2000).filter(|r| 1 + r % 24 > c).count(), "chunk {c}");
+        }
     }
 
     #[test]
-    fn a_worker_panic_is_reported_and_the_pool_survives() {
+    fn the_caller_finishes_the_job_while_a_worker_is_stuck() {
+        // A worker that is slow (descheduled, on a busy machine) holds back only the
+        // chunk it claimed: the caller claims and runs all the others.
         let pool = Pool::new(2);
-        let err = pool.run(&|i| assert!(i != 1, "boom in worker")).unwrap_err();
+        let ran = AtomicUsize::new(0);
+        let t = std::time::Instant::now();
+        pool.run(16, &|c| {
+            if c == 0 {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            ran.fetch_add(1, Ordering::Relaxed);
+        })
+        .unwrap();
+        assert_eq!(ran.load(Ordering::Relaxed), 16);
+        assert!(t.elapsed() < std::time::Duration::from_millis(2000));
+    }
+
+    #[test]
+    fn a_chunk_panic_is_reported_and_the_pool_survives() {
+        let pool = Pool::new(2);
+        let ran = AtomicUsize::new(0);
+        let err = pool
+            .run(8, &|c| {
+                ran.fetch_add(1, Ordering::Relaxed);
+                assert!(c != 5, "boom in chunk");
+            })
+            .unwrap_err();
         assert!(err.contains("boom"));
-        pool.run(&|_| {}).unwrap();
+        assert_eq!(ran.load(Ordering::Relaxed), 8, "the other chunks still ran");
+        pool.run(4, &|_| {}).unwrap();
     }
 }
