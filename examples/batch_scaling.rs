@@ -1,26 +1,33 @@
-//! Thread scaling of the batched kernel (no Python): env steps/s at N = 1024 for
-//! 1 and 2 threads. `cargo run --release --example batch_scaling`
+//! Thread scaling of the batched kernel (no Python): env steps/s for 1 and 2 threads
+//! at N = 64, 1024 and 16384, best of 3 runs each.
+//! `cargo run --release --example batch_scaling` (run it next to a competing process,
+//! e.g. `yes > /dev/null &`, to see the busy-machine case).
 use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFaults};
 use std::time::Instant;
 
-fn main() {
-    let n = 1024;
+fn rate(n: usize, threads: usize) -> f64 {
     let cfg = EnvConfig::default();
-    for threads in [1, 2, 1, 2] {
-        let mut b = BatchEnv::new(cfg, n, threads, 500, Autoreset::NextStep).unwrap();
-        let mut out = OwnedBuffers::for_env(&b, false);
-        let seeds: Vec<u64> = (0..n as u64).collect();
-        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-        let acts = vec![0i64; n];
-        let mut run = |steps: usize| {
-            let t = Instant::now();
-            for _ in 0..steps {
-                b.step(Actions::Engage(&acts), out.buffers()).unwrap();
-            }
-            t.elapsed().as_secs_f64()
-        };
-        run(20);
-        let dt = run(300);
-        println!("threads={threads}: {:.0} env steps/s", 300.0 * n as f64 / dt);
+    let mut b = BatchEnv::new(cfg, n, threads, 500, Autoreset::NextStep).unwrap();
+    let mut out = OwnedBuffers::for_env(&b, false);
+    let seeds: Vec<u64> = (0..n as u64).collect();
+    b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
+    let acts = vec![0i64; n];
+    let steps = (400_000 / n).clamp(20, 2000);
+    let mut best = 0.0f64;
+    for _ in 0..3 {
+        let t = Instant::now();
+        for _ in 0..steps {
+            b.step(Actions::Engage(&acts), out.buffers()).unwrap();
+        }
+        best = best.max(steps as f64 * n as f64 / t.elapsed().as_secs_f64());
+    }
+    best
+}
+
+fn main() {
+    for n in [64, 1024, 16384] {
+        let one = rate(n, 1);
+        let two = rate(n, 2);
+        println!("N={n:6}: 1 thread {one:9.0} env steps/s, 2 threads {two:9.0} ({:.2}x)", two / one);
     }
 }

@@ -194,8 +194,54 @@ pub struct BatchEnv {
     autoreset: Autoreset,
     pool: Option<Pool>,
     serial_below: usize,
+    /// Which of the serial and the parallel step is faster right now (a busy machine
+    /// can make the parallel one slower): measured, not assumed.
+    mode: ModeChooser,
     poisoned: Option<String>,
     panic_at: Option<usize>,
+}
+
+/// Chooses between the serial and the parallel step from their measured cost, so that
+/// two threads never lose to one on a busy machine: per mode a decaying minimum of the
+/// wall time per step (robust to the spikes of a noisy or virtualised machine, and
+/// rising by `DRIFT` per sample when the cost really grows), the cheaper mode used,
+/// the other re-measured every `EXPLORE` steps. Both modes give the same bits.
+#[derive(Clone, Copy, Debug)]
+struct ModeChooser {
+    cost: [f64; 2],
+    steps: u64,
+}
+
+impl ModeChooser {
+    const EXPLORE: u64 = 16;
+    const DRIFT: f64 = 1.05;
+
+    fn new() -> Self {
+        Self { cost: [f64::NAN; 2], steps: 0 }
+    }
+
+    /// `true` for the parallel step.
+    fn parallel(&mut self) -> bool {
+        self.steps += 1;
+        let [serial, parallel] = self.cost;
+        if parallel.is_nan() {
+            return true;
+        }
+        if serial.is_nan() {
+            return false;
+        }
+        let best = parallel <= serial;
+        if self.steps % Self::EXPLORE == 0 {
+            !best
+        } else {
+            best
+        }
+    }
+
+    fn record(&mut self, parallel: bool, seconds: f64) {
+        let c = &mut self.cost[usize::from(parallel)];
+        *c = if c.is_nan() { seconds } else { seconds.min(*c * Self::DRIFT) };
+    }
 }
 
 struct Ptr<T>(*mut T);
@@ -297,6 +343,7 @@ impl BatchEnv {
             autoreset,
             pool: (threads > 1).then(|| Pool::new(threads)),
             serial_below: 32,
+            mode: ModeChooser::new(),
             poisoned: None,
             panic_at: None,
         })
@@ -419,10 +466,12 @@ impl BatchEnv {
             Ptr(out.truth.map_or(std::ptr::null_mut(), |t| t.as_mut_ptr())),
         );
         let (max_steps, autoreset, panic_at) = (self.max_steps, self.autoreset, self.panic_at.take());
+        let parallel = self.pool.is_some() && n >= self.serial_below && self.mode.parallel();
         let chunks = match &self.pool {
-            Some(p) if n >= self.serial_below => p.chunks_for(n, MIN_CHUNK),
+            Some(p) if parallel => p.chunks_for(n, MIN_CHUNK),
             _ => 1,
         };
+        let started = std::time::Instant::now();
         let size = n.div_ceil(chunks);
         let chunks = n.div_ceil(size);
         let job = move |c: usize| {
@@ -479,6 +528,9 @@ impl BatchEnv {
             Some(p) if chunks > 1 => p.run(chunks, &job),
             _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(crate::error::panic_message),
         };
+        if self.pool.is_some() && n >= self.serial_below {
+            self.mode.record(chunks > 1, started.elapsed().as_secs_f64());
+        }
         result.map_err(|msg| {
             self.poisoned = Some(msg.clone());
             Error::Panicked(msg)
@@ -590,5 +642,39 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
             }
             Autoreset::NextStep | Autoreset::Disabled => slot.needs_reset = true,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ModeChooser;
+
+    #[test]
+    fn the_chooser_follows_the_cheaper_mode_and_keeps_measuring_the_other() {
+        let mut m = ModeChooser::new();
+        assert!(m.parallel(), "first the parallel step is measured");
+        m.record(true, 2e-3);
+        assert!(!m.parallel(), "then the serial one");
+        m.record(false, 1e-3);
+        // A busy machine: parallel (2 ms) costs more than serial (1 ms).
+        let mut parallel_steps = 0;
+        for _ in 0..160 {
+            let p = m.parallel();
+            parallel_steps += usize::from(p);
+            m.record(p, if p { 2e-3 } else { 1e-3 });
+        }
+        assert_eq!(parallel_steps, 10, "only the exploration steps (1 in 16) run in parallel");
+        // The machine becomes idle: parallel drops to 0.5 ms and takes over at its next
+        // exploration (within 16 steps); after that serial runs only when explored.
+        let mut serial_steps = 0;
+        for _ in 0..160 {
+            let p = m.parallel();
+            serial_steps += usize::from(!p);
+            m.record(p, if p { 0.5e-3 } else { 1e-3 });
+        }
+        assert!(serial_steps <= 16 + 160 / 16, "{serial_steps}");
+        // A single slow spike does not flip the choice.
+        m.record(true, 50e-3);
+        assert!(m.parallel() || m.steps % ModeChooser::EXPLORE == 0);
     }
 }
