@@ -328,7 +328,6 @@ impl CoreEnv {
             (Some(t0), Some(ta)) if ta >= t0 => ta - t0,
             _ => f64::INFINITY,
         };
-        // Scalars go through one array each so that they arrive as NumPy scalars.
         let floats: [(&str, f64); 14] = [
             ("reward_tracking", r.tracking),
             ("reward_false_alarm", r.false_alarm),
@@ -345,11 +344,10 @@ impl CoreEnv {
             ("alarm_time_kinematic", when(s.alarm_kinematic().time)),
             ("isolation_time", when(dec.joint_time)),
         ];
-        let values = PyArray1::from_iter(py, floats.iter().map(|(_, v)| *v));
-        for (i, (k, _)) in floats.iter().enumerate() {
-            d.set_item(*k, values.get_item(i)?)?;
+        for (k, v) in floats {
+            d.set_item(k, np_scalar(py, v)?)?;
         }
-        d.set_item("detection_delay", PyArray1::from_slice(py, &[detection_delay]).get_item(0)?)?;
+        d.set_item("detection_delay", np_scalar(py, detection_delay)?)?;
         let bools: [(&str, bool); 5] = [
             ("healthy", faults.is_empty()),
             ("fault_active", onset.is_some_and(|t0| s.time() >= t0)),
@@ -357,17 +355,13 @@ impl CoreEnv {
             ("false_alarm", self.outcome.false_alarm),
             ("diverged", s.termination().is_some()),
         ];
-        let values = PyArray1::from_iter(py, bools.iter().map(|(_, v)| *v));
-        for (i, (k, _)) in bools.iter().enumerate() {
-            d.set_item(*k, values.get_item(i)?)?;
+        for (k, v) in bools {
+            d.set_item(k, np_scalar(py, v)?)?;
         }
         // -1 / 0 while undecided; the category codes are scara_fault.ISOLATED_CATEGORIES.
-        let ints = PyArray1::from_slice(
-            py,
-            &[dec.joint.map_or(-1, |j| j as i64), if dec.joint.is_some() { i64::from(dec.category_code()) } else { 0 }],
-        );
-        d.set_item("isolated_joint", ints.get_item(0)?)?;
-        d.set_item("isolated_category", ints.get_item(1)?)?;
+        let category = if dec.joint.is_some() { i64::from(dec.category_code()) } else { 0 };
+        d.set_item("isolated_joint", np_scalar(py, dec.joint.map_or(-1, |j| j as i64))?)?;
+        d.set_item("isolated_category", np_scalar(py, category)?)?;
         d.set_item("fault_joints", flags(faults.onset_mask(f64::INFINITY)))?;
         d.set_item("engaged_joints", flags(s.engaged_joints()))?;
         d.set_item("alarm_joints", flags(s.alarm().joints))?;
@@ -455,4 +449,22 @@ impl CoreEnv {
 
 fn ndarray_rows<const N: usize>(rows: &[[f64; N]]) -> numpy::ndarray::Array2<f64> {
     numpy::ndarray::Array2::from_shape_fn((rows.len(), N), |(i, j)| rows[i][j])
+}
+
+/// A NumPy scalar (`np.float64`, `np.bool_`, `np.int64`) made directly through NumPy's C
+/// API (`PyArray_Scalar` copies the value and does not steal the descriptor).
+fn np_scalar<'py, T: numpy::Element + Copy>(py: Python<'py>, value: T) -> PyResult<Bound<'py, PyAny>> {
+    use numpy::PyArrayDescrMethods;
+    let descr = T::get_dtype(py);
+    let mut value = value;
+    // SAFETY: `value` is a live `T` for the call and `descr` is `T`'s dtype.
+    unsafe {
+        let ptr = numpy::npyffi::PY_ARRAY_API.PyArray_Scalar(
+            py,
+            (&mut value as *mut T).cast::<std::ffi::c_void>(),
+            descr.as_dtype_ptr(),
+            std::ptr::null_mut(),
+        );
+        Bound::from_owned_ptr_or_err(py, ptr)
+    }
 }
