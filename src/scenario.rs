@@ -230,7 +230,10 @@ impl Default for SamplerConfig {
 
 impl SamplerConfig {
     /// Bit mask of every fault kind.
-    pub const ALL_KINDS: u32 = (1 << 12) - 1;
+    pub const ALL_KINDS: u32 = {
+        assert!(FaultKind::ALL.len() < 32, "the kind mask is a u32");
+        (1 << FaultKind::ALL.len()) - 1
+    };
 
     /// The `paper` preset: exact model, no uncertainty, one abrupt fault per episode
     /// among viscous, Coulomb and actuator gain, onset in [1, 2] s, default reference.

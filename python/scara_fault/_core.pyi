@@ -14,6 +14,7 @@ __all__ = [
     "FAULT_KINDS",
     "FAULT_MAGNITUDES",
     "FAULT_PROFILES",
+    "FAULT_SIGNED",
     "ISOLATED_CATEGORIES",
     "ISOLATOR_OBS",
     "MAX_ENVS",
@@ -39,6 +40,8 @@ OBS_BOUND: float
 MAX_FAULTS: int
 FAULT_KINDS: list[str]
 FAULT_PROFILES: list[str]
+#: The kinds whose magnitude takes either sign (the samplers flip it at random).
+FAULT_SIGNED: list[str]
 FAULT_MAGNITUDES: dict[str, tuple[float, float]]
 PRESETS: list[str]
 TRUTH_COLUMNS: list[str]

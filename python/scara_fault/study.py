@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES
+from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES, FAULT_SIGNED
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -98,7 +98,7 @@ class SpecError(ValueError):
     """A malformed study spec; the message starts with the TOML key path."""
 
 
-_SIGNED = {"actuator_bias", "sensor_bias", "sensor_drift", "misbalance"}
+_SIGNED = set(FAULT_SIGNED)  # the kernel's table, one home
 
 # section -> key -> (kind of value, check) ; kinds: "float", "int", "str", "bool"
 _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {

@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_MAGNITUDES
+from scara_fault._core import FAULT_MAGNITUDES, FAULT_SIGNED
 
 __all__ = ["EVAL_SEED_BASE", "LATEST", "SUITES", "SUITE_IDS", "Episode", "Suite", "get_suite"]
 
 #: First evaluation seed; training seeds must be smaller.
 EVAL_SEED_BASE = 10**9
 
-_SIGNED = {"actuator_bias", "sensor_bias", "sensor_drift", "misbalance"}
+_SIGNED = set(FAULT_SIGNED)  # the kernel's table, one home
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
             .map(|k| (k.name(), k.default_magnitude()))
             .collect::<std::collections::BTreeMap<_, _>>(),
     )?;
+    m.add("FAULT_SIGNED", crate::FaultKind::ALL.iter().filter(|k| k.signed()).map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
     m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
     m.add("OBS_BOUND", crate::OBS_BOUND)?;
