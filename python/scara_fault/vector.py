@@ -81,10 +81,14 @@ class ScaraFaultVectorEnv(VectorEnv):
     ## Info
     A dict of arrays, each with its boolean ``_key`` mask: the four reward terms (masked
     out for sub-envs that were autoreset in this call); with ``ground_truth=True`` also
-    ``fault_active``, ``fault_onset``, ``alarm_time``, ``engage_time`` (NaN when none),
-    ``engaged``, ``time``, ``true_fault_torque``, ``estimated_fault_torque``,
-    ``diverged``. ``ground_truth()`` returns the same on demand. With ``SAME_STEP``,
-    ``final_obs`` (object array) and ``final_info`` appear when an episode ended.
+    the ground truth, under the same keys and with the same values as the single env's
+    info (``fault_active``, ``fault_onset``, ``alarm_time``, ``alarm_time_velocity`` /
+    ``_torque`` / ``_kinematic``, ``engage_time``, ``engaged``, ``engaged_joints``,
+    ``fault_joints``, ``time``, ``true_fault_torque``, ``estimated_fault_torque``,
+    ``tracking_sq``, ``isolated_joint``, ``isolated_category``, ``isolation_time``,
+    ``diverged``; event times ``+inf`` until they happen). ``ground_truth()`` returns
+    the same on demand. With ``SAME_STEP``, ``final_obs`` (object array) and
+    ``final_info`` appear when an episode ended.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
