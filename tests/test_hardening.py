@@ -137,16 +137,3 @@ def test_a_module_policy_is_imported_only_when_run(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     name, pol = load_policy("noisy_policy:P")
     assert name == "P" and sys.modules["noisy_policy"].IMPORTED
-
-
-def test_kernel_panics_are_runtime_errors_and_poison_the_vector_env():
-    env = ScaraFaultVectorEnv(num_envs=4, num_threads=1)
-    env.reset(seed=0)
-    env._core._debug_panic_next_step(1)
-    with pytest.raises(RuntimeError, match="internal error in the scara-fault kernel .* must be reset"):
-        env.step(np.zeros(4, dtype=np.int64))
-    with pytest.raises(RuntimeError, match="must be reset"):
-        env.step(np.zeros(4, dtype=np.int64))
-    env.reset(seed=0)
-    env.step(np.zeros(4, dtype=np.int64))
-    env.close()

@@ -174,7 +174,7 @@ def test_worker_panic_becomes_an_exception_and_reset_recovers(threads):
     venv = ScaraFaultVectorEnv(num_envs=64, num_threads=threads)
     venv.reset(seed=0)
     venv._core._debug_panic_next_step(63)
-    with pytest.raises(RuntimeError, match="must be reset"):
+    with pytest.raises(RuntimeError, match="internal error in the scara-fault kernel .* must be reset"):
         venv.step(np.zeros(64, dtype=np.int64))
     with pytest.raises(RuntimeError, match="must be reset"):
         venv.step(np.zeros(64, dtype=np.int64))

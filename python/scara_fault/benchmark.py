@@ -46,7 +46,7 @@ import numpy as np
 from scara_fault._core import FAULT_CLASSES, ISOLATED_CATEGORIES
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.suites import Suite, get_suite
-from scara_fault.vector import ScaraFaultVectorEnv
+from scara_fault.vector import MAX_ENVS, ScaraFaultVectorEnv, check_count
 
 __all__ = [
     "EpisodeMetrics",
@@ -121,15 +121,6 @@ class _Callable:
         self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ):
         return self.fn(observation), state
-
-
-def check_count(name: str, value: Any, hi: int = 1 << 20) -> int:
-    """``value`` as an int in ``[1, hi]``, or a ValueError/TypeError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__} {value!r}")
-    if not 1 <= int(value) <= hi:
-        raise ValueError(f"{name} = {value} is out of range: must be an integer in [1, {hi}]")
-    return int(value)
 
 
 def _is_file_spec(spec: str) -> bool:
@@ -357,7 +348,7 @@ def evaluate(
     """
     if role not in ("supervisor", "isolator"):
         raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
-    check_count("num_envs", num_envs)
+    check_count(num_envs, "num_envs", MAX_ENVS)
     s = get_suite(suite) if isinstance(suite, str) else suite
     n = min(int(num_envs), len(s.episodes))
     env = ScaraFaultVectorEnv(
@@ -686,7 +677,7 @@ def run_benchmark(
     matplotlib a warning says so before the run and only the tables are written."""
     for s in suites:
         get_suite(s)
-    check_count("num_envs", num_envs)
+    check_count(num_envs, "num_envs", MAX_ENVS)
     unique_labels(policies)
     if out is not None:
         if not str(out).strip():

@@ -40,7 +40,8 @@ def _available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _positive_int(value: Any, name: str, hi: int, extra: str = "") -> int:
+def check_count(value: Any, name: str, hi: int, extra: str = "") -> int:
+    """``value`` as an int in ``[1, hi]``, or a TypeError/ValueError naming ``name``."""
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if not 1 <= value <= hi:
@@ -108,10 +109,10 @@ class ScaraFaultVectorEnv(VectorEnv):
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
-        num_envs = _positive_int(num_envs, "num_envs", MAX_ENVS)
-        threads = _available_cores() if num_threads is None else _positive_int(num_threads, "num_threads", MAX_THREADS)
+        num_envs = check_count(num_envs, "num_envs", MAX_ENVS)
+        threads = _available_cores() if num_threads is None else check_count(num_threads, "num_threads", MAX_THREADS)
         if max_episode_steps is not None:
-            max_episode_steps = _positive_int(max_episode_steps, "max_episode_steps", MAX_EPISODE_STEPS, " (or None)")
+            max_episode_steps = check_count(max_episode_steps, "max_episode_steps", MAX_EPISODE_STEPS, " (or None)")
         by_name = {name: m for m, name in _MODES.items()}
         try:
             mode = by_name[autoreset_mode] if autoreset_mode in by_name else AutoresetMode(autoreset_mode)
