@@ -21,7 +21,7 @@ use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, Th
 /// period, and the defaults of the parts.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SimConfig {
-    /// Physics (and inner control/observer) step (s), in `(0, 0.01]`. Default 0.001.
+    /// Physics (and inner control/observer) step (s), in `[1e-6, 0.01]`. Default 0.001.
     pub dt: f64,
     /// Physics steps per control period (agent step), `>= 1`. Default 10.
     pub frame_skip: usize,
@@ -51,9 +51,9 @@ impl Default for SimConfig {
 impl SimConfig {
     /// Check every field.
     pub fn validate(&self) -> Result<()> {
-        positive("dt", self.dt)?;
-        if self.dt > 0.01 {
-            return Err(Error::OutOfRange { name: "dt".into(), value: self.dt, allowed: "in (0, 0.01] s".into() });
+        // A lower bound too: a subnormal dt makes the period (and the render rate) overflow.
+        if !(self.dt >= 1e-6 && self.dt <= 0.01) {
+            return Err(Error::OutOfRange { name: "dt".into(), value: self.dt, allowed: "in [1e-6, 0.01] s".into() });
         }
         if self.frame_skip == 0 || self.frame_skip > 10_000 {
             return Err(Error::OutOfRange {

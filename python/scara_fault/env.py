@@ -149,7 +149,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
-    | ``dt``             | float   | ``0.001``      | physics step (s), in (0, 0.01] |
+    | ``dt``             | float   | ``0.001``      | physics step (s), in [1e-6, 0.01] |
     | ``threshold``      | str     | ``"adaptive"`` | which threshold raises the kernel's alarm (``info["alarm_time"]``; controller-role adaptation start): ``"adaptive"`` or ``"fixed"`` |
     | ``fixed_threshold``| float or 3 floats | ``0.02`` | fixed threshold (rad/s, rad/s, m/s) |
     | ``kp``, ``kd``     | float or 3 floats | ``100``, ``20`` | computed-torque gain magnitudes (the paper's ``Kp = -kp``) |
