@@ -50,7 +50,7 @@ fn kernel(c: &mut Criterion) {
     env.reset(Some(1), None, None).unwrap();
     c.bench_function("env_step_10_physics_steps", |b| {
         b.iter(|| {
-            black_box(env.step(Action::Engage(false)));
+            let _ = black_box(env.step(Action::Engage(false)));
             if env.episode_steps() >= 500 {
                 env.reset(None, None, None).unwrap();
             }

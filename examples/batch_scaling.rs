@@ -2,22 +2,21 @@
 //! at N = 64, 1024 and 16384, best of 3 runs each.
 //! `cargo run --release --example batch_scaling` (run it next to a competing process,
 //! e.g. `yes > /dev/null &`, to see the busy-machine case).
-use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFaults};
+use scara_fault::{Autoreset, BatchEnv, EnvConfig, ResetFaults};
 use std::time::Instant;
 
 fn rate(n: usize, threads: usize) -> f64 {
     let cfg = EnvConfig::default();
     let mut b = BatchEnv::new(cfg, n, threads, 500, Autoreset::NextStep).unwrap();
-    let mut out = OwnedBuffers::for_env(&b, false);
     let seeds: Vec<u64> = (0..n as u64).collect();
-    b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-    let acts = vec![0i64; n];
+    b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+    let acts = vec![0.0; n];
     let steps = (400_000 / n).clamp(20, 2000);
     let mut best = 0.0f64;
     for _ in 0..3 {
         let t = Instant::now();
         for _ in 0..steps {
-            b.step(Actions::Engage(&acts), out.buffers()).unwrap();
+            b.step(&acts).unwrap();
         }
         best = best.max(steps as f64 * n as f64 / t.elapsed().as_secs_f64());
     }

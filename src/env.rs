@@ -10,61 +10,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{non_negative, positive, Error, Result};
 use crate::faults::{FaultClass, FaultSet};
-use crate::obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS};
+use crate::obs::ObsField;
+use crate::role::{Action, Role};
 use crate::scenario::{SamplerConfig, Scenario};
 use crate::sim::{ratio, Command, PeriodReport, Sim, SimConfig, Termination};
 
 /// The per-environment random number generator (PCG, 128-bit state; serialisable).
 pub type EnvRng = Pcg64Mcg;
-
-/// What the agent controls.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Role {
-    /// The kernel's controller tracks the reference and the observer runs; the agent
-    /// decides when accommodation (adaptive laws + eq. 17) engages. Action `Discrete(2)`.
-    Supervisor,
-    /// The agent adds a normalised torque correction in `[-1, 1]³` (scaled by
-    /// `action_scale`) to the nominal controller; the adaptive laws start at the
-    /// kernel's alarm so that the observer's fault estimates are observable.
-    Controller,
-    /// As `Supervisor`, but the action names the faulty joint(s): `MultiBinary(3)`;
-    /// accommodation engages on the named joints only (the set only grows).
-    Isolator,
-}
-
-impl Role {
-    /// Parse `"supervisor"` or `"controller"`.
-    pub fn from_name(name: &str) -> Result<Self> {
-        match name {
-            "supervisor" => Ok(Role::Supervisor),
-            "controller" => Ok(Role::Controller),
-            "isolator" => Ok(Role::Isolator),
-            _ => Err(Error::Unknown {
-                what: "role",
-                given: name.into(),
-                expected: "supervisor, controller, isolator".into(),
-            }),
-        }
-    }
-
-    /// Length of the observation vector.
-    pub fn obs_dim(self) -> usize {
-        match self {
-            Role::Supervisor => SUPERVISOR_OBS,
-            Role::Controller => CONTROLLER_OBS,
-            Role::Isolator => ISOLATOR_OBS,
-        }
-    }
-
-    /// The role's name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Role::Supervisor => "supervisor",
-            Role::Controller => "controller",
-            Role::Isolator => "isolator",
-        }
-    }
-}
 
 /// Bound on the magnitude of every observation entry.
 pub const OBS_BOUND: f64 = 1e6;
@@ -156,17 +108,6 @@ impl EnvConfig {
         }
         Ok(())
     }
-}
-
-/// An agent action.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Action {
-    /// Supervisor role: engage accommodation (true) or not yet (false).
-    Engage(bool),
-    /// Controller role: normalised correction in `[-1, 1]³`.
-    Correction(Vector3<f64>),
-    /// Isolator role: engage accommodation on these joints.
-    Isolate([bool; 3]),
 }
 
 /// The reward of one step, term by term (each already weighted and signed).
@@ -269,20 +210,37 @@ impl Env {
         Ok(())
     }
 
-    /// Apply an action for one control period.
-    pub fn step(&mut self, action: Action) -> StepOutcome {
+    /// Apply an action for one control period. An action of another role's kind is
+    /// refused (build actions with [`Role::action`] to get them validated).
+    pub fn step(&mut self, action: Action) -> Result<StepOutcome> {
         let role = self.cfg.role;
+        if !role.accepts(&action) {
+            return Err(Error::Invalid(format!("{action:?} is not an action of the {} role", role.name())));
+        }
+        let (v, n) = action.to_values();
+        let action = role.action(&v[..n], "action")?;
+        Ok(self.step_unchecked(action))
+    }
+
+    /// Validate a flat action (`role.action_space().width()` entries, named `action` in
+    /// errors) and apply it.
+    pub fn step_values(&mut self, values: &[f64]) -> Result<StepOutcome> {
+        let action = self.cfg.role.action(values, "action")?;
+        Ok(self.step_unchecked(action))
+    }
+
+    /// [`Env::step`] for an action known to be of this env's role.
+    pub(crate) fn step_unchecked(&mut self, action: Action) -> StepOutcome {
         let mut cmd = Command::default();
         let mut effort = 0.0;
-        match (role, action) {
-            (Role::Supervisor, Action::Engage(e)) => cmd.engage = e,
-            (Role::Isolator, Action::Isolate(j)) => cmd.engage_joints = j,
-            (Role::Controller, Action::Correction(a)) => {
+        match action {
+            Action::Engage(e) => cmd.engage = e,
+            Action::Isolate(j) => cmd.engage_joints = j,
+            Action::Correction(a) => {
                 cmd.adapt_on_alarm = true;
                 cmd.correction = a.component_mul(&self.cfg.action_scale);
                 effort = a.norm_squared() / 3.0;
             }
-            _ => {}
         }
         let was_engaged = self.sim.engaged().0;
         let t_start = self.sim.time();
@@ -326,7 +284,7 @@ impl Env {
         let mask = |m: [bool; 3]| nalgebra::Vector3::new(flag(m[0]), flag(m[1]), flag(m[2]));
         let d = s.decision();
         let mut at = 0;
-        for &field in obs_fields(self.cfg.role) {
+        for &field in self.cfg.role.obs_fields() {
             let v: Vector3<f64> = match field {
                 ObsField::Residual => *s.residual(),
                 ObsField::Threshold => *s.adaptive_threshold(),

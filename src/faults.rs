@@ -61,13 +61,15 @@ pub fn class_name(c: FaultClass) -> &'static str {
 }
 
 macro_rules! fault_kinds {
-    ($($variant:ident => $name:literal, $class:ident, $lo:expr, $hi:expr;)*) => {
+    ($($variant:ident => $name:literal, $class:ident, sample [$lo:expr, $hi:expr], valid [$vmin:expr, $vmax:expr],
+        $($flag:ident)|*, $unit:literal;)*) => {
         /// The kind of a fault. Names (for Python and for scenarios) are snake_case.
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
         pub enum FaultKind { $(#[doc = $name] $variant,)* }
 
         impl FaultKind {
-            /// Every kind, in a fixed order (the order of the bit mask in [`crate::SamplerConfig`]).
+            /// Every kind, in a fixed order (the order of the bit mask in
+            /// [`crate::SamplerConfig`] and of the codes in `info["faults"]`).
             pub const ALL: &'static [FaultKind] = &[$(FaultKind::$variant,)*];
 
             /// The snake_case name.
@@ -86,23 +88,51 @@ macro_rules! fault_kinds {
             pub fn default_magnitude(self) -> (f64, f64) {
                 match self { $(FaultKind::$variant => ($lo, $hi),)* }
             }
+
+            /// The magnitudes a fault of this kind may have (both ends included).
+            pub fn valid_magnitude(self) -> (f64, f64) {
+                match self { $(FaultKind::$variant => ($vmin, $vmax),)* }
+            }
+
+            /// True for the kinds whose sign is meaningful and is randomised by the samplers.
+            pub fn signed(self) -> bool {
+                match self { $(FaultKind::$variant => false $(|| fault_kinds!(@is signed $flag))*,)* }
+            }
+
+            /// False for the kinds whose magnitude is a fixed 1 (a lock, a stuck sensor):
+            /// a magnitude scale does not apply to them.
+            pub fn scaled(self) -> bool {
+                match self { $(FaultKind::$variant => !(false $(|| fault_kinds!(@is fixed $flag))*),)* }
+            }
+
+            /// Unit of the magnitude, revolute joints | prismatic joint.
+            pub fn unit(self) -> &'static str {
+                match self { $(FaultKind::$variant => $unit,)* }
+            }
         }
     };
+    (@is signed signed) => { true };
+    (@is fixed fixed) => { true };
+    (@is $want:ident $other:ident) => { false };
 }
 
+// One row per kind: class, the sampled magnitude range, the valid range, flags
+// (`signed`: either sign, flipped at random by the samplers; `fixed`: magnitude 1,
+// never scaled; `plain`: neither) and the magnitude's unit. A new kind is one row here
+// plus its effect in `Fault::force`, `FaultSet::actuate` or `FaultSet::sense`.
 fault_kinds! {
-    Viscous => "viscous", Component, 2.0, 6.0;
-    Coulomb => "coulomb", Component, 1.0, 4.0;
-    Stribeck => "stribeck", Component, 1.0, 3.0;
-    Misbalance => "misbalance", Component, 1.0, 4.0;
-    ActuatorGain => "actuator_gain", Actuator, 0.2, 0.6;
-    ActuatorBias => "actuator_bias", Actuator, 1.0, 4.0;
-    ActuatorLock => "actuator_lock", Actuator, 1.0, 1.0;
-    ActuatorSaturation => "actuator_saturation", Actuator, 0.05, 0.2;
-    SensorBias => "sensor_bias", Sensor, 0.01, 0.05;
-    SensorDrift => "sensor_drift", Sensor, 0.02, 0.1;
-    SensorStuck => "sensor_stuck", Sensor, 1.0, 1.0;
-    SensorNoise => "sensor_noise", Sensor, 0.05, 0.2;
+    Viscous => "viscous", Component, sample [2.0, 6.0], valid [0.0, f64::INFINITY], plain, "N m s/rad | N s/m";
+    Coulomb => "coulomb", Component, sample [1.0, 4.0], valid [0.0, f64::INFINITY], plain, "N m | N";
+    Stribeck => "stribeck", Component, sample [1.0, 3.0], valid [0.0, f64::INFINITY], plain, "N m | N";
+    Misbalance => "misbalance", Component, sample [1.0, 4.0], valid [f64::NEG_INFINITY, f64::INFINITY], signed, "N m | N";
+    ActuatorGain => "actuator_gain", Actuator, sample [0.2, 0.6], valid [-0.99, 0.95], plain, "1";
+    ActuatorBias => "actuator_bias", Actuator, sample [1.0, 4.0], valid [f64::NEG_INFINITY, f64::INFINITY], signed, "N m | N";
+    ActuatorLock => "actuator_lock", Actuator, sample [1.0, 1.0], valid [f64::NEG_INFINITY, f64::INFINITY], fixed, "1";
+    ActuatorSaturation => "actuator_saturation", Actuator, sample [0.05, 0.2], valid [0.0, 1.0], plain, "1 (fraction of tau_max)";
+    SensorBias => "sensor_bias", Sensor, sample [0.01, 0.05], valid [f64::NEG_INFINITY, f64::INFINITY], signed, "rad | m";
+    SensorDrift => "sensor_drift", Sensor, sample [0.02, 0.1], valid [f64::NEG_INFINITY, f64::INFINITY], signed, "rad/s | m/s";
+    SensorStuck => "sensor_stuck", Sensor, sample [1.0, 1.0], valid [f64::NEG_INFINITY, f64::INFINITY], fixed, "1";
+    SensorNoise => "sensor_noise", Sensor, sample [0.05, 0.2], valid [0.0, f64::INFINITY], plain, "rad/s | m/s (std)";
 }
 
 impl FaultKind {
@@ -120,9 +150,17 @@ impl FaultKind {
         Self::ALL.iter().position(|&k| k == self).unwrap_or(0)
     }
 
-    /// True for the kinds whose sign is meaningful and is randomised by the sampler.
-    pub fn signed(self) -> bool {
-        matches!(self, FaultKind::ActuatorBias | FaultKind::SensorBias | FaultKind::SensorDrift | FaultKind::Misbalance)
+    /// The magnitude rule every sampler uses: `base` (a value in
+    /// [`FaultKind::default_magnitude`]) times `scale` for a scaled kind (1 for a fixed
+    /// one), negated when `negative` and the kind is signed, clamped to
+    /// [`FaultKind::valid_magnitude`].
+    pub fn magnitude(self, base: f64, scale: f64, negative: bool) -> f64 {
+        let mut m = if self.scaled() { base * scale } else { self.default_magnitude().0 };
+        if negative && self.signed() {
+            m = -m;
+        }
+        let (lo, hi) = self.valid_magnitude();
+        m.clamp(lo, hi)
     }
 }
 
@@ -239,21 +277,14 @@ impl Fault {
             });
         }
         non_negative("onset", self.onset)?;
-        match self.kind {
-            FaultKind::ActuatorGain => in_range("magnitude", self.magnitude, -0.99, 0.95)?,
-            FaultKind::ActuatorSaturation => in_range("magnitude", self.magnitude, 0.0, 1.0)?,
-            FaultKind::Viscous | FaultKind::Coulomb | FaultKind::Stribeck | FaultKind::SensorNoise => {
-                non_negative("magnitude", self.magnitude)?
-            }
-            _ => {
-                if !self.magnitude.is_finite() {
-                    return Err(Error::OutOfRange {
-                        name: "magnitude".into(),
-                        value: self.magnitude,
-                        allowed: "finite".into(),
-                    });
-                }
-            }
+        let (lo, hi) = self.kind.valid_magnitude();
+        if !(self.magnitude.is_finite() && self.magnitude >= lo && self.magnitude <= hi) {
+            let allowed = match (lo.is_finite(), hi.is_finite()) {
+                (true, true) => format!("in [{lo}, {hi}] for {}", self.kind.name()),
+                (true, false) => format!(">= {lo} for {}", self.kind.name()),
+                _ => "finite".into(),
+            };
+            return Err(Error::OutOfRange { name: "magnitude".into(), value: self.magnitude, allowed });
         }
         self.profile.validate()
     }

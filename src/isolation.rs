@@ -80,8 +80,12 @@ pub struct Decision {
     pub position_sensor: bool,
 }
 
+/// The category codes' names: index = [`Decision::category_code`].
+pub const CATEGORY_NAMES: [&str; 4] = ["undecided", "actuator", "component", "sensor"];
+
 impl Decision {
-    /// Integer code of the category: 0 undecided, 1 actuator, 2 component, 3 sensor.
+    /// Integer code of the category: 0 undecided, 1 actuator, 2 component, 3 sensor
+    /// ([`CATEGORY_NAMES`]).
     pub fn category_code(&self) -> u8 {
         match self.category {
             None => 0,

@@ -32,11 +32,13 @@ mod control;
 mod env;
 mod error;
 mod faults;
+mod info;
 mod isolation;
 mod obs;
 mod observer;
 mod plant;
 mod reference;
+mod role;
 mod scenario;
 mod sim;
 mod threshold;
@@ -44,25 +46,24 @@ mod threshold;
 #[cfg(feature = "python")]
 mod bindings;
 
-pub use batch::{
-    Actions, Autoreset, BatchEnv, Buffers, OwnedBuffers, Pool, ResetFaults, MAX_ENVS, TERMS_DIM, TRUTH_COLUMNS,
-    TRUTH_DIM,
-};
+pub use batch::{Autoreset, BatchEnv, Buffer, Outputs, Pool, ResetFaults, MAX_ENVS, TERMS_DIM};
 pub use bench::{physics_steps_per_second, BenchKind};
 pub use control::{accommodate, saturate, ControlConfig};
-pub use env::{Action, Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, Role, StepOutcome, OBS_BOUND};
+pub use env::{Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, StepOutcome, OBS_BOUND};
 pub use error::{Error, Result};
 pub use faults::{
     class_name, smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
 };
+pub use info::{truth_fields, InfoField, InfoKind, INFO_FIELDS, INFO_LEN, TRUTH_DIM};
 pub use isolation::{
-    BankInput, Decision, IsolationBank, FIT_DELAY, FIT_MEMORY, ROUGHNESS_FLOOR, ROUGHNESS_FRACTION, ROUGHNESS_WINDOW,
-    SETTLE_TIME,
+    BankInput, Decision, IsolationBank, CATEGORY_NAMES, FIT_DELAY, FIT_MEMORY, ROUGHNESS_FLOOR, ROUGHNESS_FRACTION,
+    ROUGHNESS_WINDOW, SETTLE_TIME,
 };
-pub use obs::{obs_fields, ObsField, CONTROLLER_OBS, ISOLATOR_OBS, MAX_OBS, SUPERVISOR_OBS};
+pub use obs::ObsField;
 pub use observer::{Basis, Observer, ObserverConfig, MAX_CENTRES};
 pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
 pub use reference::{Reference, WAYPOINTS};
+pub use role::{Action, ActionSpace, Role, BOX_TOLERANCE, MAX_ACTION, MAX_OBS};
 pub use scenario::{Preset, SamplerConfig, Scenario, Uncertainty, UncertaintyBounds};
 pub use sim::{Alarm, Command, PeriodReport, Sim, SimConfig, Termination};
 pub use threshold::{

@@ -1,8 +1,10 @@
-//! The observation layout of every role, declared once. The Python package reads it
-//! through `_core.obs_fields(role)` (names, slices, units, descriptions), so the
-//! spaces, the docs and the policies' field lookups all derive from this table.
-
-use crate::env::Role;
+//! The observation fields, declared once, and each role's layout of them (the role
+//! table in `crate::role` points here). The Python package reads them through
+//! `_core.ROLES` (names, slices, units, descriptions), so the spaces, the docs and the
+//! policies' field lookups all derive from this table.
+//!
+//! A new field is one row of `obs_fields!` (and its value in `Env::write_obs`); adding
+//! it to a role is one entry in that role's list below.
 
 macro_rules! obs_fields {
     ($($variant:ident => $name:literal, $len:literal, $unit:literal, $doc:literal;)*) => {
@@ -85,21 +87,15 @@ macro_rules! with_diagnosis {
     };
 }
 
-const SUPERVISOR: &[ObsField] = with_diagnosis!(Engaged);
-const ISOLATOR: &[ObsField] = with_diagnosis!(EngagedJoints);
-const CONTROLLER: &[ObsField] = with_residuals!(HEstimate, FHat, NominalTorque, Adapting);
+/// The supervisor's observation.
+pub(crate) const SUPERVISOR_FIELDS: &[ObsField] = with_diagnosis!(Engaged);
+/// The isolator's observation.
+pub(crate) const ISOLATOR_FIELDS: &[ObsField] = with_diagnosis!(EngagedJoints);
+/// The controller's observation.
+pub(crate) const CONTROLLER_FIELDS: &[ObsField] = with_residuals!(HEstimate, FHat, NominalTorque, Adapting);
 
-/// The fields of a role's observation, in order.
-pub fn obs_fields(role: Role) -> &'static [ObsField] {
-    match role {
-        Role::Supervisor => SUPERVISOR,
-        Role::Isolator => ISOLATOR,
-        Role::Controller => CONTROLLER,
-    }
-}
-
-/// Length of a role's observation.
-pub const fn obs_len(fields: &[ObsField]) -> usize {
+/// Number of entries of a list of fields.
+pub(crate) const fn obs_len(fields: &[ObsField]) -> usize {
     let mut n = 0;
     let mut i = 0;
     while i < fields.len() {
@@ -107,34 +103,4 @@ pub const fn obs_len(fields: &[ObsField]) -> usize {
         i += 1;
     }
     n
-}
-
-/// Observation length in the supervisor role.
-pub const SUPERVISOR_OBS: usize = obs_len(SUPERVISOR);
-/// Observation length in the isolator role.
-pub const ISOLATOR_OBS: usize = obs_len(ISOLATOR);
-/// Observation length in the controller role.
-pub const CONTROLLER_OBS: usize = obs_len(CONTROLLER);
-/// The longest observation of any role (for stack buffers).
-pub const MAX_OBS: usize = max(max(SUPERVISOR_OBS, ISOLATOR_OBS), CONTROLLER_OBS);
-
-const fn max(a: usize, b: usize) -> usize {
-    if a > b {
-        a
-    } else {
-        b
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn lengths_agree_with_the_table() {
-        for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
-            let n: usize = obs_fields(role).iter().map(|f| f.width()).sum();
-            assert_eq!(n, role.obs_dim());
-        }
-    }
 }

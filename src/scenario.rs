@@ -460,19 +460,9 @@ impl SamplerConfig {
         } else {
             self.magnitude_scale.0
         };
-        let mut magnitude = if hi > lo { rng.random_range(lo..hi) } else { lo };
-        if !matches!(kind, FaultKind::ActuatorLock | FaultKind::SensorStuck) {
-            magnitude *= scale;
-        }
-        if kind.signed() && rng.random::<bool>() {
-            magnitude = -magnitude;
-        }
-        if kind == FaultKind::ActuatorGain {
-            magnitude = magnitude.clamp(-0.99, 0.95);
-        }
-        if kind == FaultKind::ActuatorSaturation {
-            magnitude = magnitude.clamp(0.0, 1.0);
-        }
+        let base = if hi > lo { rng.random_range(lo..hi) } else { lo };
+        let negative = kind.signed() && rng.random::<bool>();
+        let magnitude = kind.magnitude(base, scale, negative);
         let in_set = |i: &usize| self.profiles & (1 << i) != 0;
         let pick = rng.random_range(0..(0..Profile::NAMES.len()).filter(in_set).count().max(1));
         let which = (0..Profile::NAMES.len()).filter(in_set).nth(pick).unwrap_or(0);

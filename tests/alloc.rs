@@ -9,7 +9,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use scara_fault::{Actions, Autoreset, BatchEnv, EnvConfig, OwnedBuffers, ResetFaults, Role};
+use scara_fault::{Autoreset, BatchEnv, EnvConfig, ResetFaults, Role};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
@@ -60,21 +60,18 @@ fn stepping_a_batch_does_not_allocate() {
         let n = 16;
         let mut b = BatchEnv::new(cfg, n, 1, 30, mode).unwrap();
         assert_eq!(b.threads(), 1, "the watched thread must be the only participant");
-        let mut out = OwnedBuffers::for_env(&b, true);
+        b.set_truth_every_step(true);
         let seeds: Vec<u64> = (0..n as u64).collect();
-        b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-        let engage: Vec<i64> = (0..n as i64).map(|i| i % 2).collect();
-        let correction = vec![0.05; 3 * n];
-        let isolate: Vec<i64> = (0..3 * n as i64).map(|i| (i % 5 == 0) as i64).collect();
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+        let actions: Vec<f64> = match role {
+            Role::Supervisor => (0..n).map(|i| (i % 2) as f64).collect(),
+            Role::Controller => vec![0.05; 3 * n],
+            Role::Isolator => (0..3 * n).map(|i| f64::from(u8::from(i % 5 == 0))).collect(),
+        };
         let before = ALLOCS.load(Ordering::Relaxed);
         WATCHED.with(|w| w.set(true));
         for _ in 0..200 {
-            let actions = match role {
-                Role::Supervisor => Actions::Engage(&engage),
-                Role::Controller => Actions::Correction(&correction),
-                Role::Isolator => Actions::Isolate(&isolate),
-            };
-            b.step(actions, out.buffers()).unwrap();
+            b.step(&actions).unwrap();
         }
         WATCHED.with(|w| w.set(false));
         let after = ALLOCS.load(Ordering::Relaxed);

@@ -2,7 +2,7 @@
 //! for any thread count and autoreset mode; errors and worker panics are reported.
 
 use nalgebra::Vector3;
-use scara_fault::{Action, Actions, Autoreset, BatchEnv, Env, EnvConfig, OwnedBuffers, ResetFaults, Role};
+use scara_fault::{Action, Autoreset, BatchEnv, Env, EnvConfig, ResetFaults, Role};
 
 fn action(role: Role, i: usize, t: usize) -> Action {
     match role {
@@ -27,7 +27,7 @@ fn run_single(cfg: EnvConfig, seed: u64, i: usize, steps: usize, max_steps: u64,
             env.write_obs(&mut obs);
             (0.0, false)
         } else {
-            let out = env.step(action(cfg.role, i, t));
+            let out = env.step(action(cfg.role, i, t)).unwrap();
             env.write_obs(&mut obs);
             let done = out.termination.is_some() || env.episode_steps() >= max_steps;
             if done && mode == Autoreset::SameStep {
@@ -57,31 +57,18 @@ fn run_batch(
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, n, threads, max_steps, mode).unwrap();
     assert_eq!(b.threads(), threads.min(n));
-    let mut out = OwnedBuffers::for_env(&b, true);
     let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
-    b.reset(Some(&seeds), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
+    b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
     let mut traces = vec![Vec::new(); n];
-    let mut ints = vec![0i64; n];
-    let mut floats = vec![0.0; 3 * n];
-    let mut bits = vec![0i64; 3 * n];
+    let w = cfg.role.action_space().width();
+    let mut acts = vec![0.0; w * n];
     for t in 0..steps {
         for i in 0..n {
-            match action(cfg.role, i, t) {
-                Action::Engage(e) => ints[i] = e as i64,
-                Action::Correction(a) => floats[3 * i..3 * i + 3].copy_from_slice(a.as_slice()),
-                Action::Isolate(b) => {
-                    for j in 0..3 {
-                        bits[3 * i + j] = b[j] as i64;
-                    }
-                }
-            }
+            let (v, k) = action(cfg.role, i, t).to_values();
+            acts[w * i..w * (i + 1)].copy_from_slice(&v[..k]);
         }
-        let acts = match cfg.role {
-            Role::Supervisor => Actions::Engage(&ints),
-            Role::Controller => Actions::Correction(&floats),
-            Role::Isolator => Actions::Isolate(&bits),
-        };
-        b.step(acts, out.buffers()).unwrap();
+        b.step(&acts).unwrap();
+        let out = b.outputs();
         for (i, tr) in traces.iter_mut().enumerate() {
             tr.extend(out.obs[i * d..(i + 1) * d].iter().map(|x| x.to_bits()));
             tr.push(out.reward[i].to_bits());
@@ -113,11 +100,11 @@ fn reset_mask_resets_only_selected_sub_envs() {
     let cfg = EnvConfig::default();
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, 4, 1, 0, Autoreset::Disabled).unwrap();
-    let mut out = OwnedBuffers::for_env(&b, true);
-    b.reset(Some(&[1, 2, 3, 4]), None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-    b.step(Actions::Engage(&[0; 4]), out.buffers()).unwrap();
-    let before = out.obs.clone();
-    b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), ResetFaults::Sample, None, &mut out.obs).unwrap();
+    b.reset(Some(&[1, 2, 3, 4]), None, ResetFaults::Sample, None).unwrap();
+    b.step(&[0.0; 4]).unwrap();
+    let before = b.outputs().obs.clone();
+    b.reset(Some(&[9, 9, 9, 9]), Some(&[false, true, false, false]), ResetFaults::Sample, None).unwrap();
+    let out = b.outputs();
     assert_eq!(before[..d], out.obs[..d]);
     assert_ne!(before[d..2 * d], out.obs[d..2 * d]);
     assert_eq!(before[2 * d..], out.obs[2 * d..]);
@@ -131,20 +118,22 @@ fn bad_batches_are_errors() {
     assert!(BatchEnv::new(cfg, 0, 1, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_envs"));
     assert!(BatchEnv::new(cfg, 2, 0, 0, Autoreset::NextStep).unwrap_err().to_string().contains("num_threads"));
     let mut b = BatchEnv::new(cfg, 3, 1, 0, Autoreset::NextStep).unwrap();
-    let mut out = OwnedBuffers::for_env(&b, true);
-    let e = b.step(Actions::Engage(&[0, 2, 0]), out.buffers()).unwrap_err();
-    assert!(e.to_string().contains("actions[1]"), "{e}");
-    let e = b.step(Actions::Engage(&[0, 1]), out.buffers()).unwrap_err();
+    let e = b.step(&[0.0, 2.0, 0.0]).unwrap_err();
+    assert!(e.to_string().contains("actions[1] = 2") && e.to_string().contains("Discrete(2)"), "{e}");
+    let e = b.step(&[0.0, 0.5, 0.0]).unwrap_err();
+    assert!(e.to_string().contains("actions[1] = 0.5"), "{e}");
+    let e = b.step(&[0.0, 1.0]).unwrap_err();
     assert!(e.to_string().contains("actions"), "{e}");
-    let e = b.step(Actions::Correction(&[0.0; 9]), out.buffers()).unwrap_err();
-    assert!(e.to_string().contains("integers"), "{e}");
-    let e = b.reset(Some(&[1, 2]), None, ResetFaults::Sample, None, &mut out.obs).unwrap_err();
+    let e = b.step(&[0.0; 9]).unwrap_err();
+    assert!(e.to_string().contains("length 9, expected 3"), "{e}");
+    let e = b.reset(Some(&[1, 2]), None, ResetFaults::Sample, None).unwrap_err();
     assert!(e.to_string().contains("seeds"), "{e}");
     let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
     let mut b = BatchEnv::new(cfg, 2, 1, 0, Autoreset::NextStep).unwrap();
-    let mut out = OwnedBuffers::for_env(&b, true);
-    let e = b.step(Actions::Correction(&[0.0, 0.0, 0.0, 0.0, f64::NAN, 0.0]), out.buffers()).unwrap_err();
+    let e = b.step(&[0.0, 0.0, 0.0, 0.0, f64::NAN, 0.0]).unwrap_err();
     assert!(e.to_string().contains("actions[1, 1]"), "{e}");
+    // Nothing moved: validation comes before any sub-env steps.
+    assert_eq!(b.env(0).unwrap().episode_steps(), 0);
 }
 
 #[test]
@@ -152,13 +141,12 @@ fn a_worker_panic_poisons_until_reset() {
     let cfg = EnvConfig::default();
     for threads in [1, 2] {
         let mut b = BatchEnv::new(cfg, 64, threads, 0, Autoreset::NextStep).unwrap();
-        let mut out = OwnedBuffers::for_env(&b, true);
-        b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
+        b.reset(None, None, ResetFaults::Sample, None).unwrap();
         b.debug_panic_next_step(63);
-        let e = b.step(Actions::Engage(&[0; 64]), out.buffers()).unwrap_err();
+        let e = b.step(&[0.0; 64]).unwrap_err();
         assert!(e.to_string().contains("must be reset"), "{e}");
-        assert!(b.step(Actions::Engage(&[0; 64]), out.buffers()).is_err());
-        b.reset(None, None, ResetFaults::Sample, None, &mut out.obs).unwrap();
-        b.step(Actions::Engage(&[0; 64]), out.buffers()).unwrap();
+        assert!(b.step(&[0.0; 64]).is_err());
+        b.reset(None, None, ResetFaults::Sample, None).unwrap();
+        b.step(&[0.0; 64]).unwrap();
     }
 }

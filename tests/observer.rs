@@ -137,18 +137,18 @@ fn state_roundtrip_continues_bit_identically() {
     let mut a = Env::new(cfg).unwrap();
     a.reset(Some(9), None, Some(false)).unwrap();
     for i in 0..150 {
-        a.step(scara_fault::Action::Engage(i > 100));
+        a.step(scara_fault::Action::Engage(i > 100)).unwrap();
     }
     let mut b = Env::from_bytes(&a.to_bytes()).unwrap();
     let mut c = a.clone();
-    let mut oa = [0.0; scara_fault::SUPERVISOR_OBS];
-    let mut ob = [0.0; scara_fault::SUPERVISOR_OBS];
-    let mut oc = [0.0; scara_fault::SUPERVISOR_OBS];
+    let mut oa = [0.0; scara_fault::Role::Supervisor.obs_dim()];
+    let mut ob = [0.0; scara_fault::Role::Supervisor.obs_dim()];
+    let mut oc = [0.0; scara_fault::Role::Supervisor.obs_dim()];
     for i in 0..200 {
         let act = scara_fault::Action::Engage(i > 20);
-        let ra = a.step(act);
-        let rb = b.step(act);
-        c.step(act);
+        let ra = a.step(act).unwrap();
+        let rb = b.step(act).unwrap();
+        c.step(act).unwrap();
         a.write_obs(&mut oa);
         b.write_obs(&mut ob);
         c.write_obs(&mut oc);
@@ -164,9 +164,9 @@ fn same_seed_same_rollout_different_seed_different() {
         let mut e = Env::new(EnvConfig { role: Role::Controller, ..Default::default() }).unwrap();
         e.reset(Some(seed), None, None).unwrap();
         let mut out = Vec::new();
-        let mut o = [0.0; scara_fault::CONTROLLER_OBS];
+        let mut o = [0.0; scara_fault::Role::Controller.obs_dim()];
         for _ in 0..300 {
-            e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0)));
+            e.step(scara_fault::Action::Correction(nalgebra::Vector3::new(0.01, -0.02, 0.0))).unwrap();
             e.write_obs(&mut o);
             out.extend(o.iter().map(|x| x.to_bits()));
         }

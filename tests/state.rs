@@ -33,7 +33,7 @@ fn damaged_states_are_refused_or_step_finitely() {
         let mut env = Env::new(EnvConfig { role, ..Default::default() }).unwrap();
         env.reset(Some(11), None, Some(false)).unwrap();
         for _ in 0..120 {
-            env.step(actions(role));
+            env.step(actions(role)).unwrap();
         }
         let blob = env.to_bytes();
         for _ in 0..1500 {
@@ -56,7 +56,7 @@ fn damaged_states_are_refused_or_step_finitely() {
                     let role = e.config().role;
                     let mut obs = [0.0; MAX_OBS];
                     for _ in 0..30 {
-                        let out = e.step(actions(role));
+                        let out = e.step(actions(role)).unwrap();
                         e.write_obs(&mut obs[..role.obs_dim()]);
                         assert!(obs[..role.obs_dim()].iter().all(|x| x.is_finite()));
                         assert!(out.reward.total().is_finite());
@@ -77,13 +77,13 @@ fn an_intact_state_round_trips_bit_for_bit() {
     let mut env = Env::new(EnvConfig { role: Role::Isolator, ..Default::default() }).unwrap();
     env.reset(Some(3), None, Some(false)).unwrap();
     for _ in 0..80 {
-        env.step(actions(Role::Isolator));
+        env.step(actions(Role::Isolator)).unwrap();
     }
     let mut twin = Env::from_bytes(&env.to_bytes()).unwrap();
     let (mut a, mut b) = ([0.0; MAX_OBS], [0.0; MAX_OBS]);
     for _ in 0..50 {
-        env.step(actions(Role::Isolator));
-        twin.step(actions(Role::Isolator));
+        env.step(actions(Role::Isolator)).unwrap();
+        twin.step(actions(Role::Isolator)).unwrap();
         env.write_obs(&mut a);
         twin.write_obs(&mut b);
         assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits));
@@ -108,7 +108,7 @@ fn every_state_the_kernel_reaches_restores() {
                         Action::Correction(Vector3::new(u(&mut rng), u(&mut rng), u(&mut rng)))
                     }
                 };
-                let out = env.step(a);
+                let out = env.step(a).unwrap();
                 if k % 37 == 0 || out.termination.is_some() {
                     if let Err(e) = Env::from_bytes(&env.to_bytes()) {
                         panic!("{role:?} episode {episode} step {k}: {e}");

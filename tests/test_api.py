@@ -8,7 +8,9 @@ import pytest
 
 import scara_fault
 from scara_fault import ScaraArm
-from scara_fault._core import SUPERVISOR_OBS
+from scara_fault._core import ROLES
+
+SUPERVISOR_OBS = ROLES["supervisor"]["obs_dim"]
 
 
 def test_public_surface():

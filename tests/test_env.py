@@ -11,8 +11,12 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv, decode_faults
-from scara_fault._core import CONTROLLER_OBS, ISOLATOR_OBS, SUPERVISOR_OBS
+from scara_fault._core import ROLES
 from scara_fault.layout import obs_fields, obs_names
+
+SUPERVISOR_OBS = ROLES["supervisor"]["obs_dim"]
+ISOLATOR_OBS = ROLES["isolator"]["obs_dim"]
+CONTROLLER_OBS = ROLES["controller"]["obs_dim"]
 
 make = functools.partial(gym.make, "ScaraFault-v0")
 

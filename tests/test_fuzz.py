@@ -223,9 +223,9 @@ def test_fuzz_saved_states(which, edits, cut):
     except ValueError:
         return
     step = {
-        "supervisor": lambda: core.step_supervisor(True),
-        "isolator": lambda: core.step_isolator([True, False, False]),
-        "controller": lambda: core.step_controller(np.array([0.2, -0.1, 0.0])),
+        "supervisor": lambda: core.step(1),
+        "isolator": lambda: core.step([True, False, False]),
+        "controller": lambda: core.step(np.array([0.2, -0.1, 0.0])),
     }[core.role]  # an edit may have changed the role: step as the state says
     for _ in range(30):
         obs, reward, terminated = step()

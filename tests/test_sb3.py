@@ -17,7 +17,9 @@ else:
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 
 import scara_fault  # noqa: E402,F401
-from scara_fault._core import SUPERVISOR_OBS  # noqa: E402
+from scara_fault._core import ROLES  # noqa: E402
+
+SUPERVISOR_OBS = ROLES["supervisor"]["obs_dim"]
 from scara_fault.benchmark import evaluate, summarize  # noqa: E402
 from scara_fault.mlp import MLPPolicy  # noqa: E402
 from scara_fault.sb3 import ScaraFaultSB3VecEnv  # noqa: E402

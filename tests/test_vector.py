@@ -6,7 +6,9 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 from scara_fault import ScaraFaultEnv, ScaraFaultVectorEnv
-from scara_fault._core import SUPERVISOR_OBS
+from scara_fault._core import ROLES
+
+SUPERVISOR_OBS = ROLES["supervisor"]["obs_dim"]
 
 
 def actions_for(role, n, t):
@@ -140,7 +142,7 @@ def test_bad_vector_actions_seeds_and_masks():
     venv.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
         venv.step(np.zeros(4, dtype=np.int64))
-    with pytest.raises(TypeError, match="integers"):
+    with pytest.raises(TypeError, match="each an integer 0 or 1"):
         venv.step(np.zeros(3))
     with pytest.raises(ValueError, match=r"actions\[1\]"):
         venv.step(np.array([0, 5, 0]))

@@ -8,53 +8,58 @@ from typing_extensions import Self
 
 __all__ = [
     "CONFIG_KEYS",
-    "CONTROLLER_OBS",
     "ENV_SIZE_BYTES",
-    "FAULT_CLASSES",
     "FAULT_KINDS",
-    "FAULT_MAGNITUDES",
+    "FAULT_KIND_TABLE",
     "FAULT_PROFILES",
-    "FAULT_SIGNED",
+    "INFO_FIELDS",
     "ISOLATED_CATEGORIES",
-    "ISOLATOR_OBS",
     "MAX_ENVS",
     "MAX_FAULTS",
-    "MAX_OBS",
     "OBS_BOUND",
-    "OBS_FIELDS",
+    "OUTPUTS",
     "PRESETS",
-    "SUPERVISOR_OBS",
-    "TRUTH_COLUMNS",
+    "ROLES",
+    "TRUTH_FIELDS",
     "CoreBatch",
     "CoreEnv",
     "ScaraArm",
     "__version__",
     "bench_physics",
+    "fault_magnitude",
 ]
 
 __version__: str
-SUPERVISOR_OBS: int
-CONTROLLER_OBS: int
-ISOLATOR_OBS: int
 OBS_BOUND: float
 MAX_FAULTS: int
 FAULT_KINDS: list[str]
 FAULT_PROFILES: list[str]
-#: The kinds whose magnitude takes either sign (the samplers flip it at random).
-FAULT_SIGNED: list[str]
-FAULT_MAGNITUDES: dict[str, tuple[float, float]]
+#: Per fault kind (code order): ``code``, ``class``, ``sample`` and ``valid`` magnitude
+#: ranges, ``signed`` (the samplers flip the sign at random), ``scaled`` (False: the
+#: magnitude is a fixed 1) and ``unit``.
+FAULT_KIND_TABLE: dict[str, dict[str, Any]]
 PRESETS: list[str]
-TRUTH_COLUMNS: list[str]
+#: Per info key: ``(name, kind, shape, batch, description)``; kind is ``float``,
+#: ``flag`` or ``int``; ``batch`` marks the vector env's ground-truth columns.
+INFO_FIELDS: list[tuple[str, str, tuple[int, ...], bool, str]]
+#: Per ground-truth key of the vector env: ``(name, start, stop, kind)`` columns.
+TRUTH_FIELDS: list[tuple[str, int, int, str]]
+#: The names of the vector env's output buffers (``CoreBatch.outputs()``).
+OUTPUTS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
 CONFIG_KEYS: list[str]
 ISOLATED_CATEGORIES: list[str]
-FAULT_CLASSES: dict[str, str]
-MAX_OBS: int
-#: Per role: ``(name, start, stop, unit, description)`` of every observation field.
-OBS_FIELDS: dict[str, list[tuple[str, int, int, str, str]]]
+#: Per role: ``doc``, ``obs_dim``, ``obs_fields`` (``(name, start, stop, unit,
+#: description)`` per field) and ``action_space`` (``kind``: Gymnasium's class name,
+#: its arguments ``n`` or ``low``/``high``/``shape``, ``width``, ``allowed``).
+ROLES: dict[str, dict[str, Any]]
 
 _Vec = npt.ArrayLike
+
+def fault_magnitude(kind: str, base: float, scale: float, negative: bool) -> float:
+    """The samplers' magnitude rule: ``base * scale`` (1 for a fixed kind), negated when
+    ``negative`` and the kind is signed, clamped to the kind's valid range."""
 
 def bench_physics(kind: str, steps: int) -> float:
     """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``)."""
@@ -107,9 +112,8 @@ class CoreEnv:
         faults: list[dict[str, Any]] | None = None,
         healthy: bool | None = None,
     ) -> npt.NDArray[np.float64]: ...
-    def step_supervisor(self, engage: bool) -> tuple[npt.NDArray[np.float64], float, bool]: ...
-    def step_controller(self, action: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
-    def step_isolator(self, joints: list[bool]) -> tuple[npt.NDArray[np.float64], float, bool]: ...
+    def step(self, action: Any) -> tuple[npt.NDArray[np.float64], float, bool]:
+        """One step with an action of the env's role: ``(obs, reward, terminated)``."""
     def info(self) -> dict[str, Any]: ...
     def arm_lengths(self) -> tuple[float, float, float]: ...
     def coupling_bound(self) -> list[list[float]]:
@@ -139,25 +143,17 @@ class CoreBatch:
     def action_scale(self) -> list[float]: ...
     def reset(
         self,
-        obs: npt.NDArray[np.float64],
         seeds: npt.NDArray[np.uint64] | None = None,
         mask: npt.NDArray[np.bool_] | None = None,
         faults: list[dict[str, Any]] | None = None,
         healthy: bool | None = None,
         faults_per_env: list[list[dict[str, Any]] | None] | None = None,
     ) -> None: ...
-    def step(
-        self,
-        actions: npt.NDArray[np.int64] | npt.NDArray[np.float64],
-        obs: npt.NDArray[np.float64],
-        reward: npt.NDArray[np.float64],
-        terminated: npt.NDArray[np.bool_],
-        truncated: npt.NDArray[np.bool_],
-        terms: npt.NDArray[np.float64],
-        reset: npt.NDArray[np.bool_],
-        final_obs: npt.NDArray[np.float64],
-        truth: npt.NDArray[np.float64] | None = None,
-    ) -> None: ...
-    def truth(self, out: npt.NDArray[np.float64]) -> None: ...
+    def step(self, actions: npt.ArrayLike) -> None:
+        """Step every sub-env; the results go to the output buffers."""
+    def outputs(self) -> dict[str, npt.NDArray[Any]]:
+        """Read-only views of the output buffers, by name (bound once, written in place)."""
+    def refresh_truth(self) -> None: ...
+    def set_truth_every_step(self, on: bool) -> None: ...
     def configure(self, configs: list[dict[str, Any] | None]) -> None: ...
     def _debug_panic_next_step(self, i: int) -> None: ...

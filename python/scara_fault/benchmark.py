@@ -43,7 +43,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from scara_fault._core import FAULT_CLASSES, ISOLATED_CATEGORIES
+from scara_fault._core import FAULT_KIND_TABLE, ISOLATED_CATEGORIES
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.suites import Suite, get_suite
 from scara_fault.vector import MAX_ENVS, ScaraFaultVectorEnv, check_count
@@ -424,7 +424,7 @@ def rollout_batch(
         outcome = episode_outcome(healthy, eng, t0)
         delay = eng - t0 if outcome == "detected" else float("nan")
         true_joints = {int(f["joint"]) for f in faults[i]}
-        true_classes = {(int(f["joint"]), FAULT_CLASSES[f["kind"]]) for f in faults[i]}
+        true_classes = {(int(f["joint"]), FAULT_KIND_TABLE[f["kind"]]["class"]) for f in faults[i]}
         isolated, isolation = float("nan"), ""
         if role == "isolator" and outcome == "detected":
             named = {j for j in range(3) if gt["engaged_joints"][i][j] > 0.5}

@@ -8,8 +8,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scara_fault._core import FAULT_CLASSES, FAULT_KINDS, FAULT_PROFILES, CoreEnv
-from scara_fault.layout import obs_bounds, obs_names, obs_table
+from scara_fault._core import FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv
+from scara_fault.layout import ROLES, action_space_spec, obs_bounds, obs_names, obs_table
 
 __all__ = [
     "ScaraFaultEnv",
@@ -32,12 +32,16 @@ def make_spaces(role: str, obs_dim: int | None = None) -> tuple[spaces.Box, spac
     low, high = obs_bounds(role)
     if obs_dim is not None and obs_dim != low.shape[0]:
         raise RuntimeError(f"the kernel's {role} observation has {obs_dim} entries, its layout {low.shape[0]}")
-    if role == "supervisor":
-        action: spaces.Space[Any] = spaces.Discrete(2)
-    elif role == "isolator":
-        action = spaces.MultiBinary(3)
-    else:
-        action = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+    a = action_space_spec(role)
+    action: spaces.Space[Any]
+    if a["kind"] == "Discrete":
+        action = spaces.Discrete(a["n"])
+    elif a["kind"] == "MultiBinary":
+        action = spaces.MultiBinary(a["n"])
+    elif a["kind"] == "Box":
+        action = spaces.Box(a["low"], a["high"], shape=tuple(a["shape"]), dtype=np.float32)
+    else:  # pragma: no cover - a kernel space this package does not know
+        raise RuntimeError(f"the kernel's {role} action space {a['kind']!r} has no Gymnasium counterpart here")
     return spaces.Box(low, high, dtype=np.float64), action
 
 
@@ -274,12 +278,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         return obs, dict(self._info)
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        if self.role == "supervisor":
-            obs, reward, terminated = self._core.step_supervisor(_discrete_action(action))
-        elif self.role == "isolator":
-            obs, reward, terminated = self._core.step_isolator(_multibinary_action(action))
-        else:
-            obs, reward, terminated = self._core.step_controller(_box_action(action))
+        obs, reward, terminated = self._core.step(action)
         self._info = self._core.info()
         if self.render_mode == "human":
             self.render()
@@ -312,54 +311,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             self._viewer.close()
             self._viewer = None
         self._info = {}
-
-
-def _discrete_action(action: Any) -> bool:
-    """Exactly what ``Discrete(2).contains`` accepts: a Python int (bools included) or a
-    NumPy integer scalar / 0-d integer array, with value 0 or 1."""
-    if isinstance(action, (np.generic, np.ndarray)):
-        if not (np.issubdtype(action.dtype, np.integer) and action.shape == ()):
-            raise TypeError(
-                f"action must be an integer 0 or 1 (Discrete(2)), got {type(action).__name__} of dtype "
-                f"{action.dtype} and shape {action.shape}"
-            )
-        action = int(action)
-    elif not isinstance(action, int):
-        raise TypeError(f"action must be an integer 0 or 1 (Discrete(2)), got {type(action).__name__}")
-    if action not in (0, 1):
-        raise ValueError(f"action = {action} is out of range: must be 0 or 1 (Discrete(2))")
-    return bool(action)
-
-
-def _multibinary_action(action: Any) -> list[bool]:
-    if isinstance(action, (str, bytes)) or action is None:
-        raise TypeError(f"action must be three 0/1 flags, got {type(action).__name__}")
-    a = np.asarray(action)
-    if a.shape != (3,):
-        raise ValueError(f"action must have shape (3,) (MultiBinary(3)), got {a.shape}")
-    # Exactly what MultiBinary(3).contains accepts: any numeric dtype holding 0/1 (SB3,
-    # RLlib and PufferLib hand float arrays to MultiBinary spaces).
-    if a.dtype.kind not in "biuf":
-        raise TypeError(f"action must be three 0/1 numbers, got dtype {a.dtype}")
-    if np.any((a != 0) & (a != 1)):
-        raise ValueError(f"action = {a.tolist()} is out of range: each entry must be 0 or 1")
-    return [bool(x) for x in a]
-
-
-def _box_action(action: Any) -> np.ndarray:
-    if isinstance(action, (str, bytes)) or action is None:
-        raise TypeError(f"action must be an array of 3 floats, got {type(action).__name__}")
-    try:
-        a = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"action must be an array of 3 floats, got {type(action).__name__}") from exc
-    if a.shape != (3,):
-        raise ValueError(f"action must have shape (3,), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"action = {a.tolist()} must be finite")
-    if np.any(np.abs(a) > 1.0 + 1e-6):
-        raise ValueError(f"action = {a.tolist()} is out of range: each entry must be in [-1, 1]")
-    return np.ascontiguousarray(np.clip(a, -1.0, 1.0))
 
 
 def parse_options(
@@ -399,7 +350,7 @@ def decode_faults(faults: Any) -> list[dict[str, Any]]:
         out.append(
             {
                 "kind": name,
-                "class": FAULT_CLASSES[name],
+                "class": FAULT_KIND_TABLE[name]["class"],
                 "joint": int(joint),
                 "magnitude": float(magnitude),
                 "onset": float(onset),
@@ -426,7 +377,7 @@ def check_onsets(faults: Any, horizon: float | None, key: str = "options['faults
 def check_role(role: Any, preset: Any) -> None:
     """TypeError/ValueError naming ``role`` or ``preset`` before the kernel sees them."""
     for name, value, allowed in (
-        ("role", role, ("supervisor", "isolator", "controller")),
+        ("role", role, ROLES),
         ("preset", preset, ("randomized", "paper")),
     ):
         if not isinstance(value, str):
@@ -437,7 +388,7 @@ def check_role(role: Any, preset: Any) -> None:
 
 def _observation_tables() -> str:
     parts = []
-    for role in ("supervisor", "isolator", "controller"):
+    for role in ROLES:
         table = obs_table(role).replace("\n", "\n    ")
         parts.append(f'``role="{role}"``:\n\n    {table}')
     return "\n\n    ".join(parts)

@@ -1,23 +1,36 @@
-"""Observation layouts, derived from the kernel's one table (``_core.OBS_FIELDS``).
+"""Roles and observation layouts, derived from the kernel's one table (``_core.ROLES``).
 
 Every role's observation is a sequence of named fields (``residual``, ``threshold``,
-``torque_residual``, ...), most of them one entry per joint. Spaces, per-entry names,
-the docstring tables and the policies' lookups all come from here, so a field added in
-the kernel (``src/obs.rs``) appears everywhere without another edit.
+``torque_residual``, ...), most of them one entry per joint, and every role has one
+action space. Spaces, per-entry names, the docstring tables and the policies' lookups
+all come from here, so a field added in the kernel (``src/obs.rs``) or a role added
+there (``src/role.rs``) appears everywhere without another edit.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
 
-from scara_fault._core import OBS_BOUND, OBS_FIELDS
+from scara_fault._core import OBS_BOUND
+from scara_fault._core import ROLES as _ROLES
 
-__all__ = ["ObsField", "ROLES", "obs_fields", "obs_slice", "obs_names", "obs_bounds", "obs_table"]
+__all__ = [
+    "ObsField",
+    "ROLES",
+    "action_space_spec",
+    "obs_fields",
+    "obs_slice",
+    "obs_names",
+    "obs_bounds",
+    "obs_table",
+]
 
-ROLES: tuple[str, ...] = ("supervisor", "isolator", "controller")
+#: The roles, in the kernel's order.
+ROLES: tuple[str, ...] = tuple(_ROLES)
 _JOINTS = ("q1", "q2", "q3")
 # Fields whose entries are never negative, and 0/1 flags.
 _NON_NEGATIVE = {"threshold", "kinematic_threshold", "torque_threshold"}
@@ -41,7 +54,7 @@ class ObsField:
 
 
 def _check_role(role: str) -> str:
-    if role not in OBS_FIELDS:
+    if role not in _ROLES:
         raise ValueError(f"role = {role!r}: expected one of {list(ROLES)}")
     return role
 
@@ -49,7 +62,7 @@ def _check_role(role: str) -> str:
 @cache
 def obs_fields(role: str) -> tuple[ObsField, ...]:
     """The fields of ``role``'s observation, in order."""
-    return tuple(ObsField(*row) for row in OBS_FIELDS[_check_role(role)])
+    return tuple(ObsField(*row) for row in _ROLES[_check_role(role)]["obs_fields"])
 
 
 @cache
@@ -95,3 +108,9 @@ def obs_table(role: str) -> str:
         num = str(f.start) if f.stop - f.start == 1 else f"{f.start}-{f.stop - 1}"
         rows.append(f"| {num} | ``{f.name}`` | {f.doc} | {f.unit} |")
     return "\n".join(rows)
+
+
+def action_space_spec(role: str) -> dict[str, Any]:
+    """The kernel's description of ``role``'s action space: ``kind`` (Gymnasium's class
+    name) and its arguments (``n``; or ``low``, ``high``, ``shape``), ``allowed``."""
+    return dict(_ROLES[_check_role(role)]["action_space"])

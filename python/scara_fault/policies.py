@@ -12,7 +12,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from scara_fault.layout import obs_slice
+from scara_fault.layout import ROLES, obs_slice
 
 __all__ = ["AnalyticFTC", "NoFTC", "RandomPolicy"]
 
@@ -72,8 +72,8 @@ class AnalyticFTC:
             raise ValueError(f"threshold = {threshold!r}: expected 'adaptive' or 'fixed'")
         core = _core_of(env) if env is not None else None
         self.role = role or (core.role if core is not None else None)
-        if self.role not in ("supervisor", "isolator", "controller"):
-            raise ValueError(f"role = {self.role!r}: expected 'supervisor', 'isolator' or 'controller' (or pass env)")
+        if self.role not in ROLES:
+            raise ValueError(f"role = {self.role!r}: expected one of {list(ROLES)} (or pass env)")
         self.threshold = threshold
         if fixed_threshold is None:
             fixed_threshold = core.fixed_threshold if core is not None else 0.02

@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KINDS, FAULT_MAGNITUDES, FAULT_PROFILES, FAULT_SIGNED
+from scara_fault._core import FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, fault_magnitude
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -97,8 +97,6 @@ __all__ = [
 class SpecError(ValueError):
     """A malformed study spec; the message starts with the TOML key path."""
 
-
-_SIGNED = set(FAULT_SIGNED)  # the kernel's table, one home
 
 # section -> key -> (kind of value, check) ; kinds: "float", "int", "str", "bool"
 _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
@@ -378,16 +376,9 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
         float(_draw(rng, f["onset"])),
         str(_draw(rng, f["profile"])),
     )
-    lo, hi = FAULT_MAGNITUDES[kind]
-    magnitude = 0.5 * (lo + hi) * scale
-    if kind in ("actuator_lock", "sensor_stuck"):
-        magnitude = 1.0
-    if kind == "actuator_gain":
-        magnitude = min(magnitude, 0.95)
-    if kind == "actuator_saturation":
-        magnitude = min(magnitude, 1.0)
-    if kind in _SIGNED and rng.random() < 0.5:
-        magnitude = -magnitude
+    lo, hi = FAULT_KIND_TABLE[kind]["sample"]
+    negative = bool(FAULT_KIND_TABLE[kind]["signed"] and rng.random() < 0.5)
+    magnitude = fault_magnitude(kind, 0.5 * (lo + hi), scale, negative)
     row.update(
         healthy=healthy,
         fault_kind="" if healthy else kind,

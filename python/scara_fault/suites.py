@@ -23,14 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_MAGNITUDES, FAULT_SIGNED
+from scara_fault._core import FAULT_KIND_TABLE, fault_magnitude
 
 __all__ = ["EVAL_SEED_BASE", "LATEST", "SUITES", "SUITE_IDS", "Episode", "Suite", "get_suite"]
 
 #: First evaluation seed; training seeds must be smaller.
 EVAL_SEED_BASE = 10**9
-
-_SIGNED = set(FAULT_SIGNED)  # the kernel's table, one home
 
 
 @dataclass(frozen=True)
@@ -68,13 +66,9 @@ class Suite:
 
 
 def _magnitude(kind: str, band: str, rng: np.random.Generator, scale: float = 1.0) -> float:
-    lo, hi = FAULT_MAGNITUDES[kind]
-    m = (lo if band == "low" else hi) * scale
-    if kind in ("actuator_lock", "sensor_stuck"):
-        m = 1.0
-    if kind in _SIGNED and rng.random() < 0.5:
-        m = -m
-    return float(m)
+    lo, hi = FAULT_KIND_TABLE[kind]["sample"]
+    negative = bool(FAULT_KIND_TABLE[kind]["signed"] and rng.random() < 0.5)
+    return fault_magnitude(kind, lo if band == "low" else hi, scale, negative)
 
 
 def _fault(kind: str, joint: int, magnitude: float, onset: float, profile: str, rng: np.random.Generator) -> dict:

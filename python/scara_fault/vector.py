@@ -9,23 +9,17 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from scara_fault._core import MAX_ENVS, TRUTH_COLUMNS, CoreBatch
+from scara_fault._core import MAX_ENVS, TRUTH_FIELDS, CoreBatch
 from scara_fault.env import check_onsets, check_role, make_spaces, parse_options, seed_error
 
 __all__ = ["ScaraFaultVectorEnv"]
 
 _TERMS = ("reward_tracking", "reward_false_alarm", "reward_delay", "reward_control")
-# The kernel's ground-truth columns grouped by name (``x_0, x_1, x_2`` -> ``x``, a
-# per-joint array); the 0/1 ones become booleans.
-_TRUTH_GROUPS: dict[str, list[int]] = {}
-for _k, _name in enumerate(TRUTH_COLUMNS):
-    _base, _, _j = _name.rpartition("_")
-    _TRUTH_GROUPS.setdefault(_base if _j in ("0", "1", "2") else _name, []).append(_k)
-_TRUTH_FLAGS = {"fault_active", "engaged", "diverged", "engaged_joint", "fault_joint"}
-_RENAME = {"engaged_joint": "engaged_joints", "fault_joint": "fault_joints"}
-_TRUTH_GROUPS = {_RENAME.get(k, k): v for k, v in _TRUTH_GROUPS.items()}
-_TRUTH_FLAGS = {_RENAME.get(k, k) for k in _TRUTH_FLAGS}
-_TRUTH_INTS = {"isolated_joint", "isolated_category"}
+# The kernel's ground-truth columns by name (``_core.TRUTH_FIELDS``: name, first and
+# last column, kind); flags become booleans and ints int64, as in the single env.
+_TRUTH: tuple[tuple[str, slice | int, str], ...] = tuple(
+    (name, start if stop - start == 1 else slice(start, stop), kind) for name, start, stop, kind in TRUTH_FIELDS
+)
 _MODES = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
@@ -137,14 +131,12 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         n = num_envs
-        self._obs = np.zeros((n, d), dtype=np.float64)
-        self._final_obs = np.zeros((n, d), dtype=np.float64)
-        self._rew = np.zeros(n, dtype=np.float64)
-        self._term = np.zeros(n, dtype=np.bool_)
-        self._trunc = np.zeros(n, dtype=np.bool_)
-        self._terms = np.zeros((n, len(_TERMS)), dtype=np.float64)
-        self._reset = np.zeros(n, dtype=np.bool_)
-        self._truth = np.zeros((n, len(TRUTH_COLUMNS)), dtype=np.float64)
+        # The kernel's output buffers, bound once (read-only views, written in place).
+        out = self._core.outputs()
+        self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
+        self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
+        self._reset, self._truth = out["reset"], out["truth"]
+        self._core.set_truth_every_step(self.ground_truth_in_info)
         self._all = np.ones(n, dtype=np.bool_)
         self._seeded = False
         self._closed = False
@@ -179,19 +171,15 @@ class ScaraFaultVectorEnv(VectorEnv):
             seeds = np.arange(self.num_envs, dtype=np.uint64) + np.uint64(base)
         if mask is None:
             self._seeded = True
-        self._core.reset(self._obs, seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
-        self._reset[:] = False if mask is None else mask
+        self._core.reset(seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
         info: dict[str, Any] = {}
         if self.ground_truth_in_info:
             self._add_truth(info)
         return (self._obs.copy() if self.copy else self._obs), info
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        a = self._actions(actions)
-        truth = self._truth if self.ground_truth_in_info else None
-        self._core.step(
-            a, self._obs, self._rew, self._term, self._trunc, self._terms, self._reset, self._final_obs, truth
-        )
+        self._core.step(actions)
+        truth = self.ground_truth_in_info
         c = self.copy
         terms = self._terms.copy() if c else self._terms
         reset = self._reset.copy() if c else self._reset
@@ -210,7 +198,7 @@ class ScaraFaultVectorEnv(VectorEnv):
             info["final_info"] = {name: terms[:, k] for k, name in enumerate(_TERMS)}
             info["final_info"].update({"_" + name: reset for name in _TERMS})
             info["_final_info"] = reset
-        if truth is not None:
+        if truth:
             self._add_truth(info, fetch=False)
         if c:
             return self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(), info
@@ -249,38 +237,13 @@ class ScaraFaultVectorEnv(VectorEnv):
         """The autoreset mode (as Gymnasium's own vector envs expose it)."""
         return self.metadata["autoreset_mode"]
 
-    def _actions(self, actions: Any) -> np.ndarray:
-        if isinstance(actions, (str, bytes)) or actions is None:
-            raise TypeError(f"actions must be an array, got {type(actions).__name__}")
-        a = np.asarray(actions)
-        if self.role == "isolator":
-            if a.shape != (self.num_envs, 3):
-                raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {a.shape}")
-            # As MultiBinary(3).contains: any numeric dtype holding exactly 0/1.
-            if a.dtype.kind not in "iubf":
-                raise TypeError(f"isolator actions must be 0/1 numbers, got dtype {a.dtype}")
-            if np.any((a != 0) & (a != 1)):
-                raise ValueError("isolator actions must be 0 or 1 in every entry")
-            return np.ascontiguousarray(a, dtype=np.int64)
-        if self.role == "supervisor":
-            if a.shape != (self.num_envs,):
-                raise ValueError(f"actions must have shape ({self.num_envs},), got {a.shape}")
-            if a.dtype.kind not in "iub":
-                raise TypeError(f"supervisor actions must be integers 0/1, got dtype {a.dtype}")
-            return np.ascontiguousarray(a, dtype=np.int64)
-        if a.shape != (self.num_envs, 3):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {a.shape}")
-        if a.dtype.kind not in "fiu":
-            raise TypeError(f"controller actions must be floats, got dtype {a.dtype}")
-        return np.ascontiguousarray(a, dtype=np.float64)
-
     def _add_truth(self, info: dict[str, Any], fetch: bool = True) -> None:
         if fetch:
-            self._core.truth(self._truth)
+            self._core.refresh_truth()
         t = self._truth.copy() if self.copy else self._truth
-        for name, cols in _TRUTH_GROUPS.items():
-            v = t[:, cols[0]] if len(cols) == 1 else t[:, cols[0] : cols[-1] + 1]
-            info[name] = v > 0.5 if name in _TRUTH_FLAGS else v.astype(np.int64) if name in _TRUTH_INTS else v
+        for name, cols, kind in _TRUTH:
+            v = t[:, cols]
+            info[name] = v > 0.5 if kind == "flag" else v.astype(np.int64) if kind == "int" else v
         for name in list(info):
             if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
                 info["_" + name] = self._all

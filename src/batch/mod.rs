@@ -2,16 +2,20 @@
 //! worker threads (EnvPool-style). Sub-env `i` is exactly the single [`Env`] with the
 //! same seed and actions, whatever the thread count.
 
+mod outputs;
 mod pool;
 
-use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+pub use outputs::{Buffer, Outputs};
 pub use pool::Pool;
 
-use crate::env::{Action, Env, EnvConfig, Role};
+use crate::env::{Env, EnvConfig};
 use crate::error::{Error, Result};
 use crate::faults::FaultSet;
+use crate::info::{write_truth, TRUTH_DIM};
+use crate::role::{Action, Role};
+use outputs::Row;
 
 /// What happens to a sub-env whose episode ended (Gymnasium's `AutoresetMode`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -41,40 +45,6 @@ impl Autoreset {
     }
 }
 
-/// Columns of the optional ground-truth buffer, in order. Event times are `+inf` until
-/// the event happens; `isolated_joint` is -1 and `isolated_category` 0 while undecided.
-pub const TRUTH_COLUMNS: &[&str] = &[
-    "fault_active",
-    "fault_onset",
-    "alarm_time",
-    "engage_time",
-    "engaged",
-    "time",
-    "true_fault_torque_0",
-    "true_fault_torque_1",
-    "true_fault_torque_2",
-    "estimated_fault_torque_0",
-    "estimated_fault_torque_1",
-    "estimated_fault_torque_2",
-    "diverged",
-    "tracking_sq_0",
-    "tracking_sq_1",
-    "tracking_sq_2",
-    "engaged_joint_0",
-    "engaged_joint_1",
-    "engaged_joint_2",
-    "fault_joint_0",
-    "fault_joint_1",
-    "fault_joint_2",
-    "isolated_joint",
-    "isolated_category",
-    "isolation_time",
-    "alarm_time_velocity",
-    "alarm_time_torque",
-    "alarm_time_kinematic",
-];
-/// Number of ground-truth columns.
-pub const TRUTH_DIM: usize = TRUTH_COLUMNS.len();
 /// Number of reward-term columns (tracking, false alarm, delay, control).
 pub const TERMS_DIM: usize = 4;
 /// The fewest sub-envs one chunk of a parallel step holds (a chunk costs tens of
@@ -83,17 +53,6 @@ const MIN_CHUNK: usize = 8;
 /// The most sub-envs one batch holds (a bigger count is refused before anything is
 /// allocated, instead of aborting the process when the allocation fails).
 pub const MAX_ENVS: usize = 1 << 20;
-
-/// Actions for all sub-envs.
-#[derive(Clone, Copy, Debug)]
-pub enum Actions<'a> {
-    /// Supervisor role: one 0/1 per sub-env.
-    Engage(&'a [i64]),
-    /// Controller role: three normalised entries per sub-env, row-major.
-    Correction(&'a [f64]),
-    /// Isolator role: three 0/1 entries per sub-env, row-major.
-    Isolate(&'a [i64]),
-}
 
 /// Which faults the reset sub-envs get.
 #[derive(Clone, Copy, Debug)]
@@ -104,80 +63,6 @@ pub enum ResetFaults<'a> {
     Same(&'a FaultSet),
     /// Per sub-env (`None`: sampled), one entry per sub-env.
     PerEnv(&'a [Option<FaultSet>]),
-}
-
-/// Caller-owned output buffers (row-major, one row per sub-env).
-pub struct Buffers<'a> {
-    /// `N x obs_dim` observations.
-    pub obs: &'a mut [f64],
-    /// `N` rewards.
-    pub reward: &'a mut [f64],
-    /// `N` terminated flags.
-    pub terminated: &'a mut [bool],
-    /// `N` truncated flags.
-    pub truncated: &'a mut [bool],
-    /// `N x 4` reward terms.
-    pub terms: &'a mut [f64],
-    /// `N` flags: the sub-env was reset during this call (NEXT_STEP) or its episode
-    /// ended and it was reset (SAME_STEP).
-    pub reset: &'a mut [bool],
-    /// `N x obs_dim` final observations (written for SAME_STEP ends only).
-    pub final_obs: &'a mut [f64],
-    /// Optional `N x TRUTH_DIM` ground truth.
-    pub truth: Option<&'a mut [f64]>,
-}
-
-/// Owned output buffers for Rust callers of [`BatchEnv::step`] (the Python env
-/// passes NumPy arrays instead).
-#[derive(Clone, Debug, Default)]
-pub struct OwnedBuffers {
-    /// `N x obs_dim` observations.
-    pub obs: Vec<f64>,
-    /// `N` rewards.
-    pub reward: Vec<f64>,
-    /// `N` terminated flags.
-    pub terminated: Vec<bool>,
-    /// `N` truncated flags.
-    pub truncated: Vec<bool>,
-    /// `N x TERMS_DIM` reward terms.
-    pub terms: Vec<f64>,
-    /// `N` reset flags.
-    pub reset: Vec<bool>,
-    /// `N x obs_dim` final observations.
-    pub final_obs: Vec<f64>,
-    /// `N x TRUTH_DIM` ground truth (empty when not requested).
-    pub truth: Vec<f64>,
-}
-
-impl OwnedBuffers {
-    /// Zeroed buffers for `env`, with a ground-truth buffer when `truth` is set.
-    pub fn for_env(env: &BatchEnv, truth: bool) -> Self {
-        let (n, d) = (env.len(), env.obs_dim());
-        Self {
-            obs: vec![0.0; n * d],
-            reward: vec![0.0; n],
-            terminated: vec![false; n],
-            truncated: vec![false; n],
-            terms: vec![0.0; n * TERMS_DIM],
-            reset: vec![false; n],
-            final_obs: vec![0.0; n * d],
-            truth: if truth { vec![0.0; n * TRUTH_DIM] } else { Vec::new() },
-        }
-    }
-
-    /// Borrow as the [`Buffers`] that [`BatchEnv::step`] writes into.
-    pub fn buffers(&mut self) -> Buffers<'_> {
-        Buffers {
-            obs: &mut self.obs,
-            reward: &mut self.reward,
-            terminated: &mut self.terminated,
-            truncated: &mut self.truncated,
-            terms: &mut self.terms,
-            reset: &mut self.reset,
-            final_obs: &mut self.final_obs,
-            truth: if self.truth.is_empty() { None } else { Some(&mut self.truth) },
-        }
-    }
 }
 
 struct Slot {
@@ -199,6 +84,12 @@ pub struct BatchEnv {
     mode: ModeChooser,
     poisoned: Option<String>,
     panic_at: Option<usize>,
+    /// The output buffers (allocated once; [`BatchEnv::outputs`]).
+    out: Outputs,
+    /// The validated actions of the current step (allocated once).
+    actions: Vec<Action>,
+    /// Write the ground truth every step (otherwise [`BatchEnv::refresh_truth`]).
+    truth_every_step: bool,
 }
 
 /// Chooses between the serial and the parallel step from their measured cost, so that
@@ -244,59 +135,6 @@ impl ModeChooser {
     }
 }
 
-struct Ptr<T>(*mut T);
-impl<T> Clone for Ptr<T> {
-    fn clone(&self) -> Self {
-        *self
-    }
-}
-impl<T> Copy for Ptr<T> {}
-// SAFETY: each chunk touches a disjoint range; `Pool::run` joins before returning.
-unsafe impl<T> Send for Ptr<T> {}
-unsafe impl<T> Sync for Ptr<T> {}
-
-impl<T> Ptr<T> {
-    /// # Safety
-    /// `start..start + len` must be in bounds and not aliased by another chunk.
-    unsafe fn slice<'a>(self, start: usize, len: usize) -> &'a mut [T] {
-        std::slice::from_raw_parts_mut(self.0.add(start), len)
-    }
-}
-
-/// The time of an event, `+inf` while it has not happened (as in the single env's info).
-fn when(t: Option<f64>) -> f64 {
-    t.unwrap_or(f64::INFINITY)
-}
-
-fn write_truth(env: &Env, row: &mut [f64]) {
-    let s = env.sim();
-    let onset = s.scenario().faults.first_onset();
-    let (engaged, engage_time) = s.engaged();
-    row[0] = if onset.is_some_and(|t0| s.time() >= t0) { 1.0 } else { 0.0 };
-    row[1] = when(onset);
-    row[2] = when(s.alarm().time);
-    row[3] = when(engage_time);
-    row[4] = if engaged { 1.0 } else { 0.0 };
-    row[5] = s.time();
-    row[6..9].copy_from_slice(s.true_fault_torque().as_slice());
-    row[9..12].copy_from_slice(s.estimated_fault_torque().as_slice());
-    row[12] = if s.termination().is_some() { 1.0 } else { 0.0 };
-    row[13..16].copy_from_slice(env.last_report().track_sq.as_slice());
-    let engaged = s.engaged_joints();
-    let faulty = s.scenario().faults.onset_mask(f64::INFINITY);
-    for j in 0..3 {
-        row[16 + j] = if engaged[j] { 1.0 } else { 0.0 };
-        row[19 + j] = if faulty[j] { 1.0 } else { 0.0 };
-    }
-    let d = s.decision();
-    row[22] = d.joint.map_or(-1.0, |j| j as f64);
-    row[23] = if d.joint.is_some() { f64::from(d.category_code()) } else { 0.0 };
-    row[24] = when(d.joint_time);
-    row[25] = when(s.alarm_adaptive().time);
-    row[26] = when(s.alarm_torque().time);
-    row[27] = when(s.alarm_kinematic().time);
-}
-
 impl BatchEnv {
     /// `num_envs` sub-envs of `cfg` on `num_threads` participants (1 = serial),
     /// truncating at `max_steps` steps (0 = never).
@@ -325,6 +163,14 @@ impl BatchEnv {
             });
         }
         let proto = Env::new(cfg)?;
+        let out = Outputs::new(num_envs, cfg.role.obs_dim())?;
+        let mut actions = Vec::new();
+        actions.try_reserve_exact(num_envs).map_err(|_| Error::OutOfRange {
+            name: "num_envs".into(),
+            value: num_envs as f64,
+            allowed: "small enough for the actions to fit in memory".into(),
+        })?;
+        actions.resize(num_envs, Action::Engage(false));
         let mut slots = Vec::new();
         slots.try_reserve_exact(num_envs).map_err(|_| Error::OutOfRange {
             name: "num_envs".into(),
@@ -346,7 +192,21 @@ impl BatchEnv {
             mode: ModeChooser::new(),
             poisoned: None,
             panic_at: None,
+            out,
+            actions,
+            truth_every_step: false,
         })
+    }
+
+    /// The output buffers: what the last [`BatchEnv::step`] / [`BatchEnv::reset`] wrote.
+    pub fn outputs(&self) -> &Outputs {
+        &self.out
+    }
+
+    /// Write the ground truth into [`Outputs::truth`] on every step (off by default;
+    /// [`BatchEnv::refresh_truth`] writes it on demand).
+    pub fn set_truth_every_step(&mut self, on: bool) {
+        self.truth_every_step = on;
     }
 
     /// Number of sub-envs.
@@ -357,6 +217,11 @@ impl BatchEnv {
     /// Always false (a batch has at least one sub-env).
     pub fn is_empty(&self) -> bool {
         self.slots.is_empty()
+    }
+
+    /// The agent role of every sub-env.
+    pub fn role(&self) -> Role {
+        self.role
     }
 
     /// Observation length per sub-env.
@@ -391,14 +256,13 @@ impl BatchEnv {
     }
 
     /// Reset the sub-envs selected by `mask` (all when `None`), seeding sub-env `i`
-    /// with `seeds[i]` when given, and write their observations into `obs`.
+    /// with `seeds[i]` when given; their observations go to [`Outputs::obs`].
     pub fn reset(
         &mut self,
         seeds: Option<&[u64]>,
         mask: Option<&[bool]>,
         faults: ResetFaults<'_>,
         healthy: Option<bool>,
-        obs: &mut [f64],
     ) -> Result<()> {
         let n = self.len();
         check_len("seeds", seeds.map(<[u64]>::len), n)?;
@@ -406,8 +270,6 @@ impl BatchEnv {
             check_len("faults", Some(f.len()), n)?;
         }
         check_len("reset_mask", mask.map(<[bool]>::len), n)?;
-        check_len("obs", Some(obs.len()), n * self.obs_dim)?;
-        let d = self.obs_dim;
         for (i, slot) in self.slots.iter_mut().enumerate() {
             if mask.is_some_and(|m| !m[i]) {
                 continue;
@@ -419,7 +281,7 @@ impl BatchEnv {
             };
             slot.env.reset(seeds.map(|s| s[i]), f, healthy)?;
             slot.needs_reset = false;
-            slot.env.write_obs(&mut obs[i * d..(i + 1) * d]);
+            slot.env.write_obs(self.out.row(i).obs);
         }
         if mask.is_none() {
             self.poisoned = None;
@@ -427,106 +289,65 @@ impl BatchEnv {
         Ok(())
     }
 
-    /// Write the ground truth of every sub-env into `truth` (`N x TRUTH_DIM`).
-    pub fn truth(&self, truth: &mut [f64]) -> Result<()> {
-        check_len("truth", Some(truth.len()), self.len() * TRUTH_DIM)?;
-        for (slot, row) in self.slots.iter().zip(truth.chunks_exact_mut(TRUTH_DIM)) {
-            write_truth(&slot.env, row);
+    /// Write the ground truth of every sub-env into [`Outputs::truth`] now.
+    pub fn refresh_truth(&mut self) {
+        for (i, slot) in self.slots.iter().enumerate() {
+            write_truth(&slot.env, self.out.row(i).truth);
         }
-        Ok(())
     }
 
-    /// Step every sub-env once.
-    pub fn step(&mut self, actions: Actions<'_>, out: Buffers<'_>) -> Result<()> {
+    /// Step every sub-env once: `actions` holds `N` flat actions of
+    /// `role.action_space().width()` entries each (0/1 for the supervisor and the
+    /// isolator), validated before any sub-env moves. The results go to
+    /// [`BatchEnv::outputs`].
+    pub fn step(&mut self, actions: &[f64]) -> Result<()> {
         if let Some(msg) = &self.poisoned {
             return Err(Error::Panicked(msg.clone()));
         }
         let n = self.len();
-        let d = self.obs_dim;
-        self.validate(actions)?;
-        check_len("obs", Some(out.obs.len()), n * d)?;
-        check_len("rewards", Some(out.reward.len()), n)?;
-        check_len("terminations", Some(out.terminated.len()), n)?;
-        check_len("truncations", Some(out.truncated.len()), n)?;
-        check_len("reward_terms", Some(out.terms.len()), n * TERMS_DIM)?;
-        check_len("reset_flags", Some(out.reset.len()), n)?;
-        check_len("final_obs", Some(out.final_obs.len()), n * d)?;
-        check_len("truth", out.truth.as_ref().map(|t| t.len()), n * TRUTH_DIM)?;
+        let role = self.role;
+        role.check_actions(actions, n)?;
+        let w = role.action_space().width();
+        for (a, v) in self.actions.iter_mut().zip(actions.chunks_exact(w)) {
+            *a = role.action_unchecked(v);
+        }
 
-        let has_truth = out.truth.is_some();
-        let ptrs = (
-            Ptr(self.slots.as_mut_ptr()),
-            Ptr(out.obs.as_mut_ptr()),
-            Ptr(out.reward.as_mut_ptr()),
-            Ptr(out.terminated.as_mut_ptr()),
-            Ptr(out.truncated.as_mut_ptr()),
-            Ptr(out.terms.as_mut_ptr()),
-            Ptr(out.reset.as_mut_ptr()),
-            Ptr(out.final_obs.as_mut_ptr()),
-            Ptr(out.truth.map_or(std::ptr::null_mut(), |t| t.as_mut_ptr())),
-        );
         let (max_steps, autoreset, panic_at) = (self.max_steps, self.autoreset, self.panic_at.take());
+        let truth = self.truth_every_step;
         let parallel = self.pool.is_some() && n >= self.serial_below && self.mode.parallel();
         let chunks = match &self.pool {
             Some(p) if parallel => p.chunks_for(n, MIN_CHUNK),
             _ => 1,
         };
         let started = std::time::Instant::now();
-        let size = n.div_ceil(chunks);
-        let chunks = n.div_ceil(size);
-        let job = move |c: usize| {
-            let start = (c * size).min(n);
-            let len = (n - start).min(size);
-            if len == 0 {
-                return;
-            }
-            // SAFETY: chunk `c` owns rows `start..start + len` of every buffer.
-            let (slots, obs, rew, term, trunc, terms, reset, fin, mut truth) = unsafe {
-                (
-                    ptrs.0.slice(start, len),
-                    ptrs.1.slice(start * d, len * d),
-                    ptrs.2.slice(start, len),
-                    ptrs.3.slice(start, len),
-                    ptrs.4.slice(start, len),
-                    ptrs.5.slice(start * TERMS_DIM, len * TERMS_DIM),
-                    ptrs.6.slice(start, len),
-                    ptrs.7.slice(start * d, len * d),
-                    if has_truth { Some(ptrs.8.slice(start * TRUTH_DIM, len * TRUTH_DIM)) } else { None },
-                )
+        let result = if chunks > 1 {
+            let size = n.div_ceil(chunks);
+            let chunks = n.div_ceil(size);
+            let slots = outputs::Ptr::new(self.slots.as_mut_ptr());
+            let acts = &self.actions;
+            let base = self.out.base();
+            let job = move |c: usize| {
+                let start = (c * size).min(n);
+                let stop = (start + size).min(n);
+                for (i, &action) in acts.iter().enumerate().take(stop).skip(start) {
+                    // SAFETY: chunk `c` alone owns sub-envs and rows `start..stop`, all
+                    // below `n`; `Pool::run` joins every chunk before returning.
+                    let (slot, row) = unsafe { (&mut *slots.at(i), base.row(i)) };
+                    step_one(slot, action, i, panic_at, max_steps, autoreset, truth, row);
+                }
             };
-            for k in 0..len {
-                let i = start + k;
-                if panic_at == Some(i) {
-                    panic!("debug panic requested for sub-env {i}");
-                }
-                let action = match actions {
-                    Actions::Engage(a) => Action::Engage(a[i] != 0),
-                    Actions::Correction(a) => Action::Correction(Vector3::new(a[3 * i], a[3 * i + 1], a[3 * i + 2])),
-                    Actions::Isolate(a) => Action::Isolate([a[3 * i] != 0, a[3 * i + 1] != 0, a[3 * i + 2] != 0]),
-                };
-                step_slot(
-                    &mut slots[k],
-                    action,
-                    max_steps,
-                    autoreset,
-                    Row {
-                        obs: &mut obs[k * d..(k + 1) * d],
-                        reward: &mut rew[k],
-                        terminated: &mut term[k],
-                        truncated: &mut trunc[k],
-                        terms: &mut terms[k * TERMS_DIM..(k + 1) * TERMS_DIM],
-                        reset: &mut reset[k],
-                        final_obs: &mut fin[k * d..(k + 1) * d],
-                    },
-                );
-                if let Some(t) = truth.as_deref_mut() {
-                    write_truth(&slots[k].env, &mut t[k * TRUTH_DIM..(k + 1) * TRUTH_DIM]);
-                }
+            match &self.pool {
+                Some(p) => p.run(chunks, &job),
+                None => Ok(()),
             }
-        };
-        let result = match &self.pool {
-            Some(p) if chunks > 1 => p.run(chunks, &job),
-            _ => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(crate::error::panic_message),
+        } else {
+            let (slots, out, acts) = (&mut self.slots, &mut self.out, &self.actions);
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                for (i, slot) in slots.iter_mut().enumerate() {
+                    step_one(slot, acts[i], i, panic_at, max_steps, autoreset, truth, out.row(i));
+                }
+            }))
+            .map_err(crate::error::panic_message)
         };
         if self.pool.is_some() && n >= self.serial_below {
             self.mode.record(chunks > 1, started.elapsed().as_secs_f64());
@@ -535,48 +356,6 @@ impl BatchEnv {
             self.poisoned = Some(msg.clone());
             Error::Panicked(msg)
         })
-    }
-
-    fn validate(&self, actions: Actions<'_>) -> Result<()> {
-        let n = self.len();
-        match (self.role, actions) {
-            (Role::Supervisor, Actions::Engage(a)) => {
-                check_len("actions", Some(a.len()), n)?;
-                if let Some(i) = a.iter().position(|&x| x != 0 && x != 1) {
-                    return Err(Error::OutOfRange {
-                        name: format!("actions[{i}]"),
-                        value: a[i] as f64,
-                        allowed: "0 or 1 (Discrete(2))".into(),
-                    });
-                }
-            }
-            (Role::Controller, Actions::Correction(a)) => {
-                check_len("actions", Some(a.len()), 3 * n)?;
-                if let Some(k) = a.iter().position(|x| !x.is_finite() || x.abs() > 1.0) {
-                    return Err(Error::OutOfRange {
-                        name: format!("actions[{}, {}]", k / 3, k % 3),
-                        value: a[k],
-                        allowed: "finite and in [-1, 1]".into(),
-                    });
-                }
-            }
-            (Role::Isolator, Actions::Isolate(a)) => {
-                check_len("actions", Some(a.len()), 3 * n)?;
-                if let Some(k) = a.iter().position(|&x| x != 0 && x != 1) {
-                    return Err(Error::OutOfRange {
-                        name: format!("actions[{}, {}]", k / 3, k % 3),
-                        value: a[k] as f64,
-                        allowed: "0 or 1 (MultiBinary(3))".into(),
-                    });
-                }
-            }
-            (Role::Isolator, _) => {
-                return Err(Error::Invalid("isolator-role actions must be 0/1 integers of shape (num_envs, 3)".into()))
-            }
-            (Role::Supervisor, _) => return Err(Error::Invalid("supervisor-role actions must be integers".into())),
-            (Role::Controller, _) => return Err(Error::Invalid("controller-role actions must be floats".into())),
-        }
-        Ok(())
     }
 }
 
@@ -599,46 +378,58 @@ fn check_len(name: &str, got: Option<usize>, expected: usize) -> Result<()> {
     }
 }
 
-struct Row<'a> {
-    obs: &'a mut [f64],
-    reward: &'a mut f64,
-    terminated: &'a mut bool,
-    truncated: &'a mut bool,
-    terms: &'a mut [f64],
-    reset: &'a mut bool,
-    final_obs: &'a mut [f64],
+/// Step sub-env `i` (the serial and the parallel step share this).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn step_one(
+    slot: &mut Slot,
+    action: Action,
+    i: usize,
+    panic_at: Option<usize>,
+    max_steps: u64,
+    autoreset: Autoreset,
+    truth: bool,
+    mut row: Row<'_>,
+) {
+    if panic_at == Some(i) {
+        panic!("debug panic requested for sub-env {i}");
+    }
+    step_slot(slot, action, max_steps, autoreset, &mut row);
+    if truth {
+        write_truth(&slot.env, row.truth);
+    }
 }
 
 #[inline]
-fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autoreset, row: Row<'_>) {
+fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autoreset, row: &mut Row<'_>) {
     if slot.needs_reset && autoreset == Autoreset::NextStep {
         // Sampling a fresh scenario cannot fail: the config was validated at construction.
         let _ = slot.env.reset(None, None, None);
         slot.needs_reset = false;
         slot.env.write_obs(row.obs);
-        *row.reward = 0.0;
-        *row.terminated = false;
-        *row.truncated = false;
+        row.reward[0] = 0.0;
+        row.terminated[0] = false;
+        row.truncated[0] = false;
         row.terms.fill(0.0);
-        *row.reset = true;
+        row.reset[0] = true;
         return;
     }
-    let out = slot.env.step(action);
+    let out = slot.env.step_unchecked(action);
     let terminated = out.termination.is_some();
     let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
     slot.env.write_obs(row.obs);
-    *row.reward = out.reward.total();
-    *row.terminated = terminated;
-    *row.truncated = truncated;
+    row.reward[0] = out.reward.total();
+    row.terminated[0] = terminated;
+    row.truncated[0] = truncated;
     row.terms.copy_from_slice(&[out.reward.tracking, out.reward.false_alarm, out.reward.delay, out.reward.control]);
-    *row.reset = false;
+    row.reset[0] = false;
     if terminated || truncated {
         match autoreset {
             Autoreset::SameStep => {
                 row.final_obs.copy_from_slice(row.obs);
                 let _ = slot.env.reset(None, None, None);
                 slot.env.write_obs(row.obs);
-                *row.reset = true;
+                row.reset[0] = true;
             }
             Autoreset::NextStep | Autoreset::Disabled => slot.needs_reset = true,
         }

@@ -1,14 +1,14 @@
 //! `CoreBatch`: the batched kernel behind `scara_fault.ScaraFaultVectorEnv`.
 
-use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1, PyReadwriteArray2};
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::convert::parse_faults;
+use super::convert::{batch_action_values, parse_faults};
 use super::env::build_config;
 use super::to_py_err;
-use crate::{Actions, Autoreset, BatchEnv, Buffers, ResetFaults, Role};
+use crate::{Autoreset, BatchEnv, Buffer, ResetFaults};
 
 /// Many kernel environments stepped in one call (private; use the vector env).
 #[pyclass(module = "scara_fault._core")]
@@ -16,12 +16,28 @@ pub struct CoreBatch {
     inner: BatchEnv,
 }
 
-fn slice_mut<'a, T: numpy::Element>(a: &'a mut PyReadwriteArray1<'_, T>, name: &str) -> PyResult<&'a mut [T]> {
-    a.as_slice_mut().map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous")))
-}
-
-fn slice2_mut<'a, T: numpy::Element>(a: &'a mut PyReadwriteArray2<'_, T>, name: &str) -> PyResult<&'a mut [T]> {
-    a.as_slice_mut().map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous")))
+/// A read-only NumPy view of one output buffer (`n` rows of `width`; 1-D when the
+/// width is 1 and the buffer is not an observation), kept alive by the `CoreBatch`.
+fn borrow_view<'py, T: numpy::Element>(
+    owner: &Bound<'py, CoreBatch>,
+    data: &[T],
+    n: usize,
+    width: usize,
+    always_2d: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    let arr = if width == 1 && !always_2d {
+        let v = numpy::ndarray::ArrayView1::from_shape(n, data).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        // SAFETY: the buffers are allocated with the batch and never reallocated (their
+        // lengths are fixed), and `owner` (the base object) keeps the batch alive.
+        unsafe { PyArray1::borrow_from_array(&v, owner.clone().into_any()) }.into_any()
+    } else {
+        let v = numpy::ndarray::ArrayView2::from_shape((n, width), data)
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        // SAFETY: as above.
+        unsafe { PyArray2::borrow_from_array(&v, owner.clone().into_any()) }.into_any()
+    };
+    arr.call_method1("setflags", (false,))?;
+    Ok(arr)
 }
 
 #[pymethods]
@@ -97,17 +113,16 @@ impl CoreBatch {
         self.inner.threads()
     }
 
-    /// Reset the masked sub-envs (all when `mask` is None) into `obs`.
+    /// Reset the masked sub-envs (all when `mask` is None); the observations go to
+    /// the `obs` output buffer.
     ///
     /// `faults` (a list of fault dicts) applies to every reset sub-env;
     /// `faults_per_env` (a list of `num_envs` entries, each None or a list of fault
     /// dicts) gives each its own.
-    #[pyo3(signature = (obs, seeds=None, mask=None, faults=None, healthy=None, faults_per_env=None))]
-    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (seeds=None, mask=None, faults=None, healthy=None, faults_per_env=None))]
     fn reset(
         &mut self,
         py: Python<'_>,
-        mut obs: PyReadwriteArray2<'_, f64>,
         seeds: Option<PyReadonlyArray1<'_, u64>>,
         mask: Option<PyReadonlyArray1<'_, bool>>,
         faults: Option<&Bound<'_, PyAny>>,
@@ -140,66 +155,51 @@ impl CoreBatch {
         };
         let seeds_v = seeds.as_ref().map(|s| s.as_array().to_vec());
         let mask_v = mask.as_ref().map(|m| m.as_array().to_vec());
-        let obs = slice2_mut(&mut obs, "obs")?;
         let inner = &mut self.inner;
-        py.detach(|| inner.reset(seeds_v.as_deref(), mask_v.as_deref(), rf, healthy, obs)).map_err(to_py_err)
+        py.detach(|| inner.reset(seeds_v.as_deref(), mask_v.as_deref(), rf, healthy)).map_err(to_py_err)
     }
 
-    /// Step all sub-envs, writing into the given buffers. The GIL is released.
-    #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (actions, obs, reward, terminated, truncated, terms, reset, final_obs, truth=None))]
-    fn step(
-        &mut self,
-        py: Python<'_>,
-        actions: &Bound<'_, PyAny>,
-        mut obs: PyReadwriteArray2<'_, f64>,
-        mut reward: PyReadwriteArray1<'_, f64>,
-        mut terminated: PyReadwriteArray1<'_, bool>,
-        mut truncated: PyReadwriteArray1<'_, bool>,
-        mut terms: PyReadwriteArray2<'_, f64>,
-        mut reset: PyReadwriteArray1<'_, bool>,
-        mut final_obs: PyReadwriteArray2<'_, f64>,
-        truth: Option<PyReadwriteArray2<'_, f64>>,
-    ) -> PyResult<()> {
-        let mut truth = truth;
-        let bufs = Buffers {
-            obs: slice2_mut(&mut obs, "obs")?,
-            reward: slice_mut(&mut reward, "reward")?,
-            terminated: slice_mut(&mut terminated, "terminated")?,
-            truncated: slice_mut(&mut truncated, "truncated")?,
-            terms: slice2_mut(&mut terms, "terms")?,
-            reset: slice_mut(&mut reset, "reset")?,
-            final_obs: slice2_mut(&mut final_obs, "final_obs")?,
-            truth: match truth.as_mut() {
-                Some(t) => Some(slice2_mut(t, "truth")?),
-                None => None,
-            },
-        };
+    /// Step all sub-envs with `actions` (`num_envs` actions of the role's space; the
+    /// kernel validates them all before any sub-env moves), writing into the output
+    /// buffers. The GIL is released.
+    fn step(&mut self, py: Python<'_>, actions: &Bound<'_, PyAny>) -> PyResult<()> {
+        let space = self.inner.role().action_space();
+        let a = batch_action_values(actions, space, self.inner.len())?;
+        let a = a.readonly();
+        let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
         let inner = &mut self.inner;
-        let result = match inner.env(0).map(|e| e.config().role) {
-            Some(Role::Controller) => {
-                let a: PyReadonlyArray2<'_, f64> = actions.extract().map_err(|_| {
-                    PyTypeError::new_err("controller actions must be a float64 array of shape (num_envs, 3)")
-                })?;
-                let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
-                py.detach(|| inner.step(Actions::Correction(a), bufs))
+        py.detach(|| inner.step(a)).map_err(to_py_err)
+    }
+
+    /// The output buffers as read-only NumPy views, by name (`obs`, `reward`,
+    /// `terminated`, `truncated`, `terms`, `reset`, `final_obs`, `truth`): bound once,
+    /// overwritten in place by every `step` and `reset`.
+    fn outputs<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyDict>> {
+        let py = slf.py();
+        let d = PyDict::new(py);
+        let this = slf.borrow();
+        let n = this.inner.len();
+        let mut err = None;
+        this.inner.outputs().visit(|name, width, buf| {
+            let view = match buf {
+                Buffer::F64(v) => borrow_view(slf, v, n, width, name == "obs" || name == "final_obs"),
+                Buffer::Bool(v) => borrow_view(slf, v, n, width, false),
+            };
+            if let Err(e) = view.and_then(|v| d.set_item(name, v)) {
+                err.get_or_insert(e);
             }
-            Some(Role::Isolator) => {
-                let a: PyReadonlyArray2<'_, i64> = actions.extract().map_err(|_| {
-                    PyTypeError::new_err("isolator actions must be an int64 array of shape (num_envs, 3)")
-                })?;
-                let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
-                py.detach(|| inner.step(Actions::Isolate(a), bufs))
-            }
-            _ => {
-                let a: PyReadonlyArray1<'_, i64> = actions.extract().map_err(|_| {
-                    PyTypeError::new_err("supervisor actions must be an int64 array of shape (num_envs,)")
-                })?;
-                let a = a.as_slice().map_err(|_| PyValueError::new_err("actions must be C-contiguous"))?;
-                py.detach(|| inner.step(Actions::Engage(a), bufs))
-            }
-        };
-        result.map_err(to_py_err)
+        });
+        err.map_or(Ok(d), Err)
+    }
+
+    /// Write the ground truth of every sub-env into the `truth` buffer now.
+    fn refresh_truth(&mut self) {
+        self.inner.refresh_truth();
+    }
+
+    /// Write the ground truth into the `truth` buffer on every step.
+    fn set_truth_every_step(&mut self, on: bool) {
+        self.inner.set_truth_every_step(on);
     }
 
     /// Give each sub-env its own configuration: a list of `num_envs` entries, each
@@ -227,11 +227,6 @@ impl CoreBatch {
             self.inner.reconfigure(i, cfg).map_err(to_py_err)?;
         }
         Ok(())
-    }
-
-    /// Write the ground truth (`num_envs x TRUTH_DIM`).
-    fn truth(&self, mut out: PyReadwriteArray2<'_, f64>) -> PyResult<()> {
-        self.inner.truth(slice2_mut(&mut out, "truth")?).map_err(to_py_err)
     }
 
     /// Testing aid: make the worker stepping sub-env `i` panic on the next step.

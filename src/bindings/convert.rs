@@ -1,12 +1,12 @@
 //! Conversions from Python values to core values, with errors that name the parameter.
 
 use nalgebra::Vector3;
-use numpy::PyReadonlyArray1;
+use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyInt, PyList, PyString, PyTuple};
 
-use crate::{Fault, FaultKind, FaultSet, Profile, RegionVar};
+use crate::{ActionSpace, Fault, FaultKind, FaultSet, Profile, RegionVar, MAX_ACTION};
 
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
@@ -220,4 +220,152 @@ pub fn parse_faults(obj: &Bound<'_, PyAny>) -> PyResult<FaultSet> {
         .map(|(i, f)| fault(f, &format!("options['faults'][{i}]")))
         .collect::<PyResult<Vec<_>>>()?;
     FaultSet::new(&parsed).map_err(super::to_py_err)
+}
+
+/// The NumPy module (imported once).
+fn numpy_module(py: Python<'_>) -> PyResult<&Bound<'_, PyModule>> {
+    static NP: pyo3::sync::PyOnceLock<Py<PyModule>> = pyo3::sync::PyOnceLock::new();
+    NP.get_or_try_init(py, || py.import("numpy").map(Bound::unbind)).map(|m| m.bind(py))
+}
+
+/// `obj` as a NumPy array: arrays as they are, anything else through `np.asarray`
+/// (str, bytes and None refused: none of them is an action).
+fn as_array<'py>(obj: &Bound<'py, PyAny>, name: &str, what: &str) -> PyResult<Bound<'py, PyUntypedArray>> {
+    if let Ok(a) = obj.cast::<PyUntypedArray>() {
+        return Ok(a.clone());
+    }
+    if obj.is_none() || obj.is_instance_of::<PyString>() || obj.is_instance_of::<pyo3::types::PyBytes>() {
+        return Err(PyTypeError::new_err(format!("{name} must be {what}, got {}", type_name(obj))));
+    }
+    let a = numpy_module(obj.py())?
+        .call_method1("asarray", (obj,))
+        .map_err(|_| PyTypeError::new_err(format!("{name} must be {what}, got {}", type_name(obj))))?;
+    Ok(a.cast_into::<PyUntypedArray>()?)
+}
+
+/// Check the dtype kind of an action array against what the role's space accepts.
+fn check_dtype(a: &Bound<'_, PyUntypedArray>, kinds: &str, name: &str, what: &str) -> PyResult<()> {
+    let kind = a.dtype().kind() as char;
+    if !kinds.contains(kind) {
+        return Err(PyTypeError::new_err(format!("{name} must be {what}, got an array of dtype {}", a.dtype())));
+    }
+    Ok(())
+}
+
+/// Copy a numeric array's values into `out` as f64 (no temporary for the usual dtypes).
+fn read_values(a: &Bound<'_, PyUntypedArray>, out: &mut [f64]) -> PyResult<()> {
+    macro_rules! try_dtype {
+        ($($t:ty),*) => {
+            $(if let Ok(x) = a.cast::<PyArrayDyn<$t>>() {
+                for (o, v) in out.iter_mut().zip(x.readonly().as_array().iter()) {
+                    *o = *v as f64;
+                }
+                return Ok(());
+            })*
+        };
+    }
+    try_dtype!(f64, f32, i64, i32, i16, i8, u64, u32, u16, u8);
+    if let Ok(x) = a.cast::<PyArrayDyn<bool>>() {
+        for (o, v) in out.iter_mut().zip(x.readonly().as_array().iter()) {
+            *o = if *v { 1.0 } else { 0.0 };
+        }
+        return Ok(());
+    }
+    let f = a.call_method1("astype", ("float64",))?;
+    let x = f.cast::<PyArrayDyn<f64>>()?;
+    for (o, v) in out.iter_mut().zip(x.readonly().as_array().iter()) {
+        *o = *v;
+    }
+    Ok(())
+}
+
+fn space_words(space: ActionSpace) -> String {
+    match space {
+        ActionSpace::Discrete { n } => format!("an integer {} (Discrete({n}))", space.allowed_values()),
+        ActionSpace::MultiBinary { n } => format!("{n} 0/1 flags (MultiBinary({n}))"),
+        ActionSpace::Box { dim, .. } => format!("an array of {dim} floats"),
+    }
+}
+
+/// One action as the flat values [`crate::Role::action`] validates, accepting the
+/// Python types the role's Gymnasium space accepts (`Discrete(2).contains`: a Python
+/// int or a NumPy integer scalar / 0-d array; `MultiBinary` and `Box`: any numeric
+/// array or sequence of the right shape).
+pub fn action_values(obj: &Bound<'_, PyAny>, space: ActionSpace) -> PyResult<([f64; MAX_ACTION], usize)> {
+    let mut out = [0.0; MAX_ACTION];
+    let w = space.width();
+    let what = space_words(space);
+    if let ActionSpace::Discrete { .. } = space {
+        if obj.is_instance_of::<PyInt>() {
+            let v: i64 = obj.extract().map_err(|_| {
+                PyValueError::new_err(format!("action = {obj} is out of range: must be {}", space.allowed()))
+            })?;
+            out[0] = v as f64;
+            return Ok((out, 1));
+        }
+        let generic = numpy_module(obj.py())?.getattr("generic")?;
+        if !(obj.is_instance_of::<PyUntypedArray>() || obj.is_instance(&generic)?) {
+            return Err(PyTypeError::new_err(format!("action must be {what}, got {}", type_name(obj))));
+        }
+        // A 0-d integer array or NumPy integer scalar, nothing else (Discrete.contains).
+        let a = as_array(obj, "action", &what)?;
+        if !a.shape().is_empty() || !space.dtype_kinds(false).contains(a.dtype().kind() as char) {
+            return Err(PyTypeError::new_err(format!(
+                "action must be {what}, got {} of dtype {} and shape {}",
+                type_name(obj),
+                a.dtype(),
+                shape_str(a.shape())
+            )));
+        }
+        read_values(&a, &mut out[..1])?;
+        return Ok((out, 1));
+    }
+    let a = as_array(obj, "action", &what)?;
+    let expected_shape = if w == 1 { vec![] } else { vec![w] };
+    if a.shape() != expected_shape.as_slice() {
+        return Err(PyValueError::new_err(format!(
+            "action must have shape {} ({what}), got {}",
+            shape_str(&expected_shape),
+            shape_str(a.shape())
+        )));
+    }
+    check_dtype(&a, space.dtype_kinds(false), "action", &what)?;
+    read_values(&a, &mut out[..w])?;
+    Ok((out, w))
+}
+
+/// A batch of `n` actions as a C-contiguous float64 array of `n x width` values for
+/// [`crate::BatchEnv::step`] (no copy when the caller's array already is one).
+pub fn batch_action_values<'py>(
+    obj: &Bound<'py, PyAny>,
+    space: ActionSpace,
+    n: usize,
+) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+    let w = space.width();
+    let what = format!("an array of {n} actions, each {}", space_words(space));
+    let a = as_array(obj, "actions", &what)?;
+    let expected = if w == 1 { vec![n] } else { vec![n, w] };
+    if a.shape() != expected.as_slice() {
+        return Err(PyValueError::new_err(format!(
+            "actions must have shape {}, got {}",
+            shape_str(&expected),
+            shape_str(a.shape())
+        )));
+    }
+    check_dtype(&a, space.dtype_kinds(true), "actions", &what)?;
+    if let Ok(x) = a.cast::<PyArrayDyn<f64>>() {
+        if x.is_c_contiguous() {
+            return Ok(x.clone());
+        }
+    }
+    let f = numpy_module(a.py())?.call_method1("ascontiguousarray", (&a, "float64"))?;
+    Ok(f.cast_into::<PyArrayDyn<f64>>()?)
+}
+
+fn shape_str(shape: &[usize]) -> String {
+    match shape {
+        [] => "()".into(),
+        [a] => format!("({a},)"),
+        _ => format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")),
+    }
 }

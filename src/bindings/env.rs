@@ -1,13 +1,13 @@
 //! `CoreEnv`: one environment of the kernel, driven by the Python `ScaraFaultEnv`.
 
-use numpy::{PyArray1, PyArray2, PyReadonlyArray1};
+use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
-use super::convert::{boolean, count, float, pair, parse_faults, scalar_or_vec3, string, vec3};
+use super::convert::{action_values, boolean, count, float, pair, parse_faults, scalar_or_vec3, string};
 use super::{guarded, to_py_err};
-use crate::{Action, Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
+use crate::{Env, EnvConfig, FaultKind, InfoKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
 
 /// Keyword arguments accepted by `CoreEnv(**config)`.
 pub const CONFIG_KEYS: &[&str] = &[
@@ -266,135 +266,74 @@ impl CoreEnv {
         Ok(obs_array(py, &self.env))
     }
 
-    /// Supervisor step: returns `(obs, reward, terminated)`.
-    fn step_supervisor<'py>(
+    /// One step with an action of the env's role (the types its Gymnasium space
+    /// accepts; values validated by the kernel): returns `(obs, reward, terminated)`.
+    fn step<'py>(
         &mut self,
         py: Python<'py>,
-        engage: bool,
+        action: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-        if self.env.config().role != Role::Supervisor {
-            return Err(PyValueError::new_err("step_supervisor called on an env whose role is not 'supervisor'"));
+        if let Some(msg) = &self.poisoned {
+            return Err(pyo3::exceptions::PyRuntimeError::new_err(msg.clone()));
         }
-        self.apply(py, Action::Engage(engage))
+        let (values, n) = action_values(action, self.env.config().role.action_space())?;
+        let env = &mut self.env;
+        let out = match guarded(|| env.step_values(&values[..n]).map_err(to_py_err)) {
+            Ok(out) => out,
+            Err(e) => {
+                if e.is_instance_of::<pyo3::exceptions::PyRuntimeError>(py) {
+                    self.poisoned = Some(e.to_string());
+                }
+                return Err(e);
+            }
+        };
+        self.outcome = out;
+        Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
     }
 
-    /// Isolator step: `joints` are three 0/1 flags naming the faulty joints; returns
-    /// `(obs, reward, terminated)`.
-    fn step_isolator<'py>(
-        &mut self,
-        py: Python<'py>,
-        joints: [bool; 3],
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-        if self.env.config().role != Role::Isolator {
-            return Err(PyValueError::new_err("step_isolator called on an env whose role is not 'isolator'"));
-        }
-        self.apply(py, Action::Isolate(joints))
-    }
-
-    /// Controller step with a normalised action in `[-1, 1]³`: returns `(obs, reward, terminated)`.
-    fn step_controller<'py>(
-        &mut self,
-        py: Python<'py>,
-        action: PyReadonlyArray1<'py, f64>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-        if self.env.config().role != Role::Controller {
-            return Err(PyValueError::new_err("step_controller called on an env whose role is not 'controller'"));
-        }
-        let a = vec3(action.as_any(), "action")?;
-        if a.iter().any(|x| x.abs() > 1.0) {
-            return Err(PyValueError::new_err(format!(
-                "action = {:?} is out of range: each entry must be in [-1, 1]",
-                a.as_slice()
-            )));
-        }
-        self.apply(py, Action::Correction(a))
-    }
-
-    /// Ground truth and diagnostics of the last step: NumPy scalars and fixed-shape
-    /// arrays only (stackable by vector wrappers, TorchRL and tree utilities), the time
-    /// of an event that has not happened `+inf`, plus the variable-length `faults` list.
+    /// Ground truth and diagnostics of the last step (the kernel's info table,
+    /// `_core.INFO_FIELDS`, plus the reward terms and `false_alarm`): NumPy scalars and
+    /// fixed-shape arrays only (stackable by vector wrappers, TorchRL and tree
+    /// utilities), the time of an event that has not happened `+inf`.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        let s = self.env.sim();
         let r = &self.outcome.reward;
-        let arr = |v: &nalgebra::Vector3<f64>| PyArray1::from_slice(py, v.as_slice());
-        let flags = |m: [bool; 3]| PyArray1::from_slice(py, &m);
-        let when = |t: Option<f64>| t.unwrap_or(f64::INFINITY);
-        let faults = s.scenario().faults;
-        let onset = faults.first_onset();
-        let (engaged, engage_time) = s.engaged();
-        let dec = s.decision();
-        let detection_delay = match (onset, s.alarm().time) {
-            (Some(t0), Some(ta)) if ta >= t0 => ta - t0,
-            _ => f64::INFINITY,
-        };
-        let floats: [(&str, f64); 14] = [
+        for (k, v) in [
             ("reward_tracking", r.tracking),
             ("reward_false_alarm", r.false_alarm),
             ("reward_delay", r.delay),
             ("reward_control", r.control),
-            ("time", s.time()),
-            ("fault_onset", when(onset)),
-            ("engage_time", when(engage_time)),
-            ("adapt_time", when(s.adapt_time())),
-            ("alarm_time", when(s.alarm().time)),
-            ("alarm_time_velocity", when(s.alarm_adaptive().time)),
-            ("alarm_time_fixed", when(s.alarm_fixed().time)),
-            ("alarm_time_torque", when(s.alarm_torque().time)),
-            ("alarm_time_kinematic", when(s.alarm_kinematic().time)),
-            ("isolation_time", when(dec.joint_time)),
-        ];
-        for (k, v) in floats {
+        ] {
             d.set_item(k, np_scalar(py, v)?)?;
         }
-        d.set_item("detection_delay", np_scalar(py, detection_delay)?)?;
-        let bools: [(&str, bool); 5] = [
-            ("healthy", faults.is_empty()),
-            ("fault_active", onset.is_some_and(|t0| s.time() >= t0)),
-            ("engaged", engaged),
-            ("false_alarm", self.outcome.false_alarm),
-            ("diverged", s.termination().is_some()),
-        ];
-        for (k, v) in bools {
-            d.set_item(k, np_scalar(py, v)?)?;
+        d.set_item("false_alarm", np_scalar(py, self.outcome.false_alarm)?)?;
+        let mut values = [0.0; crate::INFO_LEN];
+        crate::info::write_info(&self.env, &mut values, false);
+        let mut at = 0;
+        for f in crate::INFO_FIELDS {
+            let v = &values[at..at + f.len()];
+            at += f.len();
+            let item: Bound<'py, PyAny> = match (f.kind, f.shape) {
+                (InfoKind::Float, []) => np_scalar(py, v[0])?,
+                (InfoKind::Flag, []) => np_scalar(py, v[0] != 0.0)?,
+                (InfoKind::Int, []) => np_scalar(py, v[0] as i64)?,
+                (InfoKind::Float, [_]) => PyArray1::from_slice(py, v).into_any(),
+                (InfoKind::Flag, [n]) => PyArray1::from_iter(py, v.iter().take(*n).map(|x| *x != 0.0)).into_any(),
+                (InfoKind::Int, [n]) => PyArray1::from_iter(py, v.iter().take(*n).map(|x| *x as i64)).into_any(),
+                (_, [rows, cols]) => PyArray2::from_owned_array(
+                    py,
+                    numpy::ndarray::Array2::from_shape_fn((*rows, *cols), |(i, j)| v[i * cols + j]),
+                )
+                .into_any(),
+                _ => {
+                    return Err(pyo3::exceptions::PyRuntimeError::new_err(format!(
+                        "info field {} has an unsupported shape",
+                        f.name
+                    )))
+                }
+            };
+            d.set_item(f.name, item)?;
         }
-        // -1 / 0 while undecided; the category codes are scara_fault.ISOLATED_CATEGORIES.
-        let category = if dec.joint.is_some() { i64::from(dec.category_code()) } else { 0 };
-        d.set_item("isolated_joint", np_scalar(py, dec.joint.map_or(-1, |j| j as i64))?)?;
-        d.set_item("isolated_category", np_scalar(py, category)?)?;
-        d.set_item("fault_joints", flags(faults.onset_mask(f64::INFINITY)))?;
-        d.set_item("engaged_joints", flags(s.engaged_joints()))?;
-        d.set_item("alarm_joints", flags(s.alarm().joints))?;
-        d.set_item("excluded_joints", flags(s.bank().excluded_joints()))?;
-        d.set_item("kinematic_residual", arr(s.kinematic_residual()))?;
-        d.set_item("kinematic_threshold", arr(s.kinematic_threshold()))?;
-        d.set_item("torque_residual", arr(s.bank().torque_residual()))?;
-        d.set_item("torque_threshold", arr(s.bank().torque_threshold()))?;
-        d.set_item("residual", arr(s.residual()))?;
-        d.set_item("threshold", arr(s.adaptive_threshold()))?;
-        d.set_item("true_fault_torque", arr(&s.true_fault_torque()))?;
-        d.set_item("estimated_fault_torque", arr(&s.estimated_fault_torque()))?;
-        d.set_item("h_estimate", arr(&s.observer().h))?;
-        d.set_item("torque", arr(s.commanded_torque()))?;
-        d.set_item("nominal_torque", arr(s.nominal_torque_now()))?;
-        let (qr, vr, _) = s.reference_now();
-        d.set_item("q", arr(&s.state().q))?;
-        d.set_item("qd", arr(&s.state().qd))?;
-        d.set_item("q_ref", arr(&qr))?;
-        d.set_item("qd_ref", arr(&vr))?;
-        d.set_item("position_error", arr(&(s.state().q - qr)))?;
-        d.set_item("velocity_error", arr(&(s.state().qd - vr)))?;
-        d.set_item("tracking_sq", arr(&self.env.last_report().track_sq))?;
-        // The episode's faults, fixed-shape so that every client can stack the info:
-        // one row per fault slot `[kind, joint, magnitude, onset, profile]` (codes index
-        // FAULT_KINDS and FAULT_PROFILES), unused slots `[-1, -1, 0, inf, -1]`;
-        // scara_fault.decode_faults turns it into dicts.
-        let mut rows = [[-1.0, -1.0, 0.0, f64::INFINITY, -1.0]; crate::MAX_FAULTS];
-        for (row, f) in rows.iter_mut().zip(faults.iter()) {
-            let profile = Profile::NAMES.iter().position(|n| *n == f.profile.name()).unwrap_or(0);
-            *row = [f.kind.index() as f64, f.joint as f64, f.magnitude, f.onset, profile as f64];
-        }
-        d.set_item("faults", PyArray2::from_owned_array(py, ndarray_rows(&rows)))?;
         Ok(d)
     }
 
@@ -429,31 +368,9 @@ impl CoreEnv {
     }
 }
 
-impl CoreEnv {
-    fn apply<'py>(&mut self, py: Python<'py>, action: Action) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-        if let Some(msg) = &self.poisoned {
-            return Err(pyo3::exceptions::PyRuntimeError::new_err(msg.clone()));
-        }
-        let env = &mut self.env;
-        let out = match guarded(|| Ok(env.step(action))) {
-            Ok(out) => out,
-            Err(e) => {
-                self.poisoned = Some(e.to_string());
-                return Err(e);
-            }
-        };
-        self.outcome = out;
-        Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
-    }
-}
-
-fn ndarray_rows<const N: usize>(rows: &[[f64; N]]) -> numpy::ndarray::Array2<f64> {
-    numpy::ndarray::Array2::from_shape_fn((rows.len(), N), |(i, j)| rows[i][j])
-}
-
 /// A NumPy scalar (`np.float64`, `np.bool_`, `np.int64`) made directly through NumPy's C
 /// API (`PyArray_Scalar` copies the value and does not steal the descriptor).
-fn np_scalar<'py, T: numpy::Element + Copy>(py: Python<'py>, value: T) -> PyResult<Bound<'py, PyAny>> {
+pub(crate) fn np_scalar<'py, T: numpy::Element + Copy>(py: Python<'py>, value: T) -> PyResult<Bound<'py, PyAny>> {
     use numpy::PyArrayDescrMethods;
     let descr = T::get_dtype(py);
     let mut value = value;

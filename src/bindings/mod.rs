@@ -11,6 +11,7 @@ mod env;
 
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 /// Map a core error to a Python exception: `ValueError` for every error about a value
 /// the caller gave, `RuntimeError` for a kernel panic.
@@ -39,53 +40,112 @@ fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
     Ok(py.detach(|| crate::physics_steps_per_second(kind, steps)))
 }
 
+/// `ROLES`: for each role its description, observation fields
+/// `(name, start, stop, unit, doc)` and action space (Gymnasium class name and its
+/// arguments).
+fn roles(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let out = PyDict::new(py);
+    for &role in crate::Role::ALL {
+        let d = PyDict::new(py);
+        let mut at = 0;
+        let mut rows = Vec::new();
+        for f in role.obs_fields() {
+            rows.push((f.name(), at, at + f.width(), f.unit(), f.doc()));
+            at += f.width();
+        }
+        d.set_item("doc", role.doc())?;
+        d.set_item("obs_fields", rows)?;
+        d.set_item("obs_dim", role.obs_dim())?;
+        let space = role.action_space();
+        let a = PyDict::new(py);
+        a.set_item("kind", space.kind())?;
+        match space {
+            crate::ActionSpace::Discrete { n } => a.set_item("n", n)?,
+            crate::ActionSpace::MultiBinary { n } => a.set_item("n", n)?,
+            crate::ActionSpace::Box { low, high, dim } => {
+                a.set_item("low", low)?;
+                a.set_item("high", high)?;
+                a.set_item("shape", (dim,))?;
+            }
+        }
+        a.set_item("width", space.width())?;
+        a.set_item("allowed", space.allowed())?;
+        d.set_item("action_space", a)?;
+        out.set_item(role.name(), d)?;
+    }
+    Ok(out)
+}
+
+/// `FAULT_KIND_TABLE`: per kind (in code order) its class, sampled and valid magnitude
+/// ranges, flags and unit: the kernel's `fault_kinds!` table.
+fn fault_kind_table(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let out = PyDict::new(py);
+    for &k in crate::FaultKind::ALL {
+        let d = PyDict::new(py);
+        d.set_item("code", k.index())?;
+        d.set_item("class", crate::class_name(k.class()))?;
+        d.set_item("sample", k.default_magnitude())?;
+        d.set_item("valid", k.valid_magnitude())?;
+        d.set_item("signed", k.signed())?;
+        d.set_item("scaled", k.scaled())?;
+        d.set_item("unit", k.unit())?;
+        out.set_item(k.name(), d)?;
+    }
+    Ok(out)
+}
+
+/// The samplers' magnitude rule for a fault of `kind` (`FaultKind::magnitude`): `base`
+/// times `scale` (1 for a fixed kind), negated when `negative` and the kind is signed,
+/// clamped to the kind's valid range.
+#[pyfunction]
+fn fault_magnitude(kind: &str, base: f64, scale: f64, negative: bool) -> PyResult<f64> {
+    Ok(crate::FaultKind::from_name(kind).map_err(to_py_err)?.magnitude(base, scale, negative))
+}
+
+/// `INFO_FIELDS`: `(name, kind, shape, batch, doc)` per info key, in table order.
+fn info_fields(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyList>> {
+    let rows = crate::INFO_FIELDS
+        .iter()
+        .map(|f| (f.name, f.kind.name(), pyo3::types::PyTuple::new(py, f.shape).map(Bound::unbind), f.batch, f.doc))
+        .map(|(a, b, c, d, e)| c.map(|c| (a, b, c, d, e)))
+        .collect::<PyResult<Vec<_>>>()?;
+    pyo3::types::PyList::new(py, rows)
+}
+
+/// `TRUTH_FIELDS`: `(name, start, stop, kind)` per ground-truth key, in column order.
+fn truth_fields() -> Vec<(&'static str, usize, usize, &'static str)> {
+    let mut at = 0;
+    crate::truth_fields()
+        .map(|f| {
+            let row = (f.name, at, at + f.len(), f.kind.name());
+            at += f.len();
+            row
+        })
+        .collect()
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<arm::ScaraArm>()?;
     m.add_function(wrap_pyfunction!(bench_physics, m)?)?;
     m.add_class::<env::CoreEnv>()?;
     m.add_class::<batch::CoreBatch>()?;
-    m.add("TRUTH_COLUMNS", crate::TRUTH_COLUMNS.to_vec())?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("MAX_ENVS", crate::MAX_ENVS)?;
     m.add("CONFIG_KEYS", env::CONFIG_KEYS.to_vec())?;
     // Index = `Decision::category_code` (info["isolated_category"]).
-    m.add("ISOLATED_CATEGORIES", vec!["undecided", "actuator", "component", "sensor"])?;
-    m.add("SUPERVISOR_OBS", crate::SUPERVISOR_OBS)?;
-    m.add("CONTROLLER_OBS", crate::CONTROLLER_OBS)?;
-    m.add("ISOLATOR_OBS", crate::ISOLATOR_OBS)?;
+    m.add("ISOLATED_CATEGORIES", crate::CATEGORY_NAMES.to_vec())?;
+    m.add("ROLES", roles(m.py())?)?;
+    m.add("INFO_FIELDS", info_fields(m.py())?)?;
+    m.add("TRUTH_FIELDS", truth_fields())?;
+    m.add("OUTPUTS", crate::Outputs::NAMES.to_vec())?;
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
-    m.add(
-        "FAULT_CLASSES",
-        crate::FaultKind::ALL
-            .iter()
-            .map(|k| (k.name(), crate::class_name(k.class())))
-            .collect::<std::collections::BTreeMap<_, _>>(),
-    )?;
-    let fields = pyo3::types::PyDict::new(m.py());
-    for role in [crate::Role::Supervisor, crate::Role::Isolator, crate::Role::Controller] {
-        let mut at = 0;
-        let mut rows = Vec::new();
-        for f in crate::obs_fields(role) {
-            rows.push((f.name(), at, at + f.width(), f.unit(), f.doc()));
-            at += f.width();
-        }
-        fields.set_item(role.name(), rows)?;
-    }
-    m.add("OBS_FIELDS", fields)?;
-    m.add(
-        "FAULT_MAGNITUDES",
-        crate::FaultKind::ALL
-            .iter()
-            .map(|k| (k.name(), k.default_magnitude()))
-            .collect::<std::collections::BTreeMap<_, _>>(),
-    )?;
-    m.add("FAULT_SIGNED", crate::FaultKind::ALL.iter().filter(|k| k.signed()).map(|k| k.name()).collect::<Vec<_>>())?;
+    m.add("FAULT_KIND_TABLE", fault_kind_table(m.py())?)?;
+    m.add_function(wrap_pyfunction!(fault_magnitude, m)?)?;
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
     m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
     m.add("OBS_BOUND", crate::OBS_BOUND)?;
-    m.add("MAX_OBS", crate::MAX_OBS)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
