@@ -189,6 +189,11 @@ info_fields! { (env, s);
     "velocity_error": Float [3] = s.state().qd - s.reference_now().1, "true velocity minus reference";
     "tracking_sq": Float [3] batch true = env.last_report().track_sq, "mean squared tracking error over the last step";
     "diverged": Flag [] batch true = s.termination().is_some(), "the simulation diverged (the episode terminated)";
+    "plant_l": Float [3] batch true = { let p = s.scenario().plant; Vector3::new(p.l1, p.l2, p.l3) }, "the true plant drawn for this episode: lengths l1, l2, l3 (m)";
+    "plant_m": Float [3] batch true = { let p = s.scenario().plant; Vector3::new(p.m1, p.m2, p.m3) }, "the true plant: masses m1, m2, m3 incl. payload (kg)";
+    "plant_viscous": Float [3] batch true = s.scenario().uncertainty.viscous, "the true plant: unmodelled viscous friction per joint";
+    "plant_coulomb": Float [3] batch true = s.scenario().uncertainty.coulomb, "the true plant: unmodelled Coulomb friction per joint";
+    "plant_disturbance": Float [3] batch true = s.scenario().uncertainty.disturbance, "the true plant: disturbance amplitude per joint";
 }
 
 /// Total entries of every info field.

@@ -123,3 +123,29 @@ def test_output_buffers_are_bound_once_and_read_only():
     assert obs is obs2 and np.shares_memory(obs, out["obs"])  # the same buffer, written in place
     with pytest.raises(ValueError, match="read-only"):
         obs[0, 0] = 1.0
+
+
+def test_config_keys_defaults_and_docs_come_from_the_kernel_table():
+    import inspect
+
+    from scara_fault._core import CONFIG_KEYS, CONFIG_TABLE
+
+    assert [row[0] for row in CONFIG_TABLE] == list(CONFIG_KEYS)
+    defaults = {key: default for key, default, _, _ in CONFIG_TABLE}
+    # The typed constructor arguments repeat a kernel default: they must agree with it.
+    sig = inspect.signature(scara_fault.ScaraFaultEnv.__init__).parameters
+    typed = [k for k in sig if k in defaults and sig[k].default is not None]
+    assert {"frame_skip", "dt", "threshold", "fixed_threshold", "kp", "kd", "role", "preset"} <= set(typed)
+    for key in typed:
+        given = sig[key].default
+        if isinstance(given, str):
+            assert f'"{given}"' == defaults[key], key
+        else:
+            assert float(given) == float(defaults[key]), key
+    # Every key is documented, with the kernel's default, in the env's docstring.
+    doc = scara_fault.ScaraFaultEnv.__doc__ or ""
+    for key, default, _, text in CONFIG_TABLE:
+        assert f"| ``{key}`` | ``{default}``" in doc and text in doc, key
+    # And the kernel accepts exactly these keys.
+    with pytest.raises(TypeError, match="unexpected keyword argument 'gain_q'"):
+        CoreEnv(gain_q=1.0)

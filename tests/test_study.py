@@ -103,6 +103,16 @@ def test_finished_study_recomputes_nothing_and_refuses_another_spec(tmp_path):
     assert rows.num_rows == 96 and {"mass_mismatch", "noise_qd", "fault_kind", "outcome", "delay"} <= set(
         rows.column_names
     )
+    # Each row records the plant the kernel simulated, not the sampler's half-width: the
+    # true masses lie within mass_mismatch of the nominal (m3 plus the payload).
+    cols = rows.to_pydict()
+    mm, pay = np.array(cols["mass_mismatch"]), np.array(cols["payload_max"])
+    for j, nominal in enumerate((1.0, 0.8, 0.5)):
+        m = np.array(cols[f"plant_m{j + 1}"])
+        extra = pay if j == 2 else 0.0
+        assert np.all(m >= nominal * (1 - mm) - 1e-12) and np.all(m <= nominal * (1 + mm) + extra + 1e-12)
+        assert len(np.unique(m)) > 40  # drawn per episode
+    assert np.all(np.array(cols["plant_l1"]) > 0) and "plant_disturbance3" in cols
     with pytest.raises(ValueError, match="different study"):
         run_study(parse_spec(spec_text(48, 24).replace("seed = 3", "seed = 4")), tmp_path, progress=False)
 

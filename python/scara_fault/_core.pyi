@@ -8,6 +8,7 @@ from typing_extensions import Self
 
 __all__ = [
     "CONFIG_KEYS",
+    "CONFIG_TABLE",
     "ENV_SIZE_BYTES",
     "FAULT_KINDS",
     "FAULT_KIND_TABLE",
@@ -49,6 +50,9 @@ OUTPUTS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
 CONFIG_KEYS: list[str]
+#: Per config key: ``(key, default in the randomized preset, default comes from the
+#: preset, description)``, in the kernel's order.
+CONFIG_TABLE: list[tuple[str, str, bool, str]]
 ISOLATED_CATEGORIES: list[str]
 #: Per role: ``doc``, ``obs_dim``, ``obs_fields`` (``(name, start, stop, unit,
 #: description)`` per field) and ``action_space`` (``kind``: Gymnasium's class name,

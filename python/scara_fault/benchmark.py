@@ -43,7 +43,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from scara_fault._core import FAULT_KIND_TABLE, ISOLATED_CATEGORIES
+from scara_fault._core import FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
 from scara_fault.suites import Suite, get_suite
 from scara_fault.vector import MAX_ENVS, ScaraFaultVectorEnv, check_count
@@ -386,16 +386,25 @@ def rollout_batch(
     faults: Sequence[list[dict[str, Any]]],
     max_steps: int,
     configs: Sequence[dict[str, Any]] | None = None,
+    record_plant: bool = False,
 ) -> list[dict[str, Any]]:
     """Run one batch of episodes (at most ``env.num_envs``; the rest of the sub-envs
     repeat the last episode and are ignored) to their end and score each: the fields of
-    :class:`EpisodeMetrics` from ``healthy`` on. ``configs`` gives each its env kwargs."""
+    :class:`EpisodeMetrics` from ``healthy`` on. ``configs`` gives each its env kwargs;
+    ``record_plant`` adds the true plant each episode simulated (``plant_l1``, ...,
+    ``plant_disturbance3``, from the kernel's ``plant_*`` ground truth at the reset)."""
     n, k = env.num_envs, len(seeds)
     pad = [k - 1] * (n - k)
     idx = list(range(k)) + pad
     if configs is not None:
-        env._core.configure([configs[i] for i in idx])
+        env.configure([configs[i] for i in idx])
     obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
+    plant: list[dict[str, float]] = [{} for _ in range(k)]
+    if record_plant:
+        gt0 = env.ground_truth()
+        for key in (name for name, *_ in TRUTH_FIELDS if name.startswith("plant_")):
+            for i in range(k):
+                plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(gt0[key][i])})
     if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
         policy.reset_episodes([seeds[i] for i in idx])
     role = env.role
@@ -463,6 +472,7 @@ def rollout_batch(
                 "episode_return": float(ret[i]),
                 "diverged": bool(gt["diverged"][i]),
                 "score": _episode_score(healthy, outcome, delay),
+                **plant[i],
             }
         )
     return out

@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scara_fault._core import FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv
+from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv
 from scara_fault.layout import ROLES, action_space_spec, obs_bounds, obs_names, obs_table
 
 __all__ = [
@@ -159,7 +159,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``kp``, ``kd``     | float or 3 floats | ``100``, ``20`` | computed-torque gain magnitudes (the paper's ``Kp = -kp``) |
     | ``healthy_prob``   | float   | preset         | probability of a fault-free episode |
     | ``fault_kinds``    | list[str] | preset       | kinds to sample, from ``scara_fault.FAULT_KINDS`` |
-    | ``**kernel_options`` |       |                | any other kernel setting: ``l1 l2 l3 m1 m2 m3 g`` (nominal arm), ``tau_max``, ``max_speed``, ``observer_centres`` (7), ``observer_width`` (1.0), ``observer_gamma`` (20), ``gain_h`` (50), ``gain_l`` (60), ``gain_s`` (60), ``dead_zone`` (0), ``threshold_rho`` (0.05), ``threshold_safety`` (1; below 1 the no-false-alarm guarantee is given up), ``threshold_noise_sigmas`` (6: design false-alarm probability 2e-9 per test), ``threshold_floor`` (0.005 rad/s), ``kinematic_gain`` (5 /s), ``kinematic_floor`` (2e-5 rad), ``torque_filter`` (50 /s), ``torque_floor`` (0.05 N m), ``fault_profiles``, ``max_faults``, ``extra_fault_prob``, ``onset``, ``magnitude_scale``, ``mass_mismatch``, ``length_mismatch``, ``payload``, ``friction_viscous``, ``friction_coulomb``, ``disturbance``, ``noise_q``, ``noise_qd``, ``random_reference``, ``initial_offset``, ``reward_tracking``, ``reward_false_alarm``, ``reward_delay``, ``reward_control``, ``tracking_tol``, ``action_scale`` |
+    | ``**kernel_options`` |       |                | any other kernel setting (table below) |
+
+    {kernel_options}
 
     Every argument is validated; a bad one raises ``ValueError`` (out of range, unknown
     name) or ``TypeError`` (wrong type) naming the parameter and its allowed range.
@@ -386,6 +388,16 @@ def check_role(role: Any, preset: Any) -> None:
             raise ValueError(f"{name} = {value!r} is not one of {list(allowed)}")
 
 
+def kernel_options_table() -> str:
+    """A Markdown table of every kernel setting, its default and its meaning, generated
+    from the kernel's config table (``_core.CONFIG_TABLE``)."""
+    rows = ["| Kernel option | Default | Description |", "|---|---|---|"]
+    for key, default, from_preset, doc in CONFIG_TABLE:
+        shown = f"``{default}``" + (" (``randomized``; the preset's)" if from_preset else "")
+        rows.append(f"| ``{key}`` | {shown} | {doc} |")
+    return "\n".join(rows)
+
+
 def _observation_tables() -> str:
     parts = []
     for role in ROLES:
@@ -395,4 +407,6 @@ def _observation_tables() -> str:
 
 
 if ScaraFaultEnv.__doc__ is not None:
-    ScaraFaultEnv.__doc__ = ScaraFaultEnv.__doc__.replace("{observation_tables}", _observation_tables())
+    ScaraFaultEnv.__doc__ = ScaraFaultEnv.__doc__.replace("{observation_tables}", _observation_tables()).replace(
+        "{kernel_options}", kernel_options_table().replace("\n", "\n    ")
+    )

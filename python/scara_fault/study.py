@@ -439,6 +439,7 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
                     [e["faults"] for e in batch],
                     s["max_episode_steps"],
                     configs=[e["env"] for e in batch],
+                    record_plant=True,
                 )
                 for e, r in zip(batch, results, strict=True):
                     r.pop("healthy")

@@ -204,6 +204,17 @@ class ScaraFaultVectorEnv(VectorEnv):
             return self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(), info
         return self._obs, self._rew, self._term, self._trunc, info
 
+    def configure(self, configs: list[dict[str, Any] | None]) -> None:
+        """Give each sub-env its own configuration from its next reset on: ``num_envs``
+        entries, each ``None`` (keep) or a dict of ``ScaraFault-v0`` keyword arguments
+        (the role must stay the same). Validated before anything changes hands; a bad
+        entry raises a ValueError/TypeError naming ``configs[i]``."""
+        if not isinstance(configs, (list, tuple)):
+            raise TypeError(
+                f"configs must be a list of num_envs = {self.num_envs} entries, got {type(configs).__name__}"
+            )
+        self._core.configure(list(configs))
+
     def ground_truth(self) -> dict[str, np.ndarray]:
         """The ground truth of every sub-env now (not part of the hot path)."""
         out: dict[str, Any] = {}

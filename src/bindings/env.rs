@@ -9,68 +9,206 @@ use super::convert::{action_values, boolean, count, float, pair, parse_faults, s
 use super::{guarded, to_py_err};
 use crate::{Env, EnvConfig, FaultKind, InfoKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
 
+/// A config value as the docs show it (`0.02`, `(100, 100, 100)` shown as `100`).
+trait Show {
+    fn show(&self) -> String;
+}
+impl Show for f64 {
+    fn show(&self) -> String {
+        crate::error::Num(*self).to_string()
+    }
+}
+impl Show for usize {
+    fn show(&self) -> String {
+        self.to_string()
+    }
+}
+impl Show for bool {
+    fn show(&self) -> String {
+        if *self { "True" } else { "False" }.into()
+    }
+}
+impl Show for nalgebra::Vector3<f64> {
+    fn show(&self) -> String {
+        if self[0] == self[1] && self[1] == self[2] {
+            self[0].show()
+        } else {
+            format!("({}, {}, {})", self[0].show(), self[1].show(), self[2].show())
+        }
+    }
+}
+impl Show for (f64, f64) {
+    fn show(&self) -> String {
+        format!("({}, {})", self.0.show(), self.1.show())
+    }
+}
+impl Show for ThresholdKind {
+    fn show(&self) -> String {
+        match self {
+            ThresholdKind::Adaptive => "\"adaptive\"".into(),
+            ThresholdKind::Fixed => "\"fixed\"".into(),
+        }
+    }
+}
+
+/// The fault kinds of a mask as the docs show them.
+struct KindMask(u32);
+impl Show for KindMask {
+    fn show(&self) -> String {
+        if self.0 == crate::SamplerConfig::ALL_KINDS {
+            return "all of FAULT_KINDS".into();
+        }
+        let names: Vec<_> = FaultKind::ALL
+            .iter()
+            .filter(|k| self.0 & (1 << k.index()) != 0)
+            .map(|k| format!("{:?}", k.name()))
+            .collect();
+        format!("[{}]", names.join(", "))
+    }
+}
+/// The profiles of a mask as the docs show them.
+struct ProfileMask(u32);
+impl Show for ProfileMask {
+    fn show(&self) -> String {
+        let names: Vec<_> = Profile::NAMES
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| self.0 & (1 << i) != 0)
+            .map(|(_, n)| format!("{n:?}"))
+            .collect();
+        format!("[{}]", names.join(", "))
+    }
+}
+
+fn threshold_kind(v: &Bound<'_, PyAny>, key: &str) -> PyResult<ThresholdKind> {
+    ThresholdKind::from_name(&string(v, key)?).map_err(to_py_err)
+}
+
+fn kind_mask(v: &Bound<'_, PyAny>, key: &str) -> PyResult<u32> {
+    let mut mask = 0u32;
+    for item in v.try_iter().map_err(|_| PyTypeError::new_err(format!("{key} must be a sequence of str")))? {
+        let name = string(&item?, &format!("{key}[]"))?;
+        mask |= 1 << FaultKind::from_name(&name).map_err(to_py_err)?.index();
+    }
+    Ok(mask)
+}
+
+fn profile_mask(v: &Bound<'_, PyAny>, key: &str) -> PyResult<u32> {
+    let mut mask = 0u32;
+    for item in v.try_iter().map_err(|_| PyTypeError::new_err(format!("{key} must be a sequence of str")))? {
+        let name = string(&item?, &format!("{key}[]"))?;
+        let p = Profile::from_name(&name).map_err(to_py_err)?;
+        mask |= 1 << Profile::NAMES.iter().position(|n| *n == p.name()).unwrap_or(0);
+    }
+    Ok(mask)
+}
+
+/// One documented configuration key.
+pub struct ConfigKey {
+    /// Keyword name.
+    pub key: &'static str,
+    /// One-line description (with its unit and range).
+    pub doc: &'static str,
+    /// True when the default comes from the preset (the scenario sampler's keys).
+    pub from_preset: bool,
+    /// The default in the `randomized` preset, as the docs show it.
+    pub default: fn(&EnvConfig) -> String,
+}
+
+macro_rules! config_keys {
+    ($($key:literal: $conv:ident $(as $wrap:ident)? => $($field:ident).+, $doc:literal;)*) => {
+        /// Every keyword argument of `CoreEnv(**config)` after `role` and `preset`: the
+        /// binding's setters, `_core.CONFIG_KEYS` and the docs' kernel-option table are
+        /// all generated from this one table.
+        pub const CONFIG_TABLE: &[ConfigKey] = &[
+            ConfigKey { key: "role", doc: "agent role: one of scara_fault.ROLES", from_preset: false, default: |c| format!("{:?}", c.role.name()) },
+            ConfigKey { key: "preset", doc: "scenario distribution: \"randomized\" or \"paper\"", from_preset: false, default: |_| "\"randomized\"".into() },
+            $(ConfigKey {
+                key: $key,
+                doc: $doc,
+                from_preset: config_keys!(@preset $($field).+),
+                default: |c| { let v = &c.$($field).+; config_keys!(@show v $($wrap)?) },
+            },)*
+        ];
+
+        /// Apply every key of `get` after the preset.
+        fn apply_keys<'py>(cfg: &mut EnvConfig, get: impl Fn(&str) -> PyResult<Option<Bound<'py, PyAny>>>) -> PyResult<()> {
+            $(if let Some(v) = get($key)? {
+                cfg.$($field).+ = $conv(&v, $key)?;
+            })*
+            Ok(())
+        }
+    };
+    (@preset sampler . $($rest:ident).+) => { true };
+    (@preset $($rest:ident).+) => { false };
+    (@show $v:ident) => { Show::show($v) };
+    (@show $v:ident $wrap:ident) => { Show::show(&$wrap(*$v)) };
+}
+
+config_keys! {
+    "dt": float => sim.dt, "physics step (s), in [1e-6, 0.01]";
+    "frame_skip": count => sim.frame_skip, "physics steps per env step, >= 1";
+    "kp": scalar_or_vec3 => sim.control.kp, "computed-torque position gain magnitude (the paper's Kp = -kp), float or 3 floats";
+    "kd": scalar_or_vec3 => sim.control.kd, "computed-torque velocity gain magnitude, float or 3 floats";
+    "tau_max": scalar_or_vec3 => sim.control.tau_max, "actuator torque limit (N m, N m, N)";
+    "max_speed": float => sim.max_speed, "joint speed above which the episode ends as diverged";
+    "l1": float => sampler.nominal.l1, "nominal link 1 length (m), in (0, 100]";
+    "l2": float => sampler.nominal.l2, "nominal link 2 length (m), in (0, 100]";
+    "l3": float => sampler.nominal.l3, "nominal stroke of the prismatic joint (m), >= 0.4 for the default reference";
+    "m1": float => sampler.nominal.m1, "nominal link 1 mass (kg), in (0, 1e6]";
+    "m2": float => sampler.nominal.m2, "nominal link 2 mass (kg), in (0, 1e6]";
+    "m3": float => sampler.nominal.m3, "nominal link 3 mass (kg), in (0, 1e6]";
+    "g": float => sampler.nominal.g, "gravity (m/s^2), in [0, 100]";
+    "observer_centres": count => sim.observer.centres, "RBF centres per joint for each of the position and velocity networks, in [1, 12]";
+    "observer_width": float => sim.observer.width, "RBF width factor (each width is span / centres x width)";
+    "observer_gamma": scalar_or_vec3 => sim.observer.gamma, "observer gain (1/s), float or 3 floats";
+    "gain_h": float => sim.observer.gain_h, "adaptation gain of the actuator-fault estimate H";
+    "gain_l": float => sim.observer.gain_l, "adaptation gain of the position-network weights L";
+    "gain_s": float => sim.observer.gain_s, "adaptation gain of the velocity-network weights S";
+    "dead_zone": float => sim.observer.dead_zone, "dead zone on abs(e0) below which adaptation pauses (rad/s)";
+    "threshold": threshold_kind => sim.threshold.kind, "which velocity threshold raises the alarm: \"adaptive\" or \"fixed\"";
+    "fixed_threshold": scalar_or_vec3 => sim.threshold.fixed, "fixed threshold (rad/s, rad/s, m/s), float or 3 floats";
+    "threshold_rho": float => sim.threshold.rho, "initial value rho of the adaptive threshold (bound on the initial residual)";
+    "threshold_safety": float => sim.threshold.safety, "safety factor of the bounds (below 1 the no-false-alarm guarantee is given up)";
+    "threshold_noise_sigmas": float => sim.threshold.noise_sigmas, "noise allowance in stationary standard deviations (6: design false-alarm probability 2e-9 per test)";
+    "threshold_floor": float => sim.threshold.floor, "floor of the velocity threshold (rad/s)";
+    "kinematic_gain": float => sim.threshold.kinematic_gain, "kinematic residual's observer gain (1/s)";
+    "kinematic_floor": float => sim.threshold.kinematic_floor, "floor of the kinematic threshold (rad)";
+    "torque_filter": float => sim.threshold.torque_filter, "torque residual's filter rate (1/s)";
+    "torque_floor": float => sim.threshold.torque_floor, "floor of the torque threshold (N m)";
+    "healthy_prob": float => sampler.healthy_prob, "probability of a fault-free episode, in [0, 1]";
+    "fault_kinds": kind_mask as KindMask => sampler.kinds, "kinds to sample, from scara_fault.FAULT_KINDS";
+    "fault_profiles": profile_mask as ProfileMask => sampler.profiles, "profiles to sample, from scara_fault.FAULT_PROFILES";
+    "max_faults": count => sampler.max_faults, "most simultaneous faults, in [1, 4]";
+    "extra_fault_prob": float => sampler.extra_fault_prob, "probability of each further fault";
+    "onset": pair => sampler.onset, "fault onset range (s), (low, high)";
+    "magnitude_scale": pair => sampler.magnitude_scale, "range of the factor on the kinds' sampled magnitudes";
+    "mass_mismatch": float => sampler.mass_mismatch, "relative half-width of the true masses around the nominal";
+    "length_mismatch": float => sampler.length_mismatch, "relative half-width of the true lengths";
+    "payload": pair => sampler.payload, "payload mass range (kg) added to link 3";
+    "friction_viscous": float => sampler.viscous, "largest unmodelled viscous friction (N m s/rad)";
+    "friction_coulomb": float => sampler.coulomb, "largest unmodelled Coulomb friction (N m)";
+    "disturbance": float => sampler.disturbance, "amplitude of the sinusoidal disturbance torque (N m)";
+    "noise_q": float => sampler.noise_q, "position measurement noise std (rad, m)";
+    "noise_qd": float => sampler.noise_qd, "velocity measurement noise std (rad/s, m/s)";
+    "random_reference": boolean => sampler.random_reference, "draw a random reference per episode";
+    "initial_offset": float => sampler.initial_offset, "largest initial offset from the reference per joint";
+    "reward_tracking": float => reward.tracking, "weight of the tracking term";
+    "reward_false_alarm": float => reward.false_alarm, "cost of engaging before any fault began";
+    "reward_delay": float => reward.delay, "cost per second of a begun fault not yet accommodated";
+    "reward_control": float => reward.control, "weight of the control-effort term (controller role)";
+    "tracking_tol": scalar_or_vec3 => reward.tracking_tol, "tracking tolerance (rad, rad, m)";
+    "action_scale": scalar_or_vec3 => action_scale, "torque per unit of normalised action (controller role)";
+}
+
 /// Keyword arguments accepted by `CoreEnv(**config)`.
-pub const CONFIG_KEYS: &[&str] = &[
-    "role",
-    "preset",
-    "dt",
-    "frame_skip",
-    "kp",
-    "kd",
-    "tau_max",
-    "max_speed",
-    "l1",
-    "l2",
-    "l3",
-    "m1",
-    "m2",
-    "m3",
-    "g",
-    "observer_centres",
-    "observer_width",
-    "observer_gamma",
-    "gain_h",
-    "gain_l",
-    "gain_s",
-    "dead_zone",
-    "threshold",
-    "fixed_threshold",
-    "threshold_rho",
-    "threshold_safety",
-    "threshold_noise_sigmas",
-    "threshold_floor",
-    "kinematic_gain",
-    "kinematic_floor",
-    "torque_filter",
-    "torque_floor",
-    "healthy_prob",
-    "fault_kinds",
-    "fault_profiles",
-    "max_faults",
-    "extra_fault_prob",
-    "onset",
-    "magnitude_scale",
-    "mass_mismatch",
-    "length_mismatch",
-    "payload",
-    "friction_viscous",
-    "friction_coulomb",
-    "disturbance",
-    "noise_q",
-    "noise_qd",
-    "random_reference",
-    "initial_offset",
-    "reward_tracking",
-    "reward_false_alarm",
-    "reward_delay",
-    "reward_control",
-    "tracking_tol",
-    "action_scale",
-];
+pub fn config_keys() -> impl Iterator<Item = &'static str> {
+    CONFIG_TABLE.iter().map(|k| k.key)
+}
 
 /// Build and validate an [`EnvConfig`] from keyword arguments.
-pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig> {
-    let get = |k: &str| -> PyResult<Option<Bound<'_, PyAny>>> {
+pub(crate) fn build_config<'py>(kw: Option<&Bound<'py, PyDict>>) -> PyResult<EnvConfig> {
+    let get = |k: &str| -> PyResult<Option<Bound<'py, PyAny>>> {
         match kw {
             Some(d) => Ok(d.get_item(k)?.filter(|v| !v.is_none())),
             None => Ok(None),
@@ -79,7 +217,7 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
     if let Some(d) = kw {
         for (k, _) in d.iter() {
             let k = string(&k, "config key")?;
-            if !CONFIG_KEYS.contains(&k.as_str()) {
+            if !config_keys().any(|c| c == k) {
                 // Worded like CPython's own (clients such as TorchRL retry without a
                 // keyword only when the message reads so).
                 return Err(PyTypeError::new_err(format!("__init__() got an unexpected keyword argument '{k}'")));
@@ -95,83 +233,7 @@ pub(crate) fn build_config(kw: Option<&Bound<'_, PyDict>>) -> PyResult<EnvConfig
         None => Preset::Randomized,
     };
     cfg.sampler = SamplerConfig::preset(preset);
-    macro_rules! set {
-        ($key:literal, $conv:ident, $($field:tt)+) => {
-            if let Some(v) = get($key)? {
-                cfg.$($field)+ = $conv(&v, $key)?;
-            }
-        };
-    }
-    set!("dt", float, sim.dt);
-    set!("frame_skip", count, sim.frame_skip);
-    set!("kp", scalar_or_vec3, sim.control.kp);
-    set!("kd", scalar_or_vec3, sim.control.kd);
-    set!("tau_max", scalar_or_vec3, sim.control.tau_max);
-    set!("max_speed", float, sim.max_speed);
-    set!("l1", float, sampler.nominal.l1);
-    set!("l2", float, sampler.nominal.l2);
-    set!("l3", float, sampler.nominal.l3);
-    set!("m1", float, sampler.nominal.m1);
-    set!("m2", float, sampler.nominal.m2);
-    set!("m3", float, sampler.nominal.m3);
-    set!("g", float, sampler.nominal.g);
-    set!("observer_centres", count, sim.observer.centres);
-    set!("observer_width", float, sim.observer.width);
-    set!("observer_gamma", scalar_or_vec3, sim.observer.gamma);
-    set!("gain_h", float, sim.observer.gain_h);
-    set!("gain_l", float, sim.observer.gain_l);
-    set!("gain_s", float, sim.observer.gain_s);
-    set!("dead_zone", float, sim.observer.dead_zone);
-    if let Some(v) = get("threshold")? {
-        cfg.sim.threshold.kind = ThresholdKind::from_name(&string(&v, "threshold")?).map_err(to_py_err)?;
-    }
-    set!("fixed_threshold", scalar_or_vec3, sim.threshold.fixed);
-    set!("threshold_rho", float, sim.threshold.rho);
-    set!("threshold_safety", float, sim.threshold.safety);
-    set!("threshold_noise_sigmas", float, sim.threshold.noise_sigmas);
-    set!("threshold_floor", float, sim.threshold.floor);
-    set!("kinematic_gain", float, sim.threshold.kinematic_gain);
-    set!("kinematic_floor", float, sim.threshold.kinematic_floor);
-    set!("torque_filter", float, sim.threshold.torque_filter);
-    set!("torque_floor", float, sim.threshold.torque_floor);
-    set!("healthy_prob", float, sampler.healthy_prob);
-    if let Some(v) = get("fault_kinds")? {
-        let mut mask = 0u32;
-        for item in v.try_iter().map_err(|_| PyTypeError::new_err("fault_kinds must be a sequence of str"))? {
-            let name = string(&item?, "fault_kinds[]")?;
-            mask |= 1 << FaultKind::from_name(&name).map_err(to_py_err)?.index();
-        }
-        cfg.sampler.kinds = mask;
-    }
-    if let Some(v) = get("fault_profiles")? {
-        let mut mask = 0u32;
-        for item in v.try_iter().map_err(|_| PyTypeError::new_err("fault_profiles must be a sequence of str"))? {
-            let name = string(&item?, "fault_profiles[]")?;
-            let p = Profile::from_name(&name).map_err(to_py_err)?;
-            mask |= 1 << Profile::NAMES.iter().position(|n| *n == p.name()).unwrap_or(0);
-        }
-        cfg.sampler.profiles = mask;
-    }
-    set!("max_faults", count, sampler.max_faults);
-    set!("extra_fault_prob", float, sampler.extra_fault_prob);
-    set!("onset", pair, sampler.onset);
-    set!("magnitude_scale", pair, sampler.magnitude_scale);
-    set!("mass_mismatch", float, sampler.mass_mismatch);
-    set!("length_mismatch", float, sampler.length_mismatch);
-    set!("payload", pair, sampler.payload);
-    set!("friction_viscous", float, sampler.viscous);
-    set!("friction_coulomb", float, sampler.coulomb);
-    set!("disturbance", float, sampler.disturbance);
-    set!("noise_q", float, sampler.noise_q);
-    set!("noise_qd", float, sampler.noise_qd);
-    set!("random_reference", boolean, sampler.random_reference);
-    set!("initial_offset", float, sampler.initial_offset);
-    set!("reward_tracking", float, reward.tracking);
-    set!("reward_false_alarm", float, reward.false_alarm);
-    set!("reward_delay", float, reward.delay);
-    set!("reward_control", float, reward.control);
-    set!("tracking_tol", scalar_or_vec3, reward.tracking_tol);
-    set!("action_scale", scalar_or_vec3, action_scale);
+    apply_keys(&mut cfg, get)?;
     cfg.validate().map_err(to_py_err)?;
     // The reference must fit the nominal stroke.
     crate::Reference::default().validate(cfg.sampler.nominal.l3).map_err(|_| {

@@ -132,7 +132,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<batch::CoreBatch>()?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("MAX_ENVS", crate::MAX_ENVS)?;
-    m.add("CONFIG_KEYS", env::CONFIG_KEYS.to_vec())?;
+    m.add("CONFIG_KEYS", env::config_keys().collect::<Vec<_>>())?;
+    let defaults = crate::EnvConfig::default();
+    let table =
+        env::CONFIG_TABLE.iter().map(|k| (k.key, (k.default)(&defaults), k.from_preset, k.doc)).collect::<Vec<_>>();
+    m.add("CONFIG_TABLE", table)?;
     // Index = `Decision::category_code` (info["isolated_category"]).
     m.add("ISOLATED_CATEGORIES", crate::CATEGORY_NAMES.to_vec())?;
     m.add("ROLES", roles(m.py())?)?;
