@@ -81,6 +81,7 @@ lint: setup
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings
 	cargo clippy --quiet --features python -- -D warnings
+	RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --quiet
 	$(VENV)/bin/ruff check python tests examples benchmarks scripts docs
 	$(VENV)/bin/ruff format --check python tests examples benchmarks scripts docs
 	$(VENV)/bin/python -m mypy -p scara_fault

@@ -5,9 +5,10 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;
 use rand::SeedableRng;
+use scara_fault::plant::rk4_step;
 use scara_fault::{
-    rk4_step, Action, ArmParams, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, SamplerConfig, Scenario,
-    Sim, SimConfig, State,
+    Action, ArmParams, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, SamplerConfig, Scenario, Sim,
+    SimConfig, State,
 };
 use std::hint::black_box;
 

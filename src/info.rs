@@ -1,7 +1,7 @@
 //! What an environment reports besides its observation (ground truth and diagnostics),
 //! declared once. The single env's `info` dict is every row of the `info_fields!`
 //! table; the batched env's ground-truth buffer is the rows marked `batch`, in table
-//! order ([`TRUTH_FIELDS`], [`TRUTH_DIM`]). Python reads both through `_core`.
+//! order ([`truth_fields`], [`TRUTH_DIM`]). Python reads both through `_core`.
 //!
 //! A new info key is one row here. Event times are `+inf` until the event happens.
 

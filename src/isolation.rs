@@ -22,7 +22,7 @@
 //!    When every joint hypothesis is refuted (also one isolated earlier, once a second
 //!    joint shows a fault) no single class explains the data: undecided, for good.
 //! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
-//!    sensor fault on `j` ([`crate::KinematicObserver`]): it decides `S_j`. So does a
+//!    sensor fault on `j` ([`crate::threshold::KinematicObserver`]): it decides `S_j`. So does a
 //!    *rough* velocity residual on one joint: its second difference above the noise
 //!    limit at most steps of a 50 ms window, which velocity-sensor noise produces and
 //!    a fault of the dynamics (a change of acceleration, smooth but at switching

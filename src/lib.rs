@@ -26,47 +26,50 @@
 
 #![warn(missing_docs)]
 
-mod batch;
-mod bench;
-mod control;
-mod env;
+//! ## Where things are
+//!
+//! The crate root re-exports the types every user needs (an env, a batch, a role, a
+//! scenario, a fault); everything else lives in a module named for what it holds:
+//!
+//! | module | holds |
+//! |---|---|
+//! | [`plant`] | arm parameters, `M`, `V`, `G`, forward dynamics, energy, RK4, end stops |
+//! | [`faults`] | the fault-kind table, profiles, the fault set |
+//! | [`scenario`] | scenarios, modelling uncertainty and its bounds, presets, the sampler |
+//! | [`reference`](mod@reference) | reference trajectories |
+//! | [`observer`] | the RBF observer and its adaptive laws |
+//! | [`threshold`] | the uncertainty bound and the adaptive / kinematic thresholds |
+//! | [`isolation`] | the isolation bank |
+//! | [`control`] | computed torque, accommodation, saturation |
+//! | [`sim`] | one simulation: physics step, control period, alarms |
+//! | [`role`], [`obs`], [`info`] | the role table, the observation fields, the info table |
+//! | [`env`](mod@env) | the RL environment: rewards, seeding, resets, observations |
+//! | [`batch`] | many envs in one call, their output buffers, the worker pool |
+
+pub mod batch;
+pub mod control;
+pub mod env;
 mod error;
-mod faults;
-mod info;
-mod isolation;
-mod obs;
-mod observer;
-mod plant;
-mod reference;
-mod role;
-mod scenario;
-mod sim;
-mod threshold;
+pub mod faults;
+pub mod info;
+pub mod isolation;
+pub mod obs;
+pub mod observer;
+pub mod plant;
+pub mod reference;
+pub mod role;
+pub mod scenario;
+pub mod sim;
+pub mod threshold;
 
 #[cfg(feature = "python")]
 mod bindings;
 
-pub use batch::{Autoreset, BatchEnv, Buffer, Outputs, Pool, ResetFaults, MAX_ENVS, TERMS_DIM};
-pub use bench::{physics_steps_per_second, BenchKind};
-pub use control::{accommodate, saturate, ControlConfig};
-pub use env::{Env, EnvConfig, EnvRng, RewardConfig, RewardTerms, StepOutcome, OBS_BOUND};
+pub use batch::{Autoreset, BatchEnv, Outputs, ResetFaults, MAX_ENVS};
+pub use env::{Env, EnvConfig, EnvRng, StepOutcome};
 pub use error::{Error, Result};
-pub use faults::{
-    class_name, smooth_sign, Fault, FaultClass, FaultKind, FaultSet, Profile, RegionVar, COULOMB_SMOOTHING, MAX_FAULTS,
-};
-pub use info::{truth_fields, InfoField, InfoKind, INFO_FIELDS, INFO_LEN, TRUTH_DIM};
-pub use isolation::{
-    BankInput, Decision, IsolationBank, CATEGORY_NAMES, FIT_DELAY, FIT_MEMORY, ROUGHNESS_FLOOR, ROUGHNESS_FRACTION,
-    ROUGHNESS_WINDOW, SETTLE_TIME,
-};
-pub use obs::ObsField;
-pub use observer::{Basis, Observer, ObserverConfig, MAX_CENTRES};
-pub use plant::{apply_stops, rk4_step, ArmParams, State, Terms};
-pub use reference::{Reference, WAYPOINTS};
-pub use role::{Action, ActionSpace, Role, BOX_TOLERANCE, MAX_ACTION, MAX_OBS};
-pub use scenario::{Preset, SamplerConfig, Scenario, Uncertainty, UncertaintyBounds};
-pub use sim::{Alarm, Command, PeriodReport, Sim, SimConfig, Termination};
-pub use threshold::{
-    base_params, kinematic_noise_std, plant_box, velocity_noise_std, AdaptiveThreshold, KinematicObserver, ModelBound,
-    ThresholdConfig, ThresholdKind,
-};
+pub use faults::{Fault, FaultKind, FaultSet, Profile};
+pub use plant::{ArmParams, State};
+pub use role::{Action, ActionSpace, Role};
+pub use scenario::{Preset, SamplerConfig, Scenario};
+pub use sim::{Command, Sim, SimConfig};

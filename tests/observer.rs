@@ -112,7 +112,7 @@ fn every_fault_kind_and_profile_runs_finite() {
             Profile::Abrupt,
             Profile::Incipient { kappa: 2.0 },
             Profile::Intermittent { period: 0.3, duty: 0.5 },
-            Profile::Region { var: scara_fault::RegionVar::Speed, lo: 0.1, hi: 10.0 },
+            Profile::Region { var: scara_fault::faults::RegionVar::Speed, lo: 0.1, hi: 10.0 },
         ] {
             let (lo, hi) = kind.default_magnitude();
             let f = Fault { kind, joint: 1, magnitude: 0.5 * (lo + hi), onset: 0.3, profile };
@@ -209,13 +209,13 @@ fn a_diverging_simulation_terminates_with_finite_state() {
     for _ in 0..1000 {
         s.physics_step(&Command::default(), &mut rng);
     }
-    assert_eq!(s.termination(), Some(scara_fault::Termination::Diverged));
+    assert_eq!(s.termination(), Some(scara_fault::sim::Termination::Diverged));
     assert!(s.state().is_finite() && s.residual().iter().all(|x| x.is_finite()));
 }
 
 #[test]
 fn rbf_recurrence_matches_direct_gaussians() {
-    let obs = scara_fault::Observer::new(scara_fault::ObserverConfig::default());
+    let obs = scara_fault::observer::Observer::new(scara_fault::observer::ObserverConfig::default());
     let cfg = *obs.config();
     let k = cfg.centres;
     for x in [-40.0, -7.0, -3.1, -1.0, -0.2, 0.0, 0.33, 1.7, 3.0, 5.5, 25.0, 80.0] {

@@ -2,7 +2,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 use rand::{RngExt, SeedableRng};
-use scara_fault::{rk4_step, ArmParams, EnvRng, State};
+use scara_fault::plant::rk4_step;
+use scara_fault::{ArmParams, EnvRng, State};
 
 fn random_q(rng: &mut EnvRng) -> Vector3<f64> {
     Vector3::new(rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0), rng.random_range(0.0..0.6))

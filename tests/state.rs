@@ -3,7 +3,8 @@
 //! keeps its observations finite. Deterministic byte mutations (no Python needed).
 
 use nalgebra::Vector3;
-use scara_fault::{Action, Env, EnvConfig, Error, Role, MAX_OBS};
+use scara_fault::role::MAX_OBS;
+use scara_fault::{Action, Env, EnvConfig, Error, Role};
 
 fn actions(role: Role) -> Action {
     match role {

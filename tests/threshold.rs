@@ -5,10 +5,10 @@
 
 use nalgebra::{Matrix3, Vector3};
 use rand::{RngExt, SeedableRng};
-use scara_fault::{
-    plant_box, smooth_sign, ArmParams, Command, EnvRng, Fault, FaultClass, FaultKind, FaultSet, ModelBound,
-    SamplerConfig, Scenario, Sim, SimConfig, UncertaintyBounds,
-};
+use scara_fault::faults::{smooth_sign, FaultClass};
+use scara_fault::scenario::UncertaintyBounds;
+use scara_fault::threshold::{plant_box, ModelBound};
+use scara_fault::{ArmParams, Command, EnvRng, Fault, FaultKind, FaultSet, SamplerConfig, Scenario, Sim, SimConfig};
 
 fn configs() -> Vec<(&'static str, SamplerConfig)> {
     let mut base = SamplerConfig::randomized();

@@ -8,7 +8,7 @@ mod pool;
 use serde::{Deserialize, Serialize};
 
 pub use outputs::{Buffer, Outputs};
-pub use pool::Pool;
+pub(crate) use pool::Pool;
 
 use crate::env::{Env, EnvConfig};
 use crate::error::{Error, Result};

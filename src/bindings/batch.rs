@@ -8,7 +8,8 @@ use pyo3::types::PyDict;
 use super::convert::{batch_action_values, parse_faults};
 use super::env::build_config;
 use super::to_py_err;
-use crate::{Autoreset, BatchEnv, Buffer, ResetFaults};
+use crate::batch::Buffer;
+use crate::{Autoreset, BatchEnv, ResetFaults};
 
 /// Many kernel environments stepped in one call (private; use the vector env).
 #[pyclass(module = "scara_fault._core")]

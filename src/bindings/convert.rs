@@ -6,7 +6,9 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyInt, PyList, PyString, PyTuple};
 
-use crate::{ActionSpace, Fault, FaultKind, FaultSet, Profile, RegionVar, MAX_ACTION};
+use crate::faults::{RegionVar, MAX_FAULTS};
+use crate::role::MAX_ACTION;
+use crate::{ActionSpace, Fault, FaultKind, FaultSet, Profile};
 
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
@@ -207,11 +209,11 @@ pub fn parse_faults(obj: &Bound<'_, PyAny>) -> PyResult<FaultSet> {
         .map(|l| l.iter().collect::<Vec<_>>())
         .or_else(|_| obj.cast::<PyTuple>().map(|t| t.iter().collect::<Vec<_>>()))
         .map_err(|_| PyTypeError::new_err("options['faults'] must be a list of fault dicts"))?;
-    if list.len() > crate::MAX_FAULTS {
+    if list.len() > MAX_FAULTS {
         return Err(PyValueError::new_err(format!(
             "options['faults'] has {} faults, at most {} are allowed",
             list.len(),
-            crate::MAX_FAULTS
+            MAX_FAULTS
         )));
     }
     let parsed = list

@@ -7,7 +7,9 @@ use pyo3::types::{PyBytes, PyDict};
 
 use super::convert::{action_values, boolean, count, float, pair, parse_faults, scalar_or_vec3, string};
 use super::{guarded, to_py_err};
-use crate::{Env, EnvConfig, FaultKind, InfoKind, Preset, Profile, Role, SamplerConfig, StepOutcome, ThresholdKind};
+use crate::info::{InfoKind, INFO_FIELDS, INFO_LEN};
+use crate::threshold::ThresholdKind;
+use crate::{Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome};
 
 /// A config value as the docs show it (`0.02`, `(100, 100, 100)` shown as `100`).
 trait Show {
@@ -236,7 +238,7 @@ pub(crate) fn build_config<'py>(kw: Option<&Bound<'py, PyDict>>) -> PyResult<Env
     apply_keys(&mut cfg, get)?;
     cfg.validate().map_err(to_py_err)?;
     // The reference must fit the nominal stroke.
-    crate::Reference::default().validate(cfg.sampler.nominal.l3).map_err(|_| {
+    crate::reference::Reference::default().validate(cfg.sampler.nominal.l3).map_err(|_| {
         PyValueError::new_err(format!(
             "l3 = {} m is too short for the default reference (needs >= 0.4 m)",
             cfg.sampler.nominal.l3
@@ -256,7 +258,7 @@ pub struct CoreEnv {
 
 fn obs_array<'py>(py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
     let n = env.config().role.obs_dim();
-    let mut buf = [0.0f64; crate::MAX_OBS];
+    let mut buf = [0.0f64; crate::role::MAX_OBS];
     env.write_obs(&mut buf[..n]);
     PyArray1::from_slice(py, &buf[..n])
 }
@@ -369,10 +371,10 @@ impl CoreEnv {
             d.set_item(k, np_scalar(py, v)?)?;
         }
         d.set_item("false_alarm", np_scalar(py, self.outcome.false_alarm)?)?;
-        let mut values = [0.0; crate::INFO_LEN];
+        let mut values = [0.0; INFO_LEN];
         crate::info::write_info(&self.env, &mut values, false);
         let mut at = 0;
-        for f in crate::INFO_FIELDS {
+        for f in INFO_FIELDS {
             let v = &values[at..at + f.len()];
             at += f.len();
             let item: Bound<'py, PyAny> = match (f.kind, f.shape) {

@@ -6,6 +6,7 @@
 
 mod arm;
 mod batch;
+mod bench;
 mod convert;
 mod env;
 
@@ -36,8 +37,8 @@ pub(crate) fn guarded<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
 /// `"accommodating"`), timed in Rust with the GIL released.
 #[pyfunction]
 fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
-    let kind = crate::BenchKind::from_name(kind).map_err(to_py_err)?;
-    Ok(py.detach(|| crate::physics_steps_per_second(kind, steps)))
+    let kind = bench::BenchKind::from_name(kind).map_err(to_py_err)?;
+    Ok(py.detach(|| bench::physics_steps_per_second(kind, steps)))
 }
 
 /// `ROLES`: for each role its description, observation fields
@@ -83,7 +84,7 @@ fn fault_kind_table(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     for &k in crate::FaultKind::ALL {
         let d = PyDict::new(py);
         d.set_item("code", k.index())?;
-        d.set_item("class", crate::class_name(k.class()))?;
+        d.set_item("class", crate::faults::class_name(k.class()))?;
         d.set_item("sample", k.default_magnitude())?;
         d.set_item("valid", k.valid_magnitude())?;
         d.set_item("signed", k.signed())?;
@@ -104,7 +105,7 @@ fn fault_magnitude(kind: &str, base: f64, scale: f64, negative: bool) -> PyResul
 
 /// `INFO_FIELDS`: `(name, kind, shape, batch, doc)` per info key, in table order.
 fn info_fields(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyList>> {
-    let rows = crate::INFO_FIELDS
+    let rows = crate::info::INFO_FIELDS
         .iter()
         .map(|f| (f.name, f.kind.name(), pyo3::types::PyTuple::new(py, f.shape).map(Bound::unbind), f.batch, f.doc))
         .map(|(a, b, c, d, e)| c.map(|c| (a, b, c, d, e)))
@@ -115,7 +116,7 @@ fn info_fields(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyList>> {
 /// `TRUTH_FIELDS`: `(name, start, stop, kind)` per ground-truth key, in column order.
 fn truth_fields() -> Vec<(&'static str, usize, usize, &'static str)> {
     let mut at = 0;
-    crate::truth_fields()
+    crate::info::truth_fields()
         .map(|f| {
             let row = (f.name, at, at + f.len(), f.kind.name());
             at += f.len();
@@ -138,7 +139,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         env::CONFIG_TABLE.iter().map(|k| (k.key, (k.default)(&defaults), k.from_preset, k.doc)).collect::<Vec<_>>();
     m.add("CONFIG_TABLE", table)?;
     // Index = `Decision::category_code` (info["isolated_category"]).
-    m.add("ISOLATED_CATEGORIES", crate::CATEGORY_NAMES.to_vec())?;
+    m.add("ISOLATED_CATEGORIES", crate::isolation::CATEGORY_NAMES.to_vec())?;
     m.add("ROLES", roles(m.py())?)?;
     m.add("INFO_FIELDS", info_fields(m.py())?)?;
     m.add("TRUTH_FIELDS", truth_fields())?;
@@ -148,8 +149,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("FAULT_KIND_TABLE", fault_kind_table(m.py())?)?;
     m.add_function(wrap_pyfunction!(fault_magnitude, m)?)?;
     m.add("PRESETS", crate::Preset::NAMES.to_vec())?;
-    m.add("MAX_FAULTS", crate::MAX_FAULTS)?;
-    m.add("OBS_BOUND", crate::OBS_BOUND)?;
+    m.add("MAX_FAULTS", crate::faults::MAX_FAULTS)?;
+    m.add("OBS_BOUND", crate::env::OBS_BOUND)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
