@@ -10,6 +10,7 @@ import numpy as np
 
 from scara_fault.env import decode_faults
 from scara_fault.layout import obs_slice
+from scara_fault.rollout import episode_outcome
 
 __all__ = ["EpisodeResult", "run_episode", "threshold_comparison", "ThresholdComparison", "alarm_rates"]
 
@@ -96,7 +97,7 @@ def run_episode(
         onset=onset,
         alarm_time=_event(info["alarm_time"]),
         engage_time=engage,
-        false_alarm=bool(engage is not None and (onset is None or engage < onset)),
+        false_alarm=_outcome(onset, engage) in ("false_alarm", "premature"),
         rmse_post=rmse,
         episode_return=total,
         steps=steps,
@@ -203,6 +204,12 @@ class ThresholdComparison:
         return "\n".join(rows)
 
 
+def _outcome(onset: float | None, alarm: float | None) -> str:
+    """:func:`scara_fault.rollout.episode_outcome` for this module's None-for-never times."""
+    inf = float("inf")
+    return episode_outcome(onset is None, inf if alarm is None else alarm, inf if onset is None else onset)
+
+
 def _first_alarm(flags: np.ndarray, times: np.ndarray) -> float | None:
     idx = np.flatnonzero(flags)
     return float(times[idx[0]]) if idx.size else None
@@ -211,12 +218,11 @@ def _first_alarm(flags: np.ndarray, times: np.ndarray) -> float | None:
 def alarm_rates(first: list[float | None], onsets: list[float | None]) -> tuple[float, float, float]:
     """``(detection over faulty, false alarm over healthy, premature over faulty)`` of
     first-alarm times against onsets (None: no alarm / healthy)."""
-    healthy = [a for a, o in zip(first, onsets, strict=True) if o is None]
-    faulty = [(a, o) for a, o in zip(first, onsets, strict=True) if o is not None]
-    fa = sum(a is not None for a in healthy) / max(len(healthy), 1)
-    det = sum(a is not None and a >= o for a, o in faulty) / max(len(faulty), 1)
-    early = sum(a is not None and a < o for a, o in faulty) / max(len(faulty), 1)
-    return det, fa, early
+    outcomes = [_outcome(o, a) for a, o in zip(first, onsets, strict=True)]
+    n_healthy = max(sum(o is None for o in onsets), 1)
+    n_faulty = max(sum(o is not None for o in onsets), 1)
+    fa = outcomes.count("false_alarm") / n_healthy
+    return outcomes.count("detected") / n_faulty, fa, outcomes.count("premature") / n_faulty
 
 
 def threshold_comparison(

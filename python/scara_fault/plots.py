@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from scara_fault.benchmark import EpisodeMetrics, Summary
+    from scara_fault.benchmark import Summary
+    from scara_fault.rollout import EpisodeMetrics
 
 __all__ = ["benchmark_plots"]
 

@@ -276,7 +276,7 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
             else:
                 _check_value(path, kind, check, value)
                 params[section][key] = value
-    from scara_fault.benchmark import check_policy_spec, unique_labels
+    from scara_fault.registry import check_policy_spec, unique_labels
 
     for i, p in enumerate(study["policies"]):
         try:
@@ -409,7 +409,8 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
 
 def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> list[dict[str, Any]]:
     """All rows of chunk ``chunk`` (deterministic: the same wherever it runs)."""
-    from scara_fault.benchmark import load_policy, rollout_batch
+    from scara_fault.registry import load_policy
+    from scara_fault.rollout import rollout_batch
     from scara_fault.vector import ScaraFaultVectorEnv
 
     s = spec.study

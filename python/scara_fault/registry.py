@@ -1,0 +1,243 @@
+"""The policy registry: baseline names and model files to policies, with the checks
+that run before anything is loaded (loading a model file runs code; see the README's
+Security section)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
+
+__all__ = [
+    "BASELINES",
+    "DEFAULT_FIXED_THRESHOLD",
+    "VECNORMALIZE_CHOICES",
+    "check_policy_spec",
+    "load_policy",
+    "policy_label",
+    "unique_labels",
+]
+
+#: Threshold (rad/s) of the ``analytic-fixed`` baseline per suite. With modelling
+#: uncertainty (``standard``, ``hard``) it is 0.2, about the fixed threshold with the
+#: highest detection rate in ``threshold_comparison`` (randomized preset, seeds
+#: 700000+, disjoint from every suite seed): the kernel default 0.02 raises an alarm in
+#: nearly every such episode. With the exact model (``paper``) it is the kernel default.
+DEFAULT_FIXED_THRESHOLD = {"paper": 0.02, "standard": 0.2, "hard": 0.2}
+
+#: Baseline policy specs understood by :func:`load_policy`.
+BASELINES = ("analytic-adaptive", "analytic-fixed", "noftc", "random")
+
+
+class _Callable:
+    """Adapt a plain ``fn(obs) -> actions`` to the ``predict`` interface."""
+
+    def __init__(self, fn: Callable[[np.ndarray], Any], role: str) -> None:
+        self.fn = fn
+        self.role = role
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        return self.fn(observation), state
+
+
+def _is_file_spec(spec: str) -> bool:
+    return spec.endswith((".zip", ".npz")) or os.sep in spec
+
+
+def policy_label(spec: Any) -> str:
+    """The name a policy spec is reported under, without loading anything:
+    ``runs/ppo-supervisor/policy.npz`` is ``ppo-supervisor (npz)``,
+    ``pkg.mod:Policy`` is ``Policy``."""
+    if not isinstance(spec, str):
+        return getattr(spec, "name", None) or getattr(spec, "__name__", None) or type(spec).__name__
+    if _is_file_spec(spec):
+        path = Path(spec)
+        return f"{path.parent.name or path.stem} ({path.suffix[1:]})"
+    if ":" in spec and not spec.startswith("analytic-fixed"):
+        return spec.partition(":")[2]
+    return spec
+
+
+def check_policy_spec(spec: str, role: str = "supervisor") -> None:
+    """Validate a policy spec string without importing or unpickling anything (the
+    study validates its specs with this): a baseline name, an existing model file or
+    a well-formed ``module:attribute``. Raises ValueError / FileNotFoundError."""
+    import re
+
+    if spec in BASELINES or spec.startswith("analytic-fixed"):
+        if spec.startswith("analytic-fixed:"):
+            try:
+                float(spec.partition(":")[2])
+            except ValueError:
+                raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+        return
+    if _is_file_spec(spec):
+        if not Path(spec).is_file():
+            raise FileNotFoundError(f"policy file {spec!r} does not exist")
+        return
+    name = r"[A-Za-z_][A-Za-z0-9_]*"
+    if re.fullmatch(rf"{name}(\.{name})*:{name}(\.{name})*", spec):
+        return
+    raise ValueError(
+        f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+    )
+
+
+def unique_labels(specs: Sequence[Any]) -> list[str]:
+    """The labels of ``specs``; raises ValueError naming both when two coincide (two
+    model files with the same folder name would otherwise share one row)."""
+    labels: dict[str, Any] = {}
+    for spec in specs:
+        label = policy_label(spec)
+        if label in labels:
+            raise ValueError(
+                f"policies {labels[label]!r} and {spec!r} would both be reported as {label!r}; "
+                "give one of them another file or folder name"
+            )
+        labels[label] = spec
+    return list(labels)
+
+
+VECNORMALIZE_CHOICES = ("load", "ignore")
+
+
+def load_policy(
+    spec: Any,
+    role: str = "supervisor",
+    env: Any = None,
+    suite: str = "standard",
+    *,
+    vecnormalize: str | None = None,
+) -> tuple[str, Any]:
+    """Resolve a policy spec to ``(name, policy)``.
+
+    ``spec`` may be an object with ``predict``, a callable ``fn(obs) -> actions``, a
+    baseline name (``analytic-adaptive``, ``analytic-fixed`` or ``analytic-fixed:0.05``,
+    ``noftc``, ``random``), a stable-baselines3 model file (``.zip``, PPO or DQN;
+    needs the ``train`` extra) or ``"package.module:attribute"``.
+
+    Loading runs code for two kinds of spec, which is why both must be named
+    explicitly: ``module:attribute`` imports the module, and a ``.zip`` is unpickled
+    by stable-baselines3 (cloudpickle). A ``vecnormalize.pkl`` next to a ``.zip`` is a
+    pickle too: it is loaded only with ``vecnormalize="load"``, skipped with
+    ``"ignore"``, and with the default ``None`` its presence is an error (a policy
+    scored without the normalisation it was trained with scores nonsense). ``.npz``
+    policies are loaded with ``allow_pickle=False`` and run no code.
+    """
+    if vecnormalize not in (None, *VECNORMALIZE_CHOICES):
+        raise ValueError(f"vecnormalize = {vecnormalize!r}: expected None, 'load' or 'ignore'")
+    if hasattr(spec, "predict"):
+        return getattr(spec, "name", type(spec).__name__), spec
+    if callable(spec):
+        return getattr(spec, "__name__", "callable"), _Callable(spec, role)
+    if not isinstance(spec, str):
+        raise TypeError(f"policy must be a name, a path, a callable or have predict(), got {type(spec).__name__}")
+    if spec == "analytic-adaptive":
+        return spec, AnalyticFTC(env, role=role, threshold="adaptive")
+    if spec.startswith("analytic-fixed"):
+        _, _, value = spec.partition(":")
+        try:
+            thr = float(value) if value else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)
+        except ValueError:
+            raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+        return spec, AnalyticFTC(env, role=role, threshold="fixed", fixed_threshold=thr)
+    if spec == "noftc":
+        return spec, NoFTC(env, role=role)
+    if spec == "random":
+        return spec, RandomPolicy(env, role=role, seed=0)
+    if _is_file_spec(spec):
+        path = Path(spec)
+        if not path.is_file():
+            raise FileNotFoundError(f"policy file {spec!r} does not exist")
+        label = policy_label(spec)
+        if path.suffix == ".npz":
+            from scara_fault.mlp import MLPPolicy
+
+            return label, MLPPolicy.load(path, role=role)
+        return label, _load_sb3(path, vecnormalize)
+    if ":" in spec:
+        check_policy_spec(spec, role)
+        module, _, attr = spec.partition(":")
+        try:
+            obj: Any = importlib.import_module(module)
+            for part in attr.split("."):
+                obj = getattr(obj, part)
+        except (ImportError, AttributeError) as exc:
+            raise ValueError(f"cannot import policy {spec!r}: {exc}") from exc
+        if isinstance(obj, type):
+            obj = obj(env) if env is not None else obj()
+        return policy_label(spec), load_policy(obj, role, env)[1]
+    raise ValueError(
+        f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+    )
+
+
+class _SB3Policy:
+    """An SB3 model with the observation normalisation it was trained with (a
+    ``vecnormalize.pkl`` next to the model file, when present)."""
+
+    def __init__(self, model: Any, norm: Any = None) -> None:
+        self.model = model
+        self.norm = norm
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.norm is not None:
+            rms = self.norm.obs_rms
+            obs = np.clip(
+                (obs - rms.mean) / np.sqrt(rms.var + self.norm.epsilon), -self.norm.clip_obs, self.norm.clip_obs
+            )
+        return self.model.predict(
+            obs.astype(np.float32), state=state, episode_start=episode_start, deterministic=deterministic
+        )
+
+
+def _load_sb3(path: Path, vecnormalize: str | None = None) -> Any:
+    try:
+        import stable_baselines3 as sb3
+    except ImportError as exc:
+        raise ImportError(f"loading {path} needs stable-baselines3: pip install 'scara-fault[train]'") from exc
+    errors = []
+    for algo in (sb3.PPO, sb3.DQN, sb3.A2C):
+        try:
+            model = algo.load(path, device="cpu")
+            break
+        except Exception as exc:  # noqa: BLE001 - try the next algorithm
+            errors.append(f"{algo.__name__}: {exc}")
+    else:
+        raise ValueError(f"{path} is not a PPO, DQN or A2C model: {'; '.join(errors)}")
+    _check_finite_model(model, path)
+    norm = None
+    stats = path.with_name("vecnormalize.pkl")
+    if stats.is_file() and vecnormalize is None:
+        raise ValueError(
+            f"{stats} sits next to {path.name}: it is a pickle (loading it can run code), so it is not "
+            "loaded unasked; pass --vecnormalize load to use it (a policy trained with it needs it) "
+            "or --vecnormalize ignore"
+        )
+    if stats.is_file() and vecnormalize == "load":
+        import pickle
+
+        with stats.open("rb") as fh:
+            norm = pickle.load(fh)  # noqa: S301 - asked for explicitly (vecnormalize="load")
+    return _SB3Policy(model, norm)
+
+
+def _check_finite_model(model: Any, path: Path) -> None:
+    """Refuse a model whose weights hold NaN or inf (it would act, and score, at random)."""
+    params = model.get_parameters().get("policy", {})
+    bad = [k for k, v in params.items() if not bool(np.all(np.isfinite(v.detach().cpu().numpy())))]
+    if bad:
+        raise ValueError(f"{path}: the model's weights are not finite ({', '.join(bad[:3])})")

@@ -1,0 +1,210 @@
+"""Rolling out a batch of episodes and scoring each: the one definition of an episode's
+outcome (:func:`episode_outcome`), of an isolator's (:func:`isolation_outcome`) and of
+the episode score, used by the benchmark, the studies and the threshold comparison.
+
+First-alarm semantics: the supervisor's first engagement is its alarm. Faulty episodes
+end ``detected`` (engaged at or after the first onset), ``premature`` (before it) or
+``missed`` (never engaged); healthy ones ``false_alarm`` or ``correct``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from scara_fault._core import FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
+from scara_fault.vector import ScaraFaultVectorEnv
+
+__all__ = [
+    "DELAY_SCALE",
+    "EpisodeMetrics",
+    "episode_outcome",
+    "episode_score",
+    "isolation_outcome",
+    "rollout_batch",
+]
+
+#: Delay (s) at which a detection's episode score has fallen to 100/e.
+DELAY_SCALE = 0.25
+
+
+@dataclass
+class EpisodeMetrics:
+    """Metrics of one benchmark episode (see the module docstring)."""
+
+    policy: str
+    suite: str
+    index: int
+    seed: int
+    label: str
+    healthy: bool
+    onset: float
+    engage_time: float
+    alarm_time: float
+    outcome: str
+    delay: float
+    isolated: float
+    isolation: str
+    bank_joint: str
+    bank_class: str
+    rmse_q1: float
+    rmse_q2: float
+    rmse_q3: float
+    episode_return: float
+    diverged: bool
+    score: float
+
+
+def episode_score(healthy: bool, outcome: str, delay: float) -> float:
+    """100 for a correct healthy episode, ``100 exp(-delay / DELAY_SCALE)`` for a detected
+    fault, 0 otherwise (the composite score averages healthy and faulty means)."""
+    if healthy:
+        return 100.0 if outcome == "correct" else 0.0
+    return float(100.0 * np.exp(-delay / DELAY_SCALE)) if outcome == "detected" else 0.0
+
+
+def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    want = (n,) if role == "supervisor" else (n, 3)
+    if a.shape != want:
+        raise ValueError(f"policy {name!r} returned actions of shape {a.shape}; the {role} role needs {want}")
+    if a.dtype.kind not in "biu" and not (a.dtype.kind == "f" and np.all(np.isin(a, (0.0, 1.0)))):
+        raise ValueError(f"policy {name!r} returned {a.dtype} actions; the {role} role needs 0/1 integers")
+    if np.any((a != 0) & (a != 1)):
+        raise ValueError(f"policy {name!r} returned actions outside {{0, 1}} for the {role} role")
+    return a.astype(np.int64)
+
+
+def rollout_batch(
+    env: ScaraFaultVectorEnv,
+    policy: Any,
+    name: str,
+    seeds: Sequence[int],
+    faults: Sequence[list[dict[str, Any]]],
+    max_steps: int,
+    configs: Sequence[dict[str, Any]] | None = None,
+    record_plant: bool = False,
+) -> list[dict[str, Any]]:
+    """Run one batch of episodes (at most ``env.num_envs``; the rest of the sub-envs
+    repeat the last episode and are ignored) to their end and score each: the fields of
+    :class:`EpisodeMetrics` from ``healthy`` on. ``configs`` gives each its env kwargs;
+    ``record_plant`` adds the true plant each episode simulated (``plant_l1``, ...,
+    ``plant_disturbance3``, from the kernel's ``plant_*`` ground truth at the reset)."""
+    n, k = env.num_envs, len(seeds)
+    pad = [k - 1] * (n - k)
+    idx = list(range(k)) + pad
+    if configs is not None:
+        env.configure([configs[i] for i in idx])
+    obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
+    plant: list[dict[str, float]] = [{} for _ in range(k)]
+    if record_plant:
+        gt0 = env.ground_truth()
+        for key in (name for name, *_ in TRUTH_FIELDS if name.startswith("plant_")):
+            for i in range(k):
+                plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(gt0[key][i])})
+    if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
+        policy.reset_episodes([seeds[i] for i in idx])
+    role = env.role
+    onset = np.where(np.isfinite(info["fault_onset"]), info["fault_onset"], 0.0)  # healthy: all of it
+    alive = np.ones(n, dtype=bool)
+    sq = np.zeros((n, 3))
+    cnt = np.zeros(n)
+    ret = np.zeros(n)
+    for _ in range(max_steps):
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
+        ret += np.where(alive, rew, 0.0)
+        post = alive & (info["time"] > onset)
+        sq += info["tracking_sq"] * post[:, None]
+        cnt += post
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    gt = env.ground_truth()
+    out = []
+    for i in range(k):
+        healthy = not faults[i]
+        # Tables (CSV, Parquet) say "never" with NaN, the envs' info with +inf.
+        eng = _missing_as_nan(gt["engage_time"][i])
+        t0 = _missing_as_nan(gt["fault_onset"][i])
+        outcome = episode_outcome(healthy, eng, t0)
+        delay = eng - t0 if outcome == "detected" else float("nan")
+        true_joints = {int(f["joint"]) for f in faults[i]}
+        true_classes = {(int(f["joint"]), FAULT_KIND_TABLE[f["kind"]]["class"]) for f in faults[i]}
+        isolated, isolation = float("nan"), ""
+        if role == "isolator" and outcome == "detected":
+            named = {j for j in range(3) if gt["engaged_joints"][i][j] > 0.5}
+            isolation = isolation_outcome(named, true_joints)
+            isolated = float(isolation == "correct")
+        # The kernel's isolation bank, on faulty episodes its alarm detected.
+        bank_joint = bank_class = ""
+        alarm = _missing_as_nan(gt["alarm_time"][i])
+        if not healthy and not np.isnan(alarm) and alarm >= t0:
+            bj = int(gt["isolated_joint"][i])
+            cat = _CATEGORY[int(gt["isolated_category"][i])]
+            if bj < 0:
+                bank_joint = bank_class = "undecided"
+            else:
+                bank_joint = "correct" if int(bj) in true_joints else "wrong"
+                if cat is None:
+                    bank_class = "undecided"
+                else:
+                    bank_class = "correct" if (int(bj), cat) in true_classes else "wrong"
+        rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
+        out.append(
+            {
+                "healthy": healthy,
+                "onset": t0,
+                "engage_time": eng,
+                "alarm_time": alarm,
+                "outcome": outcome,
+                "delay": delay,
+                "isolated": isolated,
+                "isolation": isolation,
+                "bank_joint": bank_joint,
+                "bank_class": bank_class,
+                "rmse_q1": float(rmse[0]),
+                "rmse_q2": float(rmse[1]),
+                "rmse_q3": float(rmse[2]),
+                "episode_return": float(ret[i]),
+                "diverged": bool(gt["diverged"][i]),
+                "score": episode_score(healthy, outcome, delay),
+                **plant[i],
+            }
+        )
+    return out
+
+
+_CATEGORY = (None, *ISOLATED_CATEGORIES[1:])  # code 0 is "undecided"
+
+
+def _missing_as_nan(t: Any) -> float:
+    t = float(t)
+    return t if np.isfinite(t) else float("nan")
+
+
+def episode_outcome(healthy: bool, engage_time: float, onset: float) -> str:
+    """The one definition of an episode's detection outcome (first-alarm semantics):
+    healthy episodes are ``correct`` or ``false_alarm`` (any engagement); faulty ones
+    ``detected`` (first engagement at or after the first onset), ``premature`` (before
+    it) or ``missed`` (never). NaN (tables) or +inf (env info) mean "never"."""
+    never = not np.isfinite(engage_time)
+    if healthy:
+        return "correct" if never else "false_alarm"
+    if never:
+        return "missed"
+    return "detected" if engage_time >= onset else "premature"
+
+
+def isolation_outcome(named: set[int], faulty: set[int]) -> str:
+    """An isolator's final named joints against the faulty ones: ``correct`` (equal),
+    ``undecided`` (nothing named, or a strict superset: ambiguous but containing the
+    truth) or ``wrong`` (a faulty joint missing)."""
+    if named == faulty:
+        return "correct"
+    if not named or named > faulty:
+        return "undecided"
+    return "wrong"
