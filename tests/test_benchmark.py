@@ -136,3 +136,20 @@ def test_tables_are_written_before_the_plots(tmp_path, monkeypatch):
         run_benchmark(["noftc"], ["paper"], out=tmp_path, tradeoff_thresholds=None)
     for name in ("summary.md", "summary.csv", "episodes.csv"):
         assert (tmp_path / name).is_file(), name
+
+
+def test_an_episode_that_ends_early_is_scored_from_its_own_end():
+    """A sub-env that diverges is autoreset on the next step; its row must still describe
+    the episode that diverged (engagement, divergence), not the next one."""
+    from scara_fault.policies import AnalyticFTC
+    from scara_fault.rollout import rollout_batch
+    from scara_fault.vector import ScaraFaultVectorEnv
+
+    env = ScaraFaultVectorEnv(num_envs=2, preset="paper", ground_truth=True, max_episode_steps=300)
+    fault = [{"kind": "viscous", "joint": 0, "magnitude": 4.0, "onset": 0.5}]
+    # Sub-env 0 diverges at once (a joint-speed limit below the reference's speed).
+    configs = [{"preset": "paper", "max_speed": 1e-3}, {"preset": "paper"}]
+    rows = rollout_batch(env, AnalyticFTC(env), "analytic", [1, 2], [fault, fault], 300, configs=configs)
+    assert rows[0]["diverged"] and not rows[1]["diverged"]
+    assert rows[0]["outcome"] == "missed" and rows[1]["outcome"] == "detected"
+    env.close()

@@ -113,6 +113,9 @@ def rollout_batch(
     sq = np.zeros((n, 3))
     cnt = np.zeros(n)
     ret = np.zeros(n)
+    # Each episode's ground truth as it ended: a sub-env that ends early (diverged) is
+    # autoreset on the next step, so the truth after the loop would be its next episode's.
+    gt = {key: np.array(info[key]) for key, *_ in TRUTH_FIELDS}
     for _ in range(max_steps):
         action, _ = policy.predict(obs, deterministic=True)
         obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
@@ -120,10 +123,14 @@ def rollout_batch(
         post = alive & (info["time"] > onset)
         sq += info["tracking_sq"] * post[:, None]
         cnt += post
-        alive &= ~(term | trunc)
+        ended = alive & (term | trunc)
+        for key in gt:
+            gt[key][ended] = info[key][ended]
+        alive &= ~ended
         if not alive.any():
             break
-    gt = env.ground_truth()
+    for key in gt:  # episodes still running when max_steps ran out
+        gt[key][alive] = info[key][alive]
     out = []
     for i in range(k):
         healthy = not faults[i]
