@@ -21,8 +21,43 @@ pub type EnvRng = Pcg64Mcg;
 /// Bound on the magnitude of every observation entry.
 pub const OBS_BOUND: f64 = 1e6;
 
+/// What the reward pays for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RewardMode {
+    /// Tracking, false-alarm, delay and control terms (the default; the controller
+    /// role's objective).
+    Tracking,
+    /// The benchmark's episode score as the return (supervising roles): a healthy
+    /// episode pays `100 dt / horizon` per step while accommodation has not engaged and
+    /// takes it all back when it engages (return 100 or 0); a faulty one pays
+    /// `100 exp(-delay / score_delay_scale)` once, when accommodation engages at or
+    /// after the onset (premature or missed: 0). With healthy and faulty episodes drawn
+    /// 50/50 the expected return is the composite score.
+    Score,
+}
+
+impl RewardMode {
+    /// Parse `"tracking"` or `"score"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "tracking" => Ok(Self::Tracking),
+            "score" => Ok(Self::Score),
+            _ => Err(Error::Unknown { what: "reward mode", given: name.into(), expected: "tracking, score".into() }),
+        }
+    }
+
+    /// The mode's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Tracking => "tracking",
+            Self::Score => "score",
+        }
+    }
+}
+
 /// Reward weights. `Default`: tracking 1, tolerance (0.05 rad, 0.05 rad, 0.025 m),
-/// clip 10, false alarm 100, delay 10 per second, control 0.01.
+/// clip 10, false alarm 100, delay 10 per second, control 0.01; mode `Tracking`; score
+/// horizon 5 s (500 steps of 10 ms), delay scale 0.25 s.
 ///
 /// The false-alarm cost is set so that engaging at the start of a healthy episode
 /// (which, under modelling uncertainty, improves tracking because the networks learn
@@ -41,6 +76,13 @@ pub struct RewardConfig {
     pub delay: f64,
     /// Weight of the mean squared normalised action (controller role).
     pub control: f64,
+    /// What the reward pays for.
+    pub mode: RewardMode,
+    /// Episode length (s) the `Score` mode spreads a healthy episode's 100 over.
+    pub score_horizon: f64,
+    /// Delay (s) at which a detection's score has fallen to 100/e (`Score` mode and
+    /// the benchmark).
+    pub score_delay_scale: f64,
 }
 
 impl Default for RewardConfig {
@@ -52,6 +94,9 @@ impl Default for RewardConfig {
             false_alarm: 100.0,
             delay: 10.0,
             control: 0.01,
+            mode: RewardMode::Tracking,
+            score_horizon: 5.0,
+            score_delay_scale: 0.25,
         }
     }
 }
@@ -66,7 +111,9 @@ impl RewardConfig {
         positive("tracking_clip", self.tracking_clip)?;
         non_negative("reward_false_alarm", self.false_alarm)?;
         non_negative("reward_delay", self.delay)?;
-        non_negative("reward_control", self.control)
+        non_negative("reward_control", self.control)?;
+        positive("score_horizon", self.score_horizon)?;
+        positive("score_delay_scale", self.score_delay_scale)
     }
 }
 
@@ -103,6 +150,11 @@ impl EnvConfig {
         self.sim.validate()?;
         self.sampler.validate()?;
         self.reward.validate()?;
+        if self.role == Role::Controller && self.reward.mode == RewardMode::Score {
+            return Err(Error::Invalid(
+                "reward_mode = \"score\" scores supervising roles (supervisor, isolator); the controller role's objective is the tracking reward".into(),
+            ));
+        }
         for j in 0..3 {
             positive(&format!("action_scale[{j}]"), self.action_scale[j])?;
         }
@@ -121,12 +173,23 @@ pub struct RewardTerms {
     pub delay: f64,
     /// Control-effort term (<= 0).
     pub control: f64,
+    /// Score term (`Score` mode; 0 otherwise).
+    pub score: f64,
 }
 
 impl RewardTerms {
+    /// The terms' names in `info` (`reward_` + field), in [`RewardTerms::to_array`] order.
+    pub const NAMES: [&'static str; 5] =
+        ["reward_tracking", "reward_false_alarm", "reward_delay", "reward_control", "reward_score"];
+
     /// Sum of the terms.
     pub fn total(&self) -> f64 {
-        self.tracking + self.false_alarm + self.delay + self.control
+        self.tracking + self.false_alarm + self.delay + self.control + self.score
+    }
+
+    /// The terms in [`RewardTerms::NAMES`] order.
+    pub fn to_array(&self) -> [f64; 5] {
+        [self.tracking, self.false_alarm, self.delay, self.control, self.score]
     }
 }
 
@@ -257,11 +320,34 @@ impl Env {
             Some(t0) if !engaged && self.sim.time() > t0 => (self.sim.time() - t0.max(t_start)).min(elapsed),
             _ => 0.0,
         };
-        let reward = RewardTerms {
-            tracking: -rw.tracking * cost.min(rw.tracking_clip),
-            false_alarm: if false_alarm { -rw.false_alarm } else { 0.0 },
-            delay: -rw.delay * pending,
-            control: -rw.control * effort,
+        let reward = match rw.mode {
+            RewardMode::Tracking => RewardTerms {
+                tracking: -rw.tracking * cost.min(rw.tracking_clip),
+                false_alarm: if false_alarm { -rw.false_alarm } else { 0.0 },
+                delay: -rw.delay * pending,
+                control: -rw.control * effort,
+                score: 0.0,
+            },
+            RewardMode::Score => {
+                let engaging = !was_engaged && engaged;
+                let score = match onset {
+                    // Healthy: 100 spread over the horizon while not engaged, all of it
+                    // taken back at the engagement (the score of a false alarm is 0).
+                    None if engaging => -100.0 * t_start / rw.score_horizon,
+                    None if !engaged => 100.0 * elapsed / rw.score_horizon,
+                    None => 0.0,
+                    Some(t0) if engaging => {
+                        let te = engage_time.unwrap_or(t_start);
+                        if te >= t0 {
+                            100.0 * (-(te - t0) / rw.score_delay_scale).exp()
+                        } else {
+                            0.0
+                        }
+                    }
+                    Some(_) => 0.0,
+                };
+                RewardTerms { score, ..RewardTerms::default() }
+            }
         };
         StepOutcome { reward, report, termination: report.termination, false_alarm }
     }

@@ -153,3 +153,23 @@ def test_an_episode_that_ends_early_is_scored_from_its_own_end():
     assert rows[0]["diverged"] and not rows[1]["diverged"]
     assert rows[0]["outcome"] == "missed" and rows[1]["outcome"] == "detected"
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("role", "policy"),
+    [("supervisor", "analytic-adaptive"), ("supervisor", "random"), ("isolator", "analytic-adaptive")],
+)
+def test_score_reward_mode_returns_the_episode_score(role, policy):
+    """With reward_mode="score" an episode's return is its benchmark score, episode by
+    episode (detected, premature, missed, false alarm, correct healthy alike)."""
+    import dataclasses
+
+    from scara_fault.suites import get_suite
+
+    s = get_suite("standard-v2")
+    s = dataclasses.replace(s, episodes=s.episodes[::4], env_kwargs={**s.env_kwargs, "reward_mode": "score"})
+    metrics = evaluate(policy, s, role=role, num_envs=64)
+    assert len({m.outcome for m in metrics}) >= 2
+    for m in metrics:
+        if not m.diverged:
+            assert m.episode_return == pytest.approx(m.score, abs=1e-6), (m.outcome, m.episode_return, m.score)

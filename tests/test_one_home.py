@@ -14,6 +14,7 @@ from scara_fault._core import (
     FAULT_KINDS,
     INFO_FIELDS,
     OUTPUTS,
+    REWARD_TERMS,
     ROLES,
     TRUTH_FIELDS,
     CoreEnv,
@@ -21,7 +22,7 @@ from scara_fault._core import (
 )
 from scara_fault.layout import obs_names
 
-_STEP_KEYS = {"reward_tracking", "reward_false_alarm", "reward_delay", "reward_control", "false_alarm"}
+_STEP_KEYS = {*REWARD_TERMS, "false_alarm"}
 
 
 def _actions(role: str, t: int) -> object:

@@ -20,6 +20,7 @@ __all__ = [
     "OBS_BOUND",
     "OUTPUTS",
     "PRESETS",
+    "REWARD_TERMS",
     "ROLES",
     "TRUTH_FIELDS",
     "CoreBatch",
@@ -47,6 +48,8 @@ INFO_FIELDS: list[tuple[str, str, tuple[int, ...], bool, str]]
 TRUTH_FIELDS: list[tuple[str, int, int, str]]
 #: The names of the vector env's output buffers (``CoreBatch.outputs()``).
 OUTPUTS: list[str]
+#: The reward terms in ``info`` (their sum is the reward).
+REWARD_TERMS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
 CONFIG_KEYS: list[str]

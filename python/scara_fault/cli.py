@@ -41,6 +41,8 @@ def _train(args: argparse.Namespace) -> int:
         preset=args.preset,
         tensorboard=not args.no_tensorboard,
         verbose=0 if args.quiet else 1,
+        reward=args.reward,
+        suite=args.suite,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -146,6 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--num-envs", type=_count, default=16)
     t.add_argument("--preset", default="randomized", choices=("randomized", "paper"))
+    t.add_argument(
+        "--reward",
+        default="tracking",
+        choices=("tracking", "score"),
+        help="score: the return is the benchmark's episode score, healthy and faulty episodes 50/50",
+    )
+    t.add_argument("--suite", default=None, help="train in this benchmark suite's env configuration (e.g. standard-v2)")
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")

@@ -114,7 +114,16 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     {observation_tables}
 
     ## Rewards
-    ``reward = tracking + false_alarm + delay + control``, each term in ``info``:
+    ``reward = tracking + false_alarm + delay + control + score``, each term in
+    ``info`` (``reward_*``). With ``reward_mode="score"`` (supervising roles) only
+    ``reward_score`` is non-zero and an episode's return is the benchmark's episode
+    score: 100 for a healthy episode that never engages (paid as ``100 dt /
+    score_horizon`` per step and taken back on engagement), ``100 exp(-delay / 0.25 s)``
+    paid once when accommodation engages at or after a fault's onset, 0 for a
+    premature, missed or false alarm; with ``healthy_prob=0.5`` the expected return is
+    the composite score. ``score_horizon`` (default 5 s) must be the episode length
+    (the vector env sets it from ``max_episode_steps``). The default
+    ``reward_mode="tracking"``:
 
     - ``reward_tracking = -reward_tracking_weight * min(sum_j mean((q_j - q_dj)^2) /
       tol_j^2, 10)`` over the step's physics steps (true state; ``tol = (0.05 rad,

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
+from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
 from scara_fault.vector import ScaraFaultVectorEnv
 
 __all__ = [
@@ -27,8 +27,9 @@ __all__ = [
     "rollout_batch",
 ]
 
-#: Delay (s) at which a detection's episode score has fallen to 100/e.
-DELAY_SCALE = 0.25
+#: Delay (s) at which a detection's episode score has fallen to 100/e: the kernel's
+#: ``score_delay_scale`` default, which the ``reward_mode="score"`` reward uses too.
+DELAY_SCALE = float({key: default for key, default, *_ in CONFIG_TABLE}["score_delay_scale"])
 
 
 @dataclass

@@ -22,6 +22,7 @@ from scara_fault.suites import EVAL_SEED_BASE
 __all__ = ["train"]
 
 ALGOS = ("ppo", "dqn")
+REWARDS = ("tracking", "score")
 
 
 def train(
@@ -36,9 +37,26 @@ def train(
     tensorboard: bool = True,
     checkpoint_every: int = 50_000,
     verbose: int = 0,
+    reward: str = "tracking",
+    suite: str | None = None,
     **env_kwargs: Any,
 ) -> Path:
-    """Train a supervisor; returns the output folder."""
+    """Train a supervisor; returns the output folder.
+
+    ``suite`` trains in that benchmark suite's env configuration (``standard``,
+    ``hard-v2``, ...; the episodes themselves are never seen: training seeds lie below
+    ``EVAL_SEED_BASE``). ``reward="score"`` makes the return the benchmark's episode
+    score (``reward_mode="score"``) and draws healthy and faulty episodes 50/50, the
+    score's weighting (``healthy_prob`` in ``env_kwargs`` overrides that)."""
+    if reward not in REWARDS:
+        raise ValueError(f"reward = {reward!r}: expected one of {list(REWARDS)}")
+    if suite is not None:
+        from scara_fault.suites import get_suite
+
+        env_kwargs = {**get_suite(suite).env_kwargs, **env_kwargs}
+        preset = env_kwargs.pop("preset", preset)
+    if reward == "score":
+        env_kwargs = {"healthy_prob": 0.5, **env_kwargs, "reward_mode": "score"}
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: expected one of {list(ALGOS)}")
     if role not in ("supervisor", "isolator"):
@@ -108,6 +126,8 @@ def train(
         "seed": seed,
         "num_envs": num_envs,
         "preset": preset,
+        "reward": reward,
+        "suite": suite,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }

@@ -9,12 +9,12 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from scara_fault._core import MAX_ENVS, TRUTH_FIELDS, CoreBatch
+from scara_fault._core import MAX_ENVS, REWARD_TERMS, TRUTH_FIELDS, CoreBatch
 from scara_fault.env import check_onsets, check_role, make_spaces, parse_options, seed_error
 
 __all__ = ["ScaraFaultVectorEnv"]
 
-_TERMS = ("reward_tracking", "reward_false_alarm", "reward_delay", "reward_control")
+_TERMS: tuple[str, ...] = tuple(REWARD_TERMS)
 # The kernel's ground-truth columns by name (``_core.TRUTH_FIELDS``: name, first and
 # last column, kind); flags become booleans and ints int64, as in the single env.
 _TRUTH: tuple[tuple[str, slice | int, str], ...] = tuple(
@@ -115,6 +115,10 @@ class ScaraFaultVectorEnv(VectorEnv):
             raise ValueError(f"autoreset_mode = {autoreset_mode!r} is not one of {allowed}") from None
         if render_mode is not None:
             raise ValueError(f"render_mode = {render_mode!r}: the vector env does not render (use ScaraFault-v0)")
+        if kernel_options.get("reward_mode") == "score" and max_episode_steps and "score_horizon" not in kernel_options:
+            # The score mode spreads a healthy episode's 100 over the episode: this one's.
+            probe = CoreBatch(1, 1, 0, "disabled", role=role, preset=preset, **kernel_options)
+            kernel_options = {**kernel_options, "score_horizon": max_episode_steps * float(probe.period)}
         self._core = CoreBatch(
             num_envs, threads, max_episode_steps or 0, _MODES[mode], role=role, preset=preset, **kernel_options
         )

@@ -45,8 +45,8 @@ impl Autoreset {
     }
 }
 
-/// Number of reward-term columns (tracking, false alarm, delay, control).
-pub const TERMS_DIM: usize = 4;
+/// Number of reward-term columns (`RewardTerms::NAMES`).
+pub const TERMS_DIM: usize = crate::env::RewardTerms::NAMES.len();
 /// The fewest sub-envs one chunk of a parallel step holds (a chunk costs tens of
 /// microseconds, well above the cost of claiming it).
 const MIN_CHUNK: usize = 8;
@@ -421,7 +421,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
     row.reward[0] = out.reward.total();
     row.terminated[0] = terminated;
     row.truncated[0] = truncated;
-    row.terms.copy_from_slice(&[out.reward.tracking, out.reward.false_alarm, out.reward.delay, out.reward.control]);
+    row.terms.copy_from_slice(&out.reward.to_array());
     row.reset[0] = false;
     if terminated || truncated {
         match autoreset {

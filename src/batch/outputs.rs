@@ -132,7 +132,7 @@ outputs! { d;
     reward: f64, 1, "`N` rewards.";
     terminated: bool, 1, "`N` terminated flags.";
     truncated: bool, 1, "`N` truncated flags.";
-    terms: f64, super::TERMS_DIM, "`N x TERMS_DIM` reward terms (tracking, false alarm, delay, control).";
+    terms: f64, super::TERMS_DIM, "`N x TERMS_DIM` reward terms (`RewardTerms::NAMES`).";
     reset: bool, 1, "`N` flags: the sub-env was reset during this call (NEXT_STEP) or its episode ended and it was reset (SAME_STEP).";
     final_obs: f64, d, "`N x obs_dim` final observations (written for SAME_STEP ends only).";
     truth: f64, super::TRUTH_DIM, "`N x TRUTH_DIM` ground truth (written every step when enabled, else on demand).";

@@ -7,6 +7,7 @@ use pyo3::types::{PyBytes, PyDict};
 
 use super::convert::{action_values, boolean, count, float, pair, parse_faults, scalar_or_vec3, string};
 use super::{guarded, to_py_err};
+use crate::env::RewardMode;
 use crate::info::{InfoKind, INFO_FIELDS, INFO_LEN};
 use crate::threshold::ThresholdKind;
 use crate::{Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome};
@@ -79,6 +80,16 @@ impl Show for ProfileMask {
             .map(|(_, n)| format!("{n:?}"))
             .collect();
         format!("[{}]", names.join(", "))
+    }
+}
+
+fn reward_mode(v: &Bound<'_, PyAny>, key: &str) -> PyResult<RewardMode> {
+    RewardMode::from_name(&string(v, key)?).map_err(to_py_err)
+}
+
+impl Show for RewardMode {
+    fn show(&self) -> String {
+        format!("\"{}\"", self.name())
     }
 }
 
@@ -200,6 +211,9 @@ config_keys! {
     "reward_delay": float => reward.delay, "cost per second of a begun fault not yet accommodated";
     "reward_control": float => reward.control, "weight of the control-effort term (controller role)";
     "tracking_tol": scalar_or_vec3 => reward.tracking_tol, "tracking tolerance (rad, rad, m)";
+    "reward_mode": reward_mode => reward.mode, "\"tracking\" (the terms above) or \"score\" (the return is the benchmark's episode score; supervising roles)";
+    "score_horizon": float => reward.score_horizon, "episode length (s) over which the score mode pays a healthy episode's 100 (max_episode_steps x period)";
+    "score_delay_scale": float => reward.score_delay_scale, "delay (s) at which a detection's score falls to 100/e";
     "action_scale": scalar_or_vec3 => action_scale, "torque per unit of normalised action (controller role)";
 }
 
@@ -362,12 +376,7 @@ impl CoreEnv {
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
         let r = &self.outcome.reward;
-        for (k, v) in [
-            ("reward_tracking", r.tracking),
-            ("reward_false_alarm", r.false_alarm),
-            ("reward_delay", r.delay),
-            ("reward_control", r.control),
-        ] {
+        for (k, v) in crate::env::RewardTerms::NAMES.into_iter().zip(r.to_array()) {
             d.set_item(k, np_scalar(py, v)?)?;
         }
         d.set_item("false_alarm", np_scalar(py, self.outcome.false_alarm)?)?;

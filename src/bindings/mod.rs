@@ -144,6 +144,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("INFO_FIELDS", info_fields(m.py())?)?;
     m.add("TRUTH_FIELDS", truth_fields())?;
     m.add("OUTPUTS", crate::Outputs::NAMES.to_vec())?;
+    m.add("REWARD_TERMS", crate::env::RewardTerms::NAMES.to_vec())?;
     m.add("FAULT_KINDS", crate::FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>())?;
     m.add("FAULT_PROFILES", crate::Profile::NAMES.to_vec())?;
     m.add("FAULT_KIND_TABLE", fault_kind_table(m.py())?)?;
