@@ -206,3 +206,32 @@ def test_info_vocabulary_is_the_single_envs():
             np.testing.assert_array_equal(np.asarray(s), np.asarray(v), err_msg=k)
     assert np.isinf(sinfos[1]["fault_onset"]) and np.isinf(vinfo["fault_onset"][1])
     venv.close()
+
+
+def test_history_stacks_the_last_observations_like_the_single_env():
+    """history=k: the newest observation first; a sub-env matches the single env with the
+    same seed across an autoreset, and its history restarts with the new episode."""
+    k, n, steps = 3, 2, 40
+    venv = ScaraFaultVectorEnv(num_envs=n, history=k, max_episode_steps=15)
+    envs = [gym.make("ScaraFault-v0", history=k, max_episode_steps=15) for _ in range(n)]
+    vobs, _ = venv.reset(seed=7)
+    d = vobs.shape[1] // k
+    obs = [e.reset(seed=7 + i)[0] for i, e in enumerate(envs)]
+    for i in range(n):
+        np.testing.assert_array_equal(vobs[i], obs[i])
+    pending = [False] * n
+    for t in range(steps):
+        a = int(t > 8)
+        vobs, _, vterm, vtrunc, _ = venv.step(np.full(n, a))
+        for i, e in enumerate(envs):
+            if pending[i]:  # NEXT_STEP: the vector env resets now; the single env too, unseeded
+                o, _ = e.reset()
+                pending[i] = False
+                np.testing.assert_array_equal(vobs[i, d:], np.tile(vobs[i, :d], k - 1))
+            else:
+                prev = obs[i]
+                o, _, te, tr, _ = e.step(a)
+                pending[i] = te or tr
+                np.testing.assert_array_equal(o[d:], prev[: (k - 1) * d])
+            obs[i] = o
+            assert vobs[i, :d].tolist() == o[:d].tolist()

@@ -98,11 +98,13 @@ def evaluate(
     progress: Any = None,
     name: str | None = None,
     vecnormalize: str | None = None,
+    history: int = 1,
 ) -> list[EpisodeMetrics]:
     """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
 
     ``progress`` is an optional callable ``progress(episodes_done)``; ``vecnormalize``
-    is passed to :func:`load_policy`.
+    is passed to :func:`load_policy`; ``history`` is the env's (for a policy trained on
+    stacked observations; the baselines read the newest one and do not care).
     """
     if role not in ("supervisor", "isolator"):
         raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
@@ -116,6 +118,7 @@ def evaluate(
         autoreset_mode="disabled",
         ground_truth=True,
         num_threads=num_threads,
+        history=history,
         **s.env_kwargs,
     )
     pname, pol = load_policy(policy, role, env, s.name, vecnormalize=vecnormalize)

@@ -43,6 +43,7 @@ def _train(args: argparse.Namespace) -> int:
         verbose=0 if args.quiet else 1,
         reward=args.reward,
         suite=args.suite,
+        history=args.history,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -155,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="score: the return is the benchmark's episode score, healthy and faulty episodes 50/50",
     )
     t.add_argument("--suite", default=None, help="train in this benchmark suite's env configuration (e.g. standard-v2)")
+    t.add_argument("--history", type=_count, default=1, help="observe the last N observations (memory)")
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")

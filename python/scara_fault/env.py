@@ -27,8 +27,9 @@ CONTROLLER_OBS_NAMES: tuple[str, ...] = obs_names("controller")
 _OPTION_KEYS = ("faults", "healthy")
 
 
-def make_spaces(role: str, obs_dim: int | None = None) -> tuple[spaces.Box, spaces.Space[Any]]:
-    """The single-env observation and action spaces of a role (from the kernel's layout)."""
+def make_spaces(role: str, obs_dim: int | None = None, history: int = 1) -> tuple[spaces.Box, spaces.Space[Any]]:
+    """The single-env observation and action spaces of a role (from the kernel's layout),
+    the observation tiled ``history`` times (the last observations, newest first)."""
     low, high = obs_bounds(role)
     if obs_dim is not None and obs_dim != low.shape[0]:
         raise RuntimeError(f"the kernel's {role} observation has {obs_dim} entries, its layout {low.shape[0]}")
@@ -42,7 +43,7 @@ def make_spaces(role: str, obs_dim: int | None = None) -> tuple[spaces.Box, spac
         action = spaces.Box(a["low"], a["high"], shape=tuple(a["shape"]), dtype=np.float32)
     else:  # pragma: no cover - a kernel space this package does not know
         raise RuntimeError(f"the kernel's {role} action space {a['kind']!r} has no Gymnasium counterpart here")
-    return spaces.Box(low, high, dtype=np.float64), action
+    return spaces.Box(np.tile(low, history), np.tile(high, history), dtype=np.float64), action
 
 
 def seed_error(seed: Any, name: str = "seed") -> Exception | None:
@@ -161,6 +162,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
+    | ``history``        | int     | ``1``          | observe the last ``history`` observations (in ``[1, 64]``), newest first: ``obs[:n]`` is the current one, so field lookups (``obs_slice``) and the analytic FTC work unchanged; memory for memory-free policies |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
     | ``dt``             | float   | ``0.001``      | physics step (s), in [1e-6, 0.01] |
     | ``threshold``      | str     | ``"adaptive"`` | which threshold raises the kernel's alarm (``info["alarm_time"]``; controller-role adaptation start): ``"adaptive"`` or ``"fixed"`` |
@@ -227,9 +229,14 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         fault_kinds: list[str] | None = None,
         width: int = 640,
         height: int = 480,
+        history: int = 1,
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        from scara_fault.vector import MAX_HISTORY, check_count
+
+        self.history = check_count(history, "history", MAX_HISTORY)
+        self._hist: np.ndarray | None = None
         for name, value in (("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise TypeError(f"{name} must be an int, got {type(value).__name__}")
@@ -259,7 +266,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.render_mode = render_mode
         self.period = float(self._core.period)
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.period)}
-        self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim))
+        self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim), self.history)
         self._seeded = False
         self._info: dict[str, Any] = {}
         self._viewer: Any = None
@@ -283,6 +290,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             core_seed = None
         self._seeded = True
         obs = self._core.reset(seed=core_seed, faults=faults, healthy=healthy)
+        if self.history > 1:
+            self._hist = np.tile(obs, (self.history, 1))
+            obs = self._hist.ravel().copy()
         self._info = self._core.info()
         if self.render_mode == "human":
             self.render()
@@ -290,6 +300,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated = self._core.step(action)
+        if self._hist is not None:
+            self._hist[1:] = self._hist[:-1]
+            self._hist[0] = obs
+            obs = self._hist.ravel().copy()
         self._info = self._core.info()
         if self.render_mode == "human":
             self.render()

@@ -39,6 +39,7 @@ def train(
     verbose: int = 0,
     reward: str = "tracking",
     suite: str | None = None,
+    history: int = 1,
     **env_kwargs: Any,
 ) -> Path:
     """Train a supervisor; returns the output folder.
@@ -78,7 +79,7 @@ def train(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, **env_kwargs)
+    raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, history=history, **env_kwargs)
     raw.seed(seed)
     venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
@@ -111,7 +112,10 @@ def train(
             device="cpu",
         )
     ckpt = CheckpointCallback(
-        save_freq=max(checkpoint_every // num_envs, 1), save_path=str(out / "checkpoints"), name_prefix=algo
+        save_freq=max(checkpoint_every // num_envs, 1),
+        save_path=str(out / "checkpoints"),
+        name_prefix=algo,
+        save_vecnormalize=True,
     )
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps, callback=ckpt, progress_bar=False)
@@ -128,6 +132,7 @@ def train(
         "preset": preset,
         "reward": reward,
         "suite": suite,
+        "history": history,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }

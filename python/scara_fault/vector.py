@@ -44,6 +44,8 @@ def check_count(value: Any, name: str, hi: int, extra: str = "") -> int:
 
 
 MAX_THREADS = 1024
+#: The most observations ``history`` stacks.
+MAX_HISTORY = 64
 MAX_EPISODE_STEPS = 10**9
 
 
@@ -64,6 +66,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     | ``autoreset_mode`` | ``AutoresetMode`` or str | ``NEXT_STEP`` | also ``SAME_STEP`` and ``DISABLED`` |
     | ``num_threads`` | int or None | available cores | worker threads, capped at ``num_envs`` |
     | ``ground_truth`` | bool | False | add the ground truth to ``info`` every step |
+    | ``history`` | int | 1 | observe the last ``history`` observations, newest first (as the single env) |
     | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
 
     ## Reset
@@ -100,9 +103,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         ground_truth: bool = False,
         copy: bool = True,
         render_mode: str | None = None,
+        history: int = 1,
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        self.history = check_count(history, "history", MAX_HISTORY)
         num_envs = check_count(num_envs, "num_envs", MAX_ENVS)
         threads = _available_cores() if num_threads is None else check_count(num_threads, "num_threads", MAX_THREADS)
         if max_episode_steps is not None:
@@ -131,7 +136,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.render_mode = None
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         d = int(self._core.obs_dim)
-        self.single_observation_space, self.single_action_space = make_spaces(role, d)
+        self.single_observation_space, self.single_action_space = make_spaces(role, d, self.history)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         n = num_envs
@@ -142,6 +147,8 @@ class ScaraFaultVectorEnv(VectorEnv):
         self._reset, self._truth = out["reset"], out["truth"]
         self._core.set_truth_every_step(self.ground_truth_in_info)
         self._all = np.ones(n, dtype=np.bool_)
+        # The last ``history`` observations per sub-env, newest first (history = 1: none).
+        self._hist = np.zeros((n, self.history, d)) if self.history > 1 else None
         self._seeded = False
         self._closed = False
 
@@ -176,10 +183,14 @@ class ScaraFaultVectorEnv(VectorEnv):
         if mask is None:
             self._seeded = True
         self._core.reset(seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
+        if self._hist is not None:  # a reset sub-env's history is its first observation
+            rows = self._all if mask is None else mask
+            self._hist[rows] = self._obs[rows][:, None, :]
         info: dict[str, Any] = {}
         if self.ground_truth_in_info:
             self._add_truth(info)
-        return (self._obs.copy() if self.copy else self._obs), info
+        obs = self._stacked()
+        return (obs.copy() if self.copy else obs), info
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         self._core.step(actions)
@@ -193,20 +204,32 @@ class ScaraFaultVectorEnv(VectorEnv):
         for k, name in enumerate(_TERMS):
             info[name] = terms[:, k]
             info["_" + name] = mask
+        hist = self._hist
         if mode == AutoresetMode.SAME_STEP and reset.any():
             final = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(reset):
-                final[i] = self._final_obs[i].copy()
+                last = self._final_obs[i]
+                final[i] = last.copy() if hist is None else np.concatenate([last, hist[i, :-1].ravel()])
             info["final_obs"] = final
             info["_final_obs"] = reset
             info["final_info"] = {name: terms[:, k] for k, name in enumerate(_TERMS)}
             info["final_info"].update({"_" + name: reset for name in _TERMS})
             info["_final_info"] = reset
+        if hist is not None:
+            hist[:, 1:] = hist[:, :-1]
+            hist[:, 0] = self._obs
+            if reset.any():  # the first observation of a new episode fills its history
+                hist[reset] = self._obs[reset][:, None, :]
         if truth:
             self._add_truth(info, fetch=False)
+        obs = self._stacked()
         if c:
-            return self._obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(), info
-        return self._obs, self._rew, self._term, self._trunc, info
+            return obs.copy(), self._rew.copy(), self._term.copy(), self._trunc.copy(), info
+        return obs, self._rew, self._term, self._trunc, info
+
+    def _stacked(self) -> np.ndarray:
+        """The observation as returned: the kernel's, or ``history`` of them newest first."""
+        return self._obs if self._hist is None else self._hist.reshape(self.num_envs, -1)
 
     def configure(self, configs: list[dict[str, Any] | None]) -> None:
         """Give each sub-env its own configuration from its next reset on: ``num_envs``
