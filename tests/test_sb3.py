@@ -2,6 +2,7 @@
 and the train -> benchmark pipeline end to end. Skipped without the train extra,
 unless SCARA_FAULT_REQUIRE_TRAIN=1 (CI sets it), where a missing extra fails."""
 
+import json
 import os
 import warnings
 
@@ -108,3 +109,29 @@ def test_ppo_isolator_recipe_runs(tmp_path):
     eps = evaluate(str(out / "policy.npz"), "paper", role="isolator")
     outcomes = {"correct", "false_alarm", "detected", "premature", "missed"}
     assert eps and all(e.outcome in outcomes for e in eps)
+
+
+def test_score_reward_recipe_with_history_runs(tmp_path):
+    """The RL supervisor recipe of examples/rl_supervisor.py: PPO on the score reward,
+    healthy/faulty 50/50, stacked observations, a suite's env configuration."""
+    out = train(
+        "ppo",
+        timesteps=1024,
+        num_envs=4,
+        seed=5,
+        out=tmp_path / "score",
+        tensorboard=False,
+        reward="score",
+        suite="standard-v2",
+        history=3,
+        checkpoint_every=512,
+    )
+    meta = json.loads((out / "train.json").read_text())
+    assert meta["env_kwargs"] == {"healthy_prob": 0.5, "reward_mode": "score"} and meta["history"] == 3
+    assert sorted((out / "checkpoints").glob("ppo_vecnormalize_*_steps.pkl"))  # curves need them
+    eps = evaluate(str(out / "policy.npz"), "paper", history=3)
+    assert eps and all(0.0 <= e.score <= 100.0 for e in eps)
+    with pytest.raises(ValueError, match="observations of"):
+        evaluate(str(out / "policy.npz"), "paper")  # the wrong history is refused, not scored
+    with pytest.raises(ValueError, match="reward"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", reward="tracking-ish")
