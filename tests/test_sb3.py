@@ -129,9 +129,11 @@ def test_score_reward_recipe_with_history_runs(tmp_path):
     meta = json.loads((out / "train.json").read_text())
     assert meta["env_kwargs"] == {"healthy_prob": 0.5, "reward_mode": "score"} and meta["history"] == 3
     assert sorted((out / "checkpoints").glob("ppo_vecnormalize_*_steps.pkl"))  # curves need them
-    eps = evaluate(str(out / "policy.npz"), "paper", history=3)
+    eps = evaluate(str(out / "policy.npz"), "paper")  # the history the export records
     assert eps and all(0.0 <= e.score <= 100.0 for e in eps)
+    zipped = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")  # from train.json
+    assert [e.engage_time for e in zipped] == [e.engage_time for e in eps]
     with pytest.raises(ValueError, match="observations of"):
-        evaluate(str(out / "policy.npz"), "paper")  # the wrong history is refused, not scored
+        evaluate(str(out / "policy.npz"), "paper", history=1)  # the wrong history is refused, not scored
     with pytest.raises(ValueError, match="reward"):
         train("ppo", timesteps=10, out=tmp_path / "bad", reward="tracking-ish")

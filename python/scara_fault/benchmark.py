@@ -48,6 +48,7 @@ from scara_fault.registry import (
     VECNORMALIZE_CHOICES,
     check_policy_spec,
     load_policy,
+    policy_history,
     policy_label,
     unique_labels,
 )
@@ -98,17 +99,20 @@ def evaluate(
     progress: Any = None,
     name: str | None = None,
     vecnormalize: str | None = None,
-    history: int = 1,
+    history: int | None = None,
 ) -> list[EpisodeMetrics]:
     """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
 
     ``progress`` is an optional callable ``progress(episodes_done)``; ``vecnormalize``
     is passed to :func:`load_policy`; ``history`` is the env's (for a policy trained on
-    stacked observations; the baselines read the newest one and do not care).
+    stacked observations; the baselines read the newest one and do not care): by
+    default the one the policy file records (:func:`scara_fault.registry.policy_history`).
     """
     if role not in ("supervisor", "isolator"):
         raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
     check_count(num_envs, "num_envs", MAX_ENVS)
+    if history is None:
+        history = policy_history(policy)
     s = get_suite(suite) if isinstance(suite, str) else suite
     n = min(int(num_envs), len(s.episodes))
     env = ScaraFaultVectorEnv(

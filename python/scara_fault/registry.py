@@ -20,6 +20,7 @@ __all__ = [
     "VECNORMALIZE_CHOICES",
     "check_policy_spec",
     "load_policy",
+    "policy_history",
     "policy_label",
     "unique_labels",
 ]
@@ -46,6 +47,28 @@ class _Callable:
         self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ):
         return self.fn(observation), state
+
+
+def policy_history(spec: Any) -> int:
+    """How many stacked observations (``history``) a policy file was trained on: the
+    ``history`` a ``.npz`` export records, or the ``train.json`` next to a ``.zip``; 1
+    for everything else (baselines, objects, files without the record). Reads no
+    pickle."""
+    if not isinstance(spec, (str, os.PathLike)):
+        return 1
+    path = Path(spec)
+    try:
+        if path.suffix == ".npz" and path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                return int(z["history"]) if "history" in z else 1
+        meta = path.with_name("train.json")
+        if path.suffix == ".zip" and meta.is_file():
+            import json
+
+            return int(json.loads(meta.read_text()).get("history", 1))
+    except (OSError, ValueError, KeyError, TypeError):
+        return 1  # load_policy reports an unreadable file
+    return 1
 
 
 def _is_file_spec(spec: str) -> bool:

@@ -122,7 +122,7 @@ def train(
     seconds = time.perf_counter() - t0
     model.save(out / "model.zip")
     venv.save(str(out / "vecnormalize.pkl"))
-    _export_normalised(model, venv, out / "policy.npz", role)
+    _export_normalised(model, venv, out / "policy.npz", role, history)
     meta = {
         "algo": algo,
         "role": role,
@@ -141,7 +141,7 @@ def train(
     return out
 
 
-def _export_normalised(model: Any, venv: Any, path: Path, role: str) -> None:
+def _export_normalised(model: Any, venv: Any, path: Path, role: str, history: int = 1) -> None:
     """Fold VecNormalize's observation scaling (clipping aside) into the first layer."""
     from scara_fault.mlp import MLPPolicy, export_sb3
 
@@ -158,5 +158,6 @@ def _export_normalised(model: Any, venv: Any, path: Path, role: str) -> None:
         obs_mean=mean,
         obs_std=std,
         obs_clip=np.float64(venv.clip_obs),
+        history=np.int64(history),
     )
     np.savez(path, **arrays)
