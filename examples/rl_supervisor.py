@@ -32,15 +32,15 @@ ROOT = Path("runs/rl")
 SUITES = ("standard-v2", "hard-v2")
 
 
-def recipe_name(suite: str, history: int, steps: int) -> str:
-    return f"ppo-score-{suite}-h{history}-{steps // 1000}k"
+def recipe_name(suite: str, history: int, steps: int, lr: str = "constant") -> str:
+    return f"ppo-score-{suite}-h{history}-{steps // 1000}k" + ("-lin" if lr == "linear" else "")
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     from scara_fault.train import train
 
     for seed in args.seed:
-        out = ROOT / f"{recipe_name(args.suite, args.history, args.timesteps)}-s{seed}"
+        out = ROOT / f"{recipe_name(args.suite, args.history, args.timesteps, args.lr_schedule)}-s{seed}"
         train(
             "ppo",
             timesteps=args.timesteps,
@@ -52,6 +52,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             reward="score",
             suite=args.suite,
             history=args.history,
+            lr_schedule=args.lr_schedule,
         )
         print(f"trained {out}", flush=True)
 
@@ -130,11 +131,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     for r in runs:
         recipes.setdefault(r.name.rsplit("-s", 1)[0], []).append(r)
     results: dict[str, Any] = {"suites": {}, "curves": {}}
+    if args.only:  # re-evaluate these recipes, keep the rest of results.json
+        results = json.loads((ROOT / "results.json").read_text())
+        recipes = {k: v for k, v in recipes.items() if k in args.only}
     for sid in SUITES:
         suite = get_suite(sid)
         healthy = _healthy_mask(suite)
-        row: dict[str, Any] = {}
-        for base in ("analytic-adaptive", "noftc"):
+        row: dict[str, Any] = results["suites"].get(sid, {})
+        for base in ("analytic-adaptive", "noftc") if not args.only else ():
             s = _episode_scores(base, suite, 1)
             row[base] = {
                 "composite": stratified_bootstrap([s], healthy, "composite"),
@@ -234,8 +238,10 @@ def main() -> None:
     t.add_argument("--timesteps", type=int, default=1_000_000)
     t.add_argument("--history", type=int, default=8)
     t.add_argument("--suite", default="standard-v2", help="the env configuration to train in")
+    t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"))
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")
+    e.add_argument("--only", action="append", help="re-evaluate only this recipe (repeatable)")
     e.set_defaults(func=cmd_evaluate)
     args = p.parse_args()
     args.func(args)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -28,6 +29,7 @@ ROLES = ("supervisor", "isolator", "controller")
 # README shell lines that need something a plain install does not have, or take long.
 SKIP = {
     "train ": "2M timesteps (training is checked in the clients stage with a few thousand)",
+    "rl_supervisor.py": "hours of training (the recipe is smoke-tested by the test suite)",
     "SPEC": "a placeholder",
     "runs/ppo": "needs a trained model",
     "my_pkg": "a placeholder module",
@@ -55,6 +57,10 @@ def core(readme: Path) -> None:
     for i, block in enumerate(readme_blocks(readme, "python")):
         step(f"README python snippet {i + 1}")
         exec(compile(block, f"README.md python block {i + 1}", "exec"), {"__name__": "__readme__"})
+    # README commands refer to the checkout's shipped models: give them a copy (the
+    # installed wheel runs them, not the checkout's sources).
+    if (readme.parent / "models").is_dir():
+        shutil.copytree(readme.parent / "models", "models", dirs_exist_ok=True)
     for block in readme_blocks(readme, "sh"):
         for line in block.splitlines():
             cmd = line.split("#")[0].strip()

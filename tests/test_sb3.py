@@ -125,9 +125,11 @@ def test_score_reward_recipe_with_history_runs(tmp_path):
         suite="standard-v2",
         history=3,
         checkpoint_every=512,
+        lr_schedule="linear",
     )
     meta = json.loads((out / "train.json").read_text())
     assert meta["env_kwargs"] == {"healthy_prob": 0.5, "reward_mode": "score"} and meta["history"] == 3
+    assert meta["lr_schedule"] == "linear"
     assert sorted((out / "checkpoints").glob("ppo_vecnormalize_*_steps.pkl"))  # curves need them
     eps = evaluate(str(out / "policy.npz"), "paper")  # the history the export records
     assert eps and all(0.0 <= e.score <= 100.0 for e in eps)
@@ -137,3 +139,5 @@ def test_score_reward_recipe_with_history_runs(tmp_path):
         evaluate(str(out / "policy.npz"), "paper", history=1)  # the wrong history is refused, not scored
     with pytest.raises(ValueError, match="reward"):
         train("ppo", timesteps=10, out=tmp_path / "bad", reward="tracking-ish")
+    with pytest.raises(ValueError, match="lr_schedule"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", lr_schedule="cosine")

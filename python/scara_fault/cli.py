@@ -44,6 +44,7 @@ def _train(args: argparse.Namespace) -> int:
         reward=args.reward,
         suite=args.suite,
         history=args.history,
+        lr_schedule=args.lr_schedule,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -157,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--suite", default=None, help="train in this benchmark suite's env configuration (e.g. standard-v2)")
     t.add_argument("--history", type=_count, default=1, help="observe the last N observations (memory)")
+    t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"), help="PPO learning rate")
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")

@@ -23,6 +23,8 @@ __all__ = ["train"]
 
 ALGOS = ("ppo", "dqn")
 REWARDS = ("tracking", "score")
+#: ``constant``: 3e-4 throughout; ``linear``: from 3e-4 down to 0 at the end (PPO only).
+LR_SCHEDULES = ("constant", "linear")
 
 
 def train(
@@ -40,6 +42,7 @@ def train(
     reward: str = "tracking",
     suite: str | None = None,
     history: int = 1,
+    lr_schedule: str = "constant",
     **env_kwargs: Any,
 ) -> Path:
     """Train a supervisor; returns the output folder.
@@ -49,6 +52,8 @@ def train(
     ``EVAL_SEED_BASE``). ``reward="score"`` makes the return the benchmark's episode
     score (``reward_mode="score"``) and draws healthy and faulty episodes 50/50, the
     score's weighting (``healthy_prob`` in ``env_kwargs`` overrides that)."""
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule = {lr_schedule!r}: expected one of {list(LR_SCHEDULES)}")
     if reward not in REWARDS:
         raise ValueError(f"reward = {reward!r}: expected one of {list(REWARDS)}")
     if suite is not None:
@@ -91,7 +96,7 @@ def train(
             seed=seed,
             n_steps=256,
             batch_size=256,
-            learning_rate=3e-4,
+            learning_rate=(lambda progress: 3e-4 * progress) if lr_schedule == "linear" else 3e-4,
             gamma=0.99,
             ent_coef=0.01,
             tensorboard_log=tb,
@@ -133,6 +138,7 @@ def train(
         "reward": reward,
         "suite": suite,
         "history": history,
+        "lr_schedule": lr_schedule,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }
