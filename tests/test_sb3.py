@@ -134,7 +134,7 @@ def test_score_reward_recipe_with_history_runs(tmp_path):
     eps = evaluate(str(out / "policy.npz"), "paper")  # the history the export records
     assert eps and all(0.0 <= e.score <= 100.0 for e in eps)
     zipped = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")  # from train.json
-    assert [e.engage_time for e in zipped] == [e.engage_time for e in eps]
+    np.testing.assert_array_equal([e.engage_time for e in zipped], [e.engage_time for e in eps])  # NaN: never
     with pytest.raises(ValueError, match="observations of"):
         evaluate(str(out / "policy.npz"), "paper", history=1)  # the wrong history is refused, not scored
     with pytest.raises(ValueError, match="reward"):
