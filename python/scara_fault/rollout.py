@@ -102,10 +102,11 @@ def rollout_batch(
     obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
     plant: list[dict[str, float]] = [{} for _ in range(k)]
     if record_plant:
-        gt0 = env.ground_truth()
+        # The env (ground_truth=True, as the rest of this function needs) puts the truth
+        # of the reset into its info.
         for key in (name for name, *_ in TRUTH_FIELDS if name.startswith("plant_")):
             for i in range(k):
-                plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(gt0[key][i])})
+                plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(info[key][i])})
     if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
         policy.reset_episodes([seeds[i] for i in idx])
     role = env.role
@@ -125,8 +126,9 @@ def rollout_batch(
         sq += info["tracking_sq"] * post[:, None]
         cnt += post
         ended = alive & (term | trunc)
-        for key in gt:
-            gt[key][ended] = info[key][ended]
+        if ended.any():
+            for key in gt:
+                gt[key][ended] = info[key][ended]
         alive &= ~ended
         if not alive.any():
             break
