@@ -213,14 +213,14 @@ def plot(results: dict[str, Any], path: Path) -> None:
     suites = sorted({c["suite"] for c in results["curves"].values()})
     fig, axes = plt.subplots(1, len(suites), figsize=(6 * len(suites), 3.6), squeeze=False)
     for ax, sid in zip(axes[0], suites, strict=True):
-        for name, c in results["curves"].items():
-            if c["suite"] != sid:
-                continue
+        curves = {name: c for name, c in results["curves"].items() if c["suite"] == sid}
+        for name, c in curves.items():
             steps = np.array([int(k) for k in c["points"]])
             vals = [np.array(v) for v in c["points"].values()]
             ax.plot(steps, [v.mean() for v in vals], label=f"{name} (mean of {len(vals[-1])} seeds)")
             ax.fill_between(steps, [v.min() for v in vals], [v.max() for v in vals], alpha=0.25)
-            ax.axhline(c["analytic"], color="k", ls="--", label="analytic FTC")
+        # The same suite half for every recipe of this panel: one analytic line.
+        ax.axhline(next(iter(curves.values()))["analytic"], color="k", ls="--", label="analytic FTC")
         ax.set_title(f"half of {sid} (band: min-max over seeds)", fontsize=9)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("composite score")
