@@ -10,7 +10,7 @@ import pytest
 from scara_fault._core import FAULT_KINDS
 from scara_fault.benchmark import evaluate, markdown_table, run_benchmark, summarize
 from scara_fault.cli import main
-from scara_fault.suites import EVAL_SEED_BASE, SUITE_IDS, SUITES, get_suite
+from scara_fault.suites import EVAL_SEED_BASE, SUITE_IDS, SUITES, VALIDATION_SEED_BASE, get_suite
 
 
 def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
@@ -37,6 +37,23 @@ def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
         assert [e for e in v1.episodes if not e.healthy] == [e for e in v2.episodes if not e.healthy]
     assert sum(e.healthy for e in get_suite("standard").episodes) >= 100
     assert kinds <= set(FAULT_KINDS)
+
+
+def test_validation_split_shares_the_structure_not_the_episodes():
+    """Selection on the validation split never sees a test or a training episode."""
+    for name in SUITE_IDS:
+        test, val = get_suite(name), get_suite(name, split="validation")
+        assert val.id == f"{test.id}-validation" and val.env_kwargs == test.env_kwargs
+        assert len(val.episodes) == len(test.episodes)
+        assert [e.healthy for e in val.episodes] == [e.healthy for e in test.episodes]
+        if not name.startswith("hard"):  # hard draws how many faults its multi-fault episodes have
+            assert [e.label for e in val.episodes] == [e.label for e in test.episodes]
+        seeds = {e.seed for e in val.episodes}
+        assert min(seeds) >= VALIDATION_SEED_BASE and not seeds & {e.seed for e in test.episodes}
+        onsets = lambda s: [f["onset"] for e in s.episodes for f in e.faults]  # noqa: E731
+        assert onsets(val) != onsets(test)  # its own draws
+    with pytest.raises(ValueError, match=r"split = 'train': expected one of \['test', 'validation'\]"):
+        get_suite("standard", split="train")
 
 
 def test_baselines_on_standard_are_deterministic_fast_and_ordered():

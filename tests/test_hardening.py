@@ -59,7 +59,7 @@ def test_a_fault_after_the_episode_end_is_refused_where_the_end_is_known():
 def test_damaged_or_nan_npz_policies_are_refused(tmp_path):
     bad = tmp_path / "broken.npz"
     bad.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(ValueError, match="not a readable scara-fault MLP policy"):
+    with pytest.raises(ValueError, match="not a readable scara-fault policy"):
         MLPPolicy.load(bad)
     w = {
         "layers": np.array(1),

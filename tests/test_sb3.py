@@ -25,6 +25,7 @@ from scara_fault.benchmark import evaluate, summarize  # noqa: E402
 from scara_fault.mlp import MLPPolicy  # noqa: E402
 from scara_fault.sb3 import ScaraFaultSB3VecEnv  # noqa: E402
 from scara_fault.train import train  # noqa: E402
+from scara_fault.vector import ScaraFaultVectorEnv  # noqa: E402
 
 
 @pytest.mark.parametrize("role", ["supervisor", "isolator", "controller"])
@@ -90,8 +91,14 @@ def test_train_then_benchmark_end_to_end(tmp_path):
         evaluate(str(tmp_path / "nan" / "model.zip"), "paper")
     with pytest.raises(ValueError, match="training seeds"):
         train("ppo", timesteps=10, seed=10**9, out=tmp_path / "bad")
-    with pytest.raises(ValueError, match="Discrete"):
+    with pytest.raises(ValueError, match=r"'dqn' cannot train the 'isolator' role \(MultiBinary actions\)"):
         train("dqn", role="isolator", timesteps=10, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"'sac' cannot train the 'supervisor' role \(Discrete actions\)"):
+        train("sac", timesteps=10, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match="controller role trains on reward='tracking'"):
+        train("sac", role="controller", reward="score", timesteps=10, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match="lr_schedule = 'linear' is a PPO recipe"):
+        train("sac", role="controller", lr_schedule="linear", timesteps=10, out=tmp_path / "bad")
 
 
 def test_dqn_recipe_runs(tmp_path):
@@ -112,7 +119,7 @@ def test_ppo_isolator_recipe_runs(tmp_path):
 
 
 def test_score_reward_recipe_with_history_runs(tmp_path):
-    """The RL supervisor recipe of examples/rl_supervisor.py: PPO on the score reward,
+    """The RL supervisor recipe of examples/rl_agents.py: PPO on the score reward,
     healthy/faulty 50/50, stacked observations, a suite's env configuration."""
     out = train(
         "ppo",
@@ -141,3 +148,78 @@ def test_score_reward_recipe_with_history_runs(tmp_path):
         train("ppo", timesteps=10, out=tmp_path / "bad", reward="tracking-ish")
     with pytest.raises(ValueError, match="lr_schedule"):
         train("ppo", timesteps=10, out=tmp_path / "bad", lr_schedule="cosine")
+
+
+def _same_actions(a, b, role, history, steps=120):
+    """Two policies act alike on a vector env driven by ``b`` (recurrent state carried)."""
+    env = ScaraFaultVectorEnv(num_envs=6, role=role, history=history, max_episode_steps=60)
+    obs, _ = env.reset(seed=11)
+    sa = sb = None
+    start = np.ones(6, dtype=bool)
+    for _ in range(steps):
+        x, sa = a.predict(obs, state=sa, episode_start=start, deterministic=True)
+        y, sb = b.predict(obs, state=sb, episode_start=start, deterministic=True)
+        if role == "controller":
+            np.testing.assert_allclose(np.asarray(x, dtype=np.float64), y, atol=1e-5)
+        else:
+            np.testing.assert_array_equal(np.asarray(x).astype(np.int64), np.asarray(y).astype(np.int64))
+        obs, _, term, trunc, _ = env.step(y)
+        start = term | trunc  # both policies see the same episode starts
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("algo", "role", "steps"),
+    [
+        ("recurrent-ppo", "supervisor", 1024),
+        ("recurrent-ppo", "isolator", 1024),
+        ("ppo", "controller", 1024),
+        ("sac", "controller", 5600),
+        ("td3", "controller", 5600),
+    ],
+)
+def test_every_recipe_trains_exports_and_evaluates(tmp_path, algo, role, steps):
+    """Each (algorithm, role) recipe of ``scara-fault train`` beyond the PPO/DQN
+    supervisor and PPO isolator above: trains (off-policy: past ``learning_starts``,
+    so gradient steps run), its torch-free ``policy.npz`` acts like ``model.zip``, and
+    the benchmark runs it in its role."""
+    from scara_fault.mlp import load_npz
+    from scara_fault.registry import load_policy
+
+    history = 1 if algo == "recurrent-ppo" else 2
+    out = train(
+        algo, role=role, timesteps=steps, num_envs=4, seed=4, out=tmp_path / algo, tensorboard=False, history=history
+    )
+    meta = json.loads((out / "train.json").read_text())
+    assert (meta["algo"], meta["role"], meta["history"]) == (algo, role, history)
+    npz = load_npz(out / "policy.npz", role)
+    _, zipped = load_policy(str(out / "model.zip"), role, vecnormalize="load")
+    _same_actions(zipped, npz, role, history)
+    eps = evaluate(str(out / "policy.npz"), "paper", role=role)
+    assert len(eps) > 0
+    if role == "controller":
+        assert all(np.isfinite([e.rmse_q1, e.rmse_q2, e.rmse_q3, e.episode_return]).all() for e in eps)
+    else:
+        assert all(0.0 <= e.score <= 100.0 for e in eps)
+
+
+def test_rl_agents_statistics():
+    """examples/rl_agents.py's aggregates: composite, IQM, the stratified bootstrap."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "rl_agents.py"
+    spec = importlib.util.spec_from_file_location("rl_agents", path)
+    rl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rl)
+    assert rl.iqm(np.arange(8.0)) == 3.5  # the middle four of 0..7
+    healthy = np.array([True, True, False, False, False, False])
+    scores = np.array([100.0, 0.0, 100.0, 50.0, 50.0, 0.0])
+    assert rl.composite(scores, healthy) == 0.5 * 50.0 + 0.5 * 50.0
+    point, lo, hi = rl.stratified_bootstrap([scores, scores], healthy, rl.mean_composite, resamples=300)
+    assert point == 50.0 and lo <= point <= hi and lo < hi
+    # Resampling keeps each stratum's size: constant strata give a zero-width interval.
+    flat = np.where(healthy, 100.0, 40.0)
+    assert rl.stratified_bootstrap([flat], healthy, rl.mean_composite, resamples=50) == (70.0, 70.0, 70.0)
+    assert rl.recipe_name("ppo", "supervisor", "hard-v2", 8, 2_000_000, "linear") == "ppo-score-hard-v2-h8-2000k-lin"
+    assert rl.recipe_name("sac", "controller", "standard-v2", 1, 500_000) == "sac-controller-standard-v2-h1-500k"

@@ -17,7 +17,7 @@ import gymnasium
 
 from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, ISOLATED_CATEGORIES, PRESETS, ScaraArm, __version__
 from scara_fault.env import ScaraFaultEnv, decode_faults
-from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
+from scara_fault.policies import AnalyticFTC, AnalyticOr, NoFTC, RandomPolicy
 from scara_fault.scenarios import PAPER_SCENARIOS
 from scara_fault.suites import HARD_ENV
 from scara_fault.vector import ScaraFaultVectorEnv
@@ -30,6 +30,7 @@ __all__ = [
     "PAPER_SCENARIOS",
     "PRESETS",
     "AnalyticFTC",
+    "AnalyticOr",
     "NoFTC",
     "RandomPolicy",
     "ScaraArm",

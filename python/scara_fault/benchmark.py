@@ -93,7 +93,7 @@ def evaluate(
     policy: Any,
     suite: str | Suite = "standard",
     *,
-    role: ScoredRole = "supervisor",
+    role: ScoredRole | Literal["controller"] = "supervisor",
     num_envs: int = 128,
     num_threads: int | None = None,
     progress: Any = None,
@@ -107,9 +107,15 @@ def evaluate(
     is passed to :func:`load_policy`; ``history`` is the env's (for a policy trained on
     stacked observations; the baselines read the newest one and do not care): by
     default the one the policy file records (:func:`scara_fault.registry.policy_history`).
+
+    ``role="controller"`` runs a controller agent: what it is measured on is the
+    tracking (``rmse_q*``: from the onset in faulty episodes, the whole episode in
+    healthy ones; ``episode_return``: the tracking reward; ``diverged``); the detection
+    fields (``outcome``, ``score``, ...) then describe the kernel's own alarm, which
+    starts the adaptive laws in that role, not the agent.
     """
-    if role not in ("supervisor", "isolator"):
-        raise ValueError(f"role = {role!r}: the benchmark scores supervisors ('supervisor' or 'isolator')")
+    if role not in ("supervisor", "isolator", "controller"):
+        raise ValueError(f"role = {role!r}: expected 'supervisor', 'isolator' or 'controller'")
     check_count(num_envs, "num_envs", MAX_ENVS)
     if history is None:
         history = policy_history(policy)

@@ -7,7 +7,9 @@ import sys
 from collections.abc import Sequence
 
 from scara_fault.benchmark import BASELINES, markdown_table, run_benchmark
+from scara_fault.policies import PRIORS
 from scara_fault.suites import SUITES
+from scara_fault.train import ALGO_ROLES
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -45,6 +47,7 @@ def _train(args: argparse.Namespace) -> int:
         suite=args.suite,
         history=args.history,
         lr_schedule=args.lr_schedule,
+        prior=args.prior,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -143,9 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_benchmark)
 
-    t = sub.add_parser("train", help="train a supervisor with stable-baselines3 (needs the train extra)")
-    t.add_argument("--algo", default="ppo", choices=("ppo", "dqn"))
-    t.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
+    t = sub.add_parser("train", help="train an agent with stable-baselines3 (needs the train extra)")
+    t.add_argument(
+        "--algo",
+        default="ppo",
+        choices=list(ALGO_ROLES),
+        help="; ".join(f"{a}: {', '.join(r)}" for a, r in ALGO_ROLES.items()),
+    )
+    t.add_argument("--role", default="supervisor", choices=list(ALGO_ROLES["ppo"]))
     t.add_argument("--timesteps", type=_count, default=200_000)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--num-envs", type=_count, default=16)
@@ -158,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--suite", default=None, help="train in this benchmark suite's env configuration (e.g. standard-v2)")
     t.add_argument("--history", type=_count, default=1, help="observe the last N observations (memory)")
+    t.add_argument(
+        "--prior",
+        default=None,
+        choices=list(PRIORS),
+        help="supervisor: engage when the analytic FTC or the agent does (a residual on the analytic FTC)",
+    )
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"), help="PPO learning rate")
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")

@@ -14,7 +14,10 @@ import numpy as np
 
 from scara_fault.layout import ROLES, obs_slice
 
-__all__ = ["AnalyticFTC", "NoFTC", "RandomPolicy"]
+__all__ = ["PRIORS", "AnalyticFTC", "AnalyticOr", "NoFTC", "RandomPolicy"]
+
+#: The priors a learned supervisor may be trained on top of (``scara-fault train --prior``).
+PRIORS = ("analytic",)
 
 
 def _field(role: Any, name: str) -> Any:
@@ -129,6 +132,38 @@ class AnalyticFTC:
         tau0 = obs[..., _field("controller", "nominal_torque")]
         correction = (tau0 + f_hat) / (1.0 - h) - tau0
         return np.clip(correction / self.action_scale, -1.0, 1.0).astype(np.float32), state
+
+
+class AnalyticOr:
+    """A learned supervisor as a residual on the analytic FTC: engage when the analytic
+    FTC (adaptive threshold) engages **or** when ``policy`` says so. The agent can only
+    add engagements (earlier detections, faults the threshold misses), never withdraw
+    the analytic FTC's; ``scara-fault train --prior analytic`` trains it that way (the
+    OR sits in the env, below the observation normalisation), and a model file trained
+    so records it (``prior`` in ``policy.npz``, ``train.json``), so loading it gives this
+    wrapper. Supervisor role only. ``policy``'s recurrent state, if any, is passed through.
+    """
+
+    role = "supervisor"
+
+    def __init__(self, policy: Any, name: str | None = None) -> None:
+        self.policy = policy
+        self.prior = AnalyticFTC(None, role="supervisor", threshold="adaptive")
+        self.name = name or getattr(policy, "name", type(policy).__name__)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        learned, state = self.policy.predict(
+            observation, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        prior, _ = self.prior.predict(observation)
+        both = np.maximum(np.asarray(learned).astype(np.int64).reshape(np.shape(prior)), prior)
+        return (int(both) if both.ndim == 0 else both), state
 
 
 class NoFTC:

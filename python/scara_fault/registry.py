@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
+from scara_fault.policies import PRIORS, AnalyticFTC, AnalyticOr, NoFTC, RandomPolicy
 
 __all__ = [
     "BASELINES",
@@ -21,6 +21,7 @@ __all__ = [
     "check_policy_spec",
     "load_policy",
     "policy_history",
+    "policy_prior",
     "policy_label",
     "unique_labels",
 ]
@@ -49,26 +50,42 @@ class _Callable:
         return self.fn(observation), state
 
 
-def policy_history(spec: Any) -> int:
-    """How many stacked observations (``history``) a policy file was trained on: the
-    ``history`` a ``.npz`` export records, or the ``train.json`` next to a ``.zip``; 1
-    for everything else (baselines, objects, files without the record). Reads no
-    pickle."""
+def _training_record(spec: Any, key: str, default: Any) -> Any:
+    """``key`` as a policy file records it: in a ``.npz`` export, or in the
+    ``train.json`` next to a ``.zip``; ``default`` for everything else (baselines,
+    objects, files without the record). Reads no pickle."""
     if not isinstance(spec, (str, os.PathLike)):
-        return 1
+        return default
     path = Path(spec)
     try:
         if path.suffix == ".npz" and path.is_file():
             with np.load(path, allow_pickle=False) as z:
-                return int(z["history"]) if "history" in z else 1
+                return z[key].item() if key in z else default
         meta = path.with_name("train.json")
         if path.suffix == ".zip" and meta.is_file():
             import json
 
-            return int(json.loads(meta.read_text()).get("history", 1))
+            value = json.loads(meta.read_text()).get(key)
+            return default if value is None else value
     except (OSError, ValueError, KeyError, TypeError):
-        return 1  # load_policy reports an unreadable file
-    return 1
+        return default  # load_policy reports an unreadable file
+    return default
+
+
+def policy_history(spec: Any) -> int:
+    """How many stacked observations (``history``) a policy file was trained on (1
+    unless it records another number)."""
+    try:
+        return int(_training_record(spec, "history", 1))
+    except (TypeError, ValueError):
+        return 1
+
+
+def policy_prior(spec: Any) -> str | None:
+    """The prior a policy file was trained on top of (``"analytic"``:
+    :class:`scara_fault.AnalyticOr`), or None."""
+    prior = _training_record(spec, "prior", None)
+    return None if prior is None else str(prior)
 
 
 def _is_file_spec(spec: str) -> bool:
@@ -111,7 +128,7 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
         return
     raise ValueError(
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
-        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, or 'module:attribute'"
     )
 
 
@@ -145,7 +162,8 @@ def load_policy(
 
     ``spec`` may be an object with ``predict``, a callable ``fn(obs) -> actions``, a
     baseline name (``analytic-adaptive``, ``analytic-fixed`` or ``analytic-fixed:0.05``,
-    ``noftc``, ``random``), a stable-baselines3 model file (``.zip``, PPO or DQN;
+    ``noftc``, ``random``), a stable-baselines3 model file (``.zip``: PPO, A2C, DQN, SAC, TD3 or
+    sb3-contrib's RecurrentPPO;
     needs the ``train`` extra) or ``"package.module:attribute"``.
 
     Loading runs code for two kinds of spec, which is why both must be named
@@ -183,10 +201,17 @@ def load_policy(
             raise FileNotFoundError(f"policy file {spec!r} does not exist")
         label = policy_label(spec)
         if path.suffix == ".npz":
-            from scara_fault.mlp import MLPPolicy
+            from scara_fault.mlp import load_npz
 
-            return label, MLPPolicy.load(path, role=role)
-        return label, _load_sb3(path, vecnormalize)
+            pol: Any = load_npz(path, role=role)
+        else:
+            pol = _load_sb3(path, vecnormalize)
+        prior = policy_prior(spec)
+        if prior is None:
+            return label, pol
+        if prior not in PRIORS or role != "supervisor":
+            raise ValueError(f"{spec}: trained on prior {prior!r}, which runs as a 'supervisor' only, not {role!r}")
+        return label, AnalyticOr(pol, name=label)
     if ":" in spec:
         check_policy_spec(spec, role)
         module, _, attr = spec.partition(":")
@@ -201,7 +226,7 @@ def load_policy(
         return policy_label(spec), load_policy(obj, role, env)[1]
     raise ValueError(
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
-        "a .zip (stable-baselines3) or .npz (scara-fault MLP) model file, or 'module:attribute'"
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, or 'module:attribute'"
     )
 
 
@@ -227,20 +252,48 @@ class _SB3Policy:
         )
 
 
-def _load_sb3(path: Path, vecnormalize: str | None = None) -> Any:
+#: The SB3 algorithms a ``.zip`` may hold, by the module of its saved policy class
+#: (read from the zip's JSON ``data`` entry, without unpickling anything).
+_SB3_ALGOS = {
+    "stable_baselines3.common.policies": ("stable_baselines3", ("PPO", "A2C")),
+    "stable_baselines3.dqn.policies": ("stable_baselines3", ("DQN",)),
+    "stable_baselines3.sac.policies": ("stable_baselines3", ("SAC",)),
+    "stable_baselines3.td3.policies": ("stable_baselines3", ("TD3",)),
+    "sb3_contrib.common.recurrent.policies": ("sb3_contrib", ("RecurrentPPO",)),
+}
+
+
+def _sb3_algos(path: Path) -> tuple[str, tuple[str, ...]]:
+    import json
+    import zipfile
+
     try:
-        import stable_baselines3 as sb3
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        module = data["policy_class"]["__module__"]
+    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path} is not a stable-baselines3 model file: {exc}") from None
+    if module not in _SB3_ALGOS:
+        raise ValueError(f"{path}: policy class from {module!r}; expected one of {sorted(_SB3_ALGOS)}")
+    return _SB3_ALGOS[module]
+
+
+def _load_sb3(path: Path, vecnormalize: str | None = None) -> Any:
+    package, names = _sb3_algos(path)
+    try:
+        lib = importlib.import_module(package)
     except ImportError as exc:
-        raise ImportError(f"loading {path} needs stable-baselines3: pip install 'scara-fault[train]'") from exc
+        extra = "'scara-fault[train]'" + (" and sb3-contrib" if package == "sb3_contrib" else "")
+        raise ImportError(f"loading {path} needs {package}: pip install {extra}") from exc
     errors = []
-    for algo in (sb3.PPO, sb3.DQN, sb3.A2C):
+    for name in names:
         try:
-            model = algo.load(path, device="cpu")
+            model = getattr(lib, name).load(path, device="cpu")
             break
         except Exception as exc:  # noqa: BLE001 - try the next algorithm
-            errors.append(f"{algo.__name__}: {exc}")
+            errors.append(f"{name}: {exc}")
     else:
-        raise ValueError(f"{path} is not a PPO, DQN or A2C model: {'; '.join(errors)}")
+        raise ValueError(f"{path} is not a {' or '.join(names)} model: {'; '.join(errors)}")
     _check_finite_model(model, path)
     norm = None
     stats = path.with_name("vecnormalize.pkl")

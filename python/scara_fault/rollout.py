@@ -9,6 +9,7 @@ end ``detected`` (engaged at or after the first onset), ``premature`` (before it
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -72,11 +73,26 @@ def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
     want = (n,) if role == "supervisor" else (n, 3)
     if a.shape != want:
         raise ValueError(f"policy {name!r} returned actions of shape {a.shape}; the {role} role needs {want}")
+    if role == "controller":
+        if a.dtype.kind not in "biuf" or not np.all(np.isfinite(a)):
+            raise ValueError(f"policy {name!r} returned non-finite or non-numeric controller actions")
+        return a.astype(np.float64)
     if a.dtype.kind not in "biu" and not (a.dtype.kind == "f" and np.all(np.isin(a, (0.0, 1.0)))):
         raise ValueError(f"policy {name!r} returned {a.dtype} actions; the {role} role needs 0/1 integers")
     if np.any((a != 0) & (a != 1)):
         raise ValueError(f"policy {name!r} returned actions outside {{0, 1}} for the {role} role")
     return a.astype(np.int64)
+
+
+def _takes_state(predict: Any) -> bool:
+    """Whether ``predict`` takes SB3's ``state`` and ``episode_start`` keywords."""
+    try:
+        params = inspect.signature(predict).parameters
+    except (TypeError, ValueError):
+        return False
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return True
+    return "state" in params and "episode_start" in params
 
 
 def rollout_batch(
@@ -118,8 +134,16 @@ def rollout_batch(
     # Each episode's ground truth as it ended: a sub-env that ends early (diverged) is
     # autoreset on the next step, so the truth after the loop would be its next episode's.
     gt = {key: np.array(info[key]) for key, *_ in TRUTH_FIELDS}
+    # Recurrent policies (SB3's predict protocol) carry their state; every episode starts here.
+    stateful = _takes_state(policy.predict)
+    state: Any = None
+    start = np.ones(n, dtype=bool)
     for _ in range(max_steps):
-        action, _ = policy.predict(obs, deterministic=True)
+        if stateful:
+            action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+            start = np.zeros(n, dtype=bool)
+        else:
+            action, _ = policy.predict(obs, deterministic=True)
         obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
         ret += np.where(alive, rew, 0.0)
         post = alive & (info["time"] > onset)

@@ -9,6 +9,12 @@ Evaluation seeds are ``EVAL_SEED_BASE + index`` (>= 10**9); training seeds must 
 below ``EVAL_SEED_BASE`` (``scara-fault train`` enforces it), so evaluation episodes
 never appear in training.
 
+Every suite also has a **validation split** (``get_suite(name, split="validation")``):
+the same episode structure (counts, kinds, joints, profiles, bands) with its own draws
+of magnitudes and onsets and seeds from ``VALIDATION_SEED_BASE`` (2 * 10**9), disjoint
+from training and test seeds. Select checkpoints or hyperparameters on it, report on
+the test split.
+
 | suite | version | env | episodes |
 |---|---|---|---|
 | ``paper`` | 1 | ``preset="paper"`` | the paper's viscous, Coulomb and actuator-gain faults x 3 joints x 2 magnitudes, plus 6 healthy |
@@ -25,10 +31,24 @@ import numpy as np
 
 from scara_fault._core import FAULT_KIND_TABLE, fault_magnitude
 
-__all__ = ["EVAL_SEED_BASE", "LATEST", "SUITES", "SUITE_IDS", "Episode", "Suite", "get_suite"]
+__all__ = [
+    "EVAL_SEED_BASE",
+    "LATEST",
+    "SPLITS",
+    "VALIDATION_SEED_BASE",
+    "SUITES",
+    "SUITE_IDS",
+    "Episode",
+    "Suite",
+    "get_suite",
+]
 
 #: First evaluation seed; training seeds must be smaller.
 EVAL_SEED_BASE = 10**9
+#: First seed of the validation split (above every test seed).
+VALIDATION_SEED_BASE = 2 * 10**9
+#: The splits of a suite: ``test`` (what results report) and ``validation`` (for selection).
+SPLITS = ("test", "validation")
 
 
 @dataclass(frozen=True)
@@ -59,10 +79,12 @@ class Suite:
     env_kwargs: dict[str, Any] = field(hash=False)
     episodes: tuple[Episode, ...] = field(hash=False)
     max_episode_steps: int = 500
+    split: str = "test"
 
     @property
     def id(self) -> str:
-        return f"{self.name}-v{self.version}"
+        """``standard-v2``; the validation split is ``standard-v2-validation``."""
+        return f"{self.name}-v{self.version}" + ("" if self.split == "test" else f"-{self.split}")
 
 
 def _magnitude(kind: str, band: str, rng: np.random.Generator, scale: float = 1.0) -> float:
@@ -107,19 +129,19 @@ _HEALTHY = {"paper": {1: 6, 2: 24}, "standard": {1: 48, 2: 144}, "hard": {1: 48,
 LATEST = 2
 
 
-def _paper(version: int) -> Suite:
-    rng = np.random.default_rng(1)
+def _paper(version: int, split: str) -> Suite:
+    rng = np.random.default_rng(1 + _RNG_SHIFT[split])
     eps: list[tuple[dict, ...]] = [()] * _HEALTHY["paper"][version]
     for kind in ("viscous", "coulomb", "actuator_gain"):
         for joint in range(3):
             for band in ("low", "high"):
                 onset = float(rng.uniform(1.0, 3.0))
                 eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, "abrupt", rng),))
-    return Suite("paper", version, {"preset": "paper"}, _number(eps, "paper", 0, version))
+    return Suite("paper", version, {"preset": "paper"}, _number(eps, "paper", 0, version, split), split=split)
 
 
-def _standard(version: int) -> Suite:
-    rng = np.random.default_rng(2)
+def _standard(version: int, split: str) -> Suite:
+    rng = np.random.default_rng(2 + _RNG_SHIFT[split])
     eps: list[tuple[dict, ...]] = [()] * _HEALTHY["standard"][version]
     for kind in _KINDS:
         for joint in range(3):
@@ -127,7 +149,9 @@ def _standard(version: int) -> Suite:
                 for band in ("low", "high"):
                     onset = float(rng.uniform(1.0, 3.0))
                     eps.append((_fault(kind, joint, _magnitude(kind, band, rng), onset, profile, rng),))
-    return Suite("standard", version, {"preset": "randomized"}, _number(eps, "standard", 100_000, version))
+    return Suite(
+        "standard", version, {"preset": "randomized"}, _number(eps, "standard", 100_000, version, split), split=split
+    )
 
 
 HARD_ENV: dict[str, Any] = {
@@ -141,8 +165,8 @@ HARD_ENV: dict[str, Any] = {
 """The env of the ``hard`` suite (and of ``ScaraFaultHard-v0``)."""
 
 
-def _hard(version: int) -> Suite:
-    rng = np.random.default_rng(3)
+def _hard(version: int, split: str) -> Suite:
+    rng = np.random.default_rng(3 + _RNG_SHIFT[split])
     eps: list[tuple[dict, ...]] = [()] * _HEALTHY["hard"][version]
     kinds = [k for k in _KINDS if k not in ("actuator_lock", "sensor_stuck")]
     for kind in kinds:  # small faults
@@ -173,19 +197,26 @@ def _hard(version: int) -> Suite:
                 eps.append(
                     (_fault(kind, joint, _magnitude(kind, band, rng), float(rng.uniform(1.0, 3.0)), profile, rng),)
                 )
-    return Suite("hard", version, dict(HARD_ENV), _number(eps, "hard", 200_000, version))
+    return Suite("hard", version, dict(HARD_ENV), _number(eps, "hard", 200_000, version, split), split=split)
 
 
-def _number(faults: list[tuple[dict, ...]], name: str, offset: int, version: int) -> tuple[Episode, ...]:
+#: The validation split draws its fault parameters from another stream.
+_RNG_SHIFT = {"test": 0, "validation": 1000}
+_SEED_BASE = {"test": EVAL_SEED_BASE, "validation": VALIDATION_SEED_BASE}
+
+
+def _number(
+    faults: list[tuple[dict, ...]], name: str, offset: int, version: int, split: str = "test"
+) -> tuple[Episode, ...]:
     # Healthy episodes a version adds over v1 take fresh seeds after v1's range, so
     # every version shares every faulty episode's seed.
     extra = _HEALTHY[name][version] - _HEALTHY[name][1]
     out = []
     for i, f in enumerate(faults):
         if i < extra:
-            seed = EVAL_SEED_BASE + offset + 50_000 + i
+            seed = _SEED_BASE[split] + offset + 50_000 + i
         else:
-            seed = EVAL_SEED_BASE + offset + i - extra
+            seed = _SEED_BASE[split] + offset + i - extra
         out.append(Episode(seed, f))
     return tuple(out)
 
@@ -197,11 +228,14 @@ SUITES: tuple[str, ...] = tuple(_BUILDERS)
 SUITE_IDS: tuple[str, ...] = tuple(f"{n}-v{v}" for n in SUITES for v in (1, 2))
 
 
-def get_suite(name: str) -> Suite:
+def get_suite(name: str, split: str = "test") -> Suite:
     """The suite called ``name``: ``paper``, ``standard`` or ``hard`` (the newest
     version, v2) or an explicit ``paper-v1``, ``standard-v2``, ... (v1 kept loadable
-    for comparison; it runs on today's kernel)."""
+    for comparison; it runs on today's kernel). ``split="validation"`` gives its
+    validation split (see the module docstring)."""
+    if split not in SPLITS:
+        raise ValueError(f"split = {split!r}: expected one of {list(SPLITS)}")
     base, _, ver = name.partition("-v")
     if base not in _BUILDERS or (ver and ver not in ("1", "2")):
         raise ValueError(f"unknown suite {name!r}: expected one of {list(SUITES) + list(SUITE_IDS)}")
-    return _BUILDERS[base](int(ver) if ver else LATEST)
+    return _BUILDERS[base](int(ver) if ver else LATEST, split)

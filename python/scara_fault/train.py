@@ -1,11 +1,15 @@
-"""``scara-fault train``: a seeded stable-baselines3 recipe for the supervisor roles.
+"""``scara-fault train``: seeded stable-baselines3 recipes for the three roles.
 
-Trains PPO or DQN on the native vector env (through :class:`ScaraFaultSB3VecEnv`)
-with observation normalisation, TensorBoard logs and checkpoints, then writes
-``model.zip`` (SB3), ``vecnormalize.pkl`` and ``policy.npz`` (the deterministic actor
-with the normalisation folded in, runnable without torch by
-:class:`scara_fault.mlp.MLPPolicy`). Training seeds are below
-``scara_fault.suites.EVAL_SEED_BASE``, so no evaluation episode is trained on.
+Trains on the native vector env (through :class:`ScaraFaultSB3VecEnv`) with
+observation normalisation, TensorBoard logs and checkpoints, then writes ``model.zip``
+(SB3), ``vecnormalize.pkl`` and ``policy.npz`` (the deterministic actor with the
+normalisation folded in, runnable without torch by :func:`scara_fault.mlp.load_npz`).
+Training seeds are below ``scara_fault.suites.EVAL_SEED_BASE``, so no evaluation
+episode is trained on.
+
+Which algorithm drives which role (``ALGO_ROLES``): PPO any role; sb3-contrib's
+RecurrentPPO (``recurrent-ppo``, an LSTM policy: memory without ``history``) any role;
+DQN the supervisor (``Discrete``); SAC and TD3 the controller (``Box``).
 """
 
 from __future__ import annotations
@@ -17,11 +21,20 @@ from typing import Any
 
 import numpy as np
 
+from scara_fault.policies import PRIORS
 from scara_fault.suites import EVAL_SEED_BASE
 
-__all__ = ["train"]
+__all__ = ["ALGOS", "ALGO_ROLES", "train"]
 
-ALGOS = ("ppo", "dqn")
+#: The roles each algorithm can train (by the role's action space).
+ALGO_ROLES: dict[str, tuple[str, ...]] = {
+    "ppo": ("supervisor", "isolator", "controller"),
+    "recurrent-ppo": ("supervisor", "isolator", "controller"),
+    "dqn": ("supervisor",),
+    "sac": ("controller",),
+    "td3": ("controller",),
+}
+ALGOS = tuple(ALGO_ROLES)
 REWARDS = ("tracking", "score")
 #: ``constant``: 3e-4 throughout; ``linear``: from 3e-4 down to 0 at the end (PPO only).
 LR_SCHEDULES = ("constant", "linear")
@@ -43,15 +56,20 @@ def train(
     suite: str | None = None,
     history: int = 1,
     lr_schedule: str = "constant",
+    prior: str | None = None,
     **env_kwargs: Any,
 ) -> Path:
-    """Train a supervisor; returns the output folder.
+    """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
 
     ``suite`` trains in that benchmark suite's env configuration (``standard``,
     ``hard-v2``, ...; the episodes themselves are never seen: training seeds lie below
     ``EVAL_SEED_BASE``). ``reward="score"`` makes the return the benchmark's episode
     score (``reward_mode="score"``) and draws healthy and faulty episodes 50/50, the
-    score's weighting (``healthy_prob`` in ``env_kwargs`` overrides that)."""
+    score's weighting (``healthy_prob`` in ``env_kwargs`` overrides that); the
+    controller's objective is the tracking reward, so it trains with ``"tracking"`` only.
+    ``prior="analytic"`` (supervisor) trains a residual on the analytic FTC: the env
+    engages when the analytic FTC or the agent does (:class:`scara_fault.AnalyticOr`),
+    and the files record it, so the benchmark runs the same combination."""
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule = {lr_schedule!r}: expected one of {list(LR_SCHEDULES)}")
     if reward not in REWARDS:
@@ -61,61 +79,48 @@ def train(
 
         env_kwargs = {**get_suite(suite).env_kwargs, **env_kwargs}
         preset = env_kwargs.pop("preset", preset)
-    if reward == "score":
-        env_kwargs = {"healthy_prob": 0.5, **env_kwargs, "reward_mode": "score"}
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: expected one of {list(ALGOS)}")
-    if role not in ("supervisor", "isolator"):
-        raise ValueError(f"role = {role!r}: the recipe trains 'supervisor' or 'isolator' agents")
-    if algo == "dqn" and role == "isolator":
-        raise ValueError("DQN needs a Discrete action space: use role='supervisor' or algo='ppo'")
+    if role not in ALGO_ROLES["ppo"]:
+        raise ValueError(f"role = {role!r}: expected one of {list(ALGO_ROLES['ppo'])}")
+    if role not in ALGO_ROLES[algo]:
+        from scara_fault.layout import action_space_spec
+
+        kind = action_space_spec(role)["kind"]
+        raise ValueError(
+            f"algo = {algo!r} cannot train the {role!r} role ({kind} actions): {algo!r} trains "
+            f"{list(ALGO_ROLES[algo])}; every role: 'ppo' or 'recurrent-ppo'"
+        )
+    if prior is not None and (prior not in PRIORS or role != "supervisor"):
+        raise ValueError(f"prior = {prior!r}: expected None or one of {list(PRIORS)}, for the supervisor role")
+    if reward == "score" and role == "controller":
+        raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
+    if lr_schedule == "linear" and algo not in ("ppo", "recurrent-ppo"):
+        raise ValueError(f"lr_schedule = 'linear' is a PPO recipe; algo = {algo!r} takes 'constant'")
+    if reward == "score":
+        env_kwargs = {"healthy_prob": 0.5, **env_kwargs, "reward_mode": "score"}
     if not isinstance(timesteps, int) or timesteps < 1:
         raise ValueError(f"timesteps = {timesteps!r} must be a positive int")
     if not 0 <= seed < EVAL_SEED_BASE - num_envs:
         raise ValueError(f"seed = {seed} is out of range: training seeds must lie in [0, {EVAL_SEED_BASE - num_envs})")
     try:
-        import stable_baselines3 as sb3
         from stable_baselines3.common.callbacks import CheckpointCallback
         from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
     except ImportError as exc:
         raise ImportError("training needs stable-baselines3 and torch: pip install 'scara-fault[train]'") from exc
 
+    from scara_fault.mlp import export_sb3
     from scara_fault.sb3 import ScaraFaultSB3VecEnv
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, history=history, **env_kwargs)
     raw.seed(seed)
+    if prior is not None:
+        raw = _or_analytic(raw)
     venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
-    model: Any
-    if algo == "ppo":
-        model = sb3.PPO(
-            "MlpPolicy",
-            venv,
-            seed=seed,
-            n_steps=256,
-            batch_size=256,
-            learning_rate=(lambda progress: 3e-4 * progress) if lr_schedule == "linear" else 3e-4,
-            gamma=0.99,
-            ent_coef=0.01,
-            tensorboard_log=tb,
-            verbose=verbose,
-            device="cpu",
-        )
-    else:
-        model = sb3.DQN(
-            "MlpPolicy",
-            venv,
-            seed=seed,
-            learning_starts=1000,
-            buffer_size=100_000,
-            exploration_fraction=0.3,
-            target_update_interval=2000,
-            tensorboard_log=tb,
-            verbose=verbose,
-            device="cpu",
-        )
+    model = _model(algo, venv, seed, tb, verbose, lr_schedule)
     ckpt = CheckpointCallback(
         save_freq=max(checkpoint_every // num_envs, 1),
         save_path=str(out / "checkpoints"),
@@ -127,7 +132,8 @@ def train(
     seconds = time.perf_counter() - t0
     model.save(out / "model.zip")
     venv.save(str(out / "vecnormalize.pkl"))
-    _export_normalised(model, venv, out / "policy.npz", role, history)
+    extra: dict[str, Any] = {"history": np.int64(history)} | ({"prior": np.str_(prior)} if prior else {})
+    export_sb3(model, out / "policy.npz", role, norm=venv, extra=extra)
     meta = {
         "algo": algo,
         "role": role,
@@ -139,6 +145,7 @@ def train(
         "suite": suite,
         "history": history,
         "lr_schedule": lr_schedule,
+        "prior": prior,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }
@@ -147,23 +154,103 @@ def train(
     return out
 
 
-def _export_normalised(model: Any, venv: Any, path: Path, role: str, history: int = 1) -> None:
-    """Fold VecNormalize's observation scaling (clipping aside) into the first layer."""
-    from scara_fault.mlp import MLPPolicy, export_sb3
+def _model(algo: str, venv: Any, seed: int, tb: str | None, verbose: int, lr_schedule: str) -> Any:
+    """The algorithm with the recipe's hyperparameters."""
+    import stable_baselines3 as sb3
 
-    export_sb3(model, path, role)
-    pol = MLPPolicy.load(path)
-    mean = venv.obs_rms.mean.astype(np.float64)
-    std = np.sqrt(venv.obs_rms.var.astype(np.float64) + venv.epsilon)
-    arrays: dict[str, Any] = {f"w{i}": w for i, w in enumerate(pol.weights)}
-    arrays |= {f"b{i}": b for i, b in enumerate(pol.biases)}
-    arrays.update(
-        layers=np.int64(len(pol.weights)),
-        activation=np.str_(pol.activation),
-        role=np.str_(role),
-        obs_mean=mean,
-        obs_std=std,
-        obs_clip=np.float64(venv.clip_obs),
-        history=np.int64(history),
-    )
-    np.savez(path, **arrays)
+    common: dict[str, Any] = {"seed": seed, "tensorboard_log": tb, "verbose": verbose, "device": "cpu"}
+    lr: Any = (lambda progress: 3e-4 * progress) if lr_schedule == "linear" else 3e-4
+    if algo == "ppo":
+        return sb3.PPO(
+            "MlpPolicy", venv, n_steps=256, batch_size=256, learning_rate=lr, gamma=0.99, ent_coef=0.01, **common
+        )
+    if algo == "recurrent-ppo":
+        try:
+            from sb3_contrib import RecurrentPPO
+        except ImportError as exc:
+            raise ImportError("algo = 'recurrent-ppo' needs sb3-contrib: pip install 'scara-fault[train]'") from exc
+        # One LSTM (64 units) for the actor, another for the critic; sequences of 256 steps.
+        model = RecurrentPPO(
+            "MlpLstmPolicy",
+            venv,
+            n_steps=256,
+            batch_size=1024,
+            learning_rate=lr,
+            gamma=0.99,
+            ent_coef=0.01,
+            policy_kwargs={"lstm_hidden_size": 64, "net_arch": [64]},
+            **common,
+        )
+        _float_actions(model.rollout_buffer)
+        return model
+    if algo == "dqn":
+        return sb3.DQN(
+            "MlpPolicy",
+            venv,
+            learning_starts=1000,
+            buffer_size=100_000,
+            exploration_fraction=0.3,
+            target_update_interval=2000,
+            **common,
+        )
+    # SAC / TD3 for the controller: 128x128 actor and critics, two gradient steps per
+    # vector step (16 env steps), so that 1M env steps train in well under an hour.
+    off: dict[str, Any] = {
+        "learning_starts": 5000,
+        "buffer_size": 300_000,
+        "batch_size": 256,
+        "train_freq": 1,
+        "gradient_steps": 2,
+        "policy_kwargs": {"net_arch": [128, 128]},
+    }
+    if algo == "sac":
+        return sb3.SAC("MlpPolicy", venv, learning_rate=3e-4, **off, **common)
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    dim = venv.action_space.shape[0]
+    noise = NormalActionNoise(np.zeros(dim), 0.1 * np.ones(dim))
+    return sb3.TD3("MlpPolicy", venv, learning_rate=1e-3, action_noise=noise, **off, **common)
+
+
+def _float_actions(buffer: Any) -> None:
+    """Hand the PPO loss float actions, as SB3's own rollout buffer does (it casts to
+    float32 in ``_get_samples``); sb3-contrib 2.9's recurrent buffer passes the action
+    space's dtype through, and torch's Bernoulli log-prob fails on the isolator's int8
+    ``MultiBinary`` actions ("result type Float can't be cast to ... Char")."""
+    get = buffer._get_samples
+
+    def _get_samples(*args: Any, **kwargs: Any) -> Any:
+        samples = get(*args, **kwargs)
+        return samples._replace(actions=samples.actions.float())
+
+    buffer._get_samples = _get_samples
+
+
+def _or_analytic(venv: Any) -> Any:
+    """``venv`` whose executed supervisor action is the agent's OR the analytic FTC's
+    (:class:`scara_fault.AnalyticOr`), decided on the raw observation (the class is
+    built here: stable-baselines3 is an optional dependency)."""
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from scara_fault.policies import AnalyticFTC
+
+    class OrAnalytic(VecEnvWrapper):
+        def __init__(self, venv: Any) -> None:
+            super().__init__(venv)
+            self.prior = AnalyticFTC(None, role="supervisor", threshold="adaptive")
+            self.obs: Any = None
+
+        def reset(self) -> Any:
+            self.obs = self.venv.reset()
+            return self.obs
+
+        def step_async(self, actions: Any) -> None:
+            prior, _ = self.prior.predict(self.obs)
+            self.venv.step_async(np.maximum(np.asarray(actions).astype(np.int64).reshape(-1), prior))
+
+        def step_wait(self) -> Any:
+            obs, rew, dones, infos = self.venv.step_wait()
+            self.obs = obs
+            return obs, rew, dones, infos
+
+    return OrAnalytic(venv)

@@ -1,0 +1,451 @@
+"""Train RL agents of every role with several seeds and set them against the analytic FTC.
+
+    python examples/rl_agents.py train --seed 0 --seed 1000 --seed 2000                 # PPO supervisor
+    python examples/rl_agents.py train --role isolator --seed 0 --seed 1000 --seed 2000
+    python examples/rl_agents.py train --role controller --algo sac --seed 0 --seed 1000 --seed 2000
+    python examples/rl_agents.py train --algo recurrent-ppo --history 1 --seed 0 ...   # LSTM memory
+    python examples/rl_agents.py train --prior analytic --seed 0 ...   # a residual on the analytic FTC
+    python examples/rl_agents.py evaluate
+
+``train`` runs a recipe once per seed into ``runs/rl/<recipe>-s<seed>/`` (checkpoints
+every 100k steps with their normalisation). Supervising roles (``supervisor``,
+``isolator``) train on ``reward="score"`` with healthy and faulty episodes 50/50 and
+``history`` stacked observations; the controller on the tracking reward (its objective);
+all in a suite's env configuration (``standard-v2`` by default), never on its episodes.
+
+``evaluate`` scores every checkpoint on half of the *validation* split of its training
+suite (the learning curve; seeds disjoint from training and test), then on the test
+suites ``standard-v2`` and ``hard-v2`` every run's final model and, as
+``<recipe> (val-best)``, the checkpoint of each seed that scored best on validation,
+next to the analytic counterpart of its role and NoFTC; it writes
+``runs/rl/results.json``, ``results.md``, ``curve.png`` and ``profiles.png``:
+
+- supervising roles: the composite score (mean over seeds of each seed's score) and the
+  IQM (rliable's interquartile mean of the per-episode scores pooled over seeds,
+  healthy and faulty halves weighted 1/2), each with a stratified bootstrap CI
+  (episodes resampled within each seed and class, 2000 resamples); rliable's own IQM
+  over the faulty episodes with its stratified bootstrap over runs; the isolator's
+  isolation accuracy (named joints correct, over detected faults); performance profiles
+  of the faulty episodes' scores (rliable, ``profiles.png``).
+- controller: post-fault RMSE per joint (faulty episodes, from the onset), RMSE in
+  healthy episodes and the mean tracking return, each a mean over seeds with a
+  stratified bootstrap CI, and the diverged episodes.
+
+The baselines are deterministic: one run each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path("runs/rl")
+SUITES = ("standard-v2", "hard-v2")
+SUPERVISING = ("supervisor", "isolator")
+BASELINES = ("analytic-adaptive", "noftc")
+CONTROL_METRICS = ("rmse_q1", "rmse_q2", "rmse_q3", "healthy_rmse_q1", "healthy_rmse_q2", "healthy_rmse_q3", "return")
+
+
+def recipe_name(
+    algo: str, role: str, suite: str, history: int, steps: int, lr: str = "constant", prior: str | None = None
+) -> str:
+    """``ppo-score-standard-v2-h8-2000k-lin`` for the PPO supervisor (the first recipe's
+    name), ``ppo-or-analytic-...`` for it on the analytic prior,
+    ``<algo>-<role>-<suite>-h<history>-<k>k[-lin]`` otherwise."""
+    head = "ppo-score" if (algo, role) == ("ppo", "supervisor") else f"{algo}-{role}"
+    if prior:
+        head = f"{algo}-or-{prior}"
+    return f"{head}-{suite}-h{history}-{steps // 1000}k" + ("-lin" if lr == "linear" else "")
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from scara_fault.train import train
+
+    for seed in args.seed:
+        name = recipe_name(args.algo, args.role, args.suite, args.history, args.timesteps, args.lr_schedule, args.prior)
+        out = ROOT / f"{name}-s{seed}"
+        train(
+            args.algo,
+            role=args.role,
+            timesteps=args.timesteps,
+            seed=seed,
+            num_envs=16,
+            out=out,
+            tensorboard=False,
+            checkpoint_every=100_000,
+            reward="score" if args.role in SUPERVISING else "tracking",
+            suite=args.suite,
+            history=args.history,
+            lr_schedule=args.lr_schedule,
+            prior=args.prior,
+        )
+        print(f"trained {out}", flush=True)
+
+
+# --- statistics --------------------------------------------------------------------
+
+
+def composite(scores: np.ndarray, healthy: np.ndarray) -> float:
+    """The benchmark's composite score: healthy and faulty means, equally weighted."""
+    return float(0.5 * scores[healthy].mean() + 0.5 * scores[~healthy].mean())
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50 % (rliable's IQM, ``scipy.stats.trim_mean(x, 0.25)``)."""
+    x = np.sort(np.asarray(x, dtype=np.float64).ravel())
+    n = len(x)
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(x[lo:hi].mean())
+
+
+def balanced_iqm(runs: list[np.ndarray], healthy: list[np.ndarray]) -> float:
+    """IQM of the composite's two populations pooled over runs, each weighted 1/2."""
+    h = np.concatenate([r[m] for r, m in zip(runs, healthy, strict=True)])
+    f = np.concatenate([r[~m] for r, m in zip(runs, healthy, strict=True)])
+    return 0.5 * iqm(h) + 0.5 * iqm(f)
+
+
+def mean_composite(runs: list[np.ndarray], healthy: list[np.ndarray]) -> float:
+    return float(np.mean([composite(r, m) for r, m in zip(runs, healthy, strict=True)]))
+
+
+def stratified_bootstrap(
+    runs: list[np.ndarray],
+    strata: np.ndarray,
+    stat: Callable[[list[np.ndarray], list[np.ndarray]], float],
+    resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """``stat(runs, strata)`` with a 95 % percentile CI from resampling episodes with
+    replacement within each run and each stratum (``strata``: a bool mask, e.g. healthy)."""
+    rng = np.random.default_rng(seed)
+    point = stat(runs, [strata] * len(runs))
+    groups = [np.flatnonzero(strata), np.flatnonzero(~strata)]
+    groups = [g for g in groups if len(g)]
+    boots = []
+    for _ in range(resamples):
+        rs, ms = [], []
+        for r in runs:
+            pick = np.concatenate([rng.choice(g, len(g)) for g in groups])
+            rs.append(r[pick])
+            ms.append(strata[pick])
+        boots.append(stat(rs, ms))
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return point, float(lo), float(hi)
+
+
+def rliable_iqm(runs: list[np.ndarray], reps: int = 2000) -> tuple[float, float, float] | None:
+    """rliable's IQM over a (runs x episodes) score matrix with its stratified bootstrap
+    (runs resampled within each episode); None without the rliable package."""
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        return None
+    m = np.stack(runs)
+    point, ci = rly.get_interval_estimates({"x": m}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps)
+    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
+
+
+# --- evaluation --------------------------------------------------------------------
+
+
+def _metrics(policy: Any, suite: Any, role: str, history: int, **kw: Any) -> list[Any]:
+    from scara_fault.benchmark import evaluate
+
+    return evaluate(policy, suite, role=role, history=history, **kw)
+
+
+def _healthy_mask(suite: Any) -> np.ndarray:
+    return np.array([not e.faults for e in suite.episodes])
+
+
+def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> dict[str, Any]:
+    scores = [np.array([m.score for m in r]) for r in runs]
+    row: dict[str, Any] = {
+        "composite": stratified_bootstrap(scores, healthy, mean_composite),
+        "iqm": stratified_bootstrap(scores, healthy, balanced_iqm),
+        "rliable_iqm_faulty": rliable_iqm([s[~healthy] for s in scores]),
+        "per_seed": [composite(s, healthy) for s in scores],
+        "faulty_scores": [s[~healthy].tolist() for s in scores],
+        "runs": len(runs),
+    }
+    if role == "isolator":
+        acc = [np.mean([m.isolation == "correct" for m in r if m.outcome == "detected"] or [np.nan]) for r in runs]
+        row["isolation_accuracy"] = [float(a) for a in acc]
+    return row
+
+
+def _mean_of_runs(rs: list[np.ndarray], _strata: list[np.ndarray]) -> float:
+    return float(np.mean([r.mean() for r in rs]))
+
+
+def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]:
+    """Per metric of ``CONTROL_METRICS``: the mean over seeds of each seed's episode
+    mean, with a bootstrap CI over episodes (within each seed)."""
+    row: dict[str, Any] = {"runs": len(runs), "diverged": [int(sum(m.diverged for m in r)) for r in runs]}
+    for key in CONTROL_METRICS:
+        if key == "return":
+            field, mask = "episode_return", np.ones_like(healthy)
+        elif key.startswith("healthy_"):
+            field, mask = key.removeprefix("healthy_"), healthy
+        else:
+            field, mask = key, ~healthy
+        sub = [np.array([getattr(m, field) for m in r])[mask] for r in runs]
+        row[key] = stratified_bootstrap(sub, np.ones(int(mask.sum()), dtype=bool), _mean_of_runs)
+        row[f"{key}_per_seed"] = [float(s.mean()) for s in sub]
+    return row
+
+
+def _as_policy_dir(zip_path: Path, pkl_path: Path, tmp: Path) -> Path:
+    """A checkpoint as the ``model.zip`` + ``vecnormalize.pkl`` pair load_policy reads."""
+    d = tmp / zip_path.stem
+    d.mkdir(parents=True, exist_ok=True)
+    shutil.copy(zip_path, d / "model.zip")
+    shutil.copy(pkl_path, d / "vecnormalize.pkl")
+    return d / "model.zip"
+
+
+def _curve_value(metrics: list[Any], healthy: np.ndarray, role: str) -> float:
+    """The curve's y: the composite score (supervising roles) or the mean tracking return."""
+    if role in SUPERVISING:
+        return composite(np.array([m.score for m in metrics]), healthy)
+    return float(np.mean([m.episode_return for m in metrics]))
+
+
+def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[dict[int, list[float]], list[Path]]:
+    """Every checkpoint of every seed on half (the even episodes) of the validation split
+    of the suite the recipe trained in: the learning curve, and per seed the checkpoint
+    that scored best there (the final model if it has no checkpoints)."""
+    from scara_fault.suites import get_suite
+
+    role, algo = m.get("role", "supervisor"), m.get("algo", "ppo")
+    full = get_suite(m["suite"], split="validation")
+    half = dataclasses.replace(full, episodes=full.episodes[::2])
+    healthy = _healthy_mask(half)
+    curve: dict[int, list[float]] = {}
+    best: list[Path] = []
+    for p in paths:
+        zips = sorted((p / "checkpoints").glob(f"{algo}_*_steps.zip"), key=lambda z: int(z.stem.split("_")[-2]))
+        scored: list[tuple[float, Path]] = []
+        for z in zips[1::2] if len(zips) > 10 else zips:  # at most ~15 points per run
+            steps = int(z.stem.split("_")[-2])
+            pol = _as_policy_dir(z, z.with_name(f"{algo}_vecnormalize_{steps}_steps.pkl"), tmp / p.name)
+            value = _curve_value(_metrics(str(pol), half, role, m["history"], vecnormalize="load"), healthy, role)
+            curve.setdefault(steps, []).append(value)
+            scored.append((value, pol))
+        best.append(max(scored, key=lambda t: t[0])[1] if scored else p / "model.zip")
+    return curve, best
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from scara_fault.suites import get_suite
+
+    runs = sorted(p for p in ROOT.glob("*-s*") if (p / "model.zip").exists() and (p / "train.json").exists())
+    if not runs:
+        raise SystemExit("no trained runs under runs/rl: run `train` first")
+    recipes: dict[str, list[Path]] = {}
+    for r in runs:
+        recipes.setdefault(r.name.rsplit("-s", 1)[0], []).append(r)
+    meta = {name: json.loads((paths[0] / "train.json").read_text()) for name, paths in recipes.items()}
+    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
+    if args.only:  # re-evaluate these recipes, keep the rest of results.json
+        results = {**results, **json.loads((ROOT / "results.json").read_text())}
+        recipes = {k: v for k, v in recipes.items() if k in args.only}
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        # Learning curves and model selection on the validation split, never the test one.
+        models: dict[str, list[Path]] = {}
+        for name, paths in recipes.items():
+            m = meta[name]
+            role = m.get("role", "supervisor")
+            curve, best = validation_curve(paths, m, tmp)
+            full = get_suite(m["suite"], split="validation")
+            half = dataclasses.replace(full, episodes=full.episodes[::2])
+            base = _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role)
+            results["curves"][name] = {
+                "suite": m["suite"],
+                "role": role,
+                "analytic": base,
+                "points": {str(k): v for k, v in sorted(curve.items())},
+            }
+            models[name] = [p / "model.zip" for p in paths]
+            models[f"{name} (val-best)"] = best
+            meta[f"{name} (val-best)"] = m
+        # The baselines of every role evaluated (kept from results.json with --only).
+        roles = {meta[name].get("role", "supervisor") for name in recipes} | {"supervisor"}
+        for sid in SUITES:
+            suite = get_suite(sid)
+            healthy = _healthy_mask(suite)
+            row: dict[str, Any] = results["suites"].get(sid, {})
+            crow: dict[str, Any] = results["controller"].get(sid, {})
+            for role in sorted(roles):
+                for base in BASELINES:
+                    if role == "controller":
+                        if base not in crow or not args.only:
+                            crow[base] = controller_row([_metrics(base, suite, role, 1)], healthy)
+                        continue
+                    key = base if role == "supervisor" else f"{base} ({role})"
+                    if key not in row or not args.only:
+                        row[key] = {**supervising_row([_metrics(base, suite, role, 1)], healthy, role), "role": role}
+            for name, files in models.items():
+                m = meta[name]
+                role = m.get("role", "supervisor")
+                ms = [_metrics(str(f), suite, role, m["history"], vecnormalize="load") for f in files]
+                info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
+                if role in SUPERVISING:
+                    row[name] = {**supervising_row(ms, healthy, role), **info}
+                else:
+                    crow[name] = {**controller_row(ms, healthy), **info}
+            results["suites"][sid] = row
+            results["controller"][sid] = crow
+    (ROOT / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (ROOT / "results.md").write_text(markdown(results) + "\n")
+    plot_curves(results, ROOT / "curve.png")
+    plot_profiles(results, ROOT / "profiles.png")
+    print(markdown(results))
+
+
+# --- reports -----------------------------------------------------------------------
+
+
+def _ci(c: Any, fmt: str = "{:.1f}") -> str:
+    if c is None:
+        return "-"
+    return f"{fmt.format(c[0])} [{fmt.format(c[1])}, {fmt.format(c[2])}]"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    rows = [
+        "| suite | role | policy | runs | composite score [95 % CI] | IQM score [95 % CI] "
+        "| faulty IQM, rliable [95 % CI] | isolation accuracy | per seed |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for sid, row in results["suites"].items():
+        for name, r in row.items():
+            seeds = ", ".join(f"{x:.1f}" for x in r.get("per_seed", [])) if r["runs"] > 1 else "-"
+            acc = ", ".join(f"{x:.2f}" for x in r["isolation_accuracy"]) if "isolation_accuracy" in r else "-"
+            rows.append(
+                f"| {sid} | {r.get('role', 'supervisor')} | {name} | {r['runs']} | {_ci(r['composite'])} "
+                f"| {_ci(r['iqm'])} | {_ci(r.get('rliable_iqm_faulty'))} | {acc} | {seeds} |"
+            )
+    if any(results.get("controller", {}).values()):
+        rows += [
+            "",
+            "| suite | controller | runs | post-fault RMSE q1 (rad) | q2 (rad) | q3 (m) "
+            "| healthy RMSE q1 (rad) | mean return | diverged |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for sid, row in results["controller"].items():
+            for name, r in row.items():
+                rows.append(
+                    f"| {sid} | {name} | {r['runs']} | {_ci(r['rmse_q1'], '{:.4f}')} | {_ci(r['rmse_q2'], '{:.4f}')} "
+                    f"| {_ci(r['rmse_q3'], '{:.4f}')} | {_ci(r['healthy_rmse_q1'], '{:.5f}')} "
+                    f"| {_ci(r['return'])} | {', '.join(map(str, r['diverged']))} |"
+                )
+    return "\n".join(rows)
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return None
+    return plt
+
+
+def plot_curves(results: dict[str, Any], path: Path) -> None:
+    plt = _pyplot()
+    if plt is None or not results["curves"]:
+        return
+    panels = sorted({(c.get("role", "supervisor") in SUPERVISING, c["suite"]) for c in results["curves"].values()})
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 3.6), squeeze=False)
+    for ax, (supervising, sid) in zip(axes[0], panels, strict=True):
+        curves = {
+            name: c
+            for name, c in results["curves"].items()
+            if c["suite"] == sid and (c.get("role", "supervisor") in SUPERVISING) == supervising
+        }
+        for name, c in curves.items():
+            steps = np.array([int(k) for k in c["points"]])
+            vals = [np.array(v) for v in c["points"].values()]
+            ax.plot(steps, [v.mean() for v in vals], label=f"{name} (mean of {len(vals[-1])} seeds)")
+            ax.fill_between(steps, [v.min() for v in vals], [v.max() for v in vals], alpha=0.25)
+        for role in sorted({c.get("role", "supervisor") for c in curves.values()}):
+            base = next(c["analytic"] for c in curves.values() if c.get("role", "supervisor") == role)
+            ax.axhline(base, ls="--", color="k" if role != "isolator" else "grey", label=f"analytic FTC ({role})")
+        ax.set_title(f"half of {sid}, validation split (band: min-max over seeds)", fontsize=9)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("composite score" if supervising else "mean tracking return")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
+    """rliable performance profiles: the fraction of faulty episodes (pooled over runs)
+    scoring above tau, with its stratified-bootstrap band, per suite; the baselines and
+    the ``top`` recipes by composite score."""
+    plt = _pyplot()
+    try:
+        from rliable import library as rly
+        from rliable import plot_utils
+    except ImportError:
+        print("rliable missing: no profiles.png")
+        return
+    if plt is None:
+        return
+    taus = np.linspace(0.0, 100.0, 101)
+    fig, axes = plt.subplots(1, len(results["suites"]), figsize=(6 * len(results["suites"]), 3.8), squeeze=False)
+    for ax, (sid, row) in zip(axes[0], results["suites"].items(), strict=True):
+        recipes = sorted(
+            (n for n, r in row.items() if r["runs"] > 1 and r.get("role", "supervisor") == "supervisor"),
+            key=lambda n: row[n]["composite"][0],
+            reverse=True,
+        )[:top]
+        names = [n for n in row if (n in BASELINES or n in recipes) and "faulty_scores" in row[n]]
+        scores = {n: np.array(row[n]["faulty_scores"]) for n in names}
+        profiles, cis = rly.create_performance_profile(scores, taus, reps=500)
+        plot_utils.plot_performance_profiles(
+            profiles, taus, performance_profile_cis=cis, xlabel=r"episode score $\tau$", ax=ax, legend=True
+        )
+        ax.set_title(f"{sid}: faulty episodes scoring above tau", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--seed", type=int, action="append", required=True)
+    t.add_argument("--role", default="supervisor", choices=("supervisor", "isolator", "controller"))
+    t.add_argument("--algo", default="ppo", help="ppo, recurrent-ppo, dqn (supervisor), sac, td3 (controller)")
+    t.add_argument("--timesteps", type=int, default=1_000_000)
+    t.add_argument("--history", type=int, default=8)
+    t.add_argument("--suite", default="standard-v2", help="the env configuration to train in")
+    t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"))
+    t.add_argument("--prior", default=None, choices=("analytic",), help="supervisor: a residual on the analytic FTC")
+    t.set_defaults(func=cmd_train)
+    e = sub.add_parser("evaluate")
+    e.add_argument("--only", action="append", help="re-evaluate only this recipe (repeatable)")
+    e.set_defaults(func=cmd_evaluate)
+    args = p.parse_args()
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()
