@@ -223,3 +223,28 @@ def test_rl_agents_statistics():
     assert rl.stratified_bootstrap([flat], healthy, rl.mean_composite, resamples=50) == (70.0, 70.0, 70.0)
     assert rl.recipe_name("ppo", "supervisor", "hard-v2", 8, 2_000_000, "linear") == "ppo-score-hard-v2-h8-2000k-lin"
     assert rl.recipe_name("sac", "controller", "standard-v2", 1, 500_000) == "sac-controller-standard-v2-h1-500k"
+
+
+def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
+    """``train(prior="analytic")``: the env engages when the analytic FTC or the agent
+    does; the files record it, so the benchmark loads an AnalyticOr that engages no
+    later than the analytic FTC on any episode, from the .npz and the .zip alike."""
+    from scara_fault import AnalyticOr
+    from scara_fault.registry import load_policy
+
+    out = train(
+        "ppo", timesteps=1024, num_envs=4, seed=3, out=tmp_path / "p", tensorboard=False, reward="score", history=2,
+        prior="analytic",
+    )  # fmt: skip
+    assert json.loads((out / "train.json").read_text())["prior"] == "analytic"
+    assert isinstance(load_policy(str(out / "policy.npz"))[1], AnalyticOr)
+    ours = evaluate(str(out / "policy.npz"), "paper")
+    base = evaluate("analytic-adaptive", "paper")
+    for a, b in zip(ours, base, strict=True):
+        assert np.isnan(b.engage_time) or a.engage_time <= b.engage_time
+    zipped = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")
+    np.testing.assert_array_equal([e.engage_time for e in zipped], [e.engage_time for e in ours])
+    with pytest.raises(ValueError, match="prior = 'analytic': expected None or one of"):
+        train("ppo", role="isolator", prior="analytic", timesteps=10, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match="is a 'supervisor' policy, not a 'isolator' one"):
+        load_policy(str(out / "policy.npz"), "isolator")
