@@ -120,7 +120,10 @@ def evaluate(
     if history is None:
         history = policy_history(policy)
     s = get_suite(suite) if isinstance(suite, str) else suite
-    n = min(int(num_envs), len(s.episodes))
+    # As few batches as num_envs allows, of equal size: no sub-env steps a padding
+    # episode (432 episodes at num_envs = 128 are 4 batches of 108, not 3 x 128 + 48 + 80 idle).
+    batches = -(-len(s.episodes) // int(num_envs))
+    n = -(-len(s.episodes) // batches)
     env = ScaraFaultVectorEnv(
         num_envs=n,
         role=role,
