@@ -29,7 +29,7 @@ ROLES = ("supervisor", "isolator", "controller")
 # README shell lines that need something a plain install does not have, or take long.
 SKIP = {
     "train ": "2M timesteps (training is checked in the clients stage with a few thousand)",
-    "rl_supervisor.py": "hours of training (the recipe is smoke-tested by the test suite)",
+    "rl_agents.py": "hours of training (every recipe is smoke-tested by the test suite)",
     "SPEC": "a placeholder",
     "runs/ppo": "needs a trained model",
     "my_pkg": "a placeholder module",
@@ -54,13 +54,13 @@ def core(readme: Path) -> None:
     import scara_fault
 
     assert "site-packages" in scara_fault.__file__, f"not the installed wheel: {scara_fault.__file__}"
+    # README snippets and commands refer to the checkout's shipped models: give them a
+    # copy (the installed wheel runs them, not the checkout's sources).
+    if (readme.parent / "models").is_dir():
+        shutil.copytree(readme.parent / "models", "models", dirs_exist_ok=True)
     for i, block in enumerate(readme_blocks(readme, "python")):
         step(f"README python snippet {i + 1}")
         exec(compile(block, f"README.md python block {i + 1}", "exec"), {"__name__": "__readme__"})
-    # README commands refer to the checkout's shipped models: give them a copy (the
-    # installed wheel runs them, not the checkout's sources).
-    if (readme.parent / "models").is_dir():
-        shutil.copytree(readme.parent / "models", "models", dirs_exist_ok=True)
     for block in readme_blocks(readme, "sh"):
         for line in block.splitlines():
             cmd = line.split("#")[0].strip()
