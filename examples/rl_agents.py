@@ -17,7 +17,9 @@ all in a suite's env configuration (``standard-v2`` by default), never on its ep
 suite (the learning curve; seeds disjoint from training and test), then on the test
 suites ``standard-v2`` and ``hard-v2`` every run's final model and, as
 ``<recipe> (val-best)``, the checkpoint of each seed that scored best on validation,
-next to the analytic counterpart of its role and NoFTC; it writes
+next to the analytic counterpart of its role and NoFTC. Each recipe's result is kept in
+``runs/rl/eval/<recipe>.json`` (``evaluate --only NAME`` recomputes one, and several
+can run side by side); ``evaluate`` computes what is missing and writes
 ``runs/rl/results.json``, ``results.md``, ``curve.png`` and ``profiles.png``:
 
 - supervising roles: the composite score (mean over seeds of each seed's score) and the
@@ -247,67 +249,96 @@ def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[d
     return curve, best
 
 
-def cmd_evaluate(args: argparse.Namespace) -> None:
-    from scara_fault.suites import get_suite
-
+def _recipes() -> tuple[dict[str, list[Path]], dict[str, dict[str, Any]]]:
     runs = sorted(p for p in ROOT.glob("*-s*") if (p / "model.zip").exists() and (p / "train.json").exists())
-    if not runs:
-        raise SystemExit("no trained runs under runs/rl: run `train` first")
     recipes: dict[str, list[Path]] = {}
     for r in runs:
         recipes.setdefault(r.name.rsplit("-s", 1)[0], []).append(r)
     meta = {name: json.loads((paths[0] / "train.json").read_text()) for name, paths in recipes.items()}
-    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
-    if args.only:  # re-evaluate these recipes, keep the rest of results.json
-        results = {**results, **json.loads((ROOT / "results.json").read_text())}
-        recipes = {k: v for k, v in recipes.items() if k in args.only}
+    return recipes, meta
+
+
+def evaluate_recipe(name: str, paths: list[Path], m: dict[str, Any]) -> dict[str, Any]:
+    """One recipe: its validation curve and, on each test suite, the rows of its final
+    models and of its validation-selected checkpoints."""
+    from scara_fault.suites import get_suite
+
+    role = m.get("role", "supervisor")
+    out: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
     with tempfile.TemporaryDirectory() as tmpdir:
-        tmp = Path(tmpdir)
         # Learning curves and model selection on the validation split, never the test one.
-        models: dict[str, list[Path]] = {}
-        for name, paths in recipes.items():
-            m = meta[name]
-            role = m.get("role", "supervisor")
-            curve, best = validation_curve(paths, m, tmp)
-            full = get_suite(m["suite"], split="validation")
-            half = dataclasses.replace(full, episodes=full.episodes[::2])
-            base = _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role)
-            results["curves"][name] = {
-                "suite": m["suite"],
-                "role": role,
-                "analytic": base,
-                "points": {str(k): v for k, v in sorted(curve.items())},
-            }
-            models[name] = [p / "model.zip" for p in paths]
-            models[f"{name} (val-best)"] = best
-            meta[f"{name} (val-best)"] = m
-        # The baselines of every role evaluated (kept from results.json with --only).
-        roles = {meta[name].get("role", "supervisor") for name in recipes} | {"supervisor"}
+        curve, best = validation_curve(paths, m, Path(tmpdir))
+        full = get_suite(m["suite"], split="validation")
+        half = dataclasses.replace(full, episodes=full.episodes[::2])
+        out["curves"][name] = {
+            "suite": m["suite"],
+            "role": role,
+            "analytic": _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role),
+            "points": {str(k): v for k, v in sorted(curve.items())},
+        }
+        info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
         for sid in SUITES:
             suite = get_suite(sid)
             healthy = _healthy_mask(suite)
-            row: dict[str, Any] = results["suites"].get(sid, {})
-            crow: dict[str, Any] = results["controller"].get(sid, {})
-            for role in sorted(roles):
-                for base in BASELINES:
-                    if role == "controller":
-                        if base not in crow or not args.only:
-                            crow[base] = controller_row([_metrics(base, suite, role, 1)], healthy)
-                        continue
-                    key = base if role == "supervisor" else f"{base} ({role})"
-                    if key not in row or not args.only:
-                        row[key] = {**supervising_row([_metrics(base, suite, role, 1)], healthy, role), "role": role}
-            for name, files in models.items():
-                m = meta[name]
-                role = m.get("role", "supervisor")
+            for label, files in ((name, [p / "model.zip" for p in paths]), (f"{name} (val-best)", best)):
                 ms = [_metrics(str(f), suite, role, m["history"], vecnormalize="load") for f in files]
-                info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
                 if role in SUPERVISING:
-                    row[name] = {**supervising_row(ms, healthy, role), **info}
+                    out["suites"].setdefault(sid, {})[label] = {**supervising_row(ms, healthy, role), **info}
                 else:
-                    crow[name] = {**controller_row(ms, healthy), **info}
-            results["suites"][sid] = row
-            results["controller"][sid] = crow
+                    out["controller"].setdefault(sid, {})[label] = {**controller_row(ms, healthy), **info}
+    return out
+
+
+def evaluate_baselines(roles: set[str]) -> dict[str, Any]:
+    """The analytic counterpart and NoFTC of every role, on every test suite."""
+    from scara_fault.suites import get_suite
+
+    out: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
+    for sid in SUITES:
+        suite = get_suite(sid)
+        healthy = _healthy_mask(suite)
+        for role in sorted(roles):
+            for base in BASELINES:
+                ms = [_metrics(base, suite, role, 1)]
+                if role == "controller":
+                    out["controller"].setdefault(sid, {})[base] = controller_row(ms, healthy)
+                else:
+                    key = base if role == "supervisor" else f"{base} ({role})"
+                    out["suites"].setdefault(sid, {})[key] = {**supervising_row(ms, healthy, role), "role": role}
+    return out
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    """Evaluate the recipes without a cached result (``runs/rl/eval/<recipe>.json``;
+    ``--only`` re-evaluates the named ones, and only them: several can run side by
+    side), then, unless ``--only`` was given, the baselines and the report."""
+    recipes, meta = _recipes()
+    if not recipes:
+        raise SystemExit("no trained runs under runs/rl: run `train` first")
+    cache = ROOT / "eval"
+    cache.mkdir(exist_ok=True)
+    unknown = sorted(set(args.only or ()) - set(recipes))
+    if unknown:
+        raise SystemExit(f"no runs of {unknown} under {ROOT}")
+    todo = args.only or [n for n in recipes if not (cache / f"{n}.json").exists()]
+    for name in todo:
+        result = evaluate_recipe(name, recipes[name], meta[name])
+        (cache / f"{name}.json").write_text(json.dumps(result) + "\n")
+        print(f"evaluated {name}", flush=True)
+    if args.only:
+        return
+    roles = {m.get("role", "supervisor") for m in meta.values()} | {"supervisor"}
+    base_file = cache / "baselines.json"
+    base = json.loads(base_file.read_text()) if base_file.exists() else {}
+    if base.get("roles") != sorted(roles):
+        base = {"roles": sorted(roles), **evaluate_baselines(roles)}
+        base_file.write_text(json.dumps(base) + "\n")
+    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
+    for part in [base] + [json.loads((cache / f"{n}.json").read_text()) for n in recipes]:
+        for key in ("suites", "controller"):
+            for sid, rows in part[key].items():
+                results[key].setdefault(sid, {}).update(rows)
+        results["curves"].update(part["curves"])
     (ROOT / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (ROOT / "results.md").write_text(markdown(results) + "\n")
     plot_curves(results, ROOT / "curve.png")
@@ -441,7 +472,7 @@ def main() -> None:
     t.add_argument("--prior", default=None, choices=("analytic",), help="supervisor: a residual on the analytic FTC")
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")
-    e.add_argument("--only", action="append", help="re-evaluate only this recipe (repeatable)")
+    e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
     e.set_defaults(func=cmd_evaluate)
     args = p.parse_args()
     args.func(args)
