@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import os
 import shutil
@@ -457,6 +458,37 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
     fig.savefig(path, dpi=120)
 
 
+def cmd_ship(args: argparse.Namespace) -> None:
+    """Export the checkpoint of ``recipe`` that scored best on the validation split (over
+    every seed) as a torch-free ``policy.npz`` in ``out``, with its ``train.json`` and
+    what was selected. Reads the validation curve from ``runs/rl/eval/<recipe>.json``."""
+    import pickle
+
+    from scara_fault.mlp import export_sb3
+    from scara_fault.registry import _sb3_algos
+
+    recipes, meta = _recipes()
+    paths, m = recipes[args.recipe], meta[args.recipe]
+    curve = json.loads((ROOT / "eval" / f"{args.recipe}.json").read_text())["curves"][args.recipe]["points"]
+    value, steps, i = max((v, int(k), i) for k, vs in curve.items() for i, v in enumerate(vs))
+    run, algo = paths[i], m.get("algo", "ppo")
+    zip_path = run / "checkpoints" / f"{algo}_{steps}_steps.zip"
+    package, names = _sb3_algos(zip_path)
+    cls = getattr(importlib.import_module(package), names[0])
+    model = cls.load(zip_path, device="cpu")
+    with (run / "checkpoints" / f"{algo}_vecnormalize_{steps}_steps.pkl").open("rb") as fh:
+        norm = pickle.load(fh)  # noqa: S301 - our own training run's statistics
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    extra: dict[str, Any] = {"history": np.int64(m["history"])}
+    if m.get("prior"):
+        extra["prior"] = np.str_(m["prior"])
+    export_sb3(model, out / "policy.npz", m.get("role", "supervisor"), norm=norm, extra=extra)
+    selected = {"run": run.name, "steps": steps, "validation": value, "on": f"half of {m['suite']}-validation"}
+    (out / "train.json").write_text(json.dumps({**m, "selected": selected}, indent=2) + "\n")
+    print(f"wrote {out}/policy.npz: {run.name} at {steps} steps ({value:.2f} on validation)")
+
+
 def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -474,6 +506,10 @@ def main() -> None:
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
     e.set_defaults(func=cmd_evaluate)
+    sh = sub.add_parser("ship", help="export a recipe's validation-best checkpoint to models/")
+    sh.add_argument("recipe")
+    sh.add_argument("out")
+    sh.set_defaults(func=cmd_ship)
     args = p.parse_args()
     args.func(args)
 
