@@ -180,6 +180,8 @@ def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> di
         "rliable_iqm_faulty": rliable_iqm([s[~healthy] for s in scores]),
         "per_seed": [composite(s, healthy) for s in scores],
         "faulty_scores": [s[~healthy].tolist() for s in scores],
+        "scores": [s.tolist() for s in scores],
+        "healthy": healthy.tolist(),
         "runs": len(runs),
     }
     if role == "isolator":
@@ -309,6 +311,22 @@ def evaluate_baselines(roles: set[str]) -> dict[str, Any]:
     return out
 
 
+def add_paired_differences(results: dict[str, Any]) -> None:
+    """Each supervising row's composite score minus the analytic FTC's (of its role) on
+    the same episodes, with a stratified bootstrap CI that resamples the same episodes
+    for both (paired): the comparison that says whether a policy beats the baseline,
+    tighter than two overlapping marginal CIs."""
+    for row in results["suites"].values():
+        for name, r in row.items():
+            role = r.get("role", "supervisor")
+            ref = row.get("analytic-adaptive" if role == "supervisor" else f"analytic-adaptive ({role})")
+            if name.startswith("analytic-adaptive") or ref is None or "scores" not in r or "scores" not in ref:
+                continue
+            base = np.array(ref["scores"][0])
+            diffs = [np.array(x) - base for x in r["scores"]]
+            r["minus_analytic"] = stratified_bootstrap(diffs, np.array(r["healthy"]), mean_composite)
+
+
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate the recipes without a cached result (``runs/rl/eval/<recipe>.json``;
     ``--only`` re-evaluates the named ones, and only them: several can run side by
@@ -340,6 +358,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             for sid, rows in part[key].items():
                 results[key].setdefault(sid, {}).update(rows)
         results["curves"].update(part["curves"])
+    add_paired_differences(results)
     (ROOT / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (ROOT / "results.md").write_text(markdown(results) + "\n")
     plot_curves(results, ROOT / "curve.png")
@@ -359,8 +378,8 @@ def _ci(c: Any, fmt: str = "{:.1f}") -> str:
 def markdown(results: dict[str, Any]) -> str:
     rows = [
         "| suite | role | policy | runs | composite score [95 % CI] | IQM score [95 % CI] "
-        "| faulty IQM, rliable [95 % CI] | isolation accuracy | per seed |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| minus analytic, paired [95 % CI] | faulty IQM, rliable [95 % CI] | isolation accuracy | per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sid, row in results["suites"].items():
         for name, r in row.items():
@@ -368,7 +387,8 @@ def markdown(results: dict[str, Any]) -> str:
             acc = ", ".join(f"{x:.2f}" for x in r["isolation_accuracy"]) if "isolation_accuracy" in r else "-"
             rows.append(
                 f"| {sid} | {r.get('role', 'supervisor')} | {name} | {r['runs']} | {_ci(r['composite'])} "
-                f"| {_ci(r['iqm'])} | {_ci(r.get('rliable_iqm_faulty'))} | {acc} | {seeds} |"
+                f"| {_ci(r['iqm'])} | {_ci(r.get('minus_analytic'))} | {_ci(r.get('rliable_iqm_faulty'))} "
+                f"| {acc} | {seeds} |"
             )
     if any(results.get("controller", {}).values()):
         rows += [

@@ -221,6 +221,14 @@ def test_rl_agents_statistics():
     # Resampling keeps each stratum's size: constant strata give a zero-width interval.
     flat = np.where(healthy, 100.0, 40.0)
     assert rl.stratified_bootstrap([flat], healthy, rl.mean_composite, resamples=50) == (70.0, 70.0, 70.0)
+    # The paired difference against the analytic FTC resamples the same episodes for both.
+    ref = {"role": "supervisor", "scores": [scores.tolist()], "healthy": healthy.tolist()}
+    better = np.minimum(scores + 10.0, 100.0)  # +10 wherever there is room: faulty 100->100, 50->60, 0->10
+    results = {"suites": {"s": {"analytic-adaptive": ref, "x": {**ref, "scores": [better.tolist()] * 2}}}}
+    rl.add_paired_differences(results)
+    point, lo, hi = results["suites"]["s"]["x"]["minus_analytic"]
+    assert point == rl.composite(better, healthy) - rl.composite(scores, healthy) > 0 and 0 < lo <= point <= hi
+    assert "minus_analytic" not in results["suites"]["s"]["analytic-adaptive"]
     assert rl.recipe_name("ppo", "supervisor", "hard-v2", 8, 2_000_000, "linear") == "ppo-score-hard-v2-h8-2000k-lin"
     assert rl.recipe_name("sac", "controller", "standard-v2", 1, 500_000) == "sac-controller-standard-v2-h1-500k"
 
