@@ -212,11 +212,14 @@ def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]
 
 
 def _as_policy_dir(zip_path: Path, pkl_path: Path, tmp: Path) -> Path:
-    """A checkpoint as the ``model.zip`` + ``vecnormalize.pkl`` pair load_policy reads."""
+    """A checkpoint as the ``model.zip`` + ``vecnormalize.pkl`` pair load_policy reads,
+    with the run's ``train.json`` (its ``history`` and ``prior``: a checkpoint of a
+    residual recipe is scored with its analytic prior, as the final model is)."""
     d = tmp / zip_path.stem
     d.mkdir(parents=True, exist_ok=True)
     shutil.copy(zip_path, d / "model.zip")
     shutil.copy(pkl_path, d / "vecnormalize.pkl")
+    shutil.copy(zip_path.parent.parent / "train.json", d / "train.json")
     return d / "model.zip"
 
 
