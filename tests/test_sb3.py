@@ -203,8 +203,7 @@ def test_every_recipe_trains_exports_and_evaluates(tmp_path, algo, role, steps):
         assert all(0.0 <= e.score <= 100.0 for e in eps)
 
 
-def test_rl_agents_statistics():
-    """examples/rl_agents.py's aggregates: composite, IQM, the stratified bootstrap."""
+def _rl_agents():
     import importlib.util
     from pathlib import Path
 
@@ -212,6 +211,12 @@ def test_rl_agents_statistics():
     spec = importlib.util.spec_from_file_location("rl_agents", path)
     rl = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rl)
+    return rl
+
+
+def test_rl_agents_statistics():
+    """examples/rl_agents.py's aggregates: composite, IQM, the stratified bootstrap."""
+    rl = _rl_agents()
     assert rl.iqm(np.arange(8.0)) == 3.5  # the middle four of 0..7
     healthy = np.array([True, True, False, False, False, False])
     scores = np.array([100.0, 0.0, 100.0, 50.0, 50.0, 0.0])
@@ -252,6 +257,15 @@ def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
         assert np.isnan(b.engage_time) or a.engage_time <= b.engage_time
     zipped = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")
     np.testing.assert_array_equal([e.engage_time for e in zipped], [e.engage_time for e in ours])
+    # A checkpoint scored by examples/rl_agents.py (curves, selection) keeps its prior.
+    import shutil
+
+    ckpt = out / "checkpoints"
+    ckpt.mkdir(exist_ok=True)
+    shutil.copy(out / "model.zip", ckpt / "ppo_1024_steps.zip")
+    shutil.copy(out / "vecnormalize.pkl", ckpt / "ppo_vecnormalize_1024_steps.pkl")
+    pol = _rl_agents()._as_policy_dir(ckpt / "ppo_1024_steps.zip", ckpt / "ppo_vecnormalize_1024_steps.pkl", tmp_path)
+    assert isinstance(load_policy(str(pol), vecnormalize="load")[1], AnalyticOr)
     with pytest.raises(ValueError, match="prior = 'analytic': expected None or one of"):
         train("ppo", role="isolator", prior="analytic", timesteps=10, out=tmp_path / "bad")
     with pytest.raises(ValueError, match="is a 'supervisor' policy, not a 'isolator' one"):
