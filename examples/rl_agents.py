@@ -463,7 +463,7 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
     if plt is None:
         return
     taus = np.linspace(0.0, 100.0, 101)
-    fig, axes = plt.subplots(1, len(results["suites"]), figsize=(6 * len(results["suites"]), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(results["suites"]), figsize=(6 * len(results["suites"]), 4.2), squeeze=False)
     for ax, (sid, row) in zip(axes[0], results["suites"].items(), strict=True):
         recipes = sorted(
             (n for n, r in row.items() if r["runs"] > 1 and r.get("role", "supervisor") == "supervisor"),
@@ -474,9 +474,18 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
         scores = {n: np.array(row[n]["faulty_scores"]) for n in names}
         profiles, cis = rly.create_performance_profile(scores, taus, reps=500)
         plot_utils.plot_performance_profiles(
-            profiles, taus, performance_profile_cis=cis, xlabel=r"episode score $\tau$", ax=ax, legend=True
+            profiles,
+            taus,
+            performance_profile_cis=cis,
+            xlabel=r"episode score $\tau$",
+            ylabel="fraction of faulty episodes > tau",
+            labelsize="medium",
+            ticklabelsize="small",
+            ax=ax,
+            legend=False,
         )
-        ax.set_title(f"{sid}: faulty episodes scoring above tau", fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+        ax.set_title(f"{sid} (band: bootstrap 95 % CI over runs)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
