@@ -75,6 +75,8 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     for seed in args.seed:
         name = recipe_name(args.algo, args.role, args.suite, args.history, args.timesteps, args.lr_schedule, args.prior)
+        if args.initial_action_bias is not None:
+            name += f"-bias{args.initial_action_bias:g}"
         out = ROOT / f"{name}-s{seed}"
         train(
             args.algo,
@@ -90,6 +92,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             history=args.history,
             lr_schedule=args.lr_schedule,
             prior=args.prior,
+            initial_action_bias=args.initial_action_bias,
         )
         print(f"trained {out}", flush=True)
 
@@ -534,6 +537,7 @@ def main() -> None:
     t.add_argument("--suite", default="standard-v2", help="the env configuration to train in")
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"))
     t.add_argument("--prior", default=None, choices=("analytic",), help="supervisor: a residual on the analytic FTC")
+    t.add_argument("--initial-action-bias", type=float, default=None, help="isolator: the joints' initial logit")
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")

@@ -116,6 +116,15 @@ def test_ppo_isolator_recipe_runs(tmp_path):
     eps = evaluate(str(out / "policy.npz"), "paper", role="isolator")
     outcomes = {"correct", "false_alarm", "detected", "premature", "missed"}
     assert eps and all(e.outcome in outcomes for e in eps)
+    # initial_action_bias starts every joint's logit low (name nothing at first).
+    biased = train(
+        "ppo", role="isolator", timesteps=512, num_envs=4, seed=2, out=tmp_path / "b", tensorboard=False,
+        initial_action_bias=-5.0,
+    )  # fmt: skip
+    assert np.all(MLPPolicy.load(biased / "policy.npz").biases[-1] < -4.0)
+    assert json.loads((biased / "train.json").read_text())["initial_action_bias"] == -5.0
+    with pytest.raises(ValueError, match="initial_action_bias sets the isolator's MultiBinary logits"):
+        train("ppo", initial_action_bias=-5.0, timesteps=10, out=tmp_path / "bad")
 
 
 def test_score_reward_recipe_with_history_runs(tmp_path):

@@ -57,6 +57,7 @@ def train(
     history: int = 1,
     lr_schedule: str = "constant",
     prior: str | None = None,
+    initial_action_bias: float | None = None,
     **env_kwargs: Any,
 ) -> Path:
     """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
@@ -69,7 +70,10 @@ def train(
     controller's objective is the tracking reward, so it trains with ``"tracking"`` only.
     ``prior="analytic"`` (supervisor) trains a residual on the analytic FTC: the env
     engages when the analytic FTC or the agent does (:class:`scara_fault.AnalyticOr`),
-    and the files record it, so the benchmark runs the same combination."""
+    and the files record it, so the benchmark runs the same combination.
+    ``initial_action_bias`` (isolator, PPO/RecurrentPPO) starts every joint's logit at
+    that value (negative: at first name no joint, engage rarely) instead of 0 (each
+    joint named with probability 1/2 every step, which engages at once)."""
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule = {lr_schedule!r}: expected one of {list(LR_SCHEDULES)}")
     if reward not in REWARDS:
@@ -93,6 +97,8 @@ def train(
         )
     if prior is not None and (prior not in PRIORS or role != "supervisor"):
         raise ValueError(f"prior = {prior!r}: expected None or one of {list(PRIORS)}, for the supervisor role")
+    if initial_action_bias is not None and (role != "isolator" or algo not in ("ppo", "recurrent-ppo")):
+        raise ValueError("initial_action_bias sets the isolator's MultiBinary logits: role='isolator', algo PPO")
     if reward == "score" and role == "controller":
         raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
     if lr_schedule == "linear" and algo not in ("ppo", "recurrent-ppo"):
@@ -121,6 +127,11 @@ def train(
     venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
     model = _model(algo, venv, seed, tb, verbose, lr_schedule)
+    if initial_action_bias is not None:
+        import torch
+
+        with torch.no_grad():
+            model.policy.action_net.bias.fill_(float(initial_action_bias))
     ckpt = CheckpointCallback(
         save_freq=max(checkpoint_every // num_envs, 1),
         save_path=str(out / "checkpoints"),
@@ -146,6 +157,7 @@ def train(
         "history": history,
         "lr_schedule": lr_schedule,
         "prior": prior,
+        "initial_action_bias": initial_action_bias,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }
