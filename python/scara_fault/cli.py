@@ -48,6 +48,7 @@ def _train(args: argparse.Namespace) -> int:
         history=args.history,
         lr_schedule=args.lr_schedule,
         prior=args.prior,
+        initial_action_bias=args.initial_action_bias,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -173,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="supervisor: engage when the analytic FTC or the agent does (a residual on the analytic FTC)",
     )
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"), help="PPO learning rate")
+    t.add_argument(
+        "--initial-action-bias",
+        type=float,
+        default=None,
+        help="isolator: every joint's initial logit (negative: name no joint at first)",
+    )
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--quiet", action="store_true")
