@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
+import functools
 import json
 import os
 import shutil
@@ -182,7 +182,6 @@ def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> di
         "iqm": stratified_bootstrap(scores, healthy, balanced_iqm),
         "rliable_iqm_faulty": rliable_iqm([s[~healthy] for s in scores]),
         "per_seed": [composite(s, healthy) for s in scores],
-        "faulty_scores": [s[~healthy].tolist() for s in scores],
         "scores": [s.tolist() for s in scores],
         "healthy": healthy.tolist(),
         "runs": len(runs),
@@ -233,15 +232,29 @@ def _curve_value(metrics: list[Any], healthy: np.ndarray, role: str) -> float:
     return float(np.mean([m.episode_return for m in metrics]))
 
 
+@functools.cache
+def validation_half(suite: str) -> Any:
+    """Half (the even episodes) of ``suite``'s validation split: where curves and selection run."""
+    from scara_fault.suites import get_suite
+
+    full = get_suite(suite, split="validation")
+    return dataclasses.replace(full, episodes=full.episodes[::2])
+
+
+@functools.cache
+def validation_baseline(suite: str, role: str) -> float:
+    """The analytic counterpart's curve value on :func:`validation_half` (once per suite and role)."""
+    half = validation_half(suite)
+    return _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role)
+
+
 def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[dict[int, list[float]], list[Path]]:
     """Every checkpoint of every seed on half (the even episodes) of the validation split
     of the suite the recipe trained in: the learning curve, and per seed the checkpoint
     that scored best there (the final model if it has no checkpoints)."""
-    from scara_fault.suites import get_suite
 
     role, algo = m.get("role", "supervisor"), m.get("algo", "ppo")
-    full = get_suite(m["suite"], split="validation")
-    half = dataclasses.replace(full, episodes=full.episodes[::2])
+    half = validation_half(m["suite"])
     healthy = _healthy_mask(half)
     curve: dict[int, list[float]] = {}
     best: list[Path] = []
@@ -277,12 +290,10 @@ def evaluate_recipe(name: str, paths: list[Path], m: dict[str, Any]) -> dict[str
     with tempfile.TemporaryDirectory() as tmpdir:
         # Learning curves and model selection on the validation split, never the test one.
         curve, best = validation_curve(paths, m, Path(tmpdir))
-        full = get_suite(m["suite"], split="validation")
-        half = dataclasses.replace(full, episodes=full.episodes[::2])
         out["curves"][name] = {
             "suite": m["suite"],
             "role": role,
-            "analytic": _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role),
+            "analytic": validation_baseline(m["suite"], role),
             "points": {str(k): v for k, v in sorted(curve.items())},
         }
         info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
@@ -473,8 +484,8 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
             key=lambda n: row[n]["composite"][0],
             reverse=True,
         )[:top]
-        names = [n for n in row if (n in BASELINES or n in recipes) and "faulty_scores" in row[n]]
-        scores = {n: np.array(row[n]["faulty_scores"]) for n in names}
+        names = [n for n in row if n in BASELINES or n in recipes]
+        scores = {n: np.array(row[n]["scores"])[:, ~np.array(row[n]["healthy"])] for n in names}
         profiles, cis = rly.create_performance_profile(scores, taus, reps=500)
         plot_utils.plot_performance_profiles(
             profiles,
@@ -497,10 +508,8 @@ def cmd_ship(args: argparse.Namespace) -> None:
     """Export the checkpoint of ``recipe`` that scored best on the validation split (over
     every seed) as a torch-free ``policy.npz`` in ``out``, with its ``train.json`` and
     what was selected. Reads the validation curve from ``runs/rl/eval/<recipe>.json``."""
-    import pickle
-
     from scara_fault.mlp import export_sb3
-    from scara_fault.registry import _sb3_algos
+    from scara_fault.registry import _load_sb3
 
     recipes, meta = _recipes()
     paths, m = recipes[args.recipe], meta[args.recipe]
@@ -508,17 +517,15 @@ def cmd_ship(args: argparse.Namespace) -> None:
     value, steps, i = max((v, int(k), i) for k, vs in curve.items() for i, v in enumerate(vs))
     run, algo = paths[i], m.get("algo", "ppo")
     zip_path = run / "checkpoints" / f"{algo}_{steps}_steps.zip"
-    package, names = _sb3_algos(zip_path)
-    cls = getattr(importlib.import_module(package), names[0])
-    model = cls.load(zip_path, device="cpu")
-    with (run / "checkpoints" / f"{algo}_vecnormalize_{steps}_steps.pkl").open("rb") as fh:
-        norm = pickle.load(fh)  # noqa: S301 - our own training run's statistics
+    with tempfile.TemporaryDirectory() as tmp:
+        pair = _as_policy_dir(zip_path, zip_path.with_name(f"{algo}_vecnormalize_{steps}_steps.pkl"), Path(tmp))
+        loaded = _load_sb3(pair, vecnormalize="load")  # the class from the zip's metadata, the statistics
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {"history": np.int64(m["history"])}
     if m.get("prior"):
         extra["prior"] = np.str_(m["prior"])
-    export_sb3(model, out / "policy.npz", m.get("role", "supervisor"), norm=norm, extra=extra)
+    export_sb3(loaded.model, out / "policy.npz", m.get("role", "supervisor"), norm=loaded.norm, extra=extra)
     selected = {"run": run.name, "steps": steps, "validation": value, "on": f"half of {m['suite']}-validation"}
     (out / "train.json").write_text(json.dumps({**m, "selected": selected}, indent=2) + "\n")
     print(f"wrote {out}/policy.npz: {run.name} at {steps} steps ({value:.2f} on validation)")

@@ -283,8 +283,7 @@ def _load_sb3(path: Path, vecnormalize: str | None = None) -> Any:
     try:
         lib = importlib.import_module(package)
     except ImportError as exc:
-        extra = "'scara-fault[train]'" + (" and sb3-contrib" if package == "sb3_contrib" else "")
-        raise ImportError(f"loading {path} needs {package}: pip install {extra}") from exc
+        raise ImportError(f"loading {path} needs {package}: pip install 'scara-fault[train]'") from exc
     errors = []
     for name in names:
         try:
