@@ -339,7 +339,7 @@ impl Env {
                     Some(t0) if engaging => {
                         let te = engage_time.unwrap_or(t_start);
                         if te >= t0 {
-                            100.0 * (-(te - t0) / rw.score_delay_scale).exp()
+                            100.0 * crate::math::exp(-(te - t0) / rw.score_delay_scale)
                         } else {
                             0.0
                         }

@@ -22,10 +22,10 @@
 
 use nalgebra::Vector3;
 use rand::Rng;
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, non_negative, positive, Error, Result};
+use crate::math;
 
 /// Maximum number of simultaneous faults in one scenario.
 pub const MAX_FAULTS: usize = 4;
@@ -297,7 +297,7 @@ impl Fault {
         }
         match self.profile {
             Profile::Abrupt => 1.0,
-            Profile::Incipient { kappa } => 1.0 - (-kappa * (t - self.onset)).exp(),
+            Profile::Incipient { kappa } => 1.0 - math::exp(-kappa * (t - self.onset)),
             Profile::Intermittent { period, duty } => {
                 let phase = ((t - self.onset) / period).fract();
                 if phase < duty {
@@ -329,13 +329,13 @@ impl Fault {
             FaultKind::Coulomb => a * smooth_sign(qd),
             FaultKind::Stribeck => {
                 let s = qd / 0.1;
-                (a + 0.5 * a * (-s * s).exp()) * smooth_sign(qd)
+                (a + 0.5 * a * math::exp(-s * s)) * smooth_sign(qd)
             }
             FaultKind::Misbalance => {
                 if self.joint == 2 {
                     a
                 } else {
-                    a * q.cos()
+                    a * math::cos(q)
                 }
             }
             _ => 0.0,
@@ -502,7 +502,7 @@ impl FaultSet {
                     qd[j] = (1.0 - b) * qd[j] + b * latch.b;
                 }
                 FaultKind::SensorNoise => {
-                    let n: f64 = StandardNormal.sample(rng);
+                    let n = math::standard_normal(rng);
                     qd[j] += b * a * n;
                 }
                 _ => {}

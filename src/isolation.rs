@@ -34,6 +34,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::faults::{smooth_sign, FaultClass};
+use crate::math::{self, hypot};
 use crate::plant::Terms;
 use crate::threshold::ModelBound;
 
@@ -127,33 +128,42 @@ impl<const N: usize> Rls<N> {
             self.r[i] = forget * self.r[i] + phi[i] * y;
             trace += self.p[i][i];
         }
-        // Solve (R + ridge I) θ = r by Gaussian elimination with partial pivoting.
+        // Solve (R + ridge I) θ = r: R is a sum of outer products (positive
+        // semi-definite), so with the ridge it is positive definite and L D Lᵀ needs
+        // no pivoting (one division per parameter).
         let ridge = 1e-9 * trace + 1e-12;
-        let mut a = self.p;
-        let mut b = self.r;
-        for (i, row) in a.iter_mut().enumerate() {
-            row[i] += ridge;
-        }
-        for c in 0..N {
-            let piv = (c..N).max_by(|&x, &y| a[x][c].abs().total_cmp(&a[y][c].abs())).unwrap_or(c);
-            a.swap(c, piv);
-            b.swap(c, piv);
-            let d = a[c][c];
-            if d.abs() < 1e-300 {
+        let mut l = [[0.0; N]; N];
+        let mut dd = [0.0; N];
+        let mut inv_d = [0.0; N];
+        for j in 0..N {
+            let mut d = self.p[j][j] + ridge;
+            for k in 0..j {
+                d -= l[j][k] * l[j][k] * dd[k];
+            }
+            if d.is_nan() || d <= 1e-300 {
                 return;
             }
-            for r in c + 1..N {
-                let f = a[r][c] / d;
-                for k in c..N {
-                    a[r][k] -= f * a[c][k];
+            dd[j] = d;
+            inv_d[j] = 1.0 / d;
+            for i in j + 1..N {
+                let mut a = self.p[i][j];
+                for k in 0..j {
+                    a -= l[i][k] * l[j][k] * dd[k];
                 }
-                b[r] -= f * b[c];
+                l[i][j] = a * inv_d[j];
             }
         }
-        let mut x = [0.0; N];
-        for c in (0..N).rev() {
-            let s: f64 = (c + 1..N).map(|k| a[c][k] * x[k]).sum();
-            x[c] = (b[c] - s) / a[c][c];
+        let mut x = self.r;
+        for i in 0..N {
+            for k in 0..i {
+                x[i] -= l[i][k] * x[k];
+            }
+        }
+        for i in (0..N).rev() {
+            x[i] *= inv_d[i];
+            for k in i + 1..N {
+                x[i] -= l[k][i] * x[k];
+            }
         }
         if x.iter().all(|v| v.is_finite()) {
             self.theta = x;
@@ -215,12 +225,23 @@ pub struct BankInput<'a> {
     pub torque_filter: f64,
     /// Floor of the torque threshold (N m, N m, N).
     pub torque_floor: f64,
+    /// The noise term's gain per joint, `k γ_j (sqrt(β dt / 2) + sqrt(γ_j dt / 2))`
+    /// ([`noise_gain`]; a per-episode constant the caller computes once).
+    pub noise_gain: &'a Vector3<f64>,
     /// Held torque of the step.
     pub tau: &'a Vector3<f64>,
     /// Measured position and velocity at the end of the step.
     pub q: &'a Vector3<f64>,
     /// See `q`.
     pub qd: &'a Vector3<f64>,
+}
+
+/// The gain of the torque threshold's noise term per joint (see [`BankInput::noise_gain`]):
+/// `k γ_j (sqrt(β dt / 2) + sqrt(γ_j dt / 2))` for noise factor `k`, observer gains `γ`,
+/// second-stage rate `β` and step `dt`.
+pub fn noise_gain(noise_sigmas: f64, gamma: &Vector3<f64>, torque_filter: f64, dt: f64) -> Vector3<f64> {
+    let b = torque_filter * dt;
+    gamma.map(|g| noise_sigmas * g * ((0.5 * b).sqrt() + (0.5 * g * dt).sqrt()))
 }
 
 /// The isolation bank's state.
@@ -349,7 +370,9 @@ impl IsolationBank {
         let b = inp.torque_filter * dt;
         let m = inp.terms;
         let sv = inp.noise_qd;
-        let rows = [(m.m11 * sv[0]).hypot(m.m12 * sv[1]), (m.m12 * sv[0]).hypot(m.m22 * sv[1]), m.m33 * sv[2]];
+        let rows = [hypot(m.m11 * sv[0], m.m12 * sv[1]), hypot(m.m12 * sv[0], m.m22 * sv[1]), m.m33 * sv[2]];
+        // cos q2 at the measured state is in the terms already (the same bits).
+        let cos_q = [math::cos(inp.q[0]), inp.terms.c2, 1.0];
         for j in 0..3 {
             let k = inp.gamma[j] * dt;
             self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
@@ -358,14 +381,14 @@ impl IsolationBank {
             let u = (inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>()).min(BOUND_CAP);
             self.u_bar[j] += k * (u - self.u_bar[j]);
             self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
-            let noise = inp.noise_sigmas * inp.gamma[j] * rows[j] * ((0.5 * b).sqrt() + (0.5 * k).sqrt());
+            let noise = inp.noise_gain[j] * rows[j];
             // The observer starts at the first (noisy) velocity measurement: that
             // initial error decays at rate γ (the `rho` term of the torque residual).
             self.init[j] *= 1.0 - k;
             let init = inp.noise_sigmas * inp.gamma[j] * rows[j] * self.init[j];
             self.bound[j] = self.u_bar2[j] + noise + init + inp.torque_floor;
             let pa = [inp.tau[j], 1.0];
-            let pc = [inp.qd[j], smooth_sign(inp.qd[j]), if j == 2 { 1.0 } else { inp.q[j].cos() }];
+            let pc = [inp.qd[j], smooth_sign(inp.qd[j]), cos_q[j]];
             for i in 0..2 {
                 self.phi_a1[j][i] += k * (pa[i] - self.phi_a1[j][i]);
                 self.phi_a[j][i] += b * (self.phi_a1[j][i] - self.phi_a[j][i]);
@@ -505,5 +528,34 @@ impl Vec3Mask {
         } else {
             None
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Rls;
+
+    /// The fit recovers exact parameters from noise-free data, also from correlated
+    /// regressors (the component fit's `q'` and `sgn q'` while the speed keeps its sign).
+    #[test]
+    fn rls_recovers_parameters() {
+        let truth = [0.7, -1.3, 0.25];
+        let mut fit = Rls::<3>::new();
+        for i in 0..5000 {
+            let t = i as f64 * 1e-3;
+            let v = 0.5 + 0.3 * (2.0 * t).sin();
+            let phi = [v, super::smooth_sign(v), (0.8 * t).cos()];
+            let y: f64 = truth.iter().zip(&phi).map(|(a, b)| a * b).sum();
+            fit.update(&phi, y, 1.0 - 1e-3 / 3.0);
+        }
+        for (a, b) in fit.theta.iter().zip(&truth) {
+            assert!((a - b).abs() < 1e-4, "{:?} vs {truth:?}", fit.theta);
+        }
+        let mut two = Rls::<2>::new();
+        for i in 0..3000 {
+            let phi = [(i as f64 * 0.01).sin() * 10.0, 1.0];
+            two.update(&phi, 2.0 * phi[0] - 0.5, 1.0 - 1e-3 / 3.0);
+        }
+        assert!((two.theta[0] - 2.0).abs() < 1e-6 && (two.theta[1] + 0.5).abs() < 1e-6, "{:?}", two.theta);
     }
 }

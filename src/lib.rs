@@ -53,6 +53,7 @@ mod error;
 pub mod faults;
 pub mod info;
 pub mod isolation;
+pub mod math;
 pub mod obs;
 pub mod observer;
 pub mod plant;

@@ -16,6 +16,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{non_negative, positive, Error, Result};
+use crate::math::exp;
 use crate::plant::Terms;
 
 /// Largest number of RBF centres per joint and network.
@@ -271,14 +272,14 @@ impl Grid {
             if k == 1 { (0.5 * (span[0] + span[1]), 0.0) } else { (span[0], (span[1] - span[0]) / (k - 1) as f64) };
         let sigma = ((span[1] - span[0]) / k as f64 * width).max(1e-9);
         let w = 1.0 / (sigma * sigma);
-        Self { c0, delta, w, s1: (-delta * delta * w).exp(), rho: (-2.0 * delta * delta * w).exp() }
+        Self { c0, delta, w, s1: exp(-delta * delta * w), rho: exp(-2.0 * delta * delta * w) }
     }
 
     #[inline]
     fn eval(&self, x: f64, k: usize, out: &mut [f64; MAX_CENTRES]) {
         let u = x - self.c0;
-        let g0 = (-u * u * self.w).exp();
-        let r = (2.0 * u * self.delta * self.w).exp();
+        let g0 = exp(-u * u * self.w);
+        let r = exp(2.0 * u * self.delta * self.w);
         if g0 > 1e-250 && r < 1e250 {
             let mut g = g0;
             let mut s = self.s1;
@@ -292,7 +293,7 @@ impl Grid {
             // Far outside the span: evaluate each centre directly (no underflow trap).
             for (i, o) in out.iter_mut().take(k).enumerate() {
                 let d = u - i as f64 * self.delta;
-                *o = (-d * d * self.w).exp();
+                *o = exp(-d * d * self.w);
             }
         }
     }

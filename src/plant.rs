@@ -70,6 +70,7 @@ pub struct Terms {
     /// `θb = l1 l2 (m2/2 + m3)`: `dM11/dq2 = -2 θb sin q2`, `dM12/dq2 = -θb sin q2`.
     pub k: f64,
     inv_det: f64,
+    inv_m33: f64,
 }
 
 impl Terms {
@@ -79,7 +80,7 @@ impl Terms {
         Vector3::new(
             (self.m22 * x[0] - self.m12 * x[1]) * self.inv_det,
             (self.m11 * x[1] - self.m12 * x[0]) * self.inv_det,
-            x[2] / self.m33,
+            x[2] * self.inv_m33,
         )
     }
 
@@ -110,7 +111,7 @@ impl Terms {
         Vector3::new(
             (self.m22.abs() * x[0] + self.m12.abs() * x[1]) * d,
             (self.m11.abs() * x[1] + self.m12.abs() * x[0]) * d,
-            x[2] / self.m33,
+            x[2] * self.inv_m33,
         )
     }
 
@@ -153,18 +154,17 @@ impl ArmParams {
     /// `M`, `V` and `G` at `(q, q')`.
     #[inline]
     pub fn terms(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Terms {
-        let (s2, c2) = q[1].sin_cos();
+        self.dynamics().terms(q, qd)
+    }
+
+    /// The state-independent constants of the dynamics, computed once (a simulation
+    /// keeps them for its plant and its model instead of recomputing them per call).
+    pub fn dynamics(&self) -> Dynamics {
         let a = self.l1 * self.l1 * (self.m1 / 3.0 + self.m2 + self.m3);
         let b = self.l1 * self.l2 * (self.m2 + 2.0 * self.m3);
         let c = self.l2 * self.l2 * (self.m2 / 3.0 + self.m3);
         let k = self.l1 * self.l2 * (self.m2 / 2.0 + self.m3);
-        let m11 = a + b * c2 + c;
-        let m12 = c + k * c2;
-        let m22 = c;
-        let h = k * s2;
-        let v = Vector3::new(-h * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], 0.0);
-        let g = Vector3::new(0.0, 0.0, -self.m3 * self.g);
-        Terms { m11, m12, m22, m33: self.m3, v, g, s2, c2, k, inv_det: 1.0 / (m11 * m22 - m12 * m12) }
+        Dynamics { ac: a + c, b, c, k, m3: self.m3, inv_m3: 1.0 / self.m3, g3: -self.m3 * self.g }
     }
 
     /// The mass matrix `M(q)` (symmetric positive definite for all `q`).
@@ -185,8 +185,7 @@ impl ArmParams {
     /// `q'' = M⁻¹ (tau - V - G)` for a net generalised force `tau`.
     #[inline]
     pub fn forward_dynamics(&self, q: &Vector3<f64>, qd: &Vector3<f64>, tau: &Vector3<f64>) -> Vector3<f64> {
-        let t = self.terms(q, qd);
-        t.solve(&(tau - t.bias()))
+        self.dynamics().forward_dynamics(q, qd, tau)
     }
 
     /// Total energy `½ q'ᵀ M q' - m3 g q3` (the potential of gravity along +q3).
@@ -197,10 +196,48 @@ impl ArmParams {
 
     /// Cartesian positions (x, y) of the elbow and of the tip of link 2, top view.
     pub fn forward_kinematics(&self, q: &Vector3<f64>) -> [[f64; 2]; 2] {
-        let (s1, c1) = q[0].sin_cos();
-        let (s12, c12) = (q[0] + q[1]).sin_cos();
+        let (s1, c1) = crate::math::sin_cos(q[0]);
+        let (s12, c12) = crate::math::sin_cos(q[0] + q[1]);
         let elbow = [self.l1 * c1, self.l1 * s1];
         [elbow, [elbow[0] + self.l2 * c12, elbow[1] + self.l2 * s12]]
+    }
+}
+
+/// The state-independent constants of an arm's dynamics ([`ArmParams::dynamics`]):
+/// `M11 = (θa + θc) + 2 θb cos q2`, `M12 = θc + θb cos q2`, `M22 = θc`, `M33 = m3`,
+/// `h = θb sin q2`, `G3 = -m3 g`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Dynamics {
+    ac: f64,
+    b: f64,
+    c: f64,
+    k: f64,
+    m3: f64,
+    inv_m3: f64,
+    g3: f64,
+}
+
+impl Dynamics {
+    /// `M`, `V` and `G` at `(q, q')`.
+    #[inline]
+    pub fn terms(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Terms {
+        let (s2, c2) = crate::math::sin_cos(q[1]);
+        let (b, c, k) = (self.b, self.c, self.k);
+        let m11 = self.ac + b * c2;
+        let m12 = c + k * c2;
+        let m22 = c;
+        let h = k * s2;
+        let v = Vector3::new(-h * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], 0.0);
+        let g = Vector3::new(0.0, 0.0, self.g3);
+        let inv_det = 1.0 / (m11 * m22 - m12 * m12);
+        Terms { m11, m12, m22, m33: self.m3, v, g, s2, c2, k, inv_det, inv_m33: self.inv_m3 }
+    }
+
+    /// `q'' = M⁻¹ (tau - V - G)` for a net generalised force `tau`.
+    #[inline]
+    pub fn forward_dynamics(&self, q: &Vector3<f64>, qd: &Vector3<f64>, tau: &Vector3<f64>) -> Vector3<f64> {
+        let t = self.terms(q, qd);
+        t.solve(&(tau - t.bias()))
     }
 }
 

@@ -86,7 +86,7 @@ impl Reference {
                 let mut v = Vector3::zeros();
                 let mut a = Vector3::zeros();
                 for j in 0..3 {
-                    let (s, c) = (omega[j] * t + phase[j]).sin_cos();
+                    let (s, c) = crate::math::sin_cos(omega[j] * t + phase[j]);
                     q[j] = center[j] + amp[j] * s;
                     v[j] = amp[j] * omega[j] * c;
                     a[j] = -amp[j] * omega[j] * omega[j] * s;

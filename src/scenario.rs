@@ -3,11 +3,11 @@
 
 use nalgebra::Vector3;
 use rand::{Rng, RngExt};
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, non_negative, ordered, Error, Result};
 use crate::faults::{smooth_sign, Fault, FaultKind, FaultSet, Profile, RegionVar, MAX_FAULTS};
+use crate::math;
 use crate::plant::ArmParams;
 use crate::reference::{Reference, WAYPOINTS};
 
@@ -51,7 +51,7 @@ impl Uncertainty {
         let mut f = Vector3::zeros();
         for j in 0..3 {
             if self.disturbance[j] != 0.0 {
-                f[j] = self.disturbance[j] * (self.disturbance_omega[j] * t + self.disturbance_phase[j]).sin();
+                f[j] = self.disturbance[j] * math::sin(self.disturbance_omega[j] * t + self.disturbance_phase[j]);
             }
         }
         f
@@ -67,11 +67,11 @@ impl Uncertainty {
     pub fn add_noise<R: Rng + ?Sized>(&self, q: &mut Vector3<f64>, qd: &mut Vector3<f64>, rng: &mut R) {
         for j in 0..3 {
             if self.noise_q[j] > 0.0 {
-                let n: f64 = StandardNormal.sample(rng);
+                let n = math::standard_normal(rng);
                 q[j] += self.noise_q[j] * n;
             }
             if self.noise_qd[j] > 0.0 {
-                let n: f64 = StandardNormal.sample(rng);
+                let n = math::standard_normal(rng);
                 qd[j] += self.noise_qd[j] * n;
             }
         }

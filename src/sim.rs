@@ -13,7 +13,7 @@ use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
 use crate::observer::{Observer, ObserverConfig};
-use crate::plant::{apply_stops, rk4_step, State, Terms};
+use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
 use crate::scenario::Scenario;
 use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
 
@@ -167,6 +167,14 @@ pub struct Sim {
     reference: (Vector3<f64>, Vector3<f64>, Vector3<f64>),
     #[serde(skip, default = "placeholder_terms")]
     terms: Terms,
+    /// The constants of the true plant's and the model's dynamics (rebuilt, not saved).
+    #[serde(skip)]
+    plant_dyn: Dynamics,
+    #[serde(skip)]
+    model_dyn: Dynamics,
+    /// The isolation bank's noise gain (a function of the configuration; rebuilt).
+    #[serde(skip)]
+    bank_noise: Vector3<f64>,
     f_hat: Vector3<f64>,
     e0: Vector3<f64>,
     thr: Vector3<f64>,
@@ -182,6 +190,10 @@ pub struct Sim {
     alarm_kinematic: Alarm,
     alarm_torque: Alarm,
     termination: Option<Termination>,
+}
+
+fn bank_noise_gain(cfg: &SimConfig) -> Vector3<f64> {
+    crate::isolation::noise_gain(cfg.threshold.noise_sigmas, &cfg.observer.gamma, cfg.threshold.torque_filter, cfg.dt)
 }
 
 fn placeholder_terms() -> Terms {
@@ -207,6 +219,7 @@ impl Sim {
         let threshold =
             AdaptiveThreshold::new(&cfg.threshold, &scenario.model, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
         let kinematic = KinematicObserver::new(&cfg.threshold, &scenario.bounds, cfg.dt, &state.q);
+        let bank_noise = bank_noise_gain(&cfg);
         let mut sim = Self {
             cfg,
             scenario,
@@ -225,6 +238,9 @@ impl Sim {
             engage_all: false,
             reference: scenario.reference.eval(0.0),
             terms: placeholder_terms(),
+            plant_dyn: scenario.plant.dynamics(),
+            model_dyn: scenario.model.dynamics(),
+            bank_noise,
             f_hat: Vector3::zeros(),
             e0: Vector3::zeros(),
             thr: Vector3::zeros(),
@@ -246,7 +262,7 @@ impl Sim {
         sim.observer.reset(sim.qd_m);
         sim.kinematic = KinematicObserver::new(&sim.cfg.threshold, &sim.scenario.bounds, sim.cfg.dt, &sim.q_m);
         sim.bank = IsolationBank::new(&sim.qd_m, sim.cfg.threshold.torque_floor);
-        sim.terms = sim.scenario.model.terms(&sim.q_m, &sim.qd_m);
+        sim.terms = sim.model_dyn.terms(&sim.q_m, &sim.qd_m);
         sim.thr = sim.threshold.value();
         sim.kin_thr = sim.kinematic.threshold();
         sim.tau0 = sim.nominal_torque();
@@ -346,7 +362,8 @@ impl Sim {
         // True plant over [t, t + dt] with the torque held.
         let t0 = self.t;
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
-        let plant = &self.scenario.plant;
+        let plant = &self.plant_dyn;
+        let l3 = self.scenario.plant.l3;
         let unc = &self.scenario.uncertainty;
         let faults = &self.scenario.faults;
         // The disturbance is held over the step like the torque (evaluated at its midpoint).
@@ -360,7 +377,7 @@ impl Sim {
             }
             plant.forward_dynamics(q, qd, &(drive - f))
         });
-        apply_stops(&mut next, plant.l3);
+        apply_stops(&mut next, l3);
         self.steps += 1;
         self.t = self.steps as f64 * dt;
         self.reference = self.scenario.reference.eval(self.t);
@@ -377,7 +394,7 @@ impl Sim {
         let qd_prev = self.qd_m;
         self.measure(rng);
         self.correct_sensors(&qd_prev);
-        let terms1 = self.scenario.model.terms(&self.q_m, &self.qd_m);
+        let terms1 = self.model_dyn.terms(&self.q_m, &self.qd_m);
         if self.observer.adapting {
             let basis = self.observer.basis(&self.q_m, &self.qd_m);
             let f_old = self.observer.f_hat(&basis);
@@ -429,6 +446,7 @@ impl Sim {
             noise_sigmas: self.cfg.threshold.noise_sigmas,
             torque_filter: self.cfg.threshold.torque_filter,
             torque_floor: self.cfg.threshold.torque_floor,
+            noise_gain: &self.bank_noise,
             tau: &tau,
             q: &self.q_m,
             qd: &self.qd_m,
@@ -552,7 +570,10 @@ impl Sim {
         if times.iter().flatten().any(|t| !t.is_finite() || *t < 0.0) {
             return bad("an event time is not finite and >= 0");
         }
-        self.terms = self.scenario.model.terms(&self.q_m, &self.qd_m);
+        self.plant_dyn = self.scenario.plant.dynamics();
+        self.model_dyn = self.scenario.model.dynamics();
+        self.bank_noise = bank_noise_gain(&self.cfg);
+        self.terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         Ok(())
     }
 }

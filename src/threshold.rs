@@ -249,6 +249,32 @@ impl ModelBound {
         (hi.max(-lo) + rem).min(elem)
     }
 
+    /// [`ModelBound::linear_bound`] for `y = (y0, y1, y2, 0)` (every call of the
+    /// kernel: `θd = m3` enters through the prismatic joint only), using the zeros of
+    /// `∂θ/∂p`: `θa` does not depend on `l2`, `θb` and `θc` not on `m1`, `θc` not on `l1`.
+    #[inline]
+    pub(crate) fn linear_bound3(&self, y0: f64, y1: f64, y2: f64) -> f64 {
+        let g = &self.grad;
+        let c = [
+            y0 * g[0][0],
+            y0 * g[0][1] + y1 * g[1][1] + y2 * g[2][1],
+            y0 * g[0][2] + y1 * g[1][2] + y2 * g[2][2],
+            y0 * g[0][3] + y1 * g[1][3],
+            y1 * g[1][4] + y2 * g[2][4],
+        ];
+        let mut hi = 0.0;
+        let mut lo = 0.0;
+        for ((&ck, &dl), &dh) in c.iter().zip(&self.dp_lo).zip(&self.dp_hi) {
+            let (a, b) = (ck * dl, ck * dh);
+            hi += a.max(b);
+            lo += a.min(b);
+        }
+        let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
+        let rem = a0 * self.rem[0] + a1 * self.rem[1] + a2 * self.rem[2];
+        let elem = a0 * self.dtheta[0] + a1 * self.dtheta[1] + a2 * self.dtheta[2];
+        (hi.max(-lo) + rem).min(elem)
+    }
+
     /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the
     /// nominal acceleration `a_n`, at the (measured) state of `terms` with torque `tau`.
     #[inline]
@@ -261,8 +287,8 @@ impl ModelBound {
         let unm = |j: usize| self.viscous[j] * qd[j].abs() + self.coulomb[j] + self.disturbance[j];
         let sum = a[0] + a[1];
         let w = Vector3::new(
-            self.linear_bound(&[a[0], yb1, sum, 0.0]) + unm(0),
-            self.linear_bound(&[0.0, yb2, sum, 0.0]) + unm(1),
+            self.linear_bound3(a[0], yb1, sum) + unm(0),
+            self.linear_bound3(0.0, yb2, sum) + unm(1),
             (a[2] - self.g).abs() * d[3] + unm(2),
         );
         (w, a)
@@ -273,12 +299,12 @@ impl ModelBound {
     #[inline]
     pub fn inverse_bound(&self, s: f64, c: f64) -> [f64; 4] {
         let (tl, th) = (&self.theta_lo, &self.theta_hi);
-        let det = self.det0_lo + tl[1] * tl[1] * s * s;
+        let inv_det = 1.0 / (self.det0_lo + tl[1] * tl[1] * s * s);
         let (bl, bh) = (tl[1] * c, th[1] * c);
         let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
-        let n11 = th[2] / det;
-        let n12 = (th[2] + bc_hi).abs().max((tl[2] + bc_lo).abs()) / det;
-        let n22 = (th[0] + th[2] + 2.0 * bc_hi) / det;
+        let n11 = th[2] * inv_det;
+        let n12 = (th[2] + bc_hi).abs().max((tl[2] + bc_lo).abs()) * inv_det;
+        let n22 = (th[0] + th[2] + 2.0 * bc_hi) * inv_det;
         [n11, n12, n22, 1.0 / tl[3]]
     }
 
@@ -292,16 +318,16 @@ impl ModelBound {
         let d = &self.dtheta;
         let (s, c) = (t.s2, t.c2);
         let tl = &self.theta_lo;
-        let det = self.det0_lo + tl[1] * tl[1] * s * s;
+        let inv_det = 1.0 / (self.det0_lo + tl[1] * tl[1] * s * s);
         let (m11, m12, m22) = (t.m11, t.m12, t.m22);
         let d11 = d[0] + 2.0 * c.abs() * d[1] + d[2];
         let d12 = c.abs() * d[1] + d[2];
         let second = d11 * d[2] + d12 * d12;
-        let e00 = self.linear_bound(&[-m22, c * (m12 - 2.0 * m22), m12 - m22, 0.0]) + second;
-        let e01 = self.linear_bound(&[m12, c * (2.0 * m12 - m11), m12 - m11, 0.0]);
-        let e10 = self.linear_bound(&[0.0, -c * m22, m12 - m22, 0.0]);
-        let e11 = self.linear_bound(&[0.0, c * m12, m12 - m11, 0.0]) + second;
-        [[e00 / det, e01 / det, 0.0], [e10 / det, e11 / det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
+        let e00 = self.linear_bound3(-m22, c * (m12 - 2.0 * m22), m12 - m22) + second;
+        let e01 = self.linear_bound3(m12, c * (2.0 * m12 - m11), m12 - m11);
+        let e10 = self.linear_bound3(0.0, -c * m22, m12 - m22);
+        let e11 = self.linear_bound3(0.0, c * m12, m12 - m11) + second;
+        [[e00 * inv_det, e01 * inv_det, 0.0], [e10 * inv_det, e11 * inv_det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
     }
 
     /// The bound `eta_bar` on `|a_n - a_t|` per joint at the state of `terms`.
@@ -463,5 +489,28 @@ impl KinematicObserver {
     #[inline]
     pub fn threshold(&self) -> Vector3<f64> {
         self.filt * self.safety + self.init + self.offset
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{RngExt, SeedableRng};
+
+    use super::*;
+    use crate::scenario::SamplerConfig;
+
+    /// The kernel's three-term form is the general bound with `y3 = 0`, bit for bit.
+    #[test]
+    fn linear_bound3_is_linear_bound_with_y3_zero() {
+        let mut rng = crate::EnvRng::seed_from_u64(5);
+        for _ in 0..200 {
+            let sc = SamplerConfig::randomized().sample(&mut rng, None);
+            let b = ModelBound::new(&sc.model, &sc.bounds);
+            for _ in 0..100 {
+                let y: [f64; 3] = [0, 1, 2].map(|_| rng.random_range(-50.0..50.0));
+                let general = b.linear_bound(&[y[0], y[1], y[2], 0.0]);
+                assert_eq!(b.linear_bound3(y[0], y[1], y[2]), general, "y = {y:?}");
+            }
+        }
     }
 }

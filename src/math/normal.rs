@@ -1,0 +1,78 @@
+//! The standard normal distribution by the ziggurat method, as `rand_distr`'s
+//! `StandardNormal` (Doornik 2005; same tables, same use of the random stream), with
+//! the two rare branches that call the platform libm there (`exp` in the wedge test,
+//! about 1 % of draws, and `ln` in the tail, about 0.03 %) computed deterministically:
+//! [`super::exp`] and the `libm` crate's `log`.
+
+use rand::distr::Open01;
+use rand::{Rng, RngExt};
+
+use super::ziggurat_tables::{ZIG_NORM_F, ZIG_NORM_R, ZIG_NORM_X};
+
+/// One draw of `N(0, 1)`.
+///
+/// ```
+/// use rand::SeedableRng;
+/// let mut rng = scara_fault::EnvRng::seed_from_u64(3);
+/// let x: Vec<f64> = (0..20_000).map(|_| scara_fault::math::standard_normal(&mut rng)).collect();
+/// let mean = x.iter().sum::<f64>() / x.len() as f64;
+/// let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / x.len() as f64;
+/// assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.03);
+/// ```
+#[inline]
+pub fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {
+    loop {
+        // 8 low bits pick the layer, the 52 high bits make u in [-1, 1).
+        let bits = rng.next_u64();
+        let i = bits as usize & 0xff;
+        let u = f64::from_bits((bits >> 12) | (1024u64 << 52)) - 3.0;
+        let x = u * ZIG_NORM_X[i];
+        if x.abs() < ZIG_NORM_X[i + 1] {
+            return x;
+        }
+        if i == 0 {
+            return tail(rng, u);
+        }
+        let f: f64 = rng.random();
+        if ZIG_NORM_F[i + 1] + (ZIG_NORM_F[i] - ZIG_NORM_F[i + 1]) * f < super::exp(-x * x / 2.0) {
+            return x;
+        }
+    }
+}
+
+/// A draw beyond `ZIG_NORM_R` (Marsaglia's tail method), on the side of `u`.
+#[cold]
+fn tail<R: Rng + ?Sized>(rng: &mut R, u: f64) -> f64 {
+    let mut x = 1.0f64;
+    let mut y = 0.0f64;
+    while -2.0 * y < x * x {
+        let x_: f64 = rng.sample(Open01);
+        let y_: f64 = rng.sample(Open01);
+        x = libm::log(x_) / ZIG_NORM_R;
+        y = libm::log(y_);
+    }
+    if u < 0.0 {
+        x - ZIG_NORM_R
+    } else {
+        ZIG_NORM_R - x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// The same stream as `rand_distr::StandardNormal`: identical draws except where
+    /// that one's libm `exp`/`ln` and ours round differently (never in this sample).
+    #[test]
+    fn same_draws_as_rand_distr() {
+        let mut a = crate::EnvRng::seed_from_u64(11);
+        let mut b = crate::EnvRng::seed_from_u64(11);
+        for _ in 0..200_000 {
+            let x = super::standard_normal(&mut a);
+            let y: f64 = StandardNormal.sample(&mut b);
+            assert_eq!(x.to_bits(), y.to_bits());
+        }
+    }
+}
