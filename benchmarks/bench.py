@@ -1,13 +1,19 @@
 """``make bench``: scara-fault throughput against anchors measured in the same run.
 
-Prints (and writes to ``out/bench.md``) ratios, not absolute times alone:
-1. kernel physics steps/s on one thread (plant alone; plant + faults + observer +
-   controller) against MuJoCo's ``mj_step`` (RK4, same dt) on an MJCF of the same arm,
-   whose mass matrix and bias forces are checked against the kernel first;
+Prints (and writes to ``out/bench.md``) ratios, not absolute times alone, each by wall
+time and by CPU time of this process (all its threads):
+1. kernel physics steps/s and ns per step on one thread (plant alone; plant + faults +
+   observer + controller, detecting and accommodating; one ``Env`` stepped in Rust, the
+   vector env's workload) against MuJoCo's ``mj_step`` (RK4, same dt) on an MJCF of the
+   same arm, whose mass matrix and bias forces are checked against the kernel first;
 2. a single ``env.step`` through ``gymnasium.make`` against CartPole-v1's;
 3. the native vector env at N = 1, 64, 1024, 16384 against ``SyncVectorEnv`` of the
-   single env, and 2 threads against 1;
-4. peak memory per sub-env at N = 100000.
+   single env, against the kernel's own ``Env`` loop, and 2 threads against 1, on an
+   idle machine and with a competing CPU-bound process;
+4. batched anchors with 2 threads at N = 1024: MuJoCo's ``rollout.Rollout`` of the same
+   arm, and EnvPool's MuJoCo ``Reacher-v5`` (when EnvPool is installed);
+5. a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
+6. peak memory per sub-env at N = 100000.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,20 +40,32 @@ from scara_mjcf import check_against_kernel, scara_mjcf  # noqa: E402
 FRAME_SKIP = 10
 
 
-def timed(fn, min_seconds: float) -> float:
+class Rate(float):
+    """Calls per second of wall time, with ``.cpu``: calls per second of this process's
+    CPU time (all threads), so that spinning or descheduled threads show."""
+
+    cpu: float
+
+    def __new__(cls, wall: float, cpu: float) -> Rate:
+        r = super().__new__(cls, wall)
+        r.cpu = cpu
+        return r
+
+
+def timed(fn, min_seconds: float) -> Rate:
     """Run ``fn(k)`` for growing k until it takes ``min_seconds``; return calls per second."""
     k = 1
     while True:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(k)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         if dt >= min_seconds:
-            return k / dt
+            return Rate(k / dt, k / max(dc, 1e-9))
         k = max(k * 2, int(k * min_seconds / max(dt, 1e-6) * 1.1))
 
 
-def best_of(fn, repeats: int) -> float:
-    return max(fn() for _ in range(repeats))
+def best_of(fn, repeats: int) -> Rate:
+    return max((fn() for _ in range(repeats)), key=float)
 
 
 def mujoco_rates(seconds: float, repeats: int) -> dict[str, float]:
@@ -74,18 +93,72 @@ def mujoco_rates(seconds: float, repeats: int) -> dict[str, float]:
     def rollout(k):
         mujoco.rollout.rollout(model, data, state, np.repeat(ctrl[:, None, :], k, axis=1), nstep=k)
 
+    # Batched: nbatch rollouts of the same arm on a pool of threads (10 steps each call,
+    # as an env step of the kernel's vector env is 10 physics steps).
+    nbatch = 1024
+    datas = [mujoco.MjData(model) for _ in range(2)]
+    states = np.repeat(state[None, :], nbatch, axis=0)
+    ctrls = np.repeat(ctrl[None, :, :], nbatch, axis=0).repeat(FRAME_SKIP, axis=1)
+    out = np.empty((nbatch, FRAME_SKIP, state.size))
+    with mujoco.rollout.Rollout(nthread=2) as pool:
+
+        def batched(k):
+            for _ in range(k):
+                pool.rollout(model, datas, states, ctrls, nstep=FRAME_SKIP, state=out, skip_checks=True)
+
+        batched_rate = best_of(lambda: timed(batched, seconds), repeats)
     return {
         "mj_step_python_loop": best_of(lambda: timed(py_loop, seconds), repeats),
         "mj_step_rollout": best_of(lambda: timed(rollout, seconds), repeats),
+        "rollout_2_threads_1024": Rate(batched_rate * nbatch * FRAME_SKIP, batched_rate.cpu * nbatch * FRAME_SKIP),
         "mjcf_check_error": err,
         "mujoco_version": mujoco.__version__,
     }
 
 
-def kernel_rates(steps: int, repeats: int) -> dict[str, float]:
-    return {
-        k: best_of(lambda k=k: _core.bench_physics(k, steps), repeats) for k in ("plant", "detecting", "accommodating")
-    }
+def kernel_rates(steps: int, repeats: int) -> dict[str, Rate]:
+    def one(kind: str) -> Rate:
+        c0 = time.process_time()
+        wall = _core.bench_physics(kind, steps)
+        return Rate(wall, steps / max(time.process_time() - c0, 1e-9))
+
+    return {k: best_of(lambda k=k: one(k), repeats) for k in ("plant", "detecting", "accommodating", "env")}
+
+
+def envpool_rate(n: int, threads: int, seconds: float) -> Rate | None:
+    """EnvPool's MuJoCo Reacher-v5, N envs stepped synchronously on ``threads`` threads."""
+    try:
+        import envpool
+    except ImportError:
+        return None
+    env = envpool.make("Reacher-v5", env_type="gymnasium", num_envs=n, batch_size=n, num_threads=threads, seed=0)
+    env.reset()
+    actions = np.zeros((n, *env.action_space.shape), dtype=np.float32)
+
+    def run(k):
+        for _ in range(k):
+            env.step(actions)
+
+    rate = timed(run, seconds)
+    env.close()
+    return Rate(rate * n, rate.cpu * n)
+
+
+def study_rate(episodes: int) -> float:
+    """Episodes/s of a cut of the packaged ``mass_mismatch`` study (both policies)."""
+    from scara_fault.study import load_spec, packaged_specs, run_study
+
+    text = packaged_specs()["mass_mismatch"].read_text()
+    with tempfile.TemporaryDirectory() as d:
+        spec_path = Path(d) / "spec.toml"
+        spec_path.write_text(
+            text.replace("episodes = 100000", f"episodes = {episodes}").replace(
+                "chunk_size = 5000", f"chunk_size = {episodes}"
+            )
+        )
+        t0 = time.perf_counter()
+        run_study(load_spec(spec_path), Path(d) / "out", progress=False)
+        return episodes / (time.perf_counter() - t0)
 
 
 def single_env_rate(env_id: str, seconds: float, **kwargs) -> float:
@@ -103,7 +176,7 @@ def single_env_rate(env_id: str, seconds: float, **kwargs) -> float:
     return timed(run, seconds)
 
 
-def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = None) -> float:
+def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = None) -> Rate:
     if native:
         venv = gym.make_vec("ScaraFault-v0", num_envs=n, num_threads=threads)
     else:
@@ -115,9 +188,9 @@ def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = N
         for _ in range(k):
             venv.step(actions)
 
-    rate = timed(run, seconds) * n
+    rate = timed(run, seconds)
     venv.close()
-    return rate
+    return Rate(rate * n, rate.cpu * n)
 
 
 MEMORY_PROBE = r"""
@@ -166,60 +239,63 @@ def main() -> None:
     reps = 1 if args.quick else args.repeats
     sizes = [1, 64] if args.quick else [1, 64, 1024, 16384]
     mem_n = 1000 if args.quick else 100_000
-    rows: list[tuple[str, str, str]] = []
+    rows: list[tuple[str, str, str, str]] = []
     res: dict[str, object] = {"python": platform.python_version(), "scara_fault": scara_fault.__version__}
+
+    def row(label: str, value: str, a: Rate, b: Rate, unit: str) -> None:
+        """A row with the ratio a / b by wall time and by CPU time."""
+        rows.append((label, value, f"{a / b:.2f}x {unit}", f"{a.cpu / b.cpu:.2f}x"))
 
     mj = mujoco_rates(sec, reps)
     kr = kernel_rates(200_000 if args.quick else 3_000_000, reps)
     res["mujoco"], res["kernel"] = mj, kr
     anchor = mj["mj_step_rollout"]
-    rows.append(("MuJoCo mj_step RK4 (C rollout), physics steps/s", f"{anchor:.3g}", "1.0x (anchor)"))
-    rows.append(
-        (
-            "MuJoCo mj_step RK4 (Python loop), physics steps/s",
-            f"{mj['mj_step_python_loop']:.3g}",
-            f"{mj['mj_step_python_loop'] / anchor:.2f}x",
-        )
+    rows.append(("MuJoCo mj_step RK4 (C rollout), physics steps/s", f"{anchor:.3g}", "1.0x (anchor)", "1.0x"))
+    row(
+        "MuJoCo mj_step RK4 (Python loop), physics steps/s",
+        f"{mj['mj_step_python_loop']:.3g}",
+        mj["mj_step_python_loop"],
+        anchor,
+        "",
     )
     for k, label in (
         ("plant", "plant alone"),
         ("detecting", "plant + faults + observer + controller, detecting"),
         ("accommodating", "same, accommodation engaged"),
+        ("env", "one Env stepped in Rust (the vector env's workload)"),
     ):
-        rows.append((f"kernel {label}, physics steps/s, 1 thread", f"{kr[k]:.3g}", f"{kr[k] / anchor:.1f}x MuJoCo"))
+        row(
+            f"kernel {label}, physics steps/s (ns/step), 1 thread",
+            f"{kr[k]:.3g} ({1e9 / kr[k]:.0f} ns)",
+            kr[k],
+            anchor,
+            "MuJoCo",
+        )
 
     cart = single_env_rate("CartPole-v1", sec)
     scara = single_env_rate("ScaraFault-v0", sec)
     res["single"] = {"cartpole": cart, "scara": scara}
-    rows.append(("CartPole-v1 env.step via gymnasium.make, steps/s", f"{cart:.3g}", "1.0x (anchor)"))
-    rows.append(
-        (
-            f"ScaraFault-v0 env.step ({FRAME_SKIP} physics steps), steps/s",
-            f"{scara:.3g}",
-            f"{scara / cart:.2f}x CartPole (cost {cart / scara:.2f}x)",
-        )
-    )
+    rows.append(("CartPole-v1 env.step via gymnasium.make, steps/s", f"{cart:.3g}", "1.0x (anchor)", "1.0x"))
+    row(f"ScaraFault-v0 env.step ({FRAME_SKIP} physics steps), steps/s", f"{scara:.3g}", scara, cart, "CartPole")
 
     vec: dict[str, float] = {}
     for n in sizes:
         nat = vector_rate(n, sec, native=True)
         syn = vector_rate(n, sec if n <= 1024 else max(sec, 1.0), native=False)
         vec[f"native_{n}"], vec[f"sync_{n}"] = nat, syn
-        rows.append(
-            (f"vector env N={n}, env steps/s (SyncVectorEnv)", f"{nat:.3g} ({syn:.3g})", f"{nat / syn:.1f}x Sync")
-        )
+        row(f"vector env N={n}, env steps/s (SyncVectorEnv)", f"{nat:.3g} ({syn:.3g})", nat, syn, "Sync")
+    kernel_env = Rate(kr["env"] / FRAME_SKIP, kr["env"].cpu / FRAME_SKIP)
     for n in sizes[1:]:
         one = vector_rate(n, sec, native=True, threads=1)
         two = vector_rate(n, sec, native=True, threads=2)
         vec[f"threads1_{n}"], vec[f"threads2_{n}"] = one, two
-        rows.append((f"vector env N={n}, 2 threads vs 1", f"{two:.3g} vs {one:.3g}", f"{two / one:.2f}x"))
-        per_thread = one * FRAME_SKIP / kr["detecting"]
-        rows.append(
-            (
-                f"vector env N={n}, 1 thread, physics steps/s vs kernel",
-                f"{one * FRAME_SKIP:.3g}",
-                f"{per_thread:.0%} of kernel",
-            )
+        row(f"vector env N={n}, 2 threads vs 1", f"{two:.3g} vs {one:.3g}", two, one, "")
+        row(
+            f"vector env N={n}, 1 thread vs the kernel's Env loop, env steps/s",
+            f"{one:.3g} vs {kernel_env:.3g}",
+            one,
+            kernel_env,
+            "kernel",
         )
     # The same on a busy machine: one competing CPU-bound process on the cores.
     with busy_cpu():
@@ -227,22 +303,53 @@ def main() -> None:
             one = vector_rate(n, sec, native=True, threads=1)
             two = vector_rate(n, sec, native=True, threads=2)
             vec[f"loaded_threads1_{n}"], vec[f"loaded_threads2_{n}"] = one, two
-            rows.append(
-                (
-                    f"vector env N={n}, 2 threads vs 1, with a competing CPU-bound process",
-                    f"{two:.3g} vs {one:.3g}",
-                    f"{two / one:.2f}x",
-                )
+            row(
+                f"vector env N={n}, 2 threads vs 1, with a competing CPU-bound process",
+                f"{two:.3g} vs {one:.3g}",
+                two,
+                one,
+                "",
             )
     res["vector"] = vec
 
+    # Batched anchors, 2 threads, N = 1024.
+    n = 1024 if not args.quick else 64
+    ours = vector_rate(n, sec, native=True, threads=2)
+    ours_physics = Rate(ours * FRAME_SKIP, ours.cpu * FRAME_SKIP)
+    mjb = mj["rollout_2_threads_1024"]
+    row(
+        f"vector env N={n} vs MuJoCo rollout.Rollout (2 threads, N=1024), physics steps/s",
+        f"{ours_physics:.3g} vs {mjb:.3g}",
+        ours_physics,
+        mjb,
+        "MuJoCo",
+    )
+    ep = envpool_rate(n, 2, sec)
+    res["batched"] = {"ours_env_steps": ours, "mujoco_rollout_physics_steps": mjb, "envpool_reacher": ep}
+    if ep is None:
+        rows.append(("EnvPool Reacher-v5 (2 threads), env steps/s", "EnvPool not installed", "-", "-"))
+    else:
+        row(
+            f"vector env N={n} vs EnvPool MuJoCo Reacher-v5 (2 threads, N={n}), env steps/s",
+            f"{ours:.3g} vs {ep:.3g}",
+            ours,
+            ep,
+            "EnvPool",
+        )
+
+    study_eps = 200 if args.quick else 2000
+    st = study_rate(study_eps)
+    res["study_episodes_per_s"] = st
+    rows.append((f"study: {study_eps} episodes of mass_mismatch, both policies, episodes/s", f"{st:.1f}", "-", "-"))
+
     mem = memory_per_env(mem_n)
     res["memory_per_env_bytes"] = mem
-    rows.append((f"peak memory per sub-env at N={mem_n}", f"{mem:.0f} B", f"Env struct {_core.ENV_SIZE_BYTES} B"))
+    rows.append((f"peak memory per sub-env at N={mem_n}", f"{mem:.0f} B", f"Env struct {_core.ENV_SIZE_BYTES} B", "-"))
 
     width = max(len(r[0]) for r in rows)
-    lines = [f"| {'measurement'.ljust(width)} | value | ratio |", f"|{'-' * (width + 2)}|---|---|"]
-    lines += [f"| {a.ljust(width)} | {b} | {c} |" for a, b, c in rows]
+    lines = [f"| {'measurement'.ljust(width)} | value | ratio (wall time) | ratio (CPU time) |"]
+    lines.append(f"|{'-' * (width + 2)}|---|---|---|")
+    lines += [f"| {a.ljust(width)} | {b} | {c} | {d} |" for a, b, c, d in rows]
     table = "\n".join(lines)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)

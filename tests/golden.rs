@@ -12,8 +12,7 @@ use nalgebra::Vector3;
 use rand::SeedableRng;
 use scara_fault::role::MAX_OBS;
 use scara_fault::{
-    Action, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, Role, SamplerConfig, Scenario, Sim,
-    SimConfig,
+    Action, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, Role, SamplerConfig, Scenario, Sim, SimConfig,
 };
 
 /// FNV-1a over the little-endian bytes of the values: a hash that is the same on

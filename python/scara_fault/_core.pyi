@@ -69,7 +69,7 @@ def fault_magnitude(kind: str, base: float, scale: float, negative: bool) -> flo
     ``negative`` and the kind is signed, clamped to the kind's valid range."""
 
 def bench_physics(kind: str, steps: int) -> float:
-    """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``)."""
+    """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``, ``env``)."""
 
 @final
 class ScaraArm:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
 from scara_fault.vector import ScaraFaultVectorEnv
@@ -138,24 +139,27 @@ def rollout_batch(
     stateful = _takes_state(policy.predict)
     state: Any = None
     start = np.ones(n, dtype=bool)
-    for _ in range(max_steps):
-        if stateful:
-            action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
-            start = np.zeros(n, dtype=bool)
-        else:
-            action, _ = policy.predict(obs, deterministic=True)
-        obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
-        ret += np.where(alive, rew, 0.0)
-        post = alive & (info["time"] > onset)
-        sq += info["tracking_sq"] * post[:, None]
-        cnt += post
-        ended = alive & (term | trunc)
-        if ended.any():
-            for key in gt:
-                gt[key][ended] = info[key][ended]
-        alive &= ~ended
-        if not alive.any():
-            break
+    # The policy's BLAS on one thread: the kernel's workers own the cores during a step,
+    # and OpenBLAS's idle threads spin on them (small matmuls gain nothing from threads).
+    with threadpool_limits(limits=1, user_api="blas"):
+        for _ in range(max_steps):
+            if stateful:
+                action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+                start = np.zeros(n, dtype=bool)
+            else:
+                action, _ = policy.predict(obs, deterministic=True)
+            obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
+            ret += np.where(alive, rew, 0.0)
+            post = alive & (info["time"] > onset)
+            sq += info["tracking_sq"] * post[:, None]
+            cnt += post
+            ended = alive & (term | trunc)
+            if ended.any():
+                for key in gt:
+                    gt[key][ended] = info[key][ended]
+            alive &= ~ended
+            if not alive.any():
+                break
     for key in gt:  # episodes still running when max_steps ran out
         gt[key][alive] = info[key][alive]
     out = []

@@ -6,10 +6,11 @@ use std::time::Instant;
 use nalgebra::Vector3;
 use rand::SeedableRng;
 
-use crate::env::EnvRng;
+use crate::env::{Env, EnvConfig, EnvRng};
 use crate::error::{Error, Result};
 use crate::faults::{Fault, FaultKind, FaultSet};
 use crate::plant::{apply_stops, rk4_step, ArmParams, State};
+use crate::role::Action;
 use crate::scenario::{SamplerConfig, Scenario};
 use crate::sim::{Command, Sim, SimConfig};
 
@@ -23,6 +24,10 @@ pub enum BenchKind {
     Detecting,
     /// As `Detecting` with a fault and accommodation engaged (adaptive laws + eq. 17).
     Accommodating,
+    /// A single `Env` stepped in Rust with the default configuration (the vector env's
+    /// workload: sampled scenarios, faults included, never engaging, a reset every 500
+    /// steps) — what one sub-env of the vector env costs without the batch around it.
+    Env,
 }
 
 impl BenchKind {
@@ -32,10 +37,11 @@ impl BenchKind {
             "plant" => Ok(Self::Plant),
             "detecting" => Ok(Self::Detecting),
             "accommodating" => Ok(Self::Accommodating),
+            "env" => Ok(Self::Env),
             _ => Err(Error::Unknown {
                 what: "bench kind",
                 given: name.into(),
-                expected: "plant, detecting, accommodating".into(),
+                expected: "plant, detecting, accommodating, env".into(),
             }),
         }
     }
@@ -82,6 +88,24 @@ pub fn physics_steps_per_second(kind: BenchKind, steps: u64) -> f64 {
                 }
             }
             std::hint::black_box(&sim);
+        }
+        BenchKind::Env => {
+            let Ok(mut env) = Env::new(EnvConfig::default()) else { return 0.0 };
+            let frame_skip = env.config().sim.frame_skip as u64;
+            let mut seed = 0;
+            if env.reset(Some(seed), None, None).is_err() {
+                return 0.0;
+            }
+            start = Instant::now();
+            for k in 0..steps.div_ceil(frame_skip) {
+                if k % 500 == 499 {
+                    seed += 1;
+                    let _ = env.reset(Some(seed), None, None);
+                }
+                let _ = std::hint::black_box(env.step(Action::Engage(false)));
+            }
+            std::hint::black_box(&env);
+            return (steps.div_ceil(frame_skip) * frame_skip) as f64 / start.elapsed().as_secs_f64();
         }
     }
     steps as f64 / start.elapsed().as_secs_f64()

@@ -33,8 +33,8 @@ pub(crate) fn guarded<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
     }
 }
 
-/// Physics steps per second of the kernel on this thread (`"plant"`, `"detecting"` or
-/// `"accommodating"`), timed in Rust with the GIL released.
+/// Physics steps per second of the kernel on this thread (`"plant"`, `"detecting"`,
+/// `"accommodating"` or `"env"`), timed in Rust with the GIL released.
 #[pyfunction]
 fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
     let kind = bench::BenchKind::from_name(kind).map_err(to_py_err)?;
