@@ -96,6 +96,7 @@ def mujoco_rates(seconds: float, repeats: int) -> dict[str, float]:
     # Batched: nbatch rollouts of the same arm on a pool of threads (10 steps each call,
     # as an env step of the kernel's vector env is 10 physics steps).
     nbatch = 1024
+    models = [model] * nbatch  # skip_checks wants the per-rollout list
     datas = [mujoco.MjData(model) for _ in range(2)]
     states = np.repeat(state[None, :], nbatch, axis=0)
     ctrls = np.repeat(ctrl[None, :, :], nbatch, axis=0).repeat(FRAME_SKIP, axis=1)
@@ -104,7 +105,7 @@ def mujoco_rates(seconds: float, repeats: int) -> dict[str, float]:
 
         def batched(k):
             for _ in range(k):
-                pool.rollout(model, datas, states, ctrls, nstep=FRAME_SKIP, state=out, skip_checks=True)
+                pool.rollout(models, datas, states, ctrls, nstep=FRAME_SKIP, state=out, skip_checks=True)
 
         batched_rate = best_of(lambda: timed(batched, seconds), repeats)
     return {

@@ -41,6 +41,7 @@
 //! | [`threshold`] | the uncertainty bound and the adaptive / kinematic thresholds |
 //! | [`isolation`] | the isolation bank |
 //! | [`control`] | computed torque, accommodation, saturation |
+//! | [`math`] | deterministic `sin`/`cos`/`exp` and the normal sampler (no platform libm) |
 //! | [`sim`] | one simulation: physics step, control period, alarms |
 //! | [`role`], [`obs`], [`info`] | the role table, the observation fields, the info table |
 //! | [`env`](mod@env) | the RL environment: rewards, seeding, resets, observations |
