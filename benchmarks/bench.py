@@ -194,6 +194,37 @@ def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = N
     return Rate(rate * n, rate.cpu * n)
 
 
+def threads_1_2(n: int, seconds: float, repeats: int) -> tuple[Rate, Rate]:
+    """1 and 2 threads at N = n, measured alternately ``repeats`` times (best of each):
+    this VM's speed drifts by tens of percent within seconds, so back-to-back single
+    measurements compare two different machines."""
+    ones, twos = [], []
+    for _ in range(repeats):
+        ones.append(vector_rate(n, seconds, native=True, threads=1))
+        twos.append(vector_rate(n, seconds, native=True, threads=2))
+    return max(ones, key=float), max(twos, key=float)
+
+
+SCALING_PROBE = "import sys; from scara_fault import _core; print(_core.bench_physics('env', int(sys.argv[1])))"
+
+
+def process_scaling(steps: int, repeats: int) -> dict[str, float]:
+    """Physics steps/s of one process running the kernel's Env loop, and the sum over two
+    such processes at once, alternately ``repeats`` times (best of each)."""
+
+    def run(k: int) -> float:
+        procs = [
+            subprocess.Popen([sys.executable, "-c", SCALING_PROBE, str(steps)], stdout=subprocess.PIPE, text=True)
+            for _ in range(k)
+        ]
+        return sum(float(p.communicate()[0]) for p in procs)
+
+    one = two = 0.0
+    for _ in range(repeats):
+        one, two = max(one, run(1)), max(two, run(2))
+    return {"one": one, "two": two}
+
+
 MEMORY_PROBE = r"""
 import sys, numpy as np, scara_fault
 
@@ -286,9 +317,20 @@ def main() -> None:
         vec[f"native_{n}"], vec[f"sync_{n}"] = nat, syn
         row(f"vector env N={n}, env steps/s (SyncVectorEnv)", f"{nat:.3g} ({syn:.3g})", nat, syn, "Sync")
     kernel_env = Rate(kr["env"] / FRAME_SKIP, kr["env"].cpu / FRAME_SKIP)
+    # The machine's own ceiling for two cores: two independent processes running the
+    # kernel's Env loop against one (a VM's vCPUs may share a physical core or a host).
+    ceiling = process_scaling(200_000 if args.quick else 2_000_000, reps)
+    res["two_processes_vs_one"] = ceiling
+    rows.append(
+        (
+            "two kernel processes vs one (this machine's 2-core ceiling), physics steps/s",
+            f"{ceiling['two']:.3g} vs {ceiling['one']:.3g}",
+            f"{ceiling['two'] / ceiling['one']:.2f}x",
+            "-",
+        )
+    )
     for n in sizes[1:]:
-        one = vector_rate(n, sec, native=True, threads=1)
-        two = vector_rate(n, sec, native=True, threads=2)
+        one, two = threads_1_2(n, sec, reps)
         vec[f"threads1_{n}"], vec[f"threads2_{n}"] = one, two
         row(f"vector env N={n}, 2 threads vs 1", f"{two:.3g} vs {one:.3g}", two, one, "")
         row(
@@ -301,8 +343,7 @@ def main() -> None:
     # The same on a busy machine: one competing CPU-bound process on the cores.
     with busy_cpu():
         for n in sizes[1:]:
-            one = vector_rate(n, sec, native=True, threads=1)
-            two = vector_rate(n, sec, native=True, threads=2)
+            one, two = threads_1_2(n, sec, reps)
             vec[f"loaded_threads1_{n}"], vec[f"loaded_threads2_{n}"] = one, two
             row(
                 f"vector env N={n}, 2 threads vs 1, with a competing CPU-bound process",
