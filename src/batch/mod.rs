@@ -96,19 +96,25 @@ pub struct BatchEnv {
 /// two threads never lose to one on a busy machine: per mode a decaying minimum of the
 /// wall time per step (robust to the spikes of a noisy or virtualised machine, and
 /// rising by `DRIFT` per sample when the cost really grows), the cheaper mode used,
-/// the other re-measured every `EXPLORE` steps. Both modes give the same bits.
+/// the other re-measured every `EXPLORE` steps at first; each exploration that confirms
+/// the choice doubles that interval (up to `EXPLORE_MAX`: an idle machine pays for the
+/// slower mode once in 256 steps, not once in 16), a flip resets it. Both modes give
+/// the same bits.
 #[derive(Clone, Copy, Debug)]
 struct ModeChooser {
     cost: [f64; 2],
     steps: u64,
+    interval: u64,
+    next: u64,
 }
 
 impl ModeChooser {
     const EXPLORE: u64 = 16;
+    const EXPLORE_MAX: u64 = 256;
     const DRIFT: f64 = 1.05;
 
     fn new() -> Self {
-        Self { cost: [f64::NAN; 2], steps: 0 }
+        Self { cost: [f64::NAN; 2], steps: 0, interval: Self::EXPLORE, next: Self::EXPLORE }
     }
 
     /// `true` for the parallel step.
@@ -122,7 +128,7 @@ impl ModeChooser {
             return false;
         }
         let best = parallel <= serial;
-        if self.steps % Self::EXPLORE == 0 {
+        if self.steps >= self.next {
             !best
         } else {
             best
@@ -130,8 +136,15 @@ impl ModeChooser {
     }
 
     fn record(&mut self, parallel: bool, seconds: f64) {
+        let before = self.cost[1] <= self.cost[0];
         let c = &mut self.cost[usize::from(parallel)];
         *c = if c.is_nan() { seconds } else { seconds.min(*c * Self::DRIFT) };
+        if self.steps >= self.next {
+            // An exploration step: a confirmed choice is explored less often.
+            let after = self.cost[1] <= self.cost[0];
+            self.interval = if after == before { (self.interval * 2).min(Self::EXPLORE_MAX) } else { Self::EXPLORE };
+            self.next = self.steps + self.interval;
+        }
     }
 }
 
@@ -454,18 +467,25 @@ mod tests {
             parallel_steps += usize::from(p);
             m.record(p, if p { 2e-3 } else { 1e-3 });
         }
-        assert_eq!(parallel_steps, 10, "only the exploration steps (1 in 16) run in parallel");
+        // Explorations at steps 16, 48, 112 of the chooser (intervals 16, 32, 64, ...).
+        assert!((2..=4).contains(&parallel_steps), "only the exploration steps run in parallel: {parallel_steps}");
         // The machine becomes idle: parallel drops to 0.5 ms and takes over at its next
-        // exploration (within 16 steps); after that serial runs only when explored.
+        // exploration (within 256 steps); after that serial runs only when explored.
         let mut serial_steps = 0;
-        for _ in 0..160 {
+        let mut switched = None;
+        for i in 0..800 {
             let p = m.parallel();
             serial_steps += usize::from(!p);
+            if p && switched.is_none() {
+                switched = Some(i);
+            }
             m.record(p, if p { 0.5e-3 } else { 1e-3 });
         }
-        assert!(serial_steps <= 16 + 160 / 16, "{serial_steps}");
+        let switched = switched.expect("parallel takes over");
+        assert!(switched <= ModeChooser::EXPLORE_MAX as usize, "{switched}");
+        assert!(serial_steps <= switched + 800 / 16, "{serial_steps}");
         // A single slow spike does not flip the choice.
         m.record(true, 50e-3);
-        assert!(m.parallel() || m.steps % ModeChooser::EXPLORE == 0);
+        assert!(m.cost[1] < m.cost[0], "{:?}", m.cost);
     }
 }
