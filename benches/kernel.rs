@@ -13,7 +13,7 @@ use scara_fault::{
 use std::hint::black_box;
 
 fn kernel(c: &mut Criterion) {
-    let arm = ArmParams::default();
+    let arm = ArmParams::default().dynamics();
     let tau = Vector3::new(1.0, -0.5, -4.9);
     let mut s = State { q: Vector3::new(0.1, 0.5, 0.3), qd: Vector3::new(0.2, -0.1, 0.0) };
     c.bench_function("plant_rk4_step", |b| {

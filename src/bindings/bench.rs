@@ -55,11 +55,13 @@ pub fn physics_steps_per_second(kind: BenchKind, steps: u64) -> f64 {
     match kind {
         BenchKind::Plant => {
             let arm = ArmParams::default();
+            // The per-episode constants computed once, as a simulation does.
+            let dynamics = arm.dynamics();
             let mut s = State { q: Vector3::new(0.1, 0.5, 0.3), qd: Vector3::new(0.5, -0.3, 0.0) };
             let tau = Vector3::new(0.5, -0.2, -4.9);
             start = Instant::now();
             for _ in 0..steps {
-                s = rk4_step(&s, 1e-3, |_, q, qd| arm.forward_dynamics(q, qd, &tau));
+                s = rk4_step(&s, 1e-3, |_, q, qd| dynamics.forward_dynamics(q, qd, &tau));
                 apply_stops(&mut s, arm.l3);
             }
             std::hint::black_box(s);
