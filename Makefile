@@ -43,7 +43,7 @@ $(VENV)/.built: $(VENV)/.installed $(RUST_SRC)
 demo: setup
 	$(PY) examples/demo.py --out $(OUT)
 
-## Throughput against MuJoCo, CartPole and SyncVectorEnv, measured in one run (writes $(OUT)/bench.md).
+## Throughput against MuJoCo (mj_step, rollout.Rollout), EnvPool, CartPole and SyncVectorEnv, by wall and CPU time, in one run (writes $(OUT)/bench.md).
 bench: setup $(VENV)/.bench-installed
 	$(PY) benchmarks/bench.py --out $(OUT)
 
