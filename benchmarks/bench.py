@@ -150,13 +150,16 @@ def study_rate(episodes: int) -> float:
     from scara_fault.study import load_spec, packaged_specs, run_study
 
     text = packaged_specs()["mass_mismatch"].read_text()
+    cut = text.replace("episodes = 100000", f"episodes = {episodes}").replace(
+        "chunk_size = 5000", f"chunk_size = {episodes}"
+    )
+    if f"episodes = {episodes}\n" not in cut:
+        raise SystemExit(
+            "benchmarks/bench.py: the mass_mismatch spec no longer says 'episodes = 100000'; update study_rate"
+        )
     with tempfile.TemporaryDirectory() as d:
         spec_path = Path(d) / "spec.toml"
-        spec_path.write_text(
-            text.replace("episodes = 100000", f"episodes = {episodes}").replace(
-                "chunk_size = 5000", f"chunk_size = {episodes}"
-            )
-        )
+        spec_path.write_text(cut)
         t0 = time.perf_counter()
         run_study(load_spec(spec_path), Path(d) / "out", progress=False)
         return episodes / (time.perf_counter() - t0)

@@ -45,8 +45,9 @@ struct Shared {
     generation: AtomicU64,
 }
 
-/// Spin iterations before a thread parks (a few microseconds): enough to catch the
-/// next step of a tight loop, short enough not to steal a busy machine's core.
+/// Spin iterations before a thread parks (about 20 µs on this project's CI machine,
+/// ~10 ns per PAUSE; CPUs with a 140-cycle PAUSE spin longer): enough to catch the next
+/// step of a tight loop, short enough not to steal a busy machine's core.
 const SPIN: u32 = 2_000;
 /// Chunks per participant: small chunks let a running thread take over the share of
 /// a descheduled one.
