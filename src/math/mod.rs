@@ -9,9 +9,10 @@
 //! x86-64 and aarch64 machine (`tests/golden.rs` pins them). The functions are also
 //! faster than glibc's: no multi-precision fallback, no `errno`, inlined.
 //!
-//! Accuracy (`tests` below, against the platform libm): `sin`/`cos` within 1e-16
-//! absolute of the true value for `|x| <= 1e5` (Cody-Waite reduction by `pi/2` in three
-//! parts, fdlibm's kernel polynomials on `[-pi/4, pi/4]`); larger arguments go to the
+//! Accuracy (`tests` below, against the platform libm): `sin`/`cos` within 1.2e-16
+//! absolute and 2 ulp relative (away from their zeros) for `|x| <= 1e5` (Cody-Waite
+//! reduction by `pi/2` in three parts, fdlibm's kernel polynomials on `[-pi/4, pi/4]`);
+//! larger arguments go to the
 //! `libm` crate (a pure-Rust port of musl, equally deterministic). `exp` within 2 ulp
 //! (degree-13 polynomial on `|r| <= ln2/2`, exact scaling by `2^k`).
 //!
