@@ -134,7 +134,11 @@ def envpool_rate(n: int, threads: int, seconds: float) -> Rate | None:
         return None
     env = envpool.make("Reacher-v5", env_type="gymnasium", num_envs=n, batch_size=n, num_threads=threads, seed=0)
     env.reset()
-    actions = np.zeros((n, *env.action_space.shape), dtype=np.float32)
+    return batched_rate(env, np.zeros((n, *env.action_space.shape), dtype=np.float32), n, seconds)
+
+
+def batched_rate(env, actions: np.ndarray, n: int, seconds: float) -> Rate:
+    """Env steps/s (over all ``n`` sub-envs) of a batched env stepped with ``actions``; closes it."""
 
     def run(k):
         for _ in range(k):
@@ -186,15 +190,7 @@ def vector_rate(n: int, seconds: float, *, native: bool, threads: int | None = N
     else:
         venv = gym.make_vec("ScaraFault-v0", num_envs=n, vectorization_mode="sync")
     venv.reset(seed=0)
-    actions = np.zeros(n, dtype=np.int64)
-
-    def run(k):
-        for _ in range(k):
-            venv.step(actions)
-
-    rate = timed(run, seconds)
-    venv.close()
-    return Rate(rate * n, rate.cpu * n)
+    return batched_rate(venv, np.zeros(n, dtype=np.int64), n, seconds)
 
 
 def threads_1_2(n: int, seconds: float, repeats: int) -> tuple[Rate, Rate]:
