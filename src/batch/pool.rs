@@ -2,14 +2,17 @@
 //! and wait for all of them: no thread is spawned per step, and the calling thread
 //! works too.
 //!
-//! Chunks are *claimed* from one atomic counter, by the workers and by the caller
-//! alike, so the work goes to whoever is running: on a busy machine a descheduled
-//! worker simply claims nothing and the caller finishes its share. The caller waits
-//! only for chunks that were claimed and are still running, never for a worker that
-//! has not woken up. Workers spin for a few microseconds, then park.
+//! Each participant (the caller is participant 0) owns a contiguous range of the
+//! job's chunks and claims them front to back from its own atomic word, so on an
+//! idle machine every thread steps the same sub-envs every step and finds them in its
+//! own cache. A participant whose range is done *steals* from the back of the others'
+//! ranges, so the work still goes to whoever is running: on a busy machine a
+//! descheduled worker simply claims nothing and the caller finishes its share. The
+//! caller waits only for chunks that were claimed and are still running, never for a
+//! worker that has not woken up. Workers spin for a few microseconds, then park.
 //!
-//! The counter packs the job's generation with the next chunk index, so a worker that
-//! wakes up late for an old job can never claim a chunk of a newer one.
+//! Every range word packs the job's generation with the range's front and back, so a
+//! worker that wakes up late for an old job can never claim a chunk of a newer one.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
@@ -37,8 +40,9 @@ struct Shared {
     state: Mutex<State>,
     work: Condvar,
     done: Condvar,
-    /// `generation << 32 | next chunk`: claiming is one compare-and-swap.
-    claim: AtomicU64,
+    /// Per participant, `generation << 32 | front << 16 | back`: the chunks
+    /// `front..back` of its range not yet claimed. Claiming is one compare-and-swap.
+    ranges: Box<[AtomicU64]>,
     /// Chunks of the current job that have completed.
     completed: AtomicUsize,
     /// Mirrors `state.generation` for the spinning fast path.
@@ -50,8 +54,13 @@ struct Shared {
 /// step of a tight loop, short enough not to steal a busy machine's core.
 const SPIN: u32 = 2_000;
 /// Chunks per participant: small chunks let a running thread take over the share of
-/// a descheduled one.
-const CHUNKS_PER_THREAD: usize = 8;
+/// a descheduled one, and keep the tail of a job (one thread finishing the last
+/// chunk while the other waits) short. Claiming a chunk is one uncontended
+/// compare-and-swap on the participant's own range, so many chunks cost little.
+const CHUNKS_PER_THREAD: usize = 32;
+
+/// Most chunks one job can have (a range's front and back are 16 bits).
+pub const MAX_CHUNKS: usize = 0xFFFF;
 
 /// Persistent workers. `Pool::new(n)` has `n - 1` threads plus the caller.
 pub struct Pool {
@@ -66,7 +75,7 @@ impl Pool {
             state: Mutex::new(State { generation: 0, job: None, chunks: 0, panicked: None, shutdown: false }),
             work: Condvar::new(),
             done: Condvar::new(),
-            claim: AtomicU64::new(0),
+            ranges: (0..threads.max(1)).map(|_| AtomicU64::new(0)).collect(),
             completed: AtomicUsize::new(0),
             generation: AtomicU64::new(0),
         });
@@ -75,7 +84,7 @@ impl Pool {
                 let shared = Arc::clone(&shared);
                 std::thread::Builder::new()
                     .name(format!("scara-fault-{index}"))
-                    .spawn(move || worker(&shared))
+                    .spawn(move || worker(&shared, index))
                     .expect("spawn worker thread")
             })
             .collect();
@@ -90,17 +99,18 @@ impl Pool {
     /// How many chunks a job over `items` independent items should be cut into.
     pub fn chunks_for(&self, items: usize, min_chunk: usize) -> usize {
         let by_size = items.div_ceil(min_chunk.max(1));
-        (self.threads() * CHUNKS_PER_THREAD).min(by_size).max(1)
+        (self.threads() * CHUNKS_PER_THREAD).min(by_size).clamp(1, MAX_CHUNKS)
     }
 
     /// Run `job(c)` for every chunk `c` in `0..chunks` on whichever participants are
     /// running (the calling thread included), and return when all have completed. A
     /// panic in any chunk is caught and returned as its message (the other chunks
-    /// still run).
+    /// still run). At most [`MAX_CHUNKS`] chunks.
     pub fn run(&self, chunks: usize, job: &(dyn Fn(usize) + Sync)) -> Result<(), String> {
         if chunks == 0 {
             return Ok(());
         }
+        assert!(chunks <= MAX_CHUNKS, "Pool::run: {chunks} chunks, at most {MAX_CHUNKS}");
         let sh = &*self.shared;
         // SAFETY: erase the lifetime; we wait below until no chunk of this job runs.
         let ptr: *const Job = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static Job>(job) };
@@ -111,14 +121,19 @@ impl Pool {
             st.chunks = chunks;
             st.panicked = None;
             sh.completed.store(0, Ordering::Relaxed);
-            sh.claim.store(u64::from(st.generation) << 32, Ordering::Release);
+            let g = u64::from(st.generation) << 32;
+            let parts = sh.ranges.len();
+            for (p, range) in sh.ranges.iter().enumerate() {
+                let (front, back) = (p * chunks / parts, (p + 1) * chunks / parts);
+                range.store(g | (front as u64) << 16 | back as u64, Ordering::Release);
+            }
             sh.generation.store(u64::from(st.generation), Ordering::Release);
             st.generation
         };
         sh.work.notify_all();
         // The caller claims chunks like any worker.
         let mut mine = Ok(());
-        while let Some(c) = claim(sh, generation, chunks) {
+        while let Some(c) = claim(sh, generation, 0) {
             if let Err(msg) = catch_unwind(AssertUnwindSafe(|| job(c))).map_err(panic_message) {
                 mine = Err(msg);
             }
@@ -143,22 +158,30 @@ impl Pool {
     }
 }
 
-/// Claim the next chunk of job `generation`, if any is left.
-fn claim(sh: &Shared, generation: u32, chunks: usize) -> Option<usize> {
-    let mut v = sh.claim.load(Ordering::Acquire);
+/// Claim a chunk of job `generation` for participant `me`: the next of its own range,
+/// else the last of another's (in order from `me + 1`), if any is left.
+fn claim(sh: &Shared, generation: u32, me: usize) -> Option<usize> {
+    let parts = sh.ranges.len();
+    (0..parts).find_map(|k| take(&sh.ranges[(me + k) % parts], generation, k == 0))
+}
+
+/// Take the front (`own`) or the back chunk of one range word.
+fn take(range: &AtomicU64, generation: u32, own: bool) -> Option<usize> {
+    let mut v = range.load(Ordering::Acquire);
     loop {
-        let (g, next) = ((v >> 32) as u32, (v & 0xFFFF_FFFF) as usize);
-        if g != generation || next >= chunks {
+        let (g, front, back) = ((v >> 32) as u32, (v >> 16) & 0xFFFF, v & 0xFFFF);
+        if g != generation || front >= back {
             return None;
         }
-        match sh.claim.compare_exchange_weak(v, v + 1, Ordering::AcqRel, Ordering::Acquire) {
-            Ok(_) => return Some(next),
+        let (next, chunk) = if own { (v + (1 << 16), front) } else { (v - 1, back - 1) };
+        match range.compare_exchange_weak(v, next, Ordering::AcqRel, Ordering::Acquire) {
+            Ok(_) => return Some(chunk as usize),
             Err(now) => v = now,
         }
     }
 }
 
-fn worker(sh: &Shared) {
+fn worker(sh: &Shared, me: usize) {
     let mut seen = 0u32;
     loop {
         for _ in 0..SPIN {
@@ -179,7 +202,7 @@ fn worker(sh: &Shared) {
             (st.generation, st.job, st.chunks)
         };
         let Some(ptr) = job else { continue };
-        while let Some(c) = claim(sh, generation, chunks) {
+        while let Some(c) = claim(sh, generation, me) {
             // SAFETY: a chunk of `generation` was claimed, so `run` for that job is
             // still waiting for it to complete and the job is alive.
             let result = catch_unwind(AssertUnwindSafe(|| unsafe { (*ptr)(c) })).map_err(panic_message);
@@ -208,8 +231,8 @@ impl Drop for Pool {
 
 #[cfg(test)]
 mod tests {
-    use super::Pool;
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use super::{take, Pool};
+    use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
     #[test]
     fn every_chunk_runs_exactly_once_per_job() {
@@ -228,6 +251,17 @@ mod tests {
         for (c, h) in hits.iter().enumerate() {
             assert_eq!(h.load(Ordering::Relaxed), (0..2000).filter(|r| 1 + r % 24 > c).count(), "chunk {c}");
         }
+    }
+
+    #[test]
+    fn an_owner_takes_the_front_a_thief_the_back_of_a_range() {
+        let range = AtomicU64::new(7 << 32 | 2 << 16 | 5);
+        assert_eq!(take(&range, 7, true), Some(2));
+        assert_eq!(take(&range, 7, false), Some(4));
+        assert_eq!(take(&range, 6, true), None, "a late worker of an older job claims nothing");
+        assert_eq!(take(&range, 7, false), Some(3));
+        assert_eq!(take(&range, 7, true), None, "the range is empty");
+        assert_eq!(range.load(Ordering::Relaxed), 7 << 32 | 3 << 16 | 3);
     }
 
     #[test]
