@@ -343,10 +343,6 @@ impl BatchEnv {
                 let start = (c * size).min(n);
                 let stop = (start + size).min(n);
                 for (i, &action) in acts.iter().enumerate().take(stop).skip(start) {
-                    if i + 1 < stop {
-                        // SAFETY: `i + 1 < stop <= n`, in bounds (and a prefetch reads nothing).
-                        prefetch(unsafe { slots.at(i + 1) }.cast_const());
-                    }
                     // SAFETY: chunk `c` alone owns sub-envs and rows `start..stop`, all
                     // below `n`; `Pool::run` joins every chunk before returning.
                     let (slot, row) = unsafe { (&mut *slots.at(i), base.row(i)) };
@@ -360,11 +356,7 @@ impl BatchEnv {
         } else {
             let (slots, out, acts) = (&mut self.slots, &mut self.out, &self.actions);
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                for i in 0..slots.len() {
-                    if let Some(next) = slots.get(i + 1) {
-                        prefetch(next);
-                    }
-                    let slot = &mut slots[i];
+                for (i, slot) in slots.iter_mut().enumerate() {
                     step_one(slot, acts[i], i, panic_at, max_steps, autoreset, truth, out.row(i));
                 }
             }))
@@ -419,26 +411,6 @@ fn step_one(
     if truth {
         write_truth(&slot.env, row.truth);
     }
-}
-
-/// Ask the cache for the whole of `*p` (a sub-env about to be stepped: its ~5 KB
-/// arrive while the previous one runs instead of missing line by line).
-#[inline(always)]
-fn prefetch<T>(p: *const T) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let base = p.cast::<i8>();
-        for offset in (0..std::mem::size_of::<T>()).step_by(64) {
-            // A prefetch is a hint: it reads nothing and cannot fault.
-            #[allow(unused_unsafe)]
-            unsafe {
-                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(offset))
-            };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = p;
 }
 
 #[inline]
