@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from scara_fault._core import FAULT_KINDS
-from scara_fault.benchmark import evaluate, markdown_table, run_benchmark, summarize
+from scara_fault.benchmark import (
+    evaluate,
+    markdown_table,
+    run_benchmark,
+    summarize,
+    tradeoff_curve,
+    tradeoff_from_traces,
+)
 from scara_fault.cli import main
 from scara_fault.suites import EVAL_SEED_BASE, SUITE_IDS, SUITES, VALIDATION_SEED_BASE, get_suite
 
@@ -130,6 +137,21 @@ def test_benchmark_writes_csv_markdown_and_plots(tmp_path):
     assert {"episodes.csv", "summary.csv", "summary.md", "scores.png", "delays.png", "tradeoff.png"} <= names
     assert not any(n.startswith(".partial") for n in names)
     assert "analytic-adaptive" in (tmp_path / "summary.md").read_text()
+
+
+def test_tradeoff_from_one_noftc_run_is_the_curve_of_one_run_per_threshold():
+    # Until it engages, a fixed-threshold supervisor's episode is the never-engaging one
+    # bit for bit, so one traced run of noftc gives every threshold's outcome.
+    thresholds = (0.01, 0.03, 0.05, 0.1, 0.2, 0.5)
+    traces: list = []
+    eps = evaluate("noftc", "paper", peak_trace=traces)
+    assert len(traces) == len(eps)
+    fast = np.array(tradeoff_from_traces(eps, traces, thresholds))
+    slow = np.array(tradeoff_curve("paper", thresholds))
+    np.testing.assert_array_equal(fast, slow)  # NaN (no detection) equal to NaN
+    assert np.isfinite(fast[:, 1]).all() and np.isfinite(fast[:, 2]).any()
+    with pytest.raises(ValueError, match="peak_trace needs the supervisor role"):
+        evaluate("noftc", "paper", role="isolator", peak_trace=[])
 
 
 def test_cli(tmp_path):

@@ -100,6 +100,7 @@ def evaluate(
     name: str | None = None,
     vecnormalize: str | None = None,
     history: int | None = None,
+    peak_trace: list[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[EpisodeMetrics]:
     """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
 
@@ -141,7 +142,13 @@ def evaluate(
         for start in range(0, len(s.episodes), n):
             batch = s.episodes[start : start + n]
             results = rollout_batch(
-                env, pol, pname, [e.seed for e in batch], [list(e.faults) for e in batch], s.max_episode_steps
+                env,
+                pol,
+                pname,
+                [e.seed for e in batch],
+                [list(e.faults) for e in batch],
+                s.max_episode_steps,
+                peak_trace=peak_trace,
             )
             for i, (ep, r) in enumerate(zip(batch, results, strict=True)):
                 out.append(EpisodeMetrics(pname, s.id, start + i, ep.seed, ep.label, **r))
@@ -301,11 +308,50 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 def tradeoff_curve(
     suite: str | Suite, thresholds: Sequence[float], role: ScoredRole = "supervisor", num_envs: int = 128
 ) -> list[tuple[float, float, float]]:
-    """``(threshold, false_alarm_rate, mean_delay)`` of the fixed-threshold analytic FTC."""
+    """``(threshold, false_alarm_rate, mean_delay)`` of the fixed-threshold analytic FTC,
+    one run of the suite per threshold (any role; for the supervisor role
+    :func:`tradeoff_from_traces` gives the same numbers from one run of ``noftc``)."""
     out = []
     for thr in thresholds:
         s = summarize(evaluate(f"analytic-fixed:{thr}", suite, role=role, num_envs=num_envs), resamples=10)
         out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
+    return out
+
+
+def tradeoff_from_traces(
+    episodes: Sequence[EpisodeMetrics],
+    traces: Sequence[tuple[np.ndarray, np.ndarray]],
+    thresholds: Sequence[float],
+) -> list[tuple[float, float, float]]:
+    """:func:`tradeoff_curve` (supervisor role) from one run of a policy that never
+    engages (``evaluate("noftc", ..., peak_trace=traces)``): until a supervisor engages,
+    its episode is bit for bit the one that never engages, so the fixed-threshold
+    supervisor at ``thr`` engages at the first observation whose largest
+    ``peak_residual`` exceeds ``thr``, and its outcome and delay follow from that time."""
+    if len(episodes) != len(traces):
+        raise ValueError(f"{len(episodes)} episodes but {len(traces)} traces")
+    out = []
+    for thr in thresholds:
+        outcome, delay = [], []
+        for m, (times, peaks) in zip(episodes, traces, strict=True):
+            hit = np.flatnonzero(peaks > thr)
+            eng = float(times[hit[0]]) if hit.size else float("inf")
+            onset = m.onset if np.isfinite(m.onset) else float("inf")
+            o = episode_outcome(m.healthy, eng, onset)
+            outcome.append(o)
+            delay.append(eng - onset if o == "detected" else float("nan"))
+        healthy = np.array([m.healthy for m in episodes])
+        oc, dl = np.array(outcome), np.array(delay)
+        fa = (oc[healthy] == "false_alarm").astype(float)
+        detected = dl[~healthy]
+        detected = detected[~np.isnan(detected)]
+        out.append(
+            (
+                float(thr),
+                float(fa.mean()) if fa.size else float("nan"),
+                float(detected.mean()) if detected.size else float("nan"),
+            )
+        )
     return out
 
 
@@ -356,6 +402,12 @@ def run_benchmark(
         bar = tqdm(total=total, unit="episode", desc="benchmark")
     summaries: list[Summary] = []
     episodes: list[EpisodeMetrics] = []
+    # The trade-off curve (supervisor role) from the traces of the one run of "noftc" on
+    # the first suite: the benchmark's own if it has one, else one more run.
+    curve_wanted = out is not None and plots and bool(tradeoff_thresholds)
+    traced = curve_wanted and role == "supervisor"
+    traces: list[tuple[np.ndarray, np.ndarray]] = []
+    noftc_eps: list[EpisodeMetrics] = []
     try:
         for suite in suites:
             for policy in policies:
@@ -366,9 +418,22 @@ def run_benchmark(
                         bar.update(n - done[0])
                     done[0] = n
 
-                eps = evaluate(policy, suite, role=role, num_envs=num_envs, progress=tick, vecnormalize=vecnormalize)
+                trace = traced and suite == suites[0] and policy == "noftc" and not noftc_eps
+                eps = evaluate(
+                    policy,
+                    suite,
+                    role=role,
+                    num_envs=num_envs,
+                    progress=tick,
+                    vecnormalize=vecnormalize,
+                    peak_trace=traces if trace else None,
+                )
+                if trace:
+                    noftc_eps = eps
                 episodes.extend(eps)
                 summaries.append(summarize(eps))
+        if traced and not noftc_eps:
+            noftc_eps = evaluate("noftc", suites[0], role=role, num_envs=num_envs, peak_trace=traces)
     finally:
         if bar is not None:
             bar.close()
@@ -389,7 +454,11 @@ def run_benchmark(
             for f in tmp.iterdir():  # the tables land first: a failing plot cannot lose them
                 os.replace(f, out / f.name)
             if plots:
-                curve = tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs) if tradeoff_thresholds else None
+                curve = None
+                if tradeoff_thresholds and traced:
+                    curve = tradeoff_from_traces(noftc_eps, traces, tradeoff_thresholds)
+                elif tradeoff_thresholds:
+                    curve = tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs)
                 from scara_fault.plots import benchmark_plots
 
                 benchmark_plots(tmp, summaries, episodes, curve)

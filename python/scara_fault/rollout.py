@@ -105,12 +105,17 @@ def rollout_batch(
     max_steps: int,
     configs: Sequence[dict[str, Any]] | None = None,
     record_plant: bool = False,
+    peak_trace: list[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[dict[str, Any]]:
     """Run one batch of episodes (at most ``env.num_envs``; the rest of the sub-envs
     repeat the last episode and are ignored) to their end and score each: the fields of
     :class:`EpisodeMetrics` from ``healthy`` on. ``configs`` gives each its env kwargs;
     ``record_plant`` adds the true plant each episode simulated (``plant_l1``, ...,
-    ``plant_disturbance3``, from the kernel's ``plant_*`` ground truth at the reset)."""
+    ``plant_disturbance3``, from the kernel's ``plant_*`` ground truth at the reset).
+    ``peak_trace`` (supervisor role), a list, gets one ``(times, peaks)`` per episode:
+    the time of every observation the policy acted on and the largest
+    ``peak_residual`` entry in it (what a fixed-threshold supervisor compares with its
+    threshold; :func:`scara_fault.benchmark.tradeoff_from_traces`)."""
     n, k = env.num_envs, len(seeds)
     pad = [k - 1] * (n - k)
     idx = list(range(k)) + pad
@@ -139,6 +144,15 @@ def rollout_batch(
     stateful = _takes_state(policy.predict)
     state: Any = None
     start = np.ones(n, dtype=bool)
+    if peak_trace is not None:
+        from scara_fault.layout import obs_slice
+
+        if role != "supervisor":
+            raise ValueError(f"peak_trace needs the supervisor role, not {role!r}")
+        peak_at = obs_slice(role, "peak_residual")  # newest observation first when stacked
+        times: list[np.ndarray] = []
+        peaks: list[np.ndarray] = []
+        acted: list[np.ndarray] = []
     # The policy's BLAS on one thread: the kernel's workers own the cores during a step,
     # and OpenBLAS's idle threads spin on them (small matmuls gain nothing from threads).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -148,6 +162,10 @@ def rollout_batch(
                 start = np.zeros(n, dtype=bool)
             else:
                 action, _ = policy.predict(obs, deterministic=True)
+            if peak_trace is not None:
+                times.append(np.asarray(info["time"], dtype=np.float64).copy())
+                peaks.append(np.max(obs[:, peak_at], axis=1))
+                acted.append(alive.copy())
             obs, rew, term, trunc, info = env.step(_check_actions(action, role, n, name))
             ret += np.where(alive, rew, 0.0)
             post = alive & (info["time"] > onset)
@@ -162,6 +180,9 @@ def rollout_batch(
                 break
     for key in gt:  # episodes still running when max_steps ran out
         gt[key][alive] = info[key][alive]
+    if peak_trace is not None:
+        tt, pp, aa = np.array(times), np.array(peaks), np.array(acted)
+        peak_trace.extend((tt[aa[:, i], i], pp[aa[:, i], i]) for i in range(k))
     out = []
     for i in range(k):
         healthy = not faults[i]
