@@ -5,7 +5,9 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;
 use rand::SeedableRng;
+use scara_fault::lanes::{rk4_plant_lanes, DynamicsX4, F64x4, PlantX4};
 use scara_fault::plant::rk4_step;
+use scara_fault::scenario::Uncertainty;
 use scara_fault::{
     Action, ArmParams, Command, Env, EnvConfig, EnvRng, Fault, FaultKind, FaultSet, SamplerConfig, Scenario, Sim,
     SimConfig, State,
@@ -19,6 +21,40 @@ fn kernel(c: &mut Criterion) {
     c.bench_function("plant_rk4_step", |b| {
         b.iter(|| {
             s = rk4_step(black_box(&s), 1e-3, |_, q, qd| arm.forward_dynamics(q, qd, &tau));
+        })
+    });
+
+    // Four arms with friction, the closure of `Sim::physics_step`: scalar, and in lanes.
+    let arms = [1.0, 1.1, 1.2, 1.3].map(|m| ArmParams { m2: m, ..ArmParams::default() }.dynamics());
+    let unc = Uncertainty {
+        viscous: Vector3::new(0.2, 0.1, 1.0),
+        coulomb: Vector3::new(0.1, 0.1, 0.5),
+        ..Uncertainty::default()
+    };
+    let mut four = [s; 4];
+    c.bench_function("plant_rk4_friction_x4_scalar", |b| {
+        b.iter(|| {
+            for (st, arm) in four.iter_mut().zip(&arms) {
+                *st = rk4_step(black_box(st), 1e-3, |_, q, qd| {
+                    let mut f = Vector3::zeros();
+                    f += unc.friction(qd);
+                    arm.forward_dynamics(q, qd, &(tau - f))
+                });
+            }
+        })
+    });
+    let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
+    let p = PlantX4 {
+        dynamics: DynamicsX4::new(arms.each_ref()),
+        drive: [0, 1, 2].map(|j| F64x4::splat(tau[j])),
+        viscous: [0, 1, 2].map(|j| lane(&|_| unc.viscous[j])),
+        coulomb: [0, 1, 2].map(|j| lane(&|_| unc.coulomb[j])),
+        friction: [true; 4],
+    };
+    let mut four = [s; 4];
+    c.bench_function("plant_rk4_friction_x4_lanes", |b| {
+        b.iter(|| {
+            four = rk4_plant_lanes(black_box(&p), &four, 1e-3);
         })
     });
 

@@ -41,6 +41,7 @@
 //! | [`threshold`] | the uncertainty bound and the adaptive / kinematic thresholds |
 //! | [`isolation`] | the isolation bank |
 //! | [`control`] | computed torque, accommodation, saturation |
+//! | [`lanes`] | four sub-envs at once: `f64` lanes, lane trigonometry, the plant's RK4 in lanes |
 //! | [`math`] | deterministic `sin`/`cos`/`exp` and the normal sampler (no platform libm) |
 //! | [`sim`] | one simulation: physics step, control period, alarms |
 //! | [`role`], [`obs`], [`info`] | the role table, the observation fields, the info table |
@@ -54,6 +55,7 @@ mod error;
 pub mod faults;
 pub mod info;
 pub mod isolation;
+pub mod lanes;
 pub mod math;
 pub mod obs;
 pub mod observer;

@@ -208,13 +208,13 @@ impl ArmParams {
 /// `h = θb sin q2`, `G3 = -m3 g`.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Dynamics {
-    ac: f64,
-    b: f64,
-    c: f64,
-    k: f64,
-    m3: f64,
-    inv_m3: f64,
-    g3: f64,
+    pub(crate) ac: f64,
+    pub(crate) b: f64,
+    pub(crate) c: f64,
+    pub(crate) k: f64,
+    pub(crate) m3: f64,
+    pub(crate) inv_m3: f64,
+    pub(crate) g3: f64,
 }
 
 impl Dynamics {
