@@ -50,11 +50,12 @@ fn kernel(c: &mut Criterion) {
         viscous: [0, 1, 2].map(|j| lane(&|_| unc.viscous[j])),
         coulomb: [0, 1, 2].map(|j| lane(&|_| unc.coulomb[j])),
         friction: [true; 4],
+        component: [false; 4],
     };
     let mut four = [s; 4];
     c.bench_function("plant_rk4_friction_x4_lanes", |b| {
         b.iter(|| {
-            four = rk4_plant_lanes(black_box(&p), &four, 1e-3);
+            four = rk4_plant_lanes(black_box(&p), &four, 1e-3, &|_, _, _, _| Vector3::zeros());
         })
     });
 

@@ -206,6 +206,16 @@ pub struct StepOutcome {
     pub false_alarm: bool,
 }
 
+/// What a step carries from before its period to after ([`Env::step_unchecked`]).
+#[derive(Clone, Copy, Debug)]
+struct StepStart {
+    cmd: Command,
+    effort: f64,
+    was_engaged: bool,
+    t_start: f64,
+    onset: Option<f64>,
+}
+
 /// One environment: a simulation, its RNG and its configuration.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Env {
@@ -294,6 +304,34 @@ impl Env {
 
     /// [`Env::step`] for an action known to be of this env's role.
     pub(crate) fn step_unchecked(&mut self, action: Action) -> StepOutcome {
+        let start = self.begin_step(action);
+        let report = self.sim.step_period(&start.cmd, &mut self.rng);
+        self.finish_step(&start, report)
+    }
+
+    /// [`Env::step_unchecked`] of four envs of the same physics step and frame skip at
+    /// once, their plants in SIMD lanes (`Sim::step_period4`); each env's bits are
+    /// those of its own `step_unchecked`.
+    pub(crate) fn step4_unchecked(envs: [&mut Env; 4], actions: [Action; 4]) -> [StepOutcome; 4] {
+        let starts = [0, 1, 2, 3].map(|i| envs[i].begin_step(actions[i]));
+        let [a, b, c, d] = envs;
+        let reports = Sim::step_period4(
+            [&mut a.sim, &mut b.sim, &mut c.sim, &mut d.sim],
+            [&starts[0].cmd, &starts[1].cmd, &starts[2].cmd, &starts[3].cmd],
+            [&mut a.rng, &mut b.rng, &mut c.rng, &mut d.rng],
+        );
+        let mut envs = [a, b, c, d];
+        [0, 1, 2, 3].map(|i| envs[i].finish_step(&starts[i], reports[i]))
+    }
+
+    /// Whether `step4_unchecked` may step this env with `other`.
+    pub(crate) fn lane_compatible(&self, other: &Env) -> bool {
+        let (a, b) = (self.sim.config(), other.sim.config());
+        a.frame_skip == b.frame_skip && a.dt == b.dt
+    }
+
+    /// The command of `action` and what the reward needs from before the period.
+    fn begin_step(&self, action: Action) -> StepStart {
         let mut cmd = Command::default();
         let mut effort = 0.0;
         match action {
@@ -305,10 +343,18 @@ impl Env {
                 effort = a.norm_squared() / 3.0;
             }
         }
-        let was_engaged = self.sim.engaged().0;
-        let t_start = self.sim.time();
-        let onset = self.sim.scenario().faults.first_onset();
-        let report = self.sim.step_period(&cmd, &mut self.rng);
+        StepStart {
+            cmd,
+            effort,
+            was_engaged: self.sim.engaged().0,
+            t_start: self.sim.time(),
+            onset: self.sim.scenario().faults.first_onset(),
+        }
+    }
+
+    /// The reward and the outcome of a period that ran from `start`.
+    fn finish_step(&mut self, start: &StepStart, report: PeriodReport) -> StepOutcome {
+        let StepStart { effort, was_engaged, t_start, onset, .. } = *start;
         self.last = report;
         self.episode_steps += 1;
         let rw = &self.cfg.reward;

@@ -3,14 +3,16 @@
 //! to the scalar code it mirrors (the same IEEE-754 operations in the same order; Rust
 //! never fuses a multiply and an add, so a vector unit rounds as the scalar one does).
 //!
-//! This is the first building block of stepping envs in structure-of-arrays form
-//! (issue 12): [`rk4_plant_lanes`] is tested bit for bit against
-//! [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim) uses, and
-//! benchmarked (`cargo bench --bench kernel -- plant_rk4_friction`: four arms in AVX2
-//! lanes 2.0-2.3x four scalar steps on this project's machine), but
-//! [`Env`](crate::Env) and [`BatchEnv`](crate::BatchEnv) do not call it yet: that needs
-//! the physics step split at the plant, so that a batch can step four sub-envs' plants
-//! together between their scalar observer updates.
+//! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs with their
+//! plants in lanes (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics
+//! step split at the plant, the rest scalar): [`rk4_plant_lanes`] is tested bit for bit
+//! against [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim)
+//! uses, component faults included (their forces come from the scalar code at each
+//! stage), and `tests/batch.rs` checks whole batches with the lanes on and off. Measured
+//! on this project's machine: the plant step of four arms 2.0-2.3x four scalar steps
+//! (`cargo bench --bench kernel -- plant_rk4_friction`), a batch 1.09-1.14x
+//! (`cargo run --release --example lanes_gain`). The observer, the bounds and the
+//! isolation bank are still scalar.
 //!
 //! The lane code is written once, generic over [`Lane`], and compiled for [`F64x4`]
 //! (plain arrays: any CPU; the compiler vectorises little of it) and, on x86-64, for an
@@ -384,6 +386,28 @@ pub struct PlantX4 {
     pub coulomb: Vec3x4,
     /// Lanes whose plant has friction (the others skip the term, as the scalar code does).
     pub friction: [bool; 4],
+    /// Lanes whose component forces may be non-zero during the step: their forces come
+    /// from the scalar callback of [`rk4_plant_lanes`] at every stage.
+    pub component: [bool; 4],
+}
+
+/// The component forces of lane `i` at stage offset `s` (0, dt/2 or dt) and stage state
+/// `(q, q')` (the scalar closure's `faults.component_force(t0 + s, q, q')`).
+pub type ComponentForces<'a> = &'a dyn Fn(usize, f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>;
+
+impl PlantX4 {
+    /// Four simulations' plants with their held drives.
+    pub(crate) fn gather(plants: [crate::sim::PlantLane<'_>; 4], drive: [Vector3<f64>; 4]) -> Self {
+        let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
+        Self {
+            dynamics: DynamicsX4::new(plants.map(|p| p.dynamics)),
+            drive: [0, 1, 2].map(|j| lane(&|i| drive[i][j])),
+            viscous: [0, 1, 2].map(|j| lane(&|i| plants[i].uncertainty.viscous[j])),
+            coulomb: [0, 1, 2].map(|j| lane(&|i| plants[i].uncertainty.coulomb[j])),
+            friction: plants.map(|p| p.uncertainty.has_friction()),
+            component: plants.map(|p| p.component),
+        }
+    }
 }
 
 /// [`PlantX4`] in lane type `L`.
@@ -399,6 +423,7 @@ struct Plant<L> {
     viscous: V3<L>,
     coulomb: V3<L>,
     friction: [bool; 4],
+    component: [bool; 4],
 }
 
 impl<L: Lane> Plant<L> {
@@ -416,6 +441,7 @@ impl<L: Lane> Plant<L> {
             viscous: load3(&p.viscous),
             coulomb: load3(&p.coulomb),
             friction: p.friction,
+            component: p.component,
         }
     }
 
@@ -436,45 +462,64 @@ impl<L: Lane> Plant<L> {
         [(m22 * x[0] - m12 * x[1]) * inv_det, (m11 * x[1] - m12 * x[0]) * inv_det, x[2] * self.inv_m3]
     }
 
-    /// The acceleration at a stage: the drive minus friction (where the lane's plant
-    /// has it), through the forward dynamics.
+    /// The acceleration at stage offset `s`: the drive minus the component forces and
+    /// the friction (where the lane's plant has it), through the forward dynamics.
     #[inline(always)]
-    fn accel(&self, q: &V3<L>, qd: &V3<L>) -> V3<L> {
-        let zero = L::splat(0.0);
+    fn accel(&self, q: &V3<L>, qd: &V3<L>, s: f64, forces: ComponentForces<'_>) -> V3<L> {
+        let mut comp = [L::splat(0.0); 3];
+        if self.component.iter().any(|&c| c) {
+            comp = component_lanes(&self.component, q, qd, s, forces);
+        }
         let mut tau = self.drive;
         for j in 0..3 {
             let v = qd[j];
             let sign = v.div((v * v + L::splat(COULOMB_SMOOTHING * COULOMB_SMOOTHING)).sqrt());
             let fr = self.viscous[j] * v + self.coulomb[j] * sign;
-            tau[j] = tau[j] - L::select(self.friction, zero + fr, zero);
+            tau[j] = tau[j] - L::select(self.friction, comp[j] + fr, comp[j]);
         }
         self.forward_dynamics(q, qd, &tau)
     }
 }
 
-/// One RK4 step of four arms with no active component fault, each lane bit-identical to
+/// The scalar component forces of the flagged lanes (zero in the others, as the scalar
+/// `component_force` of a set without active component faults).
+#[inline(never)]
+fn component_lanes<L: Lane>(flag: &[bool; 4], q: &V3<L>, qd: &V3<L>, s: f64, forces: ComponentForces<'_>) -> V3<L> {
+    let (q, qd) = (q.map(L::store), qd.map(L::store));
+    let mut out = [[0.0; 4]; 3];
+    for i in (0..4).filter(|&i| flag[i]) {
+        let f = forces(i, s, &Vector3::new(q[0][i], q[1][i], q[2][i]), &Vector3::new(qd[0][i], qd[1][i], qd[2][i]));
+        for j in 0..3 {
+            out[j][i] = f[j];
+        }
+    }
+    out.map(L::load)
+}
+
+/// One RK4 step of four arms, each lane bit-identical to
 /// [`rk4_step`](crate::plant::rk4_step) with `Sim`'s closure (component forces, plus
-/// friction where the plant has it, subtracted from the drive). End stops are the
+/// friction where the plant has it, subtracted from the drive; the component forces of
+/// the lanes flagged in [`PlantX4::component`] from `forces`, scalar). End stops are the
 /// caller's ([`apply_stops`](crate::plant::apply_stops) per lane).
-pub fn rk4_plant_lanes(p: &PlantX4, s: &[State; 4], dt: f64) -> [State; 4] {
+pub fn rk4_plant_lanes(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rk4_avx2(p, s, dt) };
+            return unsafe { rk4_avx2(p, s, dt, forces) };
         }
     }
-    rk4_generic::<F64x4>(p, s, dt)
+    rk4_generic::<F64x4>(p, s, dt, forces)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn rk4_avx2(p: &PlantX4, s: &[State; 4], dt: f64) -> [State; 4] {
-    rk4_generic::<avx2::Avx>(p, s, dt)
+fn rk4_avx2(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
+    rk4_generic::<avx2::Avx>(p, s, dt, forces)
 }
 
 #[inline(always)]
-fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64) -> [State; 4] {
+fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
     let p = Plant::<L>::new(p);
     let (mut q, mut qd) = ([L::splat(0.0); 3], [L::splat(0.0); 3]);
     for j in 0..3 {
@@ -482,17 +527,17 @@ fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64) -> [State; 4] {
         qd[j] = L::load([s[0].qd[j], s[1].qd[j], s[2].qd[j], s[3].qd[j]]);
     }
     let h2 = 0.5 * dt;
-    let k1v = p.accel(&q, &qd);
+    let k1v = p.accel(&q, &qd, 0.0, forces);
     let k1q = qd;
     let q2 = add3(&q, &scale3(&k1q, h2));
     let v2 = add3(&qd, &scale3(&k1v, h2));
-    let k2v = p.accel(&q2, &v2);
+    let k2v = p.accel(&q2, &v2, h2, forces);
     let q3 = add3(&q, &scale3(&v2, h2));
     let v3 = add3(&qd, &scale3(&k2v, h2));
-    let k3v = p.accel(&q3, &v3);
+    let k3v = p.accel(&q3, &v3, h2, forces);
     let q4 = add3(&q, &scale3(&v3, dt));
     let v4 = add3(&qd, &scale3(&k3v, dt));
-    let k4v = p.accel(&q4, &v4);
+    let k4v = p.accel(&q4, &v4, dt, forces);
     let w = dt / 6.0;
     let dq = scale3(&add3(&add3(&add3(&k1q, &scale3(&v2, 2.0)), &scale3(&v3, 2.0)), &v4), w);
     let dv = scale3(&add3(&add3(&add3(&k1v, &scale3(&k2v, 2.0)), &scale3(&k3v, 2.0)), &k4v), w);
@@ -515,7 +560,7 @@ fn sin_cos_avx2(x: [f64; 4]) -> ([f64; 4], [f64; 4]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::faults::FaultSet;
+    use crate::faults::{Fault, FaultKind, FaultSet};
     use crate::plant::{rk4_step, ArmParams};
     use crate::scenario::Uncertainty;
     use rand::{RngExt, SeedableRng};
@@ -524,7 +569,6 @@ mod tests {
     fn lane_rk4_is_the_scalar_plant_step_bit_for_bit() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
         let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
-        let none = FaultSet::default();
         for round in 0..5000 {
             let arms = [0; 4].map(|_| ArmParams {
                 m1: u(1.0, 3.0),
@@ -541,6 +585,16 @@ mod tests {
                 ..Uncertainty::default()
             });
             let friction = [0, 1, 2, 3].map(|i| (round + i) % 3 != 0);
+            // Component faults (scalar forces inside the lane step) in some lanes.
+            let component = [0, 1, 2, 3].map(|i| (round + i) % 2 == 0);
+            let faults = [0, 1, 2, 3].map(|i| {
+                if component[i] {
+                    let kind = [FaultKind::Viscous, FaultKind::Coulomb][round % 2];
+                    FaultSet::new(&[Fault::abrupt(kind, (round + i) % 3, u(0.5, 5.0), 0.0)]).unwrap()
+                } else {
+                    FaultSet::default()
+                }
+            });
             let states = [0; 4].map(|_| State {
                 q: Vector3::new(u(-3.0, 3.0), u(-3.0, 3.0), u(0.0, 0.5)),
                 // Exact zeros too: the signs of zero must agree.
@@ -554,13 +608,15 @@ mod tests {
                 viscous: [0, 1, 2].map(|j| lane(&|i| unc[i].viscous[j])),
                 coulomb: [0, 1, 2].map(|j| lane(&|i| unc[i].coulomb[j])),
                 friction,
+                component,
             };
-            let got = rk4_plant_lanes(&p, &states, 1e-3);
-            let baseline = rk4_generic::<F64x4>(&p, &states, 1e-3);
+            let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| faults[i].component_force(s, q, qd);
+            let got = rk4_plant_lanes(&p, &states, 1e-3, &forces);
+            let baseline = rk4_generic::<F64x4>(&p, &states, 1e-3, &forces);
             for i in 0..4 {
                 // The closure of `Sim::physics_step`.
                 let want = rk4_step(&states[i], 1e-3, |s, q, qd| {
-                    let mut f = none.component_force(s, q, qd);
+                    let mut f = faults[i].component_force(s, q, qd);
                     if friction[i] {
                         f += unc[i].friction(qd);
                     }

@@ -192,6 +192,28 @@ pub struct Sim {
     termination: Option<Termination>,
 }
 
+/// What one physics step carries from before the plant moves to after
+/// ([`Sim::physics_begin`], [`Sim::physics_end`]).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PlantStep {
+    tau: Vector3<f64>,
+    tau_app: Vector3<f64>,
+    /// The held drive of the plant: applied torque minus disturbance.
+    pub(crate) drive: Vector3<f64>,
+    g0: Vector3<f64>,
+    w0: Vector3<f64>,
+    a0: Vector3<f64>,
+    eta0: Vector3<f64>,
+}
+
+/// A simulation's plant as a lane of [`crate::lanes::rk4_plant_lanes`].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PlantLane<'a> {
+    pub(crate) dynamics: &'a Dynamics,
+    pub(crate) uncertainty: &'a crate::scenario::Uncertainty,
+    pub(crate) component: bool,
+}
+
 fn bank_noise_gain(cfg: &SimConfig) -> Vector3<f64> {
     crate::isolation::noise_gain(cfg.threshold.noise_sigmas, &cfg.observer.gamma, cfg.threshold.torque_filter, cfg.dt)
 }
@@ -328,10 +350,19 @@ impl Sim {
     /// Advance one physics step with the command held.
     #[inline]
     pub fn physics_step<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) {
+        let Some(p) = self.physics_begin(cmd) else { return };
+        let next = self.plant_step(&p);
+        self.physics_end(cmd, &p, next, rng);
+    }
+
+    /// The part of a physics step before the true plant moves: the command, the
+    /// controller, the actuators, the model's quantities at the start of the step.
+    /// `None` once the simulation has ended.
+    #[inline]
+    pub(crate) fn physics_begin(&mut self, cmd: &Command) -> Option<PlantStep> {
         if self.termination.is_some() {
-            return;
+            return None;
         }
-        let dt = self.cfg.dt;
         if cmd.engage {
             if !self.engage_all {
                 self.engage_all = true;
@@ -355,29 +386,52 @@ impl Sim {
         self.tau0 = tau0;
         self.tau = tau;
         let g0 = self.observer.model_accel(&self.terms, &tau, &self.f_hat);
-        let bound = *self.threshold.bound();
-        let (w0, a0) = bound.torque_bound(&self.terms, &tau, &self.qd_m);
-        let eta0 = bound.eta_from_torque(&w0, &self.terms);
-
+        let (w0, a0) = self.threshold.bound().torque_bound(&self.terms, &tau, &self.qd_m);
+        let eta0 = self.threshold.bound().eta_from_torque(&w0, &self.terms);
         // True plant over [t, t + dt] with the torque held.
         let t0 = self.t;
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
+        // The disturbance is held over the step like the torque (evaluated at its midpoint).
+        let drive = tau_app - self.scenario.uncertainty.disturbance_at(t0 + 0.5 * self.cfg.dt);
+        Some(PlantStep { tau, tau_app, drive, g0, w0, a0, eta0 })
+    }
+
+    /// The true plant over the step (RK4 with the drive held, end stops not applied).
+    #[inline]
+    pub(crate) fn plant_step(&self, p: &PlantStep) -> State {
+        let (t0, dt) = (self.t, self.cfg.dt);
         let plant = &self.plant_dyn;
-        let l3 = self.scenario.plant.l3;
         let unc = &self.scenario.uncertainty;
         let faults = &self.scenario.faults;
-        // The disturbance is held over the step like the torque (evaluated at its midpoint).
-        let drive = tau_app - unc.disturbance_at(t0 + 0.5 * dt);
         let friction = unc.has_friction();
-        let prev = self.state;
-        let mut next = rk4_step(&self.state, dt, |s, q, qd| {
+        let drive = p.drive;
+        rk4_step(&self.state, dt, |s, q, qd| {
             let mut f = faults.component_force(t0 + s, q, qd);
             if friction {
                 f += unc.friction(qd);
             }
             plant.forward_dynamics(q, qd, &(drive - f))
-        });
-        apply_stops(&mut next, l3);
+        })
+    }
+
+    /// The plant's lane inputs for [`crate::lanes`]; `component` when a component fault
+    /// has its onset before the step's end (its forces may then be non-zero).
+    #[inline]
+    pub(crate) fn plant_lane(&self) -> PlantLane<'_> {
+        let end = self.t + self.cfg.dt;
+        let component = self.scenario.faults.iter().any(|f| f.kind.class() == FaultClass::Component && end >= f.onset);
+        PlantLane { dynamics: &self.plant_dyn, uncertainty: &self.scenario.uncertainty, component }
+    }
+
+    /// The rest of a physics step, given the plant's state `next` at its end (before
+    /// the end stops).
+    #[inline]
+    pub(crate) fn physics_end<R: Rng + ?Sized>(&mut self, cmd: &Command, p: &PlantStep, mut next: State, rng: &mut R) {
+        let dt = self.cfg.dt;
+        let PlantStep { tau, tau_app, g0, w0, a0, eta0, .. } = *p;
+        let bound = *self.threshold.bound();
+        let prev = self.state;
+        apply_stops(&mut next, self.scenario.plant.l3);
         self.steps += 1;
         self.t = self.steps as f64 * dt;
         self.reference = self.scenario.reference.eval(self.t);
@@ -481,32 +535,108 @@ impl Sim {
     /// Advance one control period (`frame_skip` physics steps) with the command held.
     pub fn step_period<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) -> PeriodReport {
         let mut rep = PeriodReport::default();
-        let n = self.cfg.frame_skip;
         let mut done = 0usize;
-        for _ in 0..n {
+        for _ in 0..self.cfg.frame_skip {
             self.physics_step(cmd, rng);
             if self.termination.is_some() {
                 rep.termination = self.termination;
                 break;
             }
             done += 1;
-            let err = self.state.q - self.reference.0;
-            rep.track_sq += err.component_mul(&err);
-            for j in 0..3 {
-                let r = self.e0[j].abs();
-                rep.peak_residual[j] = rep.peak_residual[j].max(r);
-                rep.peak_ratio[j] = rep.peak_ratio[j].max(ratio(r, self.thr[j]));
-                let k = ratio(self.kinematic.residual()[j].abs(), self.kin_thr[j]);
-                rep.peak_kinematic_ratio[j] = rep.peak_kinematic_ratio[j].max(k);
-                let z = ratio(self.bank.torque_residual()[j].abs(), self.bank.torque_threshold()[j]);
-                rep.peak_torque_ratio[j] = rep.peak_torque_ratio[j].max(z);
+            self.accumulate(&mut rep);
+        }
+        self.finish_period(&mut rep, done);
+        rep
+    }
+
+    /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once,
+    /// their plants stepped together in SIMD lanes ([`crate::lanes`]) whenever all four
+    /// run and none can see a component force; each simulation's bits are those of
+    /// [`Sim::step_period`] (the same operations on its own state, in the same order).
+    pub(crate) fn step_period4<R: Rng + ?Sized>(
+        sims: [&mut Sim; 4],
+        cmds: [&Command; 4],
+        rngs: [&mut R; 4],
+    ) -> [PeriodReport; 4] {
+        let mut reps = [PeriodReport::default(); 4];
+        let mut done = [0usize; 4];
+        let mut active = [true; 4];
+        let frame_skip = sims[0].cfg.frame_skip;
+        let dt = sims[0].cfg.dt;
+        debug_assert!(sims.iter().all(|s| s.cfg.frame_skip == frame_skip && s.cfg.dt == dt));
+        for _ in 0..frame_skip {
+            let mut pending: [Option<PlantStep>; 4] = [None; 4];
+            for i in 0..4 {
+                if active[i] {
+                    pending[i] = sims[i].physics_begin(cmds[i]);
+                }
+            }
+            let mut next = [State::default(); 4];
+            if pending.iter().all(Option::is_some) {
+                let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
+                let plant = crate::lanes::PlantX4::gather(
+                    view.map(Sim::plant_lane),
+                    pending.map(|p| p.map_or(Vector3::zeros(), |p| p.drive)),
+                );
+                let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
+                    view[i].scenario.faults.component_force(view[i].t + s, q, qd)
+                };
+                next = crate::lanes::rk4_plant_lanes(&plant, &view.map(|s| s.state), dt, &forces);
+            } else {
+                for i in 0..4 {
+                    if let Some(p) = &pending[i] {
+                        next[i] = sims[i].plant_step(p);
+                    }
+                }
+            }
+            for i in 0..4 {
+                if !active[i] {
+                    continue;
+                }
+                if let Some(p) = &pending[i] {
+                    sims[i].physics_end(cmds[i], p, next[i], &mut *rngs[i]);
+                }
+                if sims[i].termination.is_some() {
+                    reps[i].termination = sims[i].termination;
+                    active[i] = false;
+                    continue;
+                }
+                done[i] += 1;
+                sims[i].accumulate(&mut reps[i]);
+            }
+            if !active.iter().any(|&a| a) {
+                break;
             }
         }
+        for i in 0..4 {
+            sims[i].finish_period(&mut reps[i], done[i]);
+        }
+        reps
+    }
+
+    /// Add the physics step that just ended to the period's report.
+    #[inline]
+    fn accumulate(&self, rep: &mut PeriodReport) {
+        let err = self.state.q - self.reference.0;
+        rep.track_sq += err.component_mul(&err);
+        for j in 0..3 {
+            let r = self.e0[j].abs();
+            rep.peak_residual[j] = rep.peak_residual[j].max(r);
+            rep.peak_ratio[j] = rep.peak_ratio[j].max(ratio(r, self.thr[j]));
+            let k = ratio(self.kinematic.residual()[j].abs(), self.kin_thr[j]);
+            rep.peak_kinematic_ratio[j] = rep.peak_kinematic_ratio[j].max(k);
+            let z = ratio(self.bank.torque_residual()[j].abs(), self.bank.torque_threshold()[j]);
+            rep.peak_torque_ratio[j] = rep.peak_torque_ratio[j].max(z);
+        }
+    }
+
+    /// Close a period of `done` completed physics steps.
+    #[inline]
+    fn finish_period(&mut self, rep: &mut PeriodReport, done: usize) {
         if done > 0 {
             rep.track_sq /= done as f64;
         }
         self.tau0 = self.nominal_torque();
-        rep
     }
 
     /// The kernel's alarm: the first crossing of any of its residuals: the velocity

@@ -45,6 +45,7 @@ fn run_single(cfg: EnvConfig, seed: u64, i: usize, steps: usize, max_steps: u64,
     trace
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run_batch(
     cfg: EnvConfig,
     n: usize,
@@ -53,9 +54,11 @@ fn run_batch(
     steps: usize,
     max_steps: u64,
     mode: Autoreset,
+    lanes: bool,
 ) -> Vec<Vec<u64>> {
     let d = cfg.role.obs_dim();
     let mut b = BatchEnv::new(cfg, n, threads, max_steps, mode).unwrap();
+    b.set_lanes(lanes);
     assert_eq!(b.threads(), threads.min(n));
     let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
     b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
@@ -83,15 +86,37 @@ fn sub_envs_match_single_envs_for_any_thread_count() {
     for role in [Role::Supervisor, Role::Controller, Role::Isolator] {
         for mode in [Autoreset::NextStep, Autoreset::SameStep] {
             let cfg = EnvConfig { role, ..Default::default() };
-            let (n, steps, max_steps) = (40, 70, 25);
+            let (n, steps, max_steps) = (41, 70, 25);
             let singles: Vec<_> = (0..n).map(|i| run_single(cfg, 100, i, steps, max_steps, mode)).collect();
-            for threads in [1, 2, 3] {
-                let batch = run_batch(cfg, n, threads, 100, steps, max_steps, mode);
+            for (threads, lanes) in [(1, true), (2, true), (3, true), (1, false), (2, false)] {
+                let batch = run_batch(cfg, n, threads, 100, steps, max_steps, mode, lanes);
                 for i in 0..n {
-                    assert!(batch[i] == singles[i], "{role:?} {mode:?} threads={threads}: sub-env {i} differs");
+                    assert!(
+                        batch[i] == singles[i],
+                        "{role:?} {mode:?} threads={threads} lanes={lanes}: sub-env {i} differs"
+                    );
                 }
             }
         }
+    }
+}
+
+#[test]
+fn plants_in_simd_lanes_give_the_bits_of_the_scalar_plant_through_whole_faulty_episodes() {
+    // Long episodes, so that the sampled faults (component faults among them: their
+    // forces enter the lane step from the scalar code) start inside them.
+    let cfg = EnvConfig::default();
+    let (n, steps) = (13, 400);
+    let on = run_batch(cfg, n, 1, 7, steps, 10_000, Autoreset::NextStep, true);
+    let off = run_batch(cfg, n, 1, 7, steps, 10_000, Autoreset::NextStep, false);
+    for i in 0..n {
+        assert!(on[i] == off[i], "sub-env {i} differs with lanes on and off");
+    }
+    for i in [0, 5, 12] {
+        assert!(
+            on[i] == run_single(cfg, 7, i, steps, 10_000, Autoreset::NextStep),
+            "sub-env {i} differs from its single env"
+        );
     }
 }
 

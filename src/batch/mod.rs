@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 pub use outputs::{Buffer, Outputs};
 pub(crate) use pool::Pool;
 
-use crate::env::{Env, EnvConfig};
+use crate::env::{Env, EnvConfig, StepOutcome};
 use crate::error::{Error, Result};
 use crate::faults::FaultSet;
 use crate::info::{write_truth, TRUTH_DIM};
@@ -90,6 +90,8 @@ pub struct BatchEnv {
     actions: Vec<Action>,
     /// Write the ground truth every step (otherwise [`BatchEnv::refresh_truth`]).
     truth_every_step: bool,
+    /// Step four sub-envs' plants together in SIMD lanes where possible.
+    lanes: bool,
 }
 
 /// Chooses between the serial and the parallel step from their measured cost, so that
@@ -208,6 +210,7 @@ impl BatchEnv {
             out,
             actions,
             truth_every_step: false,
+            lanes: true,
         })
     }
 
@@ -220,6 +223,12 @@ impl BatchEnv {
     /// [`BatchEnv::refresh_truth`] writes it on demand).
     pub fn set_truth_every_step(&mut self, on: bool) {
         self.truth_every_step = on;
+    }
+
+    /// Step groups of four sub-envs with their plants in SIMD lanes ([`crate::lanes`];
+    /// on by default). The bits are the same either way; off is for measuring the gain.
+    pub fn set_lanes(&mut self, on: bool) {
+        self.lanes = on;
     }
 
     /// Number of sub-envs.
@@ -326,41 +335,32 @@ impl BatchEnv {
         }
 
         let (max_steps, autoreset, panic_at) = (self.max_steps, self.autoreset, self.panic_at.take());
-        let truth = self.truth_every_step;
+        let (truth, lanes) = (self.truth_every_step, self.lanes);
         let parallel = self.pool.is_some() && n >= self.serial_below && self.mode.parallel();
         let chunks = match &self.pool {
             Some(p) if parallel => p.chunks_for(n, MIN_CHUNK),
             _ => 1,
         };
         let started = std::time::Instant::now();
+        let slots = outputs::Ptr::new(self.slots.as_mut_ptr());
+        let acts = &self.actions;
+        let base = self.out.base();
+        // Chunks of whole groups of four (the SIMD lanes of `step_range`).
+        let size = n.div_ceil(chunks).next_multiple_of(4);
+        let job = move |c: usize| {
+            let (start, stop) = ((c * size).min(n), ((c + 1) * size).min(n));
+            // SAFETY: chunk `c` alone owns sub-envs and rows `start..stop`, all below `n`;
+            // `Pool::run` joins every chunk before returning (and the serial step runs the
+            // one chunk on this thread).
+            unsafe { step_range(slots, base, acts, start, stop, panic_at, max_steps, autoreset, truth, lanes) };
+        };
         let result = if chunks > 1 {
-            let size = n.div_ceil(chunks);
-            let chunks = n.div_ceil(size);
-            let slots = outputs::Ptr::new(self.slots.as_mut_ptr());
-            let acts = &self.actions;
-            let base = self.out.base();
-            let job = move |c: usize| {
-                let start = (c * size).min(n);
-                let stop = (start + size).min(n);
-                for (i, &action) in acts.iter().enumerate().take(stop).skip(start) {
-                    // SAFETY: chunk `c` alone owns sub-envs and rows `start..stop`, all
-                    // below `n`; `Pool::run` joins every chunk before returning.
-                    let (slot, row) = unsafe { (&mut *slots.at(i), base.row(i)) };
-                    step_one(slot, action, i, panic_at, max_steps, autoreset, truth, row);
-                }
-            };
             match &self.pool {
-                Some(p) => p.run(chunks, &job),
+                Some(p) => p.run(n.div_ceil(size), &job),
                 None => Ok(()),
             }
         } else {
-            let (slots, out, acts) = (&mut self.slots, &mut self.out, &self.actions);
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                for (i, slot) in slots.iter_mut().enumerate() {
-                    step_one(slot, acts[i], i, panic_at, max_steps, autoreset, truth, out.row(i));
-                }
-            }))
-            .map_err(crate::error::panic_message)
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(0))).map_err(crate::error::panic_message)
         };
         if self.pool.is_some() && n >= self.serial_below {
             self.mode.record(chunks > 1, started.elapsed().as_secs_f64());
@@ -391,7 +391,61 @@ fn check_len(name: &str, got: Option<usize>, expected: usize) -> Result<()> {
     }
 }
 
-/// Step sub-env `i` (the serial and the parallel step share this).
+/// Step sub-envs `start..stop`: four at a time with their plants in SIMD lanes
+/// ([`Env::step4_unchecked`]) where four consecutive ones can be, one by one otherwise.
+/// Each sub-env's bits are the same either way.
+///
+/// # Safety
+/// `start..stop` must be in bounds and owned by the caller alone (no other live
+/// reference to those slots or rows).
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_range(
+    slots: outputs::Ptr<Slot>,
+    base: outputs::Base,
+    acts: &[Action],
+    start: usize,
+    stop: usize,
+    panic_at: Option<usize>,
+    max_steps: u64,
+    autoreset: Autoreset,
+    truth: bool,
+    lanes: bool,
+) {
+    let mut i = start;
+    while i < stop {
+        // SAFETY: `i..i + 4` within `start..stop` (checked), owned by the caller.
+        let group = (lanes && i + 4 <= stop).then(|| unsafe { [0, 1, 2, 3].map(|k| &mut *slots.at(i + k)) });
+        if let Some(group) = group.filter(|g| groupable(g, autoreset) && panic_at.is_none_or(|p| p < i || p >= i + 4)) {
+            let [a, b, c, d] = group;
+            let outs = Env::step4_unchecked(
+                [&mut a.env, &mut b.env, &mut c.env, &mut d.env],
+                [0, 1, 2, 3].map(|k| acts[i + k]),
+            );
+            for (k, (slot, out)) in [a, b, c, d].into_iter().zip(outs).enumerate() {
+                // SAFETY: row `i + k` is owned by the caller.
+                let mut row = unsafe { base.row(i + k) };
+                finish_slot(slot, out, max_steps, autoreset, &mut row);
+                if truth {
+                    write_truth(&slot.env, row.truth);
+                }
+            }
+            i += 4;
+        } else {
+            // SAFETY: `i < stop`, owned by the caller.
+            let (slot, row) = unsafe { (&mut *slots.at(i), base.row(i)) };
+            step_one(slot, acts[i], i, panic_at, max_steps, autoreset, truth, row);
+            i += 1;
+        }
+    }
+}
+
+/// Whether four slots can be stepped together: none resets this step, all share the
+/// physics step and frame skip.
+fn groupable(g: &[&mut Slot; 4], autoreset: Autoreset) -> bool {
+    g.iter().all(|s| !(s.needs_reset && autoreset == Autoreset::NextStep) && s.env.lane_compatible(&g[0].env))
+}
+
+/// Step sub-env `i` alone.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn step_one(
@@ -428,6 +482,12 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         return;
     }
     let out = slot.env.step_unchecked(action);
+    finish_slot(slot, out, max_steps, autoreset, row);
+}
+
+/// Write a stepped sub-env's outputs and handle its end of episode.
+#[inline]
+fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Autoreset, row: &mut Row<'_>) {
     let terminated = out.termination.is_some();
     let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
     slot.env.write_obs(row.obs);
