@@ -108,6 +108,8 @@ def evaluate(
     is passed to :func:`load_policy`; ``history`` is the env's (for a policy trained on
     stacked observations; the baselines read the newest one and do not care): by
     default the one the policy file records (:func:`scara_fault.registry.policy_history`).
+    ``peak_trace``, a list, gets each episode's ``(times, peaks)`` trace (supervisor role;
+    :func:`scara_fault.rollout.rollout_batch`, :func:`tradeoff_from_traces`).
 
     ``role="controller"`` runs a controller agent: what it is measured on is the
     tracking (``rmse_q*``: from the onset in faulty episodes, the whole episode in
