@@ -551,7 +551,8 @@ impl Sim {
 
     /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once,
     /// their plants stepped together in SIMD lanes ([`crate::lanes`]) whenever all four
-    /// run and none can see a component force; each simulation's bits are those of
+    /// run (component-fault forces come from the scalar code, per lane and stage); each
+    /// simulation's bits are those of
     /// [`Sim::step_period`] (the same operations on its own state, in the same order).
     pub(crate) fn step_period4<R: Rng + ?Sized>(
         sims: [&mut Sim; 4],
