@@ -9,7 +9,7 @@
 //! ranges, so the work still goes to whoever is running: on a busy machine a
 //! descheduled worker simply claims nothing and the caller finishes its share. The
 //! caller waits only for chunks that were claimed and are still running, never for a
-//! worker that has not woken up. Workers spin for a few microseconds, then park.
+//! worker that has not woken up. Workers spin for about 200 µs (`SPIN`), then park.
 //!
 //! Every range word packs the job's generation with the range's front and back, so a
 //! worker that wakes up late for an old job can never claim a chunk of a newer one.
@@ -49,10 +49,16 @@ struct Shared {
     generation: AtomicU64,
 }
 
-/// Spin iterations before a thread parks (about 20 µs on this project's CI machine,
-/// ~10 ns per PAUSE; CPUs with a 140-cycle PAUSE spin longer): enough to catch the next
-/// step of a tight loop, short enough not to steal a busy machine's core.
-const SPIN: u32 = 2_000;
+/// Spin iterations before a thread parks (about 200 µs on this project's CI machine,
+/// ~10 ns per PAUSE; CPUs with a 140-cycle PAUSE spin longer): long enough to span the
+/// Python side of a vector env's step (a worker parked there wakes tens of µs late on a
+/// VM, while the caller does its chunks alone), short enough not to steal a busy
+/// machine's core for long. Measured from Python (`threads_1_2` of
+/// `benchmarks/bench.py`, 2 vs 1 threads at N = 64 / 1024): 20 µs gave 1.30x / 1.47x
+/// idle and 0.91-1.00x / 1.00-1.05x next to a CPU-bound process, 200 µs 1.44-1.50x /
+/// 1.72-1.81x and 0.99-1.07x / 1.01-1.12x, 1 ms 1.66x / 1.81x and 0.97-1.02x /
+/// 0.88-1.01x.
+const SPIN: u32 = 20_000;
 /// Chunks per participant: small chunks let a running thread take over the share of
 /// a descheduled one, and keep the tail of a job (one thread finishing the last
 /// chunk while the other waits) short. Claiming a chunk is one uncontended
