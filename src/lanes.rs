@@ -396,17 +396,24 @@ pub struct PlantX4 {
 pub type ComponentForces<'a> = &'a dyn Fn(usize, f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>;
 
 impl PlantX4 {
-    /// Four simulations' plants with their held drives.
-    pub(crate) fn gather(plants: [crate::sim::PlantLane<'_>; 4], drive: [Vector3<f64>; 4]) -> Self {
+    /// Four arms' per-episode constants (dynamics, friction); the drive starts at zero
+    /// and no lane is flagged for component forces ([`PlantX4::set_step`] sets both).
+    pub(crate) fn gather(dynamics: [&Dynamics; 4], uncertainty: [&crate::scenario::Uncertainty; 4]) -> Self {
         let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
         Self {
-            dynamics: DynamicsX4::new(plants.map(|p| p.dynamics)),
-            drive: [0, 1, 2].map(|j| lane(&|i| drive[i][j])),
-            viscous: [0, 1, 2].map(|j| lane(&|i| plants[i].uncertainty.viscous[j])),
-            coulomb: [0, 1, 2].map(|j| lane(&|i| plants[i].uncertainty.coulomb[j])),
-            friction: plants.map(|p| p.uncertainty.has_friction()),
-            component: plants.map(|p| p.component),
+            dynamics: DynamicsX4::new(dynamics),
+            drive: [F64x4::default(); 3],
+            viscous: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].viscous[j])),
+            coulomb: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].coulomb[j])),
+            friction: uncertainty.map(|u| u.has_friction()),
+            component: [false; 4],
         }
+    }
+
+    /// One physics step's held drives and component-force flags.
+    pub(crate) fn set_step(&mut self, drive: [Vector3<f64>; 4], component: [bool; 4]) {
+        self.drive = [0, 1, 2].map(|j| F64x4([0, 1, 2, 3].map(|i| drive[i][j])));
+        self.component = component;
     }
 }
 

@@ -206,14 +206,6 @@ pub(crate) struct PlantStep {
     eta0: Vector3<f64>,
 }
 
-/// A simulation's plant as a lane of [`crate::lanes::rk4_plant_lanes`].
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct PlantLane<'a> {
-    pub(crate) dynamics: &'a Dynamics,
-    pub(crate) uncertainty: &'a crate::scenario::Uncertainty,
-    pub(crate) component: bool,
-}
-
 fn bank_noise_gain(cfg: &SimConfig) -> Vector3<f64> {
     crate::isolation::noise_gain(cfg.threshold.noise_sigmas, &cfg.observer.gamma, cfg.threshold.torque_filter, cfg.dt)
 }
@@ -414,13 +406,12 @@ impl Sim {
         })
     }
 
-    /// The plant's lane inputs for [`crate::lanes`]; `component` when a component fault
-    /// has its onset before the step's end (its forces may then be non-zero).
+    /// Whether a component fault has its onset before the coming step's end (its forces
+    /// may then be non-zero: [`crate::lanes`] takes them from the scalar code).
     #[inline]
-    pub(crate) fn plant_lane(&self) -> PlantLane<'_> {
+    fn component_forces_possible(&self) -> bool {
         let end = self.t + self.cfg.dt;
-        let component = self.scenario.faults.iter().any(|f| f.kind.class() == FaultClass::Component && end >= f.onset);
-        PlantLane { dynamics: &self.plant_dyn, uncertainty: &self.scenario.uncertainty, component }
+        self.scenario.faults.iter().any(|f| f.kind.class() == FaultClass::Component && end >= f.onset)
     }
 
     /// The rest of a physics step, given the plant's state `next` at its end (before
@@ -565,6 +556,11 @@ impl Sim {
         let frame_skip = sims[0].cfg.frame_skip;
         let dt = sims[0].cfg.dt;
         debug_assert!(sims.iter().all(|s| s.cfg.frame_skip == frame_skip && s.cfg.dt == dt));
+        // The per-episode constants in lanes once per period (no reset inside a period).
+        let mut plant = crate::lanes::PlantX4::gather(
+            [0, 1, 2, 3].map(|i| &sims[i].plant_dyn),
+            [0, 1, 2, 3].map(|i| &sims[i].scenario.uncertainty),
+        );
         for _ in 0..frame_skip {
             let mut pending: [Option<PlantStep>; 4] = [None; 4];
             for i in 0..4 {
@@ -575,9 +571,9 @@ impl Sim {
             let mut next = [State::default(); 4];
             if pending.iter().all(Option::is_some) {
                 let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                let plant = crate::lanes::PlantX4::gather(
-                    view.map(Sim::plant_lane),
+                plant.set_step(
                     pending.map(|p| p.map_or(Vector3::zeros(), |p| p.drive)),
+                    view.map(Sim::component_forces_possible),
                 );
                 let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
                     view[i].scenario.faults.component_force(view[i].t + s, q, qd)
