@@ -36,7 +36,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -334,26 +334,16 @@ def tradeoff_from_traces(
         raise ValueError(f"{len(episodes)} episodes but {len(traces)} traces")
     out = []
     for thr in thresholds:
-        outcome, delay = [], []
+        engaged = []
         for m, (times, peaks) in zip(episodes, traces, strict=True):
             hit = np.flatnonzero(peaks > thr)
-            eng = float(times[hit[0]]) if hit.size else float("inf")
-            onset = m.onset if np.isfinite(m.onset) else float("inf")
-            o = episode_outcome(m.healthy, eng, onset)
-            outcome.append(o)
-            delay.append(eng - onset if o == "detected" else float("nan"))
-        healthy = np.array([m.healthy for m in episodes])
-        oc, dl = np.array(outcome), np.array(delay)
-        fa = (oc[healthy] == "false_alarm").astype(float)
-        detected = dl[~healthy]
-        detected = detected[~np.isnan(detected)]
-        out.append(
-            (
-                float(thr),
-                float(fa.mean()) if fa.size else float("nan"),
-                float(detected.mean()) if detected.size else float("nan"),
-            )
-        )
+            eng = float(times[hit[0]]) if hit.size else float("nan")
+            o = episode_outcome(m.healthy, float("inf") if np.isnan(eng) else eng, m.onset)
+            # Only the detection fields change; the rates come from summarize, as in
+            # tradeoff_curve (the other fields stay noftc's and are not read here).
+            engaged.append(replace(m, engage_time=eng, outcome=o, delay=eng - m.onset if o == "detected" else np.nan))
+        s = summarize(engaged, resamples=10)
+        out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
     return out
 
 
