@@ -10,7 +10,7 @@
 //! 1. **Which joint** (dynamic classes). A non-adapting nominal velocity observer gives
 //!    the torque-space residual `ζ = γ ∘ (M_n ε)`, a filtered estimate of
 //!    `(I + E) (w + F)` with `w` the uncertainty torque (bounded by `W`,
-//!    [`ModelBound::torque_bound`]), `E = (M_n - M_t) M_t⁻¹` (bounded over the
+//!    [`ModelBound::torque_bound`](crate::threshold::ModelBound::torque_bound)), `E = (M_n - M_t) M_t⁻¹` (bounded over the
 //!    uncertainty box) and `F` the fault torque. A fault on joint `j` alone has
 //!    `F = F_j e_j`, so every other row `k` obeys `|ζ_k| <= W̄_k + Σ_l |E_kl| W̄_l +
 //!    |E_kj| F̄_j`; the hypothesis "joint `j`" is excluded when a row breaks its bound.
@@ -36,7 +36,6 @@ use serde::{Deserialize, Serialize};
 use crate::faults::{smooth_sign, FaultClass};
 use crate::math::{self, hypot};
 use crate::plant::Terms;
-use crate::threshold::ModelBound;
 
 /// Largest value any bound takes (absurd configurations give infinite bounds; the cap
 /// keeps the filters finite, and such a bound never raises an alarm).
@@ -335,9 +334,10 @@ impl IsolationBank {
         }
     }
 
-    /// One physics step. `kinematic_alarm[j]`: the kinematic residual of joint `j` is
-    /// above its threshold now.
-    pub fn update(&mut self, inp: &BankInput<'_>, bound: &ModelBound, kinematic_alarm: [bool; 3]) {
+    /// One physics step. `e`: the coupling bound `|E|` at the step's terms
+    /// ([`ModelBound::coupling_bound`](crate::threshold::ModelBound::coupling_bound) of `inp.terms`); `kinematic_alarm[j]`: the
+    /// kinematic residual of joint `j` is above its threshold now.
+    pub fn update(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3], kinematic_alarm: [bool; 3]) {
         let dt = inp.dt;
         // Nominal, never-adapting velocity observer (trapezoid, as the detector).
         // ζ = γ M ε + y with y' = -γ y - γ Ṁ ε is the unit-gain first-order filter of
@@ -362,8 +362,6 @@ impl IsolationBank {
         }
         self.eps_prev2 = eps_prev;
         let zeta_raw = inp.terms.mul(&self.eps).component_mul(inp.gamma) + self.y;
-        // Coupling bounds |E| over the box.
-        let e = bound.coupling_bound(inp.terms);
         // The second filter stage (rate β) passes slow fault torques and cuts the white
         // velocity noise that ζ carries as -γ M n; its noise term is k times the std of
         // what remains, plus a small floor for the discretisation.

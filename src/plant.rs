@@ -69,8 +69,8 @@ pub struct Terms {
     pub c2: f64,
     /// `θb = l1 l2 (m2/2 + m3)`: `dM11/dq2 = -2 θb sin q2`, `dM12/dq2 = -θb sin q2`.
     pub k: f64,
-    inv_det: f64,
-    inv_m33: f64,
+    pub(crate) inv_det: f64,
+    pub(crate) inv_m33: f64,
 }
 
 impl Terms {

@@ -12,6 +12,7 @@ use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
+use crate::lanes::Measured;
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
 use crate::scenario::Scenario;
@@ -352,6 +353,23 @@ impl Sim {
     /// `None` once the simulation has ended.
     #[inline]
     pub(crate) fn physics_begin(&mut self, cmd: &Command) -> Option<PlantStep> {
+        let mut p = self.physics_begin_control(cmd)?;
+        self.start_bounds(&mut p);
+        Some(p)
+    }
+
+    /// The torque-error and acceleration-error bounds at the start of the step (at the
+    /// measured state and the torque now held), into `p`.
+    #[inline]
+    fn start_bounds(&self, p: &mut PlantStep) {
+        let bound = self.threshold.bound();
+        (p.w0, p.a0) = bound.torque_bound(&self.terms, &p.tau, &self.qd_m);
+        p.eta0 = bound.eta_from_torque(&p.w0, &self.terms);
+    }
+
+    /// [`Sim::physics_begin`] but the bounds (`w0`, `a0`, `eta0` left at zero).
+    #[inline]
+    pub(crate) fn physics_begin_control(&mut self, cmd: &Command) -> Option<PlantStep> {
         if self.termination.is_some() {
             return None;
         }
@@ -378,14 +396,13 @@ impl Sim {
         self.tau0 = tau0;
         self.tau = tau;
         let g0 = self.observer.model_accel(&self.terms, &tau, &self.f_hat);
-        let (w0, a0) = self.threshold.bound().torque_bound(&self.terms, &tau, &self.qd_m);
-        let eta0 = self.threshold.bound().eta_from_torque(&w0, &self.terms);
         // True plant over [t, t + dt] with the torque held.
         let t0 = self.t;
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
         // The disturbance is held over the step like the torque (evaluated at its midpoint).
         let drive = tau_app - self.scenario.uncertainty.disturbance_at(t0 + 0.5 * self.cfg.dt);
-        Some(PlantStep { tau, tau_app, drive, g0, w0, a0, eta0 })
+        let zero = Vector3::zeros();
+        Some(PlantStep { tau, tau_app, drive, g0, w0: zero, a0: zero, eta0: zero })
     }
 
     /// The true plant over the step (RK4 with the drive held, end stops not applied).
@@ -417,10 +434,23 @@ impl Sim {
     /// The rest of a physics step, given the plant's state `next` at its end (before
     /// the end stops).
     #[inline]
-    pub(crate) fn physics_end<R: Rng + ?Sized>(&mut self, cmd: &Command, p: &PlantStep, mut next: State, rng: &mut R) {
+    pub(crate) fn physics_end<R: Rng + ?Sized>(&mut self, cmd: &Command, p: &PlantStep, next: State, rng: &mut R) {
+        let Some(qd_prev) = self.physics_end_measure(p, next, rng) else { return };
+        let m = self.measured(&p.tau);
+        self.physics_end_observe(cmd, p, &m, &qd_prev);
+    }
+
+    /// The first part of [`Sim::physics_end`]: end stops, time, divergence, the sensors.
+    /// Returns the velocity measured at the start of the step, or `None` if the
+    /// simulation ended (diverged) here.
+    #[inline(always)]
+    pub(crate) fn physics_end_measure<R: Rng + ?Sized>(
+        &mut self,
+        p: &PlantStep,
+        mut next: State,
+        rng: &mut R,
+    ) -> Option<Vector3<f64>> {
         let dt = self.cfg.dt;
-        let PlantStep { tau, tau_app, g0, w0, a0, eta0, .. } = *p;
-        let bound = *self.threshold.bound();
         let prev = self.state;
         apply_stops(&mut next, self.scenario.plant.l3);
         self.steps += 1;
@@ -429,17 +459,38 @@ impl Sim {
         if !next.is_finite() || next.qd.amax() > self.cfg.max_speed {
             self.state = prev;
             self.termination = Some(Termination::Diverged);
-            return;
+            return None;
         }
         self.state = next;
-        self.actuator_delta = tau - tau_app;
-
-        // Measure and update the observer (trapezoidal rule, torque held).
-        let e_prev = self.e0;
+        self.actuator_delta = p.tau - p.tau_app;
         let qd_prev = self.qd_m;
         self.measure(rng);
         self.correct_sensors(&qd_prev);
-        let terms1 = self.model_dyn.terms(&self.q_m, &self.qd_m);
+        Some(qd_prev)
+    }
+
+    /// The model side at the measured state with the held torque `tau`
+    /// ([`crate::lanes::measured_lanes`] computes the same for four sims).
+    #[inline(always)]
+    fn measured(&self, tau: &Vector3<f64>) -> Measured {
+        let bound = self.threshold.bound();
+        let terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
+        let (w, a) = bound.torque_bound(&terms, tau, &self.qd_m);
+        let eta = bound.eta_from_torque(&w, &terms);
+        Measured { terms, w, a, eta, coupling: bound.coupling_bound(&terms) }
+    }
+
+    /// The last part of [`Sim::physics_end`], given the model side `m` at the measured
+    /// state and the velocity `qd_prev` measured at the start of the step: the
+    /// observer, the thresholds and alarms, the isolation bank.
+    #[inline]
+    pub(crate) fn physics_end_observe(&mut self, cmd: &Command, p: &PlantStep, m: &Measured, qd_prev: &Vector3<f64>) {
+        let dt = self.cfg.dt;
+        let PlantStep { tau, g0, w0, a0, eta0, .. } = *p;
+        let qd_prev = *qd_prev;
+        // Update the observer (trapezoidal rule, torque held).
+        let e_prev = self.e0;
+        let terms1 = m.terms;
         if self.observer.adapting {
             let basis = self.observer.basis(&self.q_m, &self.qd_m);
             let f_old = self.observer.f_hat(&basis);
@@ -453,8 +504,7 @@ impl Sim {
             self.observer.integrate(dt, &g0, &g1, &e_prev);
             self.e0 = self.observer.v_hat - self.qd_m;
         }
-        let (w1, a1) = bound.torque_bound(&terms1, &tau, &self.qd_m);
-        let eta1 = bound.eta_from_torque(&w1, &terms1);
+        let (w1, a1, eta1) = (m.w, m.a, m.eta);
         self.terms = terms1;
         if !self.e0.iter().all(|x| x.is_finite()) {
             self.termination = Some(Termination::Diverged);
@@ -496,7 +546,7 @@ impl Sim {
             q: &self.q_m,
             qd: &self.qd_m,
         };
-        self.bank.update(&input, &bound, kin_now);
+        self.bank.update(&input, &m.coupling, kin_now);
         let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
         raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
         if self.alarm_torque.time == Some(t) {
@@ -561,16 +611,29 @@ impl Sim {
             [0, 1, 2, 3].map(|i| &sims[i].plant_dyn),
             [0, 1, 2, 3].map(|i| &sims[i].scenario.uncertainty),
         );
+        let bounds = crate::lanes::BoundX4::gather(
+            [0, 1, 2, 3].map(|i| sims[i].threshold.bound()),
+            [0, 1, 2, 3].map(|i| &sims[i].model_dyn),
+        );
         for _ in 0..frame_skip {
             let mut pending: [Option<PlantStep>; 4] = [None; 4];
             for i in 0..4 {
                 if active[i] {
-                    pending[i] = sims[i].physics_begin(cmds[i]);
+                    pending[i] = sims[i].physics_begin_control(cmds[i]);
                 }
             }
             let mut next = [State::default(); 4];
-            if pending.iter().all(Option::is_some) {
+            if let [Some(p0), Some(p1), Some(p2), Some(p3)] = &mut pending {
                 let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
+                let start = crate::lanes::start_bounds_lanes(
+                    &bounds,
+                    view.map(|s| &s.terms),
+                    [&p0.tau, &p1.tau, &p2.tau, &p3.tau],
+                    view.map(|s| &s.qd_m),
+                );
+                for (p, [w, a, eta]) in [p0, p1, p2, p3].into_iter().zip(start) {
+                    (p.w0, p.a0, p.eta0) = (w, a, eta);
+                }
                 plant.set_step(
                     pending.map(|p| p.map_or(Vector3::zeros(), |p| p.drive)),
                     view.map(Sim::component_forces_possible),
@@ -581,17 +644,40 @@ impl Sim {
                 next = crate::lanes::rk4_plant_lanes(&plant, &view.map(|s| s.state), dt, &forces);
             } else {
                 for i in 0..4 {
-                    if let Some(p) = &pending[i] {
+                    if let Some(p) = &mut pending[i] {
+                        sims[i].start_bounds(p);
                         next[i] = sims[i].plant_step(p);
                     }
+                }
+            }
+            let mut qd_prev: [Option<Vector3<f64>>; 4] = [None; 4];
+            for i in 0..4 {
+                if let (true, Some(p)) = (active[i], &pending[i]) {
+                    qd_prev[i] = sims[i].physics_end_measure(p, next[i], &mut *rngs[i]);
+                }
+            }
+            // All four measured (so all four pending): their model sides in lanes.
+            let lanes = qd_prev.iter().all(Option::is_some).then(|| {
+                let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
+                let tau = pending.map(|p| p.map_or(Vector3::zeros(), |p| p.tau));
+                crate::lanes::measured_lanes(&bounds, view.map(|s| &s.q_m), view.map(|s| &s.qd_m), tau.each_ref())
+            });
+            for i in 0..4 {
+                if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
+                    let scalar;
+                    let m = match &lanes {
+                        Some(m) => &m[i],
+                        None => {
+                            scalar = sims[i].measured(&p.tau);
+                            &scalar
+                        }
+                    };
+                    sims[i].physics_end_observe(cmds[i], p, m, v);
                 }
             }
             for i in 0..4 {
                 if !active[i] {
                     continue;
-                }
-                if let Some(p) = &pending[i] {
-                    sims[i].physics_end(cmds[i], p, next[i], &mut *rngs[i]);
                 }
                 if sims[i].termination.is_some() {
                     reps[i].termination = sims[i].termination;

@@ -159,18 +159,18 @@ pub fn plant_box(model: &ArmParams, b: &UncertaintyBounds) -> (ArmParams, ArmPar
 /// behind it) that holds for every true plant in the uncertainty box.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelBound {
-    dtheta: [f64; 4],
-    grad: [[f64; 5]; 4],
-    dp_lo: [f64; 5],
-    dp_hi: [f64; 5],
-    rem: [f64; 4],
-    theta_lo: [f64; 4],
-    theta_hi: [f64; 4],
-    det0_lo: f64,
-    viscous: Vector3<f64>,
-    coulomb: Vector3<f64>,
-    disturbance: Vector3<f64>,
-    g: f64,
+    pub(crate) dtheta: [f64; 4],
+    pub(crate) grad: [[f64; 5]; 4],
+    pub(crate) dp_lo: [f64; 5],
+    pub(crate) dp_hi: [f64; 5],
+    pub(crate) rem: [f64; 4],
+    pub(crate) theta_lo: [f64; 4],
+    pub(crate) theta_hi: [f64; 4],
+    pub(crate) det0_lo: f64,
+    pub(crate) viscous: Vector3<f64>,
+    pub(crate) coulomb: Vector3<f64>,
+    pub(crate) disturbance: Vector3<f64>,
+    pub(crate) g: f64,
 }
 
 impl ModelBound {

@@ -31,11 +31,13 @@
 
 use std::ops::{Add, Mul, Neg, Sub};
 
-use nalgebra::Vector3;
-
-use crate::faults::COULOMB_SMOOTHING;
 use crate::math;
-use crate::plant::{Dynamics, State};
+
+mod bounds;
+mod plant;
+
+pub(crate) use bounds::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
+pub use plant::{rk4_plant_lanes, ComponentForces, DynamicsX4, PlantX4};
 
 /// Four `f64` lanes (element-wise arithmetic).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -117,6 +119,12 @@ pub trait Lane:
     fn div(self, o: Self) -> Self;
     /// Lane-wise square root.
     fn sqrt(self) -> Self;
+    /// Lane-wise `f64::max` (the other operand where one is NaN).
+    fn max(self, o: Self) -> Self;
+    /// Lane-wise `f64::min` (the other operand where one is NaN).
+    fn min(self, o: Self) -> Self;
+    /// Lane-wise absolute value (the sign bit cleared).
+    fn abs(self) -> Self;
     /// Lane `i` of `a` where `mask[i]`, else of `b`.
     fn select(mask: [bool; 4], a: Self, b: Self) -> Self;
     /// The sine and cosine from the kernel values `s`, `c` of the reduced argument and
@@ -148,6 +156,18 @@ impl Lane for F64x4 {
         self.map(f64::sqrt)
     }
     #[inline(always)]
+    fn max(self, o: Self) -> Self {
+        self.zip(o, f64::max)
+    }
+    #[inline(always)]
+    fn min(self, o: Self) -> Self {
+        self.zip(o, f64::min)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        self.map(f64::abs)
+    }
+    #[inline(always)]
     fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
         F64x4([0, 1, 2, 3].map(|i| if mask[i] { a.0[i] } else { b.0[i] }))
     }
@@ -171,7 +191,7 @@ impl Lane for F64x4 {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(crate) mod avx2 {
     //! The AVX2 lane type. Its methods are `#[inline(always)]` and only ever inlined
     //! into functions compiled with `#[target_feature(enable = "avx2")]`, which are
     //! called only after `is_x86_feature_detected!("avx2")`.
@@ -243,9 +263,29 @@ mod avx2 {
         fn sqrt(self) -> Self {
             Avx(unsafe { _mm256_sqrt_pd(self.0) })
         }
+        // `f64::max` / `f64::min` as the compiler lowers them for x86-64: `maxsd(b, a)`
+        // (which gives `a` where both are zero or one is NaN), then `b` where `a` is NaN.
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let m = _mm256_max_pd(o.0, self.0);
+                Avx(_mm256_blendv_pd(m, o.0, _mm256_cmp_pd::<_CMP_UNORD_Q>(self.0, self.0)))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let m = _mm256_min_pd(o.0, self.0);
+                Avx(_mm256_blendv_pd(m, o.0, _mm256_cmp_pd::<_CMP_UNORD_Q>(self.0, self.0)))
+            }
+        }
+        #[inline(always)]
+        fn abs(self) -> Self {
+            Avx(unsafe { _mm256_andnot_pd(_mm256_set1_pd(-0.0), self.0) })
+        }
         #[inline(always)]
         fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
-            let m = mask.map(|x| if x { -1i64 } else { 0 });
+            let m = [-(mask[0] as i64), -(mask[1] as i64), -(mask[2] as i64), -(mask[3] as i64)];
             unsafe {
                 let m = _mm256_castsi256_pd(_mm256_set_epi64x(m[3], m[2], m[1], m[0]));
                 Avx(_mm256_blendv_pd(b.0, a.0, m))
@@ -329,231 +369,21 @@ fn kernel_cos<L: Lane>(x: L) -> L {
 /// Three joints of four lanes.
 pub type Vec3x4 = [F64x4; 3];
 
-type V3<L> = [L; 3];
+pub(crate) type V3<L> = [L; 3];
 
 #[inline(always)]
-fn load3<L: Lane>(v: &Vec3x4) -> V3<L> {
+pub(crate) fn load3<L: Lane>(v: &Vec3x4) -> V3<L> {
     [L::load(v[0].0), L::load(v[1].0), L::load(v[2].0)]
 }
 
 #[inline(always)]
-fn add3<L: Lane>(a: &V3<L>, b: &V3<L>) -> V3<L> {
+pub(crate) fn add3<L: Lane>(a: &V3<L>, b: &V3<L>) -> V3<L> {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
 #[inline(always)]
-fn scale3<L: Lane>(a: &V3<L>, k: f64) -> V3<L> {
+pub(crate) fn scale3<L: Lane>(a: &V3<L>, k: f64) -> V3<L> {
     [a[0] * k, a[1] * k, a[2] * k]
-}
-
-/// Four arms' dynamics constants (lane `i` is arm `i`).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct DynamicsX4 {
-    ac: F64x4,
-    b: F64x4,
-    c: F64x4,
-    k: F64x4,
-    inv_m3: F64x4,
-    g3: F64x4,
-}
-
-impl DynamicsX4 {
-    /// Gather four arms' constants.
-    pub fn new(arms: [&Dynamics; 4]) -> Self {
-        let lane = |f: fn(&Dynamics) -> f64| F64x4(arms.map(f));
-        Self {
-            ac: lane(|d| d.ac),
-            b: lane(|d| d.b),
-            c: lane(|d| d.c),
-            k: lane(|d| d.k),
-            inv_m3: lane(|d| d.inv_m3),
-            g3: lane(|d| d.g3),
-        }
-    }
-}
-
-/// Four arms' plant inputs over one physics step: the held drive `tau_app - d` and the
-/// unmodelled friction (zero in a lane without friction).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct PlantX4 {
-    /// The arms' dynamics constants.
-    pub dynamics: DynamicsX4,
-    /// Held drive per joint (applied torque minus disturbance).
-    pub drive: Vec3x4,
-    /// Viscous friction per joint.
-    pub viscous: Vec3x4,
-    /// Coulomb friction per joint.
-    pub coulomb: Vec3x4,
-    /// Lanes whose plant has friction (the others skip the term, as the scalar code does).
-    pub friction: [bool; 4],
-    /// Lanes whose component forces may be non-zero during the step: their forces come
-    /// from the scalar callback of [`rk4_plant_lanes`] at every stage.
-    pub component: [bool; 4],
-}
-
-/// The component forces of lane `i` at stage offset `s` (0, dt/2 or dt) and stage state
-/// `(q, q')` (the scalar closure's `faults.component_force(t0 + s, q, q')`).
-pub type ComponentForces<'a> = &'a dyn Fn(usize, f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>;
-
-impl PlantX4 {
-    /// Four arms' per-episode constants (dynamics, friction); the drive starts at zero
-    /// and no lane is flagged for component forces ([`PlantX4::set_step`] sets both).
-    pub(crate) fn gather(dynamics: [&Dynamics; 4], uncertainty: [&crate::scenario::Uncertainty; 4]) -> Self {
-        let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
-        Self {
-            dynamics: DynamicsX4::new(dynamics),
-            drive: [F64x4::default(); 3],
-            viscous: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].viscous[j])),
-            coulomb: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].coulomb[j])),
-            friction: uncertainty.map(|u| u.has_friction()),
-            component: [false; 4],
-        }
-    }
-
-    /// One physics step's held drives and component-force flags.
-    pub(crate) fn set_step(&mut self, drive: [Vector3<f64>; 4], component: [bool; 4]) {
-        self.drive = [0, 1, 2].map(|j| F64x4([0, 1, 2, 3].map(|i| drive[i][j])));
-        self.component = component;
-    }
-}
-
-/// [`PlantX4`] in lane type `L`.
-#[derive(Clone, Copy)]
-struct Plant<L> {
-    ac: L,
-    b: L,
-    c: L,
-    k: L,
-    inv_m3: L,
-    g3: L,
-    drive: V3<L>,
-    viscous: V3<L>,
-    coulomb: V3<L>,
-    friction: [bool; 4],
-    component: [bool; 4],
-}
-
-impl<L: Lane> Plant<L> {
-    #[inline(always)]
-    fn new(p: &PlantX4) -> Self {
-        let d = &p.dynamics;
-        Self {
-            ac: L::load(d.ac.0),
-            b: L::load(d.b.0),
-            c: L::load(d.c.0),
-            k: L::load(d.k.0),
-            inv_m3: L::load(d.inv_m3.0),
-            g3: L::load(d.g3.0),
-            drive: load3(&p.drive),
-            viscous: load3(&p.viscous),
-            coulomb: load3(&p.coulomb),
-            friction: p.friction,
-            component: p.component,
-        }
-    }
-
-    /// [`Dynamics::forward_dynamics`] in lanes: `q'' = M⁻¹ (tau - V - G)`.
-    #[inline(always)]
-    fn forward_dynamics(&self, q: &V3<L>, qd: &V3<L>, tau: &V3<L>) -> V3<L> {
-        let (s2, c2) = sin_cos(q[1]);
-        let m11 = self.ac + self.b * c2;
-        let m12 = self.c + self.k * c2;
-        let m22 = self.c;
-        let h = self.k * s2;
-        let zero = L::splat(0.0);
-        // V + G with the scalar code's `+ 0` (it maps -0 to +0, and the bits must agree).
-        let v0 = -h * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]);
-        let bias = [v0 + zero, h * qd[0] * qd[0] + zero, zero + self.g3];
-        let inv_det = L::splat(1.0).div(m11 * m22 - m12 * m12);
-        let x = [tau[0] - bias[0], tau[1] - bias[1], tau[2] - bias[2]];
-        [(m22 * x[0] - m12 * x[1]) * inv_det, (m11 * x[1] - m12 * x[0]) * inv_det, x[2] * self.inv_m3]
-    }
-
-    /// The acceleration at stage offset `s`: the drive minus the component forces and
-    /// the friction (where the lane's plant has it), through the forward dynamics.
-    #[inline(always)]
-    fn accel(&self, q: &V3<L>, qd: &V3<L>, s: f64, forces: ComponentForces<'_>) -> V3<L> {
-        let mut comp = [L::splat(0.0); 3];
-        if self.component.iter().any(|&c| c) {
-            comp = component_lanes(&self.component, q, qd, s, forces);
-        }
-        let mut tau = self.drive;
-        for j in 0..3 {
-            let v = qd[j];
-            let sign = v.div((v * v + L::splat(COULOMB_SMOOTHING * COULOMB_SMOOTHING)).sqrt());
-            let fr = self.viscous[j] * v + self.coulomb[j] * sign;
-            tau[j] = tau[j] - L::select(self.friction, comp[j] + fr, comp[j]);
-        }
-        self.forward_dynamics(q, qd, &tau)
-    }
-}
-
-/// The scalar component forces of the flagged lanes (zero in the others, as the scalar
-/// `component_force` of a set without active component faults).
-#[inline(never)]
-fn component_lanes<L: Lane>(flag: &[bool; 4], q: &V3<L>, qd: &V3<L>, s: f64, forces: ComponentForces<'_>) -> V3<L> {
-    let (q, qd) = (q.map(L::store), qd.map(L::store));
-    let mut out = [[0.0; 4]; 3];
-    for i in (0..4).filter(|&i| flag[i]) {
-        let f = forces(i, s, &Vector3::new(q[0][i], q[1][i], q[2][i]), &Vector3::new(qd[0][i], qd[1][i], qd[2][i]));
-        for j in 0..3 {
-            out[j][i] = f[j];
-        }
-    }
-    out.map(L::load)
-}
-
-/// One RK4 step of four arms, each lane bit-identical to
-/// [`rk4_step`](crate::plant::rk4_step) with `Sim`'s closure (component forces, plus
-/// friction where the plant has it, subtracted from the drive; the component forces of
-/// the lanes flagged in [`PlantX4::component`] from `forces`, scalar). End stops are the
-/// caller's ([`apply_stops`](crate::plant::apply_stops) per lane).
-pub fn rk4_plant_lanes(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rk4_avx2(p, s, dt, forces) };
-        }
-    }
-    rk4_generic::<F64x4>(p, s, dt, forces)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn rk4_avx2(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    rk4_generic::<avx2::Avx>(p, s, dt, forces)
-}
-
-#[inline(always)]
-fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    let p = Plant::<L>::new(p);
-    let (mut q, mut qd) = ([L::splat(0.0); 3], [L::splat(0.0); 3]);
-    for j in 0..3 {
-        q[j] = L::load([s[0].q[j], s[1].q[j], s[2].q[j], s[3].q[j]]);
-        qd[j] = L::load([s[0].qd[j], s[1].qd[j], s[2].qd[j], s[3].qd[j]]);
-    }
-    let h2 = 0.5 * dt;
-    let k1v = p.accel(&q, &qd, 0.0, forces);
-    let k1q = qd;
-    let q2 = add3(&q, &scale3(&k1q, h2));
-    let v2 = add3(&qd, &scale3(&k1v, h2));
-    let k2v = p.accel(&q2, &v2, h2, forces);
-    let q3 = add3(&q, &scale3(&v2, h2));
-    let v3 = add3(&qd, &scale3(&k2v, h2));
-    let k3v = p.accel(&q3, &v3, h2, forces);
-    let q4 = add3(&q, &scale3(&v3, dt));
-    let v4 = add3(&qd, &scale3(&k3v, dt));
-    let k4v = p.accel(&q4, &v4, dt, forces);
-    let w = dt / 6.0;
-    let dq = scale3(&add3(&add3(&add3(&k1q, &scale3(&v2, 2.0)), &scale3(&v3, 2.0)), &v4), w);
-    let dv = scale3(&add3(&add3(&add3(&k1v, &scale3(&k2v, 2.0)), &scale3(&k3v, 2.0)), &k4v), w);
-    let (qn, vn) = (add3(&q, &dq), add3(&qd, &dv));
-    let (qn, vn) = ([qn[0].store(), qn[1].store(), qn[2].store()], [vn[0].store(), vn[1].store(), vn[2].store()]);
-    [0, 1, 2, 3].map(|i| State {
-        q: Vector3::new(qn[0][i], qn[1][i], qn[2][i]),
-        qd: Vector3::new(vn[0][i], vn[1][i], vn[2][i]),
-    })
 }
 
 /// [`sin_cos`] in AVX2 lanes (for the tests).
@@ -567,74 +397,7 @@ fn sin_cos_avx2(x: [f64; 4]) -> ([f64; 4], [f64; 4]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::faults::{Fault, FaultKind, FaultSet};
-    use crate::plant::{rk4_step, ArmParams};
-    use crate::scenario::Uncertainty;
     use rand::{RngExt, SeedableRng};
-
-    #[test]
-    fn lane_rk4_is_the_scalar_plant_step_bit_for_bit() {
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
-        let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
-        for round in 0..5000 {
-            let arms = [0; 4].map(|_| ArmParams {
-                m1: u(1.0, 3.0),
-                m2: u(1.0, 3.0),
-                m3: u(0.5, 2.0),
-                l1: u(0.3, 0.7),
-                l2: u(0.3, 0.7),
-                ..ArmParams::default()
-            });
-            let dynamics = arms.map(|a| a.dynamics());
-            let unc = [0; 4].map(|_| Uncertainty {
-                viscous: Vector3::new(u(0.0, 0.5), u(0.0, 0.5), u(0.0, 2.0)),
-                coulomb: Vector3::new(u(0.0, 0.3), u(0.0, 0.3), u(0.0, 1.0)),
-                ..Uncertainty::default()
-            });
-            let friction = [0, 1, 2, 3].map(|i| (round + i) % 3 != 0);
-            // Component faults (scalar forces inside the lane step) in some lanes.
-            let component = [0, 1, 2, 3].map(|i| (round + i) % 2 == 0);
-            let faults = [0, 1, 2, 3].map(|i| {
-                if component[i] {
-                    let kind = [FaultKind::Viscous, FaultKind::Coulomb][round % 2];
-                    FaultSet::new(&[Fault::abrupt(kind, (round + i) % 3, u(0.5, 5.0), 0.0)]).unwrap()
-                } else {
-                    FaultSet::default()
-                }
-            });
-            let states = [0; 4].map(|_| State {
-                q: Vector3::new(u(-3.0, 3.0), u(-3.0, 3.0), u(0.0, 0.5)),
-                // Exact zeros too: the signs of zero must agree.
-                qd: Vector3::new(u(-5.0, 5.0), if round % 7 == 0 { 0.0 } else { u(-5.0, 5.0) }, u(-1.0, 1.0)),
-            });
-            let drive = [0; 4].map(|_| Vector3::new(u(-20.0, 20.0), u(-20.0, 20.0), u(-30.0, 30.0)));
-            let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
-            let p = PlantX4 {
-                dynamics: DynamicsX4::new(dynamics.each_ref()),
-                drive: [0, 1, 2].map(|j| lane(&|i| drive[i][j])),
-                viscous: [0, 1, 2].map(|j| lane(&|i| unc[i].viscous[j])),
-                coulomb: [0, 1, 2].map(|j| lane(&|i| unc[i].coulomb[j])),
-                friction,
-                component,
-            };
-            let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| faults[i].component_force(s, q, qd);
-            let got = rk4_plant_lanes(&p, &states, 1e-3, &forces);
-            let baseline = rk4_generic::<F64x4>(&p, &states, 1e-3, &forces);
-            for i in 0..4 {
-                // The closure of `Sim::physics_step`.
-                let want = rk4_step(&states[i], 1e-3, |s, q, qd| {
-                    let mut f = faults[i].component_force(s, q, qd);
-                    if friction[i] {
-                        f += unc[i].friction(qd);
-                    }
-                    dynamics[i].forward_dynamics(q, qd, &(drive[i] - f))
-                });
-                let bits = |s: &State| s.q.iter().chain(s.qd.iter()).map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&got[i]), bits(&want), "round {round}, lane {i}");
-                assert_eq!(bits(&baseline[i]), bits(&want), "round {round}, lane {i}, baseline build");
-            }
-        }
-    }
 
     #[test]
     fn lane_sin_cos_is_the_scalar_sin_cos_bit_for_bit() {

@@ -1,0 +1,488 @@
+//! The model side of four sub-envs' physics steps in lanes: the nominal terms at the
+//! measured state ([`Dynamics::terms`]), the torque-error bound `W` and the nominal
+//! acceleration ([`ModelBound::torque_bound`]), the acceleration bound `η̄`
+//! ([`ModelBound::eta_from_torque`]) and the coupling bound `|E|`
+//! ([`ModelBound::coupling_bound`]), each lane bit-identical to the scalar function
+//! (the same operations in the same order, `f64::max` / `f64::min` as x86-64 lowers
+//! them). [`Sim::step_period4`](crate::Sim) calls [`start_bounds_lanes`] at the start of
+//! a physics step and [`measured_lanes`] once the sensors have been read.
+
+use nalgebra::Vector3;
+
+use super::{sin_cos, DynamicsX4, F64x4, Lane, V3};
+use crate::plant::{Dynamics, Terms};
+use crate::threshold::ModelBound;
+
+#[cfg(target_arch = "x86_64")]
+use super::avx2::Avx;
+
+/// Four episodes' model bounds and nominal dynamics (per-episode constants, lane `i`
+/// is episode `i`).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct BoundX4 {
+    model: DynamicsX4,
+    dtheta: [F64x4; 4],
+    grad: [[F64x4; 5]; 4],
+    dp_lo: [F64x4; 5],
+    dp_hi: [F64x4; 5],
+    rem: [F64x4; 4],
+    theta_lo: [F64x4; 4],
+    theta_hi: [F64x4; 4],
+    det0_lo: F64x4,
+    viscous: [F64x4; 3],
+    coulomb: [F64x4; 3],
+    disturbance: [F64x4; 3],
+    g: F64x4,
+}
+
+impl BoundX4 {
+    /// Gather four episodes' bounds and nominal models.
+    pub(crate) fn gather(b: [&ModelBound; 4], model: [&Dynamics; 4]) -> Self {
+        let lane = |f: &dyn Fn(&ModelBound) -> f64| F64x4([f(b[0]), f(b[1]), f(b[2]), f(b[3])]);
+        Self {
+            model: DynamicsX4::new(model),
+            dtheta: [0, 1, 2, 3].map(|i| lane(&|m| m.dtheta[i])),
+            grad: [0, 1, 2, 3].map(|i| [0, 1, 2, 3, 4].map(|k| lane(&|m| m.grad[i][k]))),
+            dp_lo: [0, 1, 2, 3, 4].map(|k| lane(&|m| m.dp_lo[k])),
+            dp_hi: [0, 1, 2, 3, 4].map(|k| lane(&|m| m.dp_hi[k])),
+            rem: [0, 1, 2, 3].map(|i| lane(&|m| m.rem[i])),
+            theta_lo: [0, 1, 2, 3].map(|i| lane(&|m| m.theta_lo[i])),
+            theta_hi: [0, 1, 2, 3].map(|i| lane(&|m| m.theta_hi[i])),
+            det0_lo: lane(&|m| m.det0_lo),
+            viscous: [0, 1, 2].map(|j| lane(&|m| m.viscous[j])),
+            coulomb: [0, 1, 2].map(|j| lane(&|m| m.coulomb[j])),
+            disturbance: [0, 1, 2].map(|j| lane(&|m| m.disturbance[j])),
+            g: lane(&|m| m.g),
+        }
+    }
+}
+
+/// One sub-env's model-side quantities at its measured state (what
+/// [`measured_lanes`] returns per lane).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Measured {
+    /// Nominal terms at the measured state.
+    pub terms: Terms,
+    /// Torque-error bound `W` at the measured state and the held torque.
+    pub w: Vector3<f64>,
+    /// Nominal acceleration there.
+    pub a: Vector3<f64>,
+    /// Acceleration-error bound `η̄` from `w`.
+    pub eta: Vector3<f64>,
+    /// Coupling bound `|E|` at the terms.
+    pub coupling: [[f64; 3]; 3],
+}
+
+/// [`ModelBound::torque_bound`] and [`ModelBound::eta_from_torque`] of four sub-envs at
+/// the terms they hold, their held torques and measured velocities: `(W, a_n, η̄)` per
+/// lane.
+pub(crate) fn start_bounds_lanes(
+    b: &BoundX4,
+    terms: [&Terms; 4],
+    tau: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+) -> [[Vector3<f64>; 3]; 4] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { start_avx2(b, terms, tau, qd) };
+        }
+    }
+    start_generic::<F64x4>(b, terms, tau, qd)
+}
+
+/// [`Dynamics::terms`] of the nominal models at four measured states, then at those
+/// terms [`ModelBound::torque_bound`] (with the held torques),
+/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`].
+pub(crate) fn measured_lanes(
+    b: &BoundX4,
+    q: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+    tau: [&Vector3<f64>; 4],
+) -> [Measured; 4] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { measured_avx2(b, q, qd, tau) };
+        }
+    }
+    measured_generic::<F64x4>(b, q, qd, tau)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn start_avx2(
+    b: &BoundX4,
+    terms: [&Terms; 4],
+    tau: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+) -> [[Vector3<f64>; 3]; 4] {
+    start_generic::<Avx>(b, terms, tau, qd)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn measured_avx2(b: &BoundX4, q: [&Vector3<f64>; 4], qd: [&Vector3<f64>; 4], tau: [&Vector3<f64>; 4]) -> [Measured; 4] {
+    measured_generic::<Avx>(b, q, qd, tau)
+}
+
+#[inline(always)]
+fn ld<L: Lane>(x: &F64x4) -> L {
+    L::load(x.0)
+}
+
+#[inline(always)]
+fn lane_of<L: Lane>(x: [f64; 4]) -> L {
+    L::load(x)
+}
+
+/// Joint `j` of four vectors as one lane value.
+#[inline(always)]
+fn gather3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
+    [
+        lane_of([v[0].x, v[1].x, v[2].x, v[3].x]),
+        lane_of([v[0].y, v[1].y, v[2].y, v[3].y]),
+        lane_of([v[0].z, v[1].z, v[2].z, v[3].z]),
+    ]
+}
+
+/// Four vectors from three joint lanes.
+#[inline(always)]
+fn scatter3<L: Lane>(v: &V3<L>) -> [Vector3<f64>; 4] {
+    let (x, y, z) = (v[0].store(), v[1].store(), v[2].store());
+    [
+        Vector3::new(x[0], y[0], z[0]),
+        Vector3::new(x[1], y[1], z[1]),
+        Vector3::new(x[2], y[2], z[2]),
+        Vector3::new(x[3], y[3], z[3]),
+    ]
+}
+
+/// [`Terms`] in lanes.
+#[derive(Clone, Copy)]
+struct TermsL<L> {
+    m11: L,
+    m12: L,
+    m22: L,
+    m33: L,
+    v: V3<L>,
+    g: V3<L>,
+    s2: L,
+    c2: L,
+    k: L,
+    inv_det: L,
+    inv_m33: L,
+}
+
+#[inline(always)]
+fn gather_terms<L: Lane>(t: [&Terms; 4]) -> TermsL<L> {
+    TermsL {
+        m11: lane_of([t[0].m11, t[1].m11, t[2].m11, t[3].m11]),
+        m12: lane_of([t[0].m12, t[1].m12, t[2].m12, t[3].m12]),
+        m22: lane_of([t[0].m22, t[1].m22, t[2].m22, t[3].m22]),
+        m33: lane_of([t[0].m33, t[1].m33, t[2].m33, t[3].m33]),
+        v: gather3([&t[0].v, &t[1].v, &t[2].v, &t[3].v]),
+        g: gather3([&t[0].g, &t[1].g, &t[2].g, &t[3].g]),
+        s2: lane_of([t[0].s2, t[1].s2, t[2].s2, t[3].s2]),
+        c2: lane_of([t[0].c2, t[1].c2, t[2].c2, t[3].c2]),
+        k: lane_of([t[0].k, t[1].k, t[2].k, t[3].k]),
+        inv_det: lane_of([t[0].inv_det, t[1].inv_det, t[2].inv_det, t[3].inv_det]),
+        inv_m33: lane_of([t[0].inv_m33, t[1].inv_m33, t[2].inv_m33, t[3].inv_m33]),
+    }
+}
+
+#[inline(always)]
+fn scatter_terms<L: Lane>(t: &TermsL<L>) -> [Terms; 4] {
+    let (m11, m12, m22, m33) = (t.m11.store(), t.m12.store(), t.m22.store(), t.m33.store());
+    let (s2, c2, k) = (t.s2.store(), t.c2.store(), t.k.store());
+    let (inv_det, inv_m33) = (t.inv_det.store(), t.inv_m33.store());
+    let (v, g) = (scatter3(&t.v), scatter3(&t.g));
+    let one = |i: usize| Terms {
+        m11: m11[i],
+        m12: m12[i],
+        m22: m22[i],
+        m33: m33[i],
+        v: v[i],
+        g: g[i],
+        s2: s2[i],
+        c2: c2[i],
+        k: k[i],
+        inv_det: inv_det[i],
+        inv_m33: inv_m33[i],
+    };
+    [one(0), one(1), one(2), one(3)]
+}
+
+/// [`Dynamics::terms`] in lanes.
+#[inline(always)]
+fn terms<L: Lane>(d: &DynamicsX4, q: &V3<L>, qd: &V3<L>) -> TermsL<L> {
+    let (s2, c2) = sin_cos(q[1]);
+    let (b, c, k) = (ld::<L>(&d.b), ld::<L>(&d.c), ld::<L>(&d.k));
+    let m11 = ld::<L>(&d.ac) + b * c2;
+    let m12 = c + k * c2;
+    let m22 = c;
+    let h = k * s2;
+    let zero = L::splat(0.0);
+    let v = [-h * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], zero];
+    let g = [zero, zero, ld::<L>(&d.g3)];
+    let inv_det = L::splat(1.0).div(m11 * m22 - m12 * m12);
+    TermsL { m11, m12, m22, m33: ld::<L>(&d.m3), v, g, s2, c2, k, inv_det, inv_m33: ld::<L>(&d.inv_m3) }
+}
+
+/// [`ModelBound::linear_bound3`] in lanes.
+#[inline(always)]
+fn linear_bound3<L: Lane>(b: &BoundX4, y0: L, y1: L, y2: L) -> L {
+    let g = &b.grad;
+    let c = [
+        y0 * ld::<L>(&g[0][0]),
+        y0 * ld::<L>(&g[0][1]) + y1 * ld::<L>(&g[1][1]) + y2 * ld::<L>(&g[2][1]),
+        y0 * ld::<L>(&g[0][2]) + y1 * ld::<L>(&g[1][2]) + y2 * ld::<L>(&g[2][2]),
+        y0 * ld::<L>(&g[0][3]) + y1 * ld::<L>(&g[1][3]),
+        y1 * ld::<L>(&g[1][4]) + y2 * ld::<L>(&g[2][4]),
+    ];
+    let mut hi = L::splat(0.0);
+    let mut lo = L::splat(0.0);
+    for ((&ck, dl), dh) in c.iter().zip(&b.dp_lo).zip(&b.dp_hi) {
+        let (a, bb) = (ck * ld::<L>(dl), ck * ld::<L>(dh));
+        hi = hi + a.max(bb);
+        lo = lo + a.min(bb);
+    }
+    let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
+    let rem = a0 * ld::<L>(&b.rem[0]) + a1 * ld::<L>(&b.rem[1]) + a2 * ld::<L>(&b.rem[2]);
+    let elem = a0 * ld::<L>(&b.dtheta[0]) + a1 * ld::<L>(&b.dtheta[1]) + a2 * ld::<L>(&b.dtheta[2]);
+    (hi.max(-lo) + rem).min(elem)
+}
+
+/// [`ModelBound::torque_bound`] in lanes: `(W, a_n)`.
+#[inline(always)]
+fn torque_bound<L: Lane>(b: &BoundX4, t: &TermsL<L>, tau: &V3<L>, qd: &V3<L>) -> (V3<L>, V3<L>) {
+    let x = [tau[0] - (t.v[0] + t.g[0]), tau[1] - (t.v[1] + t.g[1]), tau[2] - (t.v[2] + t.g[2])];
+    let a = [(t.m22 * x[0] - t.m12 * x[1]) * t.inv_det, (t.m11 * x[1] - t.m12 * x[0]) * t.inv_det, x[2] * t.inv_m33];
+    let (s, c) = (t.s2, t.c2);
+    let yb1 = c * 2.0 * a[0] + c * a[1] - s * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]);
+    let yb2 = c * a[0] + s * qd[0] * qd[0];
+    let (u0, u1, u2) = (unmodelled(b, qd, 0), unmodelled(b, qd, 1), unmodelled(b, qd, 2));
+    let sum = a[0] + a[1];
+    let w = [
+        linear_bound3(b, a[0], yb1, sum) + u0,
+        linear_bound3(b, L::splat(0.0), yb2, sum) + u1,
+        (a[2] - ld::<L>(&b.g)).abs() * ld::<L>(&b.dtheta[3]) + u2,
+    ];
+    (w, a)
+}
+
+/// The friction and disturbance bound of joint `j` at speed `qd[j]` (no closure: it would
+/// be compiled without the caller's AVX2).
+#[inline(always)]
+fn unmodelled<L: Lane>(b: &BoundX4, qd: &V3<L>, j: usize) -> L {
+    ld::<L>(&b.viscous[j]) * qd[j].abs() + ld::<L>(&b.coulomb[j]) + ld::<L>(&b.disturbance[j])
+}
+
+/// `1 / (det0_lo + θb,lo² sin² q2)`, the reciprocal both [`ModelBound::inverse_bound`]
+/// and [`ModelBound::coupling_bound`] take.
+#[inline(always)]
+fn inv_det_floor<L: Lane>(b: &BoundX4, s: L) -> L {
+    let tl1 = ld::<L>(&b.theta_lo[1]);
+    L::splat(1.0).div(ld::<L>(&b.det0_lo) + tl1 * tl1 * s * s)
+}
+
+/// [`ModelBound::eta_from_torque`] in lanes, given [`inv_det_floor`] at the terms' `q2`.
+#[inline(always)]
+fn eta_from_torque<L: Lane>(b: &BoundX4, inv_det: L, c: L, w: &V3<L>) -> V3<L> {
+    let (tl, th) = (&b.theta_lo, &b.theta_hi);
+    let (bl, bh) = (ld::<L>(&tl[1]) * c, ld::<L>(&th[1]) * c);
+    let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
+    let th2 = ld::<L>(&th[2]);
+    let n11 = th2 * inv_det;
+    let n12 = (th2 + bc_hi).abs().max((ld::<L>(&tl[2]) + bc_lo).abs()) * inv_det;
+    let n22 = (ld::<L>(&th[0]) + th2 + bc_hi * 2.0) * inv_det;
+    let n33 = L::splat(1.0).div(ld::<L>(&tl[3]));
+    [n11 * w[0] + n12 * w[1], n12 * w[0] + n22 * w[1], n33 * w[2]]
+}
+
+/// [`ModelBound::coupling_bound`] in lanes (entries `[0][2]`, `[1][2]`, `[2][0]`,
+/// `[2][1]` are zero and not returned), given [`inv_det_floor`] at the terms' `q2`.
+#[inline(always)]
+fn coupling_bound<L: Lane>(b: &BoundX4, inv_det: L, t: &TermsL<L>) -> [L; 5] {
+    let d = &b.dtheta;
+    let (d0, d1, d2) = (ld::<L>(&d[0]), ld::<L>(&d[1]), ld::<L>(&d[2]));
+    let c = t.c2;
+    let (m11, m12, m22) = (t.m11, t.m12, t.m22);
+    let d11 = d0 + c.abs() * 2.0 * d1 + d2;
+    let d12 = c.abs() * d1 + d2;
+    let second = d11 * d2 + d12 * d12;
+    let e00 = linear_bound3(b, -m22, c * (m12 - m22 * 2.0), m12 - m22) + second;
+    let e01 = linear_bound3(b, m12, c * (m12 * 2.0 - m11), m12 - m11);
+    let e10 = linear_bound3(b, L::splat(0.0), -c * m22, m12 - m22);
+    let e11 = linear_bound3(b, L::splat(0.0), c * m12, m12 - m11) + second;
+    let e22 = ld::<L>(&d[3]).div(ld::<L>(&b.theta_lo[3]));
+    [e00 * inv_det, e01 * inv_det, e10 * inv_det, e11 * inv_det, e22]
+}
+
+#[inline(always)]
+fn start_generic<L: Lane>(
+    b: &BoundX4,
+    terms: [&Terms; 4],
+    tau: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+) -> [[Vector3<f64>; 3]; 4] {
+    let t = gather_terms::<L>(terms);
+    let (tau, qd) = (gather3::<L>(tau), gather3::<L>(qd));
+    let (w, a) = torque_bound(b, &t, &tau, &qd);
+    let eta = eta_from_torque(b, inv_det_floor(b, t.s2), t.c2, &w);
+    let (w, a, eta) = (scatter3(&w), scatter3(&a), scatter3(&eta));
+    [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
+}
+
+#[inline(always)]
+fn measured_generic<L: Lane>(
+    b: &BoundX4,
+    q: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+    tau: [&Vector3<f64>; 4],
+) -> [Measured; 4] {
+    let (q, qd, tau) = (gather3::<L>(q), gather3::<L>(qd), gather3::<L>(tau));
+    let t = terms(&b.model, &q, &qd);
+    let (w, a) = torque_bound(b, &t, &tau, &qd);
+    let inv_det = inv_det_floor(b, t.s2);
+    let eta = eta_from_torque(b, inv_det, t.c2, &w);
+    let e = coupling_bound(b, inv_det, &t);
+    let e = [e[0].store(), e[1].store(), e[2].store(), e[3].store(), e[4].store()];
+    let (terms, w, a, eta) = (scatter_terms(&t), scatter3(&w), scatter3(&a), scatter3(&eta));
+    let one = |i: usize| Measured {
+        terms: terms[i],
+        w: w[i],
+        a: a[i],
+        eta: eta[i],
+        coupling: [[e[0][i], e[1][i], 0.0], [e[2][i], e[3][i], 0.0], [0.0, 0.0, e[4][i]]],
+    };
+    [one(0), one(1), one(2), one(3)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plant::ArmParams;
+    use crate::scenario::UncertaintyBounds;
+    use rand::{RngExt, SeedableRng};
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    fn terms_bits(t: &Terms) -> Vec<u64> {
+        let mut v = vec![t.m11, t.m12, t.m22, t.m33, t.s2, t.c2, t.k, t.inv_det, t.inv_m33];
+        v.extend(t.v.iter().chain(t.g.iter()));
+        bits(&v)
+    }
+
+    /// Every lane of [`start_bounds_lanes`] and [`measured_lanes`] (plain arrays and,
+    /// where the CPU has it, AVX2) is the scalar code bit for bit, over random arms,
+    /// uncertainty boxes and states, zeros included.
+    #[test]
+    fn lane_bounds_are_the_scalar_bounds_bit_for_bit() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
+        for round in 0..4000 {
+            let arms = [0; 4].map(|_| ArmParams {
+                m1: u(0.5, 3.0),
+                m2: u(0.5, 3.0),
+                m3: u(0.2, 2.0),
+                l1: u(0.3, 1.2),
+                l2: u(0.3, 1.0),
+                ..ArmParams::default()
+            });
+            let boxes = [0; 4].map(|_| UncertaintyBounds {
+                mass_rel: u(0.0, 0.3),
+                payload: [0.0, u(0.0, 0.1)],
+                length_rel: if round % 5 == 0 { 0.0 } else { u(0.0, 0.05) },
+                viscous: Vector3::new(u(0.0, 0.5), u(0.0, 0.5), u(0.0, 2.0)),
+                coulomb: Vector3::new(u(0.0, 0.3), u(0.0, 0.3), u(0.0, 1.0)),
+                disturbance: Vector3::new(u(0.0, 0.5), u(0.0, 0.5), u(0.0, 1.0)),
+                ..UncertaintyBounds::default()
+            });
+            let bounds = [0, 1, 2, 3].map(|i| ModelBound::new(&arms[i], &boxes[i]));
+            let dynamics = arms.map(|a| a.dynamics());
+            let zero = round % 7 == 0;
+            let q = [0; 4].map(|_| Vector3::new(u(-4.0, 4.0), if zero { 0.0 } else { u(-4.0, 4.0) }, u(0.0, 0.6)));
+            let qd = [0; 4].map(|_| Vector3::new(if zero { 0.0 } else { u(-5.0, 5.0) }, u(-5.0, 5.0), u(-1.0, 1.0)));
+            let tau = [0; 4].map(|_| {
+                if round % 11 == 0 {
+                    Vector3::zeros()
+                } else {
+                    Vector3::new(u(-40.0, 40.0), u(-40.0, 40.0), u(-60.0, 60.0))
+                }
+            });
+            let held = [0, 1, 2, 3].map(|i| dynamics[i].terms(&q[(i + 1) % 4], &qd[(i + 2) % 4]));
+            let lanes = BoundX4::gather(bounds.each_ref(), dynamics.each_ref());
+            let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
+            let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
+            let meas = measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref());
+            let meas_plain = measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref());
+            for i in 0..4 {
+                let bd = &bounds[i];
+                let (w0, a0) = bd.torque_bound(&held[i], &tau[i], &qd[i]);
+                let eta0 = bd.eta_from_torque(&w0, &held[i]);
+                let want = [bits(w0.as_slice()), bits(a0.as_slice()), bits(eta0.as_slice())];
+                for got in [&start[i], &start_plain[i]] {
+                    let got = [bits(got[0].as_slice()), bits(got[1].as_slice()), bits(got[2].as_slice())];
+                    assert_eq!(got, want, "round {round}, lane {i}: start bounds");
+                }
+                let t1 = dynamics[i].terms(&q[i], &qd[i]);
+                let (w1, a1) = bd.torque_bound(&t1, &tau[i], &qd[i]);
+                let eta1 = bd.eta_from_torque(&w1, &t1);
+                let e = bd.coupling_bound(&t1);
+                for m in [&meas[i], &meas_plain[i]] {
+                    assert_eq!(terms_bits(&m.terms), terms_bits(&t1), "round {round}, lane {i}: terms");
+                    assert_eq!(bits(m.w.as_slice()), bits(w1.as_slice()), "round {round}, lane {i}: W");
+                    assert_eq!(bits(m.a.as_slice()), bits(a1.as_slice()), "round {round}, lane {i}: a");
+                    assert_eq!(bits(m.eta.as_slice()), bits(eta1.as_slice()), "round {round}, lane {i}: eta");
+                    assert_eq!(bits(&m.coupling.concat()), bits(&e.concat()), "round {round}, lane {i}: coupling");
+                }
+            }
+        }
+    }
+
+    /// The lane `max` / `min` are `f64::max` / `f64::min` bit for bit, NaNs included,
+    /// but for the one case Rust leaves open: of `+0` and `-0` either may come out (and
+    /// the compiler's scalar code, its vectorised code and its constant folding do not
+    /// agree there). The kernel's bounds never let that choice through: every `max` /
+    /// `min` there feeds a sum that starts at `+0` or adds a positive constant (the
+    /// bit-identity test above draws zero states and torques).
+    #[test]
+    fn lane_max_min_are_f64_max_min() {
+        let vals = std::hint::black_box([0.0, -0.0, 1.0, -1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 2.5e-310]);
+        for &a in &vals {
+            for &b in &vals {
+                let (x, y) = (F64x4([a, b, a, b]), F64x4([b, a, b, a]));
+                let check = |mx: [f64; 4], mn: [f64; 4], what: &str| {
+                    for i in 0..4 {
+                        let (p, q) = std::hint::black_box((x.0[i], y.0[i]));
+                        if p == 0.0 && q == 0.0 {
+                            assert!(mx[i] == 0.0 && mn[i] == 0.0, "{what} max/min({p}, {q})");
+                            continue;
+                        }
+                        assert_eq!(mx[i].to_bits(), p.max(q).to_bits(), "{what} max({p}, {q})");
+                        assert_eq!(mn[i].to_bits(), p.min(q).to_bits(), "{what} min({p}, {q})");
+                    }
+                };
+                check(x.max(y).0, x.min(y).0, "plain");
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2.
+                    let (mx, mn) = unsafe { max_min_avx2(x.0, y.0) };
+                    check(mx, mn, "AVX2");
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn max_min_avx2(x: [f64; 4], y: [f64; 4]) -> ([f64; 4], [f64; 4]) {
+        let (a, b) = (Avx::load(x), Avx::load(y));
+        (a.max(b).store(), a.min(b).store())
+    }
+}
