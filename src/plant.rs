@@ -49,7 +49,7 @@ impl Default for ArmParams {
 /// The dynamics evaluated at one state: the 2x2 + 1x1 block-diagonal mass matrix,
 /// the Coriolis/centripetal vector `V` and gravity `G`. Solving with it costs a handful
 /// of flops because `M` is inverted in closed form.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Terms {
     /// `M11`.
     pub m11: f64,

@@ -590,11 +590,12 @@ impl Sim {
         rep
     }
 
-    /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once,
-    /// their plants stepped together in SIMD lanes ([`crate::lanes`]) whenever all four
-    /// run (component-fault forces come from the scalar code, per lane and stage); each
-    /// simulation's bits are those of
-    /// [`Sim::step_period`] (the same operations on its own state, in the same order).
+    /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once:
+    /// whenever all four run, their bounds at the start of a physics step, their plants
+    /// (component-fault forces from the scalar code, per lane and stage) and their model
+    /// side at the measured state are stepped together in SIMD lanes ([`crate::lanes`]);
+    /// each simulation's bits are those of [`Sim::step_period`] (the same operations on
+    /// its own state, in the same order).
     pub(crate) fn step_period4<R: Rng + ?Sized>(
         sims: [&mut Sim; 4],
         cmds: [&Command; 4],
@@ -615,6 +616,7 @@ impl Sim {
             [0, 1, 2, 3].map(|i| sims[i].threshold.bound()),
             [0, 1, 2, 3].map(|i| &sims[i].model_dyn),
         );
+        let mut measured = [Measured::default(); 4];
         for _ in 0..frame_skip {
             let mut pending: [Option<PlantStep>; 4] = [None; 4];
             for i in 0..4 {
@@ -635,7 +637,7 @@ impl Sim {
                     (p.w0, p.a0, p.eta0) = (w, a, eta);
                 }
                 plant.set_step(
-                    pending.map(|p| p.map_or(Vector3::zeros(), |p| p.drive)),
+                    [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.drive)),
                     view.map(Sim::component_forces_possible),
                 );
                 let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
@@ -657,22 +659,19 @@ impl Sim {
                 }
             }
             // All four measured (so all four pending): their model sides in lanes.
-            let lanes = qd_prev.iter().all(Option::is_some).then(|| {
+            let lanes = qd_prev.iter().all(Option::is_some);
+            if lanes {
                 let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                let tau = pending.map(|p| p.map_or(Vector3::zeros(), |p| p.tau));
-                crate::lanes::measured_lanes(&bounds, view.map(|s| &s.q_m), view.map(|s| &s.qd_m), tau.each_ref())
-            });
+                let tau = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.tau));
+                let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
+                crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured);
+            }
             for i in 0..4 {
                 if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
-                    let scalar;
-                    let m = match &lanes {
-                        Some(m) => &m[i],
-                        None => {
-                            scalar = sims[i].measured(&p.tau);
-                            &scalar
-                        }
-                    };
-                    sims[i].physics_end_observe(cmds[i], p, m, v);
+                    if !lanes {
+                        measured[i] = sims[i].measured(&p.tau);
+                    }
+                    sims[i].physics_end_observe(cmds[i], p, &measured[i], v);
                 }
             }
             for i in 0..4 {

@@ -58,8 +58,8 @@ impl BoundX4 {
 }
 
 /// One sub-env's model-side quantities at its measured state (what
-/// [`measured_lanes`] returns per lane).
-#[derive(Clone, Copy, Debug)]
+/// [`measured_lanes`] gives per lane).
+#[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct Measured {
     /// Nominal terms at the measured state.
     pub terms: Terms,
@@ -94,21 +94,23 @@ pub(crate) fn start_bounds_lanes(
 
 /// [`Dynamics::terms`] of the nominal models at four measured states, then at those
 /// terms [`ModelBound::torque_bound`] (with the held torques),
-/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`].
+/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`], into `out`
+/// (in place: no copy of the four results).
 pub(crate) fn measured_lanes(
     b: &BoundX4,
     q: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
     tau: [&Vector3<f64>; 4],
-) -> [Measured; 4] {
+    out: &mut [Measured; 4],
+) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { measured_avx2(b, q, qd, tau) };
+            return unsafe { measured_avx2(b, q, qd, tau, out) };
         }
     }
-    measured_generic::<F64x4>(b, q, qd, tau)
+    measured_generic::<F64x4>(b, q, qd, tau, out)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -124,8 +126,14 @@ fn start_avx2(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn measured_avx2(b: &BoundX4, q: [&Vector3<f64>; 4], qd: [&Vector3<f64>; 4], tau: [&Vector3<f64>; 4]) -> [Measured; 4] {
-    measured_generic::<Avx>(b, q, qd, tau)
+fn measured_avx2(
+    b: &BoundX4,
+    q: [&Vector3<f64>; 4],
+    qd: [&Vector3<f64>; 4],
+    tau: [&Vector3<f64>; 4],
+    out: &mut [Measured; 4],
+) {
+    measured_generic::<Avx>(b, q, qd, tau, out)
 }
 
 #[inline(always)]
@@ -342,7 +350,8 @@ fn measured_generic<L: Lane>(
     q: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
     tau: [&Vector3<f64>; 4],
-) -> [Measured; 4] {
+    out: &mut [Measured; 4],
+) {
     let (q, qd, tau) = (gather3::<L>(q), gather3::<L>(qd), gather3::<L>(tau));
     let t = terms(&b.model, &q, &qd);
     let (w, a) = torque_bound(b, &t, &tau, &qd);
@@ -351,14 +360,15 @@ fn measured_generic<L: Lane>(
     let e = coupling_bound(b, inv_det, &t);
     let e = [e[0].store(), e[1].store(), e[2].store(), e[3].store(), e[4].store()];
     let (terms, w, a, eta) = (scatter_terms(&t), scatter3(&w), scatter3(&a), scatter3(&eta));
-    let one = |i: usize| Measured {
-        terms: terms[i],
-        w: w[i],
-        a: a[i],
-        eta: eta[i],
-        coupling: [[e[0][i], e[1][i], 0.0], [e[2][i], e[3][i], 0.0], [0.0, 0.0, e[4][i]]],
-    };
-    [one(0), one(1), one(2), one(3)]
+    for (i, m) in out.iter_mut().enumerate() {
+        *m = Measured {
+            terms: terms[i],
+            w: w[i],
+            a: a[i],
+            eta: eta[i],
+            coupling: [[e[0][i], e[1][i], 0.0], [e[2][i], e[3][i], 0.0], [0.0, 0.0, e[4][i]]],
+        };
+    }
 }
 
 #[cfg(test)]
@@ -419,8 +429,9 @@ mod tests {
             let lanes = BoundX4::gather(bounds.each_ref(), dynamics.each_ref());
             let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
             let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
-            let meas = measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref());
-            let meas_plain = measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref());
+            let (mut meas, mut meas_plain) = ([Measured::default(); 4], [Measured::default(); 4]);
+            measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas);
+            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain);
             for i in 0..4 {
                 let bd = &bounds[i];
                 let (w0, a0) = bd.torque_bound(&held[i], &tau[i], &qd[i]);

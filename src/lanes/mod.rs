@@ -1,18 +1,23 @@
 //! Four sub-envs at once: a lane type of four `f64`, the trigonometry of [`math`] in
-//! lanes, and the true plant's RK4 step for four arms in lanes, each lane bit-identical
-//! to the scalar code it mirrors (the same IEEE-754 operations in the same order; Rust
-//! never fuses a multiply and an add, so a vector unit rounds as the scalar one does).
+//! lanes, the true plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]) and
+//! the model side of four physics steps (`bounds`: the nominal terms at the measured
+//! state, both torque-error bounds, the acceleration-error bounds, the coupling bound
+//! of the isolation bank), each lane bit-identical to the scalar code it mirrors (the
+//! same IEEE-754 operations in the same order; Rust never fuses a multiply and an add,
+//! so a vector unit rounds as the scalar one does).
 //!
-//! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs with their
-//! plants in lanes (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics
-//! step split at the plant, the rest scalar): [`rk4_plant_lanes`] is tested bit for bit
-//! against [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim)
-//! uses, component faults included (their forces come from the scalar code at each
-//! stage), and `tests/batch.rs` checks whole batches with the lanes on and off. Measured
-//! on this project's machine: the plant step of four arms 2.0-2.3x four scalar steps
-//! (`cargo bench --bench kernel -- plant_rk4_friction`), a batch 1.09-1.14x
-//! (`cargo run --release --example lanes_gain`). The observer, the bounds and the
-//! isolation bank are still scalar.
+//! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs this way
+//! (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics step split at
+//! the plant and at the measurement; the controller, the observer, the thresholds and
+//! the bank's filters stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
+//! [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim) uses,
+//! component faults included (their forces come from the scalar code at each stage),
+//! the bounds against `ModelBound`'s methods over random arms, boxes and states, and
+//! `tests/batch.rs` checks whole batches with the lanes on and off. Measured on this
+//! project's machine: the plant step of four arms 2.0-2.3x four scalar steps
+//! (`cargo bench --bench kernel -- plant_rk4_friction`), a whole batch step 1.47-1.61x
+//! the same batch with the lanes off (`cargo run --release --example lanes_gain -- 1024`
+//! and `-- 64`).
 //!
 //! The lane code is written once, generic over [`Lane`], and compiled for [`F64x4`]
 //! (plain arrays: any CPU; the compiler vectorises little of it) and, on x86-64, for an
