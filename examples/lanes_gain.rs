@@ -1,4 +1,5 @@
-//! What stepping the plants of four sub-envs in SIMD lanes gains in a batch (no Python):
+//! What stepping four sub-envs' plants and model-side bounds in SIMD lanes gains in a
+//! batch (no Python):
 //! `cargo run --release --example lanes_gain -- [N]` alternates 40 runs with the lanes on
 //! and off in one process (the bits are the same) and prints the medians, ns per
 //! physics step of one sub-env, one thread.
