@@ -141,18 +141,13 @@ fn ld<L: Lane>(x: &F64x4) -> L {
     L::load(x.0)
 }
 
-#[inline(always)]
-fn lane_of<L: Lane>(x: [f64; 4]) -> L {
-    L::load(x)
-}
-
 /// Joint `j` of four vectors as one lane value.
 #[inline(always)]
 fn gather3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
     [
-        lane_of([v[0].x, v[1].x, v[2].x, v[3].x]),
-        lane_of([v[0].y, v[1].y, v[2].y, v[3].y]),
-        lane_of([v[0].z, v[1].z, v[2].z, v[3].z]),
+        L::load([v[0].x, v[1].x, v[2].x, v[3].x]),
+        L::load([v[0].y, v[1].y, v[2].y, v[3].y]),
+        L::load([v[0].z, v[1].z, v[2].z, v[3].z]),
     ]
 }
 
@@ -187,17 +182,17 @@ struct TermsL<L> {
 #[inline(always)]
 fn gather_terms<L: Lane>(t: [&Terms; 4]) -> TermsL<L> {
     TermsL {
-        m11: lane_of([t[0].m11, t[1].m11, t[2].m11, t[3].m11]),
-        m12: lane_of([t[0].m12, t[1].m12, t[2].m12, t[3].m12]),
-        m22: lane_of([t[0].m22, t[1].m22, t[2].m22, t[3].m22]),
-        m33: lane_of([t[0].m33, t[1].m33, t[2].m33, t[3].m33]),
+        m11: L::load([t[0].m11, t[1].m11, t[2].m11, t[3].m11]),
+        m12: L::load([t[0].m12, t[1].m12, t[2].m12, t[3].m12]),
+        m22: L::load([t[0].m22, t[1].m22, t[2].m22, t[3].m22]),
+        m33: L::load([t[0].m33, t[1].m33, t[2].m33, t[3].m33]),
         v: gather3([&t[0].v, &t[1].v, &t[2].v, &t[3].v]),
         g: gather3([&t[0].g, &t[1].g, &t[2].g, &t[3].g]),
-        s2: lane_of([t[0].s2, t[1].s2, t[2].s2, t[3].s2]),
-        c2: lane_of([t[0].c2, t[1].c2, t[2].c2, t[3].c2]),
-        k: lane_of([t[0].k, t[1].k, t[2].k, t[3].k]),
-        inv_det: lane_of([t[0].inv_det, t[1].inv_det, t[2].inv_det, t[3].inv_det]),
-        inv_m33: lane_of([t[0].inv_m33, t[1].inv_m33, t[2].inv_m33, t[3].inv_m33]),
+        s2: L::load([t[0].s2, t[1].s2, t[2].s2, t[3].s2]),
+        c2: L::load([t[0].c2, t[1].c2, t[2].c2, t[3].c2]),
+        k: L::load([t[0].k, t[1].k, t[2].k, t[3].k]),
+        inv_det: L::load([t[0].inv_det, t[1].inv_det, t[2].inv_det, t[3].inv_det]),
+        inv_m33: L::load([t[0].inv_m33, t[1].inv_m33, t[2].inv_m33, t[3].inv_m33]),
     }
 }
 
