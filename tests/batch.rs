@@ -175,3 +175,128 @@ fn a_worker_panic_poisons_until_reset() {
         b.step(&[0.0; 64]).unwrap();
     }
 }
+
+/// The analytic FTC's supervisor rule from the observation, as `scara_fault.policies`
+/// states it: engaged, or (adaptive) a peak ratio (velocity, torque, kinematic) over 1,
+/// or (`fixed`) a peak residual over the fixed threshold.
+fn analytic_rule(role: Role, obs: &[f64], fixed: Option<f64>) -> bool {
+    let mut at = 0;
+    let mut engage = false;
+    for f in role.obs_fields() {
+        let v = &obs[at..at + f.width()];
+        match f.name() {
+            "engaged" => engage |= v[0] > 0.5,
+            "peak_ratio" | "peak_torque_ratio" | "peak_kinematic_ratio" if fixed.is_none() => {
+                engage |= v.iter().any(|&x| x > 1.0)
+            }
+            "peak_residual" => engage |= fixed.is_some_and(|thr| v.iter().any(|&x| x > thr)),
+            _ => {}
+        }
+        at += f.width();
+    }
+    engage
+}
+
+#[test]
+fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
+    use scara_fault::{EpisodeSums, NativePolicy, Trace};
+    let cfg = EnvConfig::default();
+    // 13 sub-envs (a group of four short at the end), episodes of 120 steps or a
+    // 90-step call; post_after splits each episode.
+    let (n, max_steps) = (13, 120u64);
+    let d = cfg.role.obs_dim();
+    let seeds: Vec<u64> = (0..n as u64).map(|i| 40 + i).collect();
+    let post: Vec<f64> = (0..n).map(|i| 0.05 * i as f64).collect();
+    let fixed = NativePolicy::AnalyticFixed { threshold: [0.1; 3] };
+    for (policy, call_steps) in [(NativePolicy::AnalyticAdaptive, 120), (fixed, 120), (NativePolicy::Never, 90)] {
+        // The step loop.
+        let mut b = BatchEnv::new(cfg, n, 1, max_steps, Autoreset::Disabled).unwrap();
+        b.set_truth_every_step(true);
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+        let mut want = vec![EpisodeSums::default(); n];
+        let mut alive = vec![true; n];
+        let mut truth = b.outputs().truth.clone();
+        let mut want_trace = vec![Vec::new(); n];
+        let tdim = truth.len() / n;
+        for _ in 0..call_steps {
+            let obs = b.outputs().obs.clone();
+            let acts: Vec<f64> = (0..n)
+                .map(|i| {
+                    let row = &obs[i * d..(i + 1) * d];
+                    let engage = match policy {
+                        NativePolicy::AnalyticAdaptive => analytic_rule(cfg.role, row, None),
+                        NativePolicy::AnalyticFixed { threshold } => analytic_rule(cfg.role, row, Some(threshold[0])),
+                        NativePolicy::Never => false,
+                    };
+                    if alive[i] {
+                        want_trace[i].push(b.env(i).unwrap().sim().time());
+                    }
+                    f64::from(u8::from(engage))
+                })
+                .collect();
+            b.step(&acts).unwrap();
+            let out = b.outputs();
+            for i in 0..n {
+                if !alive[i] {
+                    continue;
+                }
+                let env = b.env(i).unwrap();
+                let s = &mut want[i];
+                s.steps += 1;
+                s.episode_return += out.reward[i];
+                if env.sim().time() > post[i] {
+                    for j in 0..3 {
+                        s.track_sq[j] += env.last_report().track_sq[j];
+                    }
+                    s.post_steps += 1;
+                }
+                truth[i * tdim..(i + 1) * tdim].copy_from_slice(&out.truth[i * tdim..(i + 1) * tdim]);
+                alive[i] = !(out.terminated[i] || out.truncated[i]);
+            }
+        }
+        for threads in [1, 2] {
+            for lanes in [true, false] {
+                let mut r = BatchEnv::new(cfg, n, threads, max_steps, Autoreset::Disabled).unwrap();
+                r.set_lanes(lanes);
+                r.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+                let mut sums = vec![EpisodeSums::default(); n];
+                let (mut time, mut peak) = (vec![f64::NAN; n * call_steps], vec![f64::NAN; n * call_steps]);
+                let trace = Trace { time: &mut time, peak: &mut peak };
+                r.rollout(policy, call_steps as u64, &post, &mut sums, Some(trace)).unwrap();
+                let what = format!("{policy:?} threads={threads} lanes={lanes}");
+                for i in 0..n {
+                    assert_eq!(sums[i], want[i], "{what}: sub-env {i}'s sums");
+                    let k = want_trace[i].len();
+                    assert_eq!(sums[i].steps as usize, k);
+                    assert_eq!(&time[i * call_steps..i * call_steps + k], &want_trace[i][..], "{what}: trace {i}");
+                    assert!(peak[i * call_steps..i * call_steps + k].iter().all(|p| p.is_finite() && *p >= 0.0));
+                }
+                assert!(r.outputs().truth == truth, "{what}: the ground truth at the episodes' ends");
+            }
+        }
+        if policy != NativePolicy::Never {
+            let engaged = (0..n).filter(|&i| b.env(i).unwrap().sim().engaged().0).count();
+            assert!(engaged > 0 && engaged < n, "the episodes exercise both branches: {engaged} of {n} engaged");
+        }
+    }
+}
+
+#[test]
+fn a_rollout_refuses_what_it_cannot_run() {
+    use scara_fault::{EpisodeSums, NativePolicy};
+    let mut sums = vec![EpisodeSums::default(); 4];
+    let mut b = BatchEnv::new(EnvConfig::default(), 4, 1, 10, Autoreset::NextStep).unwrap();
+    let err = b.rollout(NativePolicy::Never, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    assert!(err.to_string().contains("disabled"), "{err}");
+    let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
+    let mut b = BatchEnv::new(cfg, 4, 1, 10, Autoreset::Disabled).unwrap();
+    let err = b.rollout(NativePolicy::AnalyticAdaptive, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    assert!(err.to_string().contains("supervisor"), "{err}");
+    assert!(b.rollout(NativePolicy::Never, 10, &[0.0; 4], &mut sums, None).is_ok());
+    let err = b.rollout(NativePolicy::Never, 10, &[0.0; 3], &mut sums, None).unwrap_err();
+    assert!(err.to_string().contains("post_after"), "{err}");
+    let mut b = BatchEnv::new(EnvConfig::default(), 4, 1, 10, Autoreset::Disabled).unwrap();
+    let bad = NativePolicy::AnalyticFixed { threshold: [0.02, 0.0, 0.02] };
+    let err = b.rollout(bad, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    assert!(err.to_string().contains("fixed_threshold[1]"), "{err}");
+}

@@ -4,10 +4,12 @@
 
 mod outputs;
 mod pool;
+mod rollout;
 
 use serde::{Deserialize, Serialize};
 
 pub use outputs::{Buffer, Outputs};
+pub use rollout::{EpisodeSums, NativePolicy, Trace};
 pub(crate) use pool::Pool;
 
 use crate::env::{Env, EnvConfig, StepOutcome};
@@ -424,7 +426,7 @@ unsafe fn step_range(
             for (k, (slot, out)) in [a, b, c, d].into_iter().zip(outs).enumerate() {
                 // SAFETY: row `i + k` is owned by the caller.
                 let mut row = unsafe { base.row(i + k) };
-                finish_slot(slot, out, max_steps, autoreset, &mut row);
+                let _ = finish_slot(slot, out, max_steps, autoreset, &mut row);
                 if truth {
                     write_truth(&slot.env, row.truth);
                 }
@@ -482,12 +484,12 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         return;
     }
     let out = slot.env.step_unchecked(action);
-    finish_slot(slot, out, max_steps, autoreset, row);
+    let _ = finish_slot(slot, out, max_steps, autoreset, row);
 }
 
-/// Write a stepped sub-env's outputs and handle its end of episode.
+/// Write a stepped sub-env's outputs and handle its end of episode; `true` if it ended.
 #[inline]
-fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Autoreset, row: &mut Row<'_>) {
+fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Autoreset, row: &mut Row<'_>) -> bool {
     let terminated = out.termination.is_some();
     let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
     slot.env.write_obs(row.obs);
@@ -507,6 +509,7 @@ fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Aut
             Autoreset::NextStep | Autoreset::Disabled => slot.needs_reset = true,
         }
     }
+    terminated || truncated
 }
 
 #[cfg(test)]
