@@ -212,3 +212,66 @@ def test_score_reward_mode_returns_the_episode_score(role, policy):
     for m in metrics:
         if not m.diverged:
             assert m.episode_return == pytest.approx(m.score, abs=1e-6), (m.outcome, m.episode_return, m.score)
+
+
+def _same(a, b):
+    return a == b or (isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b))
+
+
+@pytest.mark.parametrize("which", ["adaptive", "fixed", "noftc"])
+def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which):
+    """The kernel's copies of the baselines (``native_rule``) give every number the
+    Python loop gives: outcomes, delays, RMSE, returns, the truth at each end, traces."""
+    from scara_fault._core import FAULT_KIND_TABLE
+    from scara_fault.policies import AnalyticFTC, NoFTC
+    from scara_fault.rollout import _native_rule, rollout_batch
+    from scara_fault.vector import ScaraFaultVectorEnv
+
+    kinds = ["viscous", "coulomb", "actuator_gain", "actuator_bias", "sensor_bias"]
+    mid = {k: sum(FAULT_KIND_TABLE[k]["sample"]) / 2 for k in kinds}
+    faults = [[]] + [
+        [{"kind": k, "joint": i % 3, "magnitude": mid[k], "onset": 0.3 + 0.1 * i}] for i, k in enumerate(kinds)
+    ]
+    faults += [faults[1], []]
+    configs = [{"preset": "paper"} for _ in faults]
+    configs[6] = {"preset": "paper", "max_speed": 1e-3}  # diverges at once
+    configs[7] = {"preset": "paper", "mass_mismatch": 0.1}
+    seeds = list(range(31, 31 + len(faults)))
+    for num_envs, threads in [(len(faults), 2), (len(faults) + 3, 1)]:  # padded: the tail group is short
+        env = ScaraFaultVectorEnv(
+            num_envs=num_envs,
+            preset="paper",
+            ground_truth=True,
+            max_episode_steps=150,
+            autoreset_mode="disabled",
+            num_threads=threads,
+        )
+        pol = {"adaptive": AnalyticFTC(env), "fixed": AnalyticFTC(env, threshold="fixed"), "noftc": NoFTC(env)}[which]
+        assert _native_rule(pol, env) is not None, "the kernel runs this policy here"
+        runs = []
+        for native in (True, False):
+            traces: list = []
+            rows = rollout_batch(
+                env,
+                pol,
+                which,
+                seeds,
+                faults,
+                150,
+                configs=configs,
+                record_plant=True,
+                peak_trace=traces,
+                native=native,
+            )
+            runs.append((rows, traces))
+        (rows, traces), (want, want_traces) = runs
+        for i, (r, w) in enumerate(zip(rows, want, strict=True)):
+            bad = {k: (r[k], w[k]) for k in w if not _same(r[k], w[k])}
+            assert not bad and r.keys() == w.keys(), f"episode {i}: {bad}"
+        for (t, p), (tw, pw) in zip(traces, want_traces, strict=True):
+            np.testing.assert_array_equal(t, tw)
+            np.testing.assert_array_equal(p, pw)
+        env.close()
+    assert rows[6]["diverged"] and len(traces[6][0]) == 1
+    if which != "noftc":
+        assert {r["outcome"] for r in rows} >= {"detected", "correct"}, [r["outcome"] for r in rows]

@@ -180,14 +180,17 @@ def test_an_integer_uniform_includes_both_ends():
     assert joints == {0, 1, 2}
 
 
-def test_the_random_policy_does_not_depend_on_batching(tmp_path):
-    base = spec_text(40, 20).replace('policies = ["analytic-adaptive", "noftc"]', 'policies = ["random"]')
+@pytest.mark.parametrize("policies", ['["random"]', '["analytic-adaptive", "noftc"]'])
+def test_results_do_not_depend_on_batching(tmp_path, policies):
+    # The baselines run in the kernel (whole episodes per call), the random policy in
+    # the Python step loop: either way an episode's row is the same in any batch.
+    base = spec_text(40, 20).replace('policies = ["analytic-adaptive", "noftc"]', f"policies = {policies}")
     a = run_study(parse_spec(base), tmp_path / "a", progress=False)
     other = base.replace("chunk_size = 20", "chunk_size = 8").replace("num_envs = 32", "num_envs = 3")
     b = run_study(parse_spec(other), tmp_path / "b", progress=False)
     assert a["status"] == b["status"] == "complete"
     ta, tb = read_results(tmp_path / "a"), read_results(tmp_path / "b")
-    for col in ("engage_time", "outcome", "return"):
-        if col in ta.column_names:
-            x, y = ta.column(col).to_pylist(), tb.column(col).to_pylist()
-            assert [repr(v) for v in x] == [repr(v) for v in y], col
+    assert ta.column_names == tb.column_names
+    for col in ("engage_time", "outcome", "episode_return", "rmse_q1", "delay", "bank_joint"):
+        x, y = ta.column(col).to_pylist(), tb.column(col).to_pylist()
+        assert [repr(v) for v in x] == [repr(v) for v in y], col

@@ -163,4 +163,14 @@ class CoreBatch:
     def refresh_truth(self) -> None: ...
     def set_truth_every_step(self, on: bool) -> None: ...
     def configure(self, configs: list[dict[str, Any] | None]) -> None: ...
+    def rollout(
+        self,
+        policy: str,
+        max_steps: int,
+        post_after: npt.NDArray[np.float64],
+        fixed_threshold: tuple[float, float, float] | list[float] | None = None,
+        trace: bool = False,
+    ) -> dict[str, npt.NDArray[Any]]:
+        """Run every sub-env to its episode's end with a native baseline policy
+        (``never``, ``analytic_adaptive``, ``analytic_fixed``); per-episode sums."""
     def _debug_panic_next_step(self, i: int) -> None: ...

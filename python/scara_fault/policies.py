@@ -87,6 +87,18 @@ class AnalyticFTC:
             action_scale = core.action_scale if core is not None else (20.0, 20.0, 10.0)
         self.action_scale = np.asarray(action_scale, dtype=np.float64)
 
+    def native_rule(self) -> tuple[str, tuple[float, float, float] | None] | None:
+        """The kernel's copy of this policy, if it has one (supervisor role): the
+        ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
+        (:func:`scara_fault.rollout.rollout_batch`) then run whole episodes in the
+        kernel; a test compares both on the same episodes."""
+        if self.role != "supervisor":
+            return None
+        if self.threshold == "adaptive":
+            return ("analytic_adaptive", None)
+        t = self.fixed_threshold
+        return ("analytic_fixed", (float(t[0]), float(t[1]), float(t[2])))
+
     def alarm(self, obs: np.ndarray) -> np.ndarray:
         """Whether each observation shows a threshold crossing during the last step:
         adaptive: any of the velocity, torque and kinematic residuals over its
@@ -173,6 +185,10 @@ class NoFTC:
         self, env: Any = None, *, role: Literal["supervisor", "isolator", "controller"] | str | None = None
     ) -> None:
         self.role = role or _core_of(env).role
+
+    def native_rule(self) -> tuple[str, None]:
+        """The kernel's copy of this policy (any role; see :meth:`AnalyticFTC.native_rule`)."""
+        return ("never", None)
 
     def predict(
         self,

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from gymnasium.vector import AutoresetMode
 from threadpoolctl import threadpool_limits
 
 from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
@@ -106,6 +107,7 @@ def rollout_batch(
     configs: Sequence[dict[str, Any]] | None = None,
     record_plant: bool = False,
     peak_trace: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    native: bool = True,
 ) -> list[dict[str, Any]]:
     """Run one batch of episodes (at most ``env.num_envs``; the rest of the sub-envs
     repeat the last episode and are ignored) to their end and score each: the fields of
@@ -115,7 +117,12 @@ def rollout_batch(
     ``peak_trace`` (supervisor role), a list, gets one ``(times, peaks)`` per episode:
     the time of every observation the policy acted on and the largest
     ``peak_residual`` entry in it (what a fixed-threshold supervisor compares with its
-    threshold; :func:`scara_fault.benchmark.tradeoff_from_traces`)."""
+    threshold; :func:`scara_fault.benchmark.tradeoff_from_traces`).
+
+    A policy the kernel has a copy of (its ``native_rule()``: the analytic FTC's
+    supervisor, NoFTC) runs in the kernel, whole episodes in one call
+    (``CoreBatch.rollout``), unless ``native=False``: the same numbers, bit for bit,
+    without returning to Python between steps."""
     n, k = env.num_envs, len(seeds)
     pad = [k - 1] * (n - k)
     idx = list(range(k)) + pad
@@ -153,6 +160,18 @@ def rollout_batch(
         times: list[np.ndarray] = []
         peaks: list[np.ndarray] = []
         acted: list[np.ndarray] = []
+    rule = _native_rule(policy, env) if native else None
+    if rule is not None:
+        # The kernel runs the episodes: the sums below, the truth at each episode's end.
+        res = env._core.rollout(rule[0], max_steps, onset, fixed_threshold=rule[1], trace=peak_trace is not None)
+        ret, sq, cnt = res["episode_return"], res["track_sq"], res["post_steps"].astype(np.float64)
+        done: dict[str, Any] = {}
+        env._add_truth(done, fetch=False)
+        gt = {key: np.array(done[key]) for key, *_ in TRUTH_FIELDS}
+        if peak_trace is not None:
+            steps = res["steps"]
+            peak_trace.extend((res["trace_time"][i, : steps[i]], res["trace_peak"][i, : steps[i]]) for i in range(k))
+        return _score(faults, role, gt, ret, sq, cnt, plant, k)
     # The policy's BLAS on one thread: the kernel's workers own the cores during a step,
     # and OpenBLAS's idle threads spin on them (small matmuls gain nothing from threads).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -183,6 +202,32 @@ def rollout_batch(
     if peak_trace is not None:
         tt, pp, aa = np.array(times), np.array(peaks), np.array(acted)
         peak_trace.extend((tt[aa[:, i], i], pp[aa[:, i], i]) for i in range(k))
+    return _score(faults, role, gt, ret, sq, cnt, plant, k)
+
+
+def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, Any] | None:
+    """``policy``'s kernel copy, if it has one and ``env`` can run it (observations
+    without a history stack, the supervisor role for the analytic FTC)."""
+    get = getattr(policy, "native_rule", None)
+    rule = get() if callable(get) else None
+    if rule is None or env.history != 1 or env.autoreset_mode != AutoresetMode.DISABLED:
+        return None
+    if rule[0] != "never" and env.role != "supervisor":
+        return None
+    return rule
+
+
+def _score(
+    faults: Sequence[list[dict[str, Any]]],
+    role: str,
+    gt: dict[str, np.ndarray],
+    ret: np.ndarray,
+    sq: np.ndarray,
+    cnt: np.ndarray,
+    plant: list[dict[str, float]],
+    k: int,
+) -> list[dict[str, Any]]:
+    """Each of the first ``k`` episodes' row from its truth at the end and its sums."""
     out = []
     for i in range(k):
         healthy = not faults[i]

@@ -416,7 +416,9 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     s = spec.study
     first = chunk * s["chunk_size"]
     eps = [sample_episode(spec, i) for i in range(first, min(first + s["chunk_size"], s["episodes"]))]
-    n = max(1, min(s["num_envs"], len(eps)))
+    # As few batches as num_envs allows, of equal size (no sub-env runs a padding episode).
+    batches = -(-len(eps) // s["num_envs"])
+    n = max(1, -(-len(eps) // batches))
     env = ScaraFaultVectorEnv(
         num_envs=n,
         role=s["role"],

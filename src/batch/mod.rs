@@ -9,8 +9,8 @@ mod rollout;
 use serde::{Deserialize, Serialize};
 
 pub use outputs::{Buffer, Outputs};
-pub use rollout::{EpisodeSums, NativePolicy, Trace};
 pub(crate) use pool::Pool;
+pub use rollout::{EpisodeSums, NativePolicy, Trace};
 
 use crate::env::{Env, EnvConfig, StepOutcome};
 use crate::error::{Error, Result};

@@ -35,6 +35,35 @@ pub enum NativePolicy {
     },
 }
 
+impl NativePolicy {
+    /// The names [`NativePolicy::from_name`] takes.
+    pub const NAMES: [&'static str; 3] = ["never", "analytic_adaptive", "analytic_fixed"];
+
+    /// Parse a name of [`NativePolicy::NAMES`]; `analytic_fixed` takes the per-joint
+    /// threshold `fixed` (the others refuse one).
+    pub fn from_name(name: &str, fixed: Option<[f64; 3]>) -> Result<Self> {
+        let policy = match (name, fixed) {
+            ("never", None) => NativePolicy::Never,
+            ("analytic_adaptive", None) => NativePolicy::AnalyticAdaptive,
+            ("analytic_fixed", Some(threshold)) => NativePolicy::AnalyticFixed { threshold },
+            ("analytic_fixed", None) => {
+                return Err(Error::Invalid("native policy 'analytic_fixed' needs fixed_threshold".into()))
+            }
+            ("never" | "analytic_adaptive", Some(_)) => {
+                return Err(Error::Invalid(format!("native policy {name:?} takes no fixed_threshold")))
+            }
+            _ => {
+                return Err(Error::Unknown {
+                    what: "native policy",
+                    given: name.into(),
+                    expected: Self::NAMES.join(", "),
+                })
+            }
+        };
+        Ok(policy)
+    }
+}
+
 /// Where the fields a [`NativePolicy`] reads sit in its role's observation row.
 #[derive(Clone, Copy, Debug)]
 struct Layout {
@@ -175,7 +204,8 @@ impl BatchEnv {
         let slots = outputs::Ptr::new(self.slots.as_mut_ptr());
         let base = self.out.base();
         let sums_at = outputs::Ptr::new(sums.as_mut_ptr());
-        let trace_at = trace.as_mut().map(|t| (outputs::Ptr::new(t.time.as_mut_ptr()), outputs::Ptr::new(t.peak.as_mut_ptr())));
+        let trace_at =
+            trace.as_mut().map(|t| (outputs::Ptr::new(t.time.as_mut_ptr()), outputs::Ptr::new(t.peak.as_mut_ptr())));
         // Groups of four sub-envs per chunk (more per chunk only past the pool's limit).
         let size = n.div_ceil(super::pool::MAX_CHUNKS).next_multiple_of(4);
         let chunks = n.div_ceil(size);
@@ -236,8 +266,7 @@ impl Ctx<'_> {
         let mut alive = [false; 4];
         alive[..k].fill(true);
         // SAFETY: the caller owns `i..i + k`.
-        let mut envs: [Option<&mut Slot>; 4] =
-            [0, 1, 2, 3].map(|m| (m < k).then(|| unsafe { &mut *slots.at(i + m) }));
+        let mut envs: [Option<&mut Slot>; 4] = [0, 1, 2, 3].map(|m| (m < k).then(|| unsafe { &mut *slots.at(i + m) }));
         for step in 0..self.max_steps {
             if !alive.iter().any(|&a| a) {
                 break;
@@ -262,7 +291,8 @@ impl Ctx<'_> {
                     }
                 }
             }
-            let outs: [Option<StepOutcome>; 4] = if k == 4 && alive == [true; 4] && self.lanes && self.groupable(&envs) {
+            let outs: [Option<StepOutcome>; 4] = if k == 4 && alive == [true; 4] && self.lanes && self.groupable(&envs)
+            {
                 let [a, b, c, d] = &mut envs;
                 let (a, b, c, d) = (a.as_deref_mut(), b.as_deref_mut(), c.as_deref_mut(), d.as_deref_mut());
                 let (Some(a), Some(b), Some(c), Some(d)) = (a, b, c, d) else { unreachable!("four live slots") };
