@@ -218,8 +218,9 @@ def _same(a, b):
     return a == b or (isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b))
 
 
+@pytest.mark.parametrize("role", ["supervisor", "isolator"])
 @pytest.mark.parametrize("which", ["adaptive", "fixed", "noftc"])
-def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which):
+def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which, role):
     """The kernel's copies of the baselines (``native_rule``) give every number the
     Python loop gives: outcomes, delays, RMSE, returns, the truth at each end, traces."""
     from scara_fault._core import FAULT_KIND_TABLE
@@ -233,9 +234,9 @@ def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which):
         [{"kind": k, "joint": i % 3, "magnitude": mid[k], "onset": 0.3 + 0.1 * i}] for i, k in enumerate(kinds)
     ]
     faults += [faults[1], []]
-    configs = [{"preset": "paper"} for _ in faults]
-    configs[6] = {"preset": "paper", "max_speed": 1e-3}  # diverges at once
-    configs[7] = {"preset": "paper", "mass_mismatch": 0.1}
+    configs = [{"preset": "paper", "role": role} for _ in faults]
+    configs[6] = {**configs[6], "max_speed": 1e-3}  # diverges at once
+    configs[7] = {**configs[7], "mass_mismatch": 0.1}
     seeds = list(range(31, 31 + len(faults)))
     for num_envs, threads in [(len(faults), 2), (len(faults) + 3, 1)]:  # padded: the tail group is short
         env = ScaraFaultVectorEnv(
@@ -245,12 +246,13 @@ def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which):
             max_episode_steps=150,
             autoreset_mode="disabled",
             num_threads=threads,
+            role=role,
         )
         pol = {"adaptive": AnalyticFTC(env), "fixed": AnalyticFTC(env, threshold="fixed"), "noftc": NoFTC(env)}[which]
         assert _native_rule(pol, env) is not None, "the kernel runs this policy here"
         runs = []
         for native in (True, False):
-            traces: list = []
+            traces: list | None = [] if role == "supervisor" else None
             rows = rollout_batch(
                 env,
                 pol,
@@ -268,10 +270,12 @@ def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which):
         for i, (r, w) in enumerate(zip(rows, want, strict=True)):
             bad = {k: (r[k], w[k]) for k in w if not _same(r[k], w[k])}
             assert not bad and r.keys() == w.keys(), f"episode {i}: {bad}"
-        for (t, p), (tw, pw) in zip(traces, want_traces, strict=True):
+        for (t, p), (tw, pw) in zip(traces or [], want_traces or [], strict=True):
             np.testing.assert_array_equal(t, tw)
             np.testing.assert_array_equal(p, pw)
         env.close()
-    assert rows[6]["diverged"] and len(traces[6][0]) == 1
+    assert rows[6]["diverged"] and (traces is None or len(traces[6][0]) == 1)
     if which != "noftc":
         assert {r["outcome"] for r in rows} >= {"detected", "correct"}, [r["outcome"] for r in rows]
+    if role == "isolator" and which == "adaptive":
+        assert {r["isolation"] for r in rows} >= {"correct"}, [r["isolation"] for r in rows]

@@ -88,11 +88,11 @@ class AnalyticFTC:
         self.action_scale = np.asarray(action_scale, dtype=np.float64)
 
     def native_rule(self) -> tuple[str, tuple[float, float, float] | None] | None:
-        """The kernel's copy of this policy, if it has one (supervisor role): the
-        ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
+        """The kernel's copy of this policy, if it has one (supervisor and isolator
+        roles): the ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
         (:func:`scara_fault.rollout.rollout_batch`) then run whole episodes in the
         kernel; a test compares both on the same episodes."""
-        if self.role != "supervisor":
+        if self.role not in ("supervisor", "isolator"):
             return None
         if self.threshold == "adaptive":
             return ("analytic_adaptive", None)

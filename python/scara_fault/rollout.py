@@ -206,15 +206,13 @@ def rollout_batch(
 
 
 def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, Any] | None:
-    """``policy``'s kernel copy, if it has one and ``env`` can run it (observations
-    without a history stack, the supervisor role for the analytic FTC)."""
+    """``policy``'s kernel copy, if it has one and ``env`` can run it (the policy's
+    role, observations without a history stack, no autoreset)."""
     get = getattr(policy, "native_rule", None)
     rule = get() if callable(get) else None
-    if rule is None or env.history != 1 or env.autoreset_mode != AutoresetMode.DISABLED:
+    if rule is None or getattr(policy, "role", None) != env.role:
         return None
-    if rule[0] != "never" and env.role != "supervisor":
-        return None
-    return rule
+    return rule if env.history == 1 and env.autoreset_mode == AutoresetMode.DISABLED else None
 
 
 def _score(

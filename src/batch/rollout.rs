@@ -23,12 +23,15 @@ pub enum NativePolicy {
     /// `NoFTC`: never engage (supervisor), name no joint (isolator), no correction
     /// (controller).
     Never,
-    /// `AnalyticFTC(threshold="adaptive")`, supervisor role: engage once any of the
-    /// velocity, torque and kinematic residuals crossed its adaptive threshold during
-    /// the last step (a peak ratio over 1), and stay engaged.
+    /// `AnalyticFTC(threshold="adaptive")`, supervisor and isolator roles. Its alarm:
+    /// one of the velocity, torque and kinematic residuals crossed its adaptive
+    /// threshold during the last step (a peak ratio over 1). Supervisor: engage at
+    /// the alarm and stay engaged. Isolator: after the first alarm, name the joint the
+    /// isolation bank decided on, until then the joints it has not excluded (every
+    /// joint once all are excluded).
     AnalyticAdaptive,
-    /// `AnalyticFTC(threshold="fixed")`, supervisor role: engage once `|e0_j|` crossed
-    /// `threshold[j]` during the last step, and stay engaged.
+    /// `AnalyticFTC(threshold="fixed")`: as [`NativePolicy::AnalyticAdaptive`] with
+    /// the alarm `|e0_j| > threshold[j]` during the last step.
     AnalyticFixed {
         /// The fixed threshold per joint (finite, > 0).
         threshold: [f64; 3],
@@ -64,12 +67,16 @@ impl NativePolicy {
     }
 }
 
-/// Where the fields a [`NativePolicy`] reads sit in its role's observation row.
+/// Where the fields a [`NativePolicy`] reads sit in its role's observation row (the
+/// supervisor's and the isolator's; the controller's has none of them).
 #[derive(Clone, Copy, Debug)]
 struct Layout {
-    engaged: usize,
     peak_residual: usize,
     ratios: [usize; 3],
+    /// Supervisor: `engaged`.
+    engaged: Option<usize>,
+    /// Isolator: `engaged_joints`, `isolated_joint`, `excluded_joints`.
+    isolator: Option<[usize; 3]>,
 }
 
 impl Layout {
@@ -84,16 +91,22 @@ impl Layout {
             }
             None
         };
+        let isolator = match (at(ObsField::EngagedJoints), at(ObsField::IsolatedJoint), at(ObsField::ExcludedJoints)) {
+            (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+            _ => None,
+        };
         Some(Self {
-            engaged: at(ObsField::Engaged)?,
             peak_residual: at(ObsField::PeakResidual)?,
             ratios: [at(ObsField::PeakRatio)?, at(ObsField::PeakTorqueRatio)?, at(ObsField::PeakKinematicRatio)?],
+            engaged: at(ObsField::Engaged),
+            isolator,
         })
     }
 }
 
 impl NativePolicy {
-    /// The action for observation row `obs` of `role` (`layout` from [`Layout::of`]).
+    /// The action for observation row `obs` of `role` (`layout` from [`Layout::of`],
+    /// `None` for the controller, which only [`NativePolicy::Never`] runs).
     #[inline]
     fn act(self, role: Role, layout: Option<&Layout>, obs: &[f64]) -> Action {
         let never = match role {
@@ -102,18 +115,29 @@ impl NativePolicy {
             Role::Controller => Action::Correction(nalgebra::Vector3::zeros()),
         };
         let Some(l) = layout else { return never };
-        let engaged = obs[l.engaged] > 0.5;
-        match self {
-            NativePolicy::Never => never,
-            NativePolicy::AnalyticAdaptive => {
-                let crossed = (0..3).any(|j| l.ratios.iter().any(|&r| obs[r + j] > 1.0));
-                Action::Engage(engaged || crossed)
-            }
-            NativePolicy::AnalyticFixed { threshold } => {
-                let crossed = (0..3).any(|j| obs[l.peak_residual + j] > threshold[j]);
-                Action::Engage(engaged || crossed)
-            }
+        // A threshold crossing during the last step, on any joint.
+        let crossed = match self {
+            NativePolicy::Never => return never,
+            NativePolicy::AnalyticAdaptive => (0..3).any(|j| l.ratios.iter().any(|&r| obs[r + j] > 1.0)),
+            NativePolicy::AnalyticFixed { threshold } => (0..3).any(|j| obs[l.peak_residual + j] > threshold[j]),
+        };
+        if let Some(e) = l.engaged {
+            return Action::Engage(obs[e] > 0.5 || crossed);
         }
+        let Some([engaged, isolated, excluded]) = l.isolator else { return never };
+        // After the first alarm, the bank's joint once it has decided, until then every
+        // joint it has not excluded (all of them once all are excluded).
+        let flags = |at: usize, f: fn(f64) -> bool| [0, 1, 2].map(|j| f(obs[at + j]));
+        let alarmed = crossed || flags(engaged, |x| x > 0.5).iter().any(|&b| b);
+        let decided = flags(isolated, |x| x > 0.5);
+        let mut named = flags(excluded, |x| x < 0.5);
+        if !named.iter().any(|&b| b) {
+            named = [true; 3];
+        }
+        if decided.iter().any(|&b| b) {
+            named = decided;
+        }
+        Action::Isolate(named.map(|b| b && alarmed))
     }
 }
 
@@ -171,7 +195,7 @@ impl BatchEnv {
         let layout = Layout::of(role);
         if policy != NativePolicy::Never && layout.is_none() {
             return Err(Error::Invalid(format!(
-                "native policy {policy:?} needs the supervisor role's observation, not the {} role's",
+                "native policy {policy:?} runs in the supervisor and isolator roles, not the {} role",
                 role.name()
             )));
         }
