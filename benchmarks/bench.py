@@ -12,7 +12,9 @@ time and by CPU time of this process (all its threads):
    idle machine and with a competing CPU-bound process;
 4. batched anchors with 2 threads at N = 1024: MuJoCo's ``rollout.Rollout`` of the same
    arm, and EnvPool's MuJoCo ``Reacher-v5`` (when EnvPool is installed);
-5. a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
+5. whole episodes in the kernel (``rollout_batch`` of the analytic FTC through
+   ``CoreBatch.rollout``): 2 threads vs 1, idle and loaded, and against the Python step
+   loop; a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
 6. peak memory per sub-env at N = 100000.
 """
 
@@ -167,6 +169,51 @@ def study_rate(episodes: int) -> float:
         t0 = time.perf_counter()
         run_study(load_spec(spec_path), Path(d) / "out", progress=False)
         return episodes / (time.perf_counter() - t0)
+
+
+def rollout_rates(n: int, repeats: int, loaded_too: bool = True) -> dict[str, Rate]:
+    """Episodes/s of ``rollout_batch`` of the analytic FTC over ``n`` episodes of the
+    ``mass_mismatch`` study (500 steps each, its faults and plants): in the kernel
+    (``CoreBatch.rollout``) on 1 and 2 threads, alternately ``repeats`` times (best of
+    each), idle and next to a CPU-bound process, and through the Python step loop on 2
+    threads (the same numbers: a test compares them)."""
+    from scara_fault.policies import AnalyticFTC
+    from scara_fault.rollout import rollout_batch
+    from scara_fault.study import load_spec, packaged_specs, sample_episode
+    from scara_fault.vector import ScaraFaultVectorEnv
+
+    spec = load_spec(packaged_specs()["mass_mismatch"])
+    eps = [sample_episode(spec, i) for i in range(n)]
+    seeds = [e["row"]["episode_seed"] for e in eps]
+    faults = [e["faults"] for e in eps]
+    configs = [e["env"] for e in eps]
+    steps = spec.study["max_episode_steps"]
+
+    def rate(threads: int, native: bool = True) -> Rate:
+        env = ScaraFaultVectorEnv(
+            num_envs=n, ground_truth=True, autoreset_mode="disabled", max_episode_steps=steps, num_threads=threads
+        )
+        pol = AnalyticFTC(env)
+        t0, c0 = time.perf_counter(), time.process_time()
+        rollout_batch(env, pol, "analytic", seeds, faults, steps, configs=configs, native=native)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        env.close()
+        return Rate(n / dt, n / max(dc, 1e-9))
+
+    def one_two() -> tuple[Rate, Rate]:
+        ones, twos = [], []
+        for _ in range(repeats):
+            ones.append(rate(1))
+            twos.append(rate(2))
+        return max(ones, key=float), max(twos, key=float)
+
+    out: dict[str, Rate] = {}
+    out["threads1"], out["threads2"] = one_two()
+    out["python_loop_threads2"] = max((rate(2, native=False) for _ in range(max(1, repeats // 2))), key=float)
+    if loaded_too:
+        with busy_cpu():
+            out["loaded_threads1"], out["loaded_threads2"] = one_two()
+    return out
 
 
 def single_env_rate(env_id: str, seconds: float, **kwargs) -> float:
@@ -377,6 +424,32 @@ def main() -> None:
             ep,
             "EnvPool",
         )
+
+    # Whole episodes in the kernel (the studies' and the benchmark's baselines).
+    ro_n = 32 if args.quick else 256
+    ro = rollout_rates(ro_n, reps)
+    res["rollout"] = ro
+    row(
+        f"rollout in the kernel, analytic FTC, {ro_n} study episodes, 2 threads vs 1, episodes/s",
+        f"{ro['threads2']:.1f} vs {ro['threads1']:.1f}",
+        ro["threads2"],
+        ro["threads1"],
+        "",
+    )
+    row(
+        "same, with a competing CPU-bound process",
+        f"{ro['loaded_threads2']:.1f} vs {ro['loaded_threads1']:.1f}",
+        ro["loaded_threads2"],
+        ro["loaded_threads1"],
+        "",
+    )
+    row(
+        "same, 2 threads, in the kernel vs the Python step loop (vector env), episodes/s",
+        f"{ro['threads2']:.1f} vs {ro['python_loop_threads2']:.1f}",
+        ro["threads2"],
+        ro["python_loop_threads2"],
+        "loop",
+    )
 
     study_eps = 200 if args.quick else 2000
     st = study_rate(study_eps)
