@@ -195,7 +195,7 @@ pub struct Sim {
 
 /// What one physics step carries from before the plant moves to after
 /// ([`Sim::physics_begin`], [`Sim::physics_end`]).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct PlantStep {
     tau: Vector3<f64>,
     tau_app: Vector3<f64>,
@@ -353,7 +353,10 @@ impl Sim {
     /// `None` once the simulation has ended.
     #[inline]
     pub(crate) fn physics_begin(&mut self, cmd: &Command) -> Option<PlantStep> {
-        let mut p = self.physics_begin_control(cmd)?;
+        let mut p = PlantStep::default();
+        if !self.physics_begin_control(cmd, &mut p) {
+            return None;
+        }
         self.start_bounds(&mut p);
         Some(p)
     }
@@ -367,11 +370,14 @@ impl Sim {
         p.eta0 = bound.eta_from_torque(&p.w0, &self.terms);
     }
 
-    /// [`Sim::physics_begin`] but the bounds (`w0`, `a0`, `eta0` left at zero).
+    /// [`Sim::physics_begin`] into `p` but the bounds (`w0`, `a0`, `eta0` left as
+    /// they were); `false` (and `p` untouched) once the simulation has ended. An
+    /// out-parameter: four of these per step of [`Sim::step_period4`] would otherwise
+    /// each copy the step out through `memcpy`.
     #[inline]
-    pub(crate) fn physics_begin_control(&mut self, cmd: &Command) -> Option<PlantStep> {
+    pub(crate) fn physics_begin_control(&mut self, cmd: &Command, p: &mut PlantStep) -> bool {
         if self.termination.is_some() {
-            return None;
+            return false;
         }
         if cmd.engage {
             if !self.engage_all {
@@ -401,8 +407,8 @@ impl Sim {
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
         // The disturbance is held over the step like the torque (evaluated at its midpoint).
         let drive = tau_app - self.scenario.uncertainty.disturbance_at(t0 + 0.5 * self.cfg.dt);
-        let zero = Vector3::zeros();
-        Some(PlantStep { tau, tau_app, drive, g0, w0: zero, a0: zero, eta0: zero })
+        (p.tau, p.tau_app, p.drive, p.g0) = (tau, tau_app, drive, g0);
+        true
     }
 
     /// The true plant over the step (RK4 with the drive held, end stops not applied).
@@ -617,11 +623,18 @@ impl Sim {
             [0, 1, 2, 3].map(|i| &sims[i].model_dyn),
         );
         let mut measured = [Measured::default(); 4];
+        // Every field a step reads is written in it first (the control part, then the
+        // bounds): held over the period rather than zeroed per step.
+        let mut steps = [PlantStep::default(); 4];
         for _ in 0..frame_skip {
-            let mut pending: [Option<PlantStep>; 4] = [None; 4];
+            let mut begun = [false; 4];
             for i in 0..4 {
-                if active[i] {
-                    pending[i] = sims[i].physics_begin_control(cmds[i]);
+                begun[i] = active[i] && sims[i].physics_begin_control(cmds[i], &mut steps[i]);
+            }
+            let mut pending: [Option<&mut PlantStep>; 4] = [None, None, None, None];
+            for (slot, (p, b)) in pending.iter_mut().zip(steps.iter_mut().zip(begun)) {
+                if b {
+                    *slot = Some(p);
                 }
             }
             let mut next = [State::default(); 4];
