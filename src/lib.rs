@@ -69,7 +69,9 @@ pub mod threshold;
 #[cfg(feature = "python")]
 mod bindings;
 
-pub use batch::{Autoreset, BatchEnv, EpisodeSums, NativePolicy, Outputs, ResetFaults, Trace, MAX_ENVS};
+pub use batch::{
+    Autoreset, BatchEnv, EpisodeSums, NativePolicy, Outputs, ResetFaults, RolloutOut, Trace, MAX_ENVS, MAX_POLICIES,
+};
 pub use env::{Env, EnvConfig, EnvRng, StepOutcome};
 pub use error::{Error, Result};
 pub use faults::{Fault, FaultKind, FaultSet, Profile};

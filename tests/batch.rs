@@ -199,7 +199,7 @@ fn analytic_rule(role: Role, obs: &[f64], fixed: Option<f64>) -> bool {
 
 #[test]
 fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
-    use scara_fault::{EpisodeSums, NativePolicy, Trace};
+    use scara_fault::{EpisodeSums, NativePolicy, RolloutOut, Trace};
     let cfg = EnvConfig::default();
     // 13 sub-envs (a group of four short at the end), episodes of 120 steps or a
     // 90-step call; post_after splits each episode.
@@ -260,9 +260,11 @@ fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
                 r.set_lanes(lanes);
                 r.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
                 let mut sums = vec![EpisodeSums::default(); n];
+                let mut end_truth = vec![0.0; truth.len()];
                 let (mut time, mut peak) = (vec![f64::NAN; n * call_steps], vec![f64::NAN; n * call_steps]);
-                let trace = Trace { time: &mut time, peak: &mut peak };
-                r.rollout(policy, call_steps as u64, &post, &mut sums, Some(trace)).unwrap();
+                let trace = Some(Trace { time: &mut time, peak: &mut peak });
+                let out = RolloutOut { sums: &mut sums, truth: &mut end_truth, trace };
+                r.rollout(&[policy], call_steps as u64, &post, out).unwrap();
                 let what = format!("{policy:?} threads={threads} lanes={lanes}");
                 for i in 0..n {
                     assert_eq!(sums[i], want[i], "{what}: sub-env {i}'s sums");
@@ -272,6 +274,7 @@ fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
                     assert!(peak[i * call_steps..i * call_steps + k].iter().all(|p| p.is_finite() && *p >= 0.0));
                 }
                 assert!(r.outputs().truth == truth, "{what}: the ground truth at the episodes' ends");
+                assert!(end_truth == truth, "{what}: the ground truth returned");
             }
         }
         if policy != NativePolicy::Never {
@@ -283,20 +286,78 @@ fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
 
 #[test]
 fn a_rollout_refuses_what_it_cannot_run() {
-    use scara_fault::{EpisodeSums, NativePolicy};
+    use scara_fault::{EpisodeSums, NativePolicy, RolloutOut, MAX_POLICIES};
     let mut sums = vec![EpisodeSums::default(); 4];
+    let mut truth = vec![0.0; 4 * scara_fault::info::TRUTH_DIM];
+    let mut run = |b: &mut BatchEnv, p: &[NativePolicy], post: &[f64]| {
+        b.rollout(p, 10, post, RolloutOut { sums: &mut sums, truth: &mut truth, trace: None })
+    };
     let mut b = BatchEnv::new(EnvConfig::default(), 4, 1, 10, Autoreset::NextStep).unwrap();
-    let err = b.rollout(NativePolicy::Never, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    let err = run(&mut b, &[NativePolicy::Never], &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("disabled"), "{err}");
     let cfg = EnvConfig { role: Role::Controller, ..Default::default() };
     let mut b = BatchEnv::new(cfg, 4, 1, 10, Autoreset::Disabled).unwrap();
-    let err = b.rollout(NativePolicy::AnalyticAdaptive, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    let err = run(&mut b, &[NativePolicy::AnalyticAdaptive], &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("supervisor"), "{err}");
-    assert!(b.rollout(NativePolicy::Never, 10, &[0.0; 4], &mut sums, None).is_ok());
-    let err = b.rollout(NativePolicy::Never, 10, &[0.0; 3], &mut sums, None).unwrap_err();
+    assert!(run(&mut b, &[NativePolicy::Never], &[0.0; 4]).is_ok());
+    let err = run(&mut b, &[NativePolicy::Never], &[0.0; 3]).unwrap_err();
     assert!(err.to_string().contains("post_after"), "{err}");
+    let err = run(&mut b, &[NativePolicy::Never; 2], &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("sums"), "{err}: two policies need twice the sums");
+    let err = run(&mut b, &[], &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("policies"), "{err}");
+    let err = run(&mut b, &[NativePolicy::Never; MAX_POLICIES + 1], &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("policies"), "{err}");
     let mut b = BatchEnv::new(EnvConfig::default(), 4, 1, 10, Autoreset::Disabled).unwrap();
     let bad = NativePolicy::AnalyticFixed { threshold: [0.02, 0.0, 0.02] };
-    let err = b.rollout(bad, 10, &[0.0; 4], &mut sums, None).unwrap_err();
+    let err = run(&mut b, &[bad], &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("fixed_threshold[1]"), "{err}");
+}
+
+#[test]
+fn policies_rolled_out_together_get_the_bits_of_their_own_rollouts() {
+    use scara_fault::{EpisodeSums, NativePolicy, RolloutOut, Trace};
+    // Episodes long enough that the faults start and the analytic FTC engages on some
+    // (a fork), while NoFTC and the same policy twice never part.
+    let fixed = NativePolicy::AnalyticFixed { threshold: [0.1; 3] };
+    let policies = [NativePolicy::AnalyticAdaptive, NativePolicy::Never, fixed, NativePolicy::AnalyticAdaptive];
+    let (n, steps) = (11, 150usize);
+    let td = scara_fault::info::TRUTH_DIM;
+    let seeds: Vec<u64> = (0..n as u64).map(|i| 900 + i).collect();
+    let post = vec![0.4; n];
+    for role in [Role::Supervisor, Role::Isolator] {
+        let cfg = EnvConfig { role, ..Default::default() };
+        let run = |ps: &[NativePolicy], threads: usize| {
+            let k = ps.len();
+            let mut b = BatchEnv::new(cfg, n, threads, 120, Autoreset::Disabled).unwrap();
+            b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+            let mut sums = vec![EpisodeSums::default(); k * n];
+            let mut truth = vec![0.0; k * n * td];
+            let (mut time, mut peak) = (vec![f64::NAN; k * n * steps], vec![f64::NAN; k * n * steps]);
+            let trace = Some(Trace { time: &mut time, peak: &mut peak });
+            b.rollout(ps, steps as u64, &post, RolloutOut { sums: &mut sums, truth: &mut truth, trace }).unwrap();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (sums, bits(&truth), bits(&time), bits(&peak), b.outputs().obs.clone())
+        };
+        for threads in [1, 2] {
+            let (sums, truth, time, peak, obs) = run(&policies, threads);
+            let mut engaged = 0;
+            for (p, &policy) in policies.iter().enumerate() {
+                let (s1, t1, tm1, pk1, obs1) = run(&[policy], 1);
+                let what = format!("{role:?} threads={threads} policy {p} ({policy:?})");
+                assert_eq!(&sums[p * n..(p + 1) * n], &s1[..], "{what}: sums");
+                assert!(truth[p * n * td..(p + 1) * n * td] == t1[..], "{what}: truth");
+                assert!(time[p * n * steps..(p + 1) * n * steps] == tm1[..], "{what}: trace time");
+                assert!(peak[p * n * steps..(p + 1) * n * steps] == pk1[..], "{what}: trace peak");
+                if p == 0 {
+                    assert!(obs == obs1, "{what}: the batch ends as policy 0's episodes");
+                    let at = td * n; // engaged flags differ between policy 0 and NoFTC somewhere
+                    engaged = (0..n)
+                        .filter(|&i| truth[i * td..(i + 1) * td] != truth[at + i * td..at + (i + 1) * td])
+                        .count();
+                }
+            }
+            assert!(engaged > 0 && engaged < n, "{role:?}: {engaged} of {n} episodes fork");
+        }
+    }
 }

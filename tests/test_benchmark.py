@@ -218,15 +218,10 @@ def _same(a, b):
     return a == b or (isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b))
 
 
-@pytest.mark.parametrize("role", ["supervisor", "isolator"])
-@pytest.mark.parametrize("which", ["adaptive", "fixed", "noftc"])
-def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which, role):
-    """The kernel's copies of the baselines (``native_rule``) give every number the
-    Python loop gives: outcomes, delays, RMSE, returns, the truth at each end, traces."""
+def _episodes(role):
+    """Episodes that exercise the rollouts: healthy, a fault of each class, one that
+    diverges at once, a mismatched plant."""
     from scara_fault._core import FAULT_KIND_TABLE
-    from scara_fault.policies import AnalyticFTC, NoFTC
-    from scara_fault.rollout import _native_rule, rollout_batch
-    from scara_fault.vector import ScaraFaultVectorEnv
 
     kinds = ["viscous", "coulomb", "actuator_gain", "actuator_bias", "sensor_bias"]
     mid = {k: sum(FAULT_KIND_TABLE[k]["sample"]) / 2 for k in kinds}
@@ -237,17 +232,48 @@ def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which, role):
     configs = [{"preset": "paper", "role": role} for _ in faults]
     configs[6] = {**configs[6], "max_speed": 1e-3}  # diverges at once
     configs[7] = {**configs[7], "mass_mismatch": 0.1}
-    seeds = list(range(31, 31 + len(faults)))
+    return faults, configs, list(range(31, 31 + len(faults)))
+
+
+def _rollout_env(role, num_envs, threads):
+    from scara_fault.vector import ScaraFaultVectorEnv
+
+    return ScaraFaultVectorEnv(
+        num_envs=num_envs,
+        preset="paper",
+        ground_truth=True,
+        max_episode_steps=150,
+        autoreset_mode="disabled",
+        num_threads=threads,
+        role=role,
+    )
+
+
+def _assert_same_rows(rows, want, what=""):
+    assert len(rows) == len(want), what
+    for i, (r, w) in enumerate(zip(rows, want, strict=True)):
+        bad = {k: (r[k], w[k]) for k in w if not _same(r[k], w[k])}
+        assert not bad and r.keys() == w.keys(), f"{what} episode {i}: {bad}"
+
+
+def _assert_same_traces(traces, want):
+    assert len(traces) == len(want)
+    for (t, p), (tw, pw) in zip(traces, want, strict=True):
+        np.testing.assert_array_equal(t, tw)
+        np.testing.assert_array_equal(p, pw)
+
+
+@pytest.mark.parametrize("role", ["supervisor", "isolator"])
+@pytest.mark.parametrize("which", ["adaptive", "fixed", "noftc"])
+def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which, role):
+    """The kernel's copies of the baselines (``native_rule``) give every number the
+    Python loop gives: outcomes, delays, RMSE, returns, the truth at each end, traces."""
+    from scara_fault.policies import AnalyticFTC, NoFTC
+    from scara_fault.rollout import _native_rule, rollout_batch
+
+    faults, configs, seeds = _episodes(role)
     for num_envs, threads in [(len(faults), 2), (len(faults) + 3, 1)]:  # padded: the tail group is short
-        env = ScaraFaultVectorEnv(
-            num_envs=num_envs,
-            preset="paper",
-            ground_truth=True,
-            max_episode_steps=150,
-            autoreset_mode="disabled",
-            num_threads=threads,
-            role=role,
-        )
+        env = _rollout_env(role, num_envs, threads)
         pol = {"adaptive": AnalyticFTC(env), "fixed": AnalyticFTC(env, threshold="fixed"), "noftc": NoFTC(env)}[which]
         assert _native_rule(pol, env) is not None, "the kernel runs this policy here"
         runs = []
@@ -267,15 +293,45 @@ def test_native_rollouts_are_the_python_step_loop_bit_for_bit(which, role):
             )
             runs.append((rows, traces))
         (rows, traces), (want, want_traces) = runs
-        for i, (r, w) in enumerate(zip(rows, want, strict=True)):
-            bad = {k: (r[k], w[k]) for k in w if not _same(r[k], w[k])}
-            assert not bad and r.keys() == w.keys(), f"episode {i}: {bad}"
-        for (t, p), (tw, pw) in zip(traces or [], want_traces or [], strict=True):
-            np.testing.assert_array_equal(t, tw)
-            np.testing.assert_array_equal(p, pw)
+        _assert_same_rows(rows, want)
+        if traces is not None:
+            _assert_same_traces(traces, want_traces)
         env.close()
     assert rows[6]["diverged"] and (traces is None or len(traces[6][0]) == 1)
     if which != "noftc":
         assert {r["outcome"] for r in rows} >= {"detected", "correct"}, [r["outcome"] for r in rows]
     if role == "isolator" and which == "adaptive":
         assert {r["isolation"] for r in rows} >= {"correct"}, [r["isolation"] for r in rows]
+
+
+@pytest.mark.parametrize("role", ["supervisor", "isolator"])
+def test_policies_rolled_out_together_are_each_policys_own_rollout(role):
+    """rollout_policies shares an episode between the kernel's baselines until their
+    actions differ, and runs the others (here the random policy) in the step loop:
+    each policy's rows are those of its own Python-loop rollout, in order."""
+    from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy
+    from scara_fault.rollout import rollout_batch, rollout_policies
+
+    faults, configs, seeds = _episodes(role)
+    env = _rollout_env(role, len(faults), 2)
+    pols = [
+        ("adaptive", AnalyticFTC(env)),
+        ("random", RandomPolicy(env, engage_prob=0.05)),
+        ("noftc", NoFTC(env)),
+        ("fixed", AnalyticFTC(env, threshold="fixed")),
+    ]
+    traces = [[] for _ in pols] if role == "supervisor" else None
+    together = rollout_policies(env, pols, seeds, faults, 150, configs=configs, record_plant=True, peak_traces=traces)
+    assert len(together) == len(pols)
+    for j, (name, pol) in enumerate(pols):
+        trace: list | None = [] if traces is not None else None
+        alone = rollout_batch(
+            env, pol, name, seeds, faults, 150, configs=configs, record_plant=True, peak_trace=trace, native=False
+        )
+        _assert_same_rows(together[j], alone, name)
+        if traces is not None:
+            _assert_same_traces(traces[j], trace)
+    # The analytic FTC and NoFTC part on the detected episodes, not on the others.
+    outcomes = [(a["outcome"], b["outcome"]) for a, b in zip(together[0], together[2], strict=True)]
+    assert ("detected", "missed") in outcomes and ("correct", "correct") in outcomes, outcomes
+    env.close()

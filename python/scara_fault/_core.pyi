@@ -17,6 +17,7 @@ __all__ = [
     "ISOLATED_CATEGORIES",
     "MAX_ENVS",
     "MAX_FAULTS",
+    "MAX_POLICIES",
     "OBS_BOUND",
     "OUTPUTS",
     "PRESETS",
@@ -52,6 +53,7 @@ OUTPUTS: list[str]
 REWARD_TERMS: list[str]
 ENV_SIZE_BYTES: int
 MAX_ENVS: int
+MAX_POLICIES: int
 CONFIG_KEYS: list[str]
 #: Per config key: ``(key, default in the randomized preset, default comes from the
 #: preset, description)``, in the kernel's order.
@@ -165,12 +167,12 @@ class CoreBatch:
     def configure(self, configs: list[dict[str, Any] | None]) -> None: ...
     def rollout(
         self,
-        policy: str,
+        policies: list[tuple[str, tuple[float, float, float] | None]],
         max_steps: int,
         post_after: npt.NDArray[np.float64],
-        fixed_threshold: tuple[float, float, float] | list[float] | None = None,
         trace: bool = False,
     ) -> dict[str, npt.NDArray[Any]]:
-        """Run every sub-env to its episode's end with a native baseline policy
-        (``never``, ``analytic_adaptive``, ``analytic_fixed``); per-episode sums."""
+        """Run every sub-env to its episode's end once per native baseline policy
+        (``never``, ``analytic_adaptive``, ``analytic_fixed`` with its threshold),
+        sharing each episode while they agree; per-policy, per-episode sums and truth."""
     def _debug_panic_next_step(self, i: int) -> None: ...

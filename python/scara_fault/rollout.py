@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from threadpoolctl import threadpool_limits
 
-from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, TRUTH_FIELDS
+from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, MAX_POLICIES, TRUTH_FIELDS
 from scara_fault.vector import ScaraFaultVectorEnv
 
 __all__ = [
@@ -28,6 +28,7 @@ __all__ = [
     "episode_score",
     "isolation_outcome",
     "rollout_batch",
+    "rollout_policies",
 ]
 
 #: Delay (s) at which a detection's episode score has fallen to 100/e: the kernel's
@@ -119,27 +120,109 @@ def rollout_batch(
     ``peak_residual`` entry in it (what a fixed-threshold supervisor compares with its
     threshold; :func:`scara_fault.benchmark.tradeoff_from_traces`).
 
-    A policy the kernel has a copy of (its ``native_rule()``: the analytic FTC's
-    supervisor, NoFTC) runs in the kernel, whole episodes in one call
-    (``CoreBatch.rollout``), unless ``native=False``: the same numbers, bit for bit,
-    without returning to Python between steps."""
+    A policy the kernel has a copy of (its ``native_rule()``: the analytic FTC,
+    NoFTC) runs in the kernel, whole episodes in one call (``CoreBatch.rollout``),
+    unless ``native=False``: the same numbers, bit for bit, without returning to
+    Python between steps."""
+    if peak_trace is not None and env.role != "supervisor":
+        raise ValueError(f"peak_trace needs the supervisor role, not {env.role!r}")
+    traces = None if peak_trace is None else [peak_trace]
+    return rollout_policies(env, [(name, policy)], seeds, faults, max_steps, configs, record_plant, traces, native)[0]
+
+
+def rollout_policies(
+    env: ScaraFaultVectorEnv,
+    policies: Sequence[tuple[str, Any]],
+    seeds: Sequence[int],
+    faults: Sequence[list[dict[str, Any]]],
+    max_steps: int,
+    configs: Sequence[dict[str, Any]] | None = None,
+    record_plant: bool = False,
+    peak_traces: Sequence[list[tuple[np.ndarray, np.ndarray]]] | None = None,
+    native: bool = True,
+) -> list[list[dict[str, Any]]]:
+    """:func:`rollout_batch` of each ``(name, policy)`` of ``policies`` on the same
+    episodes: one list of rows per policy, in order (``peak_traces``: one list per
+    policy). The policies the kernel has a copy of run in one call: each episode is
+    stepped once for all of them while their actions agree, and forked where they
+    first differ (a study's analytic FTC and NoFTC share every episode the FTC never
+    engages in, and the rest up to the engagement); every row is the one a rollout of
+    that policy alone gives, bit for bit."""
+    out: list[list[dict[str, Any]] | None] = [None] * len(policies)
+    rules = [_native_rule(pol, env) if native else None for _, pol in policies]
+    kernel = [(j, r) for j, r in enumerate(rules) if r is not None]
+    for chunk in [kernel[i : i + MAX_POLICIES] for i in range(0, len(kernel), MAX_POLICIES)]:
+        group = [j for j, _ in chunk]
+        k, plant, onset = _start(env, seeds, faults, configs, record_plant)
+        res = env._core.rollout([r for _, r in chunk], max_steps, onset, trace=peak_traces is not None)
+        for slot, j in enumerate(group):
+            truth = _truth_info(env, res["truth"][slot])
+            gt = {key: np.array(truth[key]) for key, *_ in TRUTH_FIELDS}
+            if peak_traces is not None:
+                steps, tt, pp = res["steps"][slot], res["trace_time"][slot], res["trace_peak"][slot]
+                peak_traces[j].extend((tt[i, : steps[i]], pp[i, : steps[i]]) for i in range(k))
+            cnt = res["post_steps"][slot].astype(np.float64)
+            out[j] = _score(faults, env.role, gt, res["episode_return"][slot], res["track_sq"][slot], cnt, plant, k)
+    for j, (name, pol) in enumerate(policies):
+        if out[j] is None:
+            trace = None if peak_traces is None else peak_traces[j]
+            out[j] = _loop(env, pol, name, seeds, faults, max_steps, configs, record_plant, trace)
+    return [rows for rows in out if rows is not None]
+
+
+def _start(
+    env: ScaraFaultVectorEnv,
+    seeds: Sequence[int],
+    faults: Sequence[list[dict[str, Any]]],
+    configs: Sequence[dict[str, Any]] | None,
+    record_plant: bool,
+) -> tuple[int, list[dict[str, float]], np.ndarray]:
+    """Configure and reset ``env`` for the batch: the episode count, each episode's
+    true plant (``record_plant``) and the time after which its tracking error counts
+    (the first fault onset; healthy: all of it)."""
     n, k = env.num_envs, len(seeds)
     pad = [k - 1] * (n - k)
     idx = list(range(k)) + pad
     if configs is not None:
         env.configure([configs[i] for i in idx])
-    obs, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
+    _, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
     plant: list[dict[str, float]] = [{} for _ in range(k)]
     if record_plant:
-        # The env (ground_truth=True, as the rest of this function needs) puts the truth
+        # The env (ground_truth=True, as the rest of this module needs) puts the truth
         # of the reset into its info.
         for key in (name for name, *_ in TRUTH_FIELDS if name.startswith("plant_")):
             for i in range(k):
                 plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(info[key][i])})
+    onset = np.where(np.isfinite(info["fault_onset"]), info["fault_onset"], 0.0)
+    return k, plant, onset
+
+
+def _truth_info(env: ScaraFaultVectorEnv, truth: np.ndarray) -> dict[str, Any]:
+    """A truth buffer (``num_envs x TRUTH_DIM``) as the env's info entries."""
+    info: dict[str, Any] = {}
+    env._add_truth(info, fetch=False, truth=truth)
+    return info
+
+
+def _loop(
+    env: ScaraFaultVectorEnv,
+    policy: Any,
+    name: str,
+    seeds: Sequence[int],
+    faults: Sequence[list[dict[str, Any]]],
+    max_steps: int,
+    configs: Sequence[dict[str, Any]] | None,
+    record_plant: bool,
+    peak_trace: list[tuple[np.ndarray, np.ndarray]] | None,
+) -> list[dict[str, Any]]:
+    """:func:`rollout_batch` through the vector env's step loop."""
+    k, plant, onset = _start(env, seeds, faults, configs, record_plant)
+    obs, info = env._stacked().copy(), env.ground_truth()
+    n = env.num_envs
     if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
+        idx = list(range(k)) + [k - 1] * (n - k)
         policy.reset_episodes([seeds[i] for i in idx])
     role = env.role
-    onset = np.where(np.isfinite(info["fault_onset"]), info["fault_onset"], 0.0)  # healthy: all of it
     alive = np.ones(n, dtype=bool)
     sq = np.zeros((n, 3))
     cnt = np.zeros(n)
@@ -154,24 +237,10 @@ def rollout_batch(
     if peak_trace is not None:
         from scara_fault.layout import obs_slice
 
-        if role != "supervisor":
-            raise ValueError(f"peak_trace needs the supervisor role, not {role!r}")
         peak_at = obs_slice(role, "peak_residual")  # newest observation first when stacked
         times: list[np.ndarray] = []
         peaks: list[np.ndarray] = []
         acted: list[np.ndarray] = []
-    rule = _native_rule(policy, env) if native else None
-    if rule is not None:
-        # The kernel runs the episodes: the sums below, the truth at each episode's end.
-        res = env._core.rollout(rule[0], max_steps, onset, fixed_threshold=rule[1], trace=peak_trace is not None)
-        ret, sq, cnt = res["episode_return"], res["track_sq"], res["post_steps"].astype(np.float64)
-        done: dict[str, Any] = {}
-        env._add_truth(done, fetch=False)
-        gt = {key: np.array(done[key]) for key, *_ in TRUTH_FIELDS}
-        if peak_trace is not None:
-            steps = res["steps"]
-            peak_trace.extend((res["trace_time"][i, : steps[i]], res["trace_peak"][i, : steps[i]]) for i in range(k))
-        return _score(faults, role, gt, ret, sq, cnt, plant, k)
     # The policy's BLAS on one thread: the kernel's workers own the cores during a step,
     # and OpenBLAS's idle threads spin on them (small matmuls gain nothing from threads).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -205,7 +274,7 @@ def rollout_batch(
     return _score(faults, role, gt, ret, sq, cnt, plant, k)
 
 
-def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, Any] | None:
+def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, tuple[float, float, float] | None] | None:
     """``policy``'s kernel copy, if it has one and ``env`` can run it (the policy's
     role, observations without a history stack, no autoreset)."""
     get = getattr(policy, "native_rule", None)

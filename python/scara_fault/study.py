@@ -410,7 +410,7 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
 def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> list[dict[str, Any]]:
     """All rows of chunk ``chunk`` (deterministic: the same wherever it runs)."""
     from scara_fault.registry import load_policy
-    from scara_fault.rollout import rollout_batch
+    from scara_fault.rollout import rollout_policies
     from scara_fault.vector import ScaraFaultVectorEnv
 
     s = spec.study
@@ -428,28 +428,29 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
         ground_truth=True,
         num_threads=num_threads,
     )
-    rows: list[dict[str, Any]] = []
     try:
-        for pspec in s["policies"]:
-            pname, pol = load_policy(pspec, s["role"], env, vecnormalize=s.get("vecnormalize"))
-            for start in range(0, len(eps), n):
-                batch = eps[start : start + n]
-                results = rollout_batch(
-                    env,
-                    pol,
-                    pname,
-                    [e["row"]["episode_seed"] for e in batch],
-                    [e["faults"] for e in batch],
-                    s["max_episode_steps"],
-                    configs=[e["env"] for e in batch],
-                    record_plant=True,
-                )
-                for e, r in zip(batch, results, strict=True):
+        pols = [load_policy(p, s["role"], env, vecnormalize=s.get("vecnormalize")) for p in s["policies"]]
+        # Rows policy by policy, each in episode order; the policies of a batch run
+        # together (the kernel's baselines share each episode while they agree).
+        per_policy: list[list[dict[str, Any]]] = [[] for _ in pols]
+        for start in range(0, len(eps), n):
+            batch = eps[start : start + n]
+            results = rollout_policies(
+                env,
+                pols,
+                [e["row"]["episode_seed"] for e in batch],
+                [e["faults"] for e in batch],
+                s["max_episode_steps"],
+                configs=[e["env"] for e in batch],
+                record_plant=True,
+            )
+            for rows_of, (pname, _), res in zip(per_policy, pols, results, strict=True):
+                for e, r in zip(batch, res, strict=True):
                     r.pop("healthy")
-                    rows.append({**e["row"], "policy": pname, **r})
+                    rows_of.append({**e["row"], "policy": pname, **r})
     finally:
         env.close()
-    return rows
+    return [r for rows_of in per_policy for r in rows_of]
 
 
 # ---------------------------------------------------------------------------------

@@ -275,10 +275,15 @@ class ScaraFaultVectorEnv(VectorEnv):
         """The autoreset mode (as Gymnasium's own vector envs expose it)."""
         return self.metadata["autoreset_mode"]
 
-    def _add_truth(self, info: dict[str, Any], fetch: bool = True) -> None:
-        if fetch:
-            self._core.refresh_truth()
-        t = self._truth.copy() if self.copy else self._truth
+    def _add_truth(self, info: dict[str, Any], fetch: bool = True, truth: np.ndarray | None = None) -> None:
+        """Add the ground truth to ``info``: the kernel's truth buffer (refreshed first
+        with ``fetch``), or ``truth``, a buffer of the same shape."""
+        if truth is not None:
+            t = truth
+        else:
+            if fetch:
+                self._core.refresh_truth()
+            t = self._truth.copy() if self.copy else self._truth
         for name, cols, kind in _TRUTH:
             v = t[:, cols]
             info[name] = v > 0.5 if kind == "flag" else v.astype(np.int64) if kind == "int" else v

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 pub use outputs::{Buffer, Outputs};
 pub(crate) use pool::Pool;
-pub use rollout::{EpisodeSums, NativePolicy, Trace};
+pub use rollout::{EpisodeSums, NativePolicy, RolloutOut, Trace, MAX_POLICIES};
 
 use crate::env::{Env, EnvConfig, StepOutcome};
 use crate::error::{Error, Result};

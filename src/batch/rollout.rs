@@ -12,9 +12,9 @@
 use crate::batch::{outputs, BatchEnv, Slot};
 use crate::env::{Env, StepOutcome};
 use crate::error::{Error, Result};
-use crate::info::write_truth;
+use crate::info::{write_truth, TRUTH_DIM};
 use crate::obs::ObsField;
-use crate::role::{Action, Role};
+use crate::role::{Action, Role, MAX_OBS};
 
 /// A baseline policy the kernel runs itself. Each mirrors a policy of
 /// `scara_fault.policies` exactly (a Python test compares both on the same episodes).
@@ -155,9 +155,23 @@ pub struct EpisodeSums {
     pub steps: u64,
 }
 
-/// A per-step record of a rollout (optional): for sub-env `i` and its step `k`,
-/// entry `i * max_steps + k` of each slice (entries past the sub-env's
-/// [`EpisodeSums::steps`] are left as they were).
+/// Most policies one rollout runs side by side.
+pub const MAX_POLICIES: usize = 8;
+
+/// A rollout's per-policy outputs, for `k` policies and `N` sub-envs: entry
+/// `p * N + i` is policy `p`'s episode of sub-env `i`.
+pub struct RolloutOut<'a> {
+    /// `k * N` sums.
+    pub sums: &'a mut [EpisodeSums],
+    /// `k * N * TRUTH_DIM`: the ground truth at each episode's end.
+    pub truth: &'a mut [f64],
+    /// Optional per-step record: `k * N * max_steps` entries each, entry
+    /// `(p * N + i) * max_steps + s` for step `s` (entries past the episode's
+    /// [`EpisodeSums::steps`] are left as they were).
+    pub trace: Option<Trace<'a>>,
+}
+
+/// A rollout's per-step record ([`RolloutOut::trace`]).
 pub struct Trace<'a> {
     /// Simulation time of the observation the policy acted on (s).
     pub time: &'a mut [f64],
@@ -168,18 +182,23 @@ pub struct Trace<'a> {
 impl BatchEnv {
     /// Run every sub-env from its current state (a fresh reset) to the end of its
     /// episode (termination, truncation at the batch's `max_steps`, or `max_steps`
-    /// steps of this call) with `policy` choosing each action from the observation.
-    /// Per sub-env `i`: `sums[i]` (tracking errors summed over the steps ending after
-    /// `post_after[i]`), and `trace` if given (`N * max_steps` entries each). The
-    /// output buffers end as the last step of each episode left them (the ground
-    /// truth written at its end). The batch must not autoreset (`Autoreset::Disabled`).
+    /// steps of this call) once per policy of `policies` (1 to [`MAX_POLICIES`]), each
+    /// choosing its actions from the observation. Per policy `p` and sub-env `i`:
+    /// the sums (tracking errors summed over the steps ending after `post_after[i]`),
+    /// the ground truth at the end, the trace if asked for ([`RolloutOut`]).
+    ///
+    /// The policies share each episode while they agree: a sub-env is stepped once
+    /// for all of them until their actions first differ, and then forked (a copy of
+    /// the sub-env per group of policies that agree), which gives every policy the
+    /// bits of a rollout of its own. The sub-envs themselves end as policy 0's
+    /// episodes left them (output buffers included). The batch must not autoreset
+    /// (`Autoreset::Disabled`).
     pub fn rollout(
         &mut self,
-        policy: NativePolicy,
+        policies: &[NativePolicy],
         max_steps: u64,
         post_after: &[f64],
-        sums: &mut [EpisodeSums],
-        mut trace: Option<Trace<'_>>,
+        out: RolloutOut<'_>,
     ) -> Result<()> {
         if let Some(msg) = &self.poisoned {
             return Err(Error::Panicked(msg.clone()));
@@ -192,32 +211,44 @@ impl BatchEnv {
                 self.autoreset
             )));
         }
-        let layout = Layout::of(role);
-        if policy != NativePolicy::Never && layout.is_none() {
-            return Err(Error::Invalid(format!(
-                "native policy {policy:?} runs in the supervisor and isolator roles, not the {} role",
-                role.name()
-            )));
+        let k = policies.len();
+        if !(1..=MAX_POLICIES).contains(&k) {
+            return Err(Error::OutOfRange {
+                name: "policies".into(),
+                value: k as f64,
+                allowed: format!("from 1 to {MAX_POLICIES} policies"),
+            });
         }
-        if let NativePolicy::AnalyticFixed { threshold } = policy {
-            for (j, &t) in threshold.iter().enumerate() {
-                if !(t.is_finite() && t > 0.0) {
-                    return Err(Error::OutOfRange {
-                        name: format!("fixed_threshold[{j}]"),
-                        value: t,
-                        allowed: "finite and > 0".into(),
-                    });
+        let layout = Layout::of(role);
+        for &policy in policies {
+            if policy != NativePolicy::Never && layout.is_none() {
+                return Err(Error::Invalid(format!(
+                    "native policy {policy:?} runs in the supervisor and isolator roles, not the {} role",
+                    role.name()
+                )));
+            }
+            if let NativePolicy::AnalyticFixed { threshold } = policy {
+                for (j, &t) in threshold.iter().enumerate() {
+                    if !(t.is_finite() && t > 0.0) {
+                        return Err(Error::OutOfRange {
+                            name: format!("fixed_threshold[{j}]"),
+                            value: t,
+                            allowed: "finite and > 0".into(),
+                        });
+                    }
                 }
             }
         }
+        let RolloutOut { sums, truth, mut trace } = out;
         super::check_len("post_after", Some(post_after.len()), n)?;
-        super::check_len("sums", Some(sums.len()), n)?;
+        super::check_len("sums", Some(sums.len()), k * n)?;
+        super::check_len("truth", Some(truth.len()), k * n * TRUTH_DIM)?;
         let steps = usize::try_from(max_steps).unwrap_or(usize::MAX);
         if let Some(t) = &trace {
-            let want = n.checked_mul(steps).ok_or_else(|| Error::OutOfRange {
+            let want = (k * n).checked_mul(steps).ok_or_else(|| Error::OutOfRange {
                 name: "max_steps".into(),
                 value: max_steps as f64,
-                allowed: "small enough for a trace of num_envs x max_steps entries".into(),
+                allowed: "small enough for a trace of policies x num_envs x max_steps entries".into(),
             })?;
             super::check_len("trace.time", Some(t.time.len()), want)?;
             super::check_len("trace.peak", Some(t.peak.len()), want)?;
@@ -228,23 +259,27 @@ impl BatchEnv {
         let slots = outputs::Ptr::new(self.slots.as_mut_ptr());
         let base = self.out.base();
         let sums_at = outputs::Ptr::new(sums.as_mut_ptr());
+        let truth_at = outputs::Ptr::new(truth.as_mut_ptr());
         let trace_at =
             trace.as_mut().map(|t| (outputs::Ptr::new(t.time.as_mut_ptr()), outputs::Ptr::new(t.peak.as_mut_ptr())));
         // Groups of four sub-envs per chunk (more per chunk only past the pool's limit).
         let size = n.div_ceil(super::pool::MAX_CHUNKS).next_multiple_of(4);
         let chunks = n.div_ceil(size);
-        let ctx = Ctx { policy, role, layout, max_steps, episode_max, lanes, post_after };
+        let ctx = Ctx { policies, role, layout, n, max_steps, episode_max, lanes, post_after };
         let job = move |c: usize| {
             let (start, stop) = (c * size, ((c + 1) * size).min(n));
+            // Room for every fork of the chunk's groups, allocated once per chunk.
+            let mut forks: Vec<Env> = Vec::with_capacity(4 * (ctx.policies.len() - 1));
             let mut i = start;
             while i < stop {
-                let k = (stop - i).min(4);
-                // SAFETY: chunk `c` alone owns sub-envs, rows, sums and trace entries
-                // `start..stop`, all below `n` (the trace has `n * max_steps` entries);
+                let m = (stop - i).min(4);
+                forks.clear();
+                // SAFETY: chunk `c` alone owns sub-envs, rows and every policy's sums,
+                // truth and trace entries of `start..stop`, all below `n`;
                 // `Pool::run` joins every chunk before returning, and the serial call
                 // runs the chunks one after another on this thread.
-                unsafe { ctx.run_group(slots, base, sums_at, trace_at, i, k) };
-                i += k;
+                unsafe { ctx.run_group(slots, base, sums_at, truth_at, trace_at, i, m, &mut forks) };
+                i += m;
             }
         };
         let result = match &self.pool {
@@ -262,99 +297,230 @@ impl BatchEnv {
 /// What every group of a rollout shares.
 #[derive(Clone, Copy)]
 struct Ctx<'a> {
-    policy: NativePolicy,
+    policies: &'a [NativePolicy],
     role: Role,
     layout: Option<Layout>,
+    n: usize,
     max_steps: u64,
     episode_max: u64,
     lanes: bool,
     post_after: &'a [f64],
 }
 
+/// One episode being run for a set of policies that have agreed so far.
+struct Branch {
+    /// The sub-env's own env (policy 0's branch) or a fork.
+    env: *mut Env,
+    /// The sub-env.
+    sub: usize,
+    /// The policies on this branch (bit `p`).
+    members: u16,
+    /// Its observation (a fork's; policy 0's branch reads its row of the outputs).
+    obs: [f64; MAX_OBS],
+    sums: EpisodeSums,
+    alive: bool,
+    /// Policy 0's branch: the sub-env's slot (outputs and end of episode as in a step).
+    own: bool,
+}
+
+/// Most branches of a group: four sub-envs, one per policy at most.
+const MAX_BRANCHES: usize = 4 * MAX_POLICIES;
+
 impl Ctx<'_> {
-    /// Run sub-envs `i..i + k` (`k <= 4`) to their episodes' ends, four together in
-    /// SIMD lanes while all four run.
+    /// Run sub-envs `i..i + m` (`m <= 4`) to their episodes' ends for every policy,
+    /// four branches together in SIMD lanes where possible. `forks` has room for
+    /// every fork (`4 * (policies - 1)`) and is empty.
     ///
     /// # Safety
-    /// `i..i + k` must be below the batch size and owned by the caller alone (slots,
-    /// rows, sums, and trace entries `(i..i + k) * max_steps ..`).
+    /// `i..i + m` must be below the batch size and owned by the caller alone (slots,
+    /// rows, and every policy's sums, truth and trace entries of those sub-envs).
+    #[allow(clippy::too_many_arguments)]
     unsafe fn run_group(
         &self,
         slots: outputs::Ptr<Slot>,
         base: outputs::Base,
         sums: outputs::Ptr<EpisodeSums>,
+        truth: outputs::Ptr<f64>,
         trace: Option<(outputs::Ptr<f64>, outputs::Ptr<f64>)>,
         i: usize,
-        k: usize,
+        m: usize,
+        forks: &mut Vec<Env>,
     ) {
-        let mut alive = [false; 4];
-        alive[..k].fill(true);
-        // SAFETY: the caller owns `i..i + k`.
-        let mut envs: [Option<&mut Slot>; 4] = [0, 1, 2, 3].map(|m| (m < k).then(|| unsafe { &mut *slots.at(i + m) }));
+        let k = self.policies.len();
+        let d = self.role.obs_dim();
+        let all: u16 = (1u16 << k) - 1;
+        let mut branches: [Option<Branch>; MAX_BRANCHES] = [const { None }; MAX_BRANCHES];
+        let mut count = 0;
+        for (g, slot_i) in (i..i + m).enumerate() {
+            // SAFETY: the caller owns sub-env `slot_i`.
+            let slot = unsafe { &mut *slots.at(slot_i) };
+            branches[g] = Some(Branch {
+                env: &mut slot.env,
+                sub: slot_i,
+                members: all,
+                obs: [0.0; MAX_OBS],
+                sums: EpisodeSums::default(),
+                alive: true,
+                own: true,
+            });
+            count += 1;
+        }
+        let mut acts: [Action; MAX_BRANCHES] = [Action::Engage(false); MAX_BRANCHES];
         for step in 0..self.max_steps {
-            if !alive.iter().any(|&a| a) {
-                break;
-            }
-            let mut acts = [Action::Engage(false); 4];
-            for m in 0..k {
-                if !alive[m] {
+            // Decide, forking a branch whose policies disagree.
+            let live = count;
+            let mut any = false;
+            for b in 0..live {
+                let Some(br) = branches[b].as_mut() else { continue };
+                if !br.alive {
                     continue;
                 }
-                // SAFETY: row `i + m` is owned by the caller.
-                let row = unsafe { base.row(i + m) };
-                acts[m] = self.policy.act(self.role, self.layout.as_ref(), row.obs);
-                if let (Some((time, peak)), Some(slot)) = (trace, envs[m].as_deref()) {
-                    let at = (i + m) * self.max_steps as usize + step as usize;
-                    let p = self.layout.map_or(f64::NAN, |l| {
-                        row.obs[l.peak_residual..l.peak_residual + 3].iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                    });
-                    // SAFETY: entry `at` belongs to sub-env `i + m` (owned), below `n * max_steps`.
-                    unsafe {
-                        *time.at(at) = slot.env.sim().time();
-                        *peak.at(at) = p;
+                any = true;
+                // SAFETY: row `br.sub` is owned by the caller (read only here).
+                let row = unsafe { base.row(br.sub) };
+                let obs: &[f64] = if br.own { row.obs } else { &br.obs[..d] };
+                let mut split: [(Action, u16); MAX_POLICIES] = [(Action::Engage(false), 0); MAX_POLICIES];
+                let mut groups = 0;
+                for p in 0..k {
+                    if br.members & (1 << p) == 0 {
+                        continue;
                     }
+                    let a = self.policies[p].act(self.role, self.layout.as_ref(), obs);
+                    match split[..groups].iter_mut().find(|(x, _)| *x == a) {
+                        Some((_, set)) => *set |= 1 << p,
+                        None => {
+                            split[groups] = (a, 1 << p);
+                            groups += 1;
+                        }
+                    }
+                    if let Some((time, peak)) = trace {
+                        let at = ((p * self.n + br.sub) * self.max_steps as usize) + step as usize;
+                        let pk = self.layout.map_or(f64::NAN, |l| {
+                            obs[l.peak_residual..l.peak_residual + 3].iter().copied().fold(f64::NEG_INFINITY, f64::max)
+                        });
+                        // SAFETY: entry `at` belongs to policy `p`'s episode of sub-env
+                        // `br.sub` (owned), below `k * n * max_steps`.
+                        unsafe {
+                            *time.at(at) = (*br.env).sim().time();
+                            *peak.at(at) = pk;
+                        }
+                    }
+                }
+                // The first group (policy 0's, on its own branch) stays; the others fork.
+                acts[b] = split[0].0;
+                br.members = split[0].1;
+                let (obs_copy, sums_copy, sub) = (
+                    {
+                        let mut o = [0.0; MAX_OBS];
+                        o[..d].copy_from_slice(obs);
+                        o
+                    },
+                    br.sums,
+                    br.sub,
+                );
+                // SAFETY: the branch's env is live (a slot owned by the caller or a fork).
+                let env = unsafe { &*br.env };
+                for &(a, set) in &split[1..groups] {
+                    // Room for every fork was reserved: the push never reallocates, so
+                    // earlier forks' pointers stay valid.
+                    debug_assert!(forks.len() < forks.capacity());
+                    forks.push(env.clone());
+                    let fork: *mut Env = forks.last_mut().map_or(std::ptr::null_mut(), |e| e as *mut Env);
+                    acts[count] = a;
+                    branches[count] = Some(Branch {
+                        env: fork,
+                        sub,
+                        members: set,
+                        obs: obs_copy,
+                        sums: sums_copy,
+                        alive: true,
+                        own: false,
+                    });
+                    count += 1;
                 }
             }
-            let outs: [Option<StepOutcome>; 4] = if k == 4 && alive == [true; 4] && self.lanes && self.groupable(&envs)
-            {
-                let [a, b, c, d] = &mut envs;
-                let (a, b, c, d) = (a.as_deref_mut(), b.as_deref_mut(), c.as_deref_mut(), d.as_deref_mut());
-                let (Some(a), Some(b), Some(c), Some(d)) = (a, b, c, d) else { unreachable!("four live slots") };
-                Env::step4_unchecked([&mut a.env, &mut b.env, &mut c.env, &mut d.env], acts).map(Some)
-            } else {
-                let mut outs = [None; 4];
-                for m in 0..k {
-                    if let (true, Some(slot)) = (alive[m], envs[m].as_deref_mut()) {
-                        outs[m] = Some(slot.env.step_unchecked(acts[m]));
-                    }
+            if !any {
+                break;
+            }
+            // Step every live branch: four at a time in lanes where possible.
+            let mut live: [usize; MAX_BRANCHES] = [0; MAX_BRANCHES];
+            let mut nl = 0;
+            for (b, br) in branches.iter().enumerate().take(count) {
+                if br.as_ref().is_some_and(|br| br.alive) {
+                    live[nl] = b;
+                    nl += 1;
                 }
-                outs
-            };
-            for m in 0..k {
-                let (Some(out), Some(slot)) = (outs[m], envs[m].as_deref_mut()) else { continue };
-                // SAFETY: row and sums `i + m` are owned by the caller.
-                let (mut row, s) = unsafe { (base.row(i + m), &mut *sums.at(i + m)) };
-                let ended = super::finish_slot(slot, out, self.episode_max, super::Autoreset::Disabled, &mut row);
-                // The sums of `scara_fault.rollout.rollout_batch`, in its order.
-                s.steps += 1;
-                s.episode_return += row.reward[0];
-                if slot.env.sim().time() > self.post_after[i + m] {
-                    let sq = slot.env.last_report().track_sq;
-                    for j in 0..3 {
-                        s.track_sq[j] += sq[j];
+            }
+            let mut outs: [Option<StepOutcome>; MAX_BRANCHES] = [None; MAX_BRANCHES];
+            let mut at = 0;
+            while at < nl {
+                let quad = self.lanes && at + 4 <= nl && {
+                    // SAFETY: the envs of live branches are live and distinct.
+                    let e = |x: usize| unsafe { &*branches[live[at + x]].as_ref().map_or(std::ptr::null(), |b| b.env) };
+                    (1..4).all(|x| e(x).lane_compatible(e(0)))
+                };
+                if quad {
+                    let ptr = |x: usize| branches[live[at + x]].as_ref().map_or(std::ptr::null_mut(), |b| b.env);
+                    // SAFETY: four distinct live envs (different sub-envs or forks).
+                    let envs = unsafe { [&mut *ptr(0), &mut *ptr(1), &mut *ptr(2), &mut *ptr(3)] };
+                    let res = Env::step4_unchecked(envs, [0, 1, 2, 3].map(|x| acts[live[at + x]]));
+                    for (x, r) in res.into_iter().enumerate() {
+                        outs[live[at + x]] = Some(r);
                     }
-                    s.post_steps += 1;
+                    at += 4;
+                } else {
+                    let b = live[at];
+                    let ptr = branches[b].as_ref().map_or(std::ptr::null_mut(), |br| br.env);
+                    // SAFETY: a live env, not borrowed elsewhere now.
+                    outs[b] = Some(unsafe { &mut *ptr }.step_unchecked(acts[b]));
+                    at += 1;
+                }
+            }
+            // Outputs, sums, ends.
+            for &b in &live[..nl] {
+                let (Some(out), Some(br)) = (outs[b], branches[b].as_mut()) else { continue };
+                let ended = if br.own {
+                    // SAFETY: the caller owns sub-env `br.sub`: its slot and rows.
+                    let (slot, mut row) = unsafe { (&mut *slots.at(br.sub), base.row(br.sub)) };
+                    let ended = super::finish_slot(slot, out, self.episode_max, super::Autoreset::Disabled, &mut row);
+                    br.sums.episode_return += row.reward[0];
+                    ended
+                } else {
+                    // SAFETY: a live fork.
+                    let env = unsafe { &*br.env };
+                    env.write_obs(&mut br.obs[..d]);
+                    br.sums.episode_return += out.reward.total();
+                    let terminated = out.termination.is_some();
+                    terminated || (self.episode_max > 0 && env.episode_steps() >= self.episode_max)
+                };
+                // SAFETY: as above.
+                let env = unsafe { &*br.env };
+                // The sums of `scara_fault.rollout.rollout_batch`, in its order.
+                br.sums.steps += 1;
+                if env.sim().time() > self.post_after[br.sub] {
+                    let sq = env.last_report().track_sq;
+                    for j in 0..3 {
+                        br.sums.track_sq[j] += sq[j];
+                    }
+                    br.sums.post_steps += 1;
                 }
                 if ended || step + 1 == self.max_steps {
-                    write_truth(&slot.env, row.truth);
+                    br.alive = false;
+                    if br.own {
+                        // SAFETY: the caller owns row `br.sub`.
+                        write_truth(env, unsafe { base.row(br.sub) }.truth);
+                    }
+                    for p in (0..k).filter(|p| br.members & (1 << p) != 0) {
+                        let e = p * self.n + br.sub;
+                        // SAFETY: policy `p`'s entries of sub-env `br.sub` are owned by
+                        // the caller, below `k * n` (sums) and `k * n * TRUTH_DIM`.
+                        unsafe {
+                            *sums.at(e) = br.sums;
+                            write_truth(env, std::slice::from_raw_parts_mut(truth.at(e * TRUTH_DIM), TRUTH_DIM));
+                        }
+                    }
                 }
-                alive[m] &= !ended;
             }
         }
-    }
-
-    fn groupable(&self, envs: &[Option<&mut Slot>; 4]) -> bool {
-        let Some(first) = envs[0].as_deref() else { return false };
-        envs.iter().all(|s| s.as_deref().is_some_and(|s| s.env.lane_compatible(&first.env)))
     }
 }

@@ -230,37 +230,49 @@ impl CoreBatch {
         Ok(())
     }
 
-    /// Run every sub-env from its reset to the end of its episode with the native
-    /// baseline `policy` (`never`, `analytic_adaptive`, `analytic_fixed` with
-    /// `fixed_threshold`), at most `max_steps` steps; the GIL is released throughout.
-    /// Returns per sub-env `episode_return`, `track_sq` (summed over the steps ending
-    /// after `post_after[i]`), `post_steps`, `steps`, and with `trace` the
-    /// `trace_time` / `trace_peak` of every step (`num_envs x max_steps`, NaN past
-    /// `steps`). The output buffers end as each episode's last step left them.
-    #[pyo3(signature = (policy, max_steps, post_after, fixed_threshold=None, trace=false))]
+    /// Run every sub-env from its reset to the end of its episode once per native
+    /// baseline policy of `policies` (each `(name, fixed_threshold or None)`, name
+    /// `never`, `analytic_adaptive` or `analytic_fixed`), at most `max_steps` steps;
+    /// the policies share an episode until their actions differ. The GIL is released
+    /// throughout. Returns, shaped `(policies, num_envs, ...)`: `episode_return`,
+    /// `track_sq` (summed over the steps ending after `post_after[i]`), `post_steps`,
+    /// `steps`, `truth` (at each episode's end), and with `trace` the `trace_time` /
+    /// `trace_peak` of every step (`max_steps` entries, NaN past `steps`). The output
+    /// buffers end as policy 0's episodes left them.
+    #[pyo3(signature = (policies, max_steps, post_after, trace=false))]
     fn rollout<'py>(
         &mut self,
         py: Python<'py>,
-        policy: &str,
+        policies: Vec<(String, Option<[f64; 3]>)>,
         max_steps: i64,
         post_after: PyReadonlyArray1<'_, f64>,
-        fixed_threshold: Option<[f64; 3]>,
         trace: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let policy = crate::NativePolicy::from_name(policy, fixed_threshold).map_err(to_py_err)?;
+        let policies: Vec<crate::NativePolicy> = policies
+            .iter()
+            .map(|(name, fixed)| crate::NativePolicy::from_name(name, *fixed))
+            .collect::<crate::Result<_>>()
+            .map_err(to_py_err)?;
         if !(1..=1_000_000_000).contains(&max_steps) {
             return Err(PyValueError::new_err(format!(
                 "max_steps = {max_steps} is out of range: must be an integer in [1, 1e9]"
             )));
         }
-        let n = self.inner.len();
+        let (n, k) = (self.inner.len(), policies.len());
+        if !(1..=crate::MAX_POLICIES).contains(&k) {
+            return Err(PyValueError::new_err(format!(
+                "policies has {k} entries: must have 1 to {} entries",
+                crate::MAX_POLICIES
+            )));
+        }
         let steps = max_steps as usize;
         let post = post_after.as_slice().map_err(|_| PyValueError::new_err("post_after must be C-contiguous"))?;
-        let mut sums = vec![crate::EpisodeSums::default(); n];
+        let mut sums = vec![crate::EpisodeSums::default(); k * n];
+        let mut truth = vec![0.0; k * n * crate::info::TRUTH_DIM];
         let cells = if trace {
-            n.checked_mul(steps).filter(|c| *c <= 1 << 28).ok_or_else(|| {
+            (k * n).checked_mul(steps).filter(|c| *c <= 1 << 28).ok_or_else(|| {
                 PyValueError::new_err(format!(
-                    "a trace of num_envs x max_steps = {n} x {max_steps} entries is too large (at most 2**28)"
+                    "a trace of policies x num_envs x max_steps = {k} x {n} x {max_steps} entries is too large (at most 2**28)"
                 ))
             })?
         } else {
@@ -269,22 +281,34 @@ impl CoreBatch {
         let (mut time, mut peak) = (vec![f64::NAN; cells], vec![f64::NAN; cells]);
         let inner = &mut self.inner;
         py.detach(|| {
-            let t = trace.then_some(crate::Trace { time: &mut time, peak: &mut peak });
-            inner.rollout(policy, max_steps as u64, post, &mut sums, t)
+            let trace = trace.then_some(crate::Trace { time: &mut time, peak: &mut peak });
+            inner.rollout(
+                &policies,
+                max_steps as u64,
+                post,
+                crate::RolloutOut { sums: &mut sums, truth: &mut truth, trace },
+            )
         })
         .map_err(to_py_err)?;
         let d = PyDict::new(py);
-        d.set_item("episode_return", PyArray1::from_iter(py, sums.iter().map(|s| s.episode_return)))?;
-        let sq = numpy::ndarray::Array2::from_shape_fn((n, 3), |(i, j)| sums[i].track_sq[j]);
-        d.set_item("track_sq", PyArray2::from_owned_array(py, sq))?;
-        d.set_item("post_steps", PyArray1::from_iter(py, sums.iter().map(|s| s.post_steps as i64)))?;
-        d.set_item("steps", PyArray1::from_iter(py, sums.iter().map(|s| s.steps as i64)))?;
+        let per = |f: fn(&crate::EpisodeSums) -> f64| {
+            numpy::ndarray::Array2::from_shape_fn((k, n), |(p, i)| f(&sums[p * n + i]))
+        };
+        d.set_item("episode_return", PyArray2::from_owned_array(py, per(|s| s.episode_return)))?;
+        let sq = numpy::ndarray::Array3::from_shape_fn((k, n, 3), |(p, i, j)| sums[p * n + i].track_sq[j]);
+        d.set_item("track_sq", numpy::PyArray3::from_owned_array(py, sq))?;
+        let count = |f: fn(&crate::EpisodeSums) -> u64| {
+            numpy::ndarray::Array2::from_shape_fn((k, n), |(p, i)| f(&sums[p * n + i]) as i64)
+        };
+        d.set_item("post_steps", PyArray2::from_owned_array(py, count(|s| s.post_steps)))?;
+        d.set_item("steps", PyArray2::from_owned_array(py, count(|s| s.steps)))?;
+        let shape3 = |v: Vec<f64>, w: usize| {
+            numpy::ndarray::Array3::from_shape_vec((k, n, w), v).map_err(|e| PyValueError::new_err(e.to_string()))
+        };
+        d.set_item("truth", numpy::PyArray3::from_owned_array(py, shape3(truth, crate::info::TRUTH_DIM)?))?;
         if trace {
-            for (name, v) in [("trace_time", time), ("trace_peak", peak)] {
-                let a = numpy::ndarray::Array2::from_shape_vec((n, steps), v)
-                    .map_err(|e| PyValueError::new_err(e.to_string()))?;
-                d.set_item(name, PyArray2::from_owned_array(py, a))?;
-            }
+            d.set_item("trace_time", numpy::PyArray3::from_owned_array(py, shape3(time, steps)?))?;
+            d.set_item("trace_peak", numpy::PyArray3::from_owned_array(py, shape3(peak, steps)?))?;
         }
         Ok(d)
     }

@@ -133,6 +133,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<batch::CoreBatch>()?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
     m.add("MAX_ENVS", crate::MAX_ENVS)?;
+    m.add("MAX_POLICIES", crate::MAX_POLICIES)?;
     m.add("CONFIG_KEYS", env::config_keys().collect::<Vec<_>>())?;
     let defaults = crate::EnvConfig::default();
     let table =
