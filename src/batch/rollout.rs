@@ -421,9 +421,10 @@ impl Ctx<'_> {
                 // SAFETY: the branch's env is live (a slot owned by the caller or a fork).
                 let env = unsafe { &*br.env };
                 for &(a, set) in &split[1..groups] {
-                    // Room for every fork was reserved: the push never reallocates, so
-                    // earlier forks' pointers stay valid.
-                    debug_assert!(forks.len() < forks.capacity());
+                    // Room for every fork was reserved (a sub-env's policies split into
+                    // at most `k` branches): the push never reallocates, so earlier
+                    // forks' pointers stay valid. Checked, not assumed.
+                    assert!(forks.len() < forks.capacity(), "rollout: more forks than policies");
                     forks.push(env.clone());
                     let fork: *mut Env = forks.last_mut().map_or(std::ptr::null_mut(), |e| e as *mut Env);
                     acts[count] = a;
