@@ -1,13 +1,14 @@
-//! Whole episodes in one call: the kernel runs a baseline policy itself, so that a
+//! Whole episodes in one call: the kernel runs the baseline policies itself, so that a
 //! batch of episodes goes from its reset to its end without returning to the caller
-//! between steps (what `scara_fault.rollout.rollout_batch` does for the analytic FTC and
-//! NoFTC, used by the studies and the benchmark).
+//! between steps (what `scara_fault.rollout.rollout_batch` and `rollout_policies` do
+//! for the analytic FTC and NoFTC, used by the studies and the benchmark).
 //!
 //! Each sub-env is exactly the sub-env [`BatchEnv::step`] would give for the same
 //! actions: the policy decides from the observation row the step writes, and the
-//! sums are taken in the order the Python loop takes them. The workers share the
-//! sub-envs in groups of four (the SIMD lanes) through the pool's atomic counters and
-//! meet once per call, not once per step.
+//! sums are taken in the order the Python loop takes them. Several policies share an
+//! episode while their actions agree and fork it (a copy of the env, RNG included)
+//! where they first differ. The workers share the sub-envs in groups of four (the SIMD
+//! lanes) through the pool's atomic counters and meet once per call, not once per step.
 
 use crate::batch::{outputs, BatchEnv, Slot};
 use crate::env::{Env, StepOutcome};
