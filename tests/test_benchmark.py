@@ -331,6 +331,8 @@ def test_policies_rolled_out_together_are_each_policys_own_rollout(role):
         _assert_same_rows(together[j], alone, name)
         if traces is not None:
             _assert_same_traces(traces[j], trace)
+    with pytest.raises(ValueError, match="one per policy"):
+        rollout_policies(env, pols, seeds, faults, 150, configs=configs, peak_traces=[[]])
     # The analytic FTC and NoFTC part on the detected episodes, not on the others.
     outcomes = [(a["outcome"], b["outcome"]) for a, b in zip(together[0], together[2], strict=True)]
     assert ("detected", "missed") in outcomes and ("correct", "correct") in outcomes, outcomes

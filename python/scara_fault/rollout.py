@@ -148,6 +148,10 @@ def rollout_policies(
     first differ (a study's analytic FTC and NoFTC share every episode the FTC never
     engages in, and the rest up to the engagement); every row is the one a rollout of
     that policy alone gives, bit for bit."""
+    if peak_traces is not None and len(peak_traces) != len(policies):
+        raise ValueError(f"peak_traces has {len(peak_traces)} lists; expected one per policy ({len(policies)})")
+    if peak_traces is not None and env.role != "supervisor":
+        raise ValueError(f"peak_traces needs the supervisor role, not {env.role!r}")
     out: list[list[dict[str, Any]] | None] = [None] * len(policies)
     rules = [_native_rule(pol, env) if native else None for _, pol in policies]
     kernel = [(j, r) for j, r in enumerate(rules) if r is not None]
