@@ -627,13 +627,9 @@ impl Sim {
         // bounds): held over the period rather than zeroed per step.
         let mut steps = [PlantStep::default(); 4];
         for _ in 0..frame_skip {
-            let mut begun = [false; 4];
-            for i in 0..4 {
-                begun[i] = active[i] && sims[i].physics_begin_control(cmds[i], &mut steps[i]);
-            }
             let mut pending: [Option<&mut PlantStep>; 4] = [None, None, None, None];
-            for (slot, (p, b)) in pending.iter_mut().zip(steps.iter_mut().zip(begun)) {
-                if b {
+            for (i, (slot, p)) in pending.iter_mut().zip(steps.iter_mut()).enumerate() {
+                if active[i] && sims[i].physics_begin_control(cmds[i], p) {
                     *slot = Some(p);
                 }
             }

@@ -184,9 +184,8 @@ def _start(
     """Configure and reset ``env`` for the batch: the episode count, each episode's
     true plant (``record_plant``) and the time after which its tracking error counts
     (the first fault onset; healthy: all of it)."""
-    n, k = env.num_envs, len(seeds)
-    pad = [k - 1] * (n - k)
-    idx = list(range(k)) + pad
+    k = len(seeds)
+    idx = _padded(k, env.num_envs)
     if configs is not None:
         env.configure([configs[i] for i in idx])
     _, info = env.reset(seed=[seeds[i] for i in idx], options={"faults_per_env": [faults[i] for i in idx]})
@@ -199,6 +198,12 @@ def _start(
                 plant[i].update({f"{key}{j + 1}": float(v) for j, v in enumerate(info[key][i])})
     onset = np.where(np.isfinite(info["fault_onset"]), info["fault_onset"], 0.0)
     return k, plant, onset
+
+
+def _padded(k: int, n: int) -> list[int]:
+    """The episode each of ``n`` sub-envs runs for ``k <= n`` episodes: the rest
+    repeat the last one."""
+    return list(range(k)) + [k - 1] * (n - k)
 
 
 def _truth_info(env: ScaraFaultVectorEnv, truth: np.ndarray) -> dict[str, Any]:
@@ -224,8 +229,7 @@ def _loop(
     obs, info = env._stacked().copy(), env.ground_truth()
     n = env.num_envs
     if hasattr(policy, "reset_episodes"):  # per-episode random streams (RandomPolicy)
-        idx = list(range(k)) + [k - 1] * (n - k)
-        policy.reset_episodes([seeds[i] for i in idx])
+        policy.reset_episodes([seeds[i] for i in _padded(k, n)])
     role = env.role
     alive = np.ones(n, dtype=bool)
     sq = np.zeros((n, 3))

@@ -487,11 +487,18 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
     let _ = finish_slot(slot, out, max_steps, autoreset, row);
 }
 
+/// Whether the step that gave `out` ended `env`'s episode: `(terminated, truncated)`,
+/// truncated at `max_steps` steps (0 = never) unless terminated.
+#[inline]
+fn episode_end(env: &Env, out: &StepOutcome, max_steps: u64) -> (bool, bool) {
+    let terminated = out.termination.is_some();
+    (terminated, !terminated && max_steps > 0 && env.episode_steps() >= max_steps)
+}
+
 /// Write a stepped sub-env's outputs and handle its end of episode; `true` if it ended.
 #[inline]
 fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Autoreset, row: &mut Row<'_>) -> bool {
-    let terminated = out.termination.is_some();
-    let truncated = !terminated && max_steps > 0 && slot.env.episode_steps() >= max_steps;
+    let (terminated, truncated) = episode_end(&slot.env, &out, max_steps);
     slot.env.write_obs(row.obs);
     row.reward[0] = out.reward.total();
     row.terminated[0] = terminated;

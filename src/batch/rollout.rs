@@ -410,15 +410,12 @@ impl Ctx<'_> {
                 // The first group (policy 0's, on its own branch) stays; the others fork.
                 acts[b] = split[0].0;
                 br.members = split[0].1;
-                let (obs_copy, sums_copy, sub) = (
-                    {
-                        let mut o = [0.0; MAX_OBS];
-                        o[..d].copy_from_slice(obs);
-                        o
-                    },
-                    br.sums,
-                    br.sub,
-                );
+                if groups == 1 {
+                    continue;
+                }
+                let mut obs_copy = [0.0; MAX_OBS];
+                obs_copy[..d].copy_from_slice(obs);
+                let (sums_copy, sub) = (br.sums, br.sub);
                 // SAFETY: the branch's env is live (a slot owned by the caller or a fork).
                 let env = unsafe { &*br.env };
                 for &(a, set) in &split[1..groups] {
@@ -492,8 +489,8 @@ impl Ctx<'_> {
                     let env = unsafe { &*br.env };
                     env.write_obs(&mut br.obs[..d]);
                     br.sums.episode_return += out.reward.total();
-                    let terminated = out.termination.is_some();
-                    terminated || (self.episode_max > 0 && env.episode_steps() >= self.episode_max)
+                    let (terminated, truncated) = super::episode_end(env, &out, self.episode_max);
+                    terminated || truncated
                 };
                 // SAFETY: as above.
                 let env = unsafe { &*br.env };
