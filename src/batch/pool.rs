@@ -9,7 +9,13 @@
 //! ranges, so the work still goes to whoever is running: on a busy machine a
 //! descheduled worker simply claims nothing and the caller finishes its share. The
 //! caller waits only for chunks that were claimed and are still running, never for a
-//! worker that has not woken up. Workers spin for about 200 µs (`SPIN`), then park.
+//! worker that has not woken up. A waiting thread (a worker between jobs, the caller
+//! for the chunks others still run) spins a few µs, then yields its core between
+//! checks (so on a busy machine the thread it waits for, or anything else runnable
+//! there, gets the core), then parks: workers after about 200 µs, the caller after an
+//! adaptive budget of 10-200 µs that halves after each wait that ended parked (the
+//! thread it waited for had lost its core: parking soon gives it this one) and
+//! doubles after each that did not.
 //!
 //! Every range word packs the job's generation with the range's front and back, so a
 //! worker that wakes up late for an old job can never claim a chunk of a newer one.
@@ -47,18 +53,26 @@ struct Shared {
     completed: AtomicUsize,
     /// Mirrors `state.generation` for the spinning fast path.
     generation: AtomicU64,
+    /// The spin budget (µs) of the caller's wait for chunks others hold (adaptive:
+    /// [`next_budget`]).
+    caller_spin_us: AtomicU64,
 }
 
-/// Spin iterations before a thread parks (about 200 µs on this project's CI machine,
-/// ~10 ns per PAUSE; CPUs with a 140-cycle PAUSE spin longer): long enough to span the
+/// The longest wait before a thread parks, µs (a worker's between jobs): long enough
+/// to span the
 /// Python side of a vector env's step (a worker parked there wakes tens of µs late on a
 /// VM, while the caller does its chunks alone), short enough not to steal a busy
 /// machine's core for long. Measured from Python (`threads_1_2` of
 /// `benchmarks/bench.py`, 2 vs 1 threads at N = 64 / 1024): 20 µs gave 1.30x / 1.47x
 /// idle and 0.91-1.00x / 1.00-1.05x next to a CPU-bound process, 200 µs 1.44-1.50x /
 /// 1.72-1.81x and 0.99-1.07x / 1.01-1.12x, 1 ms 1.66x / 1.81x and 0.97-1.02x /
-/// 0.88-1.01x.
-const SPIN: u32 = 20_000;
+/// 0.88-1.01x (those with `PAUSE` only; yielding after the first few µs changed
+/// nothing measurable idle, see [`spin_until`]).
+const SPIN_MAX_US: u64 = 200;
+/// The shortest spin budget of the caller's wait for the chunks other threads hold.
+const SPIN_MIN_US: u64 = 10;
+/// `PAUSE`s before a wait starts yielding (~5 µs at ~10 ns per `PAUSE`).
+const SPIN_PAUSE: u32 = 500;
 /// Chunks per participant: small chunks let a running thread take over the share of
 /// a descheduled one, and keep the tail of a job (one thread finishing the last
 /// chunk while the other waits) short. Claiming a chunk is one uncontended
@@ -84,6 +98,7 @@ impl Pool {
             ranges: (0..threads.max(1)).map(|_| AtomicU64::new(0)).collect(),
             completed: AtomicUsize::new(0),
             generation: AtomicU64::new(0),
+            caller_spin_us: AtomicU64::new(SPIN_MAX_US),
         });
         let handles = (1..threads.max(1))
             .map(|index| {
@@ -146,12 +161,10 @@ impl Pool {
             sh.completed.fetch_add(1, Ordering::AcqRel);
         }
         // Wait for the chunks other threads claimed and are still running.
-        for _ in 0..SPIN {
-            if sh.completed.load(Ordering::Acquire) == chunks {
-                break;
-            }
-            std::hint::spin_loop();
-        }
+        let budget = sh.caller_spin_us.load(Ordering::Relaxed);
+        let done =
+            spin_until(std::time::Duration::from_micros(budget), || sh.completed.load(Ordering::Acquire) == chunks);
+        sh.caller_spin_us.store(next_budget(budget, !done), Ordering::Relaxed);
         let mut st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
         while sh.completed.load(Ordering::Acquire) < chunks {
             st = sh.done.wait(st).unwrap_or_else(|e| e.into_inner());
@@ -161,6 +174,50 @@ impl Pool {
             Some(msg) => Err(msg),
             None => mine,
         }
+    }
+}
+
+/// Wait up to `budget` for `done()` without parking: first [`SPIN_PAUSE`] `PAUSE`s
+/// (the wait of an idle machine, a few µs), then yielding the core between checks,
+/// so that on a busy machine the thread being waited for (or whatever else is
+/// runnable on this core) runs instead of a spinning thread. `true` if `done()`.
+///
+/// Measured (`examples/batch_scaling.rs` next to `yes > /dev/null`, the parallel
+/// step forced, 3 alternated runs each): 2 vs 1 threads at N = 64 went from
+/// 0.73-0.82x with a 200 µs `PAUSE` loop to 0.92-0.99x yielding and 0.97-1.11x with
+/// the caller's adaptive budget on top; at N = 1024 0.97-1.01x, 1.00-1.03x,
+/// 1.07-1.16x. With the serial/parallel choice on, 4 alternated runs: N = 1024
+/// 0.97-1.03x -> 1.03-1.12x, N = 16384 1.14-1.23x -> 1.20-1.38x, N = 64 ~1.0x both
+/// (the choice runs it serially); idle, no difference beyond the run-to-run spread.
+#[inline]
+fn spin_until(budget: std::time::Duration, done: impl Fn() -> bool) -> bool {
+    for _ in 0..SPIN_PAUSE {
+        if done() {
+            return true;
+        }
+        std::hint::spin_loop();
+    }
+    let start = std::time::Instant::now();
+    loop {
+        if done() {
+            return true;
+        }
+        std::thread::yield_now();
+        if start.elapsed() > budget {
+            return done();
+        }
+    }
+}
+
+/// The next spin budget of a wait, in µs, after a wait with budget `us` that ended
+/// without (`parked`) or with the thing waited for: halved after a park (on a busy
+/// machine the thread waited for has lost its core, and parking soon lets it have
+/// this one), doubled after a success, within [`SPIN_MIN_US`, `SPIN_MAX_US`].
+fn next_budget(us: u64, parked: bool) -> u64 {
+    if parked {
+        (us / 2).max(SPIN_MIN_US)
+    } else {
+        (us * 2).min(SPIN_MAX_US)
     }
 }
 
@@ -190,12 +247,9 @@ fn take(range: &AtomicU64, generation: u32, own: bool) -> Option<usize> {
 fn worker(sh: &Shared, me: usize) {
     let mut seen = 0u32;
     loop {
-        for _ in 0..SPIN {
-            if sh.generation.load(Ordering::Acquire) != u64::from(seen) {
-                break;
-            }
-            std::hint::spin_loop();
-        }
+        spin_until(std::time::Duration::from_micros(SPIN_MAX_US), || {
+            sh.generation.load(Ordering::Acquire) != u64::from(seen)
+        });
         let (generation, job, chunks) = {
             let mut st = sh.state.lock().unwrap_or_else(|e| e.into_inner());
             while st.generation == seen && !st.shutdown {
@@ -239,6 +293,31 @@ impl Drop for Pool {
 mod tests {
     use super::{take, Pool};
     use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+
+    #[test]
+    fn the_callers_spin_budget_halves_after_a_park_and_doubles_after_a_success() {
+        use super::{next_budget, SPIN_MAX_US, SPIN_MIN_US};
+        assert_eq!(next_budget(SPIN_MAX_US, true), SPIN_MAX_US / 2);
+        assert_eq!(next_budget(SPIN_MAX_US / 2, false), SPIN_MAX_US);
+        assert_eq!(next_budget(SPIN_MAX_US, false), SPIN_MAX_US, "never above the most");
+        let mut us = SPIN_MAX_US;
+        for _ in 0..20 {
+            us = next_budget(us, true);
+        }
+        assert_eq!(us, SPIN_MIN_US, "never below the least");
+    }
+
+    #[test]
+    fn a_wait_that_outlasts_its_budget_reports_it_and_one_that_ends_does_not() {
+        use super::spin_until;
+        use std::time::{Duration, Instant};
+        let t = Instant::now();
+        assert!(!spin_until(Duration::from_micros(50), || false));
+        assert!(t.elapsed() >= Duration::from_micros(50));
+        let calls = AtomicUsize::new(0);
+        assert!(spin_until(Duration::from_secs(5), || calls.fetch_add(1, Ordering::Relaxed) >= 600));
+        assert!(calls.load(Ordering::Relaxed) > 600, "past the PAUSE phase into the yielding one");
+    }
 
     #[test]
     fn every_chunk_runs_exactly_once_per_job() {
