@@ -4,6 +4,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{positive, Error, Result};
+use crate::math::Phasor3;
 
 /// Number of waypoints of a point-to-point reference.
 pub const WAYPOINTS: usize = 4;
@@ -77,21 +78,45 @@ impl Reference {
         Ok(())
     }
 
+    /// A [`Phasor3`] for [`Reference::at_step`] with physics step `dt`.
+    pub(crate) fn phasor(&self, dt: f64) -> Phasor3 {
+        match self {
+            Reference::Sinusoid { omega, .. } => Phasor3::new(omega, dt),
+            Reference::PointToPoint { .. } => Phasor3::default(),
+        }
+    }
+
+    /// [`Reference::eval`] at physics step `step`, whose time is `t`, for a simulation
+    /// that steps through consecutive steps: a sinusoid's `sin`/`cos` from `phasor`
+    /// (rotated per step, exact every [`Phasor3::ANCHOR`] steps; within 1e-14 plus a few
+    /// ulp of the phase of `eval`), anything else `eval(t)`.
+    #[inline]
+    pub(crate) fn at_step(
+        &self,
+        phasor: &mut Phasor3,
+        step: u64,
+        t: f64,
+    ) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        match self {
+            Reference::Sinusoid { center, amp, omega, phase } => {
+                let (s, c) = phasor.at(step, t, omega, phase);
+                sinusoid(center, amp, omega, &s, &c)
+            }
+            Reference::PointToPoint { .. } => self.eval(t),
+        }
+    }
+
     /// `(q_d, q_d', q_d'')` at time `t`.
     #[inline]
     pub fn eval(&self, t: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
         match self {
             Reference::Sinusoid { center, amp, omega, phase } => {
-                let mut q = Vector3::zeros();
-                let mut v = Vector3::zeros();
-                let mut a = Vector3::zeros();
+                let mut s = Vector3::zeros();
+                let mut c = Vector3::zeros();
                 for j in 0..3 {
-                    let (s, c) = crate::math::sin_cos(omega[j] * t + phase[j]);
-                    q[j] = center[j] + amp[j] * s;
-                    v[j] = amp[j] * omega[j] * c;
-                    a[j] = -amp[j] * omega[j] * omega[j] * s;
+                    (s[j], c[j]) = crate::math::sin_cos(omega[j] * t + phase[j]);
                 }
-                (q, v, a)
+                sinusoid(center, amp, omega, &s, &c)
             }
             Reference::PointToPoint { waypoints, segment } => {
                 let k = (t / segment).floor();
@@ -110,4 +135,24 @@ impl Reference {
             }
         }
     }
+}
+
+/// A sinusoidal reference's `(q_d, q_d', q_d'')` from the `sin` and `cos` of its phases.
+#[inline(always)]
+fn sinusoid(
+    center: &Vector3<f64>,
+    amp: &Vector3<f64>,
+    omega: &Vector3<f64>,
+    s: &Vector3<f64>,
+    c: &Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    let mut q = Vector3::zeros();
+    let mut v = Vector3::zeros();
+    let mut a = Vector3::zeros();
+    for j in 0..3 {
+        q[j] = center[j] + amp[j] * s[j];
+        v[j] = amp[j] * omega[j] * c[j];
+        a[j] = -amp[j] * omega[j] * omega[j] * s[j];
+    }
+    (q, v, a)
 }

@@ -45,6 +45,27 @@ impl Uncertainty {
         f
     }
 
+    /// [`Uncertainty::disturbance_at`] the middle of physics step `step`, whose time
+    /// is `t_mid`, for a simulation that steps through consecutive steps: the `sin`
+    /// from `phasor` (rotated per step, exact every [`math::Phasor3::ANCHOR`] steps;
+    /// within 1e-14 plus a few ulp of the phase, times
+    /// the amplitude, of `disturbance_at`); zero (no phasor work)
+    /// without a disturbance.
+    #[inline]
+    pub(crate) fn disturbance_at_step(&self, phasor: &mut math::Phasor3, step: u64, t_mid: f64) -> Vector3<f64> {
+        if self.disturbance == Vector3::zeros() {
+            return Vector3::zeros();
+        }
+        let (s, _) = phasor.at(step, t_mid, &self.disturbance_omega, &self.disturbance_phase);
+        let mut f = Vector3::zeros();
+        for j in 0..3 {
+            if self.disturbance[j] != 0.0 {
+                f[j] = self.disturbance[j] * s[j];
+            }
+        }
+        f
+    }
+
     /// The disturbance torque `amp sin(omega t + phase)` at time `t`.
     #[inline]
     pub fn disturbance_at(&self, t: f64) -> Vector3<f64> {

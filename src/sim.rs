@@ -13,8 +13,10 @@ use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
 use crate::lanes::Measured;
+use crate::math::Phasor3;
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
+use crate::reference::Reference;
 use crate::scenario::Scenario;
 use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
 
@@ -166,6 +168,10 @@ pub struct Sim {
     sensor_fix: [bool; 3],
     engage_all: bool,
     reference: (Vector3<f64>, Vector3<f64>, Vector3<f64>),
+    /// The sinusoidal reference's phases at the current step (rotated per step).
+    ref_phase: Phasor3,
+    /// The disturbance's phases at the middle of the coming step (rotated per step).
+    dist_phase: Phasor3,
     #[serde(skip, default = "placeholder_terms")]
     terms: Terms,
     /// The constants of the true plant's and the model's dynamics (rebuilt, not saved).
@@ -235,6 +241,8 @@ impl Sim {
             AdaptiveThreshold::new(&cfg.threshold, &scenario.model, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
         let kinematic = KinematicObserver::new(&cfg.threshold, &scenario.bounds, cfg.dt, &state.q);
         let bank_noise = bank_noise_gain(&cfg);
+        let ref_phase = scenario.reference.phasor(cfg.dt);
+        let dist_phase = Phasor3::new(&scenario.uncertainty.disturbance_omega, cfg.dt);
         let mut sim = Self {
             cfg,
             scenario,
@@ -252,6 +260,8 @@ impl Sim {
             sensor_fix: [false; 3],
             engage_all: false,
             reference: scenario.reference.eval(0.0),
+            ref_phase,
+            dist_phase,
             terms: placeholder_terms(),
             plant_dyn: scenario.plant.dynamics(),
             model_dyn: scenario.model.dynamics(),
@@ -406,7 +416,9 @@ impl Sim {
         let t0 = self.t;
         let tau_app = self.scenario.faults.actuate(t0, &self.state.q, &self.state.qd, &tau, &self.cfg.control.tau_max);
         // The disturbance is held over the step like the torque (evaluated at its midpoint).
-        let drive = tau_app - self.scenario.uncertainty.disturbance_at(t0 + 0.5 * self.cfg.dt);
+        let disturbance =
+            self.scenario.uncertainty.disturbance_at_step(&mut self.dist_phase, self.steps, t0 + 0.5 * self.cfg.dt);
+        let drive = tau_app - disturbance;
         (p.tau, p.tau_app, p.drive, p.g0) = (tau, tau_app, drive, g0);
         true
     }
@@ -461,7 +473,7 @@ impl Sim {
         apply_stops(&mut next, self.scenario.plant.l3);
         self.steps += 1;
         self.t = self.steps as f64 * dt;
-        self.reference = self.scenario.reference.eval(self.t);
+        self.reference = self.scenario.reference.at_step(&mut self.ref_phase, self.steps, self.t);
         if !next.is_finite() || next.qd.amax() > self.cfg.max_speed {
             self.state = prev;
             self.termination = Some(Termination::Diverged);
@@ -784,6 +796,9 @@ impl Sim {
                 return bad(&format!("{name} = {:?} is not finite", v.as_slice()));
             }
         }
+        if !(self.ref_phase.is_finite() && self.dist_phase.is_finite()) {
+            return bad("a phase of the reference or the disturbance is not finite");
+        }
         if self.bank.decision().joint.is_some_and(|j| j >= 3) {
             return bad("the isolated joint is not 0, 1 or 2");
         }
@@ -793,6 +808,10 @@ impl Sim {
         }
         self.plant_dyn = self.scenario.plant.dynamics();
         self.model_dyn = self.scenario.model.dynamics();
+        if let Reference::Sinusoid { omega, .. } = &self.scenario.reference {
+            self.ref_phase.set_step(omega, self.cfg.dt);
+        }
+        self.dist_phase.set_step(&self.scenario.uncertainty.disturbance_omega, self.cfg.dt);
         self.bank_noise = bank_noise_gain(&self.cfg);
         self.terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         Ok(())

@@ -63,7 +63,7 @@ fn golden_sim_trajectories() {
         }
         h.f(sim.alarm().time.unwrap_or(-1.0));
     }
-    check("sim", h.0, 0xbed8_6d99_5ab3_6a8a);
+    check("sim", h.0, 0x5090_6866_a9aa_a2d6);
 }
 
 /// Env steps of every role (sampled scenarios and resets), observations and rewards hashed.
@@ -88,5 +88,5 @@ fn golden_env_trajectories() {
             }
         }
     }
-    check("env", h.0, 0x8c5b_78a4_d4aa_abe1);
+    check("env", h.0, 0x2a23_9845_36de_4711);
 }

@@ -268,3 +268,35 @@ fn isolating_the_faulty_joint_beats_naming_a_wrong_joint() {
     assert_eq!(joints, [false, true, false]);
     assert_eq!((h[0], f_hat[0]), (0.0, 0.0), "joint 0 must not adapt when not named");
 }
+
+/// The reference and the disturbance advance by rotation between exact evaluations
+/// (`Phasor3`): the reference a simulation tracks is the reference's `eval` at its
+/// time to rounding over a long run, and exactly it every `ANCHOR` (64) steps.
+#[test]
+fn the_reference_a_sim_tracks_is_its_eval_to_rounding() {
+    use nalgebra::Vector3;
+    use scara_fault::reference::Reference;
+    let mut rng = EnvRng::seed_from_u64(11);
+    let sampled = SamplerConfig::randomized().sample(&mut rng, Some(false));
+    let reference = Reference::Sinusoid {
+        center: Vector3::new(0.1, 0.5, 0.3),
+        amp: Vector3::new(0.8, 0.6, 0.1),
+        omega: Vector3::new(1.3, 2.9, 7.7),
+        phase: Vector3::new(0.4, -1.0, 2.0),
+    };
+    let mut sim = Sim::new(SimConfig::default(), Scenario { reference, ..sampled }, &mut rng).unwrap();
+    let mut worst = 0.0f64;
+    for _ in 0..30_000 {
+        sim.physics_step(&Command::default(), &mut rng);
+        let (q, v, a) = sim.reference_now();
+        let (eq, ev, ea) = reference.eval(sim.time());
+        let err = [(q - eq).amax(), (v - ev).amax(), (a - ea).amax()];
+        assert!(err.iter().all(|&e| e < 1e-12), "step {}: {err:?}", sim.steps());
+        if sim.steps() % 64 == 0 {
+            assert_eq!(err, [0.0; 3], "step {} is an anchor", sim.steps());
+        }
+        worst = worst.max(err[0]);
+    }
+    assert_eq!(sim.steps(), 30_000, "the healthy run went on to the end");
+    assert!(worst > 0.0, "between anchors the values are rotated, not evaluated");
+}

@@ -27,7 +27,10 @@
 #![allow(clippy::excessive_precision)]
 
 mod normal;
+mod phasor;
 mod ziggurat_tables;
+
+pub(crate) use phasor::Phasor3;
 
 pub use normal::standard_normal;
 
