@@ -796,8 +796,8 @@ impl Sim {
                 return bad(&format!("{name} = {:?} is not finite", v.as_slice()));
             }
         }
-        if !(self.ref_phase.is_finite() && self.dist_phase.is_finite()) {
-            return bad("a phase of the reference or the disturbance is not finite");
+        if !(self.ref_phase.is_plausible() && self.dist_phase.is_plausible()) {
+            return bad("a sin or cos of the reference's or the disturbance's phases is not finite in [-1, 1]");
         }
         if self.bank.decision().joint.is_some_and(|j| j >= 3) {
             return bad("the isolated joint is not 0, 1 or 2");

@@ -47,9 +47,10 @@ impl Phasor3 {
         }
     }
 
-    /// Whether the saved values are finite (a decoded state is checked with it).
-    pub(crate) fn is_finite(&self) -> bool {
-        self.sin.iter().chain(self.cos.iter()).all(|x| x.is_finite())
+    /// Whether the saved values are ones a phasor can hold: finite, and within
+    /// rounding of `[-1, 1]` (a decoded state is checked with it).
+    pub(crate) fn is_plausible(&self) -> bool {
+        self.sin.iter().chain(self.cos.iter()).all(|x| x.abs() <= 1.0 + 1e-9)
     }
 
     /// `(sin, cos)` of `omega t + phase` at step `step`, whose time is `t`: the values
@@ -64,7 +65,7 @@ impl Phasor3 {
         phase: &Vector3<f64>,
     ) -> (Vector3<f64>, Vector3<f64>) {
         if self.step != Some(step) {
-            if step % Self::ANCHOR != 0 && self.step.is_some_and(|k| k + 1 == step) {
+            if step % Self::ANCHOR != 0 && self.step.is_some_and(|k| k.wrapping_add(1) == step) {
                 let (s, c) = (self.sin, self.cos);
                 self.sin = s.component_mul(&self.rot_cos) + c.component_mul(&self.rot_sin);
                 self.cos = c.component_mul(&self.rot_cos) - s.component_mul(&self.rot_sin);
@@ -117,5 +118,11 @@ mod tests {
         assert_eq!(p.at(5, 5.0 * dt, &omega, &phase), first, "the same step twice: the same values");
         let (s, _) = p.at(9, 9.0 * dt, &omega, &phase);
         assert_eq!(s[0], sin_cos(omega[0] * 9.0 * dt + phase[0]).0, "a jump is evaluated exactly");
+        assert!(p.is_plausible());
+        p.sin[1] = 1.5;
+        assert!(!p.is_plausible(), "no rotation reaches |sin| = 1.5");
+        p.cos[2] = f64::NAN;
+        p.sin[1] = 0.0;
+        assert!(!p.is_plausible(), "nor NaN");
     }
 }
