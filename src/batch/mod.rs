@@ -97,28 +97,56 @@ pub struct BatchEnv {
 }
 
 /// Chooses between the serial and the parallel step from their measured cost, so that
-/// two threads never lose to one on a busy machine: per mode a decaying minimum of the
-/// wall time per step (robust to the spikes of a noisy or virtualised machine, and
-/// rising by `DRIFT` per sample when the cost really grows), the cheaper mode used,
-/// the other re-measured every `EXPLORE` steps at first; each exploration that confirms
-/// the choice doubles that interval (up to `EXPLORE_MAX`: an idle machine pays for the
-/// slower mode once in 256 steps, not once in 16), a flip resets it. Both modes give
-/// the same bits.
+/// two threads never lose to one on a busy machine: per mode a running mean of the
+/// wall time per step (each sample clipped to [`ModeChooser::CLIP`] times the mean, so
+/// a single spike of a noisy or virtualised machine moves it little), the cheaper mode
+/// used, the other re-measured in a burst of [`ModeChooser::BURST`] steps every
+/// `EXPLORE` steps at first; each burst that confirms the choice doubles that interval
+/// (up to `EXPLORE_MAX`: an idle machine pays for the slower mode 2 steps in 256,
+/// not in 16), a flip resets it. Both modes give the same bits.
+///
+/// Means, not minima: on a busy machine the parallel step's cost is noisy (a worker
+/// that loses its core strands its chunk), and a minimum (the previous estimator)
+/// compared the parallel step's best case with the serial step's typical one. With
+/// the unused mode's minimum stale and the used one's drifting up, the choice flipped
+/// back and forth: next to a CPU-bound process at N = 64 and 1024 it ran the parallel
+/// step on 35 % and 45 % of the steps although its own estimates put it 23 % and 29 %
+/// above the serial one.
 #[derive(Clone, Copy, Debug)]
 struct ModeChooser {
     cost: [f64; 2],
     steps: u64,
     interval: u64,
     next: u64,
+    /// Steps left in the current exploration burst (0: none running).
+    burst: u32,
+    /// The mode the current burst explores, and whether parallel was the cheaper one
+    /// when it started.
+    explored: bool,
+    before: bool,
 }
 
 impl ModeChooser {
     const EXPLORE: u64 = 16;
     const EXPLORE_MAX: u64 = 256;
-    const DRIFT: f64 = 1.05;
+    /// Steps of the other mode per exploration.
+    const BURST: u32 = 2;
+    /// Weight of a new sample in the used mode's mean, and in an explored one's.
+    const ALPHA: f64 = 0.125;
+    const ALPHA_BURST: f64 = 0.5;
+    /// A sample counts as at most this many times the mode's mean.
+    const CLIP: f64 = 3.0;
 
     fn new() -> Self {
-        Self { cost: [f64::NAN; 2], steps: 0, interval: Self::EXPLORE, next: Self::EXPLORE }
+        Self {
+            cost: [f64::NAN; 2],
+            steps: 0,
+            interval: Self::EXPLORE,
+            next: Self::EXPLORE,
+            burst: 0,
+            explored: false,
+            before: false,
+        }
     }
 
     /// `true` for the parallel step.
@@ -132,22 +160,34 @@ impl ModeChooser {
             return false;
         }
         let best = parallel <= serial;
-        if self.steps >= self.next {
-            !best
+        if self.burst == 0 && self.steps >= self.next {
+            (self.burst, self.explored, self.before) = (Self::BURST, !best, best);
+        }
+        if self.burst > 0 {
+            self.explored
         } else {
             best
         }
     }
 
     fn record(&mut self, parallel: bool, seconds: f64) {
-        let before = self.cost[1] <= self.cost[0];
+        let exploring = self.burst > 0;
         let c = &mut self.cost[usize::from(parallel)];
-        *c = if c.is_nan() { seconds } else { seconds.min(*c * Self::DRIFT) };
-        if self.steps >= self.next {
-            // An exploration step: a confirmed choice is explored less often.
-            let after = self.cost[1] <= self.cost[0];
-            self.interval = if after == before { (self.interval * 2).min(Self::EXPLORE_MAX) } else { Self::EXPLORE };
-            self.next = self.steps + self.interval;
+        *c = if c.is_nan() {
+            seconds
+        } else {
+            let alpha = if exploring { Self::ALPHA_BURST } else { Self::ALPHA };
+            *c + alpha * (seconds.min(Self::CLIP * *c) - *c)
+        };
+        if exploring {
+            self.burst -= 1;
+            if self.burst == 0 {
+                // A burst that confirms the choice is explored less often.
+                let after = self.cost[1] <= self.cost[0];
+                self.interval =
+                    if after == self.before { (self.interval * 2).min(Self::EXPLORE_MAX) } else { Self::EXPLORE };
+                self.next = self.steps + self.interval;
+            }
         }
     }
 }
@@ -537,8 +577,9 @@ mod tests {
             parallel_steps += usize::from(p);
             m.record(p, if p { 2e-3 } else { 1e-3 });
         }
-        // Explorations at steps 16, 48, 112 of the chooser (intervals 16, 32, 64, ...).
-        assert!((2..=4).contains(&parallel_steps), "only the exploration steps run in parallel: {parallel_steps}");
+        // Exploration bursts of 2 at steps 16, 50, 116 of the chooser (intervals 16, 32,
+        // 64, ...).
+        assert!((4..=6).contains(&parallel_steps), "only the explorations run in parallel: {parallel_steps}");
         // The machine becomes idle: parallel drops to 0.5 ms and takes over at its next
         // exploration (within 256 steps); after that serial runs only when explored.
         let mut serial_steps = 0;
@@ -553,9 +594,35 @@ mod tests {
         }
         let switched = switched.expect("parallel takes over");
         assert!(switched <= ModeChooser::EXPLORE_MAX as usize, "{switched}");
-        assert!(serial_steps <= switched + 800 / 16, "{serial_steps}");
+        // Bursts after the flip at intervals 16, 32, 64, 128, 256, 256: six.
+        assert!(serial_steps <= switched + 6 * ModeChooser::BURST as usize, "{serial_steps}");
         // A single slow spike does not flip the choice.
         m.record(true, 50e-3);
         assert!(m.cost[1] < m.cost[0], "{:?}", m.cost);
+    }
+
+    #[test]
+    fn a_noisy_mode_is_judged_by_its_mean_not_its_best_case() {
+        // Parallel alternates 0.5 ms and 3 ms (mean 1.75 ms, the stranded chunks of a
+        // busy machine), serial is a steady 1 ms: serial wins, and parallel runs only
+        // in exploration bursts (a minimum would have chosen parallel).
+        let mut m = ModeChooser::new();
+        let mut parallel_steps = 0;
+        for i in 0..4000 {
+            let p = m.parallel();
+            parallel_steps += usize::from(p);
+            m.record(
+                p,
+                if !p {
+                    1e-3
+                } else if i % 2 == 0 {
+                    0.5e-3
+                } else {
+                    3e-3
+                },
+            );
+        }
+        assert!(parallel_steps <= 4000 / 16, "{parallel_steps} parallel steps of 4000");
+        assert!(m.cost[0] < m.cost[1], "{:?}", m.cost);
     }
 }
