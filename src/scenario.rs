@@ -48,31 +48,31 @@ impl Uncertainty {
     /// [`Uncertainty::disturbance_at`] the middle of physics step `step`, whose time
     /// is `t_mid`, for a simulation that steps through consecutive steps: the `sin`
     /// from `phasor` (rotated per step, exact every [`math::Phasor3::ANCHOR`] steps;
-    /// within 1e-14 plus a few ulp of the phase, times
-    /// the amplitude, of `disturbance_at`); zero (no phasor work)
-    /// without a disturbance.
+    /// within 1e-14 plus a few ulp of the phase, times the amplitude, of
+    /// `disturbance_at`); zero (no phasor work) without a disturbance.
     #[inline]
     pub(crate) fn disturbance_at_step(&self, phasor: &mut math::Phasor3, step: u64, t_mid: f64) -> Vector3<f64> {
         if self.disturbance == Vector3::zeros() {
             return Vector3::zeros();
         }
         let (s, _) = phasor.at(step, t_mid, &self.disturbance_omega, &self.disturbance_phase);
-        let mut f = Vector3::zeros();
-        for j in 0..3 {
-            if self.disturbance[j] != 0.0 {
-                f[j] = self.disturbance[j] * s[j];
-            }
-        }
-        f
+        self.disturbance_from(|j| s[j])
     }
 
     /// The disturbance torque `amp sin(omega t + phase)` at time `t`.
     #[inline]
     pub fn disturbance_at(&self, t: f64) -> Vector3<f64> {
+        self.disturbance_from(|j| math::sin(self.disturbance_omega[j] * t + self.disturbance_phase[j]))
+    }
+
+    /// `amp_j sin_j` per joint, given the `sin` of joint `j`'s phase (asked only for
+    /// joints with a disturbance; the others are exactly zero).
+    #[inline(always)]
+    fn disturbance_from(&self, sin: impl Fn(usize) -> f64) -> Vector3<f64> {
         let mut f = Vector3::zeros();
         for j in 0..3 {
             if self.disturbance[j] != 0.0 {
-                f[j] = self.disturbance[j] * math::sin(self.disturbance_omega[j] * t + self.disturbance_phase[j]);
+                f[j] = self.disturbance[j] * sin(j);
             }
         }
         f

@@ -797,7 +797,7 @@ impl Sim {
             }
         }
         if !(self.ref_phase.is_plausible() && self.dist_phase.is_plausible()) {
-            return bad("a sin or cos of the reference's or the disturbance's phases is not finite in [-1, 1]");
+            return bad("a sin or cos of the reference's or the disturbance's phases is not a finite value in [-1, 1]");
         }
         if self.bank.decision().joint.is_some_and(|j| j >= 3) {
             return bad("the isolated joint is not 0, 1 or 2");
