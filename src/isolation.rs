@@ -243,23 +243,33 @@ pub fn noise_gain(noise_sigmas: f64, gamma: &Vector3<f64>, torque_filter: f64, d
     gamma.map(|g| noise_sigmas * g * ((0.5 * b).sqrt() + (0.5 * g * dt).sqrt()))
 }
 
-/// The isolation bank's state.
+/// The bank's filters: its nominal velocity observer, the torque-space residual and
+/// its healthy bound, the roughness statistic and the category fits' regressors. They
+/// run from the first step on, whether the bank is started or not
+/// ([`Filters::update`]; [`crate::lanes`] steps four of them at once, bit for bit).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Filters {
+    pub(crate) v_hat: Vector3<f64>,
+    pub(crate) eps: Vector3<f64>,
+    pub(crate) y: Vector3<f64>,
+    pub(crate) eps_prev2: Vector3<f64>,
+    pub(crate) rough: Vector3<f64>,
+    pub(crate) zeta: Vector3<f64>,
+    pub(crate) u_bar: Vector3<f64>,
+    pub(crate) u_bar2: Vector3<f64>,
+    pub(crate) init: Vector3<f64>,
+    pub(crate) bound: Vector3<f64>,
+    pub(crate) phi_a1: [[f64; 2]; 3],
+    pub(crate) phi_c1: [[f64; 3]; 3],
+    pub(crate) phi_a: [[f64; 2]; 3],
+    pub(crate) phi_c: [[f64; 3]; 3],
+}
+
+/// The isolation bank's state (the filters first: the serialised layout is that of
+/// the flat struct it was).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IsolationBank {
-    v_hat: Vector3<f64>,
-    eps: Vector3<f64>,
-    y: Vector3<f64>,
-    eps_prev2: Vector3<f64>,
-    rough: Vector3<f64>,
-    zeta: Vector3<f64>,
-    u_bar: Vector3<f64>,
-    u_bar2: Vector3<f64>,
-    init: Vector3<f64>,
-    bound: Vector3<f64>,
-    phi_a1: [[f64; 2]; 3],
-    phi_c1: [[f64; 3]; 3],
-    phi_a: [[f64; 2]; 3],
-    phi_c: [[f64; 3]; 3],
+    pub(crate) filters: Filters,
     fit_a: [Rls<2>; 3],
     fit_c: [Rls<3>; 3],
     fit_ms: [[f64; 2]; 3],
@@ -275,20 +285,22 @@ impl IsolationBank {
     /// threshold at `floor` until the first step.
     pub fn new(qd: &Vector3<f64>, floor: f64) -> Self {
         Self {
-            v_hat: *qd,
-            eps: Vector3::zeros(),
-            y: Vector3::zeros(),
-            eps_prev2: Vector3::zeros(),
-            rough: Vector3::zeros(),
-            zeta: Vector3::zeros(),
-            u_bar: Vector3::zeros(),
-            u_bar2: Vector3::zeros(),
-            init: Vector3::repeat(1.0),
-            bound: Vector3::repeat(floor),
-            phi_a1: [[0.0; 2]; 3],
-            phi_c1: [[0.0; 3]; 3],
-            phi_a: [[0.0; 2]; 3],
-            phi_c: [[0.0; 3]; 3],
+            filters: Filters {
+                v_hat: *qd,
+                eps: Vector3::zeros(),
+                y: Vector3::zeros(),
+                eps_prev2: Vector3::zeros(),
+                rough: Vector3::zeros(),
+                zeta: Vector3::zeros(),
+                u_bar: Vector3::zeros(),
+                u_bar2: Vector3::zeros(),
+                init: Vector3::repeat(1.0),
+                bound: Vector3::repeat(floor),
+                phi_a1: [[0.0; 2]; 3],
+                phi_c1: [[0.0; 3]; 3],
+                phi_a: [[0.0; 2]; 3],
+                phi_c: [[0.0; 3]; 3],
+            },
             fit_a: [Rls::new(); 3],
             fit_c: [Rls::new(); 3],
             fit_ms: [[0.0; 2]; 3],
@@ -312,14 +324,14 @@ impl IsolationBank {
 
     /// The torque-space residual `ζ` (N m, N m, N).
     pub fn torque_residual(&self) -> &Vector3<f64> {
-        &self.zeta
+        &self.filters.zeta
     }
 
     /// The healthy bound of each row of `ζ` (N m, N m, N): while the plant is inside
     /// the uncertainty box and fault-free, `|ζ_j|` stays below it (the torque-space
     /// detection threshold).
     pub fn torque_threshold(&self) -> &Vector3<f64> {
-        &self.bound
+        &self.filters.bound
     }
 
     /// Joints whose single-joint hypothesis has been excluded.
@@ -338,6 +350,128 @@ impl IsolationBank {
     /// ([`ModelBound::coupling_bound`](crate::threshold::ModelBound::coupling_bound) of `inp.terms`); `kinematic_alarm[j]`: the
     /// kinematic residual of joint `j` is above its threshold now.
     pub fn update(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3], kinematic_alarm: [bool; 3]) {
+        self.filters.update(inp, e);
+        self.update_tests(inp, e, kinematic_alarm);
+    }
+
+    /// The part of [`IsolationBank::update`] after the filters: the exclusion tests,
+    /// the category fits and the decision, once started.
+    pub(crate) fn update_tests(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3], kinematic_alarm: [bool; 3]) {
+        let dt = inp.dt;
+        let Some(t0) = self.start else { return };
+        let forget = 1.0 - dt / FIT_MEMORY;
+        let (z, hb) = (self.filters.zeta, self.filters.bound);
+        // What uncertainty alone can put into row k.
+        let base = |k: usize| hb[k];
+        // Largest fault torque on joint j consistent with row j.
+        let fault_on = |j: usize| {
+            let g = 1.0 - e[j][j];
+            if g <= 0.0 {
+                f64::INFINITY
+            } else {
+                (z[j].abs() + base(j)) / g
+            }
+        };
+        for j in 0..3 {
+            if self.joint_out[j] {
+                continue;
+            }
+            let fj = fault_on(j);
+            if (0..3).any(|k| k != j && z[k].abs() > base(k) + e[k][j] * fj) {
+                self.joint_out[j] = true;
+            }
+        }
+
+        // Category fits on every joint still in play, fed once the filters have
+        // forgotten the fault-free past (the regressors do not know the onset).
+        let since = inp.t - t0;
+        let settled = since >= FIT_DELAY + SETTLE_TIME;
+        for j in 0..3 {
+            if self.joint_out[j] || since < FIT_DELAY {
+                continue;
+            }
+            let y = z[j];
+            // A-posteriori residuals: with seconds of data in the fit one sample has
+            // little leverage, and an ill-conditioned fit's extrapolation spikes (the
+            // a-priori residual when the trajectory enters a new region) do not count.
+            self.fit_a[j].update(&self.filters.phi_a[j], y, forget);
+            self.fit_c[j].update(&self.filters.phi_c[j], y, forget);
+            let ra = y - self.fit_a[j].predict(&self.filters.phi_a[j]);
+            let rc = y - self.fit_c[j].predict(&self.filters.phi_c[j]);
+            let kw = dt / RESIDUAL_WINDOW;
+            self.fit_ms[j][0] += kw * (ra * ra - self.fit_ms[j][0]);
+            self.fit_ms[j][1] += kw * (rc * rc - self.fit_ms[j][1]);
+            if settled {
+                let allow = base(j) + (e[j][j] + FIT_TOLERANCE) * y.abs();
+                for c in 0..2 {
+                    let rms = self.fit_ms[j][c].sqrt();
+                    if rms > allow {
+                        self.cat_out[j][c] = true;
+                    }
+                    self.fit_good[j][c] = rms <= CONFIRM_FRACTION * allow;
+                }
+            }
+        }
+        let rough = [0, 1, 2].map(|j| self.filters.rough[j] > ROUGHNESS_FRACTION);
+        self.decide(inp.t, kinematic_alarm, rough);
+    }
+
+    fn decide(&mut self, t: f64, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
+        let d = &mut self.decision;
+        // Sensor evidence settles it: a kinematic crossing (position sensor) or a rough
+        // velocity residual (velocity sensor) on exactly one joint.
+        let kin: Vec3Mask = kinematic_alarm.into();
+        let rough: Vec3Mask = rough.into();
+        if let Some(j) = kin.single().or_else(|| if kin.count() == 0 { rough.single() } else { None }) {
+            if d.category != Some(FaultClass::Sensor) {
+                if d.joint != Some(j) {
+                    d.joint_time = Some(t);
+                }
+                d.joint = Some(j);
+                d.category = Some(FaultClass::Sensor);
+                d.category_time = Some(t);
+            }
+            d.position_sensor |= kin.single() == Some(j);
+            return;
+        }
+        if d.category == Some(FaultClass::Sensor) {
+            return;
+        }
+        let left: Vec3Mask = [!self.joint_out[0], !self.joint_out[1], !self.joint_out[2]].into();
+        if left.count() == 0 {
+            // Every single-joint hypothesis is refuted (also one isolated earlier, when a
+            // second joint's row later shows a torque it cannot explain): several faults.
+            // Undecided, for good.
+            *d = Decision::default();
+            return;
+        }
+        if d.joint.is_none() {
+            if let Some(j) = left.single() {
+                d.joint = Some(j);
+                d.joint_time = Some(t);
+            }
+        }
+        let Some(j) = d.joint else { return };
+        // The category is the one dynamic class left; once both are excluded no class of
+        // the bank explains the data (a time-varying profile, several faults) and the
+        // answer goes back to undecided rather than keep a refuted class.
+        let [a_out, c_out] = self.cat_out[j];
+        let [a_good, c_good] = self.fit_good[j];
+        let now = match (a_out, c_out) {
+            (false, true) if a_good => Some(FaultClass::Actuator),
+            (true, false) if c_good => Some(FaultClass::Component),
+            _ => None,
+        };
+        if now != d.category {
+            d.category = now;
+            d.category_time = now.map(|_| t);
+        }
+    }
+}
+
+impl Filters {
+    /// One physics step of the filters (`e`: as [`IsolationBank::update`]).
+    pub(crate) fn update(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3]) {
         let dt = inp.dt;
         // Nominal, never-adapting velocity observer (trapezoid, as the detector).
         // ζ = γ M ε + y with y' = -γ y - γ Ṁ ε is the unit-gain first-order filter of
@@ -395,114 +529,6 @@ impl IsolationBank {
                 self.phi_c1[j][i] += k * (pc[i] - self.phi_c1[j][i]);
                 self.phi_c[j][i] += b * (self.phi_c1[j][i] - self.phi_c[j][i]);
             }
-        }
-        let Some(t0) = self.start else { return };
-        let forget = 1.0 - dt / FIT_MEMORY;
-        let (z, hb) = (self.zeta, self.bound);
-        // What uncertainty alone can put into row k.
-        let base = |k: usize| hb[k];
-        // Largest fault torque on joint j consistent with row j.
-        let fault_on = |j: usize| {
-            let g = 1.0 - e[j][j];
-            if g <= 0.0 {
-                f64::INFINITY
-            } else {
-                (z[j].abs() + base(j)) / g
-            }
-        };
-        for j in 0..3 {
-            if self.joint_out[j] {
-                continue;
-            }
-            let fj = fault_on(j);
-            if (0..3).any(|k| k != j && z[k].abs() > base(k) + e[k][j] * fj) {
-                self.joint_out[j] = true;
-            }
-        }
-
-        // Category fits on every joint still in play, fed once the filters have
-        // forgotten the fault-free past (the regressors do not know the onset).
-        let since = inp.t - t0;
-        let settled = since >= FIT_DELAY + SETTLE_TIME;
-        for j in 0..3 {
-            if self.joint_out[j] || since < FIT_DELAY {
-                continue;
-            }
-            let y = z[j];
-            // A-posteriori residuals: with seconds of data in the fit one sample has
-            // little leverage, and an ill-conditioned fit's extrapolation spikes (the
-            // a-priori residual when the trajectory enters a new region) do not count.
-            self.fit_a[j].update(&self.phi_a[j], y, forget);
-            self.fit_c[j].update(&self.phi_c[j], y, forget);
-            let ra = y - self.fit_a[j].predict(&self.phi_a[j]);
-            let rc = y - self.fit_c[j].predict(&self.phi_c[j]);
-            let kw = dt / RESIDUAL_WINDOW;
-            self.fit_ms[j][0] += kw * (ra * ra - self.fit_ms[j][0]);
-            self.fit_ms[j][1] += kw * (rc * rc - self.fit_ms[j][1]);
-            if settled {
-                let allow = base(j) + (e[j][j] + FIT_TOLERANCE) * y.abs();
-                for c in 0..2 {
-                    let rms = self.fit_ms[j][c].sqrt();
-                    if rms > allow {
-                        self.cat_out[j][c] = true;
-                    }
-                    self.fit_good[j][c] = rms <= CONFIRM_FRACTION * allow;
-                }
-            }
-        }
-        let rough = [0, 1, 2].map(|j| self.rough[j] > ROUGHNESS_FRACTION);
-        self.decide(inp.t, kinematic_alarm, rough);
-    }
-
-    fn decide(&mut self, t: f64, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
-        let d = &mut self.decision;
-        // Sensor evidence settles it: a kinematic crossing (position sensor) or a rough
-        // velocity residual (velocity sensor) on exactly one joint.
-        let kin: Vec3Mask = kinematic_alarm.into();
-        let rough: Vec3Mask = rough.into();
-        if let Some(j) = kin.single().or_else(|| if kin.count() == 0 { rough.single() } else { None }) {
-            if d.category != Some(FaultClass::Sensor) {
-                if d.joint != Some(j) {
-                    d.joint_time = Some(t);
-                }
-                d.joint = Some(j);
-                d.category = Some(FaultClass::Sensor);
-                d.category_time = Some(t);
-            }
-            d.position_sensor |= kin.single() == Some(j);
-            return;
-        }
-        if d.category == Some(FaultClass::Sensor) {
-            return;
-        }
-        let left: Vec3Mask = [!self.joint_out[0], !self.joint_out[1], !self.joint_out[2]].into();
-        if left.count() == 0 {
-            // Every single-joint hypothesis is refuted (also one isolated earlier, when a
-            // second joint's row later shows a torque it cannot explain): several faults.
-            // Undecided, for good.
-            *d = Decision::default();
-            return;
-        }
-        if d.joint.is_none() {
-            if let Some(j) = left.single() {
-                d.joint = Some(j);
-                d.joint_time = Some(t);
-            }
-        }
-        let Some(j) = d.joint else { return };
-        // The category is the one dynamic class left; once both are excluded no class of
-        // the bank explains the data (a time-varying profile, several faults) and the
-        // answer goes back to undecided rather than keep a refuted class.
-        let [a_out, c_out] = self.cat_out[j];
-        let [a_good, c_good] = self.fit_good[j];
-        let now = match (a_out, c_out) {
-            (false, true) if a_good => Some(FaultClass::Actuator),
-            (true, false) if c_good => Some(FaultClass::Component),
-            _ => None,
-        };
-        if now != d.category {
-            d.category = now;
-            d.category_time = now.map(|_| t);
         }
     }
 }

@@ -12,7 +12,7 @@ use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
-use crate::lanes::Measured;
+use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, FiltersX4, Measured};
 use crate::math::Phasor3;
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
@@ -503,8 +503,19 @@ impl Sim {
     /// observer, the thresholds and alarms, the isolation bank.
     #[inline]
     pub(crate) fn physics_end_observe(&mut self, cmd: &Command, p: &PlantStep, m: &Measured, qd_prev: &Vector3<f64>) {
+        if let Some(kin_now) = self.observe_detect(p, m, qd_prev) {
+            self.observe_isolate(cmd, p, m, kin_now, true);
+        }
+    }
+
+    /// The detection part of [`Sim::physics_end_observe`]: the observer, the
+    /// thresholds and alarms. Returns the joints whose kinematic residual is above its
+    /// threshold now, or `None` if the simulation diverged here (the bank then skips
+    /// the step).
+    #[inline]
+    pub(crate) fn observe_detect(&mut self, p: &PlantStep, m: &Measured, qd_prev: &Vector3<f64>) -> Option<[bool; 3]> {
         let dt = self.cfg.dt;
-        let PlantStep { tau, g0, w0, a0, eta0, .. } = *p;
+        let PlantStep { tau, g0, a0, eta0, .. } = *p;
         let qd_prev = *qd_prev;
         // Update the observer (trapezoidal rule, torque held).
         let e_prev = self.e0;
@@ -522,12 +533,12 @@ impl Sim {
             self.observer.integrate(dt, &g0, &g1, &e_prev);
             self.e0 = self.observer.v_hat - self.qd_m;
         }
-        let (w1, a1, eta1) = (m.w, m.a, m.eta);
+        let (a1, eta1) = (m.a, m.eta);
         self.terms = terms1;
         if !self.e0.iter().all(|x| x.is_finite()) {
             self.termination = Some(Termination::Diverged);
             self.e0 = e_prev;
-            return;
+            return None;
         }
         let trust = [!self.sensor_fix[0], !self.sensor_fix[1], !self.sensor_fix[2]];
         self.kinematic.update(dt, &qd_prev, &self.qd_m, &a0, &a1, &self.q_raw, trust);
@@ -547,14 +558,31 @@ impl Sim {
         if let Some(ta) = self.alarm().time {
             self.bank.start(ta);
         }
+        Some(kin_now)
+    }
+
+    /// The isolation part of [`Sim::physics_end_observe`] after
+    /// [`Sim::observe_detect`] gave `kin_now`: the bank (its filters too unless
+    /// `filters` is false: [`Sim::step_period4`] has run them in lanes), the
+    /// torque-space alarm, adaptation on the alarm.
+    #[inline]
+    pub(crate) fn observe_isolate(
+        &mut self,
+        cmd: &Command,
+        p: &PlantStep,
+        m: &Measured,
+        kin_now: [bool; 3],
+        filters: bool,
+    ) {
+        let (t, dt, tau) = (self.t, self.cfg.dt, p.tau);
         let input = BankInput {
             t,
             dt,
             gamma: &self.cfg.observer.gamma,
             terms: &self.terms,
-            a0: &a0,
-            a1: &a1,
-            w: &w0.sup(&w1),
+            a0: &p.a0,
+            a1: &m.a,
+            w: &p.w0.sup(&m.w),
             noise_qd: &self.scenario.bounds.noise_qd,
             noise_sigmas: self.cfg.threshold.noise_sigmas,
             torque_filter: self.cfg.threshold.torque_filter,
@@ -564,7 +592,10 @@ impl Sim {
             q: &self.q_m,
             qd: &self.qd_m,
         };
-        self.bank.update(&input, &m.coupling, kin_now);
+        if filters {
+            self.bank.filters.update(&input, &m.coupling);
+        }
+        self.bank.update_tests(&input, &m.coupling, kin_now);
         let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
         raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
         if self.alarm_torque.time == Some(t) {
@@ -573,6 +604,19 @@ impl Sim {
         }
         if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm().time.is_some() {
             self.start_adaptation();
+        }
+    }
+
+    /// The constants of this simulation's bank filters, for [`crate::lanes::BankX4`].
+    fn bank_consts(&self) -> crate::lanes::BankConsts<'_> {
+        crate::lanes::BankConsts {
+            dt: self.cfg.dt,
+            gamma: &self.cfg.observer.gamma,
+            noise_qd: &self.scenario.bounds.noise_qd,
+            noise_sigmas: self.cfg.threshold.noise_sigmas,
+            torque_filter: self.cfg.threshold.torque_filter,
+            torque_floor: self.cfg.threshold.torque_floor,
+            noise_gain: &self.bank_noise,
         }
     }
 
@@ -615,7 +659,7 @@ impl Sim {
     /// each simulation's bits are those of [`Sim::step_period`] (the same operations on
     /// its own state, in the same order).
     pub(crate) fn step_period4<R: Rng + ?Sized>(
-        sims: [&mut Sim; 4],
+        mut sims: [&mut Sim; 4],
         cmds: [&Command; 4],
         rngs: [&mut R; 4],
     ) -> [PeriodReport; 4] {
@@ -634,6 +678,12 @@ impl Sim {
             [0, 1, 2, 3].map(|i| sims[i].threshold.bound()),
             [0, 1, 2, 3].map(|i| &sims[i].model_dyn),
         );
+        let bank = crate::lanes::BankX4::gather([0, 1, 2, 3].map(|i| sims[i].bank_consts()));
+        // The four banks' filter states in lanes while every step runs in lanes (written
+        // back to the banks before a scalar step and at the end of the period).
+        let mut held: Option<FiltersX4> = None;
+        // The model side of the current step in lanes, for the bank filters.
+        let mut side = BankSideX4::default();
         let mut measured = [Measured::default(); 4];
         // Every field a step reads is written in it first (the control part, then the
         // bounds): held over the period rather than zeroed per step.
@@ -653,6 +703,7 @@ impl Sim {
                     view.map(|s| &s.terms),
                     [&p0.tau, &p1.tau, &p2.tau, &p3.tau],
                     view.map(|s| &s.qd_m),
+                    &mut side,
                 );
                 for (p, [w, a, eta]) in [p0, p1, p2, p3].into_iter().zip(start) {
                     (p.w0, p.a0, p.eta0) = (w, a, eta);
@@ -679,20 +730,68 @@ impl Sim {
                     qd_prev[i] = sims[i].physics_end_measure(p, next[i], &mut *rngs[i]);
                 }
             }
-            // All four measured (so all four pending): their model sides in lanes.
+            // All four measured (so all four pending): their model sides in lanes, the
+            // observers and alarms one by one, the bank filters of the four in lanes
+            // (skipped by a sub-env that diverged in its observer), the rest one by one.
             let lanes = qd_prev.iter().all(Option::is_some);
             if lanes {
-                let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
                 let tau = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.tau));
-                let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
-                crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured);
-            }
-            for i in 0..4 {
-                if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
-                    if !lanes {
-                        measured[i] = sims[i].measured(&p.tau);
+                {
+                    let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
+                    let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
+                    crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured, &mut side);
+                }
+                let mut kin: [Option<[bool; 3]>; 4] = [None; 4];
+                for i in 0..4 {
+                    if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
+                        kin[i] = sims[i].observe_detect(p, &measured[i], v);
                     }
-                    sims[i].physics_end_observe(cmds[i], p, &measured[i], v);
+                }
+                let commit = kin.map(|k| k.is_some());
+                let [s0, s1, s2, s3] = &mut sims;
+                let st = BankStep {
+                    side: &side,
+                    tau: tau.each_ref(),
+                    q: [&s0.q_m, &s1.q_m, &s2.q_m, &s3.q_m],
+                    qd: [&s0.qd_m, &s1.qd_m, &s2.qd_m, &s3.qd_m],
+                };
+                if commit == [true; 4] {
+                    let held = held.get_or_insert_with(|| {
+                        FiltersX4::gather([&s0.bank.filters, &s1.bank.filters, &s2.bank.filters, &s3.bank.filters])
+                    });
+                    held.step(&bank, st);
+                    let all = s0.bank.active() || s1.bank.active() || s2.bank.active() || s3.bank.active();
+                    let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
+                    held.publish(f, all);
+                } else {
+                    // Rare (a sub-env diverged in its observer): from and to the banks.
+                    if let Some(h) = held.take() {
+                        h.scatter([
+                            &mut s0.bank.filters,
+                            &mut s1.bank.filters,
+                            &mut s2.bank.filters,
+                            &mut s3.bank.filters,
+                        ]);
+                    }
+                    let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
+                    bank_filters_lanes(&bank, f, st, commit);
+                }
+                for i in 0..4 {
+                    if let (Some(p), Some(k)) = (&pending[i], kin[i]) {
+                        sims[i].observe_isolate(cmds[i], p, &measured[i], k, false);
+                    }
+                }
+            } else {
+                // The scalar bank filters read and write the banks' own state.
+                if let Some(h) = held.take() {
+                    let [s0, s1, s2, s3] = &mut sims;
+                    h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
+                }
+                for i in 0..4 {
+                    if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
+                        measured[i] = sims[i].measured(&p.tau);
+                        sims[i].physics_end_observe(cmds[i], p, &measured[i], v);
+                    }
                 }
             }
             for i in 0..4 {
@@ -710,6 +809,10 @@ impl Sim {
             if !active.iter().any(|&a| a) {
                 break;
             }
+        }
+        if let Some(h) = held.take() {
+            let [s0, s1, s2, s3] = &mut sims;
+            h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
         }
         for i in 0..4 {
             sims[i].finish_period(&mut reps[i], done[i]);

@@ -361,3 +361,44 @@ fn policies_rolled_out_together_get_the_bits_of_their_own_rollouts() {
         }
     }
 }
+
+/// Sub-envs that diverge in the middle of a control period (a low `max_speed`) leave
+/// the rest of their group to the scalar step for the rest of the period: the bank
+/// filters the group held in lanes go back to the banks first. Every sub-env's whole
+/// state (bank included) is the same with the lanes on and off, and its trace that of
+/// its single env.
+#[test]
+fn a_sub_env_diverging_mid_period_leaves_its_group_the_bits_of_the_scalar_step() {
+    let mut cfg = EnvConfig::default();
+    cfg.sim.max_speed = 1.2;
+    let (n, steps) = (24, 60);
+    let mut states = Vec::new();
+    let mut ends = 0;
+    for lanes in [true, false] {
+        let mut b = BatchEnv::new(cfg, n, 1, 10_000, Autoreset::NextStep).unwrap();
+        b.set_lanes(lanes);
+        let seeds: Vec<u64> = (0..n as u64).map(|i| 300 + i).collect();
+        b.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+        let mut mid = Vec::new();
+        for _ in 0..steps {
+            b.step(&vec![0.0; n]).unwrap();
+            // The period's step count tells where in the period the divergence came.
+            for i in 0..n {
+                if b.outputs().terminated[i] {
+                    mid.push(b.env(i).unwrap().sim().steps() % cfg.sim.frame_skip as u64);
+                }
+            }
+        }
+        ends = mid.len();
+        assert!(mid.iter().any(|&k| k != 0), "no sub-env diverged inside a period (lanes={lanes}): {mid:?}");
+        states.push((0..n).map(|i| b.env(i).unwrap().to_bytes()).collect::<Vec<_>>());
+    }
+    assert!(ends >= 3, "only {ends} divergences");
+    for i in 0..n {
+        assert!(states[0][i] == states[1][i], "sub-env {i}: state differs with lanes on and off");
+    }
+    let on = run_batch(cfg, n, 1, 300, steps, 10_000, Autoreset::NextStep, true);
+    for i in [0, 7, 13, 23] {
+        assert!(on[i] == run_single(cfg, 300, i, steps, 10_000, Autoreset::NextStep), "sub-env {i}");
+    }
+}

@@ -9,7 +9,7 @@
 
 use nalgebra::Vector3;
 
-use super::{sin_cos, DynamicsX4, F64x4, Lane, V3};
+use super::{sin_cos, BankSideX4, DynamicsX4, F64x4, Lane, V3};
 use crate::plant::{Dynamics, Terms};
 use crate::threshold::ModelBound;
 
@@ -81,15 +81,16 @@ pub(crate) fn start_bounds_lanes(
     terms: [&Terms; 4],
     tau: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
+    side: &mut BankSideX4,
 ) -> [[Vector3<f64>; 3]; 4] {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { start_avx2(b, terms, tau, qd) };
+            return unsafe { start_avx2(b, terms, tau, qd, side) };
         }
     }
-    start_generic::<F64x4>(b, terms, tau, qd)
+    start_generic::<F64x4>(b, terms, tau, qd, side)
 }
 
 /// [`Dynamics::terms`] of the nominal models at four measured states, then at those
@@ -102,15 +103,16 @@ pub(crate) fn measured_lanes(
     qd: [&Vector3<f64>; 4],
     tau: [&Vector3<f64>; 4],
     out: &mut [Measured; 4],
+    side: &mut BankSideX4,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { measured_avx2(b, q, qd, tau, out) };
+            return unsafe { measured_avx2(b, q, qd, tau, out, side) };
         }
     }
-    measured_generic::<F64x4>(b, q, qd, tau, out)
+    measured_generic::<F64x4>(b, q, qd, tau, out, side)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -120,8 +122,9 @@ fn start_avx2(
     terms: [&Terms; 4],
     tau: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
+    side: &mut BankSideX4,
 ) -> [[Vector3<f64>; 3]; 4] {
-    start_generic::<Avx>(b, terms, tau, qd)
+    start_generic::<Avx>(b, terms, tau, qd, side)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -132,13 +135,24 @@ fn measured_avx2(
     qd: [&Vector3<f64>; 4],
     tau: [&Vector3<f64>; 4],
     out: &mut [Measured; 4],
+    side: &mut BankSideX4,
 ) {
-    measured_generic::<Avx>(b, q, qd, tau, out)
+    measured_generic::<Avx>(b, q, qd, tau, out, side)
 }
 
 #[inline(always)]
 fn ld<L: Lane>(x: &F64x4) -> L {
     L::load(x.0)
+}
+
+#[inline(always)]
+fn mem<L: Lane>(x: L) -> F64x4 {
+    F64x4(x.store())
+}
+
+#[inline(always)]
+fn mem3<L: Lane>(x: &V3<L>) -> [F64x4; 3] {
+    [mem(x[0]), mem(x[1]), mem(x[2])]
 }
 
 /// Joint `j` of four vectors as one lane value.
@@ -330,10 +344,12 @@ fn start_generic<L: Lane>(
     terms: [&Terms; 4],
     tau: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
+    side: &mut BankSideX4,
 ) -> [[Vector3<f64>; 3]; 4] {
     let t = gather_terms::<L>(terms);
     let (tau, qd) = (gather3::<L>(tau), gather3::<L>(qd));
     let (w, a) = torque_bound(b, &t, &tau, &qd);
+    (side.w0, side.a0) = (mem3(&w), mem3(&a));
     let eta = eta_from_torque(b, inv_det_floor(b, t.s2), t.c2, &w);
     let (w, a, eta) = (scatter3(&w), scatter3(&a), scatter3(&eta));
     [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
@@ -346,6 +362,7 @@ fn measured_generic<L: Lane>(
     qd: [&Vector3<f64>; 4],
     tau: [&Vector3<f64>; 4],
     out: &mut [Measured; 4],
+    side: &mut BankSideX4,
 ) {
     let (q, qd, tau) = (gather3::<L>(q), gather3::<L>(qd), gather3::<L>(tau));
     let t = terms(&b.model, &q, &qd);
@@ -353,6 +370,10 @@ fn measured_generic<L: Lane>(
     let inv_det = inv_det_floor(b, t.s2);
     let eta = eta_from_torque(b, inv_det, t.c2, &w);
     let e = coupling_bound(b, inv_det, &t);
+    (side.w1, side.a1) = (mem3(&w), mem3(&a));
+    side.e = [mem(e[0]), mem(e[1]), mem(e[2]), mem(e[3]), mem(e[4])];
+    side.m = [mem(t.m11), mem(t.m12), mem(t.m22), mem(t.m33)];
+    (side.k, side.s2, side.c2) = (mem(t.k), mem(t.s2), mem(t.c2));
     let e = [e[0].store(), e[1].store(), e[2].store(), e[3].store(), e[4].store()];
     let (terms, w, a, eta) = (scatter_terms(&t), scatter3(&w), scatter3(&a), scatter3(&eta));
     for (i, m) in out.iter_mut().enumerate() {
@@ -422,11 +443,12 @@ mod tests {
             });
             let held = [0, 1, 2, 3].map(|i| dynamics[i].terms(&q[(i + 1) % 4], &qd[(i + 2) % 4]));
             let lanes = BoundX4::gather(bounds.each_ref(), dynamics.each_ref());
-            let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
-            let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref());
+            let mut side = BankSideX4::default();
+            let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
+            let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
             let (mut meas, mut meas_plain) = ([Measured::default(); 4], [Measured::default(); 4]);
-            measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas);
-            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain);
+            measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
+            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain, &mut side);
             for i in 0..4 {
                 let bd = &bounds[i];
                 let (w0, a0) = bd.torque_bound(&held[i], &tau[i], &qd[i]);

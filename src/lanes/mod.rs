@@ -38,9 +38,11 @@ use std::ops::{Add, Mul, Neg, Sub};
 
 use crate::math;
 
+mod bank;
 mod bounds;
 mod plant;
 
+pub(crate) use bank::{bank_filters_lanes, BankConsts, BankSideX4, BankStep, BankX4, FiltersX4};
 pub(crate) use bounds::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
 pub use plant::{rk4_plant_lanes, ComponentForces, DynamicsX4, PlantX4};
 
@@ -132,6 +134,10 @@ pub trait Lane:
     fn abs(self) -> Self;
     /// Lane `i` of `a` where `mask[i]`, else of `b`.
     fn select(mask: [bool; 4], a: Self, b: Self) -> Self;
+    /// Lane `i` of `a` where `self[i] > o[i]` (false where either is NaN), else of `b`.
+    fn select_gt(self, o: Self, a: Self, b: Self) -> Self;
+    /// Lane `i` of `a` where `self[i] >= o[i]` (false where either is NaN), else of `b`.
+    fn select_ge(self, o: Self, a: Self, b: Self) -> Self;
     /// The sine and cosine from the kernel values `s`, `c` of the reduced argument and
     /// `t = x 2/pi + 1.5 2^52` (whose low bits are the quadrant).
     fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self);
@@ -175,6 +181,14 @@ impl Lane for F64x4 {
     #[inline(always)]
     fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
         F64x4([0, 1, 2, 3].map(|i| if mask[i] { a.0[i] } else { b.0[i] }))
+    }
+    #[inline(always)]
+    fn select_gt(self, o: Self, a: Self, b: Self) -> Self {
+        F64x4([0, 1, 2, 3].map(|i| if self.0[i] > o.0[i] { a.0[i] } else { b.0[i] }))
+    }
+    #[inline(always)]
+    fn select_ge(self, o: Self, a: Self, b: Self) -> Self {
+        F64x4([0, 1, 2, 3].map(|i| if self.0[i] >= o.0[i] { a.0[i] } else { b.0[i] }))
     }
     #[inline(always)]
     fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self) {
@@ -295,6 +309,15 @@ pub(crate) mod avx2 {
                 let m = _mm256_castsi256_pd(_mm256_set_epi64x(m[3], m[2], m[1], m[0]));
                 Avx(_mm256_blendv_pd(b.0, a.0, m))
             }
+        }
+        #[inline(always)]
+        fn select_gt(self, o: Self, a: Self, b: Self) -> Self {
+            // Ordered compare: false where either is NaN, as the scalar `>`.
+            unsafe { Avx(_mm256_blendv_pd(b.0, a.0, _mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0))) }
+        }
+        #[inline(always)]
+        fn select_ge(self, o: Self, a: Self, b: Self) -> Self {
+            unsafe { Avx(_mm256_blendv_pd(b.0, a.0, _mm256_cmp_pd::<_CMP_GE_OQ>(self.0, o.0))) }
         }
         #[inline(always)]
         fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self) {
