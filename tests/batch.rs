@@ -394,8 +394,8 @@ fn a_sub_env_diverging_mid_period_leaves_its_group_the_bits_of_the_scalar_step()
         states.push((0..n).map(|i| b.env(i).unwrap().to_bytes()).collect::<Vec<_>>());
     }
     assert!(ends >= 3, "only {ends} divergences");
-    for i in 0..n {
-        assert!(states[0][i] == states[1][i], "sub-env {i}: state differs with lanes on and off");
+    for (i, (on, off)) in states[0].iter().zip(&states[1]).enumerate() {
+        assert!(on == off, "sub-env {i}: state differs with lanes on and off");
     }
     let on = run_batch(cfg, n, 1, 300, steps, 10_000, Autoreset::NextStep, true);
     for i in [0, 7, 13, 23] {
