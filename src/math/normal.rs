@@ -19,22 +19,42 @@ use super::ziggurat_tables::{ZIG_NORM_F, ZIG_NORM_R, ZIG_NORM_X};
 /// let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / x.len() as f64;
 /// assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.03);
 /// ```
-#[inline]
+#[inline(always)]
 pub fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {
+    // The first try inline (it returns ~99 % of draws), the rest out of line: the
+    // whole loop inline would load its constants and save registers on every call.
+    let bits = rng.next_u64();
+    let (i, u, x) = layer_draw(bits);
+    if x.abs() < ZIG_NORM_X[i + 1] {
+        return x;
+    }
+    rejected(rng, i, u, x)
+}
+
+/// Layer `i`, `u` in `[-1, 1)` and the candidate `x = u x_i` of one 64-bit draw: the 8
+/// low bits pick the layer, the 52 high bits make `u`.
+#[inline(always)]
+fn layer_draw(bits: u64) -> (usize, f64, f64) {
+    let i = bits as usize & 0xff;
+    let u = f64::from_bits((bits >> 12) | (1024u64 << 52)) - 3.0;
+    (i, u, u * ZIG_NORM_X[i])
+}
+
+/// The ziggurat after a first candidate outside its layer's rectangle: the base
+/// layer's tail, the wedge test, then new draws (the loop of `rand_distr`).
+#[cold]
+#[inline(never)]
+fn rejected<R: Rng + ?Sized>(rng: &mut R, mut i: usize, mut u: f64, mut x: f64) -> f64 {
     loop {
-        // 8 low bits pick the layer, the 52 high bits make u in [-1, 1).
-        let bits = rng.next_u64();
-        let i = bits as usize & 0xff;
-        let u = f64::from_bits((bits >> 12) | (1024u64 << 52)) - 3.0;
-        let x = u * ZIG_NORM_X[i];
-        if x.abs() < ZIG_NORM_X[i + 1] {
-            return x;
-        }
         if i == 0 {
             return tail(rng, u);
         }
         let f: f64 = rng.random();
         if ZIG_NORM_F[i + 1] + (ZIG_NORM_F[i] - ZIG_NORM_F[i + 1]) * f < super::exp(-x * x / 2.0) {
+            return x;
+        }
+        (i, u, x) = layer_draw(rng.next_u64());
+        if x.abs() < ZIG_NORM_X[i + 1] {
             return x;
         }
     }
