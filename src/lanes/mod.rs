@@ -1,15 +1,18 @@
 //! Four sub-envs at once: a lane type of four `f64`, the trigonometry of [`math`] in
-//! lanes, the true plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]) and
-//! the model side of four physics steps (`bounds`: the nominal terms at the measured
+//! lanes, the true plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]), the
+//! model side of four physics steps (`bounds`: the nominal terms at the measured
 //! state, both torque-error bounds, the acceleration-error bounds, the coupling bound
-//! of the isolation bank), each lane bit-identical to the scalar code it mirrors (the
-//! same IEEE-754 operations in the same order; Rust never fuses a multiply and an add,
-//! so a vector unit rounds as the scalar one does).
+//! of the isolation bank) and the isolation bank's filters (`bank`: its nominal
+//! observer, the torque residual and its bound, the roughness statistic, the fits'
+//! regressors; their state held in lanes over a control period), each lane
+//! bit-identical to the scalar code it mirrors (the same IEEE-754 operations in the
+//! same order; Rust never fuses a multiply and an add, so a vector unit rounds as the
+//! scalar one does).
 //!
 //! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs this way
 //! (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics step split at
-//! the plant and at the measurement; the controller, the observer, the thresholds and
-//! the bank's filters stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
+//! the plant, at the measurement and after the observer; the controller, the
+//! observer, the thresholds and the bank's tests, fits and decision stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
 //! [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim) uses,
 //! component faults included (their forces come from the scalar code at each stage),
 //! the bounds against `ModelBound`'s methods over random arms, boxes and states, and
