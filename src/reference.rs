@@ -78,12 +78,19 @@ impl Reference {
         Ok(())
     }
 
+    /// The angular frequencies of a reference that [`Reference::at_step`] advances by
+    /// rotation (a sinusoid's), `None` for one it evaluates directly: the one place
+    /// that knows which kinds carry a [`Phasor3`].
+    pub(crate) fn omega(&self) -> Option<&Vector3<f64>> {
+        match self {
+            Reference::Sinusoid { omega, .. } => Some(omega),
+            Reference::PointToPoint { .. } => None,
+        }
+    }
+
     /// A [`Phasor3`] for [`Reference::at_step`] with physics step `dt`.
     pub(crate) fn phasor(&self, dt: f64) -> Phasor3 {
-        match self {
-            Reference::Sinusoid { omega, .. } => Phasor3::new(omega, dt),
-            Reference::PointToPoint { .. } => Phasor3::default(),
-        }
+        self.omega().map_or_else(Phasor3::default, |omega| Phasor3::new(omega, dt))
     }
 
     /// [`Reference::eval`] at physics step `step`, whose time is `t`, for a simulation

@@ -16,7 +16,6 @@ use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, FiltersX4, Measured
 use crate::math::Phasor3;
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
-use crate::reference::Reference;
 use crate::scenario::Scenario;
 use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
 
@@ -911,7 +910,7 @@ impl Sim {
         }
         self.plant_dyn = self.scenario.plant.dynamics();
         self.model_dyn = self.scenario.model.dynamics();
-        if let Reference::Sinusoid { omega, .. } = &self.scenario.reference {
+        if let Some(omega) = self.scenario.reference.omega() {
             self.ref_phase.set_step(omega, self.cfg.dt);
         }
         self.dist_phase.set_step(&self.scenario.uncertainty.disturbance_omega, self.cfg.dt);
