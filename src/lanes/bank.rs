@@ -1,8 +1,10 @@
-//! The isolation bank's filters of four sub-envs in lanes: [`bank_filters_lanes`],
-//! bit-identical lane by lane to `Filters::update` of [`crate::isolation`] (the same
-//! operations in the same order; the per-episode products it forms each step, such as
-//! `γ_j dt`, are formed once per period here, which gives the same bits).
-//! [`Sim::step_period4`](crate::Sim) calls it once the four observers have run; the
+//! The isolation bank's filters of four sub-envs in lanes, bit-identical lane by lane
+//! to `Filters::update` of [`crate::isolation`] (the same operations in the same order;
+//! the per-episode products it forms each step, such as `γ_j dt`, are formed once per
+//! period here, which gives the same bits): [`FiltersX4`], the four states held in
+//! lanes over a control period, and [`bank_filters_lanes`], from and to the banks with
+//! a per-lane commit (the rare step in which a sub-env's observer diverged).
+//! [`Sim::step_period4`](crate::Sim) runs them once the four observers have run; the
 //! bank's exclusion tests, fits and decision stay scalar.
 
 #![allow(clippy::needless_range_loop)] // small fixed-size lane loops read best indexed
@@ -92,7 +94,7 @@ pub(crate) struct BankSideX4 {
     pub(crate) w1: [F64x4; 3],
     pub(crate) a1: [F64x4; 3],
     /// The coupling bound's entries `[0][0]`, `[0][1]`, `[1][0]`, `[1][1]`, `[2][2]`
-    /// (the others are zero).
+    /// (the others are `+0`, as `measured_lanes` writes them into `Measured`).
     pub(crate) e: [F64x4; 5],
 }
 
