@@ -573,20 +573,20 @@ impl Sim {
         kin_now: [bool; 3],
         filters: bool,
     ) {
-        let (t, dt, tau) = (self.t, self.cfg.dt, p.tau);
+        let (t, tau, c) = (self.t, p.tau, self.bank_consts());
         let input = BankInput {
             t,
-            dt,
-            gamma: &self.cfg.observer.gamma,
+            dt: c.dt,
+            gamma: &c.gamma,
             terms: &self.terms,
             a0: &p.a0,
             a1: &m.a,
             w: &p.w0.sup(&m.w),
-            noise_qd: &self.scenario.bounds.noise_qd,
-            noise_sigmas: self.cfg.threshold.noise_sigmas,
-            torque_filter: self.cfg.threshold.torque_filter,
-            torque_floor: self.cfg.threshold.torque_floor,
-            noise_gain: &self.bank_noise,
+            noise_qd: &c.noise_qd,
+            noise_sigmas: c.noise_sigmas,
+            torque_filter: c.torque_filter,
+            torque_floor: c.torque_floor,
+            noise_gain: &c.noise_gain,
             tau: &tau,
             q: &self.q_m,
             qd: &self.qd_m,
@@ -606,16 +606,18 @@ impl Sim {
         }
     }
 
-    /// The constants of this simulation's bank filters, for [`crate::lanes::BankX4`].
-    fn bank_consts(&self) -> crate::lanes::BankConsts<'_> {
+    /// The constants of this simulation's bank filters: where each comes from is known
+    /// here only (the scalar bank's input and [`crate::lanes::BankX4`] both take them).
+    #[inline]
+    fn bank_consts(&self) -> crate::lanes::BankConsts {
         crate::lanes::BankConsts {
             dt: self.cfg.dt,
-            gamma: &self.cfg.observer.gamma,
-            noise_qd: &self.scenario.bounds.noise_qd,
+            gamma: self.cfg.observer.gamma,
+            noise_qd: self.scenario.bounds.noise_qd,
             noise_sigmas: self.cfg.threshold.noise_sigmas,
             torque_filter: self.cfg.threshold.torque_filter,
             torque_floor: self.cfg.threshold.torque_floor,
-            noise_gain: &self.bank_noise,
+            noise_gain: self.bank_noise,
         }
     }
 

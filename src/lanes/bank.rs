@@ -37,15 +37,16 @@ pub(crate) struct BankX4 {
     floor: F64x4,
 }
 
-/// One episode's constants, as [`Sim`](crate::Sim) hands them to the scalar bank.
+/// One episode's constants of the bank's filters: [`Sim`](crate::Sim) builds them in
+/// one place, for the scalar bank's input and for [`BankX4::gather`].
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct BankConsts<'a> {
+pub(crate) struct BankConsts {
     /// Physics step (s).
     pub dt: f64,
     /// Observer gains `γ`.
-    pub gamma: &'a Vector3<f64>,
+    pub gamma: Vector3<f64>,
     /// Velocity-noise std per joint.
-    pub noise_qd: &'a Vector3<f64>,
+    pub noise_qd: Vector3<f64>,
     /// Noise factor `k`.
     pub noise_sigmas: f64,
     /// Rate `β` of the second filter stage (1/s).
@@ -53,15 +54,15 @@ pub(crate) struct BankConsts<'a> {
     /// Floor of the torque threshold.
     pub torque_floor: f64,
     /// The noise term's gain per joint.
-    pub noise_gain: &'a Vector3<f64>,
+    pub noise_gain: Vector3<f64>,
 }
 
 impl BankX4 {
     /// Gather four episodes' constants (their `dt` must agree).
-    pub(crate) fn gather(c: [BankConsts<'_>; 4]) -> Self {
+    pub(crate) fn gather(c: [BankConsts; 4]) -> Self {
         let dt = c[0].dt;
-        let lane = |f: &dyn Fn(&BankConsts<'_>) -> f64| F64x4([f(&c[0]), f(&c[1]), f(&c[2]), f(&c[3])]);
-        let joint = |f: &dyn Fn(&BankConsts<'_>, usize) -> f64| [0, 1, 2].map(|j| lane(&|x| f(x, j)));
+        let lane = |f: &dyn Fn(&BankConsts) -> f64| F64x4([f(&c[0]), f(&c[1]), f(&c[2]), f(&c[3])]);
+        let joint = |f: &dyn Fn(&BankConsts, usize) -> f64| [0, 1, 2].map(|j| lane(&|x| f(x, j)));
         Self {
             dt,
             gamma: joint(&|x, j| x.gamma[j]),
@@ -426,7 +427,6 @@ mod tests {
     use super::*;
     use crate::isolation::{noise_gain, BankInput, IsolationBank};
     use crate::lanes::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
-    use crate::plant::ArmParams;
     use crate::scenario::UncertaintyBounds;
     use crate::threshold::ModelBound;
     use rand::{RngExt, SeedableRng};
@@ -454,14 +454,7 @@ mod tests {
         let mut u = move |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
         let dt = 1e-3;
         for round in 0..300 {
-            let arms = [0; 4].map(|_| ArmParams {
-                m1: u(0.5, 3.0),
-                m2: u(0.5, 3.0),
-                m3: u(0.2, 2.0),
-                l1: u(0.3, 1.2),
-                l2: u(0.3, 1.0),
-                ..ArmParams::default()
-            });
+            let arms = [0; 4].map(|_| crate::lanes::random_arm(&mut u));
             let boxes = [0; 4].map(|_| UncertaintyBounds {
                 mass_rel: u(0.0, 0.3),
                 viscous: Vector3::new(u(0.0, 0.5), u(0.0, 0.5), u(0.0, 2.0)),
@@ -482,12 +475,12 @@ mod tests {
             let gains = [0, 1, 2, 3].map(|i| noise_gain(sigmas[i], &gamma[i], beta[i], dt));
             let consts = [0, 1, 2, 3].map(|i| BankConsts {
                 dt,
-                gamma: &gamma[i],
-                noise_qd: &boxes[i].noise_qd,
+                gamma: gamma[i],
+                noise_qd: boxes[i].noise_qd,
                 noise_sigmas: sigmas[i],
                 torque_filter: beta[i],
                 torque_floor: floor,
-                noise_gain: &gains[i],
+                noise_gain: gains[i],
             });
             let c = BankX4::gather(consts);
             let mut scalar =

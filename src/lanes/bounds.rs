@@ -390,7 +390,6 @@ fn measured_generic<L: Lane>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::plant::ArmParams;
     use crate::scenario::UncertaintyBounds;
     use rand::{RngExt, SeedableRng};
 
@@ -412,14 +411,7 @@ mod tests {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
         let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
         for round in 0..4000 {
-            let arms = [0; 4].map(|_| ArmParams {
-                m1: u(0.5, 3.0),
-                m2: u(0.5, 3.0),
-                m3: u(0.2, 2.0),
-                l1: u(0.3, 1.2),
-                l2: u(0.3, 1.0),
-                ..ArmParams::default()
-            });
+            let arms = [0; 4].map(|_| crate::lanes::random_arm(&mut u));
             let boxes = [0; 4].map(|_| UncertaintyBounds {
                 mass_rel: u(0.0, 0.3),
                 payload: [0.0, u(0.0, 0.1)],

@@ -425,6 +425,20 @@ fn sin_cos_avx2(x: [f64; 4]) -> ([f64; 4], [f64; 4]) {
     (s.store(), c.store())
 }
 
+/// A random arm for the lane tests (masses and lengths drawn by `u(lo, hi)`, in this
+/// order), the same draw in every module's test.
+#[cfg(test)]
+pub(crate) fn random_arm(u: &mut impl FnMut(f64, f64) -> f64) -> crate::plant::ArmParams {
+    crate::plant::ArmParams {
+        m1: u(0.5, 3.0),
+        m2: u(0.5, 3.0),
+        m3: u(0.2, 2.0),
+        l1: u(0.3, 1.2),
+        l2: u(0.3, 1.0),
+        ..crate::plant::ArmParams::default()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
