@@ -5,6 +5,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{positive, Result};
+use crate::math::clamp;
 use crate::plant::Terms;
 
 /// Controller gains and actuator limits. `Default`: `kp = 100`, `kd = 20` per joint,
@@ -64,8 +65,8 @@ pub fn accommodate(tau0: &Vector3<f64>, h: &Vector3<f64>, f_hat: &Vector3<f64>) 
 #[inline]
 pub fn saturate(tau: &Vector3<f64>, tau_max: &Vector3<f64>) -> Vector3<f64> {
     Vector3::new(
-        tau[0].clamp(-tau_max[0], tau_max[0]),
-        tau[1].clamp(-tau_max[1], tau_max[1]),
-        tau[2].clamp(-tau_max[2], tau_max[2]),
+        clamp(tau[0], -tau_max[0], tau_max[0]),
+        clamp(tau[1], -tau_max[1], tau_max[1]),
+        clamp(tau[2], -tau_max[2], tau_max[2]),
     )
 }

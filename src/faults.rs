@@ -468,7 +468,7 @@ impl FaultSet {
                 }
                 FaultKind::ActuatorSaturation => {
                     let lim = a * tau_max[j];
-                    (1.0 - b) * out[j] + b * out[j].clamp(-lim, lim)
+                    (1.0 - b) * out[j] + b * crate::math::clamp(out[j], -lim, lim)
                 }
                 _ => out[j],
             };

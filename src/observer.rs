@@ -16,7 +16,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{non_negative, positive, Error, Result};
-use crate::math::exp;
+use crate::math::{clamp, exp};
 use crate::plant::Terms;
 
 /// Largest number of RBF centres per joint and network.
@@ -206,8 +206,18 @@ impl Observer {
 
     /// One step of the adaptive laws with projection, given the residual `e0`, the
     /// nominal terms and the activations at the same instant and the held torque.
+    /// Returns `f̂_theta` at the new weights and the same activations (what
+    /// [`Observer::f_hat`] of `basis` gives now, bit for bit, summed while the weights
+    /// are written).
     #[inline]
-    pub fn adapt(&mut self, dt: f64, e0: &Vector3<f64>, terms: &Terms, basis: &Basis, tau: &Vector3<f64>) {
+    pub fn adapt(
+        &mut self,
+        dt: f64,
+        e0: &Vector3<f64>,
+        terms: &Terms,
+        basis: &Basis,
+        tau: &Vector3<f64>,
+    ) -> Vector3<f64> {
         let mut e = *e0;
         if self.cfg.dead_zone > 0.0 {
             for j in 0..3 {
@@ -220,20 +230,29 @@ impl Observer {
         let [hmin, hmax] = self.cfg.h_bounds;
         let w = self.cfg.w_max;
         let k = self.cfg.centres;
+        let mut f = Vector3::zeros();
         for j in 0..3 {
             if self.mask_h[j] {
-                self.h[j] = (self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j]).clamp(hmin, hmax);
+                self.h[j] = clamp(self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j], hmin, hmax);
             }
-            if !self.mask_w[j] {
-                continue;
+            let (l, s, bq, bz) = (&mut self.l[j], &mut self.s[j], &basis.q[j], &basis.z[j]);
+            let mut acc = 0.0;
+            if self.mask_w[j] {
+                let gl = dt * self.cfg.gain_l * me[j];
+                let gs = dt * self.cfg.gain_s * me[j];
+                for i in 0..k {
+                    l[i] = clamp(l[i] + gl * bq[i], -w, w);
+                    s[i] = clamp(s[i] + gs * bz[i], -w, w);
+                    acc += l[i] * bq[i] + s[i] * bz[i];
+                }
+            } else {
+                for i in 0..k {
+                    acc += l[i] * bq[i] + s[i] * bz[i];
+                }
             }
-            let gl = dt * self.cfg.gain_l * me[j];
-            let gs = dt * self.cfg.gain_s * me[j];
-            for i in 0..k {
-                self.l[j][i] = (self.l[j][i] + gl * basis.q[j][i]).clamp(-w, w);
-                self.s[j][i] = (self.s[j][i] + gs * basis.z[j][i]).clamp(-w, w);
-            }
+            f[j] = acc;
         }
+        f
     }
 }
 

@@ -13,7 +13,7 @@ use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
 use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, FiltersX4, Measured};
-use crate::math::Phasor3;
+use crate::math::{max, Phasor3};
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
 use crate::scenario::Scenario;
@@ -525,8 +525,7 @@ impl Sim {
             let g1 = self.observer.model_accel(&terms1, &tau, &f_old);
             self.observer.integrate(dt, &g0, &g1, &e_prev);
             self.e0 = self.observer.v_hat - self.qd_m;
-            self.observer.adapt(dt, &self.e0, &terms1, &basis, &tau);
-            self.f_hat = self.observer.f_hat(&basis);
+            self.f_hat = self.observer.adapt(dt, &self.e0, &terms1, &basis, &tau);
         } else {
             let g1 = self.observer.model_accel(&terms1, &tau, &self.f_hat);
             self.observer.integrate(dt, &g0, &g1, &e_prev);
@@ -554,7 +553,7 @@ impl Sim {
         raise(&mut self.alarm_adaptive, t, |j| vel_now[j]);
         raise(&mut self.alarm_fixed, t, |j| e0[j].abs() > fixed[j]);
         raise(&mut self.alarm_kinematic, t, |j| kin_now[j]);
-        if let Some(ta) = self.alarm().time {
+        if let Some(ta) = self.alarm_time() {
             self.bank.start(ta);
         }
         Some(kin_now)
@@ -601,7 +600,7 @@ impl Sim {
             // The bank starts on the torque alarm too; give it this step's data.
             self.bank.start(t);
         }
-        if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm().time.is_some() {
+        if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm_time().is_some() {
             self.start_adaptation();
         }
     }
@@ -828,12 +827,12 @@ impl Sim {
         rep.track_sq += err.component_mul(&err);
         for j in 0..3 {
             let r = self.e0[j].abs();
-            rep.peak_residual[j] = rep.peak_residual[j].max(r);
-            rep.peak_ratio[j] = rep.peak_ratio[j].max(ratio(r, self.thr[j]));
+            rep.peak_residual[j] = max(rep.peak_residual[j], r);
+            rep.peak_ratio[j] = max(rep.peak_ratio[j], ratio(r, self.thr[j]));
             let k = ratio(self.kinematic.residual()[j].abs(), self.kin_thr[j]);
-            rep.peak_kinematic_ratio[j] = rep.peak_kinematic_ratio[j].max(k);
+            rep.peak_kinematic_ratio[j] = max(rep.peak_kinematic_ratio[j], k);
             let z = ratio(self.bank.torque_residual()[j].abs(), self.bank.torque_threshold()[j]);
-            rep.peak_torque_ratio[j] = rep.peak_torque_ratio[j].max(z);
+            rep.peak_torque_ratio[j] = max(rep.peak_torque_ratio[j], z);
         }
     }
 
@@ -854,6 +853,17 @@ impl Sim {
         match self.cfg.threshold.kind {
             ThresholdKind::Fixed => self.alarm_fixed,
             ThresholdKind::Adaptive => first_alarm(&[self.alarm_adaptive, self.alarm_torque, self.alarm_kinematic]),
+        }
+    }
+
+    /// `self.alarm().time` without building the joints (twice per physics step).
+    #[inline]
+    fn alarm_time(&self) -> Option<f64> {
+        match self.cfg.threshold.kind {
+            ThresholdKind::Fixed => self.alarm_fixed.time,
+            ThresholdKind::Adaptive => {
+                earliest([self.alarm_adaptive.time, self.alarm_torque.time, self.alarm_kinematic.time])
+            }
         }
     }
 
@@ -935,8 +945,14 @@ pub(crate) fn ratio(x: f64, thr: f64) -> f64 {
     }
 }
 
-fn first_alarm(alarms: &[Alarm]) -> Alarm {
-    let t = alarms.iter().filter_map(|a| a.time).reduce(f64::min);
+/// The earliest of the times that are set.
+#[inline]
+fn earliest<const N: usize>(times: [Option<f64>; N]) -> Option<f64> {
+    times.into_iter().flatten().reduce(f64::min)
+}
+
+fn first_alarm<const N: usize>(alarms: &[Alarm; N]) -> Alarm {
+    let t = earliest(alarms.map(|a| a.time));
     let mut out = Alarm { time: t, joints: [false; 3] };
     for a in alarms {
         if a.time.is_some() && a.time == t {

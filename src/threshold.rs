@@ -26,6 +26,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{non_negative, positive, Error, Result};
+use crate::math::{max, min};
 use crate::plant::{ArmParams, Terms};
 use crate::scenario::UncertaintyBounds;
 
@@ -237,8 +238,8 @@ impl ModelBound {
         for k in 0..5 {
             let c = y[0] * self.grad[0][k] + y[1] * self.grad[1][k] + y[2] * self.grad[2][k] + y[3] * self.grad[3][k];
             let (a, b) = (c * self.dp_lo[k], c * self.dp_hi[k]);
-            hi += a.max(b);
-            lo += a.min(b);
+            hi += max(a, b);
+            lo += min(a, b);
         }
         let mut rem = 0.0;
         let mut elem = 0.0;
@@ -246,7 +247,7 @@ impl ModelBound {
             rem += y[i].abs() * self.rem[i];
             elem += y[i].abs() * self.dtheta[i];
         }
-        (hi.max(-lo) + rem).min(elem)
+        min(max(hi, -lo) + rem, elem)
     }
 
     /// [`ModelBound::linear_bound`] for `y = (y0, y1, y2, 0)` (every call of the
@@ -266,13 +267,13 @@ impl ModelBound {
         let mut lo = 0.0;
         for ((&ck, &dl), &dh) in c.iter().zip(&self.dp_lo).zip(&self.dp_hi) {
             let (a, b) = (ck * dl, ck * dh);
-            hi += a.max(b);
-            lo += a.min(b);
+            hi += max(a, b);
+            lo += min(a, b);
         }
         let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
         let rem = a0 * self.rem[0] + a1 * self.rem[1] + a2 * self.rem[2];
         let elem = a0 * self.dtheta[0] + a1 * self.dtheta[1] + a2 * self.dtheta[2];
-        (hi.max(-lo) + rem).min(elem)
+        min(max(hi, -lo) + rem, elem)
     }
 
     /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the
@@ -301,9 +302,9 @@ impl ModelBound {
         let (tl, th) = (&self.theta_lo, &self.theta_hi);
         let inv_det = 1.0 / (self.det0_lo + tl[1] * tl[1] * s * s);
         let (bl, bh) = (tl[1] * c, th[1] * c);
-        let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
+        let (bc_lo, bc_hi) = (min(bl, bh), max(bl, bh));
         let n11 = th[2] * inv_det;
-        let n12 = (th[2] + bc_hi).abs().max((tl[2] + bc_lo).abs()) * inv_det;
+        let n12 = max((th[2] + bc_hi).abs(), (tl[2] + bc_lo).abs()) * inv_det;
         let n22 = (th[0] + th[2] + 2.0 * bc_hi) * inv_det;
         [n11, n12, n22, 1.0 / tl[3]]
     }
@@ -397,8 +398,8 @@ impl AdaptiveThreshold {
     pub fn update(&mut self, eta: &Vector3<f64>) {
         for j in 0..3 {
             // `min` also maps NaN to the cap.
-            let e = eta[j].min(crate::isolation::BOUND_CAP);
-            self.filt[j] = (self.decay[j] * self.filt[j] + e * self.dt).min(crate::isolation::BOUND_CAP);
+            let e = min(eta[j], crate::isolation::BOUND_CAP);
+            self.filt[j] = min(self.decay[j] * self.filt[j] + e * self.dt, crate::isolation::BOUND_CAP);
         }
     }
 
@@ -467,7 +468,7 @@ impl KinematicObserver {
             // Integration error of the part of the velocity the model does not
             // predict: at most half a step times its change when it is monotone.
             let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
-            self.filt[j] = ((1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss).min(crate::isolation::BOUND_CAP);
+            self.filt[j] = min((1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss, crate::isolation::BOUND_CAP);
             self.init[j] *= 1.0 - self.ldt;
             self.r[j] = q_m[j] - self.q_hat[j];
         }

@@ -465,14 +465,14 @@ mod tests {
         }
     }
 
-    /// The lane `max` / `min` are `f64::max` / `f64::min` bit for bit, NaNs included,
-    /// but for the one case Rust leaves open: of `+0` and `-0` either may come out (and
-    /// the compiler's scalar code, its vectorised code and its constant folding do not
-    /// agree there). The kernel's bounds never let that choice through: every `max` /
-    /// `min` there feeds a sum that starts at `+0` or adds a positive constant (the
-    /// bit-identity test above draws zero states and torques).
+    /// The lane `max` / `min` are `math::max` / `math::min` bit for bit, NaNs and zeros
+    /// included; and those are `f64::max` / `f64::min` but where the first operand is NaN
+    /// or both are zeros (of `+0` and `-0` Rust lets either come out). The kernel's bounds
+    /// never let the zero choice through: every `max` / `min` there feeds a sum that
+    /// starts at `+0` or adds a positive constant (the bit-identity test above draws zero
+    /// states and torques); a NaN first operand means a state that has already diverged.
     #[test]
-    fn lane_max_min_are_f64_max_min() {
+    fn lane_max_min_are_math_max_min() {
         let vals = std::hint::black_box([0.0, -0.0, 1.0, -1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 2.5e-310]);
         for &a in &vals {
             for &b in &vals {
@@ -480,12 +480,13 @@ mod tests {
                 let check = |mx: [f64; 4], mn: [f64; 4], what: &str| {
                     for i in 0..4 {
                         let (p, q) = std::hint::black_box((x.0[i], y.0[i]));
-                        if p == 0.0 && q == 0.0 {
-                            assert!(mx[i] == 0.0 && mn[i] == 0.0, "{what} max/min({p}, {q})");
+                        assert_eq!(mx[i].to_bits(), crate::math::max(p, q).to_bits(), "{what} max({p}, {q})");
+                        assert_eq!(mn[i].to_bits(), crate::math::min(p, q).to_bits(), "{what} min({p}, {q})");
+                        if p.is_nan() || (p == 0.0 && q == 0.0) {
                             continue;
                         }
-                        assert_eq!(mx[i].to_bits(), p.max(q).to_bits(), "{what} max({p}, {q})");
-                        assert_eq!(mn[i].to_bits(), p.min(q).to_bits(), "{what} min({p}, {q})");
+                        assert_eq!(mx[i].to_bits(), p.max(q).to_bits(), "{what} f64::max({p}, {q})");
+                        assert_eq!(mn[i].to_bits(), p.min(q).to_bits(), "{what} f64::min({p}, {q})");
                     }
                 };
                 check(x.max(y).0, x.min(y).0, "plain");

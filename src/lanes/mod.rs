@@ -129,9 +129,9 @@ pub trait Lane:
     fn div(self, o: Self) -> Self;
     /// Lane-wise square root.
     fn sqrt(self) -> Self;
-    /// Lane-wise `f64::max` (the other operand where one is NaN).
+    /// Lane-wise [`crate::math::max`] (`o` where `o > self`, else `self`).
     fn max(self, o: Self) -> Self;
-    /// Lane-wise `f64::min` (the other operand where one is NaN).
+    /// Lane-wise [`crate::math::min`] (`o` where `o < self`, else `self`).
     fn min(self, o: Self) -> Self;
     /// Lane-wise absolute value (the sign bit cleared).
     fn abs(self) -> Self;
@@ -171,11 +171,11 @@ impl Lane for F64x4 {
     }
     #[inline(always)]
     fn max(self, o: Self) -> Self {
-        self.zip(o, f64::max)
+        self.zip(o, crate::math::max)
     }
     #[inline(always)]
     fn min(self, o: Self) -> Self {
-        self.zip(o, f64::min)
+        self.zip(o, crate::math::min)
     }
     #[inline(always)]
     fn abs(self) -> Self {
@@ -285,21 +285,15 @@ pub(crate) mod avx2 {
         fn sqrt(self) -> Self {
             Avx(unsafe { _mm256_sqrt_pd(self.0) })
         }
-        // `f64::max` / `f64::min` as the compiler lowers them for x86-64: `maxsd(b, a)`
-        // (which gives `a` where both are zero or one is NaN), then `b` where `a` is NaN.
+        // `crate::math::max` / `min`: `maxpd(o, self)` is `o > self ? o : self`, lane by
+        // lane (`self` where both are zero or either is NaN), as the scalar `maxsd`.
         #[inline(always)]
         fn max(self, o: Self) -> Self {
-            unsafe {
-                let m = _mm256_max_pd(o.0, self.0);
-                Avx(_mm256_blendv_pd(m, o.0, _mm256_cmp_pd::<_CMP_UNORD_Q>(self.0, self.0)))
-            }
+            unsafe { Avx(_mm256_max_pd(o.0, self.0)) }
         }
         #[inline(always)]
         fn min(self, o: Self) -> Self {
-            unsafe {
-                let m = _mm256_min_pd(o.0, self.0);
-                Avx(_mm256_blendv_pd(m, o.0, _mm256_cmp_pd::<_CMP_UNORD_Q>(self.0, self.0)))
-            }
+            unsafe { Avx(_mm256_min_pd(o.0, self.0)) }
         }
         #[inline(always)]
         fn abs(self) -> Self {

@@ -34,6 +34,46 @@ pub(crate) use phasor::Phasor3;
 
 pub use normal::standard_normal;
 
+/// The larger of `a` and `b` in one compare-select (x86's `maxsd`): `b` where `b > a`,
+/// else `a`. It is [`f64::max`] bit for bit but where `a` is NaN (then NaN comes out;
+/// `f64::max` gives `b`) and for `+0` against `-0` (Rust leaves that choice open to
+/// both); `f64::max`'s NaN fix-up costs several dependent instructions on x86-64
+/// without AVX, which the bounds pay a dozen times per call. [`crate::lanes`]' `max`
+/// is this one lane by lane.
+///
+/// ```
+/// use scara_fault::math::{max, min};
+/// assert_eq!((max(1.0, 2.0), max(2.0, f64::NAN), min(1.0, 2.0)), (2.0, 2.0, 1.0));
+/// assert!(max(f64::NAN, 2.0).is_nan());
+/// ```
+#[inline(always)]
+pub fn max(a: f64, b: f64) -> f64 {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
+/// The smaller of `a` and `b` in one compare-select (x86's `minsd`): `b` where `b < a`,
+/// else `a`; [`f64::min`] but where `a` is NaN or both are zeros ([`max`]).
+#[inline(always)]
+pub fn min(a: f64, b: f64) -> f64 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+/// `x` clamped to `[lo, hi]` as [`f64::clamp`] bit for bit (NaN stays NaN), in two
+/// compare-selects and without `f64::clamp`'s check that `lo <= hi` (a panic path in
+/// the hot loop; the callers' bounds are validated at construction).
+#[inline(always)]
+pub fn clamp(x: f64, lo: f64, hi: f64) -> f64 {
+    min(max(x, lo), hi)
+}
+
 /// `1.5 * 2^52`: adding and subtracting it rounds a `|v| < 2^51` to the nearest integer
 /// (ties to even), and the low mantissa bits of the sum hold that integer.
 pub(crate) const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
