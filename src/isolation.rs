@@ -509,8 +509,9 @@ impl Filters {
             let k = inp.gamma[j] * dt;
             self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
             // Healthy bound of row j: |(I + E) w|_j <= W_j + Σ_l |E_jl| W_l, filtered like ζ.
-            // `min` also maps a NaN (0 * inf for an absurd plant) to the cap.
-            let u = crate::math::min(inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>(), BOUND_CAP);
+            // `min` with the cap first also maps a NaN (0 * inf for an absurd plant) to
+            // the cap (`math::min` keeps its first operand unless the second is smaller).
+            let u = math::min(BOUND_CAP, inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>());
             self.u_bar[j] += k * (u - self.u_bar[j]);
             self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
             let noise = inp.noise_gain[j] * rows[j];

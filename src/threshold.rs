@@ -398,8 +398,9 @@ impl AdaptiveThreshold {
     pub fn update(&mut self, eta: &Vector3<f64>) {
         for j in 0..3 {
             // `min` also maps NaN to the cap.
-            let e = min(eta[j], crate::isolation::BOUND_CAP);
-            self.filt[j] = min(self.decay[j] * self.filt[j] + e * self.dt, crate::isolation::BOUND_CAP);
+            // The cap first: a NaN maps to it (`math::min`), as in `f64::min`.
+            let e = min(crate::isolation::BOUND_CAP, eta[j]);
+            self.filt[j] = min(crate::isolation::BOUND_CAP, self.decay[j] * self.filt[j] + e * self.dt);
         }
     }
 
@@ -468,7 +469,7 @@ impl KinematicObserver {
             // Integration error of the part of the velocity the model does not
             // predict: at most half a step times its change when it is monotone.
             let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
-            self.filt[j] = min((1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss, crate::isolation::BOUND_CAP);
+            self.filt[j] = min(crate::isolation::BOUND_CAP, (1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss);
             self.init[j] *= 1.0 - self.ldt;
             self.r[j] = q_m[j] - self.q_hat[j];
         }

@@ -391,7 +391,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
         let zeta = ld::<L>(&x.zeta[j]);
         x.zeta[j] = st(zeta + b * (zeta_raw - zeta));
         let sum = coupling[j][0] * w[0] + coupling[j][1] * w[1] + coupling[j][2] * w[2];
-        let u = (w[j] + sum).min(L::splat(BOUND_CAP));
+        let u = L::splat(BOUND_CAP).min(w[j] + sum);
         let u_bar = ld::<L>(&x.u_bar[j]);
         let u_bar = u_bar + k * (u - u_bar);
         x.u_bar[j] = st(u_bar);
@@ -544,6 +544,11 @@ mod tests {
                 let [o0, o1, o2, o3] = &mut out;
                 held.scatter([o0, o1, o2, o3]);
                 for i in 0..4 {
+                    // An infinite disturbance bound (every ninth round) makes `0 * inf`
+                    // in the coupling sum: the cap takes it, the filters stay finite.
+                    let f = &scalar[i];
+                    let finite = f.u_bar.iter().chain(f.u_bar2.iter()).chain(f.bound.iter()).all(|x| x.is_finite());
+                    assert!(finite, "round {round}, step {step}, lane {i}: a bound filter is not finite");
                     let want = bits(&scalar[i]);
                     assert_eq!(bits(&out[i]), want, "round {round}, step {step}, lane {i}: held");
                     assert_eq!(bits(&plain[i]), want, "round {round}, step {step}, lane {i}: plain arrays");
