@@ -247,7 +247,7 @@ impl ModelBound {
             rem += y[i].abs() * self.rem[i];
             elem += y[i].abs() * self.dtheta[i];
         }
-        min(max(hi, -lo) + rem, elem)
+        min(elem, max(hi, -lo) + rem)
     }
 
     /// [`ModelBound::linear_bound`] for `y = (y0, y1, y2, 0)` (every call of the
@@ -273,7 +273,9 @@ impl ModelBound {
         let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
         let rem = a0 * self.rem[0] + a1 * self.rem[1] + a2 * self.rem[2];
         let elem = a0 * self.dtheta[0] + a1 * self.dtheta[1] + a2 * self.dtheta[2];
-        min(max(hi, -lo) + rem, elem)
+        // `elem` first: where the linearised bound is NaN (`inf * 0` of an overflowed
+        // state) the element-wise one comes out, as with `f64::min` ([`min`]).
+        min(elem, max(hi, -lo) + rem)
     }
 
     /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the

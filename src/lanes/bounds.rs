@@ -269,7 +269,7 @@ fn linear_bound3<L: Lane>(b: &BoundX4, y0: L, y1: L, y2: L) -> L {
     let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
     let rem = a0 * ld::<L>(&b.rem[0]) + a1 * ld::<L>(&b.rem[1]) + a2 * ld::<L>(&b.rem[2]);
     let elem = a0 * ld::<L>(&b.dtheta[0]) + a1 * ld::<L>(&b.dtheta[1]) + a2 * ld::<L>(&b.dtheta[2]);
-    (hi.max(-lo) + rem).min(elem)
+    elem.min(hi.max(-lo) + rem)
 }
 
 /// [`ModelBound::torque_bound`] in lanes: `(W, a_n)`.
