@@ -1,6 +1,7 @@
 //! Deterministic elementary functions for the hot path: `sin`, `cos`, `sin_cos` and
 //! `exp` built from IEEE-754 `+ - * /` only (no fused multiply-add, no call into the
-//! platform's libm), and a standard-normal sampler built on them.
+//! platform's libm), a standard-normal sampler built on them, and `max` / `min` /
+//! `clamp` as single compare-selects.
 //!
 //! Why: the platform libm is not specified bit for bit (glibc, musl, macOS and the
 //! FMA/non-FMA code paths of one glibc may round differently), so trajectories that
