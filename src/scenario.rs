@@ -342,6 +342,21 @@ impl SamplerConfig {
         in_range("length_mismatch", self.length_mismatch, 0.0, 0.5)?;
         non_negative("payload[0]", self.payload.0)?;
         ordered("payload", self.payload.0, self.payload.1)?;
+        // The largest true plant the draws can make must be one the kernel accepts, or
+        // a reset would fail at some seeds only, long after this config was accepted.
+        let mut far = self.nominal;
+        far.m1 *= 1.0 + self.mass_mismatch;
+        far.m2 *= 1.0 + self.mass_mismatch;
+        far.m3 = far.m3 * (1.0 + self.mass_mismatch) + self.payload.1;
+        far.l1 *= 1.0 + self.length_mismatch;
+        far.l2 *= 1.0 + self.length_mismatch;
+        far.validate().map_err(|e| {
+            Error::Invalid(format!(
+                "with mass_mismatch = {}, length_mismatch = {} and payload up to {} kg the sampled true plant \
+                 can leave the accepted range ({e}): lower the nominal value, the mismatch or the payload",
+                self.mass_mismatch, self.length_mismatch, self.payload.1
+            ))
+        })?;
         for (n, v) in [
             ("friction_viscous", self.viscous),
             ("friction_coulomb", self.coulomb),

@@ -320,19 +320,19 @@ def test_unphysical_plants_are_refused_by_name(kwargs, name):
         make(**kwargs)
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [
-        {"role": "isolator", "m1": 1e6, "l1": 100.0, "l2": 100.0},
-        {"m3": 1e-300},
-        {"m3": 1e-300, "role": "controller"},
-        {"m1": 1e-300, "m2": 1e-300},
-        {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 1e6)},
-        {"noise_q": 1e200},
-        {"g": 100.0},
-        {"friction_viscous": 1e308},
-    ],
-)
+ABSURD_PLANTS = [
+    {"role": "isolator", "m1": 9e5, "l1": 95.0, "l2": 95.0},
+    {"m3": 1e-300},
+    {"m3": 1e-300, "role": "controller"},
+    {"m1": 1e-300, "m2": 1e-300},
+    {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 9.9e5)},
+    {"noise_q": 1e200},
+    {"g": 100.0},
+    {"friction_viscous": 1e308},
+]
+
+
+@pytest.mark.parametrize("kwargs", ABSURD_PLANTS)
 def test_absurd_plants_never_give_a_nan_observation(kwargs):
     # The uncertainty bounds overflow for such plants; they are capped, never NaN.
     env = make(**kwargs)
@@ -343,6 +343,29 @@ def test_absurd_plants_never_give_a_nan_observation(kwargs):
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         if terminated:
             break
+
+
+@pytest.mark.parametrize("kwargs", ABSURD_PLANTS)
+def test_absurd_plants_never_give_a_nan_observation_in_the_vector_env(kwargs):
+    # The vector env steps groups of four sub-envs in SIMD lanes, their capped bounds
+    # included: finite observations there too, and sub-env 5 is the single env with
+    # seed 5 bit for bit until its episode ends.
+    n, seed = 8, 0
+    venv = gym.make_vec("ScaraFault-v0", num_envs=n, vector_kwargs={}, **kwargs)
+    single = make(**kwargs)
+    obs, _ = venv.reset(seed=seed)
+    one, _ = single.reset(seed=seed + 5)
+    venv.action_space.seed(1)
+    same = True
+    for _ in range(60):
+        a = venv.action_space.sample()
+        obs, reward, terminated, truncated, _ = venv.step(a)
+        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(reward))
+        if same:
+            one, r1, t1, tr1, _ = single.step(a[5])
+            assert np.array_equal(obs[5], one) and reward[5] == r1
+            same = not (t1 or tr1)
+    venv.close()
 
 
 def test_info_holds_numpy_values_that_stack(role):

@@ -23,6 +23,27 @@ def test_huge_or_empty_vector_envs_are_refused_before_allocating(n):
 
 
 @pytest.mark.parametrize(
+    ("kw", "name"),
+    [({"l2": 100.0}, "l2"), ({"m1": 1e6}, "m1"), ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3")],
+)
+def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw, name):
+    # Nominal values at the edge of the accepted range plus the randomised mismatch:
+    # refused at construction, naming the parameter, the range and what to lower
+    # (before, a reset failed at the seeds whose draw crossed the edge).
+    pattern = rf"sampled true plant can leave the accepted range \({name} = .* must be in \(0, .*lower the nominal"
+    with pytest.raises(ValueError, match=pattern):
+        gym.make("ScaraFault-v0", **kw)
+    with pytest.raises(ValueError, match=pattern):
+        ScaraFaultVectorEnv(num_envs=4, **kw)
+    edge = {k: (v * 0.9 if isinstance(v, float) and k != "mass_mismatch" else v) for k, v in kw.items()}
+    if "payload" in edge:
+        edge["payload"] = (0.0, 0.9e6)
+    env = gym.make("ScaraFault-v0", **edge)
+    for seed in range(20):
+        env.reset(seed=seed)
+
+
+@pytest.mark.parametrize(
     ("kw", "name"), [({"num_threads": 2**63}, "num_threads"), ({"max_episode_steps": 2**64}, "max_episode_steps")]
 )
 def test_huge_counts_are_value_errors_not_overflow_errors(kw, name):
