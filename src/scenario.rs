@@ -515,3 +515,41 @@ impl SamplerConfig {
         Fault { kind, joint, magnitude, onset, profile }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::SamplerConfig;
+    use crate::plant::{MAX_LENGTH, MAX_MASS};
+    use rand::SeedableRng;
+
+    /// The promise of `validate`: a sampler it accepts draws only plants the kernel
+    /// accepts, tested at the edge it allows (nominal values just inside, the largest
+    /// mismatch and payload); one step past the edge is refused, naming the parameter.
+    #[test]
+    fn an_accepted_sampler_draws_only_accepted_plants_and_the_edge_is_refused() {
+        let mut edge = SamplerConfig {
+            mass_mismatch: 0.5,
+            length_mismatch: 0.5,
+            payload: (0.0, 1e5),
+            ..SamplerConfig::randomized()
+        };
+        edge.nominal.l1 = MAX_LENGTH / 1.5;
+        edge.nominal.l2 = MAX_LENGTH / 1.5;
+        edge.nominal.m1 = MAX_MASS / 1.5;
+        edge.nominal.m2 = MAX_MASS / 1.5;
+        edge.nominal.m3 = (MAX_MASS - 1e5) / 1.5;
+        edge.validate().unwrap();
+        let mut rng = crate::EnvRng::seed_from_u64(7);
+        for _ in 0..5000 {
+            edge.sample(&mut rng, None).plant.validate().unwrap();
+        }
+        let (mut l2, mut m1, mut m3) = (edge, edge, edge);
+        l2.nominal.l2 *= 1.0 + 1e-9;
+        m1.nominal.m1 *= 1.0 + 1e-9;
+        m3.payload.1 += 1.0;
+        for (name, past) in [("l2", l2), ("m1", m1), ("m3", m3)] {
+            let err = past.validate().map(|_| ()).unwrap_err().to_string();
+            assert!(err.contains("sampled true plant") && err.contains(&format!("{name} = ")), "{name}: {err}");
+        }
+    }
+}
