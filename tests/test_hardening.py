@@ -22,6 +22,20 @@ def test_huge_or_empty_vector_envs_are_refused_before_allocating(n):
         ScaraFaultVectorEnv(num_envs=n)
 
 
+@pytest.mark.parametrize("name", ["kp", "kd", "tau_max", "observer_gamma", "fixed_threshold", "action_scale"])
+def test_a_non_finite_scalar_for_a_joint_vector_option_is_named_as_such(name):
+    # A float or three floats: a NaN or inf scalar is a ValueError saying so (it was a
+    # TypeError "must be a sequence of floats, got float"), a bool or str a TypeError
+    # that names both accepted forms.
+    for bad in (float("nan"), float("inf"), 10**400):
+        pattern = rf"^{name} = .* (must be finite|is out of range: must be a finite float)$"
+        with pytest.raises(ValueError, match=pattern):
+            ScaraFaultEnv(**{name: bad})
+    for bad in (True, "1.0"):
+        with pytest.raises(TypeError, match=rf"^{name} must be a float or a sequence of 3 floats, got (bool|str)$"):
+            ScaraFaultEnv(**{name: bad})
+
+
 @pytest.mark.parametrize(
     ("kw", "name"),
     [({"l2": 100.0}, "l2"), ({"m1": 1e6}, "m1"), ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3")],
