@@ -375,15 +375,18 @@ impl CoreEnv {
     /// utilities), the time of an event that has not happened `+inf`.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
+        let keys = info_keys(py);
+        let (reward_keys, rest) = keys.split_at(crate::env::RewardTerms::NAMES.len());
+        let (false_alarm_key, field_keys) = rest.split_at(1);
         let r = &self.outcome.reward;
-        for (k, v) in crate::env::RewardTerms::NAMES.into_iter().zip(r.to_array()) {
-            d.set_item(k, np_scalar(py, v)?)?;
+        for (k, v) in reward_keys.iter().zip(r.to_array()) {
+            d.set_item(k.bind(py), np_scalar(py, v)?)?;
         }
-        d.set_item("false_alarm", np_scalar(py, self.outcome.false_alarm)?)?;
+        d.set_item(false_alarm_key[0].bind(py), np_scalar(py, self.outcome.false_alarm)?)?;
         let mut values = [0.0; INFO_LEN];
         crate::info::write_info(&self.env, &mut values, false);
         let mut at = 0;
-        for f in INFO_FIELDS {
+        for (f, key) in INFO_FIELDS.iter().zip(field_keys) {
             let v = &values[at..at + f.len()];
             at += f.len();
             let item: Bound<'py, PyAny> = match (f.kind, f.shape) {
@@ -405,7 +408,7 @@ impl CoreEnv {
                     )))
                 }
             };
-            d.set_item(f.name, item)?;
+            d.set_item(key.bind(py), item)?;
         }
         Ok(d)
     }
@@ -443,6 +446,17 @@ impl CoreEnv {
 
 /// A NumPy scalar (`np.float64`, `np.bool_`, `np.int64`) made directly through NumPy's C
 /// API (`PyArray_Scalar` copies the value and does not steal the descriptor).
+/// The keys of [`CoreEnv::info`] in its order (the reward terms, `false_alarm`, then
+/// [`INFO_FIELDS`]), made once as interned Python strings: a `&str` key is a new
+/// `str` (and its hash) on every insert, 51 per step.
+fn info_keys(py: Python<'_>) -> &[Py<pyo3::types::PyString>] {
+    static KEYS: pyo3::sync::PyOnceLock<Vec<Py<pyo3::types::PyString>>> = pyo3::sync::PyOnceLock::new();
+    KEYS.get_or_init(py, || {
+        let names = crate::env::RewardTerms::NAMES.into_iter().chain(["false_alarm"]);
+        names.chain(INFO_FIELDS.iter().map(|f| f.name)).map(|n| pyo3::types::PyString::intern(py, n).unbind()).collect()
+    })
+}
+
 pub(crate) fn np_scalar<'py, T: numpy::Element + Copy>(py: Python<'py>, value: T) -> PyResult<Bound<'py, PyAny>> {
     use numpy::PyArrayDescrMethods;
     let descr = T::get_dtype(py);
