@@ -236,19 +236,14 @@ impl Observer {
                 self.h[j] = clamp(self.h[j] + dt * self.cfg.gain_h * tau[j] * me[j], hmin, hmax);
             }
             let (l, s, bq, bz) = (&mut self.l[j], &mut self.s[j], &basis.q[j], &basis.z[j]);
+            let (adapt, gl, gs) = (self.mask_w[j], dt * self.cfg.gain_l * me[j], dt * self.cfg.gain_s * me[j]);
             let mut acc = 0.0;
-            if self.mask_w[j] {
-                let gl = dt * self.cfg.gain_l * me[j];
-                let gs = dt * self.cfg.gain_s * me[j];
-                for i in 0..k {
+            for i in 0..k {
+                if adapt {
                     l[i] = clamp(l[i] + gl * bq[i], -w, w);
                     s[i] = clamp(s[i] + gs * bz[i], -w, w);
-                    acc += l[i] * bq[i] + s[i] * bz[i];
                 }
-            } else {
-                for i in 0..k {
-                    acc += l[i] * bq[i] + s[i] * bz[i];
-                }
+                acc += l[i] * bq[i] + s[i] * bz[i];
             }
             f[j] = acc;
         }

@@ -344,12 +344,7 @@ impl SamplerConfig {
         ordered("payload", self.payload.0, self.payload.1)?;
         // The largest true plant the draws can make must be one the kernel accepts, or
         // a reset would fail at some seeds only, long after this config was accepted.
-        let mut far = self.nominal;
-        far.m1 *= 1.0 + self.mass_mismatch;
-        far.m2 *= 1.0 + self.mass_mismatch;
-        far.m3 = far.m3 * (1.0 + self.mass_mismatch) + self.payload.1;
-        far.l1 *= 1.0 + self.length_mismatch;
-        far.l2 *= 1.0 + self.length_mismatch;
+        let far = self.true_plant([self.mass_mismatch; 3], self.payload.1, [self.length_mismatch; 2]);
         far.validate().map_err(|e| {
             Error::Invalid(format!(
                 "with mass_mismatch = {}, length_mismatch = {} and payload up to {} kg the sampled true plant \
@@ -385,6 +380,20 @@ impl SamplerConfig {
         }
     }
 
+    /// The true plant for relative deviations `dm` of the masses and `dl` of the
+    /// lengths from the nominal ones and a `payload` on the third link: the one place
+    /// that says how [`SamplerConfig::sample`] perturbs the plant, and what
+    /// [`SamplerConfig::validate`] checks at the largest deviations.
+    fn true_plant(&self, dm: [f64; 3], payload: f64, dl: [f64; 2]) -> ArmParams {
+        let mut p = self.nominal;
+        p.m1 *= 1.0 + dm[0];
+        p.m2 *= 1.0 + dm[1];
+        p.m3 = p.m3 * (1.0 + dm[2]) + payload;
+        p.l1 *= 1.0 + dl[0];
+        p.l2 *= 1.0 + dl[1];
+        p
+    }
+
     /// Draw a scenario. With `healthy = Some(true)` the episode is fault-free, with
     /// `Some(false)` it has at least one fault, with `None` the config decides.
     pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R, healthy: Option<bool>) -> Scenario {
@@ -392,12 +401,10 @@ impl SamplerConfig {
         let u = |rng: &mut R, a: f64, b: f64| if b > a { rng.random_range(a..b) } else { a };
         let pm = |rng: &mut R, w: f64| if w > 0.0 { rng.random_range(-w..w) } else { 0.0 };
 
-        let mut plant = nominal;
-        plant.m1 *= 1.0 + pm(rng, self.mass_mismatch);
-        plant.m2 *= 1.0 + pm(rng, self.mass_mismatch);
-        plant.m3 = plant.m3 * (1.0 + pm(rng, self.mass_mismatch)) + u(rng, self.payload.0, self.payload.1);
-        plant.l1 *= 1.0 + pm(rng, self.length_mismatch);
-        plant.l2 *= 1.0 + pm(rng, self.length_mismatch);
+        let dm = [(); 3].map(|_| pm(rng, self.mass_mismatch));
+        let payload = u(rng, self.payload.0, self.payload.1);
+        let dl = [(); 2].map(|_| pm(rng, self.length_mismatch));
+        let plant = self.true_plant(dm, payload, dl);
 
         let mut unc = Uncertainty::default();
         for j in 0..3 {

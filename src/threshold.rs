@@ -399,8 +399,7 @@ impl AdaptiveThreshold {
     #[inline]
     pub fn update(&mut self, eta: &Vector3<f64>) {
         for j in 0..3 {
-            // `min` also maps NaN to the cap.
-            // The cap first: a NaN maps to it (`math::min`), as in `f64::min`.
+            // The cap first: `math::min` then also maps a NaN to the cap.
             let e = min(crate::isolation::BOUND_CAP, eta[j]);
             self.filt[j] = min(crate::isolation::BOUND_CAP, self.decay[j] * self.filt[j] + e * self.dt);
         }

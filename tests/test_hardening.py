@@ -37,10 +37,14 @@ def test_a_non_finite_scalar_for_a_joint_vector_option_is_named_as_such(name):
 
 
 @pytest.mark.parametrize(
-    ("kw", "name"),
-    [({"l2": 100.0}, "l2"), ({"m1": 1e6}, "m1"), ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3")],
+    ("kw", "name", "inside"),
+    [
+        ({"l2": 100.0}, "l2", {"l2": 90.0}),
+        ({"m1": 1e6}, "m1", {"m1": 9e5}),
+        ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3", {"mass_mismatch": 0.5, "payload": (0.0, 9e5)}),
+    ],
 )
-def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw, name):
+def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw, name, inside):
     # Nominal values at the edge of the accepted range plus the randomised mismatch:
     # refused at construction, naming the parameter, the range and what to lower
     # (before, a reset failed at the seeds whose draw crossed the edge).
@@ -49,10 +53,7 @@ def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw
         gym.make("ScaraFault-v0", **kw)
     with pytest.raises(ValueError, match=pattern):
         ScaraFaultVectorEnv(num_envs=4, **kw)
-    edge = {k: (v * 0.9 if isinstance(v, float) and k != "mass_mismatch" else v) for k, v in kw.items()}
-    if "payload" in edge:
-        edge["payload"] = (0.0, 0.9e6)
-    env = gym.make("ScaraFault-v0", **edge)
+    env = gym.make("ScaraFault-v0", **inside)
     for seed in range(20):
         env.reset(seed=seed)
 

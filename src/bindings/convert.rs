@@ -111,16 +111,12 @@ pub fn vec3(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vector3<f64>> {
 pub fn scalar_or_vec3(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vector3<f64>> {
     match float(obj, name) {
         Ok(v) => Ok(Vector3::repeat(v)),
-        // A number that is no valid float (NaN, inf, an int beyond f64) gets the
-        // scalar's error, not "must be a sequence" from the vector's reading.
-        Err(e)
-            if !obj.is_instance_of::<PyBool>() && (obj.is_instance_of::<PyInt>() || obj.extract::<f64>().is_ok()) =>
-        {
-            Err(e)
-        }
         Err(_) if obj.is_instance_of::<PyBool>() || obj.is_instance_of::<PyString>() => Err(PyTypeError::new_err(
             format!("{name} must be a float or a sequence of 3 floats, got {}", type_name(obj)),
         )),
+        // A number that is no valid float (NaN, inf, an int beyond f64) gets the
+        // scalar's error, not "must be a sequence" from the vector's reading.
+        Err(e) if obj.is_instance_of::<PyInt>() || obj.extract::<f64>().is_ok() => Err(e),
         Err(_) => vec3(obj, name),
     }
 }

@@ -444,8 +444,6 @@ impl CoreEnv {
     }
 }
 
-/// A NumPy scalar (`np.float64`, `np.bool_`, `np.int64`) made directly through NumPy's C
-/// API (`PyArray_Scalar` copies the value and does not steal the descriptor).
 /// The keys of [`CoreEnv::info`] in its order (the reward terms, `false_alarm`, then
 /// [`INFO_FIELDS`]), made once as interned Python strings: a `&str` key is a new
 /// `str` (and its hash) on every insert, 51 per step.
@@ -457,6 +455,8 @@ fn info_keys(py: Python<'_>) -> &[Py<pyo3::types::PyString>] {
     })
 }
 
+/// A NumPy scalar (`np.float64`, `np.bool_`, `np.int64`) made directly through NumPy's C
+/// API (`PyArray_Scalar` copies the value and does not steal the descriptor).
 pub(crate) fn np_scalar<'py, T: numpy::Element + Copy>(py: Python<'py>, value: T) -> PyResult<Bound<'py, PyAny>> {
     use numpy::PyArrayDescrMethods;
     let descr = T::get_dtype(py);
