@@ -97,13 +97,29 @@ pub struct BatchEnv {
 }
 
 /// Chooses between the serial and the parallel step from their measured cost, so that
-/// two threads never lose to one on a busy machine: per mode a running mean of the
-/// wall time per step (each sample clipped to [`ModeChooser::CLIP`] times the mean, so
-/// a single spike of a noisy or virtualised machine moves it little), the cheaper mode
-/// used, the other re-measured in a burst of [`ModeChooser::BURST`] steps every
-/// `EXPLORE` steps at first; each burst that confirms the choice doubles that interval
-/// (up to `EXPLORE_MAX`: an idle machine pays for the slower mode 2 steps in 256,
-/// not in 16), a flip resets it. Both modes give the same bits.
+/// two threads never lose to one on a busy machine. Per mode: a running mean of the
+/// wall time per step, each sample clipped to [`ModeChooser::CLIP`] times the mean (a
+/// single spike of a noisy or virtualised machine moves it little), plus a slow
+/// running mean of what the clip cut off (weight `ALPHA_TAIL` per sample of that mode:
+/// a mode whose steps often take many times its mean pays for them in full, a lone
+/// spike adds 1/512 of itself). The cheaper mode is used, the other re-measured in a
+/// burst of [`ModeChooser::BURST`] steps every `EXPLORE` steps at first; each burst
+/// that confirms the choice doubles that interval (up to `EXPLORE_MAX`: an idle
+/// machine pays for the slower mode 2 steps in 256, not in 16), a flip resets it. A
+/// burst's price is capped too: after a confirming burst the interval is at least what
+/// keeps the burst's measured extra time (unclipped, against the used mode's estimate)
+/// within [`ModeChooser::BUDGET`] of the time until the next burst (at most
+/// `EXPLORE_CAP` steps). Both modes give the same bits.
+///
+/// Why the tail and the price: next to a CPU-bound process, a parallel step at N = 64
+/// is about as fast as a serial one in most steps (median 238-245 µs against 243 µs,
+/// this 2-core VM), but 1-3 % of them strand a chunk with a worker that lost its core
+/// and last a scheduler slice (~4 ms): its mean is 10-40 % above the serial step's.
+/// Clipped at 3x, those steps counted ~0.6 ms and the chooser ran the parallel step
+/// most of the time; one exploration burst in 256 steps that strands costs ~6 % of
+/// the run. Not clipped at all, one spike of an idle VM flips the choice to the slower
+/// mode. `on_simulated_machines_the_chooser_is_within_two_percent_of_the_better_mode`
+/// measures both.
 ///
 /// Means, not minima: on a busy machine the parallel step's cost is noisy (a worker
 /// that loses its core strands its chunk), and a minimum (the previous estimator)
@@ -124,18 +140,28 @@ struct ModeChooser {
     /// when it started.
     explored: bool,
     before: bool,
+    /// Wall time of the current burst's steps so far (unclipped).
+    burst_seconds: f64,
+    /// Per mode, the running mean of what the clip cut off a sample.
+    tail: [f64; 2],
 }
 
 impl ModeChooser {
     const EXPLORE: u64 = 16;
     const EXPLORE_MAX: u64 = 256;
+    /// The longest interval the price of a burst can ask for.
+    const EXPLORE_CAP: u64 = 8192;
+    /// The share of the run a burst's extra time may take.
+    const BUDGET: f64 = 0.01;
     /// Steps of the other mode per exploration.
     const BURST: u32 = 2;
     /// Weight of a new sample in the used mode's mean, and in an explored one's.
     const ALPHA: f64 = 0.125;
     const ALPHA_BURST: f64 = 0.5;
-    /// A sample counts as at most this many times the mode's mean.
-    const CLIP: f64 = 3.0;
+    /// A sample counts as at most this many times the mode's mean in `cost`...
+    const CLIP: f64 = 1.5;
+    /// ...and the rest in `tail`, with this weight.
+    const ALPHA_TAIL: f64 = 1.0 / 512.0;
 
     fn new() -> Self {
         Self {
@@ -146,13 +172,15 @@ impl ModeChooser {
             burst: 0,
             explored: false,
             before: false,
+            burst_seconds: 0.0,
+            tail: [0.0; 2],
         }
     }
 
     /// `true` for the parallel step.
     fn parallel(&mut self) -> bool {
         self.steps += 1;
-        let [serial, parallel] = self.cost;
+        let [serial, parallel] = self.estimates();
         if parallel.is_nan() {
             return true;
         }
@@ -161,7 +189,7 @@ impl ModeChooser {
         }
         let best = parallel <= serial;
         if self.burst == 0 && self.steps >= self.next {
-            (self.burst, self.explored, self.before) = (Self::BURST, !best, best);
+            (self.burst, self.explored, self.before, self.burst_seconds) = (Self::BURST, !best, best, 0.0);
         }
         if self.burst > 0 {
             self.explored
@@ -170,22 +198,41 @@ impl ModeChooser {
         }
     }
 
+    /// Per mode (serial, parallel) the expected seconds per step: the clipped mean and
+    /// the tail.
+    fn estimates(&self) -> [f64; 2] {
+        [self.cost[0] + self.tail[0], self.cost[1] + self.tail[1]]
+    }
+
     fn record(&mut self, parallel: bool, seconds: f64) {
         let exploring = self.burst > 0;
-        let c = &mut self.cost[usize::from(parallel)];
-        *c = if c.is_nan() {
-            seconds
+        let mode = usize::from(parallel);
+        let c = &mut self.cost[mode];
+        if c.is_nan() {
+            *c = seconds;
         } else {
             let alpha = if exploring { Self::ALPHA_BURST } else { Self::ALPHA };
-            *c + alpha * (seconds.min(Self::CLIP * *c) - *c)
-        };
+            let clipped = seconds.min(Self::CLIP * *c);
+            self.tail[mode] += Self::ALPHA_TAIL * (seconds - clipped - self.tail[mode]);
+            *c += alpha * (clipped - *c);
+        }
         if exploring {
             self.burst -= 1;
+            self.burst_seconds += seconds;
             if self.burst == 0 {
-                // A burst that confirms the choice is explored less often.
-                let after = self.cost[1] <= self.cost[0];
-                self.interval =
-                    if after == self.before { (self.interval * 2).min(Self::EXPLORE_MAX) } else { Self::EXPLORE };
+                // A burst that confirms the choice is explored less often, and a costly
+                // one at most BUDGET of the time.
+                let [serial, parallel] = self.estimates();
+                let after = parallel <= serial;
+                self.interval = if after == self.before {
+                    let used = if after { parallel } else { serial };
+                    let extra = self.burst_seconds - f64::from(Self::BURST) * used;
+                    let priced = (extra / (Self::BUDGET * used)).ceil();
+                    let priced = if priced.is_finite() { (priced as u64).min(Self::EXPLORE_CAP) } else { 0 };
+                    (self.interval * 2).min(Self::EXPLORE_MAX).max(priced)
+                } else {
+                    Self::EXPLORE
+                };
                 self.next = self.steps + self.interval;
             }
         }
@@ -562,6 +609,7 @@ fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Aut
 #[cfg(test)]
 mod tests {
     use super::ModeChooser;
+    use rand::{RngExt, SeedableRng};
 
     #[test]
     fn the_chooser_follows_the_cheaper_mode_and_keeps_measuring_the_other() {
@@ -577,11 +625,12 @@ mod tests {
             parallel_steps += usize::from(p);
             m.record(p, if p { 2e-3 } else { 1e-3 });
         }
-        // Exploration bursts of 2 at steps 16, 50, 116 of the chooser (intervals 16, 32,
-        // 64, ...).
-        assert!((4..=6).contains(&parallel_steps), "only the explorations run in parallel: {parallel_steps}");
+        // One exploration burst of 2 at step 16; it cost 2 ms more than serial steps, so
+        // the next waits 200 steps (1 % of the time).
+        assert_eq!(parallel_steps, ModeChooser::BURST as usize, "only the explorations run in parallel");
+        assert_eq!(m.interval, 200);
         // The machine becomes idle: parallel drops to 0.5 ms and takes over at its next
-        // exploration (within 256 steps); after that serial runs only when explored.
+        // exploration; after that serial runs only when explored.
         let mut serial_steps = 0;
         let mut switched = None;
         for i in 0..800 {
@@ -593,12 +642,13 @@ mod tests {
             m.record(p, if p { 0.5e-3 } else { 1e-3 });
         }
         let switched = switched.expect("parallel takes over");
-        assert!(switched <= ModeChooser::EXPLORE_MAX as usize, "{switched}");
+        assert!(switched <= 200, "{switched}");
         // Bursts after the flip at intervals 16, 32, 64, 128, 256, 256: six.
         assert!(serial_steps <= switched + 6 * ModeChooser::BURST as usize, "{serial_steps}");
         // A single slow spike does not flip the choice.
         m.record(true, 50e-3);
-        assert!(m.cost[1] < m.cost[0], "{:?}", m.cost);
+        let [serial, parallel] = m.estimates();
+        assert!(parallel < serial, "{:?}", m.estimates());
     }
 
     #[test]
@@ -623,6 +673,90 @@ mod tests {
             );
         }
         assert!(parallel_steps <= 4000 / 16, "{parallel_steps} parallel steps of 4000");
-        assert!(m.cost[0] < m.cost[1], "{:?}", m.cost);
+        let [serial, parallel] = m.estimates();
+        assert!(serial < parallel, "{:?}", m.estimates());
+    }
+
+    /// A mode's step time: `base`, or with probability `rate` a `slow` one.
+    #[derive(Clone, Copy)]
+    struct Cost {
+        base: f64,
+        rate: f64,
+        slow: f64,
+    }
+
+    impl Cost {
+        fn mean(self) -> f64 {
+            (1.0 - self.rate) * self.base + self.rate * self.slow
+        }
+    }
+
+    /// Seconds the chooser (or, with `fixed`, always one mode) spends on `steps` steps of
+    /// a machine whose two modes cost `serial` and `parallel`, and how many steps ran in
+    /// parallel. One draw per step, so that a fixed mode sees the same slow steps.
+    fn simulate(
+        m: &mut ModeChooser,
+        fixed: Option<bool>,
+        serial: Cost,
+        parallel: Cost,
+        steps: usize,
+        seed: u64,
+    ) -> (f64, usize) {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+        let (mut total, mut parallel_steps) = (0.0, 0);
+        for _ in 0..steps {
+            let p = fixed.unwrap_or_else(|| m.parallel());
+            let c = if p { parallel } else { serial };
+            let t = if rng.random::<f64>() < c.rate { c.slow } else { c.base };
+            total += t;
+            parallel_steps += usize::from(p);
+            m.record(p, t);
+        }
+        (total, parallel_steps)
+    }
+
+    /// The better fixed mode's seconds over the chooser's on the same draws.
+    fn efficiency(phases: &[(Cost, Cost)], steps: usize, seed: u64) -> f64 {
+        let run = |fixed| {
+            let mut m = ModeChooser::new();
+            let t: f64 = phases
+                .iter()
+                .enumerate()
+                .map(|(i, &(serial, parallel))| simulate(&mut m, fixed, serial, parallel, steps, seed + i as u64).0)
+                .sum();
+            t
+        };
+        run(Some(false)).min(run(Some(true))) / run(None)
+    }
+
+    #[test]
+    fn on_simulated_machines_the_chooser_is_within_two_percent_of_the_better_mode() {
+        // N = 64 next to a CPU-bound process (measured: serial ~0.24 ms; parallel about
+        // as fast in most steps, 1-3 % of them stranding a chunk for a ~4 ms scheduler
+        // slice), an idle machine with VM spikes on both modes, and N = 16384.
+        let c = |base: f64, rate, slow: f64| Cost { base: base * 1e-3, rate, slow: slow * 1e-3 };
+        let cases = [
+            ("loaded, parallel strands 2 %", c(0.24, 0.01, 1.0), c(0.19, 0.02, 4.0)),
+            ("loaded, parallel strands 5 %", c(0.24, 0.01, 1.0), c(0.19, 0.05, 4.0)),
+            ("loaded, parallel as fast, strands 2 %", c(0.24, 0.01, 1.0), c(0.235, 0.02, 4.0)),
+            ("loaded, parallel strands 0.5 % (parallel wins)", c(0.24, 0.01, 1.0), c(0.19, 0.005, 4.0)),
+            ("idle, 10 ms spikes 0.1 %", c(0.25, 0.001, 10.0), c(0.13, 0.001, 10.0)),
+            ("idle, 2 ms spikes 1 %", c(0.25, 0.01, 2.0), c(0.13, 0.01, 2.0)),
+            ("N = 16384 idle", c(60.0, 0.001, 100.0), c(32.0, 0.001, 100.0)),
+        ];
+        for (name, serial, parallel) in cases {
+            assert!(parallel.mean() < serial.mean() || name.starts_with("loaded, parallel"), "{name}");
+            for seed in 0..10 {
+                let e = efficiency(&[(serial, parallel)], 50_000, seed);
+                assert!(e >= 0.98, "{name}, seed {seed}: {e:.4} of the better mode");
+            }
+        }
+        // The machine changes under it: idle, then loaded, then idle again.
+        let (idle, loaded) = ((c(0.25, 0.001, 10.0), c(0.13, 0.001, 10.0)), (c(0.24, 0.01, 1.0), c(0.19, 0.03, 4.0)));
+        for seed in 0..10 {
+            let e = efficiency(&[idle, loaded, idle], 50_000, seed);
+            // The better fixed mode is wrong in some phase: the chooser beats it.
+            assert!(e >= 1.0, "idle, loaded, idle, seed {seed}: {e:.4} of the better fixed mode");
+        }
     }
 }
