@@ -15,7 +15,9 @@ time and by CPU time of this process (all its threads):
 5. whole episodes in the kernel (``rollout_batch`` of the analytic FTC through
    ``CoreBatch.rollout``): 2 threads vs 1, idle and loaded, and against the Python step
    loop; a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
-6. peak memory per sub-env at N = 100000.
+6. peak memory per sub-env at N = 100000;
+7. where a kernel physics step's time goes, stage by stage (``_core.bench_stages``),
+   detecting and accommodating, in a second table.
 """
 
 from __future__ import annotations
@@ -126,6 +128,33 @@ def kernel_rates(steps: int, repeats: int) -> dict[str, Rate]:
         return Rate(wall, steps / max(time.process_time() - c0, 1e-9))
 
     return {k: best_of(lambda k=k: one(k), repeats) for k in ("plant", "detecting", "accommodating", "env")}
+
+
+def stage_profiles(steps: int, repeats: int) -> dict[str, tuple[list[tuple[str, str, float]], float, float]]:
+    """Per kind, the stage profile of the repeat whose unprofiled step was fastest."""
+    return {
+        k: min((_core.bench_stages(k, steps) for _ in range(repeats)), key=lambda r: r[1])
+        for k in ("detecting", "accommodating")
+    }
+
+
+def stage_table(prof: dict[str, tuple[list[tuple[str, str, float]], float, float]], kr: dict[str, Rate]) -> str:
+    """Markdown: ns per physics step and share of each stage, both kinds side by side."""
+    (det, det_u, det_p), (acc, acc_u, acc_p) = prof["detecting"], prof["accommodating"]
+    tot_d, tot_a = sum(x[2] for x in det), sum(x[2] for x in acc)
+    lines = [
+        "| stage | what it holds | detecting, ns/step (share) | accommodating, ns/step (share) |",
+        "|---|---|---|---|",
+    ]
+    for (name, what, d), (_, _, a) in zip(det, acc, strict=True):
+        lines.append(f"| {name} | {what} | {d:.0f} ({d / tot_d:.0%}) | {a:.0f} ({a / tot_a:.0%}) |")
+    lines += [
+        f"| all stages | the stages' sum | {tot_d:.0f} | {tot_a:.0f} |",
+        f"| unprofiled | the same workload without the counter | {det_u:.0f} | {acc_u:.0f} |",
+        f"| profiled | with it (the difference is taken off the stages, equally) | {det_p:.0f} | {acc_p:.0f} |",
+        f"| plant alone | RK4 of the rigid arm, no friction or faults (table above) | {1e9 / kr['plant']:.0f} | - |",
+    ]
+    return "\n".join(lines)
 
 
 def envpool_rate(n: int, threads: int, seconds: float) -> Rate | None:
@@ -460,11 +489,19 @@ def main() -> None:
     res["memory_per_env_bytes"] = mem
     rows.append((f"peak memory per sub-env at N={mem_n}", f"{mem:.0f} B", f"Env struct {_core.ENV_SIZE_BYTES} B", "-"))
 
+    prof = stage_profiles(200_000 if args.quick else 2_000_000, reps)
+    res["stages"] = {
+        k: {name: ns for name, _, ns in v[0]} | {"unprofiled": v[1], "profiled": v[2]} for k, v in prof.items()
+    }
+    stages = stage_table(prof, kr)
+
     width = max(len(r[0]) for r in rows)
     lines = [f"| {'measurement'.ljust(width)} | value | ratio (wall time) | ratio (CPU time) |"]
     lines.append(f"|{'-' * (width + 2)}|---|---|---|")
     lines += [f"| {a.ljust(width)} | {b} | {c} | {d} |" for a, b, c, d in rows]
-    table = "\n".join(lines)
+    table = (
+        "\n".join(lines) + "\n\nWhere a kernel physics step's time goes (1 thread, `_core.bench_stages`):\n\n" + stages
+    )
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench.md").write_text(table + "\n")

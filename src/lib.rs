@@ -49,6 +49,7 @@
 //! | [`batch`] | many envs in one call, their output buffers, the worker pool |
 
 pub mod batch;
+pub mod bench;
 pub mod control;
 pub mod env;
 mod error;
@@ -60,6 +61,7 @@ pub mod math;
 pub mod obs;
 pub mod observer;
 pub mod plant;
+pub mod profile;
 pub mod reference;
 pub mod role;
 pub mod scenario;
@@ -76,6 +78,7 @@ pub use env::{Env, EnvConfig, EnvRng, StepOutcome};
 pub use error::{Error, Result};
 pub use faults::{Fault, FaultKind, FaultSet, Profile};
 pub use plant::{ArmParams, State};
+pub use profile::StageProfile;
 pub use role::{Action, ActionSpace, Role};
 pub use scenario::{Preset, SamplerConfig, Scenario};
 pub use sim::{Command, Sim, SimConfig};

@@ -202,7 +202,7 @@ pub struct Sim {
 /// ([`Sim::physics_begin`], [`Sim::physics_end`]).
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct PlantStep {
-    tau: Vector3<f64>,
+    pub(crate) tau: Vector3<f64>,
     tau_app: Vector3<f64>,
     /// The held drive of the plant: applied torque minus disturbance.
     pub(crate) drive: Vector3<f64>,
@@ -373,7 +373,7 @@ impl Sim {
     /// The torque-error and acceleration-error bounds at the start of the step (at the
     /// measured state and the torque now held), into `p`.
     #[inline]
-    fn start_bounds(&self, p: &mut PlantStep) {
+    pub(crate) fn start_bounds(&self, p: &mut PlantStep) {
         let bound = self.threshold.bound();
         (p.w0, p.a0) = bound.torque_bound(&self.terms, &p.tau, &self.qd_m);
         p.eta0 = bound.eta_from_torque(&p.w0, &self.terms);
@@ -489,7 +489,7 @@ impl Sim {
     /// The model side at the measured state with the held torque `tau`
     /// ([`crate::lanes::measured_lanes`] computes the same for four sims).
     #[inline(always)]
-    fn measured(&self, tau: &Vector3<f64>) -> Measured {
+    pub(crate) fn measured(&self, tau: &Vector3<f64>) -> Measured {
         let bound = self.threshold.bound();
         let terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         let (w, a) = bound.torque_bound(&terms, tau, &self.qd_m);
@@ -822,7 +822,7 @@ impl Sim {
 
     /// Add the physics step that just ended to the period's report.
     #[inline]
-    fn accumulate(&self, rep: &mut PeriodReport) {
+    pub(crate) fn accumulate(&self, rep: &mut PeriodReport) {
         let err = self.state.q - self.reference.0;
         rep.track_sq += err.component_mul(&err);
         for j in 0..3 {
@@ -838,7 +838,7 @@ impl Sim {
 
     /// Close a period of `done` completed physics steps.
     #[inline]
-    fn finish_period(&mut self, rep: &mut PeriodReport, done: usize) {
+    pub(crate) fn finish_period(&mut self, rep: &mut PeriodReport, done: usize) {
         if done > 0 {
             rep.track_sq /= done as f64;
         }

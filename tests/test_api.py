@@ -111,3 +111,20 @@ def test_cli_version_and_packaged_examples(tmp_path, capsys):
     assert load_spec("small").study["episodes"] == 400  # a packaged spec by name
     with pytest.raises(FileNotFoundError, match="nor is it a packaged example"):
         load_spec("no-such-spec")
+
+
+def test_the_stage_profile_covers_the_step_and_refuses_kinds_without_stages():
+    from scara_fault import _core
+
+    stages, unprofiled, profiled = _core.bench_stages("detecting", 20_000)
+    names = [name for name, _, _ in stages]
+    assert names == ["control", "start bounds", "plant", "sensors", "model side", "detection", "isolation", "report"]
+    assert all(ns >= 0.0 and np.isfinite(ns) for _, _, ns in stages)
+    assert unprofiled > 0 and profiled > 0
+    # The stages add up to about the unprofiled step (the counter's cost taken off;
+    # what runs between periods is in neither): generous bounds for a busy machine.
+    total = sum(ns for _, _, ns in stages)
+    assert 0.5 * unprofiled < total < 1.5 * unprofiled, (total, unprofiled)
+    for kind, match in (("plant", "kind = Plant has no stages"), ("nope", "unknown bench kind")):
+        with pytest.raises(ValueError, match=match):
+            _core.bench_stages(kind, 10)

@@ -6,7 +6,6 @@
 
 mod arm;
 mod batch;
-mod bench;
 mod convert;
 mod env;
 
@@ -37,9 +36,23 @@ pub(crate) fn guarded<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
 /// `"accommodating"` or `"env"`), timed in Rust with the GIL released.
 #[pyfunction]
 fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
-    let kind = bench::BenchKind::from_name(kind).map_err(to_py_err)?;
-    Ok(py.detach(|| bench::physics_steps_per_second(kind, steps)))
+    let kind = crate::bench::BenchKind::from_name(kind).map_err(to_py_err)?;
+    Ok(py.detach(|| crate::bench::physics_steps_per_second(kind, steps)))
 }
+
+/// Where the time of `steps` physics steps goes (`"detecting"` or `"accommodating"`):
+/// `(stages, unprofiled_ns, profiled_ns)`, stages as `(stage, what it holds, ns per
+/// physics step)` in the order they run; timed in Rust with the GIL released.
+#[pyfunction]
+fn bench_stages(py: Python<'_>, kind: &str, steps: u64) -> PyResult<StagesOut> {
+    let kind = crate::bench::BenchKind::from_name(kind).map_err(to_py_err)?;
+    let r = py.detach(|| crate::bench::stage_profile(kind, steps)).map_err(to_py_err)?;
+    let stages = r.stages.iter().zip(crate::profile::STAGES).map(|(s, (name, what))| (name, what, s.ns_per_step));
+    Ok((stages.collect(), r.unprofiled_ns, r.profiled_ns))
+}
+
+/// `bench_stages`'s answer.
+type StagesOut = (Vec<(&'static str, &'static str, f64)>, f64, f64);
 
 /// `ROLES`: for each role its description, observation fields
 /// `(name, start, stop, unit, doc)` and action space (Gymnasium class name and its
@@ -129,6 +142,7 @@ fn truth_fields() -> Vec<(&'static str, usize, usize, &'static str)> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<arm::ScaraArm>()?;
     m.add_function(wrap_pyfunction!(bench_physics, m)?)?;
+    m.add_function(wrap_pyfunction!(bench_stages, m)?)?;
     m.add_class::<env::CoreEnv>()?;
     m.add_class::<batch::CoreBatch>()?;
     m.add("ENV_SIZE_BYTES", std::mem::size_of::<crate::Env>())?;
