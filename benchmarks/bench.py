@@ -17,7 +17,8 @@ time and by CPU time of this process (all its threads):
    loop; a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
 6. peak memory per sub-env at N = 100000;
 7. where a kernel physics step's time goes, stage by stage (``_core.bench_stages``),
-   detecting and accommodating, in a second table.
+   detecting and accommodating, and detecting with four sims in lanes as the vector env
+   steps them, in a second table.
 """
 
 from __future__ import annotations
@@ -130,29 +131,40 @@ def kernel_rates(steps: int, repeats: int) -> dict[str, Rate]:
     return {k: best_of(lambda k=k: one(k), repeats) for k in ("plant", "detecting", "accommodating", "env")}
 
 
+STAGE_RUNS = {
+    "detecting": ("detecting", False),
+    "accommodating": ("accommodating", False),
+    "detecting_lanes": ("detecting", True),
+}
+
+
 def stage_profiles(steps: int, repeats: int) -> dict[str, tuple[list[tuple[str, str, float]], float, float]]:
-    """Per kind, the stage profile of the repeat whose unprofiled step was fastest."""
+    """Per run of ``STAGE_RUNS``, the stage profile of the repeat whose unprofiled step was fastest."""
     return {
-        k: min((_core.bench_stages(k, steps) for _ in range(repeats)), key=lambda r: r[1])
-        for k in ("detecting", "accommodating")
+        name: min((_core.bench_stages(kind, steps, lanes) for _ in range(repeats)), key=lambda r: r[1])
+        for name, (kind, lanes) in STAGE_RUNS.items()
     }
 
 
 def stage_table(prof: dict[str, tuple[list[tuple[str, str, float]], float, float]], kr: dict[str, Rate]) -> str:
-    """Markdown: ns per physics step and share of each stage, both kinds side by side."""
-    (det, det_u, det_p), (acc, acc_u, acc_p) = prof["detecting"], prof["accommodating"]
-    tot_d, tot_a = sum(x[2] for x in det), sum(x[2] for x in acc)
+    """Markdown: ns per physics step and share of each stage, the runs side by side."""
+    runs = [prof[name] for name in STAGE_RUNS]
+    totals = [sum(x[2] for x in stages) for stages, _, _ in runs]
     lines = [
-        "| stage | what it holds | detecting, ns/step (share) | accommodating, ns/step (share) |",
-        "|---|---|---|---|",
+        "| stage | what it holds | detecting, ns/step (share) | accommodating, ns/step (share) "
+        "| detecting, 4 sims in lanes, ns per sub-env step (share) |",
+        "|---|---|---|---|---|",
     ]
-    for (name, what, d), (_, _, a) in zip(det, acc, strict=True):
-        lines.append(f"| {name} | {what} | {d:.0f} ({d / tot_d:.0%}) | {a:.0f} ({a / tot_a:.0%}) |")
+    for i, (name, what, _) in enumerate(runs[0][0]):
+        cells = " | ".join(f"{r[0][i][2]:.0f} ({r[0][i][2] / t:.0%})" for r, t in zip(runs, totals, strict=True))
+        lines.append(f"| {name} | {what} | {cells} |")
     lines += [
-        f"| all stages | the stages' sum | {tot_d:.0f} | {tot_a:.0f} |",
-        f"| unprofiled | the same workload without the counter | {det_u:.0f} | {acc_u:.0f} |",
-        f"| profiled | with it (the difference is taken off the stages, equally) | {det_p:.0f} | {acc_p:.0f} |",
-        f"| plant alone | RK4 of the rigid arm, no friction or faults (table above) | {1e9 / kr['plant']:.0f} | - |",
+        "| all stages | the stages' sum | " + " | ".join(f"{t:.0f}" for t in totals) + " |",
+        "| unprofiled | the same workload without the counter | " + " | ".join(f"{r[1]:.0f}" for r in runs) + " |",
+        "| profiled | with it (the difference is taken off the stages, equally) | "
+        + " | ".join(f"{r[2]:.0f}" for r in runs)
+        + " |",
+        f"| plant alone | RK4 of the rigid arm, no friction or faults (above) | {1e9 / kr['plant']:.0f} | - | - |",
     ]
     return "\n".join(lines)
 

@@ -11,7 +11,7 @@ use crate::env::{Env, EnvConfig, EnvRng};
 use crate::error::{Error, Result};
 use crate::faults::{Fault, FaultKind, FaultSet};
 use crate::plant::{apply_stops, rk4_step, ArmParams, State};
-use crate::profile::{Stage, StageProfile};
+use crate::profile::{Lap, Laps, NoLaps, Stage, StageProfile};
 use crate::role::Action;
 use crate::scenario::{SamplerConfig, Scenario};
 use crate::sim::{Command, Sim, SimConfig};
@@ -139,41 +139,52 @@ pub struct StageReport {
 /// Where the time of `steps` physics steps of the `Detecting` or `Accommodating`
 /// workload goes ([`crate::profile::STAGES`]), stepped by control periods as an env
 /// steps (the period's report included), a new simulation every 5000 physics steps:
-/// one run without the counter, then one with it. The other kinds have no stages:
-/// [`Error::Invalid`].
-pub fn stage_profile(kind: BenchKind, steps: u64) -> Result<StageReport> {
+/// one `Sim` at a time, or with `lanes` four at a time as the vector env steps them
+/// (`Sim::step_period4`: their plants, bounds, model side and bank filters in SIMD
+/// lanes; nanoseconds then per sub-env physics step). One run without the counter,
+/// then one with it. The other kinds have no stages: [`Error::Invalid`].
+pub fn stage_profile(kind: BenchKind, steps: u64, lanes: bool) -> Result<StageReport> {
     if !matches!(kind, BenchKind::Detecting | BenchKind::Accommodating) {
         return Err(Error::Invalid(format!(
             "kind = {kind:?} has no stages to profile: must be detecting or accommodating"
         )));
     }
     let frame_skip = SimConfig::default().frame_skip as u64;
-    let periods = steps.div_ceil(frame_skip).max(1);
-    let run = |prof: Option<&mut StageProfile>| {
-        let mut rng = EnvRng::seed_from_u64(12345);
-        let (mut new_sim, cmd) = sim_workload(kind);
-        let mut sim = new_sim(&mut rng);
-        let start = Instant::now();
-        let mut prof = prof;
-        for k in 0..periods {
-            if k % 500 == 499 {
-                sim = new_sim(&mut rng);
-            }
-            if let Some(s) = sim.as_mut() {
-                match prof.as_deref_mut() {
-                    Some(p) => s.step_period_profiled(&cmd, &mut rng, p),
-                    None => s.step_period(&cmd, &mut rng),
-                };
-            }
-        }
-        std::hint::black_box(&sim);
-        start.elapsed().as_nanos() as f64 / (periods * frame_skip) as f64
-    };
-    let unprofiled_ns = run(None);
+    let width = if lanes { 4 } else { 1 };
+    let periods = steps.div_ceil(frame_skip * width).max(1);
+    let unprofiled_ns = profile_run(kind, periods, lanes, &mut NoLaps);
     let mut prof = StageProfile::new();
-    let profiled_ns = run(Some(&mut prof));
+    let profiled_ns = profile_run(kind, periods, lanes, &mut Lap::new(&mut prof));
     let per_read = (profiled_ns - unprofiled_ns).max(0.0) / crate::profile::STAGES.len() as f64;
     let stages =
         prof.finish().into_iter().map(|s| Stage { ns_per_step: (s.ns_per_step - per_read).max(0.0), ..s }).collect();
     Ok(StageReport { stages, unprofiled_ns, profiled_ns })
+}
+
+/// `periods` control periods of the [`stage_profile`] workload, of one sim or four in
+/// lanes, marked in `laps`: nanoseconds per (sub-env) physics step.
+fn profile_run<L: Laps>(kind: BenchKind, periods: u64, lanes: bool, laps: &mut L) -> f64 {
+    let frame_skip = SimConfig::default().frame_skip as u64;
+    let (mut new_sim, cmd) = sim_workload(kind);
+    let mut rngs = [0, 1, 2, 3].map(|i| EnvRng::seed_from_u64(12345 + i));
+    let mut sims = [0, 1, 2, 3].map(|i| new_sim(&mut rngs[i]));
+    let start = Instant::now();
+    for k in 0..periods {
+        if k % 500 == 499 {
+            sims = [0, 1, 2, 3].map(|i| new_sim(&mut rngs[i]));
+        }
+        let [a, b, c, d] = &mut sims;
+        let [ra, rb, rc, rd] = &mut rngs;
+        match (lanes, a, b, c, d) {
+            (true, Some(a), Some(b), Some(c), Some(d)) => {
+                Sim::step_period4_laps([a, b, c, d], [&cmd; 4], [ra, rb, rc, rd], laps);
+            }
+            (false, Some(a), ..) => {
+                a.step_period_laps(&cmd, ra, laps);
+            }
+            _ => {}
+        }
+    }
+    std::hint::black_box(&sims);
+    start.elapsed().as_nanos() as f64 / (periods * frame_skip * if lanes { 4 } else { 1 }) as f64
 }

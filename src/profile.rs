@@ -1,6 +1,8 @@
-//! Where a physics step's time goes: [`Sim::step_period_profiled`] runs the same
-//! stages as [`Sim::step_period`] (and gives the same bits) with a cycle counter read
-//! between them, into a [`StageProfile`].
+//! Where a physics step's time goes: [`Sim::step_period_profiled`] is
+//! [`Sim::step_period`] (the same code, so the same bits) with a cycle counter read
+//! between its stages, into a [`StageProfile`]; the stepping functions mark their
+//! stages in a `Laps` (nothing on the normal path: the same instructions, callgrind
+//! counts checked), and the four-sim lane step marks the same stages.
 //!
 //! The counter is the time-stamp counter on x86-64 (`rdtsc`: cheap, and not
 //! serialising, so the edges of a stage blur by a few tens of cycles of out-of-order
@@ -29,7 +31,7 @@ use std::time::Instant;
 
 use rand::Rng;
 
-use crate::sim::{Command, PeriodReport, PlantStep, Sim};
+use crate::sim::{Command, PeriodReport, Sim};
 
 /// The stages of a physics step, in the order they run, with what each holds.
 pub const STAGES: [(&str, &str); 8] = [
@@ -83,19 +85,49 @@ fn ticks() -> u64 {
     }
 }
 
-/// Laps of one physics step: each [`Lap::lap`] charges the ticks since the previous
-/// one to a stage.
-struct Lap<'a> {
+/// Where a stepping function marks the end of each stage ([`STAGES`]):
+/// [`NoLaps`] (the normal path: nothing, inlined away) or a [`Lap`] that charges the
+/// ticks since the previous mark to the stage.
+pub(crate) trait Laps {
+    /// The stage `stage` ends now.
+    fn lap(&mut self, stage: usize);
+    /// `n` physics steps (of as many sims) ended.
+    fn steps(&mut self, n: u64);
+}
+
+/// [`Laps`] that does nothing.
+pub(crate) struct NoLaps;
+
+impl Laps for NoLaps {
+    #[inline(always)]
+    fn lap(&mut self, _stage: usize) {}
+    #[inline(always)]
+    fn steps(&mut self, _n: u64) {}
+}
+
+/// [`Laps`] into a [`StageProfile`], the counter read at each mark.
+pub(crate) struct Lap<'a> {
     prof: &'a mut StageProfile,
     last: u64,
 }
 
-impl Lap<'_> {
+impl<'a> Lap<'a> {
+    /// Laps into `prof` from now.
+    pub(crate) fn new(prof: &'a mut StageProfile) -> Self {
+        Self { prof, last: ticks() }
+    }
+}
+
+impl Laps for Lap<'_> {
     #[inline(always)]
     fn lap(&mut self, stage: usize) {
         let now = ticks();
         self.prof.ticks[stage] += now.wrapping_sub(self.last);
         self.last = now;
+    }
+    #[inline(always)]
+    fn steps(&mut self, n: u64) {
+        self.prof.steps += n;
     }
 }
 
@@ -126,48 +158,15 @@ impl StageProfile {
 
 impl Sim {
     /// [`Sim::step_period`] with the time of each stage of each physics step added to
-    /// `prof` ([`STAGES`]); the same operations in the same order, so the same bits.
+    /// `prof` ([`STAGES`]): the same code with the counter read between the stages, so
+    /// the same bits.
     pub fn step_period_profiled<R: Rng + ?Sized>(
         &mut self,
         cmd: &Command,
         rng: &mut R,
         prof: &mut StageProfile,
     ) -> PeriodReport {
-        let mut rep = PeriodReport::default();
-        let mut done = 0usize;
-        for _ in 0..self.config().frame_skip {
-            let mut lap = Lap { last: ticks(), prof: &mut *prof };
-            // Sim::physics_step, stage by stage.
-            let mut p = PlantStep::default();
-            if self.physics_begin_control(cmd, &mut p) {
-                lap.lap(0);
-                self.start_bounds(&mut p);
-                lap.lap(1);
-                let next = self.plant_step(&p);
-                lap.lap(2);
-                if let Some(qd_prev) = self.physics_end_measure(&p, next, rng) {
-                    lap.lap(3);
-                    let m = self.measured(&p.tau);
-                    lap.lap(4);
-                    let kin_now = self.observe_detect(&p, &m, &qd_prev);
-                    lap.lap(5);
-                    if let Some(kin_now) = kin_now {
-                        self.observe_isolate(cmd, &p, &m, kin_now, true);
-                    }
-                    lap.lap(6);
-                }
-            }
-            if self.termination().is_some() {
-                rep.termination = self.termination();
-                break;
-            }
-            done += 1;
-            self.accumulate(&mut rep);
-            lap.lap(7);
-            prof.steps += 1;
-        }
-        self.finish_period(&mut rep, done);
-        rep
+        self.step_period_laps(cmd, rng, &mut Lap::new(prof))
     }
 }
 
@@ -199,5 +198,28 @@ mod tests {
             assert!(stages.iter().all(|s| s.ns_per_step.is_finite() && s.ns_per_step >= 0.0), "{stages:?}");
             assert!(stages.iter().map(|s| s.ns_per_step).sum::<f64>() > 0.0);
         }
+    }
+
+    #[test]
+    fn four_sims_profiled_in_lanes_give_the_bits_of_four_unprofiled() {
+        let make = |seed: u64| {
+            let mut rng = EnvRng::seed_from_u64(seed);
+            let sc = SamplerConfig::randomized().sample(&mut rng, None);
+            (Sim::new(SimConfig::default(), sc, &mut rng).unwrap(), rng)
+        };
+        let (mut a, mut b): (Vec<_>, Vec<_>) = ((0..4).map(make).collect(), (0..4).map(make).collect());
+        let cmd = Command { adapt_on_alarm: true, ..Default::default() };
+        let mut prof = StageProfile::new();
+        for _ in 0..300 {
+            let [(s0, r0), (s1, r1), (s2, r2), (s3, r3)] = &mut a[..] else { unreachable!() };
+            let x = Sim::step_period4([s0, s1, s2, s3], [&cmd; 4], [r0, r1, r2, r3]);
+            let [(s0, r0), (s1, r1), (s2, r2), (s3, r3)] = &mut b[..] else { unreachable!() };
+            let y = Sim::step_period4_laps([s0, s1, s2, s3], [&cmd; 4], [r0, r1, r2, r3], &mut Lap::new(&mut prof));
+            assert_eq!(x, y);
+        }
+        for ((sa, _), (sb, _)) in a.iter().zip(&b) {
+            assert_eq!(sa.to_bytes(), sb.to_bytes());
+        }
+        assert_eq!(prof.steps(), 4 * 300 * SimConfig::default().frame_skip as u64);
     }
 }

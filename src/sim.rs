@@ -16,6 +16,7 @@ use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, FiltersX4, Measured
 use crate::math::{max, Phasor3};
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
+use crate::profile::{Laps, NoLaps};
 use crate::scenario::Scenario;
 use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
 
@@ -637,16 +638,48 @@ impl Sim {
 
     /// Advance one control period (`frame_skip` physics steps) with the command held.
     pub fn step_period<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) -> PeriodReport {
+        self.step_period_laps(cmd, rng, &mut NoLaps)
+    }
+
+    /// [`Sim::step_period`], marking the end of each stage of a physics step
+    /// ([`crate::profile::STAGES`]) in `laps`: [`Sim::physics_step`] stage by stage.
+    #[inline]
+    pub(crate) fn step_period_laps<R: Rng + ?Sized, L: Laps>(
+        &mut self,
+        cmd: &Command,
+        rng: &mut R,
+        laps: &mut L,
+    ) -> PeriodReport {
         let mut rep = PeriodReport::default();
         let mut done = 0usize;
         for _ in 0..self.cfg.frame_skip {
-            self.physics_step(cmd, rng);
+            let mut p = PlantStep::default();
+            if self.physics_begin_control(cmd, &mut p) {
+                laps.lap(0);
+                self.start_bounds(&mut p);
+                laps.lap(1);
+                let next = self.plant_step(&p);
+                laps.lap(2);
+                if let Some(qd_prev) = self.physics_end_measure(&p, next, rng) {
+                    laps.lap(3);
+                    let m = self.measured(&p.tau);
+                    laps.lap(4);
+                    let kin_now = self.observe_detect(&p, &m, &qd_prev);
+                    laps.lap(5);
+                    if let Some(kin_now) = kin_now {
+                        self.observe_isolate(cmd, &p, &m, kin_now, true);
+                    }
+                    laps.lap(6);
+                }
+            }
             if self.termination.is_some() {
                 rep.termination = self.termination;
                 break;
             }
             done += 1;
             self.accumulate(&mut rep);
+            laps.lap(7);
+            laps.steps(1);
         }
         self.finish_period(&mut rep, done);
         rep
@@ -659,9 +692,23 @@ impl Sim {
     /// each simulation's bits are those of [`Sim::step_period`] (the same operations on
     /// its own state, in the same order).
     pub(crate) fn step_period4<R: Rng + ?Sized>(
+        sims: [&mut Sim; 4],
+        cmds: [&Command; 4],
+        rngs: [&mut R; 4],
+    ) -> [PeriodReport; 4] {
+        Self::step_period4_laps(sims, cmds, rngs, &mut NoLaps)
+    }
+
+    /// [`Sim::step_period4`], marking the end of each stage of the four sims' physics
+    /// step ([`crate::profile::STAGES`]) in `laps` (the per-period gathers into lanes
+    /// count in the first step's control, the write-back of the bank filters at the
+    /// period's end in its last report).
+    #[inline]
+    pub(crate) fn step_period4_laps<R: Rng + ?Sized, L: Laps>(
         mut sims: [&mut Sim; 4],
         cmds: [&Command; 4],
         rngs: [&mut R; 4],
+        laps: &mut L,
     ) -> [PeriodReport; 4] {
         let mut reps = [PeriodReport::default(); 4];
         let mut done = [0usize; 4];
@@ -695,6 +742,7 @@ impl Sim {
                     *slot = Some(p);
                 }
             }
+            laps.lap(0);
             let mut next = [State::default(); 4];
             if let [Some(p0), Some(p1), Some(p2), Some(p3)] = &mut pending {
                 let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
@@ -708,6 +756,7 @@ impl Sim {
                 for (p, [w, a, eta]) in [p0, p1, p2, p3].into_iter().zip(start) {
                     (p.w0, p.a0, p.eta0) = (w, a, eta);
                 }
+                laps.lap(1);
                 plant.set_step(
                     [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.drive)),
                     view.map(Sim::component_forces_possible),
@@ -724,12 +773,14 @@ impl Sim {
                     }
                 }
             }
+            laps.lap(2);
             let mut qd_prev: [Option<Vector3<f64>>; 4] = [None; 4];
             for i in 0..4 {
                 if let (true, Some(p)) = (active[i], &pending[i]) {
                     qd_prev[i] = sims[i].physics_end_measure(p, next[i], &mut *rngs[i]);
                 }
             }
+            laps.lap(3);
             // All four measured (so all four pending): their model sides in lanes, the
             // observers and alarms one by one, the bank filters of the four in lanes
             // (skipped by a sub-env that diverged in its observer), the rest one by one.
@@ -741,12 +792,14 @@ impl Sim {
                     let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
                     crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured, &mut side);
                 }
+                laps.lap(4);
                 let mut kin: [Option<[bool; 3]>; 4] = [None; 4];
                 for i in 0..4 {
                     if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
                         kin[i] = sims[i].observe_detect(p, &measured[i], v);
                     }
                 }
+                laps.lap(5);
                 let commit = kin.map(|k| k.is_some());
                 let [s0, s1, s2, s3] = &mut sims;
                 let st = BankStep {
@@ -794,6 +847,7 @@ impl Sim {
                     }
                 }
             }
+            laps.lap(6);
             for i in 0..4 {
                 if !active[i] {
                     continue;
@@ -804,8 +858,10 @@ impl Sim {
                     continue;
                 }
                 done[i] += 1;
+                laps.steps(1);
                 sims[i].accumulate(&mut reps[i]);
             }
+            laps.lap(7);
             if !active.iter().any(|&a| a) {
                 break;
             }

@@ -125,6 +125,10 @@ def test_the_stage_profile_covers_the_step_and_refuses_kinds_without_stages():
     # what runs between periods is in neither): generous bounds for a busy machine.
     total = sum(ns for _, _, ns in stages)
     assert 0.5 * unprofiled < total < 1.5 * unprofiled, (total, unprofiled)
+    # Four sims in lanes (the vector env's stepping): the same stages, per sub-env step.
+    lane_stages, lane_unprofiled, _ = _core.bench_stages("detecting", 20_000, lanes=True)
+    assert [name for name, _, _ in lane_stages] == names
+    assert 0.5 * lane_unprofiled < sum(ns for _, _, ns in lane_stages) < 1.5 * lane_unprofiled
     for kind, match in (("plant", "kind = Plant has no stages"), ("nope", "unknown bench kind")):
         with pytest.raises(ValueError, match=match):
             _core.bench_stages(kind, 10)

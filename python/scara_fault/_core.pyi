@@ -74,10 +74,11 @@ def fault_magnitude(kind: str, base: float, scale: float, negative: bool) -> flo
 def bench_physics(kind: str, steps: int) -> float:
     """Kernel physics steps per second on one thread (``plant``, ``detecting``, ``accommodating``, ``env``)."""
 
-def bench_stages(kind: str, steps: int) -> tuple[list[tuple[str, str, float]], float, float]:
-    """Where a physics step's time goes (``detecting`` or ``accommodating``), on one
-    thread: ``(stages, unprofiled_ns, profiled_ns)``, stages as ``(stage, what it holds,
-    ns per physics step)`` in the order they run."""
+def bench_stages(kind: str, steps: int, lanes: bool = False) -> tuple[list[tuple[str, str, float]], float, float]:
+    """Where a physics step's time goes (``detecting`` or ``accommodating``; with ``lanes``
+    four sims at a time as the vector env steps them), on one thread: ``(stages,
+    unprofiled_ns, profiled_ns)``, stages as ``(stage, what it holds, ns per physics
+    step)`` in the order they run."""
 
 @final
 class ScaraArm:

@@ -40,13 +40,15 @@ fn bench_physics(py: Python<'_>, kind: &str, steps: u64) -> PyResult<f64> {
     Ok(py.detach(|| crate::bench::physics_steps_per_second(kind, steps)))
 }
 
-/// Where the time of `steps` physics steps goes (`"detecting"` or `"accommodating"`):
+/// Where the time of `steps` physics steps goes (`"detecting"` or `"accommodating"`;
+/// with `lanes` four sims at a time as the vector env steps them):
 /// `(stages, unprofiled_ns, profiled_ns)`, stages as `(stage, what it holds, ns per
 /// physics step)` in the order they run; timed in Rust with the GIL released.
 #[pyfunction]
-fn bench_stages(py: Python<'_>, kind: &str, steps: u64) -> PyResult<StagesOut> {
+#[pyo3(signature = (kind, steps, lanes = false))]
+fn bench_stages(py: Python<'_>, kind: &str, steps: u64, lanes: bool) -> PyResult<StagesOut> {
     let kind = crate::bench::BenchKind::from_name(kind).map_err(to_py_err)?;
-    let r = py.detach(|| crate::bench::stage_profile(kind, steps)).map_err(to_py_err)?;
+    let r = py.detach(|| crate::bench::stage_profile(kind, steps, lanes)).map_err(to_py_err)?;
     let stages = r.stages.iter().zip(crate::profile::STAGES).map(|(s, (name, what))| (name, what, s.ns_per_step));
     Ok((stages.collect(), r.unprofiled_ns, r.profiled_ns))
 }
