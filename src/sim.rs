@@ -835,7 +835,9 @@ impl Sim {
                     }
                 }
             } else {
-                // The scalar bank filters read and write the banks' own state.
+                // The scalar bank filters read and write the banks' own state. (A
+                // profile charges this rare branch's model side and detection to the
+                // isolation stage: one mark after it.)
                 if let Some(h) = held.take() {
                     let [s0, s1, s2, s3] = &mut sims;
                     h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
