@@ -200,7 +200,7 @@ pub struct Sim {
 }
 
 /// What one physics step carries from before the plant moves to after
-/// ([`Sim::physics_begin`], [`Sim::physics_end`]).
+/// ([`Sim::physics_step`]).
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct PlantStep {
     pub(crate) tau: Vector3<f64>,
@@ -353,22 +353,36 @@ impl Sim {
     /// Advance one physics step with the command held.
     #[inline]
     pub fn physics_step<R: Rng + ?Sized>(&mut self, cmd: &Command, rng: &mut R) {
-        let Some(p) = self.physics_begin(cmd) else { return };
-        let next = self.plant_step(&p);
-        self.physics_end(cmd, &p, next, rng);
+        self.physics_step_laps(cmd, rng, &mut NoLaps);
     }
 
-    /// The part of a physics step before the true plant moves: the command, the
-    /// controller, the actuators, the model's quantities at the start of the step.
-    /// `None` once the simulation has ended.
-    #[inline]
-    pub(crate) fn physics_begin(&mut self, cmd: &Command) -> Option<PlantStep> {
+    /// [`Sim::physics_step`], marking the end of each of its stages but the period's
+    /// report ([`crate::profile::STAGES`]) in `laps`: the one place that says what a
+    /// physics step runs, in which order ([`Sim::step_period4`] runs the same for four).
+    #[inline(always)]
+    fn physics_step_laps<R: Rng + ?Sized, L: Laps>(&mut self, cmd: &Command, rng: &mut R, laps: &mut L) {
+        // The part before the true plant moves: the command, the controller, the
+        // actuators, the model's quantities at the start of the step.
         let mut p = PlantStep::default();
         if !self.physics_begin_control(cmd, &mut p) {
-            return None;
+            return;
         }
+        laps.lap(0);
         self.start_bounds(&mut p);
-        Some(p)
+        laps.lap(1);
+        let next = self.plant_step(&p);
+        laps.lap(2);
+        // The rest, given the plant's state at the step's end (before the end stops).
+        let Some(qd_prev) = self.physics_end_measure(&p, next, rng) else { return };
+        laps.lap(3);
+        let m = self.measured(&p.tau);
+        laps.lap(4);
+        let kin_now = self.observe_detect(&p, &m, &qd_prev);
+        laps.lap(5);
+        if let Some(kin_now) = kin_now {
+            self.observe_isolate(cmd, &p, &m, kin_now, true);
+        }
+        laps.lap(6);
     }
 
     /// The torque-error and acceleration-error bounds at the start of the step (at the
@@ -380,8 +394,10 @@ impl Sim {
         p.eta0 = bound.eta_from_torque(&p.w0, &self.terms);
     }
 
-    /// [`Sim::physics_begin`] into `p` but the bounds (`w0`, `a0`, `eta0` left as
-    /// they were); `false` (and `p` untouched) once the simulation has ended. An
+    /// The part of a physics step before the true plant moves (the command, the
+    /// controller, the actuators, the model's quantities at the start of the step) into
+    /// `p`, but the bounds ([`Sim::start_bounds`]: `w0`, `a0`, `eta0` left as they
+    /// were); `false` (and `p` untouched) once the simulation has ended. An
     /// out-parameter: four of these per step of [`Sim::step_period4`] would otherwise
     /// each copy the step out through `memcpy`.
     #[inline]
@@ -449,16 +465,8 @@ impl Sim {
         self.scenario.faults.iter().any(|f| f.kind.class() == FaultClass::Component && end >= f.onset)
     }
 
-    /// The rest of a physics step, given the plant's state `next` at its end (before
-    /// the end stops).
-    #[inline]
-    pub(crate) fn physics_end<R: Rng + ?Sized>(&mut self, cmd: &Command, p: &PlantStep, next: State, rng: &mut R) {
-        let Some(qd_prev) = self.physics_end_measure(p, next, rng) else { return };
-        let m = self.measured(&p.tau);
-        self.physics_end_observe(cmd, p, &m, &qd_prev);
-    }
-
-    /// The first part of [`Sim::physics_end`]: end stops, time, divergence, the sensors.
+    /// The first part of a physics step after the plant moved: end stops, time,
+    /// divergence, the sensors.
     /// Returns the velocity measured at the start of the step, or `None` if the
     /// simulation ended (diverged) here.
     #[inline(always)]
@@ -498,7 +506,7 @@ impl Sim {
         Measured { terms, w, a, eta, coupling: bound.coupling_bound(&terms) }
     }
 
-    /// The last part of [`Sim::physics_end`], given the model side `m` at the measured
+    /// The last part of a physics step, given the model side `m` at the measured
     /// state and the velocity `qd_prev` measured at the start of the step: the
     /// observer, the thresholds and alarms, the isolation bank.
     #[inline]
@@ -641,8 +649,8 @@ impl Sim {
         self.step_period_laps(cmd, rng, &mut NoLaps)
     }
 
-    /// [`Sim::step_period`], marking the end of each stage of a physics step
-    /// ([`crate::profile::STAGES`]) in `laps`: [`Sim::physics_step`] stage by stage.
+    /// [`Sim::step_period`], marking the end of each stage of its physics steps
+    /// ([`crate::profile::STAGES`]) in `laps`.
     #[inline]
     pub(crate) fn step_period_laps<R: Rng + ?Sized, L: Laps>(
         &mut self,
@@ -653,25 +661,7 @@ impl Sim {
         let mut rep = PeriodReport::default();
         let mut done = 0usize;
         for _ in 0..self.cfg.frame_skip {
-            let mut p = PlantStep::default();
-            if self.physics_begin_control(cmd, &mut p) {
-                laps.lap(0);
-                self.start_bounds(&mut p);
-                laps.lap(1);
-                let next = self.plant_step(&p);
-                laps.lap(2);
-                if let Some(qd_prev) = self.physics_end_measure(&p, next, rng) {
-                    laps.lap(3);
-                    let m = self.measured(&p.tau);
-                    laps.lap(4);
-                    let kin_now = self.observe_detect(&p, &m, &qd_prev);
-                    laps.lap(5);
-                    if let Some(kin_now) = kin_now {
-                        self.observe_isolate(cmd, &p, &m, kin_now, true);
-                    }
-                    laps.lap(6);
-                }
-            }
+            self.physics_step_laps(cmd, rng, laps);
             if self.termination.is_some() {
                 rep.termination = self.termination;
                 break;
