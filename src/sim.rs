@@ -12,7 +12,10 @@ use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
 use crate::isolation::{BankInput, Decision, IsolationBank};
-use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, FiltersX4, Measured};
+use crate::lanes::{
+    bank_filters_lanes, BankSideX4, BankStep, Crossed, DetectConsts, DetectState, DetectStep, DetectX4, FiltersX4,
+    Measured,
+};
 use crate::math::{max, Phasor3};
 use crate::observer::{Observer, ObserverConfig};
 use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
@@ -555,17 +558,85 @@ impl Sim {
         self.thr = self.threshold.value();
         self.kin_thr = self.kinematic.threshold();
         let fixed = self.cfg.threshold.fixed;
-        let (e0, thr, t) = (self.e0, self.thr, self.t);
+        let (e0, thr) = (self.e0, self.thr);
         let (r, rthr) = (*self.kinematic.residual(), self.kin_thr);
-        let vel_now = [0, 1, 2].map(|j| e0[j].abs() > thr[j]);
-        let kin_now = [0, 1, 2].map(|j| r[j].abs() > rthr[j]);
-        raise(&mut self.alarm_adaptive, t, |j| vel_now[j]);
-        raise(&mut self.alarm_fixed, t, |j| e0[j].abs() > fixed[j]);
-        raise(&mut self.alarm_kinematic, t, |j| kin_now[j]);
+        let crossed = Crossed {
+            adaptive: [0, 1, 2].map(|j| e0[j].abs() > thr[j]),
+            fixed: [0, 1, 2].map(|j| e0[j].abs() > fixed[j]),
+            kinematic: [0, 1, 2].map(|j| r[j].abs() > rthr[j]),
+        };
+        self.raise_alarms(&crossed);
+        Some(crossed.kinematic)
+    }
+
+    /// The alarms of a detecting step whose residuals crossed `c` (the first crossing
+    /// of each residual), and the bank's start on the first alarm.
+    #[inline]
+    fn raise_alarms(&mut self, c: &Crossed) {
+        let t = self.t;
+        raise(&mut self.alarm_adaptive, t, |j| c.adaptive[j]);
+        raise(&mut self.alarm_fixed, t, |j| c.fixed[j]);
+        raise(&mut self.alarm_kinematic, t, |j| c.kinematic[j]);
         if let Some(ta) = self.alarm_time() {
             self.bank.start(ta);
         }
-        Some(kin_now)
+    }
+
+    /// Whether this simulation's detection can run in lanes ([`DetectX4`]): its
+    /// observer does not adapt (the fault estimates are held) and it trusts every
+    /// position sensor (no dead reckoning reads the kinematic observer).
+    #[inline]
+    fn detects_in_lanes(&self) -> bool {
+        !self.observer.adapting && self.sensor_fix == [false; 3]
+    }
+
+    /// What [`DetectX4`] holds of this simulation.
+    #[inline]
+    fn detect_state(&self) -> DetectState {
+        let (th, k) = (&self.threshold, &self.kinematic);
+        DetectState {
+            v_hat: self.observer.v_hat,
+            e0: self.e0,
+            filt: th.filt,
+            q_hat: k.q_hat,
+            r: k.r,
+            kfilt: k.filt,
+            init: k.init,
+            thr: self.thr,
+            kin_thr: self.kin_thr,
+        }
+    }
+
+    /// Take back what [`DetectX4`] held.
+    #[inline]
+    fn set_detect_state(&mut self, s: &DetectState) {
+        self.observer.v_hat = s.v_hat;
+        self.e0 = s.e0;
+        self.threshold.filt = s.filt;
+        let k = &mut self.kinematic;
+        (k.q_hat, k.r, k.filt, k.init) = (s.q_hat, s.r, s.kfilt, s.init);
+        (self.thr, self.kin_thr) = (s.thr, s.kin_thr);
+    }
+
+    /// The constants of this simulation's detecting steps (while it
+    /// [`Sim::detects_in_lanes`]).
+    #[inline]
+    fn detect_consts(&self) -> DetectConsts {
+        let (th, k) = (&self.threshold, &self.kinematic);
+        DetectConsts {
+            dt: self.cfg.dt,
+            gamma: self.observer.config().gamma,
+            h: self.observer.h,
+            f_hat: self.f_hat,
+            thr_dt: th.dt,
+            decay: th.decay,
+            safety: th.safety,
+            offset: th.offset,
+            ldt: k.ldt,
+            kin_safety: k.safety,
+            kin_offset: k.offset,
+            fixed: self.cfg.threshold.fixed,
+        }
     }
 
     /// The isolation part of [`Sim::physics_end_observe`] after
@@ -677,8 +748,9 @@ impl Sim {
 
     /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once:
     /// whenever all four run, their bounds at the start of a physics step, their plants
-    /// (component-fault forces from the scalar code, per lane and stage) and their model
-    /// side at the measured state are stepped together in SIMD lanes ([`crate::lanes`]);
+    /// (component-fault forces from the scalar code, per lane and stage), their model
+    /// side at the measured state, their bank filters and (while no observer adapts)
+    /// their detection are stepped together in SIMD lanes ([`crate::lanes`]);
     /// each simulation's bits are those of [`Sim::step_period`] (the same operations on
     /// its own state, in the same order).
     pub(crate) fn step_period4<R: Rng + ?Sized>(
@@ -719,6 +791,10 @@ impl Sim {
         // The four banks' filter states in lanes while every step runs in lanes (written
         // back to the banks before a scalar step and at the end of the period).
         let mut held: Option<FiltersX4> = None;
+        // The four detection states and the period's peaks in lanes while every step's
+        // detection runs in lanes (written back likewise, and as soon as an observer
+        // adapts or a position sensor is distrusted: scalar code reads them then).
+        let mut det: Option<DetectX4> = None;
         // The model side of the current step in lanes, for the bank filters.
         let mut side = BankSideX4::default();
         let mut measured = [Measured::default(); 4];
@@ -775,6 +851,9 @@ impl Sim {
             // observers and alarms one by one, the bank filters of the four in lanes
             // (skipped by a sub-env that diverged in its observer), the rest one by one.
             let lanes = qd_prev.iter().all(Option::is_some);
+            // Whether this step's residual peaks are taken in lanes (its detection ran
+            // there and the bank filters are held).
+            let mut lane_peaks = false;
             if lanes {
                 let tau = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.tau));
                 {
@@ -784,9 +863,37 @@ impl Sim {
                 }
                 laps.lap(4);
                 let mut kin: [Option<[bool; 3]>; 4] = [None; 4];
-                for i in 0..4 {
-                    if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
-                        kin[i] = sims[i].observe_detect(p, &measured[i], v);
+                let crossed = if sims.iter().all(|s| s.detects_in_lanes()) {
+                    let d = det.get_or_insert_with(|| {
+                        let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
+                        let [r0, r1, r2, r3] = &reps;
+                        DetectX4::gather(view.map(Sim::detect_state), view.map(Sim::detect_consts), [r0, r1, r2, r3])
+                    });
+                    let zero = Vector3::zeros();
+                    let g0 = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(&zero, |p| &p.g0));
+                    let v0 = [0, 1, 2, 3].map(|i| qd_prev[i].as_ref().unwrap_or(&zero));
+                    let q_raw = [&sims[0].q_raw, &sims[1].q_raw, &sims[2].q_raw, &sims[3].q_raw];
+                    d.step(DetectStep { side: &side, g0, qd_prev: v0, q_raw })
+                } else {
+                    None
+                };
+                if let Some(c) = crossed {
+                    for i in 0..4 {
+                        let c = c.env(i);
+                        sims[i].terms = measured[i].terms;
+                        sims[i].raise_alarms(&c);
+                        kin[i] = Some(c.kinematic);
+                    }
+                } else {
+                    // Some observer adapts, trusts no sensor or diverged: the scalar
+                    // detection, from and to the sims' own state.
+                    if let Some(d) = det.take() {
+                        put_back(&d, &mut sims, &mut reps);
+                    }
+                    for i in 0..4 {
+                        if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
+                            kin[i] = sims[i].observe_detect(p, &measured[i], v);
+                        }
                     }
                 }
                 laps.lap(5);
@@ -824,10 +931,14 @@ impl Sim {
                         sims[i].observe_isolate(cmds[i], p, &measured[i], k, false);
                     }
                 }
+                lane_peaks = crossed.is_some();
             } else {
                 // The scalar bank filters read and write the banks' own state. (A
                 // profile charges this rare branch's model side and detection to the
                 // isolation stage: one mark after it.)
+                if let Some(d) = det.take() {
+                    put_back(&d, &mut sims, &mut reps);
+                }
                 if let Some(h) = held.take() {
                     let [s0, s1, s2, s3] = &mut sims;
                     h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
@@ -851,7 +962,19 @@ impl Sim {
                 }
                 done[i] += 1;
                 laps.steps(1);
-                sims[i].accumulate(&mut reps[i]);
+                if lane_peaks {
+                    sims[i].accumulate_track(&mut reps[i]);
+                } else {
+                    sims[i].accumulate(&mut reps[i]);
+                }
+            }
+            if let (true, Some(d), Some(h)) = (lane_peaks, &mut det, &held) {
+                d.peaks(h);
+            }
+            if let Some(d) = det.take_if(|_| !sims.iter().all(|s| s.detects_in_lanes())) {
+                // An observer started adapting: the next step's control and sensors
+                // read its state.
+                put_back(&d, &mut sims, &mut reps);
             }
             laps.lap(7);
             if !active.iter().any(|&a| a) {
@@ -862,6 +985,9 @@ impl Sim {
             let [s0, s1, s2, s3] = &mut sims;
             h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
         }
+        if let Some(d) = det.take() {
+            put_back(&d, &mut sims, &mut reps);
+        }
         for i in 0..4 {
             sims[i].finish_period(&mut reps[i], done[i]);
         }
@@ -871,8 +997,7 @@ impl Sim {
     /// Add the physics step that just ended to the period's report.
     #[inline]
     pub(crate) fn accumulate(&self, rep: &mut PeriodReport) {
-        let err = self.state.q - self.reference.0;
-        rep.track_sq += err.component_mul(&err);
+        self.accumulate_track(rep);
         for j in 0..3 {
             let r = self.e0[j].abs();
             rep.peak_residual[j] = max(rep.peak_residual[j], r);
@@ -882,6 +1007,14 @@ impl Sim {
             let z = ratio(self.bank.torque_residual()[j].abs(), self.bank.torque_threshold()[j]);
             rep.peak_torque_ratio[j] = max(rep.peak_torque_ratio[j], z);
         }
+    }
+
+    /// The tracking part of [`Sim::accumulate`] (the peaks' part is
+    /// [`DetectX4::peaks`] in lanes).
+    #[inline]
+    fn accumulate_track(&self, rep: &mut PeriodReport) {
+        let err = self.state.q - self.reference.0;
+        rep.track_sq += err.component_mul(&err);
     }
 
     /// Close a period of `done` completed physics steps.
@@ -977,6 +1110,16 @@ impl Sim {
         self.bank_noise = bank_noise_gain(&self.cfg);
         self.terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         Ok(())
+    }
+}
+
+/// Write the detection states and peaks `d` held in lanes back to four sims and their
+/// period reports.
+#[inline]
+fn put_back(d: &DetectX4, sims: &mut [&mut Sim; 4], reps: &mut [PeriodReport; 4]) {
+    let [r0, r1, r2, r3] = reps;
+    for (s, st) in sims.iter_mut().zip(d.scatter([r0, r1, r2, r3])) {
+        s.set_detect_state(&st);
     }
 }
 

@@ -369,11 +369,11 @@ pub fn kinematic_noise_std(sq: f64, sv: f64, gain: f64, dt: f64) -> f64 {
 /// plus the noise term and the floor.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdaptiveThreshold {
-    filt: Vector3<f64>,
-    decay: Vector3<f64>,
-    dt: f64,
-    safety: f64,
-    offset: Vector3<f64>,
+    pub(crate) filt: Vector3<f64>,
+    pub(crate) decay: Vector3<f64>,
+    pub(crate) dt: f64,
+    pub(crate) safety: f64,
+    pub(crate) offset: Vector3<f64>,
     bound: ModelBound,
 }
 
@@ -416,13 +416,13 @@ impl AdaptiveThreshold {
 /// its residual `r = q_m - q̂` and its adaptive threshold `r_bar`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct KinematicObserver {
-    q_hat: Vector3<f64>,
-    r: Vector3<f64>,
-    filt: Vector3<f64>,
-    init: Vector3<f64>,
-    ldt: f64,
-    safety: f64,
-    offset: Vector3<f64>,
+    pub(crate) q_hat: Vector3<f64>,
+    pub(crate) r: Vector3<f64>,
+    pub(crate) filt: Vector3<f64>,
+    pub(crate) init: Vector3<f64>,
+    pub(crate) ldt: f64,
+    pub(crate) safety: f64,
+    pub(crate) offset: Vector3<f64>,
 }
 
 impl KinematicObserver {

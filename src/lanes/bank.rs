@@ -97,6 +97,16 @@ pub(crate) struct BankSideX4 {
     /// The coupling bound's entries `[0][0]`, `[0][1]`, `[1][0]`, `[1][1]`, `[2][2]`
     /// (the others are `+0`, as `measured_lanes` writes them into `Measured`).
     pub(crate) e: [F64x4; 5],
+    /// For the detection ([`DetectX4`](super::DetectX4)): the acceleration-error
+    /// bounds at the start of the step and at the measured state, the nominal terms'
+    /// `V + G` and `1 / det`, `1 / M33` there, the held torques and measured velocities.
+    pub(crate) eta0: [F64x4; 3],
+    pub(crate) eta1: [F64x4; 3],
+    pub(crate) bias: [F64x4; 3],
+    pub(crate) inv_det: F64x4,
+    pub(crate) inv_m33: F64x4,
+    pub(crate) tau: [F64x4; 3],
+    pub(crate) qd: [F64x4; 3],
 }
 
 /// What the filters read of four sub-envs' physics step besides the model side: the
@@ -145,6 +155,11 @@ impl FiltersX4 {
                 b.phi_c = [0, 1, 2].map(|j| [0, 1, 2].map(|k| x.phi_c[j][k].0[i]));
             }
         }
+    }
+
+    /// The four torque residuals `ζ` and their bounds.
+    pub(crate) fn torque(&self) -> (&[F64x4; 3], &[F64x4; 3]) {
+        (&self.0.zeta, &self.0.bound)
     }
 
     /// One physics step of the four filters (every lane: the four sub-envs all reached

@@ -351,6 +351,7 @@ fn start_generic<L: Lane>(
     let (w, a) = torque_bound(b, &t, &tau, &qd);
     (side.w0, side.a0) = (mem3(&w), mem3(&a));
     let eta = eta_from_torque(b, inv_det_floor(b, t.s2), t.c2, &w);
+    side.eta0 = mem3(&eta);
     let (w, a, eta) = (scatter3(&w), scatter3(&a), scatter3(&eta));
     [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
 }
@@ -374,6 +375,10 @@ fn measured_generic<L: Lane>(
     side.e = [mem(e[0]), mem(e[1]), mem(e[2]), mem(e[3]), mem(e[4])];
     side.m = [mem(t.m11), mem(t.m12), mem(t.m22), mem(t.m33)];
     (side.k, side.s2, side.c2) = (mem(t.k), mem(t.s2), mem(t.c2));
+    side.eta1 = mem3(&eta);
+    side.bias = [mem(t.v[0] + t.g[0]), mem(t.v[1] + t.g[1]), mem(t.v[2] + t.g[2])];
+    (side.inv_det, side.inv_m33) = (mem(t.inv_det), mem(t.inv_m33));
+    (side.tau, side.qd) = (mem3(&tau), mem3(&qd));
     let e = [e[0].store(), e[1].store(), e[2].store(), e[3].store(), e[4].store()];
     let (terms, w, a, eta) = (scatter_terms(&t), scatter3(&w), scatter3(&a), scatter3(&eta));
     for (i, m) in out.iter_mut().enumerate() {

@@ -2,21 +2,25 @@
 //! lanes, the true plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]), the
 //! model side of four physics steps (`bounds`: the nominal terms at the measured
 //! state, both torque-error bounds, the acceleration-error bounds, the coupling bound
-//! of the isolation bank) and the isolation bank's filters (`bank`: its nominal
+//! of the isolation bank), the isolation bank's filters (`bank`: its nominal
 //! observer, the torque residual and its bound, the roughness statistic, the fits'
-//! regressors; their state held in lanes over a control period), each lane
-//! bit-identical to the scalar code it mirrors (the same IEEE-754 operations in the
-//! same order; Rust never fuses a multiply and an add, so a vector unit rounds as the
-//! scalar one does).
+//! regressors) and, while no observer adapts, the detection (`detect`: the observer's
+//! step, the kinematic observer, both adaptive thresholds, the residual tests of the
+//! alarms, the period's residual peaks); the bank's and the detection's state held in
+//! lanes over a control period. Each lane is bit-identical to the scalar code it
+//! mirrors (the same IEEE-754 operations in the same order; Rust never fuses a
+//! multiply and an add, so a vector unit rounds as the scalar one does).
 //!
 //! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs this way
 //! (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics step split at
-//! the plant, at the measurement and after the observer; the controller, the
-//! observer, the thresholds and the bank's tests, fits and decision stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
+//! the plant, at the measurement and after the observer; the controller, the sensors,
+//! the adaptive laws, the alarms themselves and the bank's tests, fits and decision
+//! stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
 //! [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim) uses,
 //! component faults included (their forces come from the scalar code at each stage),
-//! the bounds against `ModelBound`'s methods over random arms, boxes and states, and
-//! `tests/batch.rs` checks whole batches with the lanes on and off. Measured on this
+//! the bounds against `ModelBound`'s methods over random arms, boxes and states, the
+//! detection by four sims against four stepped alone through alarms and adaptation,
+//! and `tests/batch.rs` checks whole batches with the lanes on and off. Measured on this
 //! project's machine: the plant step of four arms 2.0-2.3x four scalar steps
 //! (`cargo bench --bench kernel -- plant_rk4_friction`), a whole batch step 1.47-1.61x
 //! the same batch with the lanes off (`cargo run --release --example lanes_gain -- 1024`
@@ -43,10 +47,12 @@ use crate::math;
 
 mod bank;
 mod bounds;
+mod detect;
 mod plant;
 
 pub(crate) use bank::{bank_filters_lanes, BankConsts, BankSideX4, BankStep, BankX4, FiltersX4};
 pub(crate) use bounds::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
+pub(crate) use detect::{Crossed, DetectConsts, DetectState, DetectStep, DetectX4};
 pub use plant::{rk4_plant_lanes, ComponentForces, DynamicsX4, PlantX4};
 
 /// Four `f64` lanes (element-wise arithmetic).
@@ -146,6 +152,10 @@ pub trait Lane:
     fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self);
     /// Whether every lane is within the fast trigonometric path's range.
     fn trig_fast(self) -> bool;
+    /// Bit `i` set where `self[i] > o[i]` (clear where either is NaN).
+    fn gt(self, o: Self) -> u8;
+    /// Whether every lane is finite.
+    fn all_finite(self) -> bool;
 }
 
 impl Lane for F64x4 {
@@ -209,6 +219,14 @@ impl Lane for F64x4 {
     #[inline(always)]
     fn trig_fast(self) -> bool {
         self.0.iter().all(|v| v.abs() <= math::TRIG_FAST_MAX)
+    }
+    #[inline(always)]
+    fn gt(self, o: Self) -> u8 {
+        (0..4).fold(0, |m, i| m | (u8::from(self.0[i] > o.0[i]) << i))
+    }
+    #[inline(always)]
+    fn all_finite(self) -> bool {
+        self.0.iter().all(|v| v.is_finite())
     }
 }
 
@@ -340,6 +358,20 @@ pub(crate) mod avx2 {
                 let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), self.0);
                 // Ordered compare: NaN lanes fail it, as in the scalar test.
                 let ok = _mm256_cmp_pd::<_CMP_LE_OQ>(abs, _mm256_set1_pd(crate::math::TRIG_FAST_MAX));
+                _mm256_movemask_pd(ok) == 0b1111
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> u8 {
+            // Ordered compare: false where either is NaN, as the scalar `>`.
+            unsafe { _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0)) as u8 }
+        }
+        #[inline(always)]
+        fn all_finite(self) -> bool {
+            unsafe {
+                let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), self.0);
+                // |x| <= MAX: false for an infinity and (ordered) for a NaN.
+                let ok = _mm256_cmp_pd::<_CMP_LE_OQ>(abs, _mm256_set1_pd(f64::MAX));
                 _mm256_movemask_pd(ok) == 0b1111
             }
         }
