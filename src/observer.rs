@@ -161,14 +161,22 @@ impl Observer {
         self.v_hat = v0;
     }
 
-    /// RBF activations at `(q, q')` (unused entries are left at zero).
+    /// RBF activations at `(q, q')` (unused entries are left at zero). The six grids'
+    /// twelve exponentials are taken together ([`crate::lanes::exp12`]: SIMD lanes,
+    /// the bits of [`crate::math::exp`]).
     #[inline]
     pub fn basis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Basis {
         let mut out = Basis { q: [[0.0; MAX_CENTRES]; 3], z: [[0.0; MAX_CENTRES]; 3] };
         let k = self.cfg.centres;
+        let mut args = [0.0; 12];
         for j in 0..3 {
-            self.rbf_q[j].eval(q[j], k, &mut out.q[j]);
-            self.rbf_z[j].eval(qd[j], k, &mut out.z[j]);
+            [args[4 * j], args[4 * j + 1]] = self.rbf_q[j].exp_args(q[j]);
+            [args[4 * j + 2], args[4 * j + 3]] = self.rbf_z[j].exp_args(qd[j]);
+        }
+        let e = crate::lanes::exp12(args);
+        for j in 0..3 {
+            self.rbf_q[j].eval_with(q[j], [e[4 * j], e[4 * j + 1]], k, &mut out.q[j]);
+            self.rbf_z[j].eval_with(qd[j], [e[4 * j + 2], e[4 * j + 3]], k, &mut out.z[j]);
         }
         out
     }
@@ -289,11 +297,19 @@ impl Grid {
         Self { c0, delta, w, s1: exp(-delta * delta * w), rho: exp(-2.0 * delta * delta * w) }
     }
 
+    /// The arguments of the two exponentials at `x`: `g0 = exp(-u² w)` and
+    /// `r = exp(2 u delta w)`.
     #[inline]
-    fn eval(&self, x: f64, k: usize, out: &mut [f64; MAX_CENTRES]) {
+    fn exp_args(&self, x: f64) -> [f64; 2] {
         let u = x - self.c0;
-        let g0 = exp(-u * u * self.w);
-        let r = exp(2.0 * u * self.delta * self.w);
+        [-u * u * self.w, 2.0 * u * self.delta * self.w]
+    }
+
+    /// The activations at `x` into `out`, given `[g0, r]`, the exponentials of
+    /// [`Grid::exp_args`].
+    #[inline]
+    fn eval_with(&self, x: f64, [g0, r]: [f64; 2], k: usize, out: &mut [f64; MAX_CENTRES]) {
+        let u = x - self.c0;
         if g0 > 1e-250 && r < 1e250 {
             let mut g = g0;
             let mut s = self.s1;

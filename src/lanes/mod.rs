@@ -156,6 +156,11 @@ pub trait Lane:
     fn gt(self, o: Self) -> u8;
     /// Whether every lane is finite.
     fn all_finite(self) -> bool;
+    /// Whether every lane is in `[lo, hi]` (false where one is NaN).
+    fn all_within(self, lo: f64, hi: f64) -> bool;
+    /// `2^k` where `self = y + 1.5 2^52` holds `k = round(y)` in its low bits, for `k`
+    /// in `[-1021, 1023]` (the normal powers of two [`math::exp`] scales by).
+    fn pow2_round(self) -> Self;
 }
 
 impl Lane for F64x4 {
@@ -227,6 +232,15 @@ impl Lane for F64x4 {
     #[inline(always)]
     fn all_finite(self) -> bool {
         self.0.iter().all(|v| v.is_finite())
+    }
+    #[inline(always)]
+    fn all_within(self, lo: f64, hi: f64) -> bool {
+        self.0.iter().all(|&v| v >= lo && v <= hi)
+    }
+    #[inline(always)]
+    fn pow2_round(self) -> Self {
+        // As math::exp forms it: k from the low 32 bits, then the exponent field.
+        self.map(|t| f64::from_bits((((t.to_bits() as i64 as i32) as i64 + 1023) as u64) << 52))
     }
 }
 
@@ -367,6 +381,24 @@ pub(crate) mod avx2 {
             unsafe { _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0)) as u8 }
         }
         #[inline(always)]
+        fn all_within(self, lo: f64, hi: f64) -> bool {
+            unsafe {
+                let ge = _mm256_cmp_pd::<_CMP_GE_OQ>(self.0, _mm256_set1_pd(lo));
+                let le = _mm256_cmp_pd::<_CMP_LE_OQ>(self.0, _mm256_set1_pd(hi));
+                _mm256_movemask_pd(_mm256_and_pd(ge, le)) == 0b1111
+            }
+        }
+        #[inline(always)]
+        fn pow2_round(self) -> Self {
+            // The low 12 bits of `bits(t) + 1023` are `k + 1023` (bits(1.5 2^52) has
+            // zeros there and `k` sits in the low bits two's-complement): shifted into
+            // the exponent field, the rest shifts out.
+            unsafe {
+                let k = _mm256_add_epi64(_mm256_castpd_si256(self.0), _mm256_set1_epi64x(1023));
+                Avx(_mm256_castsi256_pd(_mm256_slli_epi64::<52>(k)))
+            }
+        }
+        #[inline(always)]
         fn all_finite(self) -> bool {
             unsafe {
                 let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), self.0);
@@ -390,6 +422,78 @@ pub fn sin_cos<L: Lane>(x: L) -> (L, L) {
     let r = ((x - n * math::PIO2_1) - n * math::PIO2_2) - n * math::PIO2_3;
     let r = r - n * math::PIO2_3T;
     L::quadrant(kernel_sin(r), kernel_cos(r), t)
+}
+
+/// `e^x` per lane, bit-identical to [`math::exp`] lane by lane.
+///
+/// ```
+/// use scara_fault::lanes::F64x4;
+/// let x = F64x4([-0.3, 2.0, -40.0, 800.0]);
+/// let e = scara_fault::lanes::exp(x);
+/// for i in 0..4 {
+///     assert_eq!(e.0[i].to_bits(), scara_fault::math::exp(x.0[i]).to_bits());
+/// }
+/// ```
+#[inline(always)]
+pub fn exp<L: Lane>(x: L) -> L {
+    if !x.all_within(math::EXP_FAST_LO, math::EXP_FAST_HI) {
+        // Rare: an argument near or past under/overflow, or NaN: the scalar function.
+        return scalar_exp(x);
+    }
+    let c = &math::INV_FACT;
+    let t = x * math::LOG2_E + L::splat(math::ROUND_MAGIC);
+    let kf = t - L::splat(math::ROUND_MAGIC);
+    let r = (x - kf * math::LN2_HI) - kf * math::LN2_LO;
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let p01 = L::splat(c[0]) + r;
+    let p23 = L::splat(c[2]) + r * c[3];
+    let p45 = L::splat(c[4]) + r * c[5];
+    let p67 = L::splat(c[6]) + r * c[7];
+    let p89 = L::splat(c[8]) + r * c[9];
+    let pab = L::splat(c[10]) + r * c[11];
+    let pcd = L::splat(c[12]) + r * c[13];
+    let p0_3 = p01 + r2 * p23;
+    let p4_7 = p45 + r2 * p67;
+    let p8_b = p89 + r2 * pab;
+    let p8_d = p8_b + r4 * pcd;
+    let p = p0_3 + r4 * p4_7 + r8 * p8_d;
+    p * t.pow2_round()
+}
+
+#[cold]
+#[inline(never)]
+fn scalar_exp<L: Lane>(x: L) -> L {
+    let x = x.store();
+    L::load([math::exp(x[0]), math::exp(x[1]), math::exp(x[2]), math::exp(x[3])])
+}
+
+/// [`exp`] of twelve values (three AVX2 lanes where the CPU has them).
+#[inline]
+pub(crate) fn exp12(x: [f64; 12]) -> [f64; 12] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { exp12_avx2(&x) };
+        }
+    }
+    exp12_generic::<F64x4>(&x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn exp12_avx2(x: &[f64; 12]) -> [f64; 12] {
+    exp12_generic::<avx2::Avx>(x)
+}
+
+#[inline(always)]
+fn exp12_generic<L: Lane>(x: &[f64; 12]) -> [f64; 12] {
+    let a = exp(L::load([x[0], x[1], x[2], x[3]])).store();
+    let b = exp(L::load([x[4], x[5], x[6], x[7]])).store();
+    let c = exp(L::load([x[8], x[9], x[10], x[11]])).store();
+    [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3]]
 }
 
 #[cold]
@@ -469,6 +573,28 @@ pub(crate) fn random_arm(u: &mut impl FnMut(f64, f64) -> f64) -> crate::plant::A
 mod tests {
     use super::*;
     use rand::{RngExt, SeedableRng};
+
+    /// Every lane of [`exp`] and [`exp12`] (plain arrays and, where the CPU has it,
+    /// AVX2) is `math::exp` bit for bit, over the whole range the kernel uses and past
+    /// both ends of the fast path (the scalar fallback), NaN and infinities included.
+    #[test]
+    fn lane_exp_is_the_scalar_exp_bit_for_bit() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let special = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -745.2, -708.0, -707.9, 709.0, 709.5, 710.0, 0.0];
+        for k in 0..200_000 {
+            let scale = [1.0, 30.0, 300.0, 760.0][k % 4];
+            let mut x = [0.0; 12];
+            for v in x.iter_mut() {
+                *v = (rng.random::<f64>() * 2.0 - 1.0) * scale;
+            }
+            if k % 97 == 0 {
+                x[k % 12] = special[(k / 97) % special.len()];
+            }
+            let want = x.map(|v| math::exp(v).to_bits());
+            assert_eq!(exp12(x).map(f64::to_bits), want, "x = {x:?}");
+            assert_eq!(exp12_generic::<F64x4>(&x).map(f64::to_bits), want, "plain lanes, x = {x:?}");
+        }
+    }
 
     #[test]
     fn lane_sin_cos_is_the_scalar_sin_cos_bit_for_bit() {

@@ -179,10 +179,31 @@ pub fn cos(x: f64) -> f64 {
     }
 }
 
-const LOG2_E: f64 = std::f64::consts::LOG2_E;
+pub(crate) const LOG2_E: f64 = std::f64::consts::LOG2_E;
 // ln 2 in two pieces (fdlibm's ln2HI, ln2LO): k * LN2_HI is exact for |k| < 2^11.
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+pub(crate) const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01;
+pub(crate) const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+/// `1 / n!` for `n = 0..=13`: [`exp`]'s Taylor coefficients (and the lanes' `exp`).
+pub(crate) const INV_FACT: [f64; 14] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+    1.0 / 6_227_020_800.0,
+];
+/// Where [`exp`] takes its main path (a normal `2^k` with `k` in `[-1021, 1023]`):
+/// `x` in `[EXP_FAST_LO, EXP_FAST_HI]` is inside it (the lanes' `exp` checks this).
+pub(crate) const EXP_FAST_LO: f64 = -708.0;
+pub(crate) const EXP_FAST_HI: f64 = 709.0;
 /// Above this `exp` overflows to infinity.
 const EXP_MAX: f64 = 709.782_712_893_384;
 /// Below this `exp` underflows to zero.
@@ -208,13 +229,14 @@ pub fn exp(x: f64) -> f64 {
     let r2 = r * r;
     let r4 = r2 * r2;
     let r8 = r4 * r4;
-    let p01 = 1.0 + r;
-    let p23 = 1.0 / 2.0 + r * (1.0 / 6.0);
-    let p45 = 1.0 / 24.0 + r * (1.0 / 120.0);
-    let p67 = 1.0 / 720.0 + r * (1.0 / 5040.0);
-    let p89 = 1.0 / 40_320.0 + r * (1.0 / 362_880.0);
-    let pab = 1.0 / 3_628_800.0 + r * (1.0 / 39_916_800.0);
-    let pcd = 1.0 / 479_001_600.0 + r * (1.0 / 6_227_020_800.0);
+    let c = &INV_FACT;
+    let p01 = c[0] + r;
+    let p23 = c[2] + r * c[3];
+    let p45 = c[4] + r * c[5];
+    let p67 = c[6] + r * c[7];
+    let p89 = c[8] + r * c[9];
+    let pab = c[10] + r * c[11];
+    let pcd = c[12] + r * c[13];
     let p0_3 = p01 + r2 * p23;
     let p4_7 = p45 + r2 * p67;
     let p8_b = p89 + r2 * pab;
