@@ -21,6 +21,13 @@ pub type EnvRng = Pcg64Mcg;
 /// Bound on the magnitude of every observation entry.
 pub const OBS_BOUND: f64 = 1e6;
 
+/// An observation entry in `[-OBS_BOUND, OBS_BOUND]`: `f64::clamp` bit for bit, but a
+/// NaN becomes `OBS_BOUND` (`math::min(B, NaN)` is `B`), one compare-select each way.
+#[inline(always)]
+fn clip_obs(x: f64) -> f64 {
+    crate::math::max(-OBS_BOUND, crate::math::min(OBS_BOUND, x))
+}
+
 /// What the reward pays for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum RewardMode {
@@ -403,9 +410,11 @@ impl Env {
     pub fn write_obs(&self, out: &mut [f64]) {
         self.write_obs_raw(out, &self.last);
         for x in out.iter_mut() {
-            // `clamp` lets NaN through; the kernel's bounds are capped, so a NaN here
-            // would be a bug: make it the upper bound rather than hand it to a network.
-            *x = if x.is_nan() { OBS_BOUND } else { x.clamp(-OBS_BOUND, OBS_BOUND) };
+            // `f64::clamp` lets NaN through; the kernel's bounds are capped, so a NaN here
+            // would be a bug: it becomes the upper bound rather than reach a network
+            // (`math::min(B, NaN)` is `B`; otherwise this is `clamp` bit for bit, one
+            // compare-select each way).
+            *x = clip_obs(*x);
         }
     }
 
@@ -525,5 +534,22 @@ fn no_nan(env: &Env) -> Result<()> {
         Ok(())
     } else {
         Err(Error::State("the state holds a NaN (a damaged or hand-made state)".into()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{clip_obs, OBS_BOUND};
+
+    /// `clip_obs` is `f64::clamp` bit for bit (signed zeros, infinities, the bounds
+    /// themselves) except that a NaN becomes the upper bound.
+    #[test]
+    fn clip_obs_is_clamp_with_nan_at_the_upper_bound() {
+        let xs = [0.0, -0.0, 1.5, -2.5e6, 3e6, OBS_BOUND, -OBS_BOUND, f64::INFINITY, f64::NEG_INFINITY, 1e-300];
+        for x in xs {
+            assert_eq!(clip_obs(x).to_bits(), x.clamp(-OBS_BOUND, OBS_BOUND).to_bits(), "x = {x}");
+        }
+        assert_eq!(clip_obs(f64::NAN), OBS_BOUND);
+        assert_eq!(clip_obs(-f64::NAN), OBS_BOUND);
     }
 }
