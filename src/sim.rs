@@ -652,28 +652,33 @@ impl Sim {
         kin_now: [bool; 3],
         filters: bool,
     ) {
-        let (t, tau, c) = (self.t, p.tau, self.bank_consts());
-        let input = BankInput {
-            t,
-            dt: c.dt,
-            gamma: &c.gamma,
-            terms: &self.terms,
-            a0: &p.a0,
-            a1: &m.a,
-            w: &p.w0.sup(&m.w),
-            noise_qd: &c.noise_qd,
-            noise_sigmas: c.noise_sigmas,
-            torque_filter: c.torque_filter,
-            torque_floor: c.torque_floor,
-            noise_gain: &c.noise_gain,
-            tau: &tau,
-            q: &self.q_m,
-            qd: &self.qd_m,
-        };
-        if filters {
-            self.bank.filters.update(&input, &m.coupling);
+        let t = self.t;
+        // The bank's input, for its filters (unless they ran in lanes) and its tests
+        // (once started: `m`'s bounds are read only then).
+        if filters || self.bank.active() {
+            let (tau, c) = (p.tau, self.bank_consts());
+            let input = BankInput {
+                t,
+                dt: c.dt,
+                gamma: &c.gamma,
+                terms: &self.terms,
+                a0: &p.a0,
+                a1: &m.a,
+                w: &p.w0.sup(&m.w),
+                noise_qd: &c.noise_qd,
+                noise_sigmas: c.noise_sigmas,
+                torque_filter: c.torque_filter,
+                torque_floor: c.torque_floor,
+                noise_gain: &c.noise_gain,
+                tau: &tau,
+                q: &self.q_m,
+                qd: &self.qd_m,
+            };
+            if filters {
+                self.bank.filters.update(&input, &m.coupling);
+            }
+            self.bank.update_tests(&input, &m.coupling, kin_now);
         }
-        self.bank.update_tests(&input, &m.coupling, kin_now);
         let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
         raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
         if self.alarm_torque.time == Some(t) {
@@ -891,6 +896,7 @@ impl Sim {
                         put_back(&d, &mut sims, &mut reps);
                     }
                     for i in 0..4 {
+                        side.measured_rest(i, &mut measured[i]);
                         if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
                             kin[i] = sims[i].observe_detect(p, &measured[i], v);
                         }
@@ -928,6 +934,11 @@ impl Sim {
                 }
                 for i in 0..4 {
                     if let (Some(p), Some(k)) = (&pending[i], kin[i]) {
+                        if crossed.is_some() && sims[i].bank.active() {
+                            // A started bank's tests read the bounds (the scalar
+                            // detection has taken them already).
+                            side.measured_rest(i, &mut measured[i]);
+                        }
                         sims[i].observe_isolate(cmds[i], p, &measured[i], k, false);
                     }
                 }

@@ -520,6 +520,7 @@ mod tests {
                 let mut meas = [Measured::default(); 4];
                 measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
                 for i in 0..4 {
+                    side.measured_rest(i, &mut meas[i]);
                     let [w0, a0, _] = &start[i];
                     let m = &meas[i];
                     let inp = BankInput {

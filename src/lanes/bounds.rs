@@ -95,8 +95,9 @@ pub(crate) fn start_bounds_lanes(
 
 /// [`Dynamics::terms`] of the nominal models at four measured states, then at those
 /// terms [`ModelBound::torque_bound`] (with the held torques),
-/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`], into `out`
-/// (in place: no copy of the four results).
+/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`]: the terms into
+/// `out` (in place: no copy of the four results), everything into `side`'s lanes
+/// ([`BankSideX4::measured_rest`] gives a lane's bounds as a [`Measured`]).
 pub(crate) fn measured_lanes(
     b: &BoundX4,
     q: [&Vector3<f64>; 4],
@@ -379,16 +380,22 @@ fn measured_generic<L: Lane>(
     side.bias = [mem(t.v[0] + t.g[0]), mem(t.v[1] + t.g[1]), mem(t.v[2] + t.g[2])];
     (side.inv_det, side.inv_m33) = (mem(t.inv_det), mem(t.inv_m33));
     (side.tau, side.qd) = (mem3(&tau), mem3(&qd));
-    let e = [e[0].store(), e[1].store(), e[2].store(), e[3].store(), e[4].store()];
-    let (terms, w, a, eta) = (scatter_terms(&t), scatter3(&w), scatter3(&a), scatter3(&eta));
-    for (i, m) in out.iter_mut().enumerate() {
-        *m = Measured {
-            terms: terms[i],
-            w: w[i],
-            a: a[i],
-            eta: eta[i],
-            coupling: [[e[0][i], e[1][i], 0.0], [e[2][i], e[3][i], 0.0], [0.0, 0.0, e[4][i]]],
-        };
+    let terms = scatter_terms(&t);
+    for (m, t) in out.iter_mut().zip(terms) {
+        m.terms = t;
+    }
+}
+
+impl BankSideX4 {
+    /// Lane `i`'s bounds at the measured state (what [`measured_lanes`] leaves in the
+    /// lanes) into `m`: `w`, `a`, `eta` and `coupling`, for the scalar code that reads
+    /// them (a started bank, the scalar detection).
+    #[inline]
+    pub(crate) fn measured_rest(&self, i: usize, m: &mut Measured) {
+        let v = |x: &[F64x4; 3]| Vector3::new(x[0].0[i], x[1].0[i], x[2].0[i]);
+        let e = |k: usize| self.e[k].0[i];
+        (m.w, m.a, m.eta) = (v(&self.w1), v(&self.a1), v(&self.eta1));
+        m.coupling = [[e(0), e(1), 0.0], [e(2), e(3), 0.0], [0.0, 0.0, e(4)]];
     }
 }
 
@@ -444,8 +451,14 @@ mod tests {
             let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
             let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
             let (mut meas, mut meas_plain) = ([Measured::default(); 4], [Measured::default(); 4]);
+            let mut side_plain = BankSideX4::default();
             measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
-            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain, &mut side);
+            let plain = &mut side_plain;
+            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain, plain);
+            for i in 0..4 {
+                side.measured_rest(i, &mut meas[i]);
+                side_plain.measured_rest(i, &mut meas_plain[i]);
+            }
             for i in 0..4 {
                 let bd = &bounds[i];
                 let (w0, a0) = bd.torque_bound(&held[i], &tau[i], &qd[i]);
