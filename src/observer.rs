@@ -162,7 +162,7 @@ impl Observer {
     }
 
     /// RBF activations at `(q, q')` (unused entries are left at zero). The six grids'
-    /// twelve exponentials are taken together ([`crate::lanes::exp12`]: SIMD lanes,
+    /// twelve exponentials are taken together, in SIMD lanes ([`crate::lanes::exp`]:
     /// the bits of [`crate::math::exp`]).
     #[inline]
     pub fn basis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Basis {
