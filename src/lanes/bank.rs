@@ -11,7 +11,7 @@
 
 use nalgebra::Vector3;
 
-use super::{sin_cos, F64x4, Lane, V3};
+use super::{gather3, ld, sin_cos, st, F64x4, Lane, V3};
 use crate::faults::COULOMB_SMOOTHING;
 use crate::isolation::{Filters, BOUND_CAP, ROUGHNESS_FLOOR, ROUGHNESS_WINDOW};
 
@@ -202,22 +202,6 @@ fn held_avx2(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
     held_generic::<Avx>(c, x, s)
 }
 
-#[inline(always)]
-fn ld<L: Lane>(x: &F64x4) -> L {
-    L::load(x.0)
-}
-
-/// Joint `j` of four vectors.
-#[inline(always)]
-fn gv<L: Lane>(v: [&Vector3<f64>; 4], j: usize) -> L {
-    L::load([v[0][j], v[1][j], v[2][j], v[3][j]])
-}
-
-#[inline(always)]
-fn gv3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
-    [gv(v, 0), gv(v, 1), gv(v, 2)]
-}
-
 /// `f64::sqrt(x² + y²)` ([`crate::math::hypot`]).
 #[inline(always)]
 fn hypot<L: Lane>(x: L, y: L) -> L {
@@ -253,16 +237,16 @@ fn gather<L: Lane>(f: [&Filters; 4]) -> StateL<L> {
     // No closure calls a lane operation (a closure is compiled without the caller's
     // AVX2, and its intrinsics become calls).
     let mut x = StateL {
-        v_hat: gv3::<L>(f.map(|x| &x.v_hat)),
-        eps: gv3::<L>(f.map(|x| &x.eps)),
-        y: gv3::<L>(f.map(|x| &x.y)),
-        eps_prev2: gv3::<L>(f.map(|x| &x.eps_prev2)),
-        rough: gv3::<L>(f.map(|x| &x.rough)),
-        zeta: gv3::<L>(f.map(|x| &x.zeta)),
-        u_bar: gv3::<L>(f.map(|x| &x.u_bar)),
-        u_bar2: gv3::<L>(f.map(|x| &x.u_bar2)),
-        init: gv3::<L>(f.map(|x| &x.init)),
-        bound: gv3::<L>(f.map(|x| &x.bound)),
+        v_hat: gather3::<L>(f.map(|x| &x.v_hat)),
+        eps: gather3::<L>(f.map(|x| &x.eps)),
+        y: gather3::<L>(f.map(|x| &x.y)),
+        eps_prev2: gather3::<L>(f.map(|x| &x.eps_prev2)),
+        rough: gather3::<L>(f.map(|x| &x.rough)),
+        zeta: gather3::<L>(f.map(|x| &x.zeta)),
+        u_bar: gather3::<L>(f.map(|x| &x.u_bar)),
+        u_bar2: gather3::<L>(f.map(|x| &x.u_bar2)),
+        init: gather3::<L>(f.map(|x| &x.init)),
+        bound: gather3::<L>(f.map(|x| &x.bound)),
         phi_a1: [[L::splat(0.0); 2]; 3],
         phi_c1: [[L::splat(0.0); 3]; 3],
         phi_a: [[L::splat(0.0); 2]; 3],
@@ -334,12 +318,6 @@ fn held_generic<L: Lane>(c: &BankX4, held: &mut StateL<F64x4>, s: BankStep<'_>) 
     step_generic::<L>(c, held, s)
 }
 
-/// A lane value into its memory form.
-#[inline(always)]
-fn st<L: Lane>(v: L) -> F64x4 {
-    F64x4(v.store())
-}
-
 /// The filters' arithmetic (`Filters::update`) on four lanes, on the state in memory
 /// (each field loaded once and stored once: sixty lane values do not fit in registers,
 /// and a copy of the whole state in and out cost more than the arithmetic).
@@ -349,7 +327,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
     let side = s.side;
     let (m11, m12, m22, m33) = (ld::<L>(&side.m[0]), ld::<L>(&side.m[1]), ld::<L>(&side.m[2]), ld::<L>(&side.m[3]));
     let c2 = ld::<L>(&side.c2);
-    let qd = gv3::<L>(s.qd);
+    let qd = gather3::<L>(s.qd);
     let eps_prev = [ld::<L>(&x.eps[0]), ld::<L>(&x.eps[1]), ld::<L>(&x.eps[2])];
     // Terms::mdot_mul(qd[1], eps).
     let r = -ld::<L>(&side.k) * ld::<L>(&side.s2) * qd[1];
@@ -384,7 +362,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
     let b = ld::<L>(&c.b);
     let sv = [ld::<L>(&c.noise_qd[0]), ld::<L>(&c.noise_qd[1]), ld::<L>(&c.noise_qd[2])];
     let rows = [hypot(m11 * sv[0], m12 * sv[1]), hypot(m12 * sv[0], m22 * sv[1]), m33 * sv[2]];
-    let cos_q = [sin_cos(gv::<L>(s.q, 0)).1, c2, one];
+    let cos_q = [sin_cos(L::load([s.q[0].x, s.q[1].x, s.q[2].x, s.q[3].x])).1, c2, one];
     // W = W0 sup W1 and the coupling bound |E| (its zero entries too: 0 * inf is NaN,
     // which `min` maps to the cap, as in the scalar code).
     let w0 = [ld::<L>(&side.w0[0]), ld::<L>(&side.w0[1]), ld::<L>(&side.w0[2])];
@@ -395,7 +373,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
         w0[1].select_ge(w1[1], w0[1], w1[1]),
         w0[2].select_ge(w1[2], w0[2], w1[2]),
     ];
-    let tau = gv3::<L>(s.tau);
+    let tau = gather3::<L>(s.tau);
     let e = &side.e;
     let (z, e) = (L::splat(0.0), [ld::<L>(&e[0]), ld::<L>(&e[1]), ld::<L>(&e[2]), ld::<L>(&e[3]), ld::<L>(&e[4])]);
     let coupling = [[e[0], e[1], z], [e[2], e[3], z], [z, z, e[4]]];

@@ -9,7 +9,7 @@
 
 use nalgebra::Vector3;
 
-use super::{sin_cos, BankSideX4, DynamicsX4, F64x4, Lane, V3};
+use super::{gather3, ld, sin_cos, st, store3, BankSideX4, DynamicsX4, F64x4, Lane, V3};
 use crate::plant::{Dynamics, Terms};
 use crate::threshold::ModelBound;
 
@@ -139,31 +139,6 @@ fn measured_avx2(
     side: &mut BankSideX4,
 ) {
     measured_generic::<Avx>(b, q, qd, tau, out, side)
-}
-
-#[inline(always)]
-fn ld<L: Lane>(x: &F64x4) -> L {
-    L::load(x.0)
-}
-
-#[inline(always)]
-fn mem<L: Lane>(x: L) -> F64x4 {
-    F64x4(x.store())
-}
-
-#[inline(always)]
-fn mem3<L: Lane>(x: &V3<L>) -> [F64x4; 3] {
-    [mem(x[0]), mem(x[1]), mem(x[2])]
-}
-
-/// Joint `j` of four vectors as one lane value.
-#[inline(always)]
-fn gather3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
-    [
-        L::load([v[0].x, v[1].x, v[2].x, v[3].x]),
-        L::load([v[0].y, v[1].y, v[2].y, v[3].y]),
-        L::load([v[0].z, v[1].z, v[2].z, v[3].z]),
-    ]
 }
 
 /// Four vectors from three joint lanes.
@@ -350,9 +325,9 @@ fn start_generic<L: Lane>(
     let t = gather_terms::<L>(terms);
     let (tau, qd) = (gather3::<L>(tau), gather3::<L>(qd));
     let (w, a) = torque_bound(b, &t, &tau, &qd);
-    (side.w0, side.a0) = (mem3(&w), mem3(&a));
+    (side.w0, side.a0) = (store3(&w), store3(&a));
     let eta = eta_from_torque(b, inv_det_floor(b, t.s2), t.c2, &w);
-    side.eta0 = mem3(&eta);
+    side.eta0 = store3(&eta);
     let (w, a, eta) = (scatter3(&w), scatter3(&a), scatter3(&eta));
     [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
 }
@@ -372,14 +347,14 @@ fn measured_generic<L: Lane>(
     let inv_det = inv_det_floor(b, t.s2);
     let eta = eta_from_torque(b, inv_det, t.c2, &w);
     let e = coupling_bound(b, inv_det, &t);
-    (side.w1, side.a1) = (mem3(&w), mem3(&a));
-    side.e = [mem(e[0]), mem(e[1]), mem(e[2]), mem(e[3]), mem(e[4])];
-    side.m = [mem(t.m11), mem(t.m12), mem(t.m22), mem(t.m33)];
-    (side.k, side.s2, side.c2) = (mem(t.k), mem(t.s2), mem(t.c2));
-    side.eta1 = mem3(&eta);
-    side.bias = [mem(t.v[0] + t.g[0]), mem(t.v[1] + t.g[1]), mem(t.v[2] + t.g[2])];
-    (side.inv_det, side.inv_m33) = (mem(t.inv_det), mem(t.inv_m33));
-    (side.tau, side.qd) = (mem3(&tau), mem3(&qd));
+    (side.w1, side.a1) = (store3(&w), store3(&a));
+    side.e = [st(e[0]), st(e[1]), st(e[2]), st(e[3]), st(e[4])];
+    side.m = [st(t.m11), st(t.m12), st(t.m22), st(t.m33)];
+    (side.k, side.s2, side.c2) = (st(t.k), st(t.s2), st(t.c2));
+    side.eta1 = store3(&eta);
+    side.bias = [st(t.v[0] + t.g[0]), st(t.v[1] + t.g[1]), st(t.v[2] + t.g[2])];
+    (side.inv_det, side.inv_m33) = (st(t.inv_det), st(t.inv_m33));
+    (side.tau, side.qd) = (store3(&tau), store3(&qd));
     let terms = scatter_terms(&t);
     for (m, t) in out.iter_mut().zip(terms) {
         m.terms = t;

@@ -14,7 +14,7 @@
 
 use nalgebra::Vector3;
 
-use super::{BankSideX4, F64x4, FiltersX4, Lane, V3};
+use super::{gather3, ld, load3, st, store3, BankSideX4, F64x4, FiltersX4, Lane};
 use crate::isolation::BOUND_CAP;
 use crate::sim::PeriodReport;
 
@@ -246,37 +246,6 @@ fn peaks_avx2(x: &mut DetectX4, filters: &FiltersX4) {
     peaks_generic::<Avx>(x, filters)
 }
 
-#[inline(always)]
-fn ld<L: Lane>(x: &F64x4) -> L {
-    L::load(x.0)
-}
-
-#[inline(always)]
-fn ld3<L: Lane>(x: &[F64x4; 3]) -> V3<L> {
-    [ld(&x[0]), ld(&x[1]), ld(&x[2])]
-}
-
-#[inline(always)]
-fn st<L: Lane>(v: L) -> F64x4 {
-    F64x4(v.store())
-}
-
-#[inline(always)]
-fn st3<L: Lane>(v: &V3<L>) -> [F64x4; 3] {
-    [st(v[0]), st(v[1]), st(v[2])]
-}
-
-/// Four vectors as three joint lanes (no closure: it would be compiled without the
-/// caller's AVX2).
-#[inline(always)]
-fn gv3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
-    [
-        L::load([v[0].x, v[1].x, v[2].x, v[3].x]),
-        L::load([v[0].y, v[1].y, v[2].y, v[3].y]),
-        L::load([v[0].z, v[1].z, v[2].z, v[3].z]),
-    ]
-}
-
 /// `f64::max` lane by lane (`b` where `a` is NaN: the `sup` of nalgebra's vectors).
 #[inline(always)]
 fn fmax<L: Lane>(a: L, b: L) -> L {
@@ -296,8 +265,8 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
     let side = s.side;
     let dt = x.dt;
     // Observer::model_accel at the measured state with the held estimates.
-    let tau = ld3::<L>(&side.tau);
-    let (h, f_hat, bias) = (ld3::<L>(&x.h), ld3::<L>(&x.f_hat), ld3::<L>(&side.bias));
+    let tau = load3::<L>(&side.tau);
+    let (h, f_hat, bias) = (load3::<L>(&x.h), load3::<L>(&x.f_hat), load3::<L>(&side.bias));
     let mut y = [L::splat(0.0); 3];
     for j in 0..3 {
         y[j] = (tau[j] - h[j] * tau[j] - bias[j]) - f_hat[j];
@@ -306,9 +275,9 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
     let (inv_det, inv_m33) = (ld::<L>(&side.inv_det), ld::<L>(&side.inv_m33));
     let g1 = [(m22 * y[0] - m12 * y[1]) * inv_det, (m11 * y[1] - m12 * y[0]) * inv_det, y[2] * inv_m33];
     // Observer::integrate, then the residual.
-    let g0 = gv3::<L>(s.g0);
-    let qd = ld3::<L>(&side.qd);
-    let e_prev = ld3::<L>(&x.e0);
+    let g0 = gather3::<L>(s.g0);
+    let qd = load3::<L>(&side.qd);
+    let e_prev = load3::<L>(&x.e0);
     let mut v_hat = [L::splat(0.0); 3];
     let mut e0 = [L::splat(0.0); 3];
     for j in 0..3 {
@@ -322,9 +291,9 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
     // KinematicObserver::update with every sensor trusted.
     let k = dt * dt / 12.0;
     let half = 0.5 * dt;
-    let v0 = gv3::<L>(s.qd_prev);
-    let q_m = gv3::<L>(s.q_raw);
-    let (a0, a1) = (ld3::<L>(&side.a0), ld3::<L>(&side.a1));
+    let v0 = gather3::<L>(s.qd_prev);
+    let q_m = gather3::<L>(s.q_raw);
+    let (a0, a1) = (load3::<L>(&side.a0), load3::<L>(&side.a1));
     let ldt = ld::<L>(&x.ldt);
     let keep = L::splat(1.0) - ldt;
     let cap = L::splat(BOUND_CAP);
@@ -342,7 +311,7 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
         x.q_hat[j] = st(q_hat);
     }
     // AdaptiveThreshold::update and value, KinematicObserver::threshold.
-    let (eta0, eta1) = (ld3::<L>(&side.eta0), ld3::<L>(&side.eta1));
+    let (eta0, eta1) = (load3::<L>(&side.eta0), load3::<L>(&side.eta1));
     let (thr_dt, safety, kin_safety) = (ld::<L>(&x.thr_dt), ld::<L>(&x.safety), ld::<L>(&x.kin_safety));
     let mut thr = [L::splat(0.0); 3];
     let mut kin_thr = [L::splat(0.0); 3];
@@ -360,8 +329,8 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
         c.fixed[j] = a.gt(ld::<L>(&x.fixed[j]));
         c.kinematic[j] = r[j].abs().gt(kin_thr[j]);
     }
-    (x.v_hat, x.e0, x.r, x.kfilt, x.init) = (st3(&v_hat), st3(&e0), st3(&r), st3(&kfilt), st3(&init));
-    (x.thr, x.kin_thr) = (st3(&thr), st3(&kin_thr));
+    (x.v_hat, x.e0, x.r, x.kfilt, x.init) = (store3(&v_hat), store3(&e0), store3(&r), store3(&kfilt), store3(&init));
+    (x.thr, x.kin_thr) = (store3(&thr), store3(&kin_thr));
     Some(c)
 }
 

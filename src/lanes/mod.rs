@@ -43,6 +43,8 @@
 
 use std::ops::{Add, Mul, Neg, Sub};
 
+use nalgebra::Vector3;
+
 use crate::math;
 
 mod bank;
@@ -532,6 +534,36 @@ pub type Vec3x4 = [F64x4; 3];
 
 pub(crate) type V3<L> = [L; 3];
 
+/// A lane value from its memory form.
+#[inline(always)]
+pub(crate) fn ld<L: Lane>(x: &F64x4) -> L {
+    L::load(x.0)
+}
+
+/// A lane value into its memory form.
+#[inline(always)]
+pub(crate) fn st<L: Lane>(v: L) -> F64x4 {
+    F64x4(v.store())
+}
+
+/// Three joint lanes into their memory form.
+#[inline(always)]
+pub(crate) fn store3<L: Lane>(v: &V3<L>) -> Vec3x4 {
+    [st(v[0]), st(v[1]), st(v[2])]
+}
+
+/// Four vectors as three joint lanes (no closure: it would be compiled without the
+/// caller's AVX2).
+#[inline(always)]
+pub(crate) fn gather3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
+    [
+        L::load([v[0].x, v[1].x, v[2].x, v[3].x]),
+        L::load([v[0].y, v[1].y, v[2].y, v[3].y]),
+        L::load([v[0].z, v[1].z, v[2].z, v[3].z]),
+    ]
+}
+
+/// Three joint lanes from their memory form.
 #[inline(always)]
 pub(crate) fn load3<L: Lane>(v: &Vec3x4) -> V3<L> {
     [L::load(v[0].0), L::load(v[1].0), L::load(v[2].0)]
