@@ -11,7 +11,7 @@
 
 use nalgebra::Vector3;
 
-use super::{gather3, ld, sin_cos, st, F64x4, Lane, V3};
+use super::{gather3, ld, sin_cos, st, sup, F64x4, Lane, V3};
 use crate::faults::COULOMB_SMOOTHING;
 use crate::isolation::{Filters, BOUND_CAP, ROUGHNESS_FLOOR, ROUGHNESS_WINDOW};
 
@@ -367,12 +367,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
     // which `min` maps to the cap, as in the scalar code).
     let w0 = [ld::<L>(&side.w0[0]), ld::<L>(&side.w0[1]), ld::<L>(&side.w0[2])];
     let w1 = [ld::<L>(&side.w1[0]), ld::<L>(&side.w1[1]), ld::<L>(&side.w1[2])];
-    // nalgebra's `sup`: `a` where `a >= b`, else `b` (not `f64::max`: a NaN in `b` wins).
-    let w = [
-        w0[0].select_ge(w1[0], w0[0], w1[0]),
-        w0[1].select_ge(w1[1], w0[1], w1[1]),
-        w0[2].select_ge(w1[2], w0[2], w1[2]),
-    ];
+    let w = [sup(w0[0], w1[0]), sup(w0[1], w1[1]), sup(w0[2], w1[2])];
     let tau = gather3::<L>(s.tau);
     let e = &side.e;
     let (z, e) = (L::splat(0.0), [ld::<L>(&e[0]), ld::<L>(&e[1]), ld::<L>(&e[2]), ld::<L>(&e[3]), ld::<L>(&e[4])]);

@@ -14,7 +14,7 @@
 
 use nalgebra::Vector3;
 
-use super::{gather3, ld, load3, st, store3, BankSideX4, F64x4, FiltersX4, Lane};
+use super::{gather3, ld, load3, st, store3, sup, BankSideX4, F64x4, FiltersX4, Lane};
 use crate::isolation::BOUND_CAP;
 use crate::sim::PeriodReport;
 
@@ -246,12 +246,6 @@ fn peaks_avx2(x: &mut DetectX4, filters: &FiltersX4) {
     peaks_generic::<Avx>(x, filters)
 }
 
-/// `f64::max` lane by lane (`b` where `a` is NaN: the `sup` of nalgebra's vectors).
-#[inline(always)]
-fn fmax<L: Lane>(a: L, b: L) -> L {
-    a.select_ge(a, a.max(b), b)
-}
-
 /// `Sim`'s `ratio(x, thr)`: `x / thr`, `inf` for a positive `x` over a zero (or NaN)
 /// threshold, else 0.
 #[inline(always)]
@@ -316,7 +310,7 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
     let mut thr = [L::splat(0.0); 3];
     let mut kin_thr = [L::splat(0.0); 3];
     for j in 0..3 {
-        let e = cap.min(fmax(eta0[j], eta1[j]));
+        let e = cap.min(sup(eta0[j], eta1[j]));
         let filt = cap.min(ld::<L>(&x.decay[j]) * ld::<L>(&x.filt[j]) + e * thr_dt);
         x.filt[j] = st(filt);
         thr[j] = filt * safety + ld::<L>(&x.offset[j]);

@@ -563,6 +563,13 @@ pub(crate) fn gather3<L: Lane>(v: [&Vector3<f64>; 4]) -> V3<L> {
     ]
 }
 
+/// nalgebra's `sup` of two vectors, lane by lane: `a` where `a >= b`, else `b` (not
+/// `f64::max`: a NaN in `b` wins, a NaN in `a` loses).
+#[inline(always)]
+pub(crate) fn sup<L: Lane>(a: L, b: L) -> L {
+    a.select_ge(b, a, b)
+}
+
 /// Three joint lanes from their memory form.
 #[inline(always)]
 pub(crate) fn load3<L: Lane>(v: &Vec3x4) -> V3<L> {
@@ -577,6 +584,13 @@ pub(crate) fn add3<L: Lane>(a: &V3<L>, b: &V3<L>) -> V3<L> {
 #[inline(always)]
 pub(crate) fn scale3<L: Lane>(a: &V3<L>, k: f64) -> V3<L> {
     [a[0] * k, a[1] * k, a[2] * k]
+}
+
+/// [`sup`] in AVX2 lanes (for the tests).
+#[cfg(all(test, target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn sup_avx2(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    sup(avx2::Avx::load(a), avx2::Avx::load(b)).store()
 }
 
 /// [`sin_cos`] in AVX2 lanes (for the tests).
@@ -625,6 +639,28 @@ mod tests {
             let want = x.map(|v| math::exp(v).to_bits());
             assert_eq!(exp12(x).map(f64::to_bits), want, "x = {x:?}");
             assert_eq!(exp12_generic::<F64x4>(&x).map(f64::to_bits), want, "plain lanes, x = {x:?}");
+        }
+    }
+
+    /// [`sup`] (plain arrays and, where the CPU has it, AVX2) is nalgebra's `sup` bit
+    /// for bit, NaNs, infinities and signed zeros in either operand.
+    #[test]
+    fn lane_sup_is_nalgebras_sup() {
+        let vals = [0.0, -0.0, 1.0, -1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 2.5e-310];
+        for &a in &vals {
+            for &b in &vals {
+                let want = nalgebra::Vector1::new(a).sup(&nalgebra::Vector1::new(b))[0].to_bits();
+                let (x, y) = (F64x4([a, b, a, b]), F64x4([b, a, b, a]));
+                let got = sup(x, y).0;
+                assert_eq!(got[0].to_bits(), want, "sup({a}, {b})");
+                assert_eq!(got[2].to_bits(), want, "sup({a}, {b})");
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2.
+                    let got = unsafe { sup_avx2(x.0, y.0) };
+                    assert_eq!(got[0].to_bits(), want, "AVX2 sup({a}, {b})");
+                }
+            }
         }
     }
 
