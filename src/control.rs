@@ -4,7 +4,10 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{positive, Result};
+use crate::error::{positive_at_most, Result, MAX_SETTING};
+
+/// The largest actuator torque limit accepted (N m, N).
+pub const MAX_TORQUE: f64 = 1e9;
 use crate::math::clamp;
 use crate::plant::Terms;
 
@@ -33,9 +36,9 @@ impl ControlConfig {
     /// Check every field.
     pub fn validate(&self) -> Result<()> {
         for j in 0..3 {
-            positive(&format!("kp[{j}]"), self.kp[j])?;
-            positive(&format!("kd[{j}]"), self.kd[j])?;
-            positive(&format!("tau_max[{j}]"), self.tau_max[j])?;
+            positive_at_most(&format!("kp[{j}]"), self.kp[j], MAX_SETTING)?;
+            positive_at_most(&format!("kd[{j}]"), self.kd[j], MAX_SETTING)?;
+            positive_at_most(&format!("tau_max[{j}]"), self.tau_max[j], MAX_TORQUE)?;
         }
         Ok(())
     }

@@ -8,7 +8,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{non_negative, positive, Error, Result};
+use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
 use crate::faults::{FaultClass, FaultSet};
 use crate::obs::ObsField;
 use crate::role::{Action, Role};
@@ -111,16 +111,18 @@ impl Default for RewardConfig {
 impl RewardConfig {
     /// Check every field.
     pub fn validate(&self) -> Result<()> {
-        non_negative("reward_tracking", self.tracking)?;
+        in_range("reward_tracking", self.tracking, 0.0, MAX_SETTING)?;
         for j in 0..3 {
-            positive(&format!("tracking_tol[{j}]"), self.tracking_tol[j])?;
+            // A tolerance far below any measurement resolution makes the scaled error
+            // overflow; 1e-9 is a nanometre.
+            in_range(&format!("tracking_tol[{j}]"), self.tracking_tol[j], 1e-9, MAX_SETTING)?;
         }
-        positive("tracking_clip", self.tracking_clip)?;
-        non_negative("reward_false_alarm", self.false_alarm)?;
-        non_negative("reward_delay", self.delay)?;
-        non_negative("reward_control", self.control)?;
-        positive("score_horizon", self.score_horizon)?;
-        positive("score_delay_scale", self.score_delay_scale)
+        positive_at_most("tracking_clip", self.tracking_clip, MAX_SETTING)?;
+        in_range("reward_false_alarm", self.false_alarm, 0.0, MAX_SETTING)?;
+        in_range("reward_delay", self.delay, 0.0, MAX_SETTING)?;
+        in_range("reward_control", self.control, 0.0, MAX_SETTING)?;
+        positive_at_most("score_horizon", self.score_horizon, 1e9)?;
+        in_range("score_delay_scale", self.score_delay_scale, 1e-6, 1e9)
     }
 }
 
@@ -163,7 +165,7 @@ impl EnvConfig {
             ));
         }
         for j in 0..3 {
-            positive(&format!("action_scale[{j}]"), self.action_scale[j])?;
+            positive_at_most(&format!("action_scale[{j}]"), self.action_scale[j], MAX_SETTING)?;
         }
         Ok(())
     }
@@ -498,14 +500,25 @@ impl Env {
         self.episode_steps
     }
 
-    /// Serialise the whole environment (bit-exact, including the RNG).
+    /// Serialise the whole environment (bit-exact, including the RNG), sealed with a
+    /// format tag and a checksum ([`crate::codec::seal`]).
     pub fn to_bytes(&self) -> Vec<u8> {
-        postcard::to_stdvec(self).unwrap_or_default()
+        crate::codec::seal(&postcard::to_stdvec(self).unwrap_or_default())
     }
 
-    /// Restore an environment saved with [`Env::to_bytes`].
+    /// Restore an environment saved with [`Env::to_bytes`]. A state whose checksum
+    /// does not match, or that decodes to one the kernel cannot reach (an even RNG
+    /// state among them: the generator's state is odd, and 0 would make the normal
+    /// sampler draw the same number forever), is refused with [`Error::State`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let mut env: Env = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
+        let payload = crate::codec::unseal(bytes)?;
+        let mut env: Env = postcard::from_bytes(payload).map_err(|e| Error::State(e.to_string()))?;
+        if env.rng.state() & 1 == 0 {
+            return Err(Error::State(format!(
+                "the RNG state {:#x} is even; the generator's state is always odd (a damaged or hand-made state)",
+                env.rng.state()
+            )));
+        }
         env.cfg.validate()?;
         no_nan(&env)?;
         // One configuration: the copies the env and its simulation saved are replaced by

@@ -99,9 +99,24 @@ pub(crate) fn in_range(name: &str, value: f64, lo: f64, hi: f64) -> Result<()> {
     if value.is_finite() && value >= lo && value <= hi {
         Ok(())
     } else {
-        Err(Error::OutOfRange { name: name.into(), value, allowed: format!("in [{lo}, {hi}]") })
+        Err(Error::OutOfRange { name: name.into(), value, allowed: format!("in [{}, {}]", Num(lo), Num(hi)) })
     }
 }
+
+/// Check that `value` lies in `(0, hi]`: the range of a positive parameter in which the
+/// kernel's arithmetic stays finite (`hi` keeps products and squares far from overflow).
+pub(crate) fn positive_at_most(name: &str, value: f64, hi: f64) -> Result<()> {
+    if value.is_finite() && value > 0.0 && value <= hi {
+        Ok(())
+    } else {
+        Err(Error::OutOfRange { name: name.into(), value, allowed: format!("in (0, {}]", Num(hi)) })
+    }
+}
+
+/// The largest gain, weight, rate or bound a configuration accepts: far beyond any
+/// useful setting, and small enough that the kernel's products of such values with
+/// states and with each other stay finite.
+pub const MAX_SETTING: f64 = 1e6;
 
 /// Check that `lo <= hi` for a sampling range, both finite.
 pub(crate) fn ordered(name: &str, lo: f64, hi: f64) -> Result<()> {

@@ -50,6 +50,7 @@
 
 pub mod batch;
 pub mod bench;
+pub mod codec;
 pub mod control;
 pub mod env;
 mod error;

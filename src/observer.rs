@@ -15,7 +15,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{non_negative, positive, Error, Result};
+use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
 use crate::math::{clamp, exp};
 use crate::plant::Terms;
 
@@ -81,22 +81,25 @@ impl ObserverConfig {
             });
         }
         for j in 0..3 {
-            crate::error::ordered(&format!("q_span[{j}]"), self.q_span[j][0], self.q_span[j][1])?;
-            crate::error::ordered(&format!("qd_span[{j}]"), self.qd_span[j][0], self.qd_span[j][1])?;
-            positive(&format!("observer_gamma[{j}]"), self.gamma[j])?;
+            for (name, span) in [("q_span", self.q_span[j]), ("qd_span", self.qd_span[j])] {
+                crate::error::ordered(&format!("{name}[{j}]"), span[0], span[1])?;
+                in_range(&format!("{name}[{j}][0]"), span[0], -MAX_SETTING, MAX_SETTING)?;
+                in_range(&format!("{name}[{j}][1]"), span[1], -MAX_SETTING, MAX_SETTING)?;
+            }
+            positive_at_most(&format!("observer_gamma[{j}]"), self.gamma[j], MAX_SETTING)?;
         }
-        positive("observer_width", self.width)?;
-        non_negative("gain_h", self.gain_h)?;
-        non_negative("gain_l", self.gain_l)?;
-        non_negative("gain_s", self.gain_s)?;
+        positive_at_most("observer_width", self.width, MAX_SETTING)?;
+        in_range("gain_h", self.gain_h, 0.0, MAX_SETTING)?;
+        in_range("gain_l", self.gain_l, 0.0, MAX_SETTING)?;
+        in_range("gain_s", self.gain_s, 0.0, MAX_SETTING)?;
         if !(self.h_bounds[0] > -1.0 && self.h_bounds[0] <= 0.0 && self.h_bounds[1] >= 0.0 && self.h_bounds[1] < 1.0) {
             return Err(Error::Invalid(format!(
                 "h_bounds = {:?} must satisfy -1 < h_min <= 0 <= h_max < 1",
                 self.h_bounds
             )));
         }
-        positive("w_max", self.w_max)?;
-        non_negative("dead_zone", self.dead_zone)
+        positive_at_most("w_max", self.w_max, MAX_SETTING)?;
+        in_range("dead_zone", self.dead_zone, 0.0, MAX_SETTING)
     }
 }
 

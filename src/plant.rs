@@ -125,28 +125,33 @@ impl Terms {
 pub const MAX_LENGTH: f64 = 100.0;
 /// The largest link mass accepted (kg).
 pub const MAX_MASS: f64 = 1e6;
+/// The smallest link length accepted (m): a millimetre.
+pub const MIN_LENGTH: f64 = 1e-3;
+/// The smallest link mass accepted (kg): a gram (`1 / m3` and the inverse mass matrix
+/// overflow for masses near the smallest floats).
+pub const MIN_MASS: f64 = 1e-3;
 
 impl ArmParams {
-    /// Check every parameter: lengths in `(0, 100]` m, masses in `(0, 1e6]` kg, `g` in `[0, 100]`.
+    /// Check every parameter: lengths in `[1e-3, 100]` m, masses in `[1e-3, 1e6]` kg, `g` in `[0, 100]`.
     pub fn validate(&self) -> Result<()> {
         // Physical ranges, generous for any arm (and far from where M's closed forms
         // overflow: m l^2 stays below 1e10).
-        let within = |name: &str, v: f64, hi: f64, unit: &str| {
-            if v > 0.0 && v <= hi {
+        let within = |name: &str, v: f64, lo: f64, hi: f64, unit: &str| {
+            if v >= lo && v <= hi {
                 Ok(())
             } else {
                 Err(Error::OutOfRange {
                     name: name.into(),
                     value: v,
-                    allowed: format!("in (0, {}] {unit}", crate::error::Num(hi)),
+                    allowed: format!("in [{}, {}] {unit}", crate::error::Num(lo), crate::error::Num(hi)),
                 })
             }
         };
         for (name, l) in [("l1", self.l1), ("l2", self.l2), ("l3", self.l3)] {
-            within(name, l, MAX_LENGTH, "m")?;
+            within(name, l, MIN_LENGTH, MAX_LENGTH, "m")?;
         }
         for (name, m) in [("m1", self.m1), ("m2", self.m2), ("m3", self.m3)] {
-            within(name, m, MAX_MASS, "kg")?;
+            within(name, m, MIN_MASS, MAX_MASS, "kg")?;
         }
         in_range("g", self.g, 0.0, 100.0)
     }

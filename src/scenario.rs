@@ -5,7 +5,7 @@ use nalgebra::Vector3;
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{in_range, non_negative, ordered, Error, Result};
+use crate::error::{in_range, ordered, Error, Result};
 use crate::faults::{smooth_sign, Fault, FaultKind, FaultSet, Profile, RegionVar, MAX_FAULTS};
 use crate::math;
 use crate::plant::ArmParams;
@@ -14,6 +14,20 @@ use crate::reference::{Reference, WAYPOINTS};
 /// Fraction of the prismatic stroke kept clear of the end stops by sampled references
 /// and initial offsets (healthy episodes never touch a stop).
 pub const STOP_MARGIN: f64 = 0.05;
+
+/// The latest fault onset a sampler accepts (s).
+pub const MAX_ONSET: f64 = 1e6;
+/// The largest factor on the kinds' sampled magnitudes.
+pub const MAX_MAGNITUDE_SCALE: f64 = 100.0;
+/// The largest unmodelled friction (N m s/rad, N m) and disturbance amplitude (N m).
+pub const MAX_UNCERTAINTY: f64 = 1e3;
+/// The largest position noise std (rad, m).
+pub const MAX_NOISE_Q: f64 = 1.0;
+/// The largest velocity noise std (rad/s, m/s).
+pub const MAX_NOISE_QD: f64 = 100.0;
+/// The largest initial offset from the reference per joint (rad, m; joint 3's is
+/// clipped to its stroke).
+pub const MAX_INITIAL_OFFSET: f64 = 1.0;
 
 /// The modelling uncertainty `mu` of the true plant: what the nominal model leaves out.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -334,33 +348,37 @@ impl SamplerConfig {
             });
         }
         in_range("extra_fault_prob", self.extra_fault_prob, 0.0, 1.0)?;
-        non_negative("onset[0]", self.onset.0)?;
+        in_range("onset[0]", self.onset.0, 0.0, MAX_ONSET)?;
+        in_range("onset[1]", self.onset.1, 0.0, MAX_ONSET)?;
         ordered("onset", self.onset.0, self.onset.1)?;
-        non_negative("magnitude_scale[0]", self.magnitude_scale.0)?;
+        in_range("magnitude_scale[0]", self.magnitude_scale.0, 0.0, MAX_MAGNITUDE_SCALE)?;
+        in_range("magnitude_scale[1]", self.magnitude_scale.1, 0.0, MAX_MAGNITUDE_SCALE)?;
         ordered("magnitude_scale", self.magnitude_scale.0, self.magnitude_scale.1)?;
         in_range("mass_mismatch", self.mass_mismatch, 0.0, 0.5)?;
         in_range("length_mismatch", self.length_mismatch, 0.0, 0.5)?;
-        non_negative("payload[0]", self.payload.0)?;
+        in_range("payload[0]", self.payload.0, 0.0, crate::plant::MAX_MASS)?;
+        in_range("payload[1]", self.payload.1, 0.0, crate::plant::MAX_MASS)?;
         ordered("payload", self.payload.0, self.payload.1)?;
         // The largest true plant the draws can make must be one the kernel accepts, or
         // a reset would fail at some seeds only, long after this config was accepted.
         let far = self.true_plant([self.mass_mismatch; 3], self.payload.1, [self.length_mismatch; 2]);
-        far.validate().map_err(|e| {
+        let near = self.true_plant([-self.mass_mismatch; 3], self.payload.0, [-self.length_mismatch; 2]);
+        far.validate().and_then(|_| near.validate()).map_err(|e| {
             Error::Invalid(format!(
                 "with mass_mismatch = {}, length_mismatch = {} and payload up to {} kg the sampled true plant \
                  can leave the accepted range ({e}): lower the nominal value, the mismatch or the payload",
                 self.mass_mismatch, self.length_mismatch, self.payload.1
             ))
         })?;
-        for (n, v) in [
-            ("friction_viscous", self.viscous),
-            ("friction_coulomb", self.coulomb),
-            ("disturbance", self.disturbance),
-            ("noise_q", self.noise_q),
-            ("noise_qd", self.noise_qd),
-            ("initial_offset", self.initial_offset),
+        for (n, v, hi) in [
+            ("friction_viscous", self.viscous, MAX_UNCERTAINTY),
+            ("friction_coulomb", self.coulomb, MAX_UNCERTAINTY),
+            ("disturbance", self.disturbance, MAX_UNCERTAINTY),
+            ("noise_q", self.noise_q, MAX_NOISE_Q),
+            ("noise_qd", self.noise_qd, MAX_NOISE_QD),
+            ("initial_offset", self.initial_offset, MAX_INITIAL_OFFSET),
         ] {
-            non_negative(n, v)?;
+            in_range(n, v, 0.0, hi)?;
         }
         Ok(())
     }

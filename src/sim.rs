@@ -1059,14 +1059,17 @@ impl Sim {
         }
     }
 
-    /// Serialise the whole state (bit-exact).
+    /// Serialise the whole state (bit-exact), sealed with a format tag and a checksum
+    /// ([`crate::codec::seal`]).
     pub fn to_bytes(&self) -> Vec<u8> {
-        postcard::to_stdvec(self).unwrap_or_default()
+        crate::codec::seal(&postcard::to_stdvec(self).unwrap_or_default())
     }
 
-    /// Restore a state saved with [`Sim::to_bytes`].
+    /// Restore a state saved with [`Sim::to_bytes`] (refused when its checksum does
+    /// not match).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let mut sim: Sim = postcard::from_bytes(bytes).map_err(|e| Error::State(e.to_string()))?;
+        let payload = crate::codec::unseal(bytes)?;
+        let mut sim: Sim = postcard::from_bytes(payload).map_err(|e| Error::State(e.to_string()))?;
         sim.cfg.validate()?;
         let cfg = Arc::clone(&sim.cfg);
         sim.restore(cfg)?;

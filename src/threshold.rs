@@ -25,7 +25,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{non_negative, positive, Error, Result};
+use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
 use crate::math::{max, min};
 use crate::plant::{ArmParams, Terms};
 use crate::scenario::UncertaintyBounds;
@@ -104,18 +104,25 @@ impl ThresholdConfig {
     /// Check every field.
     pub fn validate(&self) -> Result<()> {
         for j in 0..3 {
-            positive(&format!("fixed_threshold[{j}]"), self.fixed[j])?;
+            positive_at_most(&format!("fixed_threshold[{j}]"), self.fixed[j], MAX_SETTING)?;
         }
-        non_negative("threshold_rho", self.rho)?;
-        non_negative("threshold_safety", self.safety)?;
-        non_negative("threshold_noise_sigmas", self.noise_sigmas)?;
-        non_negative("threshold_floor", self.floor)?;
-        positive("kinematic_gain", self.kinematic_gain)?;
-        non_negative("kinematic_floor", self.kinematic_floor)?;
-        positive("torque_filter", self.torque_filter)?;
-        non_negative("torque_floor", self.torque_floor)
+        in_range("threshold_rho", self.rho, 0.0, MAX_SETTING)?;
+        in_range("threshold_safety", self.safety, 0.0, MAX_SETTING)?;
+        in_range("threshold_noise_sigmas", self.noise_sigmas, 0.0, MAX_SETTING)?;
+        in_range("threshold_floor", self.floor, 0.0, MAX_SETTING)?;
+        // A rate below MIN_RATE makes the stationary noise terms 0/0 (the filter's
+        // pole rounds to 1) and the threshold NaN: the residual would never alarm.
+        in_range("kinematic_gain", self.kinematic_gain, MIN_RATE, MAX_SETTING)?;
+        in_range("kinematic_floor", self.kinematic_floor, 0.0, MAX_SETTING)?;
+        in_range("torque_filter", self.torque_filter, MIN_RATE, MAX_SETTING)?;
+        in_range("torque_floor", self.torque_floor, 0.0, MAX_SETTING)
     }
 }
+
+/// The smallest accepted rate (1/s) of the kinematic observer and the torque filter: a
+/// time constant of 100 s, far slower than any useful residual; much smaller rates
+/// make the filters' stationary noise variance `1 - a^2` round to 0.
+pub const MIN_RATE: f64 = 0.01;
 
 /// The base (regressor) parameters `θ = [θa, θb, θc, θd]` of an arm:
 /// `θa = l1² (m1/3 + m2 + m3)`, `θb = l1 l2 (m2/2 + m3)`, `θc = l2² (m2/3 + m3)`,

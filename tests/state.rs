@@ -3,6 +3,7 @@
 //! keeps its observations finite. Deterministic byte mutations (no Python needed).
 
 use nalgebra::Vector3;
+use scara_fault::codec::{seal, unseal};
 use scara_fault::role::MAX_OBS;
 use scara_fault::{Action, Env, EnvConfig, Error, Role};
 
@@ -36,7 +37,10 @@ fn damaged_states_are_refused_or_step_finitely() {
         for _ in 0..120 {
             env.step(actions(role)).unwrap();
         }
-        let blob = env.to_bytes();
+        // The payload under the checksum (a damaged sealed state never gets this far:
+        // `every_damaged_sealed_state_is_refused`); damaged and sealed again, it tests
+        // the checks that decoding and restoring make.
+        let blob = unseal(&env.to_bytes()).unwrap().to_vec();
         for _ in 0..1500 {
             let mut b = blob.clone();
             for _ in 0..1 + rng.next() % 3 {
@@ -46,7 +50,7 @@ fn damaged_states_are_refused_or_step_finitely() {
             if rng.next() % 8 == 0 {
                 b.truncate((rng.next() % b.len() as u64) as usize);
             }
-            match Env::from_bytes(&b) {
+            match Env::from_bytes(&seal(&b)) {
                 Err(e) => {
                     // A typed error about the value, never a (caught) panic.
                     assert!(!matches!(e, Error::Panicked(_)), "{e}");
@@ -121,4 +125,53 @@ fn every_state_the_kernel_reaches_restores() {
             }
         }
     }
+}
+
+#[test]
+fn every_damaged_sealed_state_is_refused() {
+    let mut env = Env::new(EnvConfig::default()).unwrap();
+    env.reset(Some(5), None, Some(false)).unwrap();
+    for _ in 0..60 {
+        env.step(Action::Engage(false)).unwrap();
+    }
+    let blob = env.to_bytes();
+    let mut rng = Mix(3);
+    for _ in 0..2000 {
+        let mut b = blob.clone();
+        let at = (rng.next() % b.len() as u64) as usize;
+        b[at] ^= 1 << (rng.next() % 8);
+        assert!(matches!(Env::from_bytes(&b), Err(Error::State(_))), "flip at byte {at}");
+    }
+    assert!(Env::from_bytes(&blob[..blob.len() - 1]).is_err());
+    assert!(Env::from_bytes(&blob).is_ok());
+}
+
+/// The generator's state is odd; an even one (0 made the normal sampler spin forever)
+/// is refused even under a valid checksum. The payload ends with the RNG's state and
+/// the step counter, two postcard varints (a byte with its top bit set continues one).
+#[test]
+fn an_even_rng_state_is_refused() {
+    let mut env = Env::new(EnvConfig::default()).unwrap();
+    env.reset(Some(9), None, Some(false)).unwrap();
+    env.step(Action::Engage(false)).unwrap();
+    let payload = unseal(&env.to_bytes()).unwrap().to_vec();
+    let varint_start = |end: usize| {
+        let mut s = end - 1;
+        while s > 0 && payload[s - 1] & 0x80 != 0 {
+            s -= 1;
+        }
+        s
+    };
+    let steps = varint_start(payload.len());
+    let rng = varint_start(steps);
+    for even in [vec![0u8], vec![2], vec![0x80, 0x80, 0x04]] {
+        let b = [&payload[..rng], &even[..], &payload[steps..]].concat();
+        match Env::from_bytes(&seal(&b)) {
+            Err(Error::State(msg)) => assert!(msg.contains("RNG state"), "{msg}"),
+            other => panic!("an even RNG state {even:?} was not refused: {:?}", other.map(|_| ())),
+        }
+    }
+    // The splice itself is sound: the odd state it replaced restores.
+    let same = [&payload[..rng], &payload[rng..steps], &payload[steps..]].concat();
+    assert!(Env::from_bytes(&seal(&same)).is_ok());
 }

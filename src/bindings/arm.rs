@@ -3,8 +3,30 @@
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 
-use super::convert::vec3;
+use pyo3::exceptions::PyValueError;
+
+use super::convert::{float, vec3};
 use crate::ArmParams;
+
+/// Largest |q| and |q'| entry `ScaraArm` evaluates (rad or m, rad/s or m/s): the terms
+/// square the speeds, so much larger finite inputs would overflow to inf or NaN.
+const MAX_STATE: f64 = 1e6;
+/// Largest |tau| entry (N m or N).
+const MAX_TORQUE: f64 = 1e12;
+
+/// `vec3` with every entry's magnitude at most `bound`.
+fn bounded3(obj: &Bound<'_, PyAny>, name: &str, bound: f64) -> PyResult<nalgebra::Vector3<f64>> {
+    let v = vec3(obj, name)?;
+    for j in 0..3 {
+        if v[j].abs() > bound {
+            return Err(PyValueError::new_err(format!(
+                "{name}[{j}] = {} is out of range: must be in [-{bound:e}, {bound:e}]",
+                crate::error::Num(v[j])
+            )));
+        }
+    }
+    Ok(v)
+}
 
 /// Rigid-body dynamics of the RRP SCARA arm (`DESIGN.md` section 1 conventions).
 #[pyclass(module = "scara_fault._core", frozen)]
@@ -15,16 +37,35 @@ pub struct ScaraArm {
 #[pymethods]
 impl ScaraArm {
     #[new]
-    #[pyo3(signature = (*, l1=1.0, l2=0.8, l3=0.6, m1=1.0, m2=0.8, m3=0.5, g=9.8))]
-    fn new(l1: f64, l2: f64, l3: f64, m1: f64, m2: f64, m3: f64, g: f64) -> PyResult<Self> {
-        let params = ArmParams { l1, l2, l3, m1, m2, m3, g };
+    #[pyo3(signature = (*, l1=None, l2=None, l3=None, m1=None, m2=None, m3=None, g=None))]
+    fn new(
+        l1: Option<&Bound<'_, PyAny>>,
+        l2: Option<&Bound<'_, PyAny>>,
+        l3: Option<&Bound<'_, PyAny>>,
+        m1: Option<&Bound<'_, PyAny>>,
+        m2: Option<&Bound<'_, PyAny>>,
+        m3: Option<&Bound<'_, PyAny>>,
+        g: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        // The paper's arm for every parameter not given (ArmParams::default()).
+        let d = ArmParams::default();
+        let arg = |v: Option<&Bound<'_, PyAny>>, name: &str, default: f64| v.map_or(Ok(default), |v| float(v, name));
+        let params = ArmParams {
+            l1: arg(l1, "l1", d.l1)?,
+            l2: arg(l2, "l2", d.l2)?,
+            l3: arg(l3, "l3", d.l3)?,
+            m1: arg(m1, "m1", d.m1)?,
+            m2: arg(m2, "m2", d.m2)?,
+            m3: arg(m3, "m3", d.m3)?,
+            g: arg(g, "g", d.g)?,
+        };
         params.validate().map_err(super::to_py_err)?;
         Ok(Self { params })
     }
 
     /// The mass matrix `M(q)`, shape (3, 3).
     fn mass_matrix<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let m = self.params.mass_matrix(&vec3(q, "q")?);
+        let m = self.params.mass_matrix(&bounded3(q, "q", MAX_STATE)?);
         let rows: Vec<Vec<f64>> = (0..3).map(|i| (0..3).map(|j| m[(i, j)]).collect()).collect();
         Ok(PyArray2::from_vec2(py, &rows)?)
     }
@@ -36,13 +77,13 @@ impl ScaraArm {
         q: &Bound<'py, PyAny>,
         qd: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let v = self.params.coriolis(&vec3(q, "q")?, &vec3(qd, "qd")?);
+        let v = self.params.coriolis(&bounded3(q, "q", MAX_STATE)?, &bounded3(qd, "qd", MAX_STATE)?);
         Ok(PyArray1::from_slice(py, v.as_slice()))
     }
 
     /// The gravity vector `G(q)`, shape (3,).
     fn gravity<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        vec3(q, "q")?;
+        bounded3(q, "q", MAX_STATE)?;
         Ok(PyArray1::from_slice(py, self.params.gravity().as_slice()))
     }
 
@@ -54,13 +95,17 @@ impl ScaraArm {
         qd: &Bound<'py, PyAny>,
         tau: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let a = self.params.forward_dynamics(&vec3(q, "q")?, &vec3(qd, "qd")?, &vec3(tau, "tau")?);
+        let a = self.params.forward_dynamics(
+            &bounded3(q, "q", MAX_STATE)?,
+            &bounded3(qd, "qd", MAX_STATE)?,
+            &bounded3(tau, "tau", MAX_TORQUE)?,
+        );
         Ok(PyArray1::from_slice(py, a.as_slice()))
     }
 
     /// Total energy `½ q'ᵀ M q' - m3 g q3`.
     fn energy(&self, q: &Bound<'_, PyAny>, qd: &Bound<'_, PyAny>) -> PyResult<f64> {
-        Ok(self.params.energy(&vec3(q, "q")?, &vec3(qd, "qd")?))
+        Ok(self.params.energy(&bounded3(q, "q", MAX_STATE)?, &bounded3(qd, "qd", MAX_STATE)?))
     }
 
     /// The parameters as a dict.

@@ -40,12 +40,20 @@ fn layer_draw(bits: u64) -> (usize, f64, f64) {
     (i, u, u * ZIG_NORM_X[i])
 }
 
+/// Most tries of the ziggurat's loops before they give up and return a value of the
+/// distribution's support. A sound generator never gets near it (each try is rejected
+/// with probability about 0.01 in the layers and under 0.1 in the tail, so 64 tries
+/// in a row happen with probability below 1e-64); a degenerate stream (a generator
+/// that repeats one number) would otherwise spin forever.
+pub const MAX_TRIES: u32 = 64;
+
 /// The ziggurat after a first candidate outside its layer's rectangle: the base
-/// layer's tail, the wedge test, then new draws (the loop of `rand_distr`).
+/// layer's tail, the wedge test, then new draws (the loop of `rand_distr`, bounded by
+/// [`MAX_TRIES`]).
 #[cold]
 #[inline(never)]
 fn rejected<R: Rng + ?Sized>(rng: &mut R, mut i: usize, mut u: f64, mut x: f64) -> f64 {
-    loop {
+    for _ in 0..MAX_TRIES {
         if i == 0 {
             return tail(rng, u);
         }
@@ -58,14 +66,22 @@ fn rejected<R: Rng + ?Sized>(rng: &mut R, mut i: usize, mut u: f64, mut x: f64) 
             return x;
         }
     }
+    x
 }
 
-/// A draw beyond `ZIG_NORM_R` (Marsaglia's tail method), on the side of `u`.
+/// A draw beyond `ZIG_NORM_R` (Marsaglia's tail method), on the side of `u`; after
+/// [`MAX_TRIES`] rejections, the tail's start.
 #[cold]
 fn tail<R: Rng + ?Sized>(rng: &mut R, u: f64) -> f64 {
     let mut x = 1.0f64;
     let mut y = 0.0f64;
+    let mut tries = 0;
     while -2.0 * y < x * x {
+        if tries == MAX_TRIES {
+            x = 0.0;
+            break;
+        }
+        tries += 1;
         let x_: f64 = rng.sample(Open01);
         let y_: f64 = rng.sample(Open01);
         x = libm::log(x_) / ZIG_NORM_R;
@@ -80,7 +96,34 @@ fn tail<R: Rng + ?Sized>(rng: &mut R, u: f64) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use rand::SeedableRng;
+    use rand::rand_core::Infallible;
+    use rand::{SeedableRng, TryRng};
+
+    /// A degenerate generator that returns one number forever.
+    struct Stuck(u64);
+    impl TryRng for Stuck {
+        type Error = Infallible;
+        fn try_next_u32(&mut self) -> Result<u32, Infallible> {
+            Ok(self.0 as u32)
+        }
+        fn try_next_u64(&mut self) -> Result<u64, Infallible> {
+            Ok(self.0)
+        }
+        fn try_fill_bytes(&mut self, dst: &mut [u8]) -> Result<(), Infallible> {
+            dst.fill(self.0 as u8);
+            Ok(())
+        }
+    }
+
+    /// The loops are bounded: a stream stuck on any of these words (0 sends every
+    /// draw to the base layer's tail) returns a finite number instead of spinning.
+    #[test]
+    fn a_stuck_stream_cannot_hang_the_sampler() {
+        for word in [0, 1, 0xff, u64::MAX, 0x8000_0000_0000_0000, 0x0123_4567_89ab_cd00] {
+            let x = super::standard_normal(&mut Stuck(word));
+            assert!(x.is_finite(), "word {word:#x}: {x}");
+        }
+    }
     use rand_distr::{Distribution, StandardNormal};
 
     /// The same stream as `rand_distr::StandardNormal`: identical draws except where
