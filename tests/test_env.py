@@ -313,22 +313,40 @@ def test_bad_seed_and_render_mode():
 
 @pytest.mark.parametrize(
     ("kwargs", "name"),
-    [({"role": "isolator", "m1": 1e307, "l1": 10.0}, "m1"), ({"l2": 1e3}, "l2"), ({"g": 1e300}, "g")],
+    [
+        ({"role": "isolator", "m1": 1e307, "l1": 10.0}, "m1"),
+        ({"l2": 1e3}, "l2"),
+        ({"g": 1e300}, "g"),
+        # Below the accepted range these gave inf or NaN in the kernel's arithmetic.
+        ({"m3": 5e-324}, "m3"),
+        ({"m3": 1e-300, "role": "controller"}, "m3"),
+        ({"m1": 1e-300, "m2": 1e-300}, "m1"),
+        ({"noise_q": 1e200}, "noise_q"),
+        ({"friction_viscous": 1e308}, "friction_viscous"),
+        ({"initial_offset": 1e308}, "initial_offset"),
+        ({"kinematic_gain": 1e-11}, "kinematic_gain"),
+        ({"torque_filter": 1e-11}, "torque_filter"),
+        ({"magnitude_scale": (0.0, 1.7e308)}, r"magnitude_scale\[1\]"),
+        ({"kp": 1e300}, r"kp\[0\]"),
+    ],
 )
 def test_unphysical_plants_are_refused_by_name(kwargs, name):
     with pytest.raises(ValueError, match=rf"^{name} = .* is out of range"):
         make(**kwargs)
 
 
+# The edges of the accepted ranges.
 ABSURD_PLANTS = [
     {"role": "isolator", "m1": 9e5, "l1": 95.0, "l2": 95.0},
-    {"m3": 1e-300},
-    {"m3": 1e-300, "role": "controller"},
-    {"m1": 1e-300, "m2": 1e-300},
+    {"m3": 2e-3},
+    {"m3": 2e-3, "role": "controller"},
+    {"m1": 2e-3, "m2": 2e-3},
     {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 9.9e5)},
-    {"noise_q": 1e200},
+    {"noise_q": 1.0},
     {"g": 100.0},
-    {"friction_viscous": 1e308},
+    {"friction_viscous": 1e3},
+    {"initial_offset": 1.0, "kinematic_gain": 0.01, "torque_filter": 0.01},
+    {"kp": 1e6, "kd": 1e6, "tau_max": 1e9},
 ]
 
 

@@ -7,6 +7,7 @@ give finite observations inside the observation space."""
 import faulthandler
 import pickle
 import warnings
+import zlib
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from scara_fault._core import CONFIG_KEYS, FAULT_KINDS, FAULT_PROFILES, CoreEnv
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning", "ignore::RuntimeWarning")
 
 ROLES = ("supervisor", "isolator", "controller")
-CASES = {"configs": 3000, "actions": 2000, "options": 2000, "vector": 800, "states": 2400}
+CASES = {"configs": 3000, "actions": 2000, "options": 2000, "vector": 800, "configure": 800, "states": 2400}
 
 
 def fuzz(n):
@@ -46,6 +47,9 @@ numbers = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.floats(-1e3, 1e3),
     st.sampled_from([0.0, -0.0, 1e-300, 1e300, -1.0, 0.5, 1.0, 2.0, 1e6, 5e-324]),
+    # The edges of the accepted ranges and the values that once passed them and broke
+    # the arithmetic (a kinematic gain of 1e-11, an offset of 9e307, squares of 1e155).
+    st.sampled_from([1e-11, 1e-3, 0.01, 100.0, 1e3, 1e9, 1e154, 1e155, 9e307, 1.7e308]),
     st.integers(-(2**70), 2**70),
     st.integers(-3, 20),
 )
@@ -68,12 +72,23 @@ def check_obs(env, obs):
     )
 
 
+def check_info(info):
+    """No NaN anywhere in ``info`` (an event that has not happened is +inf)."""
+    for key, v in info.items():
+        if isinstance(v, dict):
+            check_info(v)
+        elif isinstance(v, (float, np.floating, np.ndarray)) and np.asarray(v).dtype.kind == "f":
+            assert not np.any(np.isnan(v)), (key, v)
+
+
 def run_a_little(env, data, steps=4):
-    obs, _ = env.reset(seed=data.draw(st.integers(0, 2**63 - 1), label="seed"))
+    obs, info = env.reset(seed=data.draw(st.integers(0, 2**63 - 1), label="seed"))
     check_obs(env, obs)
+    check_info(info)
     for _ in range(steps):
-        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         check_obs(env, obs)
+        check_info(info)
         assert np.isfinite(reward)
         if terminated or truncated:
             break
@@ -189,6 +204,34 @@ def test_fuzz_vector_env_arguments(role, n, threads, steps, mode):
         env.close()
 
 
+@fuzz(CASES["configure"])
+@given(data=st.data())
+def test_fuzz_vector_configure(data):
+    """configure() with random per-sub-env configs: refused as a whole with
+    ValueError/TypeError, or every sub-env resets and steps with finite observations
+    and no NaN in the ground truth."""
+    n = 4
+    env = ScaraFaultVectorEnv(num_envs=n, ground_truth=True, max_episode_steps=50)
+    keys = st.lists(st.sampled_from(list(CONFIG_KEYS)), max_size=3, unique=True)
+    entry = st.one_of(st.none(), keys.flatmap(lambda ks: st.fixed_dictionaries({k: values for k in ks})))
+    configs = data.draw(st.lists(entry, min_size=n, max_size=n), label="configs")
+    try:
+        env.configure(configs)
+    except (ValueError, TypeError):
+        pass
+    try:
+        env.action_space.seed(0)
+        obs, info = env.reset(seed=data.draw(st.integers(0, 2**40), label="seed"))
+        assert np.all(np.isfinite(obs))
+        check_info(info)
+        for _ in range(3):
+            obs, rew, term, trunc, info = env.step(env.action_space.sample())
+            assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
+            check_info(info)
+    finally:
+        env.close()
+
+
 def _blobs():
     out = []
     for role in ROLES:
@@ -205,23 +248,41 @@ def _blobs():
 BLOBS = _blobs()
 
 
+def _seal(payload):
+    body = b"SFS\x02" + payload
+    return body + zlib.crc32(body).to_bytes(4, "little")
+
+
 @fuzz(CASES["states"])
 @given(
     which=st.integers(0, len(BLOBS) - 1),
+    donor=st.integers(0, len(BLOBS) - 1),
     edits=st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=4),
+    splice=st.one_of(st.none(), st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.integers(1, 24))),
     cut=st.one_of(st.none(), st.floats(0.0, 1.0)),
+    reseal=st.booleans(),
 )
-def test_fuzz_saved_states(which, edits, cut):
+def test_fuzz_saved_states(which, donor, edits, splice, cut, reseal):
+    """Damaged states: as stored (every change is caught by the checksum) or damaged
+    under a valid checksum (byte edits, a splice of another state's bytes, a cut), which
+    the decoding and restore checks must refuse or restore to an env that steps
+    finitely; a zero RNG state among them must not hang."""
     _, blob = BLOBS[which]
-    b = bytearray(blob)
+    b = bytearray(blob[4:-4] if reseal else blob)
     for pos, byte in edits:
         b[int(pos * len(b))] = byte
+    if splice is not None:
+        src = BLOBS[donor][1][4:-4]
+        at, frm, length = int(splice[0] * len(b)), int(splice[1] * len(src)), splice[2]
+        b[at : at + length] = src[frm : frm + length]
     if cut is not None:
         b = b[: int(cut * len(b))]
+    data = _seal(bytes(b)) if reseal else bytes(b)
     try:
-        core = CoreEnv._from_state(bytes(b))
+        core = CoreEnv._from_state(data)
     except ValueError:
         return
+    assert reseal or data == blob, "a damaged sealed state was accepted"
     step = {
         "supervisor": lambda: core.step(1),
         "isolator": lambda: core.step([True, False, False]),
@@ -232,6 +293,7 @@ def test_fuzz_saved_states(which, edits, cut):
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         if terminated:
             core.reset(seed=0)
+    core.reset()  # unseeded: draws from the restored RNG
 
 
 def test_the_fuzz_suite_runs_at_least_ten_thousand_cases():

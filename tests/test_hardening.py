@@ -48,7 +48,7 @@ def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw
     # Nominal values at the edge of the accepted range plus the randomised mismatch:
     # refused at construction, naming the parameter, the range and what to lower
     # (before, a reset failed at the seeds whose draw crossed the edge).
-    pattern = rf"sampled true plant can leave the accepted range \({name} = .* must be in \(0, .*lower the nominal"
+    pattern = rf"sampled true plant can leave the accepted range \({name} = .* must be in \[0\.001, .*lower the nominal"
     with pytest.raises(ValueError, match=pattern):
         gym.make("ScaraFault-v0", **kw)
     with pytest.raises(ValueError, match=pattern):

@@ -97,8 +97,16 @@ def test_copied_and_swapped_chunks_are_found_with_or_without_the_manifest(study,
     chunk(study, 2).write_bytes(c)
     chunk(study, 3).write_bytes(b)  # chunk 1's content where chunk 3 belongs
     check = verify_study(study)
-    assert {p.name for p in check.bad} == {"chunk-000001.parquet", "chunk-000003.parquet"}, check.problems
-    repaired_equals_reference(study, reference, computed=2)
+    wrong = {"chunk-000001.parquet", "chunk-000003.parquet"}
+    if manifest:
+        assert {p.name for p in check.bad} == wrong, check.problems
+    else:
+        # Without the manifest no chunk can be certified (an edited value passes every
+        # content check): all are set aside, the copied ones for their content.
+        assert {p.name for p in check.bad} == wrong | {"chunk-000000.parquet", "chunk-000002.parquet"}
+        assert any("manifest.json is missing" in p for p in check.problems)
+        assert sum("a copied or swapped chunk" in p or "once per policy" in p for p in check.problems) == 2
+    repaired_equals_reference(study, reference, computed=2 if manifest else 4)
 
 
 def test_an_extra_chunk_file_is_refused_by_read_results(study, reference):

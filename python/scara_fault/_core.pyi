@@ -82,18 +82,21 @@ def bench_stages(kind: str, steps: int, lanes: bool = False) -> tuple[list[tuple
 
 @final
 class ScaraArm:
-    """Rigid-body dynamics of the RRP SCARA arm; keywords default to the paper's values."""
+    """Rigid-body dynamics of the RRP SCARA arm; a keyword left out (or None) is the
+    paper's value: l1 = 1.0, l2 = 0.8, l3 = 0.6 m, m1 = 1.0, m2 = 0.8, m3 = 0.5 kg,
+    g = 9.8 m/s^2. Lengths in [1e-3, 100] m, masses in [1e-3, 1e6] kg, g in [0, 100];
+    bools are refused. States are accepted up to 1e6 per entry, torques up to 1e12."""
 
     def __new__(
         cls,
         *,
-        l1: float = 1.0,
-        l2: float = 0.8,
-        l3: float = 0.6,
-        m1: float = 1.0,
-        m2: float = 0.8,
-        m3: float = 0.5,
-        g: float = 9.8,
+        l1: float | None = None,
+        l2: float | None = None,
+        l3: float | None = None,
+        m1: float | None = None,
+        m2: float | None = None,
+        m3: float | None = None,
+        g: float | None = None,
     ) -> Self: ...
     def mass_matrix(self, q: _Vec) -> npt.NDArray[np.float64]:
         """``M(q)``, shape (3, 3)."""

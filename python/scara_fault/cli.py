@@ -58,7 +58,14 @@ def _study(args: argparse.Namespace) -> int:
     from scara_fault.study import load_spec, run_study
 
     spec = load_spec(args.spec)
-    status = run_study(spec, args.out, backend=args.backend, address=args.address, progress=not args.quiet)
+    status = run_study(
+        spec,
+        args.out,
+        backend=args.backend,
+        address=args.address,
+        progress=not args.quiet,
+        allow_code=args.allow_code,
+    )
     for note in status.get("repaired", []):
         print(f"{args.out}: {note}", file=sys.stderr)
     eps = spec.study["episodes"]
@@ -190,6 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", required=True, type=_folder, help="results folder (Parquet chunks); rerun to resume")
     st.add_argument("--backend", default="local", choices=("local", "ray"))
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    st.add_argument(
+        "--allow-code",
+        action="store_true",
+        help="let the spec run code: module:attribute policies (imported), .zip models and "
+        'vecnormalize = "load" (unpickled); without it a spec may name baselines and .npz models only',
+    )
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=_study)
 
@@ -221,8 +234,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"scara-fault {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"scara-fault {args.command}: interrupted; no results were written", file=sys.stderr)
+        print(f"scara-fault {args.command}: interrupted; {_interrupted(args)}", file=sys.stderr)
         return 130
+
+
+def _interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted command leaves behind, truthfully."""
+    from pathlib import Path
+
+    if args.command == "study":
+        chunks = Path(args.out) / "chunks"
+        n = len(list(chunks.glob("chunk-*.parquet"))) if chunks.is_dir() else 0
+        if n:
+            return f"{n} chunk(s) are in {args.out} (verified on the next run); run the same command again to resume"
+        return f"no chunk was completed; run the same command again to start over in {args.out}"
+    if args.command == "train":
+        return f"the checkpoints written so far are in {args.out}/checkpoints"
+    return "no results were written"
 
 
 if __name__ == "__main__":

@@ -188,6 +188,28 @@ class LSTMPolicy(_Normalised):
         return _action(out, self.output), (h, c)
 
 
+#: The most a ``.npz`` policy may unpack to (bytes): far above any policy this package
+#: exports (the shipped ones are under 1 MB), far below what would exhaust memory.
+MAX_NPZ_BYTES = 256 * 2**20
+
+
+def check_npz_size(path: str | Path) -> None:
+    """Refuse a ``.npz`` whose members unpack to more than :data:`MAX_NPZ_BYTES` (a
+    small compressed file can unpack to gigabytes), before anything is decompressed."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            total = sum(i.file_size for i in z.infolist())
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path} is not a readable scara-fault policy (.npz): {exc}") from None
+    if total > MAX_NPZ_BYTES:
+        raise ValueError(
+            f"{path} unpacks to {total / 2**20:.0f} MiB; a policy file may unpack to at most "
+            f"{MAX_NPZ_BYTES / 2**20:.0f} MiB"
+        )
+
+
 def load_npz(path: str | Path, role: str | None = None) -> MLPPolicy | LSTMPolicy:
     """Load a ``.npz`` policy written by :func:`export_sb3` (``allow_pickle=False``: runs no code).
 
@@ -198,6 +220,7 @@ def load_npz(path: str | Path, role: str | None = None) -> MLPPolicy | LSTMPolic
         raise FileNotFoundError(f"policy file {str(path)!r} does not exist")
     import zipfile
 
+    check_npz_size(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             n = int(z["layers"])
@@ -215,7 +238,7 @@ def load_npz(path: str | Path, role: str | None = None) -> MLPPolicy | LSTMPolic
                 if (kind == "lstm")
                 else {}
             )
-    except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+    except (OSError, EOFError, KeyError, ValueError, TypeError, MemoryError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path} is not a readable scara-fault policy (.npz): {exc}") from None
     if kind not in ("mlp", "lstm"):
         raise ValueError(f"{path}: kind = {kind!r}: expected 'mlp' or 'lstm'")

@@ -59,6 +59,9 @@ def _training_record(spec: Any, key: str, default: Any) -> Any:
     path = Path(spec)
     try:
         if path.suffix == ".npz" and path.is_file():
+            from scara_fault.mlp import check_npz_size
+
+            check_npz_size(path)
             with np.load(path, allow_pickle=False) as z:
                 return z[key].item() if key in z else default
         meta = path.with_name("train.json")
@@ -67,7 +70,7 @@ def _training_record(spec: Any, key: str, default: Any) -> Any:
 
             value = json.loads(meta.read_text()).get(key)
             return default if value is None else value
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, MemoryError):
         return default  # load_policy reports an unreadable file
     return default
 
@@ -114,10 +117,9 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
 
     if spec in BASELINES or spec.startswith("analytic-fixed"):
         if spec.startswith("analytic-fixed:"):
-            try:
-                float(spec.partition(":")[2])
-            except ValueError:
-                raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+            _fixed_threshold(spec)
+        elif spec.startswith("analytic-fixed") and spec != "analytic-fixed":
+            raise ValueError(f"unknown policy {spec!r}: expected 'analytic-fixed' or 'analytic-fixed:<threshold>'")
         return
     if _is_file_spec(spec):
         if not Path(spec).is_file():
@@ -130,6 +132,24 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
         "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, or 'module:attribute'"
     )
+
+
+#: The fixed thresholds ``analytic-fixed:THR`` accepts (rad/s): the kernel's
+#: ``fixed_threshold`` range.
+FIXED_THRESHOLD_RANGE = (0.0, 1e6)
+
+
+def _fixed_threshold(spec: str) -> float:
+    """The threshold of ``analytic-fixed:THR``: a finite number in (0, 1e6]."""
+    text = spec.partition(":")[2]
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"policy {spec!r}: the fixed threshold must be a number, got {text!r}") from None
+    lo, hi = FIXED_THRESHOLD_RANGE
+    if not (lo < value <= hi):  # also refuses NaN
+        raise ValueError(f"policy {spec!r}: the fixed threshold {value} is out of range: must be in (0, {hi:g}] rad/s")
+    return value
 
 
 def unique_labels(specs: Sequence[Any]) -> list[str]:
@@ -185,11 +205,8 @@ def load_policy(
     if spec == "analytic-adaptive":
         return spec, AnalyticFTC(env, role=role, threshold="adaptive")
     if spec.startswith("analytic-fixed"):
-        _, _, value = spec.partition(":")
-        try:
-            thr = float(value) if value else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)
-        except ValueError:
-            raise ValueError(f"policy {spec!r}: the fixed threshold must be a number") from None
+        check_policy_spec(spec, role)
+        thr = _fixed_threshold(spec) if ":" in spec else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)
         return spec, AnalyticFTC(env, role=role, threshold="fixed", fixed_threshold=thr)
     if spec == "noftc":
         return spec, NoFTC(env, role=role)

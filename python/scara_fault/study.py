@@ -82,14 +82,18 @@ else:  # pragma: no cover
 __all__ = [
     "SpecError",
     "StudyCheck",
+    "StudyInputsChangedError",
     "StudyIntegrityError",
     "StudyLockedError",
     "StudySpec",
+    "code_in_spec",
     "load_spec",
     "packaged_specs",
     "parse_spec",
+    "policy_digest",
     "read_results",
     "run_study",
+    "study_inputs",
     "verify_study",
 ]
 
@@ -306,6 +310,95 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
     return StudySpec(study, params, text)
 
 
+def code_in_spec(spec: StudySpec) -> list[str]:
+    """What in ``spec`` would run code when the study runs (one sentence each, naming
+    the key): ``module:attribute`` policies (imported), ``.zip`` models (unpickled by
+    stable-baselines3) and ``vecnormalize = "load"`` (a pickle)."""
+    from scara_fault.registry import BASELINES
+
+    found = []
+    for i, p in enumerate(spec.study["policies"]):
+        if p in BASELINES or p.startswith("analytic-fixed") or p.endswith(".npz"):
+            continue
+        what = "a stable-baselines3 .zip is unpickled" if p.endswith(".zip") else "its module is imported"
+        found.append(f"study.policies[{i}] = {p!r} runs code ({what})")
+    if spec.study.get("vecnormalize") == "load":
+        found.append('study.vecnormalize = "load" unpickles vecnormalize.pkl')
+    return found
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def policy_digest(spec: str, vecnormalize: str | None = None) -> str:
+    """The content a policy spec stands for, as a digest: a baseline's name (its
+    behaviour is the package's and the kernel's), a model file's bytes (a ``.zip``
+    with the ``train.json`` and, when loaded, the ``vecnormalize.pkl`` next to it: its
+    history, prior and normalisation), a module's source file."""
+    from scara_fault.registry import BASELINES
+
+    if spec in BASELINES or spec.startswith("analytic-fixed"):
+        return f"baseline:{spec}"
+    if spec.endswith((".zip", ".npz")) or os.sep in spec:
+        path = Path(spec)
+        parts = [f"{path.suffix[1:]}:{_file_sha256(path)}"]
+        if path.suffix == ".zip":
+            for side, used in (("train.json", True), ("vecnormalize.pkl", vecnormalize == "load")):
+                if used and path.with_name(side).is_file():
+                    parts.append(f"{side}:{_file_sha256(path.with_name(side))}")
+        return "+".join(parts)
+    import importlib.util
+
+    module = spec.partition(":")[0]
+    try:
+        found = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        found = None
+    origin = getattr(found, "origin", None)
+    if origin and Path(origin).is_file():
+        return f"module:{_file_sha256(Path(origin))}"
+    return f"module:{module}"
+
+
+def study_inputs(spec: StudySpec) -> dict[str, Any]:
+    """Everything besides the spec that decides a study's rows: each policy's content
+    (:func:`policy_digest`), the package version and the kernel build (the sha256 of
+    the native module). A resume with any of them changed is refused."""
+    import scara_fault
+    from scara_fault import _core
+
+    core = Path(_core.__file__) if getattr(_core, "__file__", None) else None
+    return {
+        "package": scara_fault.__version__,
+        "kernel": _file_sha256(core) if core and core.is_file() else "unknown",
+        "policies": {p: policy_digest(p, spec.study.get("vecnormalize")) for p in spec.study["policies"]},
+    }
+
+
+def _inputs_digest(inputs: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _changed_inputs(was: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """What differs between two :func:`study_inputs`, one phrase each."""
+    changed = []
+    if was.get("package") != now["package"]:
+        changed.append(f"the scara-fault version ({was.get('package')} -> {now['package']})")
+    if was.get("kernel") != now["kernel"]:
+        changed.append(f"the kernel build (native module sha256 {str(was.get('kernel'))[:12]} -> {now['kernel'][:12]})")
+    recorded = was.get("policies")
+    old: dict[str, Any] = recorded if isinstance(recorded, dict) else {}
+    for p, d in now["policies"].items():
+        if old.get(p) != d:
+            changed.append(f"the content of policy {p!r} ({str(old.get(p))[:20]} -> {d[:20]})")
+    return changed
+
+
 def _period(preset: str, role: str) -> float:
     """Seconds per env step of the kernel's preset."""
     from scara_fault._core import CoreEnv
@@ -407,8 +500,21 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
     return {"row": row, "env": env, "faults": faults}
 
 
+def _history_groups(policies: list[str]) -> dict[int, list[int]]:
+    """The policies' indices by the observation history their files record (the
+    baselines read the newest observation only: history 1)."""
+    from scara_fault.registry import policy_history
+
+    groups: dict[int, list[int]] = {}
+    for i, p in enumerate(policies):
+        groups.setdefault(policy_history(p), []).append(i)
+    return groups
+
+
 def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> list[dict[str, Any]]:
-    """All rows of chunk ``chunk`` (deterministic: the same wherever it runs)."""
+    """All rows of chunk ``chunk`` (deterministic: the same wherever it runs). Each
+    policy runs in an env with the observation history its file records (as the
+    benchmark does), the policies of one history together."""
     from scara_fault.registry import load_policy
     from scara_fault.rollout import rollout_policies
     from scara_fault.vector import ScaraFaultVectorEnv
@@ -419,37 +525,39 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     # As few batches as num_envs allows, of equal size (no sub-env runs a padding episode).
     batches = -(-len(eps) // s["num_envs"])
     n = max(1, -(-len(eps) // batches))
-    env = ScaraFaultVectorEnv(
-        num_envs=n,
-        role=s["role"],
-        preset=s["preset"],
-        max_episode_steps=s["max_episode_steps"],
-        autoreset_mode="disabled",
-        ground_truth=True,
-        num_threads=num_threads,
-    )
-    try:
-        pols = [load_policy(p, s["role"], env, vecnormalize=s.get("vecnormalize")) for p in s["policies"]]
-        # Rows policy by policy, each in episode order; the policies of a batch run
-        # together (the kernel's baselines share each episode while they agree).
-        per_policy: list[list[dict[str, Any]]] = [[] for _ in pols]
-        for start in range(0, len(eps), n):
-            batch = eps[start : start + n]
-            results = rollout_policies(
-                env,
-                pols,
-                [e["row"]["episode_seed"] for e in batch],
-                [e["faults"] for e in batch],
-                s["max_episode_steps"],
-                configs=[e["env"] for e in batch],
-                record_plant=True,
-            )
-            for rows_of, (pname, _), res in zip(per_policy, pols, results, strict=True):
-                for e, r in zip(batch, res, strict=True):
-                    r.pop("healthy")
-                    rows_of.append({**e["row"], "policy": pname, **r})
-    finally:
-        env.close()
+    # Rows policy by policy, each in episode order; the policies of a batch run
+    # together (the kernel's baselines share each episode while they agree).
+    per_policy: list[list[dict[str, Any]]] = [[] for _ in s["policies"]]
+    for history, members in sorted(_history_groups(s["policies"]).items()):
+        env = ScaraFaultVectorEnv(
+            num_envs=n,
+            role=s["role"],
+            preset=s["preset"],
+            max_episode_steps=s["max_episode_steps"],
+            autoreset_mode="disabled",
+            ground_truth=True,
+            num_threads=num_threads,
+            history=history,
+        )
+        try:
+            pols = [load_policy(s["policies"][i], s["role"], env, vecnormalize=s.get("vecnormalize")) for i in members]
+            for start in range(0, len(eps), n):
+                batch = eps[start : start + n]
+                results = rollout_policies(
+                    env,
+                    pols,
+                    [e["row"]["episode_seed"] for e in batch],
+                    [e["faults"] for e in batch],
+                    s["max_episode_steps"],
+                    configs=[e["env"] for e in batch],
+                    record_plant=True,
+                )
+                for i, (pname, _), res in zip(members, pols, results, strict=True):
+                    for e, r in zip(batch, res, strict=True):
+                        r.pop("healthy")
+                        per_policy[i].append({**e["row"], "policy": pname, **r})
+        finally:
+            env.close()
     return [r for rows_of in per_policy for r in rows_of]
 
 
@@ -457,8 +565,13 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
 # The results folder: atomic files, a lock, and chunks that can be verified.
 # ---------------------------------------------------------------------------------
 
-_FORMAT = 2
+_FORMAT = 3
 _META_KEY = b"scara_fault.chunk"
+_JOURNAL = "manifest.journal"
+#: The columns every chunk has, with their Arrow types (the rest are recorded in
+#: ``study.json`` from the first chunk and compared exactly).
+_REQUIRED_COLUMNS = {"episode": "int64", "policy": "string", "healthy": "bool", "outcome": "string", "score": "double"}
+_ENTRY_KEYS = {"digest": str, "chunk": int, "first": int, "stop": int, "rows": int, "sha256": str, "bytes": int}
 
 
 class StudyIntegrityError(ValueError):
@@ -474,6 +587,18 @@ class StudyLockedError(RuntimeError):
     """Another run holds the results folder."""
 
 
+class StudyInputsChangedError(ValueError):
+    """A resume whose policies, package version or kernel build differ from the ones
+    the folder's chunks were computed with; ``changed`` names each."""
+
+    def __init__(self, out: Path, changed: list[str]) -> None:
+        self.changed = changed
+        super().__init__(
+            f"{out} was computed with other inputs: {'; '.join(changed)} changed since the study started. "
+            "Its rows would mix two models or two kernels: restore the original, or use another --out"
+        )
+
+
 def _fsync_dir(path: Path) -> None:
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -485,11 +610,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _file_mode() -> int:
+    """The mode ``open()`` would give a new file under the current umask (``mkstemp``
+    always makes 0600, which locks a group out of a shared results folder)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), _file_mode())
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
@@ -501,11 +635,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return _file_sha256(path)
 
 
 def _chunk_range(spec: StudySpec, chunk: int) -> tuple[int, int]:
@@ -517,30 +647,38 @@ def _chunk_name(chunk: int) -> str:
     return f"chunk-{chunk:06d}.parquet"
 
 
-def _write_chunk(out: Path, spec: StudySpec, chunk: int, rows: list[dict[str, Any]]) -> dict[str, Any]:
+def _schema_list(schema: Any) -> list[list[str]]:
+    return [[f.name, str(f.type)] for f in schema]
+
+
+def _write_chunk(
+    out: Path, spec: StudySpec, chunk: int, rows: list[dict[str, Any]], inputs: str
+) -> tuple[dict[str, Any], list[list[str]]]:
     """Commit one chunk (Parquet with page checksums and its identity in the metadata);
-    returns its manifest entry."""
+    returns its manifest entry and its schema."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     first, stop = _chunk_range(spec, chunk)
-    ident = {"digest": spec.digest, "chunk": chunk, "first": first, "stop": stop, "rows": len(rows)}
+    ident = {"digest": spec.digest, "inputs": inputs, "chunk": chunk, "first": first, "stop": stop, "rows": len(rows)}
     table = pa.Table.from_pylist(rows)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), _META_KEY: json.dumps(ident).encode()})
     chunks = out / "chunks"
     fd, tmp = tempfile.mkstemp(prefix=f".chunk-{chunk:06d}-", suffix=".tmp", dir=chunks)
     os.close(fd)
     try:
+        os.chmod(tmp, _file_mode())
         pq.write_table(table, tmp, write_page_checksum=True)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         entry = {**ident, "sha256": _sha256(Path(tmp)), "bytes": os.path.getsize(tmp)}
+        del entry["inputs"]
         os.replace(tmp, chunks / _chunk_name(chunk))
         _fsync_dir(chunks)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return entry
+    return entry, _schema_list(table.schema)
 
 
 def _read_json(path: Path) -> tuple[dict[str, Any] | None, str | None]:
@@ -556,14 +694,66 @@ def _read_json(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     return data, None
 
 
-def _check_chunk(spec: StudySpec, path: Path, chunk: int, entry: dict[str, Any] | None) -> tuple[str | None, str]:
+def _entry_ok(entry: Any) -> bool:
+    """A manifest entry with every key of its type (a hand-edited one is ignored, and
+    its chunk then has no entry, rather than crashing the resume)."""
+    return isinstance(entry, dict) and all(
+        isinstance(entry.get(k), t) and not isinstance(entry.get(k), bool) for k, t in _ENTRY_KEYS.items()
+    )
+
+
+def _manifest_entries(out: Path, spec: StudySpec) -> tuple[dict[int, dict[str, Any]], list[str], bool]:
+    """The manifest's entries (``manifest.json``, then the journal of chunks committed
+    since it was written, a later line winning), what was wrong with them, and whether
+    any manifest file exists."""
+    entries: dict[int, dict[str, Any]] = {}
+    problems: list[str] = []
+    manifest, _ = _read_json(out / "manifest.json")
+    present = manifest is not None
+    if manifest is not None and manifest.get("digest") == spec.digest and isinstance(manifest.get("chunks"), dict):
+        for key, entry in manifest["chunks"].items():
+            if _entry_ok(entry) and str(entry["chunk"]) == key and entry["digest"] == spec.digest:
+                entries[entry["chunk"]] = entry
+            else:
+                problems.append(f"manifest.json's entry {key!r} is malformed (ignored)")
+    journal = out / _JOURNAL
+    if journal.is_file():
+        present = True
+        lines = journal.read_bytes().split(b"\n")
+        for k, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                entry = json.loads(line)
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                entry = None
+            if _entry_ok(entry) and entry["digest"] == spec.digest:
+                entries[entry["chunk"]] = entry
+            elif k < len(lines) - 1 or line.endswith(b"}"):  # a torn last line is a kill mid-append
+                problems.append(f"{_JOURNAL} line {k + 1} is malformed (ignored)")
+    return entries, problems, present
+
+
+def _check_chunk(
+    spec: StudySpec,
+    path: Path,
+    chunk: int,
+    entry: dict[str, Any] | None,
+    inputs: str | None,
+    schema: list[list[str]] | None,
+) -> tuple[str | None, str]:
     """``(None, sha256)`` when ``path`` is exactly chunk ``chunk`` of ``spec``, else
-    ``(why, digest_seen)``. With a manifest entry the checksum decides; the content is
-    checked in every case (identity, row count, the episode range, the policies)."""
+    ``(why, digest_seen)``. The manifest entry's checksum must match, and the content
+    is checked too: identity (spec and inputs digests), row count, the episode range
+    once per policy label, the columns and their types."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from scara_fault.registry import unique_labels
+
     name = path.name
+    if path.is_symlink():
+        return f"{name} is a symbolic link (a study's chunks are its own files)", ""
     if not path.is_file():
         return f"{name} is missing", ""
     size = path.stat().st_size
@@ -571,9 +761,10 @@ def _check_chunk(spec: StudySpec, path: Path, chunk: int, entry: dict[str, Any] 
         return f"{name} is empty", ""
     digest = _sha256(path)
     if entry is not None and (entry.get("sha256") != digest or entry.get("bytes") != size):
-        return f"{name} does not match its checksum in manifest.json (changed or damaged)", ""
+        return f"{name} does not match its checksum in the manifest (changed or damaged)", ""
     try:
-        meta = pq.read_schema(path).metadata or {}
+        file_schema = pq.read_schema(path)
+        meta = file_schema.metadata or {}
         ident = json.loads(meta[_META_KEY]) if _META_KEY in meta else None
     except (OSError, pa.ArrowException, ValueError) as exc:
         return f"{name} is not a readable Parquet file ({exc})", ""
@@ -582,22 +773,31 @@ def _check_chunk(spec: StudySpec, path: Path, chunk: int, entry: dict[str, Any] 
     seen = str(ident.get("digest", ""))
     if seen != spec.digest:
         return f"{name} belongs to another study (digest {seen})", seen
+    if inputs is not None and ident.get("inputs") != inputs:
+        return f"{name} was computed with other policies or another kernel (inputs {ident.get('inputs')})", seen
     first, stop = _chunk_range(spec, chunk)
-    npol = len(spec.study["policies"])
-    want = {"chunk": chunk, "first": first, "stop": stop, "rows": (stop - first) * npol}
+    labels = unique_labels(spec.study["policies"])
+    want = {"chunk": chunk, "first": first, "stop": stop, "rows": (stop - first) * len(labels)}
     got = {k: ident.get(k) for k in want}
     if got != want:
         return f"{name} holds {got}, expected {want} (a copied or swapped chunk)", seen
+    columns = dict(_schema_list(file_schema))
+    for col, typ in _REQUIRED_COLUMNS.items():
+        if columns.get(col) != typ:
+            return f"{name} has no {col} column of type {typ} (got {columns.get(col)})", seen
+    if schema is not None and _schema_list(file_schema) != schema:
+        return f"{name}'s columns differ from the study's (recorded in study.json)", seen
     try:
-        table = pq.read_table(path, columns=["episode"], page_checksum_verification=True)
+        table = pq.read_table(path, columns=["episode", "policy"], page_checksum_verification=True)
     except (OSError, pa.ArrowException, ValueError) as exc:
         return f"{name} is damaged ({exc})", seen
     episodes = np.asarray(table.column("episode").to_numpy())
-    counts = (
-        np.bincount(episodes - first, minlength=stop - first) if episodes.size and episodes.min() >= first else None
-    )
-    if table.num_rows != want["rows"] or counts is None or counts.size != stop - first or np.any(counts != npol):
-        return f"{name} does not hold episodes {first}..{stop - 1} once per policy", seen
+    pairs = set(zip(episodes.tolist(), table.column("policy").to_pylist(), strict=True))
+    expected = {(e, p) for e in range(first, stop) for p in labels}
+    if table.num_rows != want["rows"] or pairs != expected:
+        return f"{name} does not hold episodes {first}..{stop - 1} once per policy ({', '.join(labels)})", seen
+    if entry is None:  # well-formed, but an edited value would pass every check above
+        return f"{name} has no entry in the manifest, so its content cannot be verified", seen
     return None, digest
 
 
@@ -621,53 +821,54 @@ class StudyCheck:
         return not self.problems
 
 
+def _check_chunks_folder(out: Path) -> None:
+    chunks = out / "chunks"
+    if chunks.is_symlink():
+        raise ValueError(
+            f"{chunks} is a symbolic link (to {os.readlink(chunks)}); a study folder's chunks/ must be its own "
+            "folder, or a run here would quarantine and overwrite another study's chunks"
+        )
+
+
 def verify_study(out: str | Path, spec: StudySpec | None = None) -> StudyCheck:
     """Check every chunk of a results folder against ``spec`` (default: the spec
-    recorded in ``study.json``) without changing anything."""
+    recorded in ``study.json``) without changing anything: each chunk needs a manifest
+    entry whose checksum matches, the identity of this spec and of the inputs recorded
+    in ``study.json``, its episodes once per policy, and the study's columns."""
     out = Path(out)
-    manifest, _ = _read_json(out / "manifest.json")
+    _check_chunks_folder(out)
+    meta, why = _read_json(out / "study.json")
     if spec is None:
-        meta, why = _read_json(out / "study.json")
         if meta is None or not isinstance(meta.get("spec"), str):
             raise StudyIntegrityError(out, [why or "study.json has no spec"])
         spec = parse_spec(meta["spec"], check_policies=False)
-    entries = manifest.get("chunks", {}) if manifest and manifest.get("digest") == spec.digest else {}
-    entries = entries if isinstance(entries, dict) else {}
-    check = StudyCheck({}, [], [], [], set())
+    own: dict[str, Any] = meta if meta is not None and meta.get("digest") == spec.digest else {}
+    inputs = own.get("inputs_digest") if isinstance(own.get("inputs_digest"), str) else None
+    schema = own.get("schema") if isinstance(own.get("schema"), list) else None
+    entries, manifest_problems, present = _manifest_entries(out, spec)
+    check = StudyCheck({}, list(manifest_problems), [], [], set())
     expected = {_chunk_name(c) for c in range(spec.chunks)}
+    files = sorted((out / "chunks").glob("chunk-*.parquet")) if (out / "chunks").is_dir() else []
+    if files and not present:
+        check.problems.append("manifest.json is missing although chunks exist: no chunk can be verified")
     for c in range(spec.chunks):
         path = out / "chunks" / _chunk_name(c)
-        entry = entries.get(str(c))
-        why, seen = _check_chunk(spec, path, c, entry if isinstance(entry, dict) else None)
-        if why is None:
-            check.good[c] = entry if isinstance(entry, dict) else _entry_from_file(spec, c, path, seen)
+        why_c, seen = _check_chunk(spec, path, c, entries.get(c), inputs, schema)
+        if why_c is None:
+            check.good[c] = entries[c]
             continue
-        check.problems.append(why)
-        if path.exists():
+        check.problems.append(why_c)
+        if path.exists() or path.is_symlink():
             check.bad.append(path)
             if seen and seen != spec.digest:
                 check.foreign.add(seen)
         else:
             check.missing.append(c)
-    for path in sorted((out / "chunks").glob("chunk-*.parquet")) if (out / "chunks").is_dir() else []:
+    for path in files:
         if path.name not in expected:
             check.problems.append(f"{path.name} is not a chunk of this study (it has {spec.chunks})")
             check.bad.append(path)
     return check
-
-
-def _entry_from_file(spec: StudySpec, chunk: int, path: Path, sha: str) -> dict[str, Any]:
-    first, stop = _chunk_range(spec, chunk)
-    rows = (stop - first) * len(spec.study["policies"])
-    return {
-        "digest": spec.digest,
-        "chunk": chunk,
-        "first": first,
-        "stop": stop,
-        "rows": rows,
-        "sha256": sha,
-        "bytes": path.stat().st_size,
-    }
 
 
 class _Folder:
@@ -733,9 +934,28 @@ def _quarantine(out: Path, paths: list[Path]) -> list[str]:
     return moved
 
 
-def _prepare(spec: StudySpec, out: Path) -> tuple[list[int], dict[int, dict[str, Any]], list[str]]:
+def _clean_temporaries(out: Path) -> list[str]:
+    """Remove what a killed run left behind (ours: the lock is held): the temporary
+    files of the atomic writes of study.json, the manifest, DONE, .owner.json and the
+    chunks."""
+    removed = []
+    for pattern in (".study.json-*.tmp", ".manifest.json-*.tmp", ".DONE-*.tmp", "..owner.json-*.tmp"):
+        for stale in out.glob(pattern):
+            stale.unlink()
+            removed.append(stale.name)
+    for stale in (out / "chunks").glob(".chunk-*.tmp"):
+        stale.unlink()
+        removed.append(f"chunks/{stale.name}")
+    return removed
+
+
+def _prepare(
+    spec: StudySpec, out: Path, inputs: dict[str, Any]
+) -> tuple[list[int], dict[int, dict[str, Any]], list[str], dict[str, Any]]:
     """Under the lock: adopt or create the folder, verify what is there, set aside what
-    is wrong. Returns the chunks to compute, the verified manifest and what was repaired."""
+    is wrong. Returns the chunks to compute, the verified manifest, what was repaired
+    and the folder's study.json."""
+    _check_chunks_folder(out)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
     meta, why = _read_json(out / "study.json")
@@ -743,42 +963,105 @@ def _prepare(spec: StudySpec, out: Path) -> tuple[list[int], dict[int, dict[str,
         raise ValueError(
             f"{out} holds a different study (digest {meta.get('digest')}, this spec {spec.digest}); use another --out"
         )
-    for stale in (out / "chunks").glob(".chunk-*.tmp"):  # ours: the lock is held
-        stale.unlink()
-    check = verify_study(out, spec)
-    if meta is None:
-        if check.foreign:
+    if meta is not None and meta.get("format") != _FORMAT:
+        raise ValueError(
+            f"{out} was written by study format {meta.get('format')} (this version writes {_FORMAT}, whose chunks "
+            "carry the digest of their policies and kernel); rerun the study into another --out"
+        )
+    if meta is not None and isinstance(meta.get("inputs"), dict):
+        changed = _changed_inputs(meta["inputs"], inputs)
+        if changed:
+            raise StudyInputsChangedError(out, changed)
+    removed = _clean_temporaries(out)
+    if removed:
+        notes.append(f"removed {len(removed)} temporary file(s) of an interrupted run")
+    digest = _inputs_digest(inputs)
+    if meta is None or not isinstance(meta.get("inputs"), dict):
+        check0 = verify_study(out, spec)
+        if check0.foreign:
             raise ValueError(
-                f"{out}: {why}, and its chunks belong to another study (digest {', '.join(sorted(check.foreign))}, "
+                f"{out}: {why}, and its chunks belong to another study (digest {', '.join(sorted(check0.foreign))}, "
                 f"this spec {spec.digest}); use another --out"
             )
-        if check.good or check.bad:
-            notes.append(f"{why}; rewritten from this spec (its chunks carry the same digest)")
-    if meta is None or meta.get("format") != _FORMAT:
-        study_meta = {
+        if meta is None and (check0.good or check0.bad):
+            notes.append(f"{why}; rewritten from this spec (its chunks are verified against this run's inputs)")
+        meta = {
             "format": _FORMAT,
             "digest": spec.digest,
             "chunks": spec.chunks,
             "episodes": spec.study["episodes"],
             "spec": spec.text,
+            "inputs": inputs,
+            "inputs_digest": digest,
         }
-        _atomic_write(out / "study.json", (json.dumps(study_meta, indent=2) + "\n").encode())
+        _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
+    check = verify_study(out, spec)
     if check.bad:
         if (out / "DONE").exists():
             (out / "DONE").unlink()
         notes.extend(f"{p}; set aside and recomputed" for p in check.problems if not p.endswith("is missing"))
         notes.extend(f"moved {m}" for m in _quarantine(out, check.bad))
+    elif check.problems and not check.missing:
+        notes.extend(check.problems)
     missing = [c for c in range(spec.chunks) if c not in check.good]
     if (out / "DONE").exists() and missing:
         (out / "DONE").unlink()
         notes.append(f"DONE was present but {len(missing)} chunk(s) are missing; recomputing them")
     _write_manifest(out, spec, check.good)
-    return missing, dict(check.good), notes
+    return missing, dict(check.good), notes, meta
 
 
 def _write_manifest(out: Path, spec: StudySpec, entries: dict[int, dict[str, Any]]) -> None:
+    """The compacted manifest (every verified entry), then an empty journal."""
     body = {"format": _FORMAT, "digest": spec.digest, "chunks": {str(c): entries[c] for c in sorted(entries)}}
     _atomic_write(out / "manifest.json", (json.dumps(body, indent=1) + "\n").encode())
+    try:
+        (out / _JOURNAL).unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _append_journal(out: Path, entry: dict[str, Any]) -> None:
+    """One chunk's entry, appended and synced: constant cost per chunk, however many
+    chunks the study has (the full manifest is written at the start and the end)."""
+    line = (json.dumps(entry, separators=(",", ":")) + "\n").encode()
+    fd = os.open(out / _JOURNAL, os.O_WRONLY | os.O_CREAT | os.O_APPEND, _file_mode())
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _preflight(spec: StudySpec, allow_code: bool) -> None:
+    """Everything that can fail before the folder is claimed: code the spec would run
+    without ``allow_code``, and every policy loaded once (a misspelt module, a damaged
+    model file, a model for another role)."""
+    code = code_in_spec(spec)
+    if code and not allow_code:
+        raise SpecError(
+            "; ".join(code) + ". A spec may name baselines and .npz models, which run no code; to run this one, "
+            "name it on the command line with --allow-code (run_study(..., allow_code=True))"
+        )
+    from scara_fault.registry import load_policy
+    from scara_fault.vector import ScaraFaultVectorEnv
+
+    s = spec.study
+    for history, members in sorted(_history_groups(s["policies"]).items()):
+        env = ScaraFaultVectorEnv(
+            num_envs=1, role=s["role"], preset=s["preset"], autoreset_mode="disabled", history=history
+        )
+        try:
+            obs, _ = env.reset(seed=0)
+            for i in members:
+                p = s["policies"][i]
+                try:
+                    _, pol = load_policy(p, s["role"], env, vecnormalize=s.get("vecnormalize"))
+                    pol.predict(obs, deterministic=True)
+                except (ValueError, TypeError, ImportError, OSError) as exc:
+                    raise SpecError(f"study.policies[{i}] = {p!r} cannot be loaded: {exc}") from None
+        finally:
+            env.close()
 
 
 def run_study(
@@ -789,6 +1072,7 @@ def run_study(
     address: str | None = None,
     progress: bool = True,
     num_threads: int | None = None,
+    allow_code: bool = False,
 ) -> dict[str, Any]:
     """Run (or resume) a study into ``out``; returns a small status dict.
 
@@ -796,7 +1080,13 @@ def run_study(
     episode range): missing chunks are computed, damaged, copied or foreign ones are
     moved to ``OUT/quarantine/`` and recomputed, and ``status["repaired"]`` says what
     was found. The folder is locked for the run: a second run on it raises
-    :class:`StudyLockedError` and touches nothing.
+    :class:`StudyLockedError` and touches nothing. A resume whose policy files,
+    package version or kernel build changed raises :class:`StudyInputsChangedError`.
+
+    A spec's policies run no code unless ``allow_code`` is given: ``module:attribute``
+    policies (imported), ``.zip`` models and ``vecnormalize = "load"`` (unpickled) are
+    refused without it. Everything is checked, and every policy loaded once, before
+    the folder is created or touched.
     """
     if not isinstance(spec, StudySpec):
         spec = load_spec(spec)
@@ -805,18 +1095,26 @@ def run_study(
     out = _check_out(out)
     if backend == "ray":
         _ray_module()
+    _preflight(spec, allow_code)
+    inputs = study_inputs(spec)
     out.mkdir(parents=True, exist_ok=True)
     folder = _Folder(out)
     try:
-        return _run_locked(spec, out, backend, address, progress, num_threads)
+        return _run_locked(spec, out, backend, address, progress, num_threads, inputs)
     finally:
         folder.release()
 
 
 def _run_locked(
-    spec: StudySpec, out: Path, backend: str, address: str | None, progress: bool, num_threads: int | None
+    spec: StudySpec,
+    out: Path,
+    backend: str,
+    address: str | None,
+    progress: bool,
+    num_threads: int | None,
+    inputs: dict[str, Any],
 ) -> dict[str, Any]:
-    todo, entries, notes = _prepare(spec, out)
+    todo, entries, notes, meta = _prepare(spec, out, inputs)
     if not todo and (out / "DONE").exists():
         return {"status": "already complete", "chunks": spec.chunks, "computed": 0, "seconds": 0.0, "repaired": notes}
     bar = None
@@ -830,10 +1128,17 @@ def _run_locked(
             desc=spec.study["name"],
         )
     t0 = time.perf_counter()
+    digest = str(meta["inputs_digest"])
 
     def commit(c: int, rows: list[dict[str, Any]]) -> None:
-        entries[c] = _write_chunk(out, spec, c, rows)
-        _write_manifest(out, spec, entries)
+        entry, schema = _write_chunk(out, spec, c, rows, digest)
+        if meta.get("schema") is None:
+            meta["schema"] = schema
+            _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
+        elif meta["schema"] != schema:  # pragma: no cover - the rows' types are fixed by the code
+            raise StudyIntegrityError(out, [f"chunk {c}'s columns differ from the study's"])
+        _append_journal(out, entry)
+        entries[c] = entry
         if bar is not None:
             first, stop = _chunk_range(spec, c)
             bar.update(stop - first)
@@ -850,6 +1155,7 @@ def _run_locked(
     check = verify_study(out, spec)
     if not check.complete:  # pragma: no cover - only if the disk changed under the run
         raise StudyIntegrityError(out, check.problems)
+    _write_manifest(out, spec, check.good)
     _atomic_write(out / "DONE", (json.dumps({"digest": spec.digest, "chunks": spec.chunks}) + "\n").encode())
     seconds = time.perf_counter() - t0
     return {"status": "complete", "chunks": spec.chunks, "computed": len(todo), "seconds": seconds, "repaired": notes}

@@ -49,6 +49,15 @@ MAX_HISTORY = 64
 MAX_EPISODE_STEPS = 10**9
 
 
+def _other_thread(exc: RuntimeError) -> None:
+    """Raise a RuntimeError that says what PyO3's "Already borrowed" means here."""
+    if "already borrowed" in str(exc).lower():
+        raise RuntimeError(
+            "this ScaraFaultVectorEnv is being stepped or reset by another thread; one vector env serves "
+            "one thread at a time (give each thread its own env)"
+        ) from exc
+
+
 class ScaraFaultVectorEnv(VectorEnv):
     r"""``num_envs`` copies of ``ScaraFault-v0`` stepped natively in the Rust kernel.
 
@@ -56,6 +65,10 @@ class ScaraFaultVectorEnv(VectorEnv):
     bit-identical to a single ``ScaraFault-v0`` with the same seed and actions, for any
     thread count. One call steps all sub-envs with the GIL released, on persistent
     worker threads (a serial path below 32 envs), writing into preallocated buffers.
+
+    One vector env serves one Python thread at a time: a second thread calling
+    ``step`` or ``reset`` while the first is inside one gets a ``RuntimeError`` saying
+    so (give each thread its own env; the kernel already uses every core).
 
     ## Arguments
     | Parameter | Type | Default | Description |
@@ -176,13 +189,18 @@ class ScaraFaultVectorEnv(VectorEnv):
                     f"got {mask.dtype} {mask.shape}"
                 )
         seeds = self._seeds(seed)
-        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
+        # Gymnasium's seeding takes a Python int only; a NumPy integer is one too here.
+        super().reset(seed=int(seed) if isinstance(seed, (int, np.integer)) else None)
         if seeds is None and not self._seeded:
             base = int(self.np_random.integers(0, 2**63 - 1))
             seeds = np.arange(self.num_envs, dtype=np.uint64) + np.uint64(base)
         if mask is None:
             self._seeded = True
-        self._core.reset(seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
+        try:
+            self._core.reset(seeds=seeds, mask=mask, faults=faults, healthy=healthy, faults_per_env=per_env)
+        except RuntimeError as exc:
+            _other_thread(exc)
+            raise
         if self._hist is not None:  # a reset sub-env's history is its first observation
             rows = self._all if mask is None else mask
             self._hist[rows] = self._obs[rows][:, None, :]
@@ -193,7 +211,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         return (obs.copy() if self.copy else obs), info
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        self._core.step(actions)
+        try:
+            self._core.step(actions)
+        except RuntimeError as exc:
+            _other_thread(exc)
+            raise
         truth = self.ground_truth_in_info
         c = self.copy
         terms = self._terms.copy() if c else self._terms

@@ -84,7 +84,8 @@ pub struct BatchEnv {
     /// Which of the serial and the parallel step is faster right now (a busy machine
     /// can make the parallel one slower): measured, not assumed.
     mode: ModeChooser,
-    poisoned: Option<String>,
+    /// Why the batch refuses to step until a full reset: a panic, or a reset that failed part-way.
+    poisoned: Option<Error>,
     panic_at: Option<usize>,
     /// The output buffers (allocated once; [`BatchEnv::outputs`]).
     out: Outputs,
@@ -390,7 +391,26 @@ impl BatchEnv {
                 ResetFaults::Same(f) => Some(*f),
                 ResetFaults::PerEnv(f) => f[i],
             };
-            slot.env.reset(seeds.map(|s| s[i]), f, healthy)?;
+            // A sub-env whose reset fails (or panics) leaves the batch with some
+            // sub-envs in new episodes and some in old ones: it refuses to step until
+            // a reset of all of them succeeds.
+            let reset = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                slot.env.reset(seeds.map(|s| s[i]), f, healthy)
+            }));
+            let err = match reset {
+                Ok(Ok(())) => None,
+                Ok(Err(e)) => Some(e),
+                Err(p) => Some(Error::Panicked(crate::error::panic_message(p))),
+            };
+            if let Some(e) = err {
+                self.poisoned = Some(match &e {
+                    Error::Panicked(_) => e.clone(),
+                    _ => Error::Invalid(format!(
+                        "the last reset failed at sub-env {i} ({e}); reset every sub-env before stepping again"
+                    )),
+                });
+                return Err(e);
+            }
             slot.needs_reset = false;
             slot.env.write_obs(self.out.row(i).obs);
         }
@@ -412,8 +432,8 @@ impl BatchEnv {
     /// isolator), validated before any sub-env moves. The results go to
     /// [`BatchEnv::outputs`].
     pub fn step(&mut self, actions: &[f64]) -> Result<()> {
-        if let Some(msg) = &self.poisoned {
-            return Err(Error::Panicked(msg.clone()));
+        if let Some(e) = &self.poisoned {
+            return Err(e.clone());
         }
         let n = self.len();
         let role = self.role;
@@ -455,7 +475,7 @@ impl BatchEnv {
             self.mode.record(chunks > 1, started.elapsed().as_secs_f64());
         }
         result.map_err(|msg| {
-            self.poisoned = Some(msg.clone());
+            self.poisoned = Some(Error::Panicked(msg.clone()));
             Error::Panicked(msg)
         })
     }

@@ -201,8 +201,8 @@ impl BatchEnv {
         post_after: &[f64],
         out: RolloutOut<'_>,
     ) -> Result<()> {
-        if let Some(msg) = &self.poisoned {
-            return Err(Error::Panicked(msg.clone()));
+        if let Some(e) = &self.poisoned {
+            return Err(e.clone());
         }
         let n = self.len();
         let role = self.role;
@@ -289,7 +289,7 @@ impl BatchEnv {
                 .map_err(crate::error::panic_message),
         };
         result.map_err(|msg| {
-            self.poisoned = Some(msg.clone());
+            self.poisoned = Some(Error::Panicked(msg.clone()));
             Error::Panicked(msg)
         })
     }

@@ -217,6 +217,9 @@ impl CoreBatch {
                 self.inner.len()
             )));
         }
+        // Every entry is built and checked before any sub-env changes: a refused entry
+        // leaves the whole batch as it was.
+        let mut cfgs = Vec::with_capacity(items.len());
         for (i, item) in items.iter().enumerate() {
             if item.is_none() {
                 continue;
@@ -224,7 +227,26 @@ impl CoreBatch {
             let d = item
                 .cast::<PyDict>()
                 .map_err(|_| PyTypeError::new_err(format!("configs[{i}] must be a dict or None")))?;
-            let cfg = build_config(Some(d)).map_err(|e| PyValueError::new_err(format!("configs[{i}]: {e}")))?;
+            let py = configs.py();
+            let cfg = build_config(Some(d)).map_err(|e| {
+                // The message without its type's name, under the same type.
+                let msg = format!("configs[{i}]: {}", e.value(py));
+                if e.is_instance_of::<PyTypeError>(py) {
+                    PyTypeError::new_err(msg)
+                } else {
+                    PyValueError::new_err(msg)
+                }
+            })?;
+            if cfg.role != self.inner.role() {
+                return Err(PyValueError::new_err(format!(
+                    "configs[{i}]: cannot change the role from {} to {} by reconfiguring",
+                    self.inner.role().name(),
+                    cfg.role.name()
+                )));
+            }
+            cfgs.push((i, cfg));
+        }
+        for (i, cfg) in cfgs {
             self.inner.reconfigure(i, cfg).map_err(to_py_err)?;
         }
         Ok(())
