@@ -338,7 +338,15 @@ impl Fault {
                     a * math::cos(q)
                 }
             }
-            _ => 0.0,
+            // Every other class by name (no wildcard: a new kind must say what it does).
+            FaultKind::ActuatorGain
+            | FaultKind::ActuatorBias
+            | FaultKind::ActuatorLock
+            | FaultKind::ActuatorSaturation
+            | FaultKind::SensorBias
+            | FaultKind::SensorDrift
+            | FaultKind::SensorStuck
+            | FaultKind::SensorNoise => 0.0,
         }
     }
 }
@@ -470,7 +478,14 @@ impl FaultSet {
                     let lim = a * tau_max[j];
                     (1.0 - b) * out[j] + b * crate::math::clamp(out[j], -lim, lim)
                 }
-                _ => out[j],
+                FaultKind::Viscous
+                | FaultKind::Coulomb
+                | FaultKind::Stribeck
+                | FaultKind::Misbalance
+                | FaultKind::SensorBias
+                | FaultKind::SensorDrift
+                | FaultKind::SensorStuck
+                | FaultKind::SensorNoise => out[j],
             };
         }
         out
@@ -505,7 +520,14 @@ impl FaultSet {
                     let n = math::standard_normal(rng);
                     qd[j] += b * a * n;
                 }
-                _ => {}
+                FaultKind::Viscous
+                | FaultKind::Coulomb
+                | FaultKind::Stribeck
+                | FaultKind::Misbalance
+                | FaultKind::ActuatorGain
+                | FaultKind::ActuatorBias
+                | FaultKind::ActuatorLock
+                | FaultKind::ActuatorSaturation => {}
             }
         }
     }

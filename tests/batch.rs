@@ -402,3 +402,92 @@ fn a_sub_env_diverging_mid_period_leaves_its_group_the_bits_of_the_scalar_step()
         assert!(on[i] == run_single(cfg, 300, i, steps, 10_000, Autoreset::NextStep), "sub-env {i}");
     }
 }
+
+/// A small deterministic generator (splitmix64) for the configurations below.
+struct Mix(u64);
+impl Mix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// A factor in [lo, hi].
+    fn f(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// A configuration with every numeric key of the simulation, the threshold, the
+/// observer and the sampler moved off its default (by a factor in [0.5, 2], or to
+/// another setting), so that a lane step that forgets a factor (a safety of 1, a gain,
+/// a per-joint value) differs from the scalar step somewhere.
+fn non_default(role: Role, rng: &mut Mix) -> EnvConfig {
+    let mut cfg = EnvConfig { role, ..Default::default() };
+    let s = &mut cfg.sim;
+    s.frame_skip = [5, 10, 20][(rng.next() % 3) as usize];
+    s.dt = [0.001, 0.0005, 0.002][(rng.next() % 3) as usize];
+    for j in 0..3 {
+        s.control.kp[j] *= rng.f(0.5, 2.0);
+        s.control.kd[j] *= rng.f(0.5, 2.0);
+        s.control.tau_max[j] *= rng.f(0.5, 2.0);
+        s.threshold.fixed[j] *= rng.f(0.5, 2.0);
+    }
+    // One observer gain for joints 1 and 2 (the torque residual's identity needs
+    // Gamma to commute with M), another for joint 3.
+    let g = s.observer.gamma[0] * rng.f(0.5, 2.0);
+    s.observer.gamma = Vector3::new(g, g, s.observer.gamma[2] * rng.f(0.5, 2.0));
+    s.observer.gain_h *= rng.f(0.5, 2.0);
+    s.observer.gain_l *= rng.f(0.5, 2.0);
+    s.observer.gain_s *= rng.f(0.5, 2.0);
+    s.observer.dead_zone = rng.f(0.0, 0.01);
+    let t = &mut s.threshold;
+    t.safety = [0.6, 0.85, 1.3, 1.7][(rng.next() % 4) as usize];
+    t.rho *= rng.f(0.5, 2.0);
+    t.noise_sigmas *= rng.f(0.5, 2.0);
+    t.floor *= rng.f(0.5, 2.0);
+    t.kinematic_gain *= rng.f(0.5, 2.0);
+    t.kinematic_floor *= rng.f(0.5, 2.0);
+    t.torque_filter *= rng.f(0.5, 2.0);
+    t.torque_floor *= rng.f(0.5, 2.0);
+    let p = &mut cfg.sampler;
+    p.healthy_prob = 0.25;
+    p.max_faults = 3;
+    p.extra_fault_prob = 0.5;
+    p.onset = (0.1, 0.6);
+    p.magnitude_scale = (0.3, 1.5);
+    p.mass_mismatch = rng.f(0.0, 0.1);
+    p.length_mismatch = rng.f(0.0, 0.05);
+    p.viscous *= rng.f(0.5, 2.0);
+    p.coulomb *= rng.f(0.5, 2.0);
+    p.disturbance *= rng.f(0.5, 2.0);
+    p.noise_q *= rng.f(0.5, 2.0);
+    p.noise_qd *= rng.f(0.5, 2.0);
+    p.initial_offset *= rng.f(0.5, 2.0);
+    for j in 0..3 {
+        cfg.reward.tracking_tol[j] *= rng.f(0.5, 2.0);
+        cfg.action_scale[j] *= rng.f(0.5, 2.0);
+    }
+    cfg.validate().unwrap();
+    cfg
+}
+
+#[test]
+fn lanes_match_the_single_env_under_non_default_configurations() {
+    // The defaults hide a forgotten factor (a safety of 1.0): dropping `* safety` from
+    // the lane detection passed every other test. Twelve configurations per role with
+    // every key moved; 8 sub-envs (two lane groups) against their single envs.
+    let mut rng = Mix(2027);
+    for role in [Role::Supervisor, Role::Isolator, Role::Controller] {
+        for k in 0..12 {
+            let cfg = non_default(role, &mut rng);
+            let (n, steps, max_steps) = (8, 120, 60);
+            let batch = run_batch(cfg, n, 1, 300 + k, steps, max_steps, Autoreset::NextStep, true);
+            for (i, b) in batch.iter().enumerate() {
+                let single = run_single(cfg, 300 + k, i, steps, max_steps, Autoreset::NextStep);
+                assert!(*b == single, "{role:?} configuration {k}: sub-env {i} differs from its single env");
+            }
+        }
+    }
+}

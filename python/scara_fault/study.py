@@ -12,13 +12,20 @@ chunks in flight; running the same command again resumes, and a finished study
 (``OUT/DONE``) recomputes nothing. ``backend="ray"`` runs chunks as Ray tasks (on a
 local instance or, with ``address``, an existing cluster) and produces the same bytes.
 
-The folder verifies itself: each chunk carries its identity (spec digest, index,
-episode range, rows) in its Parquet metadata and page checksums, and its sha256 in
-``OUT/manifest.json``; ``study.json``, ``manifest.json`` and ``DONE`` are written
-atomically. :func:`verify_study` checks all of it; :func:`run_study` moves whatever is
-wrong to ``OUT/quarantine/`` and recomputes it, :func:`read_results` refuses an
-incomplete folder (:class:`StudyIntegrityError`). A run holds an exclusive lock on the
-folder (:class:`StudyLockedError` for a second one).
+The folder knows what it ran: ``study.json`` records the spec and every other input
+that decides the rows (:func:`study_inputs`: each policy's content, the package version,
+the kernel build), and a resume with any of them changed raises
+:class:`StudyInputsChangedError` naming it. The folder verifies itself: each chunk
+carries its identity (spec and inputs digests, index, episode range, rows) in its
+Parquet metadata and page checksums, and its sha256 in the manifest
+(``OUT/manifest.json``, written in full at a run's start and end, plus
+``OUT/manifest.journal``, one line appended per committed chunk); ``study.json``,
+``manifest.json`` and ``DONE`` are written atomically. :func:`verify_study` checks all
+of it; :func:`run_study` moves whatever is wrong to ``OUT/quarantine/`` and recomputes
+it, :func:`read_results` refuses an incomplete folder (:class:`StudyIntegrityError`).
+A run holds an exclusive lock on the folder (:class:`StudyLockedError` for a second
+one). A spec runs no code (:func:`code_in_spec`) unless ``run_study(...,
+allow_code=True)`` (``--allow-code``) says so.
 
 Spec (all sections optional except ``[study]``; a value is a constant or one of
 ``{uniform = [lo, hi]}``, ``{loguniform = [lo, hi]}``, ``{choice = [a, b, ...]}``)::
@@ -31,7 +38,7 @@ Spec (all sections optional except ``[study]``; a value is a constant or one of
     role = "supervisor"      # or "isolator"
     max_episode_steps = 500
     preset = "randomized"    # the base of every episode's env
-    vecnormalize = "load"    # or "ignore": a .zip policy's vecnormalize.pkl (a pickle)
+    vecnormalize = "load"    # or "ignore": a .zip policy's vecnormalize.pkl (a pickle; needs --allow-code)
 
     [plant]                  # the true plant is drawn around the nominal
     mass_mismatch = {uniform = [0.0, 0.1]}

@@ -7,7 +7,7 @@ use pyo3::types::PyDict;
 
 use super::convert::{batch_action_values, parse_faults};
 use super::env::build_config;
-use super::to_py_err;
+use super::{guarded, to_py_err};
 use crate::batch::Buffer;
 use crate::{Autoreset, BatchEnv, ResetFaults};
 
@@ -70,8 +70,10 @@ impl CoreBatch {
         }
         let cfg = build_config(config)?;
         let mode = Autoreset::from_name(autoreset).map_err(to_py_err)?;
-        let inner = BatchEnv::new(cfg, num_envs as usize, num_threads as usize, max_episode_steps as u64, mode)
-            .map_err(to_py_err)?;
+        let inner = guarded(|| {
+            BatchEnv::new(cfg, num_envs as usize, num_threads as usize, max_episode_steps as u64, mode)
+                .map_err(to_py_err)
+        })?;
         Ok(Self { inner })
     }
 

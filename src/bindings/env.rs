@@ -283,7 +283,7 @@ impl CoreEnv {
     #[pyo3(signature = (**config))]
     fn new(config: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
         let cfg = build_config(config)?;
-        let env = Env::new(cfg).map_err(to_py_err)?;
+        let env = guarded(|| Env::new(cfg).map_err(to_py_err))?;
         Ok(Self { env, outcome: StepOutcome::default(), poisoned: None })
     }
 
