@@ -101,6 +101,28 @@ def core(readme: Path) -> None:
         env.step(env.action_space.sample())
         check_env(env.unwrapped, skip_render_check=True)
         env.close()
+    step("Gymnasium's check_env in every declared render mode, no extras installed")
+    for env_id in scara_fault.ENV_IDS:
+        env = gym.make(env_id)
+        assert "human" not in env.metadata["render_modes"], "human rendering needs matplotlib, not installed here"
+        check_env(env.unwrapped)  # makes and resets the env in every declared render mode
+        env.close()
+    step("module-prefixed ids and unclipped controller actions from a fresh process (CleanRL's --env-id)")
+    fresh = (
+        "import gymnasium as gym, numpy as np\n"
+        "for env_id in ('scara_fault:ScaraFault-v0', 'scara_fault:ScaraFaultController-v0'):\n"
+        "    env = gym.make(env_id)\n"
+        "    env.reset(seed=0)\n"
+        "    for _ in range(20):\n"
+        "        env.step(np.random.default_rng(0).normal(0, 2, env.action_space.shape) "
+        "if env.action_space.shape else 0)\n"
+        "venv = gym.make_vec('scara_fault:ScaraFaultController-v0', num_envs=4)\n"
+        "venv.reset(seed=0)\n"
+        "venv.step(np.full((4, 3), -1.335))\n"
+        "print('fresh ok')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", fresh], capture_output=True, text=True, check=True)
+    assert "fresh ok" in res.stdout, res.stdout + res.stderr
     step("Gymnasium's own SyncVectorEnv stacks the info of every id")
     for env_id in scara_fault.ENV_IDS:
         sync = gym.make_vec(env_id, num_envs=3, vectorization_mode="sync")

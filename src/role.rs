@@ -36,10 +36,6 @@ pub enum ActionSpace {
     },
 }
 
-/// How far a `Box` action may lie outside its bounds before it is refused (float32
-/// rounding of a bound); within it the action is clipped.
-pub const BOX_TOLERANCE: f64 = 1e-6;
-
 impl ActionSpace {
     /// Entries of one action in a flat buffer (1 for `Discrete`).
     pub const fn width(self) -> usize {
@@ -85,7 +81,7 @@ impl ActionSpace {
         match self {
             ActionSpace::Discrete { n } => format!("{} (Discrete({n}))", self.allowed_values()),
             ActionSpace::MultiBinary { n } => format!("0 or 1 (MultiBinary({n}))"),
-            ActionSpace::Box { low, high, .. } => format!("finite and in [{}, {}]", Num(low), Num(high)),
+            ActionSpace::Box { low, high, .. } => format!("finite (clipped to [{}, {}])", Num(low), Num(high)),
         }
     }
 
@@ -94,9 +90,9 @@ impl ActionSpace {
         let bad = match self {
             ActionSpace::Discrete { n } => values.iter().position(|&x| !(x >= 0.0 && x < n as f64 && x.fract() == 0.0)),
             ActionSpace::MultiBinary { .. } => values.iter().position(|&x| x != 0.0 && x != 1.0),
-            ActionSpace::Box { low, high, .. } => {
-                values.iter().position(|&x| !(x.is_finite() && x >= low - BOX_TOLERANCE && x <= high + BOX_TOLERANCE))
-            }
+            // Any finite value: clipped to the bounds as MuJoCo clamps a control to its
+            // range (a Gaussian policy's samples fall outside it).
+            ActionSpace::Box { .. } => values.iter().position(|&x| !x.is_finite()),
         };
         bad.map_or(Ok(()), Err)
     }
@@ -216,7 +212,8 @@ impl Role {
 
     /// Validate one flat action (`action_space().width()` entries) and turn it into an
     /// [`Action`]; the error names `name` (and the entry, for a vector action) and the
-    /// allowed values. `Box` actions within [`BOX_TOLERANCE`] of a bound are clipped.
+    /// allowed values. A `Box` action is clipped to its bounds (any finite value is
+    /// accepted; NaN and infinities are refused).
     pub fn action(self, values: &[f64], name: &str) -> Result<Action> {
         let space = self.action_space();
         if values.len() != space.width() {
@@ -296,8 +293,11 @@ mod tests {
         let e = c.action(&[0.0, f64::NAN, 0.0], "action").unwrap_err().to_string();
         assert!(e.contains("action[1]") && e.contains("finite"), "{e}");
         assert!(c.action(&[0.0, 0.0], "action").is_err());
-        let e = c.check_actions(&[0.0, 0.0, 0.0, 0.0, 2.0, 0.0], 2).unwrap_err().to_string();
-        assert!(e.contains("actions[1, 1] = 2"), "{e}");
+        // Outside the box: clipped, as MuJoCo clamps a control to its range.
+        assert!(c.check_actions(&[0.0, 0.0, 0.0, 0.0, 2.0, 0.0], 2).is_ok());
+        assert_eq!(c.action(&[2.0, -7.5, 0.3], "action").unwrap(), Action::Correction(Vector3::new(1.0, -1.0, 0.3)));
+        let e = c.check_actions(&[0.0, 0.0, 0.0, 0.0, f64::INFINITY, 0.0], 2).unwrap_err().to_string();
+        assert!(e.contains("actions[1, 1] = inf") && e.contains("clipped to [-1, 1]"), "{e}");
         assert!(!c.accepts(&Action::Engage(true)));
     }
 }

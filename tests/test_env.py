@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from scara_fault import PAPER_SCENARIOS, AnalyticFTC, NoFTC, RandomPolicy, ScaraFaultEnv, decode_faults
+from scara_fault import (
+    PAPER_SCENARIOS,
+    AnalyticFTC,
+    NoFTC,
+    RandomPolicy,
+    ScaraFaultEnv,
+    ScaraFaultVectorEnv,
+    decode_faults,
+)
 from scara_fault._core import ROLES
 from scara_fault.layout import obs_fields, obs_names
 
@@ -263,7 +271,7 @@ def test_unknown_keyword_reads_like_cpython():
     [
         (np.array([np.nan, 0, 0]), ValueError, "finite"),
         (np.zeros(4), ValueError, r"shape \(3,\)"),
-        (np.array([0.0, 1.5, 0.0]), ValueError, r"\[-1, 1\]"),
+        (np.array([0.0, np.inf, 0.0]), ValueError, r"finite \(clipped to \[-1, 1\]\)"),
         ("abc", TypeError, "3 floats"),
         (None, TypeError, "3 floats"),
     ],
@@ -273,6 +281,20 @@ def test_bad_controller_actions(action, exc, match):
     env.reset(seed=0)
     with pytest.raises(exc, match=match):
         env.step(action)
+
+
+def test_controller_actions_outside_the_box_are_clipped_like_mujoco_controls():
+    # A Gaussian policy's unclipped sample acts as its clipped value, in both envs.
+    a, b = make(role="controller"), make(role="controller")
+    a.reset(seed=4)
+    b.reset(seed=4)
+    venv = ScaraFaultVectorEnv(num_envs=1, role="controller")
+    venv.reset(seed=4)
+    for raw in ([1.7, -3.0, 0.2], [-1.335, 0.4, 25.0]):
+        oa = a.step(np.array(raw))[0]
+        ob = b.step(np.clip(raw, -1, 1))[0]
+        ov = venv.step(np.array([raw]))[0][0]
+        assert np.array_equal(oa, ob) and np.array_equal(oa, ov)
 
 
 @pytest.mark.parametrize(

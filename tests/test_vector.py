@@ -157,7 +157,7 @@ def test_bad_vector_actions_seeds_and_masks():
     with pytest.raises(ValueError, match=r"actions\[0, 2\]"):
         cont.step(np.array([[0.0, 0.0, np.nan], [0.0, 0.0, 0.0]]))
     with pytest.raises(ValueError, match=r"actions\[1, 0\]"):
-        cont.step(np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]))
+        cont.step(np.array([[0.0, 0.0, 0.0], [-np.inf, 0.0, 0.0]]))
     with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
         cont.step(np.zeros((2, 2)))
     iso = ScaraFaultVectorEnv(num_envs=2, role="isolator")

@@ -8,11 +8,14 @@ from collections.abc import Sequence
 
 from scara_fault.benchmark import BASELINES, markdown_table, run_benchmark
 from scara_fault.policies import PRIORS
-from scara_fault.suites import SUITES
+from scara_fault.suites import SUITE_IDS, SUITES
 from scara_fault.train import ALGO_ROLES
 
 
 def _benchmark(args: argparse.Namespace) -> int:
+    import time
+
+    started = time.time()
     policies = args.policy or list(BASELINES)
     summaries, _ = run_benchmark(
         policies,
@@ -26,7 +29,11 @@ def _benchmark(args: argparse.Namespace) -> int:
     )
     print(markdown_table(summaries))
     if args.out:
-        print(f"\nwrote {args.out}/summary.md, summary.csv, episodes.csv" + ("" if args.no_plots else " and plots"))
+        from pathlib import Path
+
+        # Plots only when they were drawn (without matplotlib the tables alone are written).
+        pngs = sorted(p.name for p in Path(args.out).glob("*.png") if p.stat().st_mtime >= started - 1)
+        print(f"\nwrote {args.out}/summary.md, summary.csv, episodes.csv" + (f" and {', '.join(pngs)}" if pngs else ""))
     return 0
 
 
@@ -139,7 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR), "
         "a .zip/.npz model file or module:attribute; repeatable (default: the baselines)",
     )
-    b.add_argument("--suite", action="append", choices=SUITES, help="repeatable (default: standard)")
+    b.add_argument(
+        "--suite",
+        action="append",
+        choices=SUITES + SUITE_IDS,
+        metavar="SUITE",
+        help=f"{', '.join(SUITES)} (the newest version) or a versioned id ({', '.join(SUITE_IDS)}); "
+        "repeatable (default: standard)",
+    )
     b.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
     b.add_argument("--out", default=None, type=_folder, help="folder for CSV, Markdown and plots")
     b.add_argument("--num-envs", type=_count, default=128)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
@@ -55,6 +56,9 @@ def seed_error(seed: Any, name: str = "seed") -> Exception | None:
     return None
 
 
+_HUMAN = ["human"] if importlib.util.find_spec("matplotlib") is not None else []
+
+
 class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     r"""
     ## Description
@@ -91,7 +95,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     ``role="controller"``: ``Box(-1, 1, (3,), float32)``, a torque correction added to
     the nominal controller's output, scaled by ``action_scale`` (default
-    ``(20 N m, 20 N m, 10 N)``). The observer's adaptive laws start at the kernel's
+    ``(20 N m, 20 N m, 10 N)``). A finite value outside ``[-1, 1]`` is clipped to it,
+    as MuJoCo clamps a control to its range (so an unclipped Gaussian sample acts as its
+    clipped value); NaN and infinities are refused. The observer's adaptive laws start at the kernel's
     own alarm (narrowed by the isolation bank as above), so its fault estimates appear
     in the observation.
 
@@ -211,7 +217,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
       (benchmark suites ``-v2``).
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
+    # "human" (a matplotlib window) is declared only where matplotlib is installed:
+    # Gymnasium's check_env makes and resets the env in every declared mode, and a bare
+    # install must pass it.
+    metadata: dict[str, Any] = {"render_modes": [*_HUMAN, "rgb_array"], "render_fps": 100}
 
     def __init__(
         self,
@@ -243,6 +252,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             if not 16 <= value <= 4096:
                 raise ValueError(f"{name} = {value} is out of range: must be an integer in [16, 4096] pixels")
         self.width, self.height = int(width), int(height)
+        if render_mode == "human" and not _HUMAN:
+            raise ImportError(
+                "render_mode='human' needs matplotlib: pip install 'scara-fault[plot]' (or use 'rgb_array')"
+            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode = {render_mode!r} is not supported: expected None or one of "
