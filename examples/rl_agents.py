@@ -549,7 +549,9 @@ def main() -> None:
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
     e.set_defaults(func=cmd_evaluate)
-    sh = sub.add_parser("ship", help="export a recipe's validation-best checkpoint to models/")
+    sh = sub.add_parser(
+        "ship", help="export a recipe's validation-best checkpoint (to python/scara_fault/models/NAME to ship it)"
+    )
     sh.add_argument("recipe")
     sh.add_argument("out")
     sh.set_defaults(func=cmd_ship)

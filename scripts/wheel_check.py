@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -54,10 +53,15 @@ def core(readme: Path) -> None:
     import scara_fault
 
     assert "site-packages" in scara_fault.__file__, f"not the installed wheel: {scara_fault.__file__}"
-    # README snippets and commands refer to the checkout's shipped models: give them a
-    # copy (the installed wheel runs them, not the checkout's sources).
-    if (readme.parent / "models").is_dir():
-        shutil.copytree(readme.parent / "models", "models", dirs_exist_ok=True)
+    # README snippets and commands name the shipped models, which are in the wheel.
+    assert sorted(scara_fault.packaged_models()) == [
+        "ppo-isolator-standard",
+        "ppo-or-analytic-hard",
+        "ppo-or-analytic-standard",
+        "ppo-supervisor-standard",
+        "sac-controller-standard",
+    ], scara_fault.packaged_models()
+    assert "site-packages" in str(scara_fault.packaged_models()["sac-controller-standard"])
     for i, block in enumerate(readme_blocks(readme, "python")):
         step(f"README python snippet {i + 1}")
         exec(compile(block, f"README.md python block {i + 1}", "exec"), {"__name__": "__readme__"})

@@ -11,31 +11,31 @@ import stat
 import threading
 import zipfile
 import zlib
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from test_study import spec_text
+from test_study import assert_same, spec_text
 
 from scara_fault import ScaraArm, ScaraFaultEnv, ScaraFaultVectorEnv
 from scara_fault._core import CoreEnv
+from scara_fault.registry import packaged_models
 from scara_fault.study import (
     SpecError,
     StudyInputsChangedError,
     StudyIntegrityError,
     _append_journal,
+    code_in_spec,
     parse_spec,
     read_results,
     run_study,
     verify_study,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-SUPERVISOR = ROOT / "models" / "ppo-supervisor-standard" / "policy.npz"
-OTHER_SUPERVISOR = ROOT / "models" / "ppo-or-analytic-standard" / "policy.npz"
+SUPERVISOR = packaged_models()["ppo-supervisor-standard"]
+OTHER_SUPERVISOR = packaged_models()["ppo-or-analytic-standard"]
 
 
 # ----------------------------------------------------------------- 1. saved states
@@ -361,11 +361,16 @@ def test_a_misspelt_module_fails_before_the_folder_exists(tmp_path):
     assert run_study(fixed, tmp_path / "out", progress=False, allow_code=True)["status"] == "complete"
 
 
-def test_a_history_model_runs_in_a_study(tmp_path):
+def test_a_history_model_runs_in_a_study_by_file_or_by_name(tmp_path):
+    named = parse_spec(_npz_spec(8, 8, "ppo-supervisor-standard"))
+    assert not code_in_spec(named)
+    run_study(named, tmp_path / "n", progress=False)
     spec = parse_spec(_npz_spec(8, 8, SUPERVISOR))
     run_study(spec, tmp_path / "s", progress=False)
     t = read_results(tmp_path / "s")
     assert sorted(set(t.column("policy").to_pylist())) == ["analytic-adaptive", "ppo-supervisor-standard (npz)"]
+    # The same model by name gives the same rows.
+    assert_same(read_results(tmp_path / "n"), t)
 
 
 # ---------------------------------------------------------------------- 9. smaller

@@ -132,3 +132,26 @@ def test_the_stage_profile_covers_the_step_and_refuses_kinds_without_stages():
     for kind, match in (("plant", "kind = Plant has no stages"), ("nope", "unknown bench kind")):
         with pytest.raises(ValueError, match=match):
             _core.bench_stages(kind, 10)
+
+
+def test_every_packaged_model_loads_by_name_and_acts(capsys):
+    import numpy as np
+
+    from scara_fault.cli import main
+    from scara_fault.registry import check_policy_spec, policy_history
+
+    models = scara_fault.packaged_models()
+    assert len(models) == 5 and all(p.is_file() for p in models.values())
+    for name, path in models.items():
+        with np.load(path, allow_pickle=False) as z:
+            role = str(z["role"])
+        check_policy_spec(name, role)
+        env = scara_fault.ScaraFaultVectorEnv(num_envs=2, role=role, history=policy_history(name))
+        label, pol = scara_fault.load_policy(name, role, env)
+        assert label == f"{name} (npz)"
+        obs, _ = env.reset(seed=0)
+        action, _ = pol.predict(obs, deterministic=True)
+        env.step(action)
+    assert main(["models"]) == 0
+    listed = capsys.readouterr().out
+    assert all(name in listed for name in models)

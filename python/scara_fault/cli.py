@@ -106,6 +106,20 @@ def _examples(args: argparse.Namespace) -> int:
     return 0
 
 
+def _models(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from scara_fault.registry import packaged_models, policy_history, policy_prior
+
+    print("| name | role | history | prior | file |")
+    print("|---|---|---|---|---|")
+    for name, path in packaged_models().items():
+        with np.load(path, allow_pickle=False) as z:
+            role = str(z["role"])
+        print(f"| {name} | {role} | {policy_history(name)} | {policy_prior(name) or '-'} | {path} |")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from scara_fault.report import make_report
 
@@ -143,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--policy",
         action="append",
-        help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR), "
+        help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR), a packaged model (scara-fault models), "
         "a .zip/.npz model file or module:attribute; repeatable (default: the baselines)",
     )
     b.add_argument(
@@ -224,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--out", default="scara-fault-examples", type=_folder)
     ex.add_argument("--force", action="store_true", help="overwrite existing files")
     ex.set_defaults(func=_examples)
+
+    m = sub.add_parser("models", help="list the trained models shipped in the package (usable by name)")
+    m.set_defaults(func=_models)
 
     r = sub.add_parser("report", help="tables and plots from a study folder")
     r.add_argument("dir")

@@ -16,6 +16,8 @@ from scara_fault.policies import PRIORS, AnalyticFTC, AnalyticOr, NoFTC, RandomP
 
 __all__ = [
     "BASELINES",
+    "packaged_models",
+    "resolve_policy",
     "DEFAULT_FIXED_THRESHOLD",
     "VECNORMALIZE_CHOICES",
     "check_policy_spec",
@@ -37,6 +39,28 @@ DEFAULT_FIXED_THRESHOLD = {"paper": 0.02, "standard": 0.2, "hard": 0.2}
 BASELINES = ("analytic-adaptive", "analytic-fixed", "noftc", "random")
 
 
+def packaged_models() -> dict[str, Path]:
+    """The trained models shipped in the wheel (``scara_fault/models/NAME/policy.npz``,
+    torch-free, each with its ``train.json``), by name: ``load_policy(NAME)``,
+    ``--policy NAME`` and a study spec's ``policies`` accept the name."""
+    from importlib.resources import files
+
+    root = files("scara_fault") / "models"
+    found = {}
+    for d in root.iterdir():
+        npz = d / "policy.npz"
+        if npz.is_file():
+            found[d.name] = Path(str(npz))
+    return dict(sorted(found.items()))
+
+
+def resolve_policy(spec: Any) -> Any:
+    """A packaged model's name as the path of its ``policy.npz``; anything else as it is."""
+    if isinstance(spec, str) and spec in _PACKAGED:
+        return str(_PACKAGED[spec])
+    return spec
+
+
 class _Callable:
     """Adapt a plain ``fn(obs) -> actions`` to the ``predict`` interface."""
 
@@ -56,7 +80,7 @@ def _training_record(spec: Any, key: str, default: Any) -> Any:
     objects, files without the record). Reads no pickle."""
     if not isinstance(spec, (str, os.PathLike)):
         return default
-    path = Path(spec)
+    path = Path(resolve_policy(spec))
     try:
         if path.suffix == ".npz" and path.is_file():
             from scara_fault.mlp import check_npz_size
@@ -101,6 +125,7 @@ def policy_label(spec: Any) -> str:
     ``pkg.mod:Policy`` is ``Policy``."""
     if not isinstance(spec, str):
         return getattr(spec, "name", None) or getattr(spec, "__name__", None) or type(spec).__name__
+    spec = resolve_policy(spec)
     if _is_file_spec(spec):
         path = Path(spec)
         return f"{path.parent.name or path.stem} ({path.suffix[1:]})"
@@ -115,6 +140,7 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
     a well-formed ``module:attribute``. Raises ValueError / FileNotFoundError."""
     import re
 
+    spec = resolve_policy(spec)
     if spec in BASELINES or spec.startswith("analytic-fixed"):
         if spec.startswith("analytic-fixed:"):
             _fixed_threshold(spec)
@@ -130,7 +156,8 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
         return
     raise ValueError(
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
-        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, or 'module:attribute'"
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, a packaged model "
+        f"({', '.join(packaged_models())}) or 'module:attribute'"
     )
 
 
@@ -168,6 +195,7 @@ def unique_labels(specs: Sequence[Any]) -> list[str]:
 
 
 VECNORMALIZE_CHOICES = ("load", "ignore")
+_PACKAGED = packaged_models()
 
 
 def load_policy(
@@ -202,6 +230,7 @@ def load_policy(
         return getattr(spec, "__name__", "callable"), _Callable(spec, role)
     if not isinstance(spec, str):
         raise TypeError(f"policy must be a name, a path, a callable or have predict(), got {type(spec).__name__}")
+    spec = resolve_policy(spec)
     if spec == "analytic-adaptive":
         return spec, AnalyticFTC(env, role=role, threshold="adaptive")
     if spec.startswith("analytic-fixed"):
@@ -243,7 +272,8 @@ def load_policy(
         return policy_label(spec), load_policy(obj, role, env)[1]
     raise ValueError(
         f"unknown policy {spec!r}: expected one of {list(BASELINES)}, 'analytic-fixed:<threshold>', "
-        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, or 'module:attribute'"
+        "a .zip (stable-baselines3) or .npz (scara-fault MLP/LSTM) model file, a packaged model "
+        f"({', '.join(packaged_models())}) or 'module:attribute'"
     )
 
 

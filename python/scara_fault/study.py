@@ -321,10 +321,11 @@ def code_in_spec(spec: StudySpec) -> list[str]:
     """What in ``spec`` would run code when the study runs (one sentence each, naming
     the key): ``module:attribute`` policies (imported), ``.zip`` models (unpickled by
     stable-baselines3) and ``vecnormalize = "load"`` (a pickle)."""
-    from scara_fault.registry import BASELINES
+    from scara_fault.registry import BASELINES, resolve_policy
 
     found = []
     for i, p in enumerate(spec.study["policies"]):
+        p = resolve_policy(p)
         if p in BASELINES or p.startswith("analytic-fixed") or p.endswith(".npz"):
             continue
         what = "a stable-baselines3 .zip is unpickled" if p.endswith(".zip") else "its module is imported"
@@ -347,8 +348,9 @@ def policy_digest(spec: str, vecnormalize: str | None = None) -> str:
     behaviour is the package's and the kernel's), a model file's bytes (a ``.zip``
     with the ``train.json`` and, when loaded, the ``vecnormalize.pkl`` next to it: its
     history, prior and normalisation), a module's source file."""
-    from scara_fault.registry import BASELINES
+    from scara_fault.registry import BASELINES, resolve_policy
 
+    spec = resolve_policy(spec)
     if spec in BASELINES or spec.startswith("analytic-fixed"):
         return f"baseline:{spec}"
     if spec.endswith((".zip", ".npz")) or os.sep in spec:
