@@ -435,3 +435,26 @@ def test_human_rendering_and_frame_size(monkeypatch):
     assert frame.render().shape == (100, 200, 3)
     with pytest.raises(ValueError, match=r"width = 8 is out of range: must be an integer in \[16, 4096\]"):
         ScaraFaultEnv(width=8)
+
+
+def test_the_multidiscrete_isolator_is_the_isolator_bit_for_bit():
+    # RLlib, skrl and Tianshou refuse MultiBinary: the MD id acts in MultiDiscrete([2, 2, 2]).
+    md, mb = gym.make("ScaraFaultIsolatorMD-v0"), gym.make("ScaraFaultIsolator-v0")
+    assert md.action_space == gym.spaces.MultiDiscrete([2, 2, 2])
+    check_env(md.unwrapped)
+    md.action_space.seed(3)
+    a, b = md.reset(seed=9)[0], mb.reset(seed=9)[0]
+    for _ in range(80):
+        act = md.action_space.sample()
+        assert md.action_space.contains(act) and mb.action_space.contains(act.astype(np.int8))
+        (a, ra, *_), (b, rb, *_) = md.step(act), mb.step(act.astype(np.int8))
+        assert np.array_equal(a, b) and ra == rb
+    venv = gym.make_vec("ScaraFaultIsolatorMD-v0", num_envs=4)
+    venv.reset(seed=0)
+    venv.action_space.seed(0)
+    for _ in range(5):
+        venv.step(venv.action_space.sample())
+    with pytest.raises(ValueError, match="isolator_action = 'multi_discrete' applies to role='isolator' only"):
+        make(isolator_action="multi_discrete")
+    with pytest.raises(ValueError, match="isolator_action = 'bits'"):
+        make(role="isolator", isolator_action="bits")

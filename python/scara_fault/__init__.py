@@ -48,6 +48,7 @@ ENV_ID = "ScaraFault-v0"
 ENV_IDS: dict[str, dict[str, object]] = {
     ENV_ID: {},
     "ScaraFaultIsolator-v0": {"role": "isolator"},
+    "ScaraFaultIsolatorMD-v0": {"role": "isolator", "isolator_action": "multi_discrete"},
     "ScaraFaultController-v0": {"role": "controller"},
     "ScaraFaultPaper-v0": {"preset": "paper"},
     "ScaraFaultHard-v0": dict(HARD_ENV),

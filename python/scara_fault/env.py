@@ -28,9 +28,27 @@ CONTROLLER_OBS_NAMES: tuple[str, ...] = obs_names("controller")
 _OPTION_KEYS = ("faults", "healthy")
 
 
-def make_spaces(role: str, obs_dim: int | None = None, history: int = 1) -> tuple[spaces.Box, spaces.Space[Any]]:
+ISOLATOR_ACTIONS = ("multi_binary", "multi_discrete")
+
+
+def check_isolator_action(value: Any, role: str) -> str:
+    """``isolator_action`` checked: one of :data:`ISOLATOR_ACTIONS`, and not the default
+    only for the isolator role."""
+    if value not in ISOLATOR_ACTIONS:
+        raise ValueError(f"isolator_action = {value!r}: expected one of {list(ISOLATOR_ACTIONS)}")
+    if value != "multi_binary" and role != "isolator":
+        raise ValueError(f"isolator_action = {value!r} applies to role='isolator' only, not {role!r}")
+    return str(value)
+
+
+def make_spaces(
+    role: str, obs_dim: int | None = None, history: int = 1, isolator_action: str = "multi_binary"
+) -> tuple[spaces.Box, spaces.Space[Any]]:
     """The single-env observation and action spaces of a role (from the kernel's layout),
-    the observation tiled ``history`` times (the last observations, newest first)."""
+    the observation tiled ``history`` times (the last observations, newest first). The
+    isolator's ``MultiBinary(3)`` is ``MultiDiscrete([2, 2, 2])`` with
+    ``isolator_action="multi_discrete"`` (the same 0/1 actions, for clients that refuse
+    ``MultiBinary``: RLlib, skrl, Tianshou)."""
     low, high = obs_bounds(role)
     if obs_dim is not None and obs_dim != low.shape[0]:
         raise RuntimeError(f"the kernel's {role} observation has {obs_dim} entries, its layout {low.shape[0]}")
@@ -38,6 +56,8 @@ def make_spaces(role: str, obs_dim: int | None = None, history: int = 1) -> tupl
     action: spaces.Space[Any]
     if a["kind"] == "Discrete":
         action = spaces.Discrete(a["n"])
+    elif a["kind"] == "MultiBinary" and isolator_action == "multi_discrete":
+        action = spaces.MultiDiscrete([2] * a["n"])
     elif a["kind"] == "MultiBinary":
         action = spaces.MultiBinary(a["n"])
     elif a["kind"] == "Box":
@@ -168,6 +188,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
+    | ``isolator_action`` | str    | ``"multi_binary"`` | the isolator's action space: ``MultiBinary(3)`` or ``"multi_discrete"``, ``MultiDiscrete([2, 2, 2])`` (the same 0/1 actions, for RLlib, skrl and Tianshou, which refuse ``MultiBinary``; id ``ScaraFaultIsolatorMD-v0``) |
     | ``history``        | int     | ``1``          | observe the last ``history`` observations (in ``[1, 64]``), newest first: ``obs[:n]`` is the current one, so field lookups (``obs_slice``) and the analytic FTC work unchanged; memory for memory-free policies |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
     | ``dt``             | float   | ``0.001``      | physics step (s), in [1e-6, 0.01] |
@@ -239,9 +260,11 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         width: int = 640,
         height: int = 480,
         history: int = 1,
+        isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        self.isolator_action = check_isolator_action(isolator_action, role)
         from scara_fault.vector import MAX_HISTORY, check_count
 
         self.history = check_count(history, "history", MAX_HISTORY)
@@ -279,7 +302,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.render_mode = render_mode
         self.period = float(self._core.period)
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.period)}
-        self.observation_space, self.action_space = make_spaces(role, int(self._core.obs_dim), self.history)
+        self.observation_space, self.action_space = make_spaces(
+            role, int(self._core.obs_dim), self.history, self.isolator_action
+        )
         self._seeded = False
         self._info: dict[str, Any] = {}
         self._viewer: Any = None

@@ -10,7 +10,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from scara_fault._core import MAX_ENVS, REWARD_TERMS, TRUTH_FIELDS, CoreBatch
-from scara_fault.env import check_onsets, check_role, make_spaces, parse_options, seed_error
+from scara_fault.env import check_isolator_action, check_onsets, check_role, make_spaces, parse_options, seed_error
 
 __all__ = ["ScaraFaultVectorEnv"]
 
@@ -80,6 +80,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     | ``num_threads`` | int or None | available cores | worker threads, capped at ``num_envs`` |
     | ``ground_truth`` | bool | False | add the ground truth to ``info`` every step |
     | ``history`` | int | 1 | observe the last ``history`` observations, newest first (as the single env) |
+    | ``isolator_action`` | str | ``"multi_binary"`` | or ``"multi_discrete"`` (as the single env) |
     | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
 
     ## Reset
@@ -117,9 +118,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         copy: bool = True,
         render_mode: str | None = None,
         history: int = 1,
+        isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        self.isolator_action = check_isolator_action(isolator_action, role)
         self.history = check_count(history, "history", MAX_HISTORY)
         num_envs = check_count(num_envs, "num_envs", MAX_ENVS)
         threads = _available_cores() if num_threads is None else check_count(num_threads, "num_threads", MAX_THREADS)
@@ -149,7 +152,9 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.render_mode = None
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         d = int(self._core.obs_dim)
-        self.single_observation_space, self.single_action_space = make_spaces(role, d, self.history)
+        self.single_observation_space, self.single_action_space = make_spaces(
+            role, d, self.history, self.isolator_action
+        )
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         n = num_envs
