@@ -235,3 +235,15 @@ def test_history_stacks_the_last_observations_like_the_single_env():
                 np.testing.assert_array_equal(o[d:], prev[: (k - 1) * d])
             obs[i] = o
             assert vobs[i, :d].tolist() == o[:d].tolist()
+
+
+def test_gymnasiums_call_and_get_attr_read_what_the_sub_envs_share():
+    venv = ScaraFaultVectorEnv(num_envs=3, role="isolator")
+    venv.reset(seed=0)
+    assert venv.call("render") == (None, None, None)  # skrl renders through call
+    assert venv.get_attr("action_space") == (venv.single_action_space,) * 3
+    assert venv.call("role") == ("isolator",) * 3
+    with pytest.raises(AttributeError, match="sub-envs are native"):
+        venv.get_attr("np_random")
+    with pytest.raises(AttributeError, match="configure"):
+        venv.set_attr("kp", [1.0, 2.0, 3.0])

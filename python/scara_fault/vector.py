@@ -269,6 +269,41 @@ class ScaraFaultVectorEnv(VectorEnv):
             )
         self._core.configure(list(configs))
 
+    # The part of Gymnasium's vector API that reads sub-env attributes (SyncVectorEnv's
+    # call / get_attr / set_attr; skrl renders through call("render")). The sub-envs
+    # are native, so what can be read is what every sub-env shares.
+    _SHARED_ATTRS = ("observation_space", "action_space", "render_mode", "role", "history", "isolator_action")
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """``name`` of every sub-env, as Gymnasium's ``SyncVectorEnv.get_attr``: one of
+        the attributes every sub-env shares (``observation_space`` and ``action_space``
+        are the single-env spaces); another name raises AttributeError naming them."""
+        if name not in self._SHARED_ATTRS:
+            raise AttributeError(
+                f"ScaraFaultVectorEnv.get_attr({name!r}): its sub-envs are native, and the attributes they share "
+                f"are {list(self._SHARED_ATTRS)}"
+            )
+        value = {"observation_space": self.single_observation_space, "action_space": self.single_action_space}.get(
+            name, getattr(self, name)
+        )
+        return tuple(value for _ in range(self.num_envs))
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Gymnasium's ``SyncVectorEnv.call``: ``call("render")`` gives one ``None`` per
+        sub-env (they render nothing: a vector env has no render mode; render a single
+        ``ScaraFault-v0``), an attribute of :meth:`get_attr` its values."""
+        if name == "render":
+            return tuple(None for _ in range(self.num_envs))
+        return self.get_attr(name)
+
+    def set_attr(self, name: str, values: Any) -> None:
+        """Refused with a message: the sub-envs are native; :meth:`configure` gives each
+        its own settings from its next reset."""
+        raise AttributeError(
+            f"ScaraFaultVectorEnv.set_attr({name!r}, ...): the sub-envs are native; give each its own "
+            "settings with configure([...]) (used from its next reset)"
+        )
+
     def ground_truth(self) -> dict[str, np.ndarray]:
         """The ground truth of every sub-env now (not part of the hot path)."""
         out: dict[str, Any] = {}
