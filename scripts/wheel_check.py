@@ -98,6 +98,10 @@ def core(readme: Path) -> None:
     assert "matplotlib is not installed" in res.stderr, res.stderr
     for f in ("summary.md", "summary.csv", "episodes.csv"):
         assert Path("nomatplotlib", f).is_file(), f
+    step("report without matplotlib writes report.md")
+    res = subprocess.run(["scara-fault", "report", "out/s"], capture_output=True, text=True, check=True)
+    assert Path("out/s/report.md").is_file() and "plots not drawn" in Path("out/s/report.md").read_text()
+    assert not list(Path("out/s").glob("*.png")), "no matplotlib, no plots"
     step("gym.make of every registered id; Gymnasium check_env for every role")
     for env_id in scara_fault.ENV_IDS:
         env = gym.make(env_id)

@@ -150,7 +150,7 @@ def test_ray_backend_gives_the_same_results_as_local(tmp_path):
     assert_same(read_results(tmp_path / "ray"), read_results(tmp_path / "local"))
 
 
-def test_report_writes_markdown_and_plots(tmp_path):
+def test_report_writes_markdown_and_plots(tmp_path, monkeypatch):
     from scara_fault.report import make_report
 
     run_study(parse_spec(spec_text(96, 48)), tmp_path, progress=False)
@@ -160,6 +160,17 @@ def test_report_writes_markdown_and_plots(tmp_path):
     assert "False-alarm rate (over healthy episodes) vs" in text
     for png in ("detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png", "rmse_improvement.png"):
         assert (tmp_path / png).stat().st_size > 1000
+    # Without matplotlib: the same tables, no plots, a warning that says why.
+    for png in tmp_path.glob("*.png"):
+        png.unlink()
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
+        with pytest.warns(UserWarning, match="matplotlib is not installed"):
+            bare = make_report(tmp_path).read_text()
+    assert not list(tmp_path.glob("*.png"))
+    tables = [line for line in text.splitlines() if line.startswith("|")]
+    assert tables == [line for line in bare.splitlines() if line.startswith("|")]
+    assert "plots not drawn" in bare and "![](" not in bare
 
 
 def test_spec_validation_imports_no_policy_module(tmp_path, monkeypatch):

@@ -82,13 +82,32 @@ def _rate_plot(ax: Any, rates: list[tuple[float, float, int]], hits: list[int], 
     ax.plot(xs[small], ys[small], "o", mfc="white", color=color, ms=4)
 
 
-def make_report(out: str | Path) -> Path:
-    """Write ``report.md`` and PNG plots into ``out``; returns the report path."""
-    import matplotlib
+def _pyplot(plots: bool) -> Any:
+    """matplotlib's pyplot (Agg), or None when ``plots`` is off or matplotlib is not
+    installed (the ``plot`` extra; a warning says so and the tables are written)."""
+    if not plots:
+        return None
+    try:
+        import matplotlib
+    except ImportError:
+        import warnings
 
+        warnings.warn(
+            "matplotlib is not installed: writing report.md without its plots (pip install 'scara-fault[plot]')",
+            stacklevel=3,
+        )
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def make_report(out: str | Path, *, plots: bool = True) -> Path:
+    """Write ``report.md`` and, with matplotlib, PNG plots into ``out``; returns the
+    report path. Without matplotlib (or with ``plots=False``) the tables alone are
+    written."""
+    plt = _pyplot(plots)
     out = Path(out)
     t = read_results(out).to_pydict()
     cols = {k: np.asarray(v) for k, v in t.items()}
@@ -131,8 +150,8 @@ def make_report(out: str | Path) -> Path:
     ]
     edges = _bins(cols["magnitude_scale"][faulty])
     drawn = [p for p in policies if np.any((cols["policy"] == p) & faulty & (cols["outcome"] == "detected"))]
-    fig, axes = plt.subplots(2, len(drawn) or 1, figsize=(6.2 * max(1, len(drawn)), 6.6), sharex=True, squeeze=False)
-    for col, pol in enumerate(drawn or policies[:1]):
+    series: dict[str, list[tuple[str, float, Any, list[int], Any]]] = {p: [] for p in drawn}
+    for pol in drawn or policies[:1]:
         for i, kind in enumerate(kinds):
             m = faulty & (cols["policy"] == pol) & (cols["fault_kind"] == kind)
             x = cols["magnitude_scale"][m]
@@ -143,13 +162,115 @@ def make_report(out: str | Path) -> Path:
             for (c, r, k), h, d in zip(rates, hits, delays or [(0, float("nan"), 0)] * len(rates), strict=True):
                 lo, hi = wilson(h, k)
                 lines.append(f"| {pol} | {kind} | {c:.2f} | {k} | {r:.3f} [{lo:.2f}, {hi:.2f}] | {d[1]:.3f} |")
-            if pol not in drawn:
+            if pol in series:
+                offset = 1.0 + 0.012 * (i - len(kinds) / 2)  # side by side, not on top of each other
+                series[pol].append((kind, offset, rates, hits, delays))
+    if plt is not None:
+        _detection_figure(plt, out, policies, drawn, series, edges)
+
+    # 2. False-alarm rate vs the most varied uncertainty parameter.
+    spread = {k: float(np.ptp(cols[k])) / (abs(float(np.mean(cols[k]))) + 1e-12) for k in _UNCERTAINTY if k in cols}
+    unc = max(spread, key=lambda k: spread[k]) if spread else "mass_mismatch"
+    fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
+    edges = _bins(cols[unc])
+    lines += [
+        "",
+        f"## False-alarm rate (over healthy episodes) vs {unc}",
+        "",
+        f"| policy | {unc} | healthy episodes | false-alarm rate |",
+        "|---|---|---|---|",
+    ]
+    fa_series = []
+    for i, pol in enumerate(policies):
+        m = (cols["policy"] == pol) & cols["healthy"]
+        x = cols[unc][m]
+        rates = _rate_by_bin(x, fa[m], edges)
+        hits = [int(np.sum(fa[m] & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+        lines += [
+            f"| {pol} | {c:.4g} | {k} | {r:.3f} [{wilson(h, k)[0]:.3f}, {wilson(h, k)[1]:.3f}] |"
+            for (c, r, k), h in zip(rates, hits, strict=True)
+        ]
+        fa_series.append((f"{pol} ({int(m.sum())} healthy)", 1.0 + 0.015 * (i - len(policies) / 2), rates, hits))
+    if plt is not None:
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        for label, offset, rates, hits in fa_series:
+            _rate_plot(ax, rates, hits, label, offset)
+        if _geometric(edges):
+            _log_ticks(ax, edges)
+        ax.set_xlabel(f"{unc} (bins of the sampled values)")
+        ax.set_ylabel("false-alarm rate, healthy episodes\n(95 % Wilson; hollow: < 10 episodes)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+        fig.tight_layout()
+        fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+
+    # 3. RMSE improvement of accommodation, paired with noftc on the same episodes.
+    lines += ["", "## RMSE improvement of accommodation (faulty joint, paired with noftc)", ""]
+    pngs = ["detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png"]
+    if "noftc" in policies and len(policies) > 1:
+        base = {
+            (e,): r for e, r, p in zip(cols["episode"], _faulty_rmse(cols), cols["policy"], strict=True) if p == "noftc"
+        }
+        lines += ["| policy | kind | episodes | median RMSE(noftc) / RMSE(policy) |", "|---|---|---|---|"]
+        hists = []
+        for pol in policies:
+            if pol == "noftc":
                 continue
-            offset = 1.0 + 0.012 * (i - len(kinds) / 2)  # side by side, not on top of each other
+            ratios: dict[str, list[float]] = {}
+            for e, r, p, k, h in zip(
+                cols["episode"], _faulty_rmse(cols), cols["policy"], cols["fault_kind"], cols["healthy"], strict=True
+            ):
+                if p == pol and not h and (e,) in base and r > 0:
+                    ratios.setdefault(k, []).append(base[(e,)] / r)
+            for kind, v in sorted(ratios.items()):
+                lines.append(f"| {pol} | {kind} | {len(v)} | {np.median(v):.2f} |")
+            allr = np.concatenate([np.asarray(v) for v in ratios.values()]) if ratios else np.array([])
+            if allr.size:
+                hists.append((pol, allr))
+        if plt is not None:
+            fig, ax = plt.subplots(figsize=(6.4, 4))
+            for pol, allr in hists:
+                ax.hist(np.log10(allr), bins=40, histtype="step", label=f"{pol} ({allr.size} faulty episodes)")
+            ax.axvline(0.0, color="black", lw=0.8, ls=":")
+            ax.set_xlabel("log10 RMSE(noftc) / RMSE(policy), faulty joint (> 0: accommodation helps)")
+            ax.set_ylabel("faulty episodes")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right", frameon=False)
+            fig.tight_layout()
+            fig.savefig(out / "rmse_improvement.png", dpi=120)
+            plt.close(fig)
+        pngs.append("rmse_improvement.png")
+    else:
+        lines.append("(needs `noftc` and another policy in the study)")
+    if plt is not None:
+        lines += ["", *(f"![]({p})" for p in pngs), ""]
+    else:
+        lines += ["", "(plots not drawn: matplotlib is not installed)", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _detection_figure(
+    plt: Any,
+    out: Path,
+    policies: list[str],
+    drawn: list[str],
+    series: dict[str, list[tuple[str, float, Any, list[int], Any]]],
+    edges: np.ndarray,
+) -> None:
+    """detection_vs_magnitude.png: detection probability (top) and mean delay (bottom)
+    vs magnitude, one column per policy that detects anything."""
+    fig, axes = plt.subplots(2, len(drawn) or 1, figsize=(6.2 * max(1, len(drawn)), 6.6), sharex=True, squeeze=False)
+    for col, pol in enumerate(drawn):
+        for kind, offset, rates, hits, delays in series[pol]:
             _rate_plot(axes[0][col], rates, hits, kind, offset)
             if delays:
                 ok = [d for d in delays if d[2] >= 3]
                 axes[1][col].plot([d[0] * offset for d in ok], [d[1] for d in ok], "o-", ms=4, label=kind)
+    for col, pol in enumerate(drawn or policies[:1]):
         axes[0][col].set_title(f"{pol}", fontsize=9)
         axes[0][col].set_ylim(-0.02, 1.02)
         axes[1][col].set_xlabel("fault magnitude (x the kind's mid-range)")
@@ -167,83 +288,6 @@ def make_report(out: str | Path) -> Path:
     fig.tight_layout()
     fig.savefig(out / "detection_vs_magnitude.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
-
-    # 2. False-alarm rate vs the most varied uncertainty parameter.
-    spread = {k: float(np.ptp(cols[k])) / (abs(float(np.mean(cols[k]))) + 1e-12) for k in _UNCERTAINTY if k in cols}
-    unc = max(spread, key=lambda k: spread[k]) if spread else "mass_mismatch"
-    fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
-    edges = _bins(cols[unc])
-    lines += [
-        "",
-        f"## False-alarm rate (over healthy episodes) vs {unc}",
-        "",
-        f"| policy | {unc} | healthy episodes | false-alarm rate |",
-        "|---|---|---|---|",
-    ]
-    fig, ax = plt.subplots(figsize=(6.4, 4))
-    for i, pol in enumerate(policies):
-        m = (cols["policy"] == pol) & cols["healthy"]
-        x = cols[unc][m]
-        rates = _rate_by_bin(x, fa[m], edges)
-        hits = [int(np.sum(fa[m] & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
-        lines += [
-            f"| {pol} | {c:.4g} | {k} | {r:.3f} [{wilson(h, k)[0]:.3f}, {wilson(h, k)[1]:.3f}] |"
-            for (c, r, k), h in zip(rates, hits, strict=True)
-        ]
-        _rate_plot(ax, rates, hits, f"{pol} ({int(m.sum())} healthy)", 1.0 + 0.015 * (i - len(policies) / 2))
-    if _geometric(edges):
-        _log_ticks(ax, edges)
-    ax.set_xlabel(f"{unc} (bins of the sampled values)")
-    ax.set_ylabel("false-alarm rate, healthy episodes\n(95 % Wilson; hollow: < 10 episodes)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
-    fig.tight_layout()
-    fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-
-    # 3. RMSE improvement of accommodation, paired with noftc on the same episodes.
-    lines += ["", "## RMSE improvement of accommodation (faulty joint, paired with noftc)", ""]
-    if "noftc" in policies and len(policies) > 1:
-        base = {
-            (e,): r for e, r, p in zip(cols["episode"], _faulty_rmse(cols), cols["policy"], strict=True) if p == "noftc"
-        }
-        lines += ["| policy | kind | episodes | median RMSE(noftc) / RMSE(policy) |", "|---|---|---|---|"]
-        fig, ax = plt.subplots(figsize=(6.4, 4))
-        for pol in policies:
-            if pol == "noftc":
-                continue
-            ratios: dict[str, list[float]] = {}
-            for e, r, p, k, h in zip(
-                cols["episode"], _faulty_rmse(cols), cols["policy"], cols["fault_kind"], cols["healthy"], strict=True
-            ):
-                if p == pol and not h and (e,) in base and r > 0:
-                    ratios.setdefault(k, []).append(base[(e,)] / r)
-            for kind, v in sorted(ratios.items()):
-                lines.append(f"| {pol} | {kind} | {len(v)} | {np.median(v):.2f} |")
-            allr = np.concatenate([np.asarray(v) for v in ratios.values()]) if ratios else np.array([])
-            if allr.size:
-                ax.hist(np.log10(allr), bins=40, histtype="step", label=f"{pol} ({allr.size} faulty episodes)")
-        ax.axvline(0.0, color="black", lw=0.8, ls=":")
-        ax.set_xlabel("log10 RMSE(noftc) / RMSE(policy), faulty joint (> 0: accommodation helps)")
-        ax.set_ylabel("faulty episodes")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right", frameon=False)
-        fig.tight_layout()
-        fig.savefig(out / "rmse_improvement.png", dpi=120)
-        plt.close(fig)
-    else:
-        lines.append("(needs `noftc` and another policy in the study)")
-    lines += [
-        "",
-        "![](detection_vs_magnitude.png)",
-        "![](false_alarms_vs_uncertainty.png)",
-        "![](rmse_improvement.png)",
-        "",
-    ]
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
 
 
 def _faulty_rmse(cols: dict[str, Any]) -> np.ndarray:
