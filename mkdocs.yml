@@ -36,6 +36,9 @@ plugins:
           paths: [python]
           options:
             docstring_style: null
+            # The env docstring is completed at import (its tables come from the kernel):
+            # document the live objects, not the source text.
+            force_inspection: true
             show_source: false
             show_root_heading: true
             show_signature_annotations: true

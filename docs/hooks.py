@@ -1,11 +1,14 @@
 """mkdocs hooks: the command-line reference is generated from the argparse parser, so
-that it cannot drift from the code (the one home of every option is ``cli.py``)."""
+that it cannot drift from the code (the one home of every option is ``cli.py``); the
+docstrings' Sphinx roles (``:func:`x```) render as code; and a built page that still
+holds a template hole (``{observation_tables}``) or a raw role fails the build."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import io
+import re
 from pathlib import Path
 from typing import Any
 
@@ -37,3 +40,18 @@ def on_page_markdown(markdown: str, page: Any, **kwargs: Any) -> str:
         readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
         markdown = markdown.replace("<!-- readme -->", readme.replace("](docs/", "]("))
     return markdown
+
+
+_ROLE = re.compile(r":(?:class|func|meth|data|mod|attr|exc|obj):(?=<code>)")
+_CODE = re.compile(r"<(code|pre)\b.*?</\1>", re.S)
+_HOLE = re.compile(r"\{[a-z]+(?:_[a-z]+)+\}")
+
+
+def on_page_content(html: str, page: Any, **kwargs: Any) -> str:
+    html = _ROLE.sub("", html)  # :func:<code>x</code> -> <code>x</code>
+    text = _CODE.sub("", html)
+    problems = [f"template hole {m.group(0)}" for m in _HOLE.finditer(text)]
+    problems += [f"raw role {m.group(0)}" for m in re.finditer(r":(?:class|func|meth|data|mod|attr):`?\w", text)]
+    if problems:
+        raise RuntimeError(f"{page.file.src_path}: {'; '.join(sorted(set(problems)))}")
+    return html
