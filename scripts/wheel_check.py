@@ -195,6 +195,17 @@ def clients() -> None:
         assert td["next", "faults"].shape == (20, 4, 5)
         n = len(gym.make(env_id).reset(seed=0)[1])
         print(f"    {env_id}: ok (all {n} info keys read by TorchRL)")
+    step("TorchRL's fast recipe: GymWrapper over the native vector env, autoreset disabled")
+    from torchrl.envs import GymWrapper
+
+    for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
+        env = GymWrapper(gym.make_vec(env_id, num_envs=64, autoreset_mode="disabled"))
+        check_env_specs(env, seed=0)
+        t0 = time.perf_counter()
+        td = env.rollout(1100, break_when_any_done=False)  # two episode ends per sub-env, reset by TorchRL
+        rate = 64 * 1100 / (time.perf_counter() - t0)
+        assert td.batch_size == (64, 1100) and int(td["next", "done"].sum()) == 128, td
+        print(f"    {env_id}: ok, {rate:,.0f} env steps/s")
     step("RecordVideo writes a file")
     from gymnasium.wrappers import RecordVideo
 
