@@ -79,7 +79,9 @@ def core(readme: Path) -> None:
             subprocess.run(shlex.split(cmd), check=True)
             print(f"    ok in {time.perf_counter() - t0:.1f} s")
     step("scara-fault --version / examples")
-    subprocess.run(["scara-fault", "--version"], check=True)
+    res = subprocess.run(["scara-fault", "--version"], check=True, capture_output=True, text=True)
+    assert "kernel built from commit" in res.stdout and "sha256" in res.stdout, res.stdout
+    print("    " + res.stdout.strip())
     subprocess.run(["scara-fault", "examples", "--out", "ex"], check=True)
     assert Path("ex/studies/small.toml").is_file()
     step("benchmark without matplotlib writes its tables")

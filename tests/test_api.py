@@ -104,7 +104,14 @@ def test_cli_version_and_packaged_examples(tmp_path, capsys):
 
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
-    assert exc.value.code == 0 and scara_fault.__version__ in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert exc.value.code == 0 and scara_fault.__version__ in out
+    # The commit the kernel was built from (a checkout here) and the module's sha256.
+    from scara_fault import _core
+    from scara_fault.study import study_inputs
+
+    assert _core.BUILD != "unknown" and f"commit {_core.BUILD}" in out
+    assert study_inputs(load_spec("small"))["kernel"][:12] in out
     assert {"small", "mass_mismatch"} <= set(packaged_specs())
     assert main(["examples", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "studies" / "small.toml").read_text() == packaged_specs()["small"].read_text()

@@ -7,6 +7,7 @@ import numpy.typing as npt
 from typing_extensions import Self
 
 __all__ = [
+    "BUILD",
     "CONFIG_KEYS",
     "CONFIG_TABLE",
     "ENV_SIZE_BYTES",
@@ -34,6 +35,8 @@ __all__ = [
 ]
 
 __version__: str
+BUILD: str
+"""The commit checked out when the kernel was built (``git rev-parse --short=12 HEAD``), or "unknown"."""
 OBS_BOUND: float
 MAX_FAULTS: int
 FAULT_KINDS: list[str]

@@ -145,12 +145,34 @@ def _folder(text: str) -> str:
     return text
 
 
+def _version() -> str:
+    """The version, the commit the kernel was built from and the native module's sha256
+    (what a study records as the kernel build)."""
+    from pathlib import Path
+
+    from scara_fault import __version__, _core
+    from scara_fault.study import _file_sha256
+
+    core = Path(_core.__file__) if getattr(_core, "__file__", None) else None
+    sha = _file_sha256(core)[:12] if core is not None and core.is_file() else "unknown"
+    return f"scara-fault {__version__} (kernel built from commit {_core.BUILD}, native module sha256 {sha})"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, computed only when asked (it hashes the native module)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, help=str(kwargs.get("help", "")))
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
+        print(_version())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``scara-fault`` argument parser (the docs' CLI reference is generated from it)."""
-    from scara_fault import __version__
-
     parser = argparse.ArgumentParser(prog="scara-fault", description="scara-fault: benchmark and train supervisors")
-    parser.add_argument("--version", action="version", version=f"scara-fault {__version__}")
+    parser.add_argument("--version", action=_VersionAction, help="show the version and the kernel's build, then exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("benchmark", help="evaluate policies on scenario suites")

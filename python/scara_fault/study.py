@@ -663,8 +663,8 @@ def _schema_list(schema: Any) -> list[list[str]]:
 def _write_chunk(
     out: Path, spec: StudySpec, chunk: int, rows: list[dict[str, Any]], inputs: str
 ) -> tuple[dict[str, Any], list[list[str]]]:
-    """Commit one chunk (Parquet with page checksums and its identity in the metadata);
-    returns its manifest entry and its schema."""
+    """Commit one chunk (Parquet with page checksums and its identity in the metadata,
+    its manifest entry appended to the journal); returns the entry and the schema."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -682,6 +682,10 @@ def _write_chunk(
             os.fsync(fh.fileno())
         entry = {**ident, "sha256": _sha256(Path(tmp)), "bytes": os.path.getsize(tmp)}
         del entry["inputs"]
+        # The entry is journalled before the chunk takes its name: a kill in between
+        # leaves an entry without its file (the chunk is recomputed, to the same bytes),
+        # never a file without its entry (which would be set aside as unverifiable).
+        _append_journal(out, entry)
         os.replace(tmp, chunks / _chunk_name(chunk))
         _fsync_dir(chunks)
     finally:
@@ -1146,7 +1150,6 @@ def _run_locked(
             _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
         elif meta["schema"] != schema:  # pragma: no cover - the rows' types are fixed by the code
             raise StudyIntegrityError(out, [f"chunk {c}'s columns differ from the study's"])
-        _append_journal(out, entry)
         entries[c] = entry
         if bar is not None:
             first, stop = _chunk_range(spec, c)

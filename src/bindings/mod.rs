@@ -170,5 +170,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_FAULTS", crate::faults::MAX_FAULTS)?;
     m.add("OBS_BOUND", crate::env::OBS_BOUND)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("BUILD", env!("SCARA_FAULT_BUILD"))?;
     Ok(())
 }
