@@ -1,5 +1,5 @@
 //! The velocity-level RBF detection/approximation observer (paper eqs. 7-15 in the
-//! consistent form of Vemuri & Polycarpou; `DESIGN.md` section 3).
+//! consistent form of Vemuri & Polycarpou; docs/theory.md section 0).
 //!
 //! ```text
 //! v̂' = M⁻¹ (tau - V - G - diag(H) tau - f̂) - gamma (v̂ - q')        residual e0 = v̂ - q'
@@ -22,7 +22,7 @@ use crate::plant::Terms;
 /// Largest number of RBF centres per joint and network.
 pub const MAX_CENTRES: usize = 12;
 
-/// Observer configuration. `Default` gives `DESIGN.md` section 5's values.
+/// Observer configuration. `Default` gives the values of docs/theory.md section 0.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ObserverConfig {
     /// Centres per joint for each of the position and velocity networks (1..=12). Default 7.
@@ -35,10 +35,10 @@ pub struct ObserverConfig {
     pub width: f64,
     /// Observer gain `gamma` per joint (1/s). Default 20.
     pub gamma: Vector3<f64>,
-    /// Adaptation gain `Γ` of `H`. Default 50 (DESIGN.md starts from 2; with the networks adapting too, 2 leaves H far from the fault after 20 s).
+    /// Adaptation gain `Γ` of `H`. Default 50 (a first prototype used 2; with the networks adapting too, 2 leaves H far from the fault after 20 s).
     pub gain_h: f64,
-    /// Adaptation gain `Ψ` of the position-network weights `L`. Default 60 (DESIGN.md
-    /// starts from 20; with only the networks adapting on a diagnosed component fault,
+    /// Adaptation gain `Ψ` of the position-network weights `L`. Default 60 (a first prototype used
+    /// 20; with only the networks adapting on a diagnosed component fault,
     /// 20 leaves the prismatic joint's faults under-compensated).
     pub gain_l: f64,
     /// Adaptation gain `Y` of the velocity-network weights `S`. Default 60.

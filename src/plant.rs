@@ -3,7 +3,7 @@
 //! Conventions (fixed; outside checks rely on them): `q1` is the absolute angle of
 //! link 1 about the vertical base axis, `q2` the angle of link 2 relative to link 1
 //! (same axis sense), `q3` the stroke of the prismatic joint, **positive downward**.
-//! The mass matrix is the Lagrangian one of `DESIGN.md` section 1; it differs from the
+//! The mass matrix is the Lagrangian one of docs/theory.md section 0; it differs from the
 //! paper's printed `D12`, which lacks the factor `l2²` and carries a sign that belongs
 //! to a joint-2 axis pointing the other way.
 

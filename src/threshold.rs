@@ -36,7 +36,7 @@ pub enum ThresholdKind {
     /// A constant per-joint threshold on `|e0_j|` (the kinematic residual still uses
     /// its own adaptive threshold).
     Fixed,
-    /// The adaptive threshold of `DESIGN.md` section 4.
+    /// The adaptive threshold (docs/theory.md section 2).
     Adaptive,
 }
 

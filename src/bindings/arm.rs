@@ -28,7 +28,7 @@ fn bounded3(obj: &Bound<'_, PyAny>, name: &str, bound: f64) -> PyResult<nalgebra
     Ok(v)
 }
 
-/// Rigid-body dynamics of the RRP SCARA arm (`DESIGN.md` section 1 conventions).
+/// Rigid-body dynamics of the RRP SCARA arm (the conventions of docs/theory.md section 0).
 #[pyclass(module = "scara_fault._core", frozen)]
 pub struct ScaraArm {
     params: ArmParams,
