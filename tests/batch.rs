@@ -1,6 +1,9 @@
 //! The batched env: sub-env i equals a single Env with the same seed and actions,
 //! for any thread count and autoreset mode; errors and worker panics are reported.
 
+mod common;
+
+use common::Mix;
 use nalgebra::Vector3;
 use scara_fault::{Action, Autoreset, BatchEnv, Env, EnvConfig, ResetFaults, Role};
 
@@ -403,22 +406,6 @@ fn a_sub_env_diverging_mid_period_leaves_its_group_the_bits_of_the_scalar_step()
     }
 }
 
-/// A small deterministic generator (splitmix64) for the configurations below.
-struct Mix(u64);
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// A factor in [lo, hi].
-    fn f(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 /// A configuration with every numeric key of the simulation, the threshold, the
 /// observer and the sampler moved off its default (by a factor in [0.5, 2], or to
 /// another setting), so that a lane step that forgets a factor (a safety of 1, a gain,
@@ -438,19 +425,24 @@ fn non_default(role: Role, rng: &mut Mix) -> EnvConfig {
     // Gamma to commute with M), another for joint 3.
     let g = s.observer.gamma[0] * rng.f(0.5, 2.0);
     s.observer.gamma = Vector3::new(g, g, s.observer.gamma[2] * rng.f(0.5, 2.0));
-    s.observer.gain_h *= rng.f(0.5, 2.0);
-    s.observer.gain_l *= rng.f(0.5, 2.0);
-    s.observer.gain_s *= rng.f(0.5, 2.0);
-    s.observer.dead_zone = rng.f(0.0, 0.01);
+    let o = &mut s.observer;
+    for x in [&mut o.gain_h, &mut o.gain_l, &mut o.gain_s] {
+        *x *= rng.f(0.5, 2.0);
+    }
+    o.dead_zone = rng.f(0.0, 0.01);
     let t = &mut s.threshold;
     t.safety = [0.6, 0.85, 1.3, 1.7][(rng.next() % 4) as usize];
-    t.rho *= rng.f(0.5, 2.0);
-    t.noise_sigmas *= rng.f(0.5, 2.0);
-    t.floor *= rng.f(0.5, 2.0);
-    t.kinematic_gain *= rng.f(0.5, 2.0);
-    t.kinematic_floor *= rng.f(0.5, 2.0);
-    t.torque_filter *= rng.f(0.5, 2.0);
-    t.torque_floor *= rng.f(0.5, 2.0);
+    for x in [
+        &mut t.rho,
+        &mut t.noise_sigmas,
+        &mut t.floor,
+        &mut t.kinematic_gain,
+        &mut t.kinematic_floor,
+        &mut t.torque_filter,
+        &mut t.torque_floor,
+    ] {
+        *x *= rng.f(0.5, 2.0);
+    }
     let p = &mut cfg.sampler;
     p.healthy_prob = 0.25;
     p.max_faults = 3;
@@ -459,12 +451,11 @@ fn non_default(role: Role, rng: &mut Mix) -> EnvConfig {
     p.magnitude_scale = (0.3, 1.5);
     p.mass_mismatch = rng.f(0.0, 0.1);
     p.length_mismatch = rng.f(0.0, 0.05);
-    p.viscous *= rng.f(0.5, 2.0);
-    p.coulomb *= rng.f(0.5, 2.0);
-    p.disturbance *= rng.f(0.5, 2.0);
-    p.noise_q *= rng.f(0.5, 2.0);
-    p.noise_qd *= rng.f(0.5, 2.0);
-    p.initial_offset *= rng.f(0.5, 2.0);
+    for x in
+        [&mut p.viscous, &mut p.coulomb, &mut p.disturbance, &mut p.noise_q, &mut p.noise_qd, &mut p.initial_offset]
+    {
+        *x *= rng.f(0.5, 2.0);
+    }
     for j in 0..3 {
         cfg.reward.tracking_tol[j] *= rng.f(0.5, 2.0);
         cfg.action_scale[j] *= rng.f(0.5, 2.0);

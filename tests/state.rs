@@ -3,6 +3,9 @@
 //! keeps its observations finite. Deterministic byte mutations (no Python needed).
 
 use nalgebra::Vector3;
+mod common;
+
+use common::Mix;
 use scara_fault::codec::{seal, unseal};
 use scara_fault::role::MAX_OBS;
 use scara_fault::{Action, Env, EnvConfig, Error, Role};
@@ -12,18 +15,6 @@ fn actions(role: Role) -> Action {
         Role::Supervisor => Action::Engage(true),
         Role::Isolator => Action::Isolate([true, false, true]),
         Role::Controller => Action::Correction(Vector3::new(0.3, -0.2, 0.1)),
-    }
-}
-
-/// A small deterministic generator (splitmix64) for the mutations.
-struct Mix(u64);
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
     }
 }
 
