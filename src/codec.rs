@@ -52,6 +52,18 @@ pub fn unseal(bytes: &[u8]) -> Result<&[u8]> {
     Ok(&body[MAGIC.len()..])
 }
 
+/// `value` serialised with postcard and sealed (what `Env::to_bytes` and
+/// `Sim::to_bytes` save).
+pub(crate) fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
+    seal(&postcard::to_stdvec(value).unwrap_or_default())
+}
+
+/// The value of a state saved with [`encode`]: unsealed, then decoded; either failure
+/// is an [`Error::State`].
+pub(crate) fn decode<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
+    postcard::from_bytes(unseal(bytes)?).map_err(|e| Error::State(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::{seal, unseal};

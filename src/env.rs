@@ -503,7 +503,7 @@ impl Env {
     /// Serialise the whole environment (bit-exact, including the RNG), sealed with a
     /// format tag and a checksum ([`crate::codec::seal`]).
     pub fn to_bytes(&self) -> Vec<u8> {
-        crate::codec::seal(&postcard::to_stdvec(self).unwrap_or_default())
+        crate::codec::encode(self)
     }
 
     /// Restore an environment saved with [`Env::to_bytes`]. A state whose checksum
@@ -511,8 +511,7 @@ impl Env {
     /// state among them: the generator's state is odd, and 0 would make the normal
     /// sampler draw the same number forever), is refused with [`Error::State`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let payload = crate::codec::unseal(bytes)?;
-        let mut env: Env = postcard::from_bytes(payload).map_err(|e| Error::State(e.to_string()))?;
+        let mut env: Env = crate::codec::decode(bytes)?;
         if env.rng.state() & 1 == 0 {
             return Err(Error::State(format!(
                 "the RNG state {:#x} is even; the generator's state is always odd (a damaged or hand-made state)",

@@ -1062,14 +1062,13 @@ impl Sim {
     /// Serialise the whole state (bit-exact), sealed with a format tag and a checksum
     /// ([`crate::codec::seal`]).
     pub fn to_bytes(&self) -> Vec<u8> {
-        crate::codec::seal(&postcard::to_stdvec(self).unwrap_or_default())
+        crate::codec::encode(self)
     }
 
     /// Restore a state saved with [`Sim::to_bytes`] (refused when its checksum does
     /// not match).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let payload = crate::codec::unseal(bytes)?;
-        let mut sim: Sim = postcard::from_bytes(payload).map_err(|e| Error::State(e.to_string()))?;
+        let mut sim: Sim = crate::codec::decode(bytes)?;
         sim.cfg.validate()?;
         let cfg = Arc::clone(&sim.cfg);
         sim.restore(cfg)?;
