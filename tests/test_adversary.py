@@ -10,13 +10,13 @@ import shutil
 import stat
 import threading
 import zipfile
-import zlib
 
 import gymnasium as gym
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from saved_state import payload, seal
 from test_study import assert_same, spec_text
 
 from scara_fault import ScaraArm, ScaraFaultEnv, ScaraFaultVectorEnv
@@ -39,17 +39,6 @@ OTHER_SUPERVISOR = packaged_models()["ppo-or-analytic-standard"]
 
 
 # ----------------------------------------------------------------- 1. saved states
-def _sealed(payload: bytes) -> bytes:
-    """A state with a valid tag and checksum around ``payload`` (crc32fast's CRC-32 is
-    zlib's)."""
-    body = b"SFS\x02" + payload
-    return body + zlib.crc32(body).to_bytes(4, "little")
-
-
-def _payload(blob: bytes) -> bytes:
-    return blob[4:-4]
-
-
 def _varint_start(b: bytes, end: int) -> int:
     s = end - 1
     while s > 0 and b[s - 1] & 0x80:
@@ -62,16 +51,16 @@ def test_a_zero_rng_state_is_refused_not_a_hang():
     env.reset(seed=3)
     env.step(0)
     blob = env.unwrapped._core.__reduce__()[1][0]
-    p = _payload(blob)
+    p = payload(blob)
     steps = _varint_start(p, len(p))
     rng = _varint_start(p, steps)
     zero = p[:rng] + b"\x00" + p[steps:]
     with pytest.raises(ValueError, match="RNG state"):
-        CoreEnv._from_state(_sealed(zero))
+        CoreEnv._from_state(seal(zero))
     # The reproducer as written (the varint replaced, the checksum left as it was).
     with pytest.raises(ValueError, match="checksum"):
         CoreEnv._from_state(blob[:4] + zero + blob[-4:])
-    assert CoreEnv._from_state(_sealed(p)).step(0) is not None
+    assert CoreEnv._from_state(seal(p)).step(0) is not None
 
 
 def test_every_single_bit_flip_of_a_state_is_refused():

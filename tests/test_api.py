@@ -145,13 +145,14 @@ def test_every_packaged_model_loads_by_name_and_acts(capsys):
     import numpy as np
 
     from scara_fault.cli import main
-    from scara_fault.registry import check_policy_spec, policy_history
+    from scara_fault.registry import check_policy_spec, policy_history, policy_role
 
     models = scara_fault.packaged_models()
     assert len(models) == 5 and all(p.is_file() for p in models.values())
     for name, path in models.items():
         with np.load(path, allow_pickle=False) as z:
             role = str(z["role"])
+        assert policy_role(name) == role
         check_policy_spec(name, role)
         env = scara_fault.ScaraFaultVectorEnv(num_envs=2, role=role, history=policy_history(name))
         label, pol = scara_fault.load_policy(name, role, env)

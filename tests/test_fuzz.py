@@ -7,12 +7,12 @@ give finite observations inside the observation space."""
 import faulthandler
 import pickle
 import warnings
-import zlib
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from saved_state import payload, seal
 
 from scara_fault import ScaraFaultEnv, ScaraFaultVectorEnv
 from scara_fault._core import CONFIG_KEYS, FAULT_KINDS, FAULT_PROFILES, CoreEnv
@@ -248,11 +248,6 @@ def _blobs():
 BLOBS = _blobs()
 
 
-def _seal(payload):
-    body = b"SFS\x02" + payload
-    return body + zlib.crc32(body).to_bytes(4, "little")
-
-
 @fuzz(CASES["states"])
 @given(
     which=st.integers(0, len(BLOBS) - 1),
@@ -268,16 +263,16 @@ def test_fuzz_saved_states(which, donor, edits, splice, cut, reseal):
     the decoding and restore checks must refuse or restore to an env that steps
     finitely; a zero RNG state among them must not hang."""
     _, blob = BLOBS[which]
-    b = bytearray(blob[4:-4] if reseal else blob)
+    b = bytearray(payload(blob) if reseal else blob)
     for pos, byte in edits:
         b[int(pos * len(b))] = byte
     if splice is not None:
-        src = BLOBS[donor][1][4:-4]
+        src = payload(BLOBS[donor][1])
         at, frm, length = int(splice[0] * len(b)), int(splice[1] * len(src)), splice[2]
         b[at : at + length] = src[frm : frm + length]
     if cut is not None:
         b = b[: int(cut * len(b))]
-    data = _seal(bytes(b)) if reseal else bytes(b)
+    data = seal(bytes(b)) if reseal else bytes(b)
     try:
         core = CoreEnv._from_state(data)
     except ValueError:

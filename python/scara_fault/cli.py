@@ -107,16 +107,12 @@ def _examples(args: argparse.Namespace) -> int:
 
 
 def _models(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from scara_fault.registry import packaged_models, policy_history, policy_prior
+    from scara_fault.registry import packaged_models, policy_history, policy_prior, policy_role
 
     print("| name | role | history | prior | file |")
     print("|---|---|---|---|---|")
     for name, path in packaged_models().items():
-        with np.load(path, allow_pickle=False) as z:
-            role = str(z["role"])
-        print(f"| {name} | {role} | {policy_history(name)} | {policy_prior(name) or '-'} | {path} |")
+        print(f"| {name} | {policy_role(name)} | {policy_history(name)} | {policy_prior(name) or '-'} | {path} |")
     return 0
 
 
@@ -148,13 +144,10 @@ def _folder(text: str) -> str:
 def _version() -> str:
     """The version, the commit the kernel was built from and the native module's sha256
     (what a study records as the kernel build)."""
-    from pathlib import Path
-
     from scara_fault import __version__, _core
-    from scara_fault.study import _file_sha256
+    from scara_fault.study import kernel_build
 
-    core = Path(_core.__file__) if getattr(_core, "__file__", None) else None
-    sha = _file_sha256(core)[:12] if core is not None and core.is_file() else "unknown"
+    sha = kernel_build()[:12]
     return f"scara-fault {__version__} (kernel built from commit {_core.BUILD}, native module sha256 {sha})"
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "load_policy",
     "policy_history",
     "policy_prior",
+    "policy_role",
     "policy_label",
     "unique_labels",
 ]
@@ -113,6 +114,13 @@ def policy_prior(spec: Any) -> str | None:
     :class:`scara_fault.AnalyticOr`), or None."""
     prior = _training_record(spec, "prior", None)
     return None if prior is None else str(prior)
+
+
+def policy_role(spec: Any) -> str | None:
+    """The role a policy file records (a ``.npz`` export, or the ``train.json`` next to
+    a ``.zip``), or None (baselines, objects, files without the record)."""
+    role = _training_record(spec, "role", None)
+    return None if role is None else str(role)
 
 
 def _is_file_spec(spec: str) -> bool:

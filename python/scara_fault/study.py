@@ -94,6 +94,7 @@ __all__ = [
     "StudyLockedError",
     "StudySpec",
     "code_in_spec",
+    "kernel_build",
     "load_spec",
     "packaged_specs",
     "parse_spec",
@@ -374,17 +375,24 @@ def policy_digest(spec: str, vecnormalize: str | None = None) -> str:
     return f"module:{module}"
 
 
-def study_inputs(spec: StudySpec) -> dict[str, Any]:
-    """Everything besides the spec that decides a study's rows: each policy's content
-    (:func:`policy_digest`), the package version and the kernel build (the sha256 of
-    the native module). A resume with any of them changed is refused."""
-    import scara_fault
+def kernel_build() -> str:
+    """The kernel build: the sha256 of the native module's file ("unknown" where the
+    module has no file)."""
     from scara_fault import _core
 
     core = Path(_core.__file__) if getattr(_core, "__file__", None) else None
+    return _file_sha256(core) if core is not None and core.is_file() else "unknown"
+
+
+def study_inputs(spec: StudySpec) -> dict[str, Any]:
+    """Everything besides the spec that decides a study's rows: each policy's content
+    (:func:`policy_digest`), the package version and the kernel build
+    (:func:`kernel_build`). A resume with any of them changed is refused."""
+    import scara_fault
+
     return {
         "package": scara_fault.__version__,
-        "kernel": _file_sha256(core) if core and core.is_file() else "unknown",
+        "kernel": kernel_build(),
         "policies": {p: policy_digest(p, spec.study.get("vecnormalize")) for p in spec.study["policies"]},
     }
 
@@ -643,10 +651,6 @@ def _atomic_write(path: Path, data: bytes) -> None:
             os.unlink(tmp)
 
 
-def _sha256(path: Path) -> str:
-    return _file_sha256(path)
-
-
 def _chunk_range(spec: StudySpec, chunk: int) -> tuple[int, int]:
     first = chunk * spec.study["chunk_size"]
     return first, min(first + spec.study["chunk_size"], spec.study["episodes"])
@@ -669,7 +673,8 @@ def _write_chunk(
     import pyarrow.parquet as pq
 
     first, stop = _chunk_range(spec, chunk)
-    ident = {"digest": spec.digest, "inputs": inputs, "chunk": chunk, "first": first, "stop": stop, "rows": len(rows)}
+    where = {"chunk": chunk, "first": first, "stop": stop, "rows": len(rows)}
+    ident = {"digest": spec.digest, "inputs": inputs, **where}
     table = pa.Table.from_pylist(rows)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), _META_KEY: json.dumps(ident).encode()})
     chunks = out / "chunks"
@@ -680,8 +685,7 @@ def _write_chunk(
         pq.write_table(table, tmp, write_page_checksum=True)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
-        entry = {**ident, "sha256": _sha256(Path(tmp)), "bytes": os.path.getsize(tmp)}
-        del entry["inputs"]
+        entry = {"digest": spec.digest, **where, "sha256": _file_sha256(Path(tmp)), "bytes": os.path.getsize(tmp)}
         # The entry is journalled before the chunk takes its name: a kill in between
         # leaves an entry without its file (the chunk is recomputed, to the same bytes),
         # never a file without its entry (which would be set aside as unverifiable).
@@ -772,7 +776,7 @@ def _check_chunk(
     size = path.stat().st_size
     if size == 0:
         return f"{name} is empty", ""
-    digest = _sha256(path)
+    digest = _file_sha256(path)
     if entry is not None and (entry.get("sha256") != digest or entry.get("bytes") != size):
         return f"{name} does not match its checksum in the manifest (changed or damaged)", ""
     try:
@@ -952,8 +956,8 @@ def _clean_temporaries(out: Path) -> list[str]:
     files of the atomic writes of study.json, the manifest, DONE, .owner.json and the
     chunks."""
     removed = []
-    for pattern in (".study.json-*.tmp", ".manifest.json-*.tmp", ".DONE-*.tmp", "..owner.json-*.tmp"):
-        for stale in out.glob(pattern):
+    for name in ("study.json", "manifest.json", "DONE", ".owner.json"):
+        for stale in out.glob(f".{name}-*.tmp"):  # _atomic_write's temporary names
             stale.unlink()
             removed.append(stale.name)
     for stale in (out / "chunks").glob(".chunk-*.tmp"):
@@ -1007,7 +1011,7 @@ def _prepare(
             "inputs": inputs,
             "inputs_digest": digest,
         }
-        _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
+        _write_meta(out, meta)
     check = verify_study(out, spec)
     if check.bad:
         if (out / "DONE").exists():
@@ -1022,6 +1026,10 @@ def _prepare(
         notes.append(f"DONE was present but {len(missing)} chunk(s) are missing; recomputing them")
     _write_manifest(out, spec, check.good)
     return missing, dict(check.good), notes, meta
+
+
+def _write_meta(out: Path, meta: dict[str, Any]) -> None:
+    _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
 
 
 def _write_manifest(out: Path, spec: StudySpec, entries: dict[int, dict[str, Any]]) -> None:
@@ -1147,7 +1155,7 @@ def _run_locked(
         entry, schema = _write_chunk(out, spec, c, rows, digest)
         if meta.get("schema") is None:
             meta["schema"] = schema
-            _atomic_write(out / "study.json", (json.dumps(meta, indent=2) + "\n").encode())
+            _write_meta(out, meta)
         elif meta["schema"] != schema:  # pragma: no cover - the rows' types are fixed by the code
             raise StudyIntegrityError(out, [f"chunk {c}'s columns differ from the study's"])
         entries[c] = entry

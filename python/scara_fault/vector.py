@@ -283,15 +283,13 @@ class ScaraFaultVectorEnv(VectorEnv):
                 f"ScaraFaultVectorEnv.get_attr({name!r}): its sub-envs are native, and the attributes they share "
                 f"are {list(self._SHARED_ATTRS)}"
             )
-        value = {"observation_space": self.single_observation_space, "action_space": self.single_action_space}.get(
-            name, getattr(self, name)
-        )
+        value = getattr(self, f"single_{name}" if name in ("observation_space", "action_space") else name)
         return tuple(value for _ in range(self.num_envs))
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
         """Gymnasium's ``SyncVectorEnv.call``: ``call("render")`` gives one ``None`` per
         sub-env (they render nothing: a vector env has no render mode; render a single
-        ``ScaraFault-v0``), an attribute of :meth:`get_attr` its values."""
+        ``ScaraFault-v0``); any other name is read as :meth:`get_attr` reads it."""
         if name == "render":
             return tuple(None for _ in range(self.num_envs))
         return self.get_attr(name)
