@@ -88,6 +88,16 @@ impl ObserverConfig {
             }
             positive_at_most(&format!("observer_gamma[{j}]"), self.gamma[j], MAX_SETTING)?;
         }
+        if self.gamma[0] != self.gamma[1] {
+            // The torque-space residual filters M_n e0 (docs/theory.md, section 3): its
+            // identity needs gamma to commute with the nominal M, which couples q1 and q2.
+            return Err(Error::Invalid(format!(
+                "observer_gamma = [{}, {}, {}]: the first two gains must be equal (the torque-space \
+                 residual's bound needs gamma to commute with the nominal mass matrix, which couples q1 \
+                 and q2); the third may differ",
+                self.gamma[0], self.gamma[1], self.gamma[2]
+            )));
+        }
         positive_at_most("observer_width", self.width, MAX_SETTING)?;
         in_range("gain_h", self.gain_h, 0.0, MAX_SETTING)?;
         in_range("gain_l", self.gain_l, 0.0, MAX_SETTING)?;

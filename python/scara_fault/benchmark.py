@@ -77,6 +77,8 @@ __all__ = [
     "load_policy",
     "run_benchmark",
     "kind_table",
+    "paired_differences",
+    "paired_table",
     "markdown_table",
     "episode_outcome",
     "isolation_outcome",
@@ -137,7 +139,7 @@ def evaluate(
         history=history,
         **s.env_kwargs,
     )
-    pname, pol = load_policy(policy, role, env, s.name, vecnormalize=vecnormalize)
+    pname, pol = load_policy(policy, role, env, s.name, vecnormalize=vecnormalize, env_kwargs=s.env_kwargs)
     pname = name or pname
     out: list[EpisodeMetrics] = []
     try:
@@ -251,6 +253,61 @@ _TABLE_METRICS = (
     ("rmse_q3", "RMSE q3", "{:.2e}"),
     ("return", "return", "{:.1f}"),
 )
+
+
+def paired_differences(
+    episodes: Sequence[EpisodeMetrics],
+    reference: str = "analytic-adaptive",
+    resamples: int = 2000,
+    seed: int = 0,
+) -> list[tuple[str, str, float, float, float]]:
+    """``(suite, policy, difference, ci_low, ci_high)``: each policy's composite score
+    minus ``reference``'s on the same episodes of a suite, with a 95 % paired
+    bootstrap CI (the healthy and the faulty episodes resampled separately, as the
+    composite weighs them, and the same resampled episodes for both policies: the
+    episode-to-episode variation both share cancels)."""
+    by: dict[tuple[str, str], dict[int, EpisodeMetrics]] = {}
+    for e in episodes:
+        by.setdefault((e.suite, e.policy), {})[e.index] = e
+    out = []
+    for (suite, pol), eps in by.items():
+        ref = by.get((suite, reference))
+        if pol == reference or ref is None or set(ref) != set(eps):
+            continue
+        idx = sorted(eps)
+        healthy = np.array([eps[i].healthy for i in idx])
+        d = np.array([eps[i].score - ref[i].score for i in idx])
+        dh, df = d[healthy], d[~healthy]
+        rng = np.random.default_rng(seed)
+
+        def comp(h: np.ndarray, f: np.ndarray) -> float:
+            return float(np.mean([x.mean() for x in (h, f) if x.size]))
+
+        boots = np.array(
+            [
+                comp(
+                    dh[rng.integers(0, dh.size, dh.size)] if dh.size else dh,
+                    df[rng.integers(0, df.size, df.size)] if df.size else df,
+                )
+                for _ in range(resamples)
+            ]
+        )
+        lo, hi = np.percentile(boots, [2.5, 97.5])
+        out.append((suite, pol, comp(dh, df), float(lo), float(hi)))
+    return out
+
+
+def paired_table(episodes: Sequence[EpisodeMetrics], reference: str = "analytic-adaptive") -> str:
+    """:func:`paired_differences` as a Markdown table ("" without the reference)."""
+    rows = paired_differences(episodes, reference)
+    if not rows:
+        return ""
+    lines = [
+        f"| suite | policy | score - {reference} (paired) [95 % CI] |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {s} | {p} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] |" for s, p, d, lo, hi in rows]
+    return "\n".join(lines)
 
 
 def kind_table(episodes: Sequence[EpisodeMetrics]) -> str:
@@ -442,7 +499,8 @@ def run_benchmark(
                     row[k], row[k + "_ci_low"], row[k + "_ci_high"] = v, lo, hi
                 rows.append(row)
             (tmp / "summary.csv").write_text(_csv_text(rows))
-            (tmp / "summary.md").write_text(markdown_table(summaries) + "\n\n" + kind_table(episodes) + "\n")
+            parts = [markdown_table(summaries), paired_table(episodes), kind_table(episodes)]
+            (tmp / "summary.md").write_text("\n\n".join(p for p in parts if p) + "\n")
             for f in tmp.iterdir():  # the tables land first: a failing plot cannot lose them
                 os.replace(f, out / f.name)
             if plots:

@@ -37,6 +37,37 @@ def _benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    from scara_fault.calibration import calibrate
+    from scara_fault.suites import get_suite
+
+    suite = get_suite(args.suite, split="validation")
+    if args.set:
+        kwargs = dict(suite.env_kwargs)
+        for item in args.set:
+            key, eq, value = item.partition("=")
+            if not eq or not key:
+                raise ValueError(
+                    f"--set {item!r}: expected KEY=VALUE (VALUE as JSON, e.g. kp=25 or preset='\"paper\"')"
+                )
+            try:
+                kwargs[key] = json.loads(value)
+            except ValueError:
+                kwargs[key] = value  # a bare word: a string
+        suite = replace(suite, env_kwargs=kwargs)
+    cal = calibrate(suite, target=args.target, margin=args.margin, num_envs=args.num_envs)
+    text = cal.to_json()
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}: use it as --policy analytic-calibrated:{args.out}")
+    print(text, end="")
+    return 0
+
+
 def _train(args: argparse.Namespace) -> int:
     from scara_fault.train import train
 
@@ -172,7 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--policy",
         action="append",
-        help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR), a packaged model (scara-fault models), "
+        help=f"baseline ({', '.join(BASELINES)}, analytic-fixed:THR, analytic-calibrated:FILE), "
+        "a packaged model (scara-fault models), "
         "a .zip/.npz model file or module:attribute; repeatable (default: the baselines)",
     )
     b.add_argument(
@@ -196,6 +228,31 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-plots", action="store_true")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_benchmark)
+
+    c = sub.add_parser(
+        "calibrate",
+        help="fit the calibrated analytic FTC's thresholds on a suite's validation split",
+        description="Roll a suite's validation episodes out without accommodation and fit one threshold "
+        "constant per residual family and joint to its healthy data (scara_fault.calibration): the rule "
+        "then promises a false-alarm rate per healthy episode on that env's plant distribution.",
+    )
+    c.add_argument("--suite", required=True, choices=SUITES + SUITE_IDS, metavar="SUITE", help="the suite")
+    c.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override an env argument of the suite (VALUE as JSON); repeatable",
+    )
+    c.add_argument(
+        "--target",
+        type=float,
+        default=0.0,
+        help="false-alarm rate to promise, in [0, 1) (default 0: the largest healthy value, the most conservative)",
+    )
+    c.add_argument("--margin", type=float, default=1.1, help="factor on the fitted constants, in [1, 10] (default 1.1)")
+    c.add_argument("--num-envs", type=_count, default=128)
+    c.add_argument("--out", default=None, type=_folder, help="the calibration file to write (JSON)")
+    c.set_defaults(func=_calibrate)
 
     t = sub.add_parser("train", help="train an agent with stable-baselines3 (needs the train extra)")
     t.add_argument(

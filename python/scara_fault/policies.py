@@ -39,8 +39,11 @@ class AnalyticFTC:
     Supervisor role: engage accommodation as soon as a residual crossed its threshold
     during the last step (``threshold="adaptive"``: the velocity, torque or kinematic
     residual over its adaptive threshold, which is the kernel's alarm;
-    ``threshold="fixed"``: ``|e0_j| > fixed_threshold_j``), and stay engaged; the
-    kernel narrows the adaptive laws to the isolation bank's diagnosis.
+    ``threshold="calibrated"``: the same residuals with each family's and joint's
+    threshold rescaled by a constant fitted on a suite's validation split,
+    :mod:`scara_fault.calibration`; ``threshold="fixed"``: ``|e0_j| >
+    fixed_threshold_j``), and stay engaged; the kernel narrows the adaptive laws to the
+    isolation bank's diagnosis.
 
     Isolator role: after the first alarm, name the joint the kernel's isolation bank
     has isolated, and until it decides, the joints whose hypothesis it has not
@@ -56,8 +59,12 @@ class AnalyticFTC:
     Args:
         env: a ``ScaraFault-v0`` env (wrapped or not); role, action scale and fixed
             threshold are read from it. ``None`` requires ``role``.
-        threshold: ``"adaptive"`` (default) or ``"fixed"``.
+        threshold: ``"adaptive"`` (default), ``"calibrated"`` or ``"fixed"``.
         fixed_threshold: per-joint fixed threshold; default the env's (0.02).
+        calibration: the calibrated thresholds (``threshold="calibrated"``): a
+            :class:`scara_fault.calibration.Calibration` or a ``(3, 3)`` array of
+            constants on the peak ratios (rows velocity, torque, kinematic; columns
+            q1..q3), each finite and > 0.
         role: override or give the role when ``env`` is ``None``.
         action_scale: override or give the controller action scale.
     """
@@ -66,13 +73,24 @@ class AnalyticFTC:
         self,
         env: Any = None,
         *,
-        threshold: Literal["adaptive", "fixed"] = "adaptive",
+        threshold: Literal["adaptive", "calibrated", "fixed"] = "adaptive",
         fixed_threshold: float | np.ndarray | None = None,
+        calibration: Any = None,
         role: Literal["supervisor", "isolator", "controller"] | str | None = None,
         action_scale: np.ndarray | tuple[float, float, float] | None = None,
     ) -> None:
-        if threshold not in ("adaptive", "fixed"):
-            raise ValueError(f"threshold = {threshold!r}: expected 'adaptive' or 'fixed'")
+        if threshold not in ("adaptive", "calibrated", "fixed"):
+            raise ValueError(f"threshold = {threshold!r}: expected 'adaptive', 'calibrated' or 'fixed'")
+        self.scales = np.ones((3, 3))
+        if threshold == "calibrated":
+            if calibration is None:
+                raise ValueError("threshold = 'calibrated' needs calibration= (scara_fault.calibration)")
+            raw = getattr(calibration, "array", calibration)
+            self.scales = np.array(raw, dtype=np.float64)
+            if self.scales.shape != (3, 3) or not np.all(np.isfinite(self.scales)) or np.any(self.scales <= 0):
+                raise ValueError(f"calibration = {raw!r}: expected a (3, 3) array of finite numbers > 0")
+        elif calibration is not None:
+            raise ValueError(f"calibration= is for threshold = 'calibrated', not {threshold!r}")
         core = _core_of(env) if env is not None else None
         self.role = role or (core.role if core is not None else None)
         if self.role not in ROLES:
@@ -92,7 +110,7 @@ class AnalyticFTC:
         roles): the ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
         (:func:`scara_fault.rollout.rollout_batch`) then run whole episodes in the
         kernel; a test compares both on the same episodes."""
-        if self.role not in ("supervisor", "isolator"):
+        if self.role not in ("supervisor", "isolator") or self.threshold == "calibrated":
             return None
         if self.threshold == "adaptive":
             return ("analytic_adaptive", None)
@@ -102,17 +120,18 @@ class AnalyticFTC:
     def alarm(self, obs: np.ndarray) -> np.ndarray:
         """Whether each observation shows a threshold crossing during the last step:
         adaptive: any of the velocity, torque and kinematic residuals over its
-        threshold (the kernel's alarm); fixed: the velocity residual over the fixed
-        threshold."""
+        threshold (the kernel's alarm); calibrated: any peak ratio over its calibrated
+        constant; fixed: the velocity residual over the fixed threshold."""
         return np.any(self.joint_alarms(obs), axis=-1)
 
     def joint_alarms(self, obs: np.ndarray) -> np.ndarray:
         """Per-joint threshold crossings during the last step."""
         obs = np.asarray(obs, dtype=np.float64)
         role = self.role  # a controller observation has no peaks: obs_slice says so
-        if self.threshold == "adaptive":
-            ratios = [obs[..., _field(role, f)] for f in ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")]
-            return np.any(np.stack(ratios, axis=-1) > 1.0, axis=-1)
+        if self.threshold != "fixed":
+            fams = ("peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio")
+            over = [obs[..., _field(role, f)] > self.scales[i] for i, f in enumerate(fams)]
+            return np.any(np.stack(over, axis=-1), axis=-1)
         return obs[..., _field(role, "peak_residual")] > self.fixed_threshold
 
     def predict(

@@ -16,6 +16,8 @@ from scara_fault.policies import PRIORS, AnalyticFTC, AnalyticOr, NoFTC, RandomP
 
 __all__ = [
     "BASELINES",
+    "CALIBRATED",
+    "is_baseline",
     "packaged_models",
     "resolve_policy",
     "DEFAULT_FIXED_THRESHOLD",
@@ -37,7 +39,17 @@ __all__ = [
 DEFAULT_FIXED_THRESHOLD = {"paper": 0.02, "standard": 0.2, "hard": 0.2}
 
 #: Baseline policy specs understood by :func:`load_policy`.
-BASELINES = ("analytic-adaptive", "analytic-fixed", "noftc", "random")
+BASELINES = ("analytic-adaptive", "analytic-calibrated", "analytic-fixed", "noftc", "random")
+
+#: ``analytic-calibrated:FILE`` names a calibration file (``scara-fault calibrate``).
+CALIBRATED = "analytic-calibrated"
+
+
+def is_baseline(spec: str) -> bool:
+    """Whether ``spec`` names a baseline (``analytic-fixed:THR`` and
+    ``analytic-calibrated:FILE`` included): its behaviour is the package's, it runs no
+    code of the user's."""
+    return spec in BASELINES or spec.startswith(("analytic-fixed:", CALIBRATED + ":"))
 
 
 def packaged_models() -> dict[str, Path]:
@@ -134,6 +146,8 @@ def policy_label(spec: Any) -> str:
     if not isinstance(spec, str):
         return getattr(spec, "name", None) or getattr(spec, "__name__", None) or type(spec).__name__
     spec = resolve_policy(spec)
+    if spec.startswith(CALIBRATED + ":"):
+        return f"{CALIBRATED} ({Path(spec.partition(':')[2]).stem})"
     if _is_file_spec(spec):
         path = Path(spec)
         return f"{path.parent.name or path.stem} ({path.suffix[1:]})"
@@ -149,6 +163,11 @@ def check_policy_spec(spec: str, role: str = "supervisor") -> None:
     import re
 
     spec = resolve_policy(spec)
+    if spec.startswith(CALIBRATED + ":"):
+        path = spec.partition(":")[2]
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"policy {spec!r}: calibration file {path!r} does not exist")
+        return
     if spec in BASELINES or spec.startswith("analytic-fixed"):
         if spec.startswith("analytic-fixed:"):
             _fixed_threshold(spec)
@@ -213,6 +232,7 @@ def load_policy(
     suite: str = "standard",
     *,
     vecnormalize: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[str, Any]:
     """Resolve a policy spec to ``(name, policy)``.
 
@@ -229,6 +249,12 @@ def load_policy(
     ``"ignore"``, and with the default ``None`` its presence is an error (a policy
     scored without the normalisation it was trained with scores nonsense). ``.npz``
     policies are loaded with ``allow_pickle=False`` and run no code.
+
+    ``analytic-calibrated`` is the analytic FTC with thresholds calibrated on a suite's
+    validation split (:mod:`scara_fault.calibration`): the packaged calibration fitted
+    in ``env_kwargs`` (the benchmark passes its suite's; without it the spec must name
+    a file, ``analytic-calibrated:FILE``, since a calibration holds only for the plant
+    distribution it was fitted on).
     """
     if vecnormalize not in (None, *VECNORMALIZE_CHOICES):
         raise ValueError(f"vecnormalize = {vecnormalize!r}: expected None, 'load' or 'ignore'")
@@ -241,6 +267,20 @@ def load_policy(
     spec = resolve_policy(spec)
     if spec == "analytic-adaptive":
         return spec, AnalyticFTC(env, role=role, threshold="adaptive")
+    if spec == CALIBRATED or spec.startswith(CALIBRATED + ":"):
+        from scara_fault.calibration import find_calibration, load_calibration
+
+        check_policy_spec(spec, role)
+        if ":" in spec:
+            cal = load_calibration(spec.partition(":")[2])
+        elif env_kwargs is None:
+            raise ValueError(
+                f"policy {spec!r} outside a suite needs a calibration file: 'analytic-calibrated:FILE' "
+                "(scara-fault calibrate writes one)"
+            )
+        else:
+            cal = find_calibration(env_kwargs)
+        return policy_label(spec), AnalyticFTC(env, role=role, threshold="calibrated", calibration=cal)
     if spec.startswith("analytic-fixed"):
         check_policy_spec(spec, role)
         thr = _fixed_threshold(spec) if ":" in spec else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)

@@ -292,6 +292,11 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
 
     for i, p in enumerate(study["policies"]):
         try:
+            if p == "analytic-calibrated":
+                raise ValueError(
+                    "'analytic-calibrated' in a study needs its calibration file, 'analytic-calibrated:FILE' "
+                    "(a calibration holds for the env configuration it was fitted in; scara-fault calibrate)"
+                )
             if check_policies or not p.endswith((".zip", ".npz")):
                 check_policy_spec(p, study["role"])
         except (ValueError, FileNotFoundError) as exc:
@@ -322,12 +327,12 @@ def code_in_spec(spec: StudySpec) -> list[str]:
     """What in ``spec`` would run code when the study runs (one sentence each, naming
     the key): ``module:attribute`` policies (imported), ``.zip`` models (unpickled by
     stable-baselines3) and ``vecnormalize = "load"`` (a pickle)."""
-    from scara_fault.registry import BASELINES, resolve_policy
+    from scara_fault.registry import is_baseline, resolve_policy
 
     found = []
     for i, p in enumerate(spec.study["policies"]):
         p = resolve_policy(p)
-        if p in BASELINES or p.startswith("analytic-fixed") or p.endswith(".npz"):
+        if is_baseline(p) or p == "analytic-fixed" or p.endswith(".npz"):
             continue
         what = "a stable-baselines3 .zip is unpickled" if p.endswith(".zip") else "its module is imported"
         found.append(f"study.policies[{i}] = {p!r} runs code ({what})")
@@ -349,10 +354,12 @@ def policy_digest(spec: str, vecnormalize: str | None = None) -> str:
     behaviour is the package's and the kernel's), a model file's bytes (a ``.zip``
     with the ``train.json`` and, when loaded, the ``vecnormalize.pkl`` next to it: its
     history, prior and normalisation), a module's source file."""
-    from scara_fault.registry import BASELINES, resolve_policy
+    from scara_fault.registry import CALIBRATED, is_baseline, resolve_policy
 
     spec = resolve_policy(spec)
-    if spec in BASELINES or spec.startswith("analytic-fixed"):
+    if spec.startswith(CALIBRATED + ":"):  # the calibration's content decides the rule
+        return f"calibration:{_file_sha256(Path(spec.partition(':')[2]))}"
+    if is_baseline(spec) or spec == "analytic-fixed":
         return f"baseline:{spec}"
     if spec.endswith((".zip", ".npz")) or os.sep in spec:
         path = Path(spec)

@@ -174,7 +174,7 @@ config_keys! {
     "g": float => sampler.nominal.g, "gravity (m/s^2), in [0, 100]";
     "observer_centres": count => sim.observer.centres, "RBF centres per joint for each of the position and velocity networks, in [1, 12]";
     "observer_width": float => sim.observer.width, "RBF width factor (each width is span / centres x width)";
-    "observer_gamma": scalar_or_vec3 => sim.observer.gamma, "observer gain (1/s), float or 3 floats, in (0, 1e6] with gamma x dt < 1";
+    "observer_gamma": scalar_or_vec3 => sim.observer.gamma, "observer gain (1/s), float or 3 floats, in (0, 1e6] with gamma x dt < 1; the first two equal";
     "gain_h": float => sim.observer.gain_h, "adaptation gain of the actuator-fault estimate H, in [0, 1e6]";
     "gain_l": float => sim.observer.gain_l, "adaptation gain of the position-network weights L, in [0, 1e6]";
     "gain_s": float => sim.observer.gain_s, "adaptation gain of the velocity-network weights S, in [0, 1e6]";
