@@ -31,7 +31,14 @@ _BOXES = {
     },
     "hard box": {"mass_mismatch": 0.1, "length_mismatch": 0.05, "disturbance": 0.5},
     "no friction, no disturbance": {"friction_viscous": 0.0, "friction_coulomb": 0.0, "disturbance": 0.0},
-    "large box (30 % / 10 % / 0.2 kg)": {"mass_mismatch": 0.3, "length_mismatch": 0.1, "payload": (0.0, 0.2)},
+    # Its q3 sag at the default kp = 100 (0.069 m) exceeds the references' stop margin
+    # (0.03 m), which the env refuses: kp3 = 250 keeps it at 0.027 m.
+    "large box (30 % / 10 % / 0.2 kg, kp3 = 250)": {
+        "mass_mismatch": 0.3,
+        "length_mismatch": 0.1,
+        "payload": (0.0, 0.2),
+        "kp": (100.0, 100.0, 250.0),
+    },
 }
 
 

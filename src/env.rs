@@ -12,7 +12,7 @@ use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
 use crate::faults::{FaultClass, FaultSet};
 use crate::obs::ObsField;
 use crate::role::{Action, Role};
-use crate::scenario::{SamplerConfig, Scenario};
+use crate::scenario::{SamplerConfig, Scenario, STOP_MARGIN};
 use crate::sim::{ratio, Command, PeriodReport, Sim, SimConfig, Termination};
 
 /// The per-environment random number generator (PCG, 128-bit state; serialisable).
@@ -34,12 +34,17 @@ pub enum RewardMode {
     /// Tracking, false-alarm, delay and control terms (the default; the controller
     /// role's objective).
     Tracking,
-    /// The benchmark's episode score as the return (supervising roles): a healthy
-    /// episode pays `100 dt / horizon` per step while accommodation has not engaged and
-    /// takes it all back when it engages (return 100 or 0); a faulty one pays
-    /// `100 exp(-delay / score_delay_scale)` once, when accommodation engages at or
-    /// after the onset (premature or missed: 0). With healthy and faulty episodes drawn
-    /// 50/50 the expected return is the composite score.
+    /// The benchmark's episode score (v3) as the return (supervising roles), paid as the
+    /// change of the score so far `S(t)` over each step, so the return is `S` at the
+    /// end: while accommodation has not engaged and no fault has acted, `S = 100 t /
+    /// horizon` (a healthy episode, or a faulty one whose fault never acts, returns 100
+    /// unless it engages); engaging before any fault acted (a false alarm or a premature
+    /// alarm) makes it 0, and so does a fault acting while not engaged, until the
+    /// engagement, after which `S = 100 exp(-(t_engage - t_act) / score_delay_scale)`
+    /// with `t_act` the first time a fault acted (its torque or its sensor error
+    /// nonzero). The reward before the first activation is the same in healthy and
+    /// faulty episodes, so it does not tell the agent which one it is in. With healthy
+    /// and faulty episodes drawn 50/50 the expected return is the composite score.
     Score,
 }
 
@@ -167,6 +172,40 @@ impl EnvConfig {
         for j in 0..3 {
             positive_at_most(&format!("action_scale[{j}]"), self.action_scale[j], MAX_SETTING)?;
         }
+        self.check_stop_clearance()
+    }
+
+    /// The static gravity sag of the prismatic joint, the largest for the true masses
+    /// the sampler draws: under computed torque with the nominal `m3` the steady error
+    /// is `|m3_true - m3| g / (m3 kp3)`. Healthy episodes must stay clear of the end
+    /// stops (a contact is a force no threshold assumes), and the sampled references
+    /// keep [`STOP_MARGIN`] of the stroke from each stop, so gains whose sag exceeds it
+    /// are refused. A necessary condition, not a guarantee: the reference's
+    /// acceleration, friction and disturbance add dynamic excursions on top (measured:
+    /// docs/theory.md, section 9).
+    pub fn stop_sag(&self) -> f64 {
+        let s = &self.sampler;
+        let m3 = s.nominal.m3;
+        let x = s.plant_excess;
+        let heavier = m3 * s.mass_mismatch * x + s.payload.1 * x;
+        let lighter = m3 * s.mass_mismatch * x - s.payload.0;
+        heavier.max(lighter) * s.nominal.g / (m3 * self.sim.control.kp[2])
+    }
+
+    fn check_stop_clearance(&self) -> Result<()> {
+        let margin = STOP_MARGIN * self.sampler.nominal.l3;
+        let sag = self.stop_sag();
+        if sag > margin {
+            let need = self.sim.control.kp[2] * sag / margin;
+            return Err(Error::Invalid(format!(
+                "kp[2] = {}: with the true third-link mass up to {:.3} kg off the model (mass_mismatch, payload, \
+                 plant_excess) the static gravity sag of q3 reaches {sag:.4} m, more than the {margin:.4} m the \
+                 references keep from the end stops (a stop contact is outside the thresholds' premise); use \
+                 kp[2] >= {need:.1} or a smaller mass mismatch or payload",
+                self.sim.control.kp[2],
+                sag * self.sampler.nominal.m3 * self.sim.control.kp[2] / self.sampler.nominal.g.max(f64::MIN_POSITIVE),
+            )));
+        }
         Ok(())
     }
 }
@@ -223,6 +262,18 @@ struct StepStart {
     was_engaged: bool,
     t_start: f64,
     onset: Option<f64>,
+    /// The first fault activation before the period.
+    acted: Option<f64>,
+}
+
+/// The episode score so far (v3, [`RewardMode::Score`]) at time `t`: `engaged_at` the
+/// engagement time, `acted` the first fault activation, both as far as known at `t`.
+fn score_so_far(t: f64, engaged_at: Option<f64>, acted: Option<f64>, rw: &RewardConfig) -> f64 {
+    match (engaged_at, acted) {
+        (None, None) => 100.0 * t / rw.score_horizon,
+        (Some(te), Some(ta)) if te >= ta => 100.0 * crate::math::exp(-(te - ta) / rw.score_delay_scale),
+        _ => 0.0,
+    }
 }
 
 /// One environment: a simulation, its RNG and its configuration.
@@ -358,12 +409,13 @@ impl Env {
             was_engaged: self.sim.engaged().0,
             t_start: self.sim.time(),
             onset: self.sim.scenario().faults.first_onset(),
+            acted: self.sim.scenario().faults.first_activation(),
         }
     }
 
     /// The reward and the outcome of a period that ran from `start`.
     fn finish_step(&mut self, start: &StepStart, report: PeriodReport) -> StepOutcome {
-        let StepStart { effort, was_engaged, t_start, onset, .. } = *start;
+        let StepStart { effort, was_engaged, t_start, onset, acted, .. } = *start;
         self.last = report;
         self.episode_steps += 1;
         let rw = &self.cfg.reward;
@@ -384,24 +436,11 @@ impl Env {
                 score: 0.0,
             },
             RewardMode::Score => {
-                let engaging = !was_engaged && engaged;
-                let score = match onset {
-                    // Healthy: 100 spread over the horizon while not engaged, all of it
-                    // taken back at the engagement (the score of a false alarm is 0).
-                    None if engaging => -100.0 * t_start / rw.score_horizon,
-                    None if !engaged => 100.0 * elapsed / rw.score_horizon,
-                    None => 0.0,
-                    Some(t0) if engaging => {
-                        let te = engage_time.unwrap_or(t_start);
-                        if te >= t0 {
-                            100.0 * crate::math::exp(-(te - t0) / rw.score_delay_scale)
-                        } else {
-                            0.0
-                        }
-                    }
-                    Some(_) => 0.0,
-                };
-                RewardTerms { score, ..RewardTerms::default() }
+                let te = engaged.then(|| engage_time.unwrap_or(t_start));
+                let before = score_so_far(t_start, te.filter(|_| was_engaged), acted, rw);
+                let now = self.sim.time();
+                let after = score_so_far(now, te, self.sim.scenario().faults.first_activation(), rw);
+                RewardTerms { score: after - before, ..RewardTerms::default() }
             }
         };
         StepOutcome { reward, report, termination: report.termination, false_alarm }

@@ -20,6 +20,8 @@
 //! | sensor | `sensor_stuck` | measured `q_j`, `q'_j` frozen at onset |
 //! | sensor | `sensor_noise` | measured `q'_j` + Gaussian noise of std `b a` |
 
+use std::cell::Cell;
+
 use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -352,12 +354,15 @@ impl Fault {
 }
 
 /// Values a fault captured at its onset (the held torque of a lock, the frozen reading
-/// of a stuck sensor).
+/// of a stuck sensor) and when it first acted.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 struct Latch {
     captured: bool,
     a: f64,
     b: f64,
+    /// The first time the fault's effect was nonzero: its torque at the start of a
+    /// physics step (actuator, component) or its error in a measurement (sensor).
+    acted: Option<f64>,
 }
 
 /// Up to [`MAX_FAULTS`] faults, with the little state some of them keep.
@@ -411,6 +416,35 @@ impl FaultSet {
         self.latches = Default::default();
     }
 
+    /// When each fault slot first acted (its torque or its sensor error first
+    /// nonzero), `None` while it has not (or for an unused slot). A fault may never act:
+    /// an actuator saturation whose limit is never reached, a region the state never
+    /// enters.
+    pub fn activation(&self) -> [Option<f64>; MAX_FAULTS] {
+        self.latches.map(|l| l.acted)
+    }
+
+    /// The earliest time any fault acted, or `None` while none has.
+    pub fn first_activation(&self) -> Option<f64> {
+        self.latches.iter().filter_map(|l| l.acted).reduce(f64::min)
+    }
+
+    /// Record that the faults in `bits` (bit `i`: slot `i`) acted during the physics
+    /// step that started at `t` ([`FaultSet::component_force_noting`]): at `t`, or at
+    /// the fault's onset when that lies inside the step (an RK4 stage after it saw the
+    /// force).
+    #[inline]
+    pub(crate) fn mark_acted(&mut self, bits: u8, t: f64) {
+        if bits == 0 {
+            return;
+        }
+        for (i, (latch, fault)) in self.latches.iter_mut().zip(&self.faults).enumerate() {
+            if let (true, None, Some(f)) = (bits & (1 << i) != 0, latch.acted, fault) {
+                latch.acted = Some(t.max(f.onset));
+            }
+        }
+    }
+
     /// Earliest onset time, or `None` when healthy.
     pub fn first_onset(&self) -> Option<f64> {
         self.iter().map(|f| f.onset).reduce(f64::min)
@@ -430,13 +464,43 @@ impl FaultSet {
     /// Sum of component forces at `(t, q, q')`.
     #[inline(always)]
     pub fn component_force(&self, t: f64, q: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
+        self.component_force_with(t, q, qd, |_| {})
+    }
+
+    /// [`FaultSet::component_force`], setting bit `i` of `acted` for every slot `i`
+    /// whose force is nonzero (the plant's RK4 stages call this; the step's bits go to
+    /// [`FaultSet::mark_acted`]).
+    #[inline(always)]
+    pub(crate) fn component_force_noting(
+        &self,
+        t: f64,
+        q: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        acted: &Cell<u8>,
+    ) -> Vector3<f64> {
+        self.component_force_with(t, q, qd, |i| acted.set(acted.get() | (1 << i)))
+    }
+
+    #[inline(always)]
+    fn component_force_with(
+        &self,
+        t: f64,
+        q: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        mut acting: impl FnMut(usize),
+    ) -> Vector3<f64> {
         let mut f = Vector3::zeros();
-        for fault in self.iter() {
+        for (i, fault) in self.faults.iter().enumerate() {
+            let Some(fault) = fault else { continue };
             if fault.kind.class() == FaultClass::Component {
                 let b = fault.beta(t, q, qd);
                 if b > 0.0 {
                     let j = fault.joint;
-                    f[j] += b * fault.force(q[j], qd[j]);
+                    let v = b * fault.force(q[j], qd[j]);
+                    if v != 0.0 {
+                        acting(i);
+                    }
+                    f[j] += v;
                 }
             }
         }
@@ -465,12 +529,12 @@ impl FaultSet {
             }
             let j = fault.joint;
             let a = fault.magnitude;
-            out[j] = match fault.kind {
+            let v = match fault.kind {
                 FaultKind::ActuatorGain => (1.0 - b * a) * out[j],
                 FaultKind::ActuatorBias => out[j] + b * a,
                 FaultKind::ActuatorLock => {
                     if !latch.captured {
-                        *latch = Latch { captured: true, a: out[j], b: 0.0 };
+                        *latch = Latch { captured: true, a: out[j], b: 0.0, ..*latch };
                     }
                     (1.0 - b) * out[j] + b * latch.a
                 }
@@ -487,6 +551,10 @@ impl FaultSet {
                 | FaultKind::SensorStuck
                 | FaultKind::SensorNoise => out[j],
             };
+            if v != out[j] && latch.acted.is_none() {
+                latch.acted = Some(t);
+            }
+            out[j] = v;
         }
         out
     }
@@ -506,12 +574,13 @@ impl FaultSet {
             }
             let j = fault.joint;
             let a = fault.magnitude;
+            let before = (q[j], qd[j]);
             match fault.kind {
                 FaultKind::SensorBias => q[j] += b * a,
                 FaultKind::SensorDrift => q[j] += b * a * (t - fault.onset),
                 FaultKind::SensorStuck => {
                     if !latch.captured {
-                        *latch = Latch { captured: true, a: q[j], b: qd[j] };
+                        *latch = Latch { captured: true, a: q[j], b: qd[j], ..*latch };
                     }
                     q[j] = (1.0 - b) * q[j] + b * latch.a;
                     qd[j] = (1.0 - b) * qd[j] + b * latch.b;
@@ -528,6 +597,9 @@ impl FaultSet {
                 | FaultKind::ActuatorBias
                 | FaultKind::ActuatorLock
                 | FaultKind::ActuatorSaturation => {}
+            }
+            if (q[j], qd[j]) != before && latch.acted.is_none() {
+                latch.acted = Some(t);
             }
         }
     }

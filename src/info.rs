@@ -91,6 +91,11 @@ impl Put for [bool; 3] {
         }
     }
 }
+impl Put for [f64; MAX_FAULTS] {
+    fn put(self, out: &mut [f64]) {
+        out.copy_from_slice(&self);
+    }
+}
 impl Put for [[f64; 5]; MAX_FAULTS] {
     fn put(self, out: &mut [f64]) {
         for (o, row) in out.chunks_exact_mut(5).zip(self) {
@@ -149,6 +154,8 @@ info_fields! { (env, s);
     "healthy": Flag [] = s.scenario().faults.is_empty(), "the episode has no fault";
     "fault_active": Flag [] batch true = s.scenario().faults.first_onset().is_some_and(|t0| s.time() >= t0), "a fault has begun";
     "fault_onset": Float [] batch true = when(s.scenario().faults.first_onset()), "earliest fault onset (s)";
+    "fault_activation": Float [MAX_FAULTS] batch true = s.scenario().faults.activation().map(when),
+        "when each fault slot first acted: its torque or its sensor error first nonzero (s); inf while it has not, or for an unused slot";
     "fault_joints": Flag [3] batch true = s.scenario().faults.onset_mask(f64::INFINITY), "joints with a fault (at any time of the episode)";
     "faults": Float [MAX_FAULTS, 5] = fault_rows(env), "the faults: rows [kind, joint, magnitude, onset, profile], unused rows kind -1 (scara_fault.decode_faults)";
     "true_fault_torque": Float [3] batch true = s.true_fault_torque(), "the fault's effect as a joint torque now (N m, N m, N)";

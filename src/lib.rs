@@ -81,5 +81,5 @@ pub use faults::{Fault, FaultKind, FaultSet, Profile};
 pub use plant::{ArmParams, State};
 pub use profile::StageProfile;
 pub use role::{Action, ActionSpace, Role};
-pub use scenario::{Preset, SamplerConfig, Scenario};
+pub use scenario::{Preset, SamplerConfig, Scenario, STOP_MARGIN};
 pub use sim::{Command, Sim, SimConfig};

@@ -46,6 +46,9 @@ pub struct Uncertainty {
     pub noise_q: Vector3<f64>,
     /// Standard deviation of the velocity measurement noise (rad/s, m/s).
     pub noise_qd: Vector3<f64>,
+    /// Resolution of the position encoders (rad, m): measured positions are rounded to
+    /// a multiple of it after the noise (0: continuous). No threshold assumes it.
+    pub quantization: f64,
 }
 
 impl Uncertainty {
@@ -108,6 +111,9 @@ impl Uncertainty {
             if self.noise_qd[j] > 0.0 {
                 let n = math::standard_normal(rng);
                 qd[j] += self.noise_qd[j] * n;
+            }
+            if self.quantization > 0.0 {
+                q[j] = (q[j] / self.quantization).round() * self.quantization;
             }
         }
     }
@@ -255,6 +261,14 @@ pub struct SamplerConfig {
     pub random_reference: bool,
     /// Maximum initial offset from the reference per joint (rad, rad, m).
     pub initial_offset: f64,
+    /// How many times wider than the box the thresholds assume the true plant's box
+    /// is: masses, lengths, payload, friction and disturbance are drawn from it (1: the
+    /// true plant inside the assumed box, the thresholds' premise; above 1 the
+    /// guarantee is given up and robustness is measured, as in the `mismatch` suite).
+    pub plant_excess: f64,
+    /// Position encoder resolution (rad, m), 0 for continuous readings
+    /// ([`Uncertainty::quantization`]; outside the thresholds' premise).
+    pub quantization: f64,
 }
 
 impl Default for SamplerConfig {
@@ -293,6 +307,8 @@ impl SamplerConfig {
             noise_qd: 0.0,
             random_reference: false,
             initial_offset: 0.01,
+            plant_excess: 1.0,
+            quantization: 0.0,
         }
     }
 
@@ -319,6 +335,8 @@ impl SamplerConfig {
             noise_qd: 1e-3,
             random_reference: true,
             initial_offset: 0.02,
+            plant_excess: 1.0,
+            quantization: 0.0,
         }
     }
 
@@ -361,12 +379,16 @@ impl SamplerConfig {
         ordered("payload", self.payload.0, self.payload.1)?;
         // The largest true plant the draws can make must be one the kernel accepts, or
         // a reset would fail at some seeds only, long after this config was accepted.
-        let far = self.true_plant([self.mass_mismatch; 3], self.payload.1, [self.length_mismatch; 2]);
-        let near = self.true_plant([-self.mass_mismatch; 3], self.payload.0, [-self.length_mismatch; 2]);
+        in_range("plant_excess", self.plant_excess, 1.0, 10.0)?;
+        in_range("quantization", self.quantization, 0.0, 0.1)?;
+        let (dm, dl, x) = (self.mass_mismatch, self.length_mismatch, self.plant_excess);
+        let far = self.true_plant([dm * x; 3], self.payload.1 * x, [dl * x; 2]);
+        let near = self.true_plant([-dm * x; 3], self.payload.0, [-dl * x; 2]);
         far.validate().and_then(|_| near.validate()).map_err(|e| {
             Error::Invalid(format!(
-                "with mass_mismatch = {}, length_mismatch = {} and payload up to {} kg the sampled true plant \
-                 can leave the accepted range ({e}): lower the nominal value, the mismatch or the payload",
+                "with mass_mismatch = {}, length_mismatch = {}, payload up to {} kg and plant_excess = {x} the \
+                 sampled true plant can leave the accepted range ({e}): lower the nominal value, the mismatch, \
+                 the payload or the excess",
                 self.mass_mismatch, self.length_mismatch, self.payload.1
             ))
         })?;
@@ -419,16 +441,19 @@ impl SamplerConfig {
         let u = |rng: &mut R, a: f64, b: f64| if b > a { rng.random_range(a..b) } else { a };
         let pm = |rng: &mut R, w: f64| if w > 0.0 { rng.random_range(-w..w) } else { 0.0 };
 
-        let dm = [(); 3].map(|_| pm(rng, self.mass_mismatch));
-        let payload = u(rng, self.payload.0, self.payload.1);
-        let dl = [(); 2].map(|_| pm(rng, self.length_mismatch));
+        // The true plant's box: `plant_excess` times the assumed one (x 1.0 is exact, so
+        // the default draws are the same bits as without the factor).
+        let x = self.plant_excess;
+        let dm = [(); 3].map(|_| pm(rng, self.mass_mismatch * x));
+        let payload = u(rng, self.payload.0, self.payload.1 * x);
+        let dl = [(); 2].map(|_| pm(rng, self.length_mismatch * x));
         let plant = self.true_plant(dm, payload, dl);
 
-        let mut unc = Uncertainty::default();
+        let mut unc = Uncertainty { quantization: self.quantization, ..Uncertainty::default() };
         for j in 0..3 {
-            unc.viscous[j] = u(rng, 0.0, self.viscous);
-            unc.coulomb[j] = u(rng, 0.0, self.coulomb);
-            unc.disturbance[j] = u(rng, 0.0, self.disturbance);
+            unc.viscous[j] = u(rng, 0.0, self.viscous * x);
+            unc.coulomb[j] = u(rng, 0.0, self.coulomb * x);
+            unc.disturbance[j] = u(rng, 0.0, self.disturbance * x);
             unc.disturbance_omega[j] = u(rng, 0.5, 5.0);
             unc.disturbance_phase[j] = u(rng, 0.0, std::f64::consts::TAU);
         }

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
+use std::cell::Cell;
 
 use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
@@ -210,6 +211,8 @@ pub(crate) struct PlantStep {
     tau_app: Vector3<f64>,
     /// The held drive of the plant: applied torque minus disturbance.
     pub(crate) drive: Vector3<f64>,
+    /// The fault slots whose component force was nonzero during the plant's step (bit `i`).
+    pub(crate) acted: u8,
     g0: Vector3<f64>,
     w0: Vector3<f64>,
     a0: Vector3<f64>,
@@ -373,7 +376,8 @@ impl Sim {
         laps.lap(0);
         self.start_bounds(&mut p);
         laps.lap(1);
-        let next = self.plant_step(&p);
+        let next;
+        (next, p.acted) = self.plant_step(&p);
         laps.lap(2);
         // The rest, given the plant's state at the step's end (before the end stops).
         let Some(qd_prev) = self.physics_end_measure(&p, next, rng) else { return };
@@ -442,22 +446,25 @@ impl Sim {
         true
     }
 
-    /// The true plant over the step (RK4 with the drive held, end stops not applied).
+    /// The true plant over the step (RK4 with the drive held, end stops not applied)
+    /// and the fault slots whose component force acted in it (bit `i`: slot `i`).
     #[inline]
-    pub(crate) fn plant_step(&self, p: &PlantStep) -> State {
+    pub(crate) fn plant_step(&self, p: &PlantStep) -> (State, u8) {
         let (t0, dt) = (self.t, self.cfg.dt);
         let plant = &self.plant_dyn;
         let unc = &self.scenario.uncertainty;
         let faults = &self.scenario.faults;
         let friction = unc.has_friction();
         let drive = p.drive;
-        rk4_step(&self.state, dt, |s, q, qd| {
-            let mut f = faults.component_force(t0 + s, q, qd);
+        let acted = Cell::new(0u8);
+        let next = rk4_step(&self.state, dt, |s, q, qd| {
+            let mut f = faults.component_force_noting(t0 + s, q, qd, &acted);
             if friction {
                 f += unc.friction(qd);
             }
             plant.forward_dynamics(q, qd, &(drive - f))
-        })
+        });
+        (next, acted.get())
     }
 
     /// Whether a component fault has its onset before the coming step's end (its forces
@@ -481,6 +488,7 @@ impl Sim {
     ) -> Option<Vector3<f64>> {
         let dt = self.cfg.dt;
         let prev = self.state;
+        self.scenario.faults.mark_acted(p.acted, self.t);
         apply_stops(&mut next, self.scenario.plant.l3);
         self.steps += 1;
         self.t = self.steps as f64 * dt;
@@ -832,15 +840,21 @@ impl Sim {
                     [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.drive)),
                     view.map(Sim::component_forces_possible),
                 );
+                let acted = [(); 4].map(|_| Cell::new(0u8));
                 let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
-                    view[i].scenario.faults.component_force(view[i].t + s, q, qd)
+                    view[i].scenario.faults.component_force_noting(view[i].t + s, q, qd, &acted[i])
                 };
                 next = crate::lanes::rk4_plant_lanes(&plant, &view.map(|s| s.state), dt, &forces);
+                for (p, a) in pending.iter_mut().zip(&acted) {
+                    if let Some(p) = p {
+                        p.acted = a.get();
+                    }
+                }
             } else {
                 for i in 0..4 {
                     if let Some(p) = &mut pending[i] {
                         sims[i].start_bounds(p);
-                        next[i] = sims[i].plant_step(p);
+                        (next[i], p.acted) = sims[i].plant_step(p);
                     }
                 }
             }

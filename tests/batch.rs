@@ -460,6 +460,14 @@ fn non_default(role: Role, rng: &mut Mix) -> EnvConfig {
         cfg.reward.tracking_tol[j] *= rng.f(0.5, 2.0);
         cfg.action_scale[j] *= rng.f(0.5, 2.0);
     }
+    p.plant_excess = rng.f(1.0, 1.5);
+    p.quantization = [0.0, 1e-4, 5e-4][(rng.next() % 3) as usize];
+    // Gains that keep q3's gravity sag inside the references' stop margin (others are refused).
+    let margin = scara_fault::STOP_MARGIN * cfg.sampler.nominal.l3;
+    let sag = cfg.stop_sag();
+    if sag > margin {
+        cfg.sim.control.kp[2] *= 1.01 * sag / margin;
+    }
     cfg.validate().unwrap();
     cfg
 }

@@ -4,7 +4,7 @@
 
 import zlib
 
-TAG = b"SFS\x02"
+TAG = b"SFS\x03"  # format 3: faults record when they first acted
 
 
 def seal(payload: bytes) -> bytes:

@@ -17,13 +17,23 @@ from scara_fault.benchmark import (
     tradeoff_from_traces,
 )
 from scara_fault.cli import main
-from scara_fault.suites import EVAL_SEED_BASE, SUITE_IDS, SUITES, VALIDATION_SEED_BASE, get_suite
+from scara_fault.suites import (
+    _GUARANTEED,
+    _REL_BANDS,
+    EVAL_SEED_BASE,
+    SUITE_IDS,
+    SUITES,
+    VALIDATION_SEED_BASE,
+    VERSIONS,
+    get_suite,
+)
 
 
 def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
     for name in (*SUITES, *SUITE_IDS):
         a, b = get_suite(name), get_suite(name)
-        assert a.id == (name if "-v" in name else f"{name}-v2") and a.episodes == b.episodes
+        newest = f"{name}-v{VERSIONS[name][-1]}" if "-v" not in name else name
+        assert a.id == newest and a.episodes == b.episodes
         seeds = [e.seed for e in a.episodes]
         assert min(seeds) >= EVAL_SEED_BASE and len(set(seeds)) == len(seeds)
         assert any(e.healthy for e in a.episodes) and any(not e.healthy for e in a.episodes)
@@ -35,15 +45,30 @@ def test_suites_are_versioned_seeded_and_disjoint_from_training_seeds():
     with pytest.raises(ValueError, match="unknown suite"):
         get_suite("impossible")
     with pytest.raises(ValueError, match="unknown suite"):
-        get_suite("standard-v3")
+        get_suite("standard-v4")
+    with pytest.raises(ValueError, match="unknown suite"):
+        get_suite("mismatch-v2")
     # v2 adds healthy episodes (a false-alarm rate of 0.01 becomes resolvable) and keeps
     # every faulty episode of v1; the kinds are pinned, not read from the kernel.
-    for name in SUITES:
+    for name in ("paper", "standard", "hard"):
         v1, v2 = get_suite(f"{name}-v1"), get_suite(f"{name}-v2")
         assert sum(e.healthy for e in v2.episodes) > sum(e.healthy for e in v1.episodes)
         assert [e for e in v1.episodes if not e.healthy] == [e for e in v2.episodes if not e.healthy]
-    assert sum(e.healthy for e in get_suite("standard").episodes) >= 100
     assert kinds <= set(FAULT_KINDS)
+    # v3 (and mismatch-v1): >= 1000 healthy episodes, bands relative to the guaranteed size.
+    for name in SUITES:
+        s = get_suite(name)
+        assert s.version == VERSIONS[name][-1] and sum(e.healthy for e in s.episodes) >= 1000
+        if name != "paper":
+            bands = {e.band for e in s.episodes if e.faults}
+            assert {"below", "near", "above", "low", "high"} <= bands
+            for e in s.episodes:
+                if e.band in ("below", "near", "above"):
+                    f = e.faults[0]
+                    ratio = abs(f["magnitude"]) / _GUARANTEED[f["kind"]][f["joint"]]
+                    lo, hi = _REL_BANDS[e.band]
+                    assert lo <= ratio <= hi or (f["kind"] == "actuator_gain" and abs(f["magnitude"]) == 0.9)
+    assert get_suite("mismatch").env_kwargs["plant_excess"] > 1.0
 
 
 def test_validation_split_shares_the_structure_not_the_episodes():
@@ -78,14 +103,14 @@ def test_baselines_on_standard_are_deterministic_fast_and_ordered():
 
 
 def test_episode_metrics_follow_first_alarm_semantics():
-    eps = evaluate("analytic-adaptive", "paper")
-    assert len(eps) == len(get_suite("paper").episodes)
+    eps = evaluate("analytic-adaptive", "paper-v2")
+    assert len(eps) == len(get_suite("paper-v2").episodes)
     for e in eps:
         if e.healthy:
             assert e.outcome == "correct" and e.score == 100.0
         else:
             assert e.outcome == "detected" and 0.0 <= e.delay <= 0.05 and e.score > 80.0
-    never = evaluate("noftc", "paper")
+    never = evaluate("noftc", "paper-v2")
     assert {e.outcome for e in never if not e.healthy} == {"missed"}
     assert summarize(never).metrics["score"][0] == pytest.approx(50.0)
 
@@ -190,7 +215,8 @@ def test_an_episode_that_ends_early_is_scored_from_its_own_end():
     configs = [{"preset": "paper", "max_speed": 1e-3}, {"preset": "paper"}]
     rows = rollout_batch(env, AnalyticFTC(env), "analytic", [1, 2], [fault, fault], 300, configs=configs)
     assert rows[0]["diverged"] and not rows[1]["diverged"]
-    assert rows[0]["outcome"] == "missed" and rows[1]["outcome"] == "detected"
+    # Sub-env 0 ended before its fault acted: a healthy (inert) episode in score v3.
+    assert rows[0]["inert"] and rows[0]["outcome"] == "correct" and rows[1]["outcome"] == "detected"
     env.close()
 
 

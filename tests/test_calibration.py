@@ -86,12 +86,14 @@ def test_calibrated_engagement_is_the_first_exceedance_of_the_noftc_traces():
     cal = load_calibration(packaged_calibrations()["standard-v2"])
     eps = evaluate("analytic-calibrated", suite)
     for m, ep, (tt, pp) in zip(eps, suite.episodes, peak_traces(suite), strict=True):
+        assert m.seed == ep.seed
         hit = np.flatnonzero(np.any(pp > cal.array, axis=(1, 2)))
         eng = float(tt[hit[0]]) if hit.size else float("inf")
-        onset = min((f["onset"] for f in ep.faults), default=float("inf"))
-        outcome = episode_outcome(ep.healthy, eng, onset)
+        assert m.engage_time == eng or (np.isnan(m.engage_time) and eng == float("inf"))
+        act = m.activation if np.isfinite(m.activation) else float("inf")  # the kernel's truth (score v3)
+        outcome = episode_outcome(m.healthy, eng, act)
         assert m.outcome == outcome
-        assert m.score == pytest.approx(episode_score(ep.healthy, outcome, eng - onset), abs=1e-9)
+        assert m.score == pytest.approx(episode_score(m.healthy, outcome, eng - act), abs=1e-9)
 
 
 def test_unit_constants_are_the_guaranteed_thresholds():
@@ -113,8 +115,9 @@ def test_calibrated_beats_the_guaranteed_thresholds_on_a_cut_of_standard():
 
 
 def test_a_calibration_is_selected_by_the_env_configuration():
-    assert find_calibration({"preset": "randomized"}).suite == "standard-v2"
-    assert find_calibration(get_suite("hard-v1").env_kwargs).suite == "hard-v2"
+    assert find_calibration({"preset": "randomized"}).suite == "standard-v3"  # the newest
+    assert find_calibration({"preset": "randomized"}, "standard-v2").suite == "standard-v2"  # its own
+    assert find_calibration(get_suite("hard-v1").env_kwargs).suite == "hard-v3"
     with pytest.raises(ValueError, match="no packaged calibration for the env configuration"):
         find_calibration({"preset": "randomized", "kp": 10.0})
     with pytest.raises(ValueError, match="needs a calibration file"):

@@ -360,12 +360,14 @@ def test_unphysical_plants_are_refused_by_name(kwargs, name):
 # The edges of the accepted ranges.
 ABSURD_PLANTS = [
     {"role": "isolator", "m1": 9e5, "l1": 95.0, "l2": 95.0},
-    {"m3": 2e-3},
-    {"m3": 2e-3, "role": "controller"},
+    # A light or heavily loaded third link, or strong gravity, needs a stiff q3 (the
+    # env refuses gains whose gravity sag reaches the end stops).
+    {"m3": 2e-3, "kp": (100.0, 100.0, 1e4)},
+    {"m3": 2e-3, "role": "controller", "kp": (100.0, 100.0, 1e4)},
     {"m1": 2e-3, "m2": 2e-3},
-    {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 9.9e5)},
+    {"mass_mismatch": 0.5, "length_mismatch": 0.5, "payload": (0.0, 9.9e5), "g": 0.0},
     {"noise_q": 1.0},
-    {"g": 100.0},
+    {"g": 100.0, "kp": (100.0, 100.0, 600.0)},
     {"friction_viscous": 1e3},
     {"initial_offset": 1.0, "kinematic_gain": 0.01, "torque_filter": 0.01},
     {"kp": 1e6, "kd": 1e6, "tau_max": 1e9},

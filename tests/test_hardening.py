@@ -41,7 +41,8 @@ def test_a_non_finite_scalar_for_a_joint_vector_option_is_named_as_such(name):
     [
         ({"l2": 100.0}, "l2", {"l2": 90.0}),
         ({"m1": 1e6}, "m1", {"m1": 9e5}),
-        ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3", {"mass_mismatch": 0.5, "payload": (0.0, 9e5)}),
+        # (g = 0: a payload this heavy sags q3 onto its stop under gravity, refused too)
+        ({"mass_mismatch": 0.5, "payload": (0.0, 1e6)}, "m3", {"mass_mismatch": 0.5, "payload": (0.0, 9e5), "g": 0.0}),
     ],
 )
 def test_a_sampler_whose_true_plants_can_leave_the_range_is_refused_when_made(kw, name, inside):

@@ -78,6 +78,8 @@ __all__ = [
     "run_benchmark",
     "kind_table",
     "paired_differences",
+    "sensitivity",
+    "sensitivity_table",
     "paired_table",
     "markdown_table",
     "episode_outcome",
@@ -139,7 +141,9 @@ def evaluate(
         history=history,
         **s.env_kwargs,
     )
-    pname, pol = load_policy(policy, role, env, s.name, vecnormalize=vecnormalize, env_kwargs=s.env_kwargs)
+    pname, pol = load_policy(
+        policy, role, env, s.id.removesuffix("-validation"), vecnormalize=vecnormalize, env_kwargs=s.env_kwargs
+    )
     pname = name or pname
     out: list[EpisodeMetrics] = []
     try:
@@ -173,14 +177,14 @@ class Summary:
     metrics: dict[str, tuple[float, float, float]]
 
 
-def _bootstrap(values: np.ndarray, stat: Callable[[np.ndarray], float], rng: np.random.Generator, n: int) -> tuple:
+def _bootstrap(values: np.ndarray, stat: Callable[..., Any], rng: np.random.Generator, n: int) -> tuple:
     values = np.asarray(values, dtype=np.float64)
     values = values[~np.isnan(values)]
     if values.size == 0:
         return (float("nan"),) * 3
     point = stat(values)
     idx = rng.integers(0, values.size, size=(n, values.size))
-    boots = np.array([stat(values[row]) for row in idx])
+    boots = stat(values[idx], axis=1)  # np.mean / np.median over each resample at once
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return float(point), float(lo), float(hi)
 
@@ -191,13 +195,13 @@ def summarize(metrics: Sequence[EpisodeMetrics], resamples: int = 2000, seed: in
         raise ValueError("no episodes to summarize")
     rng = np.random.default_rng(seed)
     healthy = np.array([m.healthy for m in metrics])
+    sensor = np.array([m.fault_class == "sensor" for m in metrics])
     outcome = np.array([m.outcome for m in metrics])
     faulty = ~healthy
     delay = np.array([m.delay for m in metrics])
-    score = np.array([m.score for m in metrics])
     res: dict[str, tuple[float, float, float]] = {}
 
-    def b(name: str, values: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean) -> None:
+    def b(name: str, values: np.ndarray, stat: Callable[..., Any] = np.mean) -> None:
         res[name] = _bootstrap(values, stat, rng, resamples)
 
     b("detection_rate", (outcome[faulty] == "detected").astype(float))
@@ -209,34 +213,72 @@ def summarize(metrics: Sequence[EpisodeMetrics], resamples: int = 2000, seed: in
         vals = vals[vals != ""]
         for what in ("correct", "wrong", "undecided"):
             b(f"{key}_{what}", (vals == what).astype(float))
+    for cls, mask in (("sensor", sensor), ("nonsensor", ~sensor)):
+        vals = np.array([m.bank_class for m in metrics])[mask]
+        vals = vals[vals != ""]
+        for what in ("correct", "wrong"):
+            b(f"bank_class_{what}_{cls}", (vals == what).astype(float))
+    acted = np.array([m.faults_acted for m in metrics])[faulty]
+    hit = np.array([m.faults_detected for m in metrics])[faulty]
+    res["per_fault_detection"] = _ratio_bootstrap(hit, acted, rng, resamples)
+    b("inert_rate", np.array([m.inert for m in metrics])[healthy].astype(float))
     b("mean_delay", delay[faulty])
     b("median_delay", delay[faulty], np.median)
     b("isolation_accuracy", np.array([m.isolated for m in metrics]))
     for j in (1, 2, 3):
         b(f"rmse_q{j}", np.array([getattr(m, f"rmse_q{j}") for m in metrics if not m.healthy]))
     b("return", np.array([m.episode_return for m in metrics]))
-    # Composite: equal weight to the healthy and the faulty class, resampled within each.
-    sh, sf = score[healthy], score[faulty]
-
-    def composite(h: np.ndarray, f: np.ndarray) -> float:
-        parts = [x.mean() for x in (h, f) if x.size]
-        return float(np.mean(parts))
-
-    point = composite(sh, sf)
-    boots = [
-        composite(
-            sh[rng.integers(0, sh.size, sh.size)] if sh.size else sh,
-            sf[rng.integers(0, sf.size, sf.size)] if sf.size else sf,
-        )
-        for _ in range(resamples)
-    ]
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    res["score"] = (point, float(lo), float(hi))
+    # Composites: equal weight to the healthy and the faulty class, resampled within each.
+    for key in ("score", "iso_score", "score_v2"):
+        values = np.array([getattr(m, key) for m in metrics])
+        # score_v2 counts every drawn fault (from the nominal onset): its classes are the drawn ones.
+        h = np.array([m.healthy and not m.inert for m in metrics]) if key == "score_v2" else healthy
+        res[key] = _composite_bootstrap(values[h], values[~h], rng, resamples)
     return Summary(metrics[0].policy, metrics[0].suite, len(metrics), res)
+
+
+def composite(healthy: np.ndarray, faulty: np.ndarray, healthy_weight: float = 0.5) -> float:
+    """The composite score: ``healthy_weight`` times the mean healthy episode score plus
+    the rest times the mean faulty one (a class without episodes drops out)."""
+    if healthy.size and faulty.size:
+        return float(healthy_weight * healthy.mean() + (1.0 - healthy_weight) * faulty.mean())
+    return float(healthy.mean() if healthy.size else faulty.mean())
+
+
+def _composite_bootstrap(
+    sh: np.ndarray, sf: np.ndarray, rng: np.random.Generator, resamples: int
+) -> tuple[float, float, float]:
+    """The composite and its 95 % stratified bootstrap CI (each class resampled within itself)."""
+    if not (sh.size or sf.size):
+        return (float("nan"),) * 3
+    ih = rng.integers(0, max(sh.size, 1), size=(resamples, sh.size))
+    jf = rng.integers(0, max(sf.size, 1), size=(resamples, sf.size))
+    boots_h = sh[ih].mean(axis=1) if sh.size else None
+    boots_f = sf[jf].mean(axis=1) if sf.size else None
+    if boots_h is not None and boots_f is not None:
+        boots = 0.5 * (boots_h + boots_f)
+    else:
+        boots = boots_h if boots_h is not None else boots_f
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return composite(sh, sf), float(lo), float(hi)
+
+
+def _ratio_bootstrap(
+    num: np.ndarray, den: np.ndarray, rng: np.random.Generator, resamples: int
+) -> tuple[float, float, float]:
+    """``sum(num) / sum(den)`` over episodes with a 95 % bootstrap CI over episodes."""
+    if den.sum() == 0:
+        return (float("nan"),) * 3
+    idx = rng.integers(0, den.size, size=(resamples, den.size))
+    d = den[idx].sum(axis=1)
+    boots = num[idx].sum(axis=1)[d > 0] / d[d > 0]
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(num.sum() / den.sum()), float(lo), float(hi)
 
 
 _TABLE_METRICS = (
     ("score", "score", "{:.1f}"),
+    ("iso_score", "isolation-aware score", "{:.1f}"),
     ("detection_rate", "detection (faulty)", "{:.3f}"),
     ("false_alarm_rate", "false alarm (healthy)", "{:.3f}"),
     ("premature_rate", "premature (faulty)", "{:.3f}"),
@@ -248,11 +290,76 @@ _TABLE_METRICS = (
     ("bank_joint_wrong", "bank joint wrong", "{:.3f}"),
     ("bank_class_correct", "bank class correct", "{:.3f}"),
     ("bank_class_wrong", "bank class wrong", "{:.3f}"),
+    ("bank_class_correct_nonsensor", "bank class correct (non-sensor)", "{:.3f}"),
+    ("bank_class_wrong_nonsensor", "bank class wrong (non-sensor)", "{:.3f}"),
+    ("bank_class_correct_sensor", "bank class correct (sensor)", "{:.3f}"),
+    ("per_fault_detection", "per-fault detection", "{:.3f}"),
+    ("inert_rate", "inert (share of healthy)", "{:.3f}"),
+    ("score_v2", "score v2 (from onset)", "{:.1f}"),
     ("rmse_q1", "RMSE q1", "{:.2e}"),
     ("rmse_q2", "RMSE q2", "{:.2e}"),
     ("rmse_q3", "RMSE q3", "{:.2e}"),
     ("return", "return", "{:.1f}"),
 )
+
+
+#: The score settings the sensitivity table varies: the delay scale (s) and the healthy class's weight.
+SENSITIVITY_SCALES = (0.1, 0.25, 1.0)
+SENSITIVITY_WEIGHTS = (0.3, 0.5, 0.7)
+
+
+def sensitivity(
+    episodes: Sequence[EpisodeMetrics],
+    scales: Sequence[float] = SENSITIVITY_SCALES,
+    weights: Sequence[float] = SENSITIVITY_WEIGHTS,
+) -> list[tuple[str, float, float, dict[str, float]]]:
+    """``(suite, delay_scale, healthy_weight, {policy: composite})`` for every setting
+    of the score's two free choices: how fast a detection's score decays with its delay
+    and how much the healthy class weighs against the faulty one."""
+    by: dict[str, dict[str, list[EpisodeMetrics]]] = {}
+    for e in episodes:
+        by.setdefault(e.suite, {}).setdefault(e.policy, []).append(e)
+    out = []
+    for suite, pols in by.items():
+        for scale in scales:
+            for w in weights:
+                row = {}
+                for pol, eps in pols.items():
+                    h = np.array([100.0 * (e.outcome == "correct") for e in eps if e.healthy])
+                    f = np.array(
+                        [
+                            100.0 * np.exp(-e.delay / scale) if e.outcome == "detected" else 0.0
+                            for e in eps
+                            if not e.healthy
+                        ]
+                    )
+                    row[pol] = composite(h, f, w)
+                out.append((suite, float(scale), float(w), row))
+    return out
+
+
+def sensitivity_table(episodes: Sequence[EpisodeMetrics]) -> str:
+    """:func:`sensitivity` as a Markdown table: each setting's composites and the
+    policies' ranking, marked where it differs from the default setting's (0.25 s, 0.5)."""
+    rows = sensitivity(episodes)
+    if not rows:
+        return ""
+    lines = [
+        "Sensitivity of the composite score to its free choices (delay scale, healthy weight):",
+        "",
+        "| suite | delay scale (s) | healthy weight | composite by policy | ranking | same ranking as default |",
+        "|---|---|---|---|---|---|",
+    ]
+    default = {}
+    for suite, scale, w, row in rows:
+        if scale == DELAY_SCALE and w == 0.5:
+            default[suite] = sorted(row, key=lambda p: -row[p])
+    for suite, scale, w, row in rows:
+        rank = sorted(row, key=lambda p: -row[p])
+        vals = ", ".join(f"{p} {row[p]:.1f}" for p in row)
+        same = "-" if suite not in default else ("yes" if rank == default[suite] else "**no**")
+        lines.append(f"| {suite} | {scale:g} | {w:g} | {vals} | {' > '.join(rank)} | {same} |")
+    return "\n".join(lines)
 
 
 def paired_differences(
@@ -395,10 +502,11 @@ def tradeoff_from_traces(
         for m, (times, peaks) in zip(episodes, traces, strict=True):
             hit = np.flatnonzero(peaks > thr)
             eng = float(times[hit[0]]) if hit.size else float("nan")
-            o = episode_outcome(m.healthy, float("inf") if np.isnan(eng) else eng, m.onset)
+            o = episode_outcome(m.healthy, float("inf") if np.isnan(eng) else eng, m.activation)
             # Only the detection fields change; the rates come from summarize, as in
             # tradeoff_curve (the other fields stay noftc's and are not read here).
-            engaged.append(replace(m, engage_time=eng, outcome=o, delay=eng - m.onset if o == "detected" else np.nan))
+            delay = eng - m.activation if o == "detected" else np.nan
+            engaged.append(replace(m, engage_time=eng, outcome=o, delay=delay))
         s = summarize(engaged, resamples=10)
         out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
     return out
@@ -499,7 +607,12 @@ def run_benchmark(
                     row[k], row[k + "_ci_low"], row[k + "_ci_high"] = v, lo, hi
                 rows.append(row)
             (tmp / "summary.csv").write_text(_csv_text(rows))
-            parts = [markdown_table(summaries), paired_table(episodes), kind_table(episodes)]
+            parts = [
+                markdown_table(summaries),
+                paired_table(episodes),
+                kind_table(episodes),
+                sensitivity_table(episodes),
+            ]
             (tmp / "summary.md").write_text("\n\n".join(p for p in parts if p) + "\n")
             for f in tmp.iterdir():  # the tables land first: a failing plot cannot lose them
                 os.replace(f, out / f.name)

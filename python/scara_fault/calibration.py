@@ -213,20 +213,28 @@ def load_calibration(path: str | Path) -> Calibration:
     return cal
 
 
+def _version_key(suite_id: str) -> tuple[str, int]:
+    base, _, ver = suite_id.partition("-v")
+    return base, int(ver) if ver.isdigit() else 0
+
+
 def packaged_calibrations() -> dict[str, Path]:
     """The calibrations shipped in the package, by suite id."""
     root = files("scara_fault") / "calibrations"
     return {p.name.removesuffix(".json"): Path(str(p)) for p in root.iterdir() if p.name.endswith(".json")}
 
 
-def find_calibration(env_kwargs: dict[str, Any]) -> Calibration:
+def find_calibration(env_kwargs: dict[str, Any], suite: str | None = None) -> Calibration:
     """The packaged calibration fitted in the env configuration ``env_kwargs`` (a
     calibration is valid for the plant distribution it was fitted on: the env
-    configuration selects it, not a suite's name)."""
+    configuration selects it, not a suite's name): the one fitted on ``suite``'s
+    validation split if there is one (so a published row reproduces), else the newest."""
     found = []
-    for name, path in sorted(packaged_calibrations().items()):
+    for name, path in sorted(packaged_calibrations().items(), key=lambda kv: _version_key(kv[0])):
         cal = load_calibration(path)
         if cal.env_kwargs == dict(env_kwargs):
+            if suite is not None and cal.suite == suite:
+                return cal
             found.append((name, cal))
     if not found:
         raise ValueError(

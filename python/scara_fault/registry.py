@@ -279,11 +279,11 @@ def load_policy(
                 "(scara-fault calibrate writes one)"
             )
         else:
-            cal = find_calibration(env_kwargs)
+            cal = find_calibration(env_kwargs, suite)
         return policy_label(spec), AnalyticFTC(env, role=role, threshold="calibrated", calibration=cal)
     if spec.startswith("analytic-fixed"):
         check_policy_spec(spec, role)
-        thr = _fixed_threshold(spec) if ":" in spec else DEFAULT_FIXED_THRESHOLD.get(suite, 0.2)
+        thr = _fixed_threshold(spec) if ":" in spec else DEFAULT_FIXED_THRESHOLD.get(suite.partition("-v")[0], 0.2)
         return spec, AnalyticFTC(env, role=role, threshold="fixed", fixed_threshold=thr)
     if spec == "noftc":
         return spec, NoFTC(env, role=role)

@@ -2,9 +2,14 @@
 outcome (:func:`episode_outcome`), of an isolator's (:func:`isolation_outcome`) and of
 the episode score, used by the benchmark, the studies and the threshold comparison.
 
-First-alarm semantics: the supervisor's first engagement is its alarm. Faulty episodes
-end ``detected`` (engaged at or after the first onset), ``premature`` (before it) or
-``missed`` (never engaged); healthy ones ``false_alarm`` or ``correct``.
+First-alarm semantics: the supervisor's first engagement is its alarm. Score v3 counts
+from **activation**, the first time a fault acts (its torque or its sensor error
+nonzero: ``info["fault_activation"]``), not from the nominal onset: faulty episodes end
+``detected`` (engaged at or after the first activation), ``premature`` (before it) or
+``missed`` (never engaged); an episode whose faults never act within it (an actuator
+saturation whose limit is never reached, a region the state never enters) is a healthy
+one (``healthy`` True, ``inert`` True): engaging in it is a false alarm. Healthy
+episodes end ``false_alarm`` or ``correct``.
 """
 
 from __future__ import annotations
@@ -47,6 +52,9 @@ class EpisodeMetrics:
     label: str
     healthy: bool
     onset: float
+    activation: float
+    inert: bool
+    fault_class: str
     engage_time: float
     alarm_time: float
     outcome: str
@@ -61,6 +69,10 @@ class EpisodeMetrics:
     episode_return: float
     diverged: bool
     score: float
+    iso_score: float
+    faults_acted: int
+    faults_detected: int
+    score_v2: float
 
 
 def episode_score(healthy: bool, outcome: str, delay: float) -> float:
@@ -305,23 +317,27 @@ def _score(
     """Each of the first ``k`` episodes' row from its truth at the end and its sums."""
     out = []
     for i in range(k):
-        healthy = not faults[i]
         # Tables (CSV, Parquet) say "never" with NaN, the envs' info with +inf.
         eng = _missing_as_nan(gt["engage_time"][i])
         t0 = _missing_as_nan(gt["fault_onset"][i])
-        outcome = episode_outcome(healthy, eng, t0)
-        delay = eng - t0 if outcome == "detected" else float("nan")
-        true_joints = {int(f["joint"]) for f in faults[i]}
-        true_classes = {(int(f["joint"]), FAULT_KIND_TABLE[f["kind"]]["class"]) for f in faults[i]}
+        acts = [float(a) for a in gt["fault_activation"][i][: len(faults[i])]]
+        acted = [(f, a) for f, a in zip(faults[i], acts, strict=True) if np.isfinite(a)]
+        healthy = not acted  # a fault that never acts leaves the episode healthy
+        inert = bool(faults[i]) and healthy
+        ta = min((a for _, a in acted), default=float("nan"))
+        outcome = episode_outcome(healthy, eng, ta)
+        delay = eng - ta if outcome == "detected" else float("nan")
+        true_joints = {int(f["joint"]) for f, _ in acted}
+        true_classes = {(int(f["joint"]), FAULT_KIND_TABLE[f["kind"]]["class"]) for f, _ in acted}
         isolated, isolation = float("nan"), ""
+        named = {j for j in range(3) if gt["engaged_joints"][i][j] > 0.5}
         if role == "isolator" and outcome == "detected":
-            named = {j for j in range(3) if gt["engaged_joints"][i][j] > 0.5}
             isolation = isolation_outcome(named, true_joints)
             isolated = float(isolation == "correct")
         # The kernel's isolation bank, on faulty episodes its alarm detected.
         bank_joint = bank_class = ""
         alarm = _missing_as_nan(gt["alarm_time"][i])
-        if not healthy and not np.isnan(alarm) and alarm >= t0:
+        if not healthy and not np.isnan(alarm) and alarm >= ta:
             bj = int(gt["isolated_joint"][i])
             cat = _CATEGORY[int(gt["isolated_category"][i])]
             if bj < 0:
@@ -333,10 +349,28 @@ def _score(
                 else:
                     bank_class = "correct" if (int(bj), cat) in true_classes else "wrong"
         rmse = np.sqrt(sq[i] / max(cnt[i], 1.0))
+        score = episode_score(healthy, outcome, delay)
+        # Per fault: a detected episode's engagement covers every fault that acted (the
+        # supervisor's is global); an isolator must also name the fault's joint.
+        if outcome == "detected":
+            hit = [f for f, _ in acted if role != "isolator" or int(f["joint"]) in named]
+        else:
+            hit = []
+        # Isolation-aware: a detection counts only with the right joint (the isolator's
+        # named joints, or the kernel bank's for the other roles).
+        right = isolation == "correct" if role == "isolator" else bank_joint == "correct"
+        iso_score = score if healthy or right else 0.0
+        # v2: from the nominal onset, every drawn fault making the episode faulty.
+        out_v2 = episode_outcome(not faults[i], eng, t0)
+        score_v2 = episode_score(not faults[i], out_v2, eng - t0 if out_v2 == "detected" else float("nan"))
+        first = faults[i][0]["kind"] if faults[i] else ""
         out.append(
             {
                 "healthy": healthy,
                 "onset": t0,
+                "activation": ta,
+                "inert": inert,
+                "fault_class": FAULT_KIND_TABLE[first]["class"] if first else "",
                 "engage_time": eng,
                 "alarm_time": alarm,
                 "outcome": outcome,
@@ -350,7 +384,11 @@ def _score(
                 "rmse_q3": float(rmse[2]),
                 "episode_return": float(ret[i]),
                 "diverged": bool(gt["diverged"][i]),
-                "score": episode_score(healthy, outcome, delay),
+                "score": score,
+                "iso_score": iso_score,
+                "faults_acted": len(acted),
+                "faults_detected": len(hit),
+                "score_v2": score_v2,
                 **plant[i],
             }
         )
@@ -368,8 +406,9 @@ def _missing_as_nan(t: Any) -> float:
 def episode_outcome(healthy: bool, engage_time: float, onset: float) -> str:
     """The one definition of an episode's detection outcome (first-alarm semantics):
     healthy episodes are ``correct`` or ``false_alarm`` (any engagement); faulty ones
-    ``detected`` (first engagement at or after the first onset), ``premature`` (before
-    it) or ``missed`` (never). NaN (tables) or +inf (env info) mean "never"."""
+    ``detected`` (first engagement at or after ``onset``, the first activation in score
+    v3), ``premature`` (before it) or ``missed`` (never). NaN (tables) or +inf (env
+    info) mean "never"."""
     never = not np.isfinite(engage_time)
     if healthy:
         return "correct" if never else "false_alarm"

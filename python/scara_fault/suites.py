@@ -17,9 +17,24 @@ the test split.
 
 | suite | version | env | episodes |
 |---|---|---|---|
-| ``paper`` | 1 | ``preset="paper"`` | the paper's viscous, Coulomb and actuator-gain faults x 3 joints x 2 magnitudes, plus 6 healthy |
-| ``standard`` | 1 | ``preset="randomized"`` (modelling uncertainty) | 48 healthy + every fault kind x joint x profile x magnitude band (low, high): 336 |
-| ``hard`` | 1 | randomized with 10 % mass and 5 % length mismatch, 3x noise, 0.5 N m disturbance | 48 healthy, 60 small faults (0.3-0.5 of the low band), 30 incipient faults, 36 episodes with 2-3 simultaneous faults, 24 sensor faults: 198 |
+| ``paper`` | 3 | ``preset="paper"`` | 1008 healthy + the paper's viscous, Coulomb and actuator-gain faults x 3 joints x 2 magnitudes: 1026 |
+| ``standard`` | 3 | ``preset="randomized"`` (modelling uncertainty) | 1008 healthy + every fault kind x joint x profile x band: 384 faulty (below / near / above the guaranteed size for the 8 kinds that have one, low / high for the other 4) |
+| ``hard`` | 3 | randomized with 10 % mass and 5 % length mismatch, 3x noise, 0.5 N m disturbance | 1008 healthy + the standard-v3 faulty set + 36 episodes with 2-3 simultaneous faults: 420 faulty |
+| ``mismatch`` | 1 | randomized with the true plant's box 2x the assumed one (``plant_excess=2``) and 0.5 mrad / 0.5 mm position encoders (``quantization=5e-4``): outside the thresholds' premise | 1008 healthy + the standard-v3 faulty set |
+| ``*-v2`` | 2 | as v3 | 24 / 144 / 96 healthy; bands low / high of the kinds' sampling ranges (``hard``: 60 small faults, 30 incipient, 36 several, 24 sensor) |
+| ``*-v1`` | 1 | as v2 | 6 / 48 / 48 healthy (24 / 336 / 198 in all) |
+
+**v3** resolves what the benchmark claims: at least 1000 healthy episodes per suite
+(no false alarm in 1008 bounds the rate below 0.3 % at 95 %, the rule of three), and
+magnitude bands relative to each kind's *guaranteed-detectable size* ``G`` (the fault
+the guaranteed thresholds must detect at the median healthy state of the ``standard``
+env, ``_GUARANTEED``, from ``scripts/guaranteed_sizes.py``): ``below`` 0.3-0.6 G,
+``near`` 0.8-1.25 G, ``above`` 1.5-3 G (clamped to the kind's valid range: an actuator
+gain loss is at most 0.95, below the 2.3 and 4.9 of ``G`` on q1, q2, so those
+``near``/``above`` faults are as large as allowed). On ``hard`` the bound promises
+nothing for torque faults on q1, q2 (its coupling bound ``Ē_jj`` exceeds 1), so its
+bands use the ``standard`` sizes. ``mismatch`` measures robustness where the
+thresholds promise nothing.
 """
 
 from __future__ import annotations
@@ -38,6 +53,9 @@ __all__ = [
     "VALIDATION_SEED_BASE",
     "SUITES",
     "SUITE_IDS",
+    "V3_HEALTHY",
+    "VERSIONS",
+    "MISMATCH_ENV",
     "Episode",
     "Suite",
     "get_suite",
@@ -57,6 +75,9 @@ class Episode:
 
     seed: int
     faults: tuple[dict[str, Any], ...]
+    #: The magnitude band (v3: ``below``/``near``/``above`` the guaranteed size, or
+    #: ``low``/``high``; "" for older versions and healthy episodes).
+    band: str = ""
 
     @property
     def healthy(self) -> bool:
@@ -126,7 +147,26 @@ _SENSOR = [k for k in _KINDS if k.startswith("sensor_")]
 #: 0.01 to be resolved (one alarm in 144 healthy ``standard`` episodes is 0.007).
 _HEALTHY = {"paper": {1: 6, 2: 24}, "standard": {1: 48, 2: 144}, "hard": {1: 48, 2: 96}}
 #: The newest version of every suite (what a bare name means).
-LATEST = 2
+LATEST = 3
+#: The versions each suite has (``mismatch`` starts at v1 with the v3 structure).
+VERSIONS = {"paper": (1, 2, 3), "standard": (1, 2, 3), "hard": (1, 2, 3), "mismatch": (1,)}
+#: Healthy episodes in every v3 suite (and mismatch-v1).
+V3_HEALTHY = 1008
+#: The guaranteed-detectable size per kind and joint (q1, q2, q3) at the median state of
+#: healthy ``standard`` episodes: ``python scripts/guaranteed_sizes.py standard`` (pinned:
+#: the v3 suites' bands are defined by these numbers, not by today's kernel).
+_GUARANTEED = {
+    "actuator_bias": (4.41, 3.11, 3.13),
+    "actuator_gain": (2.31, 4.94, 0.606),
+    "coulomb": (4.41, 3.11, 3.13),
+    "misbalance": (4.41, 3.11, 3.13),
+    "sensor_bias": (0.00148, 0.00151, 0.0015),
+    "sensor_drift": (0.00742, 0.00755, 0.00749),
+    "stribeck": (4.41, 3.11, 3.13),
+    "viscous": (11.6, 10.9, 42.7),
+}
+#: The v3 bands, as factors on the guaranteed size.
+_REL_BANDS = {"below": (0.3, 0.6), "near": (0.8, 1.25), "above": (1.5, 3.0)}
 
 
 def _paper(version: int, split: str) -> Suite:
@@ -221,21 +261,98 @@ def _number(
     return tuple(out)
 
 
-_BUILDERS = {"paper": _paper, "standard": _standard, "hard": _hard}
+def _relative(kind: str, joint: int, band: str, rng: np.random.Generator) -> float:
+    """A v3 magnitude: ``band`` (``below``/``near``/``above``) of the guaranteed size,
+    or the v2 ``low``/``high`` band for a kind without one."""
+    if kind not in _GUARANTEED:
+        return _magnitude(kind, band, rng)
+    lo, hi = _REL_BANDS[band]
+    base = _GUARANTEED[kind][joint] * float(rng.uniform(lo, hi))
+    negative = bool(FAULT_KIND_TABLE[kind]["signed"] and rng.random() < 0.5)
+    vlo, vhi = FAULT_KIND_TABLE[kind]["valid"]
+    # The kernel clamps to the valid range; stay inside it (an actuator gain of 0.95
+    # would leave 5 % of the torque: 0.9 is the largest v3 draws).
+    top = min(vhi, 0.9) if kind == "actuator_gain" else vhi
+    return float(np.clip(fault_magnitude(kind, base, 1.0, negative), vlo, top))
+
+
+def _v3_faulty(rng: np.random.Generator) -> list[tuple[tuple[dict, ...], str]]:
+    """Every kind x joint x profile x band, the bands relative to the guaranteed size."""
+    eps: list[tuple[tuple[dict, ...], str]] = []
+    for kind in _KINDS:
+        bands = tuple(_REL_BANDS) if kind in _GUARANTEED else ("low", "high")
+        for joint in range(3):
+            for profile in _PROFILES:
+                for band in bands:
+                    onset = float(rng.uniform(1.0, 3.0))
+                    f = _fault(kind, joint, _relative(kind, joint, band, rng), onset, profile, rng)
+                    eps.append(((f,), band))
+    return eps
+
+
+def _several(rng: np.random.Generator, count: int) -> list[tuple[tuple[dict, ...], str]]:
+    eps = []
+    for _ in range(count):
+        n = int(rng.integers(2, 4))
+        joints = rng.permutation(3)[:n]
+        fs = []
+        for joint in joints:
+            kind = str(rng.choice(_KINDS))
+            profile = str(rng.choice(_PROFILES))
+            band = "near" if kind in _GUARANTEED else "low"
+            onset = float(rng.uniform(1.0, 3.5))
+            fs.append(_fault(kind, int(joint), _relative(kind, int(joint), band, rng), onset, profile, rng))
+        eps.append((tuple(fs), "several"))
+    return eps
+
+
+#: Where each v3 suite's seeds start (above v1/v2's ranges).
+_V3_OFFSET = {"paper": 300_000, "standard": 400_000, "hard": 500_000, "mismatch": 600_000}
+
+MISMATCH_ENV: dict[str, Any] = {"preset": "randomized", "plant_excess": 2.0, "quantization": 5e-4}
+"""The env of the ``mismatch`` suite: the true plant's box twice the assumed one,
+quantised position readings."""
+
+
+def _v3(name: str, version: int, split: str) -> Suite:
+    rng = np.random.default_rng(10 + list(_V3_OFFSET).index(name) + _RNG_SHIFT[split])
+    eps: list[tuple[tuple[dict, ...], str]] = [((), "")] * V3_HEALTHY
+    if name == "paper":
+        for kind in ("viscous", "coulomb", "actuator_gain"):
+            for joint in range(3):
+                for band in ("low", "high"):
+                    onset = float(rng.uniform(1.0, 3.0))
+                    eps.append(((_fault(kind, joint, _magnitude(kind, band, rng), onset, "abrupt", rng),), band))
+        env: dict[str, Any] = {"preset": "paper"}
+    else:
+        eps += _v3_faulty(rng)
+        if name == "hard":
+            eps += _several(rng, 36)
+        env = {"standard": {"preset": "randomized"}, "hard": HARD_ENV, "mismatch": MISMATCH_ENV}[name]
+    base = _SEED_BASE[split] + _V3_OFFSET[name]
+    episodes = tuple(Episode(base + i, f, band) for i, (f, band) in enumerate(eps))
+    return Suite(name, version, dict(env), episodes, split=split)
+
+
+_BUILDERS = {"paper": _paper, "standard": _standard, "hard": _hard, "mismatch": None}
 #: The suite names.
 SUITES: tuple[str, ...] = tuple(_BUILDERS)
 #: Every loadable suite id.
-SUITE_IDS: tuple[str, ...] = tuple(f"{n}-v{v}" for n in SUITES for v in (1, 2))
+SUITE_IDS: tuple[str, ...] = tuple(f"{n}-v{v}" for n in SUITES for v in VERSIONS[n])
 
 
 def get_suite(name: str, split: str = "test") -> Suite:
-    """The suite called ``name``: ``paper``, ``standard`` or ``hard`` (the newest
-    version, v2) or an explicit ``paper-v1``, ``standard-v2``, ... (v1 kept loadable
-    for comparison; it runs on today's kernel). ``split="validation"`` gives its
-    validation split (see the module docstring)."""
+    """The suite called ``name``: ``paper``, ``standard``, ``hard`` (the newest
+    version, v3) or ``mismatch`` (v1), or an explicit ``paper-v1``, ``standard-v2``, ...
+    (older versions kept loadable for comparison; they run on today's kernel).
+    ``split="validation"`` gives its validation split (see the module docstring)."""
     if split not in SPLITS:
         raise ValueError(f"split = {split!r}: expected one of {list(SPLITS)}")
     base, _, ver = name.partition("-v")
-    if base not in _BUILDERS or (ver and ver not in ("1", "2")):
+    if base not in _BUILDERS or (ver and ver not in {str(v) for v in VERSIONS[base]}):
         raise ValueError(f"unknown suite {name!r}: expected one of {list(SUITES) + list(SUITE_IDS)}")
-    return _BUILDERS[base](int(ver) if ver else LATEST, split)
+    version = int(ver) if ver else VERSIONS[base][-1]
+    builder = _BUILDERS[base]
+    if builder is None or version >= 3:
+        return _v3(base, version, split)
+    return builder(version, split)

@@ -206,6 +206,8 @@ config_keys! {
     "noise_qd": float => sampler.noise_qd, "velocity measurement noise std (rad/s, m/s), in [0, 100]";
     "random_reference": boolean => sampler.random_reference, "draw a random reference per episode";
     "initial_offset": float => sampler.initial_offset, "largest initial offset from the reference per joint (rad, m), in [0, 1]";
+    "plant_excess": float => sampler.plant_excess, "the true plant's box (masses, lengths, payload, friction, disturbance) relative to the box the thresholds assume, in [1, 10] (above 1: outside the guarantee)";
+    "quantization": float => sampler.quantization, "position encoder resolution (rad, m), in [0, 0.1]; 0 continuous (outside the thresholds' premise)";
     "reward_tracking": float => reward.tracking, "weight of the tracking term";
     "reward_false_alarm": float => reward.false_alarm, "cost of engaging before any fault began";
     "reward_delay": float => reward.delay, "cost per second of a begun fault not yet accommodated";
