@@ -66,7 +66,7 @@ def h_after(kind: str, joint: int, magnitude: float, seconds: float = 20.0) -> f
 def healthy_thresholds(episodes: int = 48) -> dict[str, np.ndarray]:
     """Medians over healthy standard-v2 episodes (NoFTC) of the torque threshold, the
     diagonal coupling bound Ē_jj, the kinematic threshold, |q'| and |tau| per joint."""
-    std = get_suite("standard")
+    std = get_suite("standard-v2")
     env = gym.make("ScaraFault-v0", **std.env_kwargs)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
     for ep in [e for e in std.episodes if e.healthy][:episodes]:
@@ -101,7 +101,7 @@ def main() -> None:
     print(f"  safety factor 0.5 (the bound halved, guarantee given up): {n} of 1024")
 
     print("\nSafety factor on standard-v2 (analytic-adaptive): detection / false alarm (healthy)")
-    std = get_suite("standard")
+    std = get_suite("standard-v2")
     for safety in (1.0, 0.5):
         suite = dataclasses.replace(std, env_kwargs={**std.env_kwargs, "threshold_safety": safety})
         m = summarize(evaluate("analytic-adaptive", suite)).metrics

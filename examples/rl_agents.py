@@ -54,7 +54,7 @@ import numpy as np
 ROOT = Path("runs/rl")
 SUITES = ("standard-v2", "hard-v2")
 SUPERVISING = ("supervisor", "isolator")
-BASELINES = ("analytic-adaptive", "noftc")
+BASELINES = ("analytic-adaptive", "analytic-calibrated", "noftc")
 CONTROL_METRICS = ("rmse_q1", "rmse_q2", "rmse_q3", "healthy_rmse_q1", "healthy_rmse_q2", "healthy_rmse_q3", "return")
 
 

@@ -162,3 +162,51 @@ def test_policy_refuses_a_malformed_calibration():
         AnalyticFTC(None, role="supervisor", threshold="calibrated", calibration=np.ones(3))
     with pytest.raises(ValueError, match="calibration"):
         AnalyticFTC(None, role="supervisor", threshold="adaptive", calibration=np.ones((3, 3)))
+
+
+def test_a_calibration_run_outside_its_env_says_so(tmp_path):
+    f = tmp_path / "std.json"
+    f.write_text(packaged_calibrations()["standard-v3"].read_text())
+    with pytest.warns(UserWarning, match="holds only where it was fitted"):
+        load_policy(f"analytic-calibrated:{f}", "supervisor", env_kwargs=get_suite("mismatch").env_kwargs)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_policy(f"analytic-calibrated:{f}", "supervisor", env_kwargs=get_suite("standard").env_kwargs)
+
+
+def test_the_calibrate_command_writes_what_calibrate_fits(tmp_path, capsys):
+    from scara_fault.cli import main
+
+    out = tmp_path / "paper.json"
+    assert main(["calibrate", "--suite", "paper-v2", "--out", str(out)]) == 0
+    assert load_calibration(out) == load_calibration(packaged_calibrations()["paper-v2"])
+    out2 = tmp_path / "kp.json"
+    assert main(["calibrate", "--suite", "paper-v2", "--set", "kp=150", "--out", str(out2)]) == 0
+    assert load_calibration(out2).env_kwargs == {"preset": "paper", "kp": 150}
+    assert main(["calibrate", "--suite", "paper-v2", "--set", "kp"]) == 2
+    assert "expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_a_study_needs_the_calibration_file_and_records_its_content(tmp_path):
+    from scara_fault.study import SpecError, code_in_spec, parse_spec, policy_digest
+
+    small = (files_root() / "studies" / "small.toml").read_text()
+    with pytest.raises(SpecError, match="needs its calibration file"):
+        parse_spec(small.replace('"noftc"]', '"analytic-calibrated"]'))
+    f = tmp_path / "cal.json"
+    f.write_text(packaged_calibrations()["standard-v3"].read_text())
+    spec = parse_spec(small.replace('"noftc"]', f'"analytic-calibrated:{f}"]'))
+    assert code_in_spec(spec) == []  # a calibration file is data, not code
+    before = policy_digest(f"analytic-calibrated:{f}")
+    raw = json.loads(f.read_text())
+    raw["margin"] = 1.2
+    f.write_text(json.dumps(raw))
+    assert policy_digest(f"analytic-calibrated:{f}") != before  # a resume with another calibration is refused
+
+
+def files_root():
+    from importlib.resources import files
+
+    return files("scara_fault")

@@ -609,7 +609,8 @@ def run_benchmark(
             (tmp / "summary.csv").write_text(_csv_text(rows))
             parts = [
                 markdown_table(summaries),
-                paired_table(episodes),
+                paired_table(episodes, "analytic-adaptive"),
+                paired_table(episodes, "analytic-calibrated"),
                 kind_table(episodes),
                 sensitivity_table(episodes),
             ]

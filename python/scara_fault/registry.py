@@ -273,6 +273,14 @@ def load_policy(
         check_policy_spec(spec, role)
         if ":" in spec:
             cal = load_calibration(spec.partition(":")[2])
+            if env_kwargs is not None and cal.env_kwargs != dict(env_kwargs):
+                import warnings
+
+                warnings.warn(
+                    f"{spec}: fitted in the env {cal.env_kwargs}, run in {dict(env_kwargs)}; its promised "
+                    f"false-alarm rate ({cal.promised_rate:.2%}) holds only where it was fitted",
+                    stacklevel=2,
+                )
         elif env_kwargs is None:
             raise ValueError(
                 f"policy {spec!r} outside a suite needs a calibration file: 'analytic-calibrated:FILE' "
