@@ -360,8 +360,10 @@ struct Latch {
     captured: bool,
     a: f64,
     b: f64,
-    /// The first time the fault's effect was nonzero: its torque at the start of a
-    /// physics step (actuator, component) or its error in a measurement (sensor).
+    /// The first time the fault's effect was nonzero: the start of the physics step
+    /// whose applied torque it changed (actuator), whose RK4 stages saw its force (at
+    /// the latest of the step's start and the onset; component), the measurement it
+    /// changed (sensor).
     acted: Option<f64>,
 }
 

@@ -184,7 +184,7 @@ impl Scenario {
         for f in self.faults.iter() {
             f.validate()?;
         }
-        Ok(())
+        in_range("quantization", self.uncertainty.quantization, 0.0, 0.1)
     }
 }
 

@@ -1125,7 +1125,8 @@ impl Sim {
             return bad("the isolated joint is not 0, 1 or 2");
         }
         let times = [self.engage_time, self.adapt_time, self.alarm_fixed.time, self.alarm_adaptive.time];
-        if times.iter().flatten().any(|t| !t.is_finite() || *t < 0.0) {
+        let acted = self.scenario.faults.activation();
+        if times.iter().chain(acted.iter()).flatten().any(|t| !t.is_finite() || *t < 0.0) {
             return bad("an event time is not finite and >= 0");
         }
         self.plant_dyn = self.scenario.plant.dynamics();
