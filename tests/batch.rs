@@ -183,14 +183,22 @@ fn a_worker_panic_poisons_until_reset() {
 /// states it: engaged, or (adaptive) a peak ratio (velocity, torque, kinematic) over 1,
 /// or (`fixed`) a peak residual over the fixed threshold.
 fn analytic_rule(role: Role, obs: &[f64], fixed: Option<f64>) -> bool {
+    calibrated_rule(role, obs, fixed, [[1.0; 3]; 3])
+}
+
+/// The analytic rule with each family's (rows: velocity, torque, kinematic) and joint's
+/// threshold on the peak ratios scaled (`[[1.0; 3]; 3]`: the adaptive rule).
+fn calibrated_rule(role: Role, obs: &[f64], fixed: Option<f64>, scales: [[f64; 3]; 3]) -> bool {
     let mut at = 0;
     let mut engage = false;
     for f in role.obs_fields() {
         let v = &obs[at..at + f.width()];
+        let family = ["peak_ratio", "peak_torque_ratio", "peak_kinematic_ratio"].iter().position(|n| *n == f.name());
         match f.name() {
             "engaged" => engage |= v[0] > 0.5,
-            "peak_ratio" | "peak_torque_ratio" | "peak_kinematic_ratio" if fixed.is_none() => {
-                engage |= v.iter().any(|&x| x > 1.0)
+            _ if fixed.is_none() && family.is_some() => {
+                let s = scales[family.unwrap_or(0)];
+                engage |= v.iter().zip(s).any(|(&x, c)| x > c)
             }
             "peak_residual" => engage |= fixed.is_some_and(|thr| v.iter().any(|&x| x > thr)),
             _ => {}
@@ -211,7 +219,11 @@ fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
     let seeds: Vec<u64> = (0..n as u64).map(|i| 40 + i).collect();
     let post: Vec<f64> = (0..n).map(|i| 0.05 * i as f64).collect();
     let fixed = NativePolicy::AnalyticFixed { threshold: [0.1; 3] };
-    for (policy, call_steps) in [(NativePolicy::AnalyticAdaptive, 120), (fixed, 120), (NativePolicy::Never, 90)] {
+    let scales = [[0.5, 0.6, 0.7], [0.45, 0.55, 0.65], [0.8, 0.7, 0.75]];
+    let calibrated = NativePolicy::AnalyticCalibrated { scales };
+    for (policy, call_steps) in
+        [(NativePolicy::AnalyticAdaptive, 120), (fixed, 120), (calibrated, 120), (NativePolicy::Never, 90)]
+    {
         // The step loop.
         let mut b = BatchEnv::new(cfg, n, 1, max_steps, Autoreset::Disabled).unwrap();
         b.set_truth_every_step(true);
@@ -229,6 +241,7 @@ fn a_native_rollout_is_the_step_loop_with_the_same_policy() {
                     let engage = match policy {
                         NativePolicy::AnalyticAdaptive => analytic_rule(cfg.role, row, None),
                         NativePolicy::AnalyticFixed { threshold } => analytic_rule(cfg.role, row, Some(threshold[0])),
+                        NativePolicy::AnalyticCalibrated { scales } => calibrated_rule(cfg.role, row, None, scales),
                         NativePolicy::Never => false,
                     };
                     if alive[i] {
@@ -315,6 +328,11 @@ fn a_rollout_refuses_what_it_cannot_run() {
     let bad = NativePolicy::AnalyticFixed { threshold: [0.02, 0.0, 0.02] };
     let err = run(&mut b, &[bad], &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("fixed_threshold[1]"), "{err}");
+    let bad = NativePolicy::AnalyticCalibrated { scales: [[1.0; 3], [1.0, f64::NAN, 1.0], [1.0; 3]] };
+    let err = run(&mut b, &[bad], &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("scales[4]"), "{err}");
+    let err = NativePolicy::from_name("analytic_calibrated", Some(&[1.0; 3])).unwrap_err();
+    assert!(err.to_string().contains("length 3, expected 9"), "{err}");
 }
 
 #[test]

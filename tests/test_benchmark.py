@@ -345,7 +345,13 @@ def test_policies_rolled_out_together_are_each_policys_own_rollout(role):
         ("random", RandomPolicy(env, engage_prob=0.05)),
         ("noftc", NoFTC(env)),
         ("fixed", AnalyticFTC(env, threshold="fixed")),
+        # The kernel's copy of the calibrated rule (constants that bite on these episodes).
+        (
+            "calibrated",
+            AnalyticFTC(env, threshold="calibrated", calibration=[[0.5, 0.6, 0.7], [0.45, 0.55, 0.65], [0.8] * 3]),
+        ),
     ]
+    assert pols[-1][1].native_rule()[0] == "analytic_calibrated"
     traces = [[] for _ in pols] if role == "supervisor" else None
     together = rollout_policies(env, pols, seeds, faults, 150, configs=configs, record_plant=True, peak_traces=traces)
     assert len(together) == len(pols)

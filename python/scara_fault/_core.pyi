@@ -180,12 +180,13 @@ class CoreBatch:
     def configure(self, configs: list[dict[str, Any] | None]) -> None: ...
     def rollout(
         self,
-        policies: list[tuple[str, tuple[float, float, float] | None]],
+        policies: list[tuple[str, tuple[float, ...] | None]],
         max_steps: int,
         post_after: npt.NDArray[np.float64],
         trace: bool = False,
     ) -> dict[str, npt.NDArray[Any]]:
         """Run every sub-env to its episode's end once per native baseline policy
-        (``never``, ``analytic_adaptive``, ``analytic_fixed`` with its threshold),
+        (``never``, ``analytic_adaptive``, ``analytic_fixed`` with its threshold,
+        ``analytic_calibrated`` with its 9 constants),
         sharing each episode while they agree; per-policy, per-episode sums and truth."""
     def _debug_panic_next_step(self, i: int) -> None: ...

@@ -105,13 +105,15 @@ class AnalyticFTC:
             action_scale = core.action_scale if core is not None else (20.0, 20.0, 10.0)
         self.action_scale = np.asarray(action_scale, dtype=np.float64)
 
-    def native_rule(self) -> tuple[str, tuple[float, float, float] | None] | None:
+    def native_rule(self) -> tuple[str, tuple[float, ...] | None] | None:
         """The kernel's copy of this policy, if it has one (supervisor and isolator
         roles): the ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
         (:func:`scara_fault.rollout.rollout_batch`) then run whole episodes in the
         kernel; a test compares both on the same episodes."""
-        if self.role not in ("supervisor", "isolator") or self.threshold == "calibrated":
+        if self.role not in ("supervisor", "isolator"):
             return None
+        if self.threshold == "calibrated":
+            return ("analytic_calibrated", tuple(float(x) for x in self.scales.ravel()))
         if self.threshold == "adaptive":
             return ("analytic_adaptive", None)
         t = self.fixed_threshold

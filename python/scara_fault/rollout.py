@@ -294,7 +294,7 @@ def _loop(
     return _score(faults, role, gt, ret, sq, cnt, plant, k)
 
 
-def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, tuple[float, float, float] | None] | None:
+def _native_rule(policy: Any, env: ScaraFaultVectorEnv) -> tuple[str, tuple[float, ...] | None] | None:
     """``policy``'s kernel copy, if it has one and ``env`` can run it (the policy's
     role, observations without a history stack, no autoreset)."""
     get = getattr(policy, "native_rule", None)

@@ -37,24 +37,47 @@ pub enum NativePolicy {
         /// The fixed threshold per joint (finite, > 0).
         threshold: [f64; 3],
     },
+    /// `AnalyticFTC(threshold="calibrated")`: as [`NativePolicy::AnalyticAdaptive`] with
+    /// the alarm "peak ratio of family `f` on joint `j` over `scales[f][j]`" (families
+    /// velocity, torque, kinematic; `scara_fault.calibration`).
+    AnalyticCalibrated {
+        /// The calibrated constants, rows the families, columns the joints (finite, > 0).
+        scales: [[f64; 3]; 3],
+    },
 }
 
 impl NativePolicy {
     /// The names [`NativePolicy::from_name`] takes.
-    pub const NAMES: [&'static str; 3] = ["never", "analytic_adaptive", "analytic_fixed"];
+    pub const NAMES: [&'static str; 4] = ["never", "analytic_adaptive", "analytic_fixed", "analytic_calibrated"];
 
     /// Parse a name of [`NativePolicy::NAMES`]; `analytic_fixed` takes the per-joint
-    /// threshold `fixed` (the others refuse one).
-    pub fn from_name(name: &str, fixed: Option<[f64; 3]>) -> Result<Self> {
-        let policy = match (name, fixed) {
+    /// threshold (3 values), `analytic_calibrated` the constants row by row (9 values;
+    /// both finite and > 0, checked when the rollout starts), the others no parameters.
+    pub fn from_name(name: &str, params: Option<&[f64]>) -> Result<Self> {
+        // Lengths here; the values are checked where a rollout starts (one place for
+        // policies built in Rust and from Python).
+        let len = |p: &[f64], n: usize| -> Result<()> {
+            if p.len() != n {
+                return Err(Error::Shape { name: format!("{name} parameters"), got: p.len(), expected: n });
+            }
+            Ok(())
+        };
+        let policy = match (name, params) {
             ("never", None) => NativePolicy::Never,
             ("analytic_adaptive", None) => NativePolicy::AnalyticAdaptive,
-            ("analytic_fixed", Some(threshold)) => NativePolicy::AnalyticFixed { threshold },
-            ("analytic_fixed", None) => {
-                return Err(Error::Invalid("native policy 'analytic_fixed' needs fixed_threshold".into()))
+            ("analytic_fixed", Some(p)) => {
+                len(p, 3)?;
+                NativePolicy::AnalyticFixed { threshold: [p[0], p[1], p[2]] }
+            }
+            ("analytic_calibrated", Some(p)) => {
+                len(p, 9)?;
+                NativePolicy::AnalyticCalibrated { scales: [0, 1, 2].map(|f| [p[3 * f], p[3 * f + 1], p[3 * f + 2]]) }
+            }
+            ("analytic_fixed" | "analytic_calibrated", None) => {
+                return Err(Error::Invalid(format!("native policy {name:?} needs its parameters")))
             }
             ("never" | "analytic_adaptive", Some(_)) => {
-                return Err(Error::Invalid(format!("native policy {name:?} takes no fixed_threshold")))
+                return Err(Error::Invalid(format!("native policy {name:?} takes no parameters")))
             }
             _ => {
                 return Err(Error::Unknown {
@@ -121,6 +144,9 @@ impl NativePolicy {
             NativePolicy::Never => return never,
             NativePolicy::AnalyticAdaptive => (0..3).any(|j| l.ratios.iter().any(|&r| obs[r + j] > 1.0)),
             NativePolicy::AnalyticFixed { threshold } => (0..3).any(|j| obs[l.peak_residual + j] > threshold[j]),
+            NativePolicy::AnalyticCalibrated { scales } => {
+                (0..3).any(|j| (0..3).any(|f| obs[l.ratios[f] + j] > scales[f][j]))
+            }
         };
         if let Some(e) = l.engaged {
             return Action::Engage(obs[e] > 0.5 || crossed);
@@ -228,15 +254,19 @@ impl BatchEnv {
                     role.name()
                 )));
             }
-            if let NativePolicy::AnalyticFixed { threshold } = policy {
-                for (j, &t) in threshold.iter().enumerate() {
-                    if !(t.is_finite() && t > 0.0) {
-                        return Err(Error::OutOfRange {
-                            name: format!("fixed_threshold[{j}]"),
-                            value: t,
-                            allowed: "finite and > 0".into(),
-                        });
-                    }
+            let values: &[f64] = match &policy {
+                NativePolicy::AnalyticFixed { threshold } => threshold,
+                NativePolicy::AnalyticCalibrated { scales } => scales.as_flattened(),
+                NativePolicy::Never | NativePolicy::AnalyticAdaptive => &[],
+            };
+            let what = if matches!(policy, NativePolicy::AnalyticFixed { .. }) { "fixed_threshold" } else { "scales" };
+            for (j, &t) in values.iter().enumerate() {
+                if !(t.is_finite() && t > 0.0) {
+                    return Err(Error::OutOfRange {
+                        name: format!("{what}[{j}]"),
+                        value: t,
+                        allowed: "finite and > 0".into(),
+                    });
                 }
             }
         }

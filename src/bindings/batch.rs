@@ -255,8 +255,9 @@ impl CoreBatch {
     }
 
     /// Run every sub-env from its reset to the end of its episode once per native
-    /// baseline policy of `policies` (each `(name, fixed_threshold or None)`, name
-    /// `never`, `analytic_adaptive` or `analytic_fixed`), at most `max_steps` steps;
+    /// baseline policy of `policies` (each `(name, parameters or None)`, name `never`,
+    /// `analytic_adaptive`, `analytic_fixed` with its 3 thresholds or
+    /// `analytic_calibrated` with its 9 constants), at most `max_steps` steps;
     /// the policies share an episode until their actions differ. The GIL is released
     /// throughout. Returns, shaped `(policies, num_envs, ...)`: `episode_return`,
     /// `track_sq` (summed over the steps ending after `post_after[i]`), `post_steps`,
@@ -267,14 +268,14 @@ impl CoreBatch {
     fn rollout<'py>(
         &mut self,
         py: Python<'py>,
-        policies: Vec<(String, Option<[f64; 3]>)>,
+        policies: Vec<(String, Option<Vec<f64>>)>,
         max_steps: i64,
         post_after: PyReadonlyArray1<'_, f64>,
         trace: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let policies: Vec<crate::NativePolicy> = policies
             .iter()
-            .map(|(name, fixed)| crate::NativePolicy::from_name(name, *fixed))
+            .map(|(name, params)| crate::NativePolicy::from_name(name, params.as_deref()))
             .collect::<crate::Result<_>>()
             .map_err(to_py_err)?;
         if !(1..=1_000_000_000).contains(&max_steps) {
