@@ -325,15 +325,9 @@ def sensitivity(
             for w in weights:
                 row = {}
                 for pol, eps in pols.items():
-                    h = np.array([100.0 * (e.outcome == "correct") for e in eps if e.healthy])
-                    f = np.array(
-                        [
-                            100.0 * np.exp(-e.delay / scale) if e.outcome == "detected" else 0.0
-                            for e in eps
-                            if not e.healthy
-                        ]
-                    )
-                    row[pol] = composite(h, f, w)
+                    scores = np.array([episode_score(e.healthy, e.outcome, e.delay, scale) for e in eps])
+                    healthy = np.array([e.healthy for e in eps])
+                    row[pol] = composite(scores[healthy], scores[~healthy], w)
                 out.append((suite, float(scale), float(w), row))
     return out
 
@@ -386,13 +380,9 @@ def paired_differences(
         d = np.array([eps[i].score - ref[i].score for i in idx])
         dh, df = d[healthy], d[~healthy]
         rng = np.random.default_rng(seed)
-
-        def comp(h: np.ndarray, f: np.ndarray) -> float:
-            return float(np.mean([x.mean() for x in (h, f) if x.size]))
-
         boots = np.array(
             [
-                comp(
+                composite(
                     dh[rng.integers(0, dh.size, dh.size)] if dh.size else dh,
                     df[rng.integers(0, df.size, df.size)] if df.size else df,
                 )
@@ -400,7 +390,7 @@ def paired_differences(
             ]
         )
         lo, hi = np.percentile(boots, [2.5, 97.5])
-        out.append((suite, pol, comp(dh, df), float(lo), float(hi)))
+        out.append((suite, pol, composite(dh, df), float(lo), float(hi)))
     return out
 
 

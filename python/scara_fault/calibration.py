@@ -93,7 +93,7 @@ def peak_traces(suite: str | Suite, num_envs: int = 128) -> list[tuple[np.ndarra
     """Each episode of ``suite`` rolled out without accommodation: ``(times, peaks)``,
     the time of every observation and its peak ratios, shape ``(steps, 3, 3)`` (rows
     :data:`FAMILIES`), in episode order."""
-    from scara_fault.rollout import _padded
+    from scara_fault.rollout import _start
     from scara_fault.vector import ScaraFaultVectorEnv
 
     s = get_suite(suite) if isinstance(suite, str) else suite
@@ -111,10 +111,7 @@ def peak_traces(suite: str | Suite, num_envs: int = 128) -> list[tuple[np.ndarra
     try:
         for start in range(0, len(s.episodes), n):
             batch = s.episodes[start : start + n]
-            idx = _padded(len(batch), n)
-            obs, _ = env.reset(
-                seed=[batch[i].seed for i in idx], options={"faults_per_env": [list(batch[i].faults) for i in idx]}
-            )
+            _start(env, [e.seed for e in batch], [list(e.faults) for e in batch], None, False)
             times, peaks = [], []
             alive = np.ones(n, dtype=bool)
             action = np.zeros(n, dtype=np.int64)

@@ -75,12 +75,13 @@ class EpisodeMetrics:
     score_v2: float
 
 
-def episode_score(healthy: bool, outcome: str, delay: float) -> float:
-    """100 for a correct healthy episode, ``100 exp(-delay / DELAY_SCALE)`` for a detected
-    fault, 0 otherwise (the composite score averages healthy and faulty means)."""
+def episode_score(healthy: bool, outcome: str, delay: float, scale: float = DELAY_SCALE) -> float:
+    """100 for a correct healthy episode, ``100 exp(-delay / scale)`` for a detected
+    fault (``scale``: :data:`DELAY_SCALE` unless the sensitivity table varies it), 0
+    otherwise (the composite score averages healthy and faulty means)."""
     if healthy:
         return 100.0 if outcome == "correct" else 0.0
-    return float(100.0 * np.exp(-delay / DELAY_SCALE)) if outcome == "detected" else 0.0
+    return float(100.0 * np.exp(-delay / scale)) if outcome == "detected" else 0.0
 
 
 def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
