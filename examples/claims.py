@@ -14,8 +14,7 @@ import numpy as np
 import scara_fault  # noqa: F401
 from scara_fault import AnalyticFTC
 from scara_fault.benchmark import evaluate, summarize
-from scara_fault.evaluation import run_episode
-from scara_fault.layout import obs_slice
+from scara_fault.evaluation import healthy_medians, run_episode
 from scara_fault.suites import get_suite
 from scara_fault.vector import ScaraFaultVectorEnv
 
@@ -67,20 +66,7 @@ def healthy_thresholds(episodes: int = 48) -> dict[str, np.ndarray]:
     """Medians over healthy standard-v2 episodes (NoFTC) of the torque threshold, the
     diagonal coupling bound Ē_jj, the kinematic threshold, |q'| and |tau| per joint."""
     std = get_suite("standard-v2")
-    env = gym.make("ScaraFault-v0", **std.env_kwargs)
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
-    for ep in [e for e in std.episodes if e.healthy][:episodes]:
-        obs, _ = env.reset(seed=ep.seed, options={"faults": []})
-        for k in range(500):
-            obs, _, _, _, info = env.step(0)
-            rows["torque"].append(obs[obs_slice("supervisor", "torque_threshold")])
-            rows["kinematic"].append(obs[obs_slice("supervisor", "kinematic_threshold")])
-            rows["speed"].append(np.abs(info["qd"]))
-            rows["tau"].append(np.abs(info["torque"]))
-            if k % 10 == 0:
-                rows["e_diag"].append(np.diag(np.asarray(env.unwrapped._core.coupling_bound())))
-    env.close()
-    return {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
+    return healthy_medians(std.env_kwargs, [e.seed for e in std.episodes if e.healthy][:episodes])
 
 
 def main() -> None:

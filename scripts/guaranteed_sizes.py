@@ -20,11 +20,10 @@ from __future__ import annotations
 import json
 import sys
 
-import gymnasium as gym
 import numpy as np
 
 import scara_fault  # noqa: F401
-from scara_fault.layout import obs_slice
+from scara_fault.evaluation import healthy_medians
 from scara_fault.suites import HARD_ENV
 
 ENVS = {"standard": {"preset": "randomized"}, "hard": dict(HARD_ENV)}
@@ -32,22 +31,7 @@ TORQUE_KINDS = ("coulomb", "stribeck", "misbalance", "actuator_bias")
 
 
 def medians(env_kwargs: dict, episodes: int = 48, seed: int = 7_000_000) -> dict[str, np.ndarray]:
-    env = gym.make("ScaraFault-v0", **env_kwargs)
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
-    for i in range(episodes):
-        env.reset(seed=seed + i, options={"faults": []})
-        for k in range(500):
-            obs, _, term, trunc, info = env.step(0)
-            rows["torque"].append(obs[obs_slice("supervisor", "torque_threshold")])
-            rows["kinematic"].append(obs[obs_slice("supervisor", "kinematic_threshold")])
-            rows["speed"].append(np.abs(info["qd"]))
-            rows["tau"].append(np.abs(info["torque"]))
-            if k % 10 == 0:
-                rows["e_diag"].append(np.diag(np.asarray(env.unwrapped._core.coupling_bound())))
-            if term or trunc:
-                break
-    env.close()
-    return {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
+    return healthy_medians(env_kwargs, range(seed, seed + episodes))
 
 
 def sizes(env_kwargs: dict) -> dict[str, list[float]]:

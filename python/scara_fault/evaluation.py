@@ -12,7 +12,14 @@ from scara_fault.env import decode_faults
 from scara_fault.layout import obs_slice
 from scara_fault.rollout import episode_outcome
 
-__all__ = ["EpisodeResult", "run_episode", "threshold_comparison", "ThresholdComparison", "alarm_rates"]
+__all__ = [
+    "EpisodeResult",
+    "run_episode",
+    "threshold_comparison",
+    "ThresholdComparison",
+    "alarm_rates",
+    "healthy_medians",
+]
 
 
 @dataclass
@@ -298,3 +305,29 @@ def threshold_comparison(
         kernel_detected=detected(first_kernel),
         adaptive_detected=detected(first_adaptive),
     )
+
+
+def healthy_medians(env_kwargs: dict[str, Any], seeds: Any, steps: int = 500) -> dict[str, np.ndarray]:
+    """Medians per joint over healthy episodes (forced fault-free, never engaging) of
+    ``env_kwargs`` with the reset seeds ``seeds``: the torque threshold (``torque``),
+    the diagonal coupling bound ``Ē_jj`` (``e_diag``, every 10th step), the kinematic
+    threshold (``kinematic``), ``|q'|`` (``speed``) and ``|tau|`` (``tau``), what the
+    guaranteed-detectable fault sizes are computed from (``scripts/guaranteed_sizes.py``,
+    ``examples/claims.py``)."""
+    env = gym.make("ScaraFault-v0", **env_kwargs)
+    base: Any = env.unwrapped  # the ScaraFaultEnv, whose kernel reports the coupling bound
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
+    for seed in seeds:
+        env.reset(seed=int(seed), options={"faults": []})
+        for k in range(steps):
+            obs, _, term, trunc, info = env.step(0)
+            rows["torque"].append(obs[obs_slice("supervisor", "torque_threshold")])
+            rows["kinematic"].append(obs[obs_slice("supervisor", "kinematic_threshold")])
+            rows["speed"].append(np.abs(info["qd"]))
+            rows["tau"].append(np.abs(info["torque"]))
+            if k % 10 == 0:
+                rows["e_diag"].append(np.diag(np.asarray(base._core.coupling_bound())))
+            if term or trunc:
+                break
+    env.close()
+    return {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
