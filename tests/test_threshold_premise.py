@@ -109,3 +109,31 @@ def test_the_discretisation_margin_is_measured_and_scales_with_dt_squared():
         peaks[dt] = m
     assert 2.5 < peaks[1e-3] / peaks[5e-4] < 6.0 and 60 < peaks[1e-2] / peaks[1e-3] < 140
     assert peaks[1e-3] < 0.005 / 100 and peaks[1e-2] < 0.005 / 2
+
+
+def test_the_mismatch_keys_act_plant_excess_widens_the_true_plant_and_quantization_the_readings():
+    """The mismatch suite's two keys (outside the thresholds' premise) do what they say:
+    true masses leave the assumed +-5 % box only with plant_excess > 1, and quantised
+    readings change the observations of the same seed."""
+
+    def mass_dev(**kw):
+        env = gym.make("ScaraFault-v0", healthy_prob=1.0, **kw)
+        devs = []
+        for seed in range(200):
+            _, info = env.reset(seed=seed)
+            devs.append(abs(info["plant_m"][0] / 1.0 - 1.0))  # m1's nominal is 1 kg
+        return max(devs)
+
+    assert mass_dev() <= 0.05 < mass_dev(plant_excess=2.0) <= 0.10
+    plain = gym.make("ScaraFault-v0")
+    quant = gym.make("ScaraFault-v0", quantization=5e-4)
+    a, _ = plain.reset(seed=3)
+    b, _ = quant.reset(seed=3)
+    for _ in range(20):
+        a, *_ = plain.step(0)
+        b, *_ = quant.step(0)
+    assert not np.array_equal(a, b)
+    with pytest.raises(ValueError, match="quantization"):
+        gym.make("ScaraFault-v0", quantization=0.2)
+    with pytest.raises(ValueError, match="plant_excess"):
+        gym.make("ScaraFault-v0", plant_excess=0.5)
