@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 OUT    ?= out
 
-.PHONY: setup setup-train setup-ray build demo bench bench-kernel test test-rust test-python lint fmt clean docs wheel-check
+.PHONY: setup setup-train setup-ray build demo bench bench-train bench-kernel test test-rust test-python lint fmt clean docs wheel-check
 
 RUST_SRC := $(shell find src -name '*.rs') Cargo.toml Cargo.lock
 
@@ -46,6 +46,10 @@ demo: setup
 ## Throughput against MuJoCo (mj_step, rollout.Rollout), EnvPool, CartPole and SyncVectorEnv, by wall and CPU time, in one run (writes $(OUT)/bench.md).
 bench: setup $(VENV)/.bench-installed
 	$(PY) benchmarks/bench.py --out $(OUT)
+
+## PPO training throughput per recipe (default / fast, torch threads) against the env alone, in one run (needs setup-train; writes $(OUT)/train_speed.md).
+bench-train: setup-train
+	$(PY) benchmarks/train_speed.py --out $(OUT)
 
 $(VENV)/.bench-installed: requirements-bench.txt
 	$(PIP) install --quiet -r requirements-bench.txt

@@ -11,6 +11,7 @@ nav:
   - The environment: env.md
   - Theory: theory.md
   - Benchmark protocol: benchmark.md
+  - RL training and statistics: rl.md
   - Fault studies: studies.md
   - Security: security.md
   - Reference:

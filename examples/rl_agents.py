@@ -22,16 +22,18 @@ next to the analytic counterpart of its role and NoFTC. Each recipe's result is 
 can run side by side); ``evaluate`` computes what is missing and writes
 ``runs/rl/results.json``, ``results.md``, ``curve.png`` and ``profiles.png``:
 
-- supervising roles: the composite score (mean over seeds of each seed's score) and the
-  IQM (rliable's interquartile mean of the per-episode scores pooled over seeds,
-  healthy and faulty halves weighted 1/2), each with a stratified bootstrap CI
-  (episodes resampled within each seed and class, 2000 resamples); rliable's own IQM
-  over the faulty episodes with its stratified bootstrap over runs; the isolator's
-  isolation accuracy (named joints correct, over detected faults); performance profiles
-  of the faulty episodes' scores (rliable, ``profiles.png``).
+- supervising roles: the composite score (the mean over seeds of each seed's score) and
+  rliable's IQM of the seeds' scores, the paired difference to each classical baseline
+  of the role (the analytic FTC with the guaranteed and with the calibrated threshold)
+  and the probability of improvement over each (rliable's: the fraction of seeds that
+  beat it), every CI from a bootstrap that resamples the shared test episodes (within
+  the healthy and faulty classes, the same for every policy) *and* the seeds
+  (:mod:`scara_fault.stats`, 2000 resamples; three copies of one run give the one-run
+  CI); the isolator's isolation accuracy (named joints correct, over detected faults);
+  performance profiles of the faulty episodes' scores (rliable, ``profiles.png``).
 - controller: post-fault RMSE per joint (faulty episodes, from the onset), RMSE in
-  healthy episodes and the mean tracking return, each a mean over seeds with a
-  stratified bootstrap CI, and the diverged episodes.
+  healthy episodes and the mean tracking return, each a mean over seeds with the same
+  two-level bootstrap CI, and the diverged episodes.
 
 The baselines are deterministic: one run each.
 """
@@ -45,7 +47,6 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -105,61 +106,9 @@ def composite(scores: np.ndarray, healthy: np.ndarray) -> float:
     return float(0.5 * scores[healthy].mean() + 0.5 * scores[~healthy].mean())
 
 
-def iqm(x: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (rliable's IQM, ``scipy.stats.trim_mean(x, 0.25)``)."""
-    x = np.sort(np.asarray(x, dtype=np.float64).ravel())
-    n = len(x)
-    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
-    return float(x[lo:hi].mean())
-
-
-def balanced_iqm(runs: list[np.ndarray], healthy: list[np.ndarray]) -> float:
-    """IQM of the composite's two populations pooled over runs, each weighted 1/2."""
-    h = np.concatenate([r[m] for r, m in zip(runs, healthy, strict=True)])
-    f = np.concatenate([r[~m] for r, m in zip(runs, healthy, strict=True)])
-    return 0.5 * iqm(h) + 0.5 * iqm(f)
-
-
-def mean_composite(runs: list[np.ndarray], healthy: list[np.ndarray]) -> float:
-    return float(np.mean([composite(r, m) for r, m in zip(runs, healthy, strict=True)]))
-
-
-def stratified_bootstrap(
-    runs: list[np.ndarray],
-    strata: np.ndarray,
-    stat: Callable[[list[np.ndarray], list[np.ndarray]], float],
-    resamples: int = 2000,
-    seed: int = 0,
-) -> tuple[float, float, float]:
-    """``stat(runs, strata)`` with a 95 % percentile CI from resampling episodes with
-    replacement within each run and each stratum (``strata``: a bool mask, e.g. healthy)."""
-    rng = np.random.default_rng(seed)
-    point = stat(runs, [strata] * len(runs))
-    groups = [np.flatnonzero(strata), np.flatnonzero(~strata)]
-    groups = [g for g in groups if len(g)]
-    boots = []
-    for _ in range(resamples):
-        rs, ms = [], []
-        for r in runs:
-            pick = np.concatenate([rng.choice(g, len(g)) for g in groups])
-            rs.append(r[pick])
-            ms.append(strata[pick])
-        boots.append(stat(rs, ms))
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return point, float(lo), float(hi)
-
-
-def rliable_iqm(runs: list[np.ndarray], reps: int = 2000) -> tuple[float, float, float] | None:
-    """rliable's IQM over a (runs x episodes) score matrix with its stratified bootstrap
-    (runs resampled within each episode); None without the rliable package."""
-    try:
-        from rliable import library as rly
-        from rliable import metrics
-    except ImportError:
-        return None
-    m = np.stack(runs)
-    point, ci = rly.get_interval_estimates({"x": m}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps)
-    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
+# The multi-seed statistics (the two-level bootstrap over the shared test episodes and
+# the seeds, rliable's run-level IQM and probability of improvement) are
+# scara_fault.stats: bootstrap_ci, difference_ci, improvement_probability.
 
 
 # --- evaluation --------------------------------------------------------------------
@@ -176,11 +125,15 @@ def _healthy_mask(suite: Any) -> np.ndarray:
 
 
 def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> dict[str, Any]:
+    """The composite over runs (mean, and rliable's IQM over the runs) with CIs that
+    resample the shared episodes and the seeds (:mod:`scara_fault.stats`)."""
+    from scara_fault.stats import bootstrap_ci
+
     scores = [np.array([m.score for m in r]) for r in runs]
+    matrix = np.stack(scores)
     row: dict[str, Any] = {
-        "composite": stratified_bootstrap(scores, healthy, mean_composite),
-        "iqm": stratified_bootstrap(scores, healthy, balanced_iqm),
-        "rliable_iqm_faulty": rliable_iqm([s[~healthy] for s in scores]),
+        "composite": tuple(bootstrap_ci(matrix, healthy)),
+        "iqm": tuple(bootstrap_ci(matrix, healthy, aggregate="iqm")),
         "per_seed": [composite(s, healthy) for s in scores],
         "scores": [s.tolist() for s in scores],
         "healthy": healthy.tolist(),
@@ -192,13 +145,11 @@ def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> di
     return row
 
 
-def _mean_of_runs(rs: list[np.ndarray], _strata: list[np.ndarray]) -> float:
-    return float(np.mean([r.mean() for r in rs]))
-
-
 def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]:
     """Per metric of ``CONTROL_METRICS``: the mean over seeds of each seed's episode
-    mean, with a bootstrap CI over episodes (within each seed)."""
+    mean, with a CI that resamples the shared episodes and the seeds."""
+    from scara_fault.stats import bootstrap_ci
+
     row: dict[str, Any] = {"runs": len(runs), "diverged": [int(sum(m.diverged for m in r)) for r in runs]}
     for key in CONTROL_METRICS:
         if key == "return":
@@ -208,7 +159,7 @@ def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]
         else:
             field, mask = key, ~healthy
         sub = [np.array([getattr(m, field) for m in r])[mask] for r in runs]
-        row[key] = stratified_bootstrap(sub, np.ones(int(mask.sum()), dtype=bool), _mean_of_runs)
+        row[key] = tuple(bootstrap_ci(np.stack(sub)))
         row[f"{key}_per_seed"] = [float(s.mean()) for s in sub]
     return row
 
@@ -329,19 +280,28 @@ def evaluate_baselines(roles: set[str]) -> dict[str, Any]:
 
 
 def add_paired_differences(results: dict[str, Any]) -> None:
-    """Each supervising row's composite score minus the analytic FTC's (of its role) on
-    the same episodes, with a stratified bootstrap CI that resamples the same episodes
-    for both (paired): the comparison that says whether a policy beats the baseline,
-    tighter than two overlapping marginal CIs."""
+    """Each supervising row against both classical baselines of its role (the analytic
+    FTC with the guaranteed threshold and with the calibrated one): the composite
+    minus theirs on the same episodes (paired; episodes and seeds resampled,
+    :func:`scara_fault.stats.difference_ci`) and the probability that one of its seeds
+    beats the baseline (:func:`scara_fault.stats.improvement_probability`; the
+    baselines are deterministic: one run each)."""
+    from scara_fault.stats import difference_ci, improvement_probability
+
     for row in results["suites"].values():
         for name, r in row.items():
             role = r.get("role", "supervisor")
-            ref = row.get("analytic-adaptive" if role == "supervisor" else f"analytic-adaptive ({role})")
-            if name.startswith("analytic-adaptive") or ref is None or "scores" not in r or "scores" not in ref:
+            if name.split(" (")[0] in BASELINES or "scores" not in r:
                 continue
-            base = np.array(ref["scores"][0])
-            diffs = [np.array(x) - base for x in r["scores"]]
-            r["minus_analytic"] = stratified_bootstrap(diffs, np.array(r["healthy"]), mean_composite)
+            healthy = np.array(r["healthy"])
+            x = np.array(r["scores"])
+            for base, key in (("analytic-adaptive", "guaranteed"), ("analytic-calibrated", "calibrated")):
+                ref = row.get(base if role == "supervisor" else f"{base} ({role})")
+                if ref is None or "scores" not in ref:
+                    continue
+                y = np.array(ref["scores"])
+                r[f"minus_{key}"] = tuple(difference_ci(x, y, healthy))
+                r[f"improvement_over_{key}"] = tuple(improvement_probability(x, y, healthy))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -393,10 +353,14 @@ def _ci(c: Any, fmt: str = "{:.1f}") -> str:
 
 
 def markdown(results: dict[str, Any]) -> str:
+    """The results tables. Every CI resamples the shared test episodes and the seeds
+    (:mod:`scara_fault.stats`); the IQM is rliable's, over runs; P(better) is the
+    probability of improvement over a classical baseline (the fraction of seeds above it)."""
     rows = [
-        "| suite | role | policy | runs | composite score [95 % CI] | IQM score [95 % CI] "
-        "| minus analytic, paired [95 % CI] | faulty IQM, rliable [95 % CI] | isolation accuracy | per seed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| suite | role | policy | runs | composite [95 % CI] | IQM over runs [95 % CI] "
+        "| minus guaranteed, paired | minus calibrated, paired | P(better) than guaranteed / calibrated "
+        "| isolation accuracy | per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sid, row in results["suites"].items():
         for name, r in row.items():
@@ -404,8 +368,9 @@ def markdown(results: dict[str, Any]) -> str:
             acc = ", ".join(f"{x:.2f}" for x in r["isolation_accuracy"]) if "isolation_accuracy" in r else "-"
             rows.append(
                 f"| {sid} | {r.get('role', 'supervisor')} | {name} | {r['runs']} | {_ci(r['composite'])} "
-                f"| {_ci(r['iqm'])} | {_ci(r.get('minus_analytic'))} | {_ci(r.get('rliable_iqm_faulty'))} "
-                f"| {acc} | {seeds} |"
+                f"| {_ci(r['iqm'])} | {_ci(r.get('minus_guaranteed'))} | {_ci(r.get('minus_calibrated'))} "
+                f"| {_ci(r.get('improvement_over_guaranteed'), '{:.2f}')} / "
+                f"{_ci(r.get('improvement_over_calibrated'), '{:.2f}')} | {acc} | {seeds} |"
             )
     if any(results.get("controller", {}).values()):
         rows += [
@@ -522,12 +487,19 @@ def cmd_ship(args: argparse.Namespace) -> None:
         loaded = _load_sb3(pair, vecnormalize="load")  # the class from the zip's metadata, the statistics
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    extra: dict[str, Any] = {"history": np.int64(m["history"])}
-    if m.get("prior"):
-        extra["prior"] = np.str_(m["prior"])
-    export_sb3(loaded.model, out / "policy.npz", m.get("role", "supervisor"), norm=loaded.norm, extra=extra)
-    selected = {"run": run.name, "steps": steps, "validation": value, "on": f"half of {m['suite']}-validation"}
-    (out / "train.json").write_text(json.dumps({**m, "selected": selected}, indent=2) + "\n")
+    own = json.loads((run / "train.json").read_text())  # the selected seed's provenance, not the first seed's
+    extra: dict[str, Any] = {"history": np.int64(own["history"])}
+    if own.get("prior"):
+        extra["prior"] = np.str_(own["prior"])
+    export_sb3(loaded.model, out / "policy.npz", own.get("role", "supervisor"), norm=loaded.norm, extra=extra)
+    selected = {
+        "run": run.name,
+        "steps": steps,
+        "validation": value,
+        "on": f"half of {own['suite']}-validation",
+        "seeds": [p.name for p in paths],
+    }
+    (out / "train.json").write_text(json.dumps({**own, "selected": selected}, indent=2) + "\n")
     print(f"wrote {out}/policy.npz: {run.name} at {steps} steps ({value:.2f} on validation)")
 
 

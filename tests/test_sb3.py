@@ -123,8 +123,13 @@ def test_ppo_isolator_recipe_runs(tmp_path):
     )  # fmt: skip
     assert np.all(MLPPolicy.load(biased / "policy.npz").biases[-1] < -4.0)
     assert json.loads((biased / "train.json").read_text())["initial_action_bias"] == -5.0
-    with pytest.raises(ValueError, match="initial_action_bias sets the isolator's MultiBinary logits"):
-        train("ppo", initial_action_bias=-5.0, timesteps=10, out=tmp_path / "bad")
+    # The supervisor's Discrete(2) head starts as logits (0, -5): engage with p = 0.7 %.
+    sup = train("ppo", timesteps=512, num_envs=4, seed=2, out=tmp_path / "s", tensorboard=False)
+    b = MLPPolicy.load(sup / "policy.npz").biases[-1]
+    assert b.shape == (2,) and b[1] - b[0] < -4.0
+    assert json.loads((sup / "train.json").read_text())["initial_action_bias"] == -5.0
+    with pytest.raises(ValueError, match="engage logits of a PPO/RecurrentPPO supervisor or isolator"):
+        train("dqn", initial_action_bias=-5.0, timesteps=10, out=tmp_path / "bad")
 
 
 def test_score_reward_recipe_with_history_runs(tmp_path):
@@ -224,25 +229,28 @@ def _rl_agents():
 
 
 def test_rl_agents_statistics():
-    """examples/rl_agents.py's aggregates: composite, IQM, the stratified bootstrap."""
+    """examples/rl_agents.py's rows and paired differences, from scara_fault.stats."""
     rl = _rl_agents()
-    assert rl.iqm(np.arange(8.0)) == 3.5  # the middle four of 0..7
     healthy = np.array([True, True, False, False, False, False])
     scores = np.array([100.0, 0.0, 100.0, 50.0, 50.0, 0.0])
     assert rl.composite(scores, healthy) == 0.5 * 50.0 + 0.5 * 50.0
-    point, lo, hi = rl.stratified_bootstrap([scores, scores], healthy, rl.mean_composite, resamples=300)
-    assert point == 50.0 and lo <= point <= hi and lo < hi
-    # Resampling keeps each stratum's size: constant strata give a zero-width interval.
-    flat = np.where(healthy, 100.0, 40.0)
-    assert rl.stratified_bootstrap([flat], healthy, rl.mean_composite, resamples=50) == (70.0, 70.0, 70.0)
-    # The paired difference against the analytic FTC resamples the same episodes for both.
+    # The paired differences against both classical baselines resample the same episodes for all.
     ref = {"role": "supervisor", "scores": [scores.tolist()], "healthy": healthy.tolist()}
     better = np.minimum(scores + 10.0, 100.0)  # +10 wherever there is room: faulty 100->100, 50->60, 0->10
-    results = {"suites": {"s": {"analytic-adaptive": ref, "x": {**ref, "scores": [better.tolist()] * 2}}}}
+    worse = np.maximum(scores - 10.0, 0.0)
+    rows = {"analytic-adaptive": ref, "analytic-calibrated": {**ref, "scores": [worse.tolist()]}}
+    results = {"suites": {"s": {**rows, "x": {**ref, "scores": [better.tolist()] * 2}}}}
     rl.add_paired_differences(results)
-    point, lo, hi = results["suites"]["s"]["x"]["minus_analytic"]
+    x = results["suites"]["s"]["x"]
+    point, lo, hi = x["minus_guaranteed"]
     assert point == rl.composite(better, healthy) - rl.composite(scores, healthy) > 0 and 0 < lo <= point <= hi
-    assert "minus_analytic" not in results["suites"]["s"]["analytic-adaptive"]
+    assert x["minus_calibrated"][0] == rl.composite(better, healthy) - rl.composite(worse, healthy)
+    assert x["improvement_over_guaranteed"][0] == 1.0  # both seeds beat the deterministic baseline
+    assert "minus_guaranteed" not in results["suites"]["s"]["analytic-adaptive"]
+    # Two identical seeds carry no more information than one: the one-seed interval.
+    one = {"suites": {"s": {**rows, "x": {**ref, "scores": [better.tolist()]}}}}
+    rl.add_paired_differences(one)
+    np.testing.assert_allclose(one["suites"]["s"]["x"]["minus_guaranteed"], x["minus_guaranteed"], rtol=1e-12)
     assert rl.recipe_name("ppo", "supervisor", "hard-v2", 8, 2_000_000, "linear") == "ppo-score-hard-v2-h8-2000k-lin"
     assert rl.recipe_name("sac", "controller", "standard-v2", 1, 500_000) == "sac-controller-standard-v2-h1-500k"
 
@@ -279,3 +287,44 @@ def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
         train("ppo", role="isolator", prior="analytic", timesteps=10, out=tmp_path / "bad")
     with pytest.raises(ValueError, match="is a 'supervisor' policy, not a 'isolator' one"):
         load_policy(str(out / "policy.npz"), "isolator")
+
+
+@pytest.mark.parametrize("role", ["supervisor", "isolator"])
+def test_training_from_defaults_does_not_collapse_to_always_engage(tmp_path, role):
+    """200k steps of the fast recipe from the default engage logit (-5): the policy does
+    not end in "always engage" on healthy validation episodes. (At logit 0, p = 1/2 per
+    step, the isolator trained so raises false alarms in about half of them.)"""
+    from scara_fault.suites import get_suite
+    from scara_fault.train import ENGAGE_BIAS
+
+    out = train(
+        "ppo",
+        role=role,
+        timesteps=200_000,
+        recipe="fast",
+        reward="score",
+        suite="standard-v2",
+        out=tmp_path / role,
+        tensorboard=False,
+        checkpoint_every=10**9,
+    )
+    meta = json.loads((out / "train.json").read_text())
+    assert meta["initial_action_bias"] == ENGAGE_BIAS and meta["recipe"] == "fast" and meta["num_envs"] == 256
+    assert meta["torch_threads"] == 1 and meta["hyperparameters"]["batch_size"] == 4096
+    eps = evaluate(str(out / "policy.npz"), get_suite("standard-v2", split="validation"), role=role)
+    healthy = [e for e in eps if e.healthy]
+    alarms = np.mean([e.outcome == "false_alarm" for e in healthy])
+    assert len(healthy) >= 100 and alarms < 0.2, f"{role}: false alarms in {alarms:.0%} of healthy episodes"
+
+
+def test_train_refuses_bad_recipe_options(tmp_path):
+    with pytest.raises(ValueError, match="recipe"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", recipe="turbo")
+    with pytest.raises(ValueError, match="torch_threads"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", torch_threads=0)
+    with pytest.raises(ValueError, match="initial_action_bias"):
+        train("sac", role="controller", timesteps=10, out=tmp_path / "bad", initial_action_bias=-5.0)
+    with pytest.raises(ValueError, match="initial_action_bias"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", initial_action_bias=float("nan"))
+    with pytest.raises(ValueError, match="recipe = 'fast'"):
+        train("sac", role="controller", timesteps=10, out=tmp_path / "bad", recipe="fast")

@@ -87,6 +87,8 @@ def _train(args: argparse.Namespace) -> int:
         lr_schedule=args.lr_schedule,
         prior=args.prior,
         initial_action_bias=args.initial_action_bias,
+        recipe=args.recipe,
+        torch_threads=args.torch_threads,
     )
     print(f"wrote {out}/model.zip, policy.npz, vecnormalize.pkl, train.json, checkpoints/ and tb/")
     return 0
@@ -264,7 +266,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--role", default="supervisor", choices=list(ALGO_ROLES["ppo"]))
     t.add_argument("--timesteps", type=_count, default=200_000)
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--num-envs", type=_count, default=16)
+    t.add_argument("--num-envs", type=_count, default=None, help="sub-envs (default: the recipe's, 16 or 256)")
+    t.add_argument(
+        "--recipe",
+        default="default",
+        choices=("default", "fast"),
+        help="PPO hyperparameters: default (16 envs x 256 steps, minibatch 256), fast (256 x 64, minibatch 4096)",
+    )
+    t.add_argument(
+        "--torch-threads",
+        type=_count,
+        default=1,
+        help="torch intra-op threads (default 1: more fight the kernel's threads on a small machine)",
+    )
     t.add_argument("--preset", default="randomized", choices=("randomized", "paper"))
     t.add_argument(
         "--reward",
@@ -285,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--initial-action-bias",
         type=float,
         default=None,
-        help="isolator: every joint's initial logit (negative: name no joint at first)",
+        help="supervisor/isolator (PPO): initial engage logit (default -5: engage rarely at first; 0: p = 1/2)",
     )
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")

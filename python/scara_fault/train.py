@@ -24,7 +24,7 @@ import numpy as np
 from scara_fault.policies import PRIORS
 from scara_fault.suites import EVAL_SEED_BASE
 
-__all__ = ["ALGOS", "ALGO_ROLES", "train"]
+__all__ = ["ALGOS", "ALGO_ROLES", "ENGAGE_BIAS", "RECIPES", "train"]
 
 #: The roles each algorithm can train (by the role's action space).
 ALGO_ROLES: dict[str, tuple[str, ...]] = {
@@ -38,6 +38,13 @@ ALGOS = tuple(ALGO_ROLES)
 REWARDS = ("tracking", "score")
 #: ``constant``: 3e-4 throughout; ``linear``: from 3e-4 down to 0 at the end (PPO only).
 LR_SCHEDULES = ("constant", "linear")
+#: The initial engage logit of PPO supervisors and isolators (:func:`train`).
+ENGAGE_BIAS = -5.0
+#: PPO hyperparameters per recipe; ``num_envs`` is the recipe's sub-env count.
+RECIPES: dict[str, dict[str, int]] = {
+    "default": {"num_envs": 16, "n_steps": 256, "batch_size": 256, "n_epochs": 10},
+    "fast": {"num_envs": 256, "n_steps": 64, "batch_size": 4096, "n_epochs": 4},
+}
 
 
 def train(
@@ -46,7 +53,7 @@ def train(
     role: str = "supervisor",
     timesteps: int = 200_000,
     seed: int = 0,
-    num_envs: int = 16,
+    num_envs: int | None = None,
     out: str | Path = "runs/supervisor",
     preset: str = "randomized",
     tensorboard: bool = True,
@@ -58,6 +65,8 @@ def train(
     lr_schedule: str = "constant",
     prior: str | None = None,
     initial_action_bias: float | None = None,
+    recipe: str = "default",
+    torch_threads: int | None = 1,
     **env_kwargs: Any,
 ) -> Path:
     """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
@@ -71,9 +80,20 @@ def train(
     ``prior="analytic"`` (supervisor) trains a residual on the analytic FTC: the env
     engages when the analytic FTC or the agent does (:class:`scara_fault.AnalyticOr`),
     and the files record it, so the benchmark runs the same combination.
-    ``initial_action_bias`` (isolator, PPO/RecurrentPPO) starts every joint's logit at
-    that value (negative: at first name no joint, engage rarely) instead of 0 (each
-    joint named with probability 1/2 every step, which engages at once)."""
+    ``initial_action_bias`` (supervisor and isolator, PPO/RecurrentPPO) starts the
+    engage logit (the supervisor's; each joint's for the isolator) at that value;
+    ``None`` (default): :data:`ENGAGE_BIAS` (-5, engage with probability 0.7 % per step)
+    for those roles, nothing for the controller. At 0 (the library's own
+    initialisation) the policy engages with probability 1/2 per step, so in the first
+    steps of every training episode, and the healthy return ("never engage") is never
+    seen: such runs collapse to "always engage".
+
+    ``recipe`` picks the PPO hyperparameters (:data:`RECIPES`) and, unless
+    ``num_envs`` is given, the sub-env count: ``"default"`` (16 sub-envs, 256 steps per
+    update, minibatches of 256, 10 epochs) or ``"fast"`` (256 sub-envs, 64 steps, minibatches of 4096, 4 epochs: the
+    throughput the batched kernel allows; ``make bench-train`` measures both).
+    ``torch_threads`` sets torch's intra-op threads for this process (1 by default: more
+    threads fight the kernel's on a small machine; ``None`` leaves torch's setting)."""
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule = {lr_schedule!r}: expected one of {list(LR_SCHEDULES)}")
     if reward not in REWARDS:
@@ -97,8 +117,28 @@ def train(
         )
     if prior is not None and (prior not in PRIORS or role != "supervisor"):
         raise ValueError(f"prior = {prior!r}: expected None or one of {list(PRIORS)}, for the supervisor role")
-    if initial_action_bias is not None and (role != "isolator" or algo not in ("ppo", "recurrent-ppo")):
-        raise ValueError("initial_action_bias sets the isolator's MultiBinary logits: role='isolator', algo PPO")
+    if recipe not in RECIPES:
+        raise ValueError(f"recipe = {recipe!r}: expected one of {list(RECIPES)}")
+    hyper = RECIPES[recipe]
+    if num_envs is None:
+        num_envs = hyper["num_envs"]
+    if recipe == "fast" and algo not in ("ppo", "recurrent-ppo"):
+        raise ValueError(f"recipe = 'fast' is a PPO recipe; algo = {algo!r} takes 'default'")
+    if torch_threads is not None and (
+        isinstance(torch_threads, bool) or not isinstance(torch_threads, int) or not 1 <= torch_threads <= 256
+    ):
+        raise ValueError(f"torch_threads = {torch_threads!r}: expected None or an int in [1, 256]")
+    engages = role in ("supervisor", "isolator") and algo in ("ppo", "recurrent-ppo")
+    if initial_action_bias is None and engages:
+        initial_action_bias = ENGAGE_BIAS  # the default applies where there is an engage logit
+    if initial_action_bias is not None:
+        if not engages:
+            raise ValueError(
+                "initial_action_bias sets the engage logits of a PPO/RecurrentPPO supervisor or isolator; "
+                f"got role = {role!r}, algo = {algo!r}"
+            )
+        if not np.isfinite(initial_action_bias) or abs(initial_action_bias) > 20:
+            raise ValueError(f"initial_action_bias = {initial_action_bias!r}: expected a finite value in [-20, 20]")
     if reward == "score" and role == "controller":
         raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
     if lr_schedule == "linear" and algo not in ("ppo", "recurrent-ppo"):
@@ -118,6 +158,10 @@ def train(
     from scara_fault.mlp import export_sb3
     from scara_fault.sb3 import ScaraFaultSB3VecEnv
 
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, history=history, **env_kwargs)
@@ -126,12 +170,9 @@ def train(
         raw = _or_analytic(raw)
     venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
-    model = _model(algo, venv, seed, tb, verbose, lr_schedule)
+    model = _model(algo, venv, seed, tb, verbose, lr_schedule, hyper)
     if initial_action_bias is not None:
-        import torch
-
-        with torch.no_grad():
-            model.policy.action_net.bias.fill_(float(initial_action_bias))
+        _set_engage_bias(model, role, float(initial_action_bias))
     ckpt = CheckpointCallback(
         save_freq=max(checkpoint_every // num_envs, 1),
         save_path=str(out / "checkpoints"),
@@ -145,6 +186,7 @@ def train(
     venv.save(str(out / "vecnormalize.pkl"))
     extra: dict[str, Any] = {"history": np.int64(history)} | ({"prior": np.str_(prior)} if prior else {})
     export_sb3(model, out / "policy.npz", role, norm=venv, extra=extra)
+    ppo_hyper = {k: v for k, v in hyper.items() if k != "num_envs"} if algo in ("ppo", "recurrent-ppo") else {}
     meta = {
         "algo": algo,
         "role": role,
@@ -158,6 +200,9 @@ def train(
         "lr_schedule": lr_schedule,
         "prior": prior,
         "initial_action_bias": initial_action_bias,
+        "recipe": recipe,
+        "hyperparameters": ppo_hyper,
+        "torch_threads": torch_threads,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
     }
@@ -166,15 +211,39 @@ def train(
     return out
 
 
-def _model(algo: str, venv: Any, seed: int, tb: str | None, verbose: int, lr_schedule: str) -> Any:
-    """The algorithm with the recipe's hyperparameters."""
+def _set_engage_bias(model: Any, role: str, bias: float) -> None:
+    """Start the engage logits at ``bias``: the supervisor's ``Discrete(2)`` head as
+    logits ``[0, bias]`` (engage = action 1), the isolator's ``MultiBinary(3)`` head as
+    ``bias`` per joint (a Bernoulli logit each), its ``MultiDiscrete([2, 2, 2])`` variant
+    as ``[0, bias]`` per joint."""
+    import torch
+
+    b = model.policy.action_net.bias
+    with torch.no_grad():
+        if b.numel() == 3:  # MultiBinary: one Bernoulli logit per joint
+            b.fill_(bias)
+        else:  # categorical heads of two: (never, engage) per head
+            b.zero_()
+            b[1::2] = bias
+
+
+def _model(algo: str, venv: Any, seed: int, tb: str | None, verbose: int, lr_schedule: str, hyper: dict) -> Any:
+    """The algorithm with the recipe's hyperparameters (``hyper``: PPO's)."""
     import stable_baselines3 as sb3
 
     common: dict[str, Any] = {"seed": seed, "tensorboard_log": tb, "verbose": verbose, "device": "cpu"}
     lr: Any = (lambda progress: 3e-4 * progress) if lr_schedule == "linear" else 3e-4
     if algo == "ppo":
         return sb3.PPO(
-            "MlpPolicy", venv, n_steps=256, batch_size=256, learning_rate=lr, gamma=0.99, ent_coef=0.01, **common
+            "MlpPolicy",
+            venv,
+            n_steps=hyper["n_steps"],
+            batch_size=hyper["batch_size"],
+            n_epochs=hyper["n_epochs"],
+            learning_rate=lr,
+            gamma=0.99,
+            ent_coef=0.01,
+            **common,
         )
     if algo == "recurrent-ppo":
         try:
@@ -185,8 +254,9 @@ def _model(algo: str, venv: Any, seed: int, tb: str | None, verbose: int, lr_sch
         model = RecurrentPPO(
             "MlpLstmPolicy",
             venv,
-            n_steps=256,
-            batch_size=1024,
+            n_steps=hyper["n_steps"],
+            batch_size=max(1024, hyper["batch_size"]),
+            n_epochs=hyper["n_epochs"],
             learning_rate=lr,
             gamma=0.99,
             ent_coef=0.01,
