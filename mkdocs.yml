@@ -8,15 +8,29 @@ theme:
   features: [navigation.sections, content.code.copy]
 nav:
   - Home: index.md
+  - Getting started:
+      - Install: install.md
+      - Quickstart: quickstart.md
+      - "Tutorial: PPO vs the classical FTC": tutorial.md
   - The environment: env.md
-  - Theory: theory.md
-  - Benchmark protocol: benchmark.md
-  - RL training and statistics: rl.md
+  - Theory:
+      - Model and derivations: theory.md
+      - The paper's scenario: paper.md
+      - Fault diagnosis: diagnosis.md
+  - Benchmark:
+      - Protocol: benchmark.md
+      - Results: results.md
+      - RL agents: rl.md
   - Fault studies: studies.md
+  - Vector env and speed: performance.md
   - Security: security.md
   - Reference:
       - Python API: reference/python.md
       - Command line: reference/cli.md
+  - Project:
+      - Layout: development.md
+      - Changelog: changelog.md
+      - Citation: citation.md
 hooks:
   - docs/hooks.py
 markdown_extensions:
@@ -48,3 +62,4 @@ plugins:
             filters: ["!^_"]
 exclude_docs: |
   hooks.py
+  results/summary.md

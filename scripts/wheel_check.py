@@ -3,7 +3,8 @@ here wrote. Run by ``scripts/wheel_check.sh`` in a clean venv, from a folder out
 repository (so nothing of the checkout is importable).
 
 Stage ``core`` (the wheel and its own dependencies only, no matplotlib): every Python
-snippet of the README as written and its runnable shell commands; ``gym.make`` of
+snippet of the README and of the docs pages as written and their runnable shell
+commands (the pages named on the command line); ``gym.make`` of
 every registered id; Gymnasium's ``check_env`` for every role; ``make_vec`` with
 Gymnasium's vector wrappers; ``scara-fault benchmark`` writing its tables without
 matplotlib.
@@ -31,6 +32,7 @@ SKIP = {
     "rl_agents.py": "hours of training (every recipe is smoke-tested by the test suite)",
     "SPEC": "a placeholder",
     "runs/ppo": "needs a trained model",
+    "runs/tutorial": "needs the tutorial's trained models",
     "my_pkg": "a placeholder module",
     "mass_mismatch": "100000 episodes (the small study is run instead)",
     "--suite hard --out": "the same command as the standard one, for two suites",
@@ -41,11 +43,17 @@ def step(name: str) -> None:
     print(f"[wheel-check] {name}", flush=True)
 
 
-def readme_blocks(readme: Path, lang: str) -> list[str]:
-    return re.findall(rf"^```{lang}\n(.*?)^```", readme.read_text(), flags=re.S | re.M)
+def readme_blocks(pages: list[Path], lang: str) -> list[tuple[str, str]]:
+    """The ``lang`` code blocks of the pages (the README and the docs pages), each with
+    where it comes from."""
+    out = []
+    for page in pages:
+        for i, b in enumerate(re.findall(rf"^```{lang}\n(.*?)^```", page.read_text(), flags=re.S | re.M)):
+            out.append((f"{page.name} {lang} block {i + 1}", b))
+    return out
 
 
-def core(readme: Path) -> None:
+def core(pages: list[Path]) -> None:
     import gymnasium as gym
     import numpy as np
     from gymnasium.utils.env_checker import check_env
@@ -62,10 +70,10 @@ def core(readme: Path) -> None:
         "sac-controller-standard",
     ], scara_fault.packaged_models()
     assert "site-packages" in str(scara_fault.packaged_models()["sac-controller-standard"])
-    for i, block in enumerate(readme_blocks(readme, "python")):
-        step(f"README python snippet {i + 1}")
-        exec(compile(block, f"README.md python block {i + 1}", "exec"), {"__name__": "__readme__"})
-    for block in readme_blocks(readme, "sh"):
+    for where, block in readme_blocks(pages, "python"):
+        step(f"python snippet: {where}")
+        exec(compile(block, where, "exec"), {"__name__": "__readme__"})
+    for _, block in readme_blocks(pages, "sh"):
         for line in block.splitlines():
             cmd = line.split("#")[0].strip()
             if not cmd.startswith("scara-fault "):
@@ -225,6 +233,6 @@ def clients() -> None:
 
 
 if __name__ == "__main__":
-    stage, readme = sys.argv[1], Path(sys.argv[2])
-    {"core": lambda: core(readme), "clients": clients}[stage]()
+    stage, pages = sys.argv[1], [Path(a) for a in sys.argv[2:]]
+    {"core": lambda: core(pages), "clients": clients}[stage]()
     step(f"stage {stage}: all checks passed")

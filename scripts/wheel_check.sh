@@ -11,7 +11,7 @@ pip="$work/venv/bin/pip"
 $pip install --quiet --upgrade pip
 $pip install --quiet "$work"/dist/*.whl
 cd "$work"
-PATH="$work/venv/bin:$PATH" "$work/venv/bin/python" "$repo/scripts/wheel_check.py" core "$repo/README.md"
+PATH="$work/venv/bin:$PATH" "$work/venv/bin/python" "$repo/scripts/wheel_check.py" core "$repo/README.md" "$repo"/docs/*.md
 # The clients, pinned to the versions the project is tested with.
 $pip install --quiet -r "$repo/requirements-train.txt" -r "$repo/requirements-clients.txt"
-PATH="$work/venv/bin:$PATH" MPLBACKEND=Agg "$work/venv/bin/python" "$repo/scripts/wheel_check.py" clients "$repo/README.md"
+PATH="$work/venv/bin:$PATH" MPLBACKEND=Agg "$work/venv/bin/python" "$repo/scripts/wheel_check.py" clients
