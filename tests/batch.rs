@@ -508,3 +508,46 @@ fn lanes_match_the_single_env_under_non_default_configurations() {
         }
     }
 }
+
+/// A batch saved mid-run ([`BatchEnv::to_bytes`]) and restored on another thread count
+/// steps on with the bits of the original, across pending autoresets; a damaged state
+/// is refused.
+#[test]
+fn a_saved_batch_continues_bit_for_bit() {
+    for mode in [Autoreset::NextStep, Autoreset::SameStep] {
+        let cfg = EnvConfig::default();
+        let (n, d) = (6, cfg.role.obs_dim());
+        let mut a = BatchEnv::new(cfg, n, 1, 30, mode).unwrap();
+        let seeds: Vec<u64> = (0..n as u64).map(|i| 900 + i).collect();
+        a.reset(Some(&seeds), None, ResetFaults::Sample, None).unwrap();
+        let mut acts = vec![0.0; n];
+        let fill = |t: usize, acts: &mut Vec<f64>| {
+            for (i, x) in acts.iter_mut().enumerate() {
+                *x = if (i + t) % 29 == 0 { 1.0 } else { 0.0 };
+            }
+        };
+        for t in 0..45 {
+            fill(t, &mut acts);
+            a.step(&acts).unwrap();
+        }
+        let bytes = a.to_bytes().unwrap();
+        let mut b = BatchEnv::from_bytes(&bytes, 2).unwrap();
+        assert_eq!(b.outputs().obs[..n * d], a.outputs().obs[..n * d]);
+        for t in 45..120 {
+            fill(t, &mut acts);
+            a.step(&acts).unwrap();
+            b.step(&acts).unwrap();
+            let (x, y) = (a.outputs(), b.outputs());
+            assert!(x.obs.iter().zip(y.obs.iter()).all(|(p, q)| p.to_bits() == q.to_bits()), "{mode:?} step {t}");
+            assert_eq!(
+                x.reward.iter().map(|r| r.to_bits()).collect::<Vec<_>>(),
+                y.reward.iter().map(|r| r.to_bits()).collect::<Vec<_>>()
+            );
+            assert_eq!(x.terminated[..n], y.terminated[..n]);
+            assert_eq!(x.truncated[..n], y.truncated[..n]);
+        }
+        let mut bad = bytes.clone();
+        bad[bytes.len() / 3] ^= 1;
+        assert!(BatchEnv::from_bytes(&bad, 1).is_err());
+    }
+}

@@ -247,3 +247,56 @@ def test_gymnasiums_call_and_get_attr_read_what_the_sub_envs_share():
         venv.get_attr("np_random")
     with pytest.raises(AttributeError, match="configure"):
         venv.set_attr("kp", [1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("mode", ["next_step", "same_step", "disabled"])
+@pytest.mark.parametrize("history", [1, 3])
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_pickled_vector_env_continues_bit_for_bit(mode, history, how):
+    """Pickle (and deepcopy) mid-run: the copy steps, resets and reports exactly as the
+    original, across episode ends (pending autoresets), per-sub-env configurations, the
+    observation history and unseeded resets (the seeding generator travels too)."""
+    import copy
+    import pickle
+
+    env = ScaraFaultVectorEnv(
+        num_envs=6, history=history, autoreset_mode=mode, ground_truth=True, max_episode_steps=40, num_threads=2
+    )
+    env.reset(seed=11)
+    env.configure([{"noise_qd": 0.002 * (i + 1)} for i in range(6)])
+    env.reset()  # unseeded: the env's own generator picks the seeds
+    rng = np.random.default_rng(1)
+    acts = (rng.random((200, 6)) < 0.02).astype(np.int64)
+    for t in range(55):  # past the first episode end
+        env.step(acts[t])
+    twin = pickle.loads(pickle.dumps(env)) if how == "pickle" else copy.deepcopy(env)
+    assert (
+        twin.num_envs == 6
+        and twin.history == history
+        and twin.metadata["autoreset_mode"] == env.metadata["autoreset_mode"]
+    )
+    for t in range(55, 200):
+        if mode == "disabled" and t % 40 == 0:
+            for e in (env, twin):
+                e.reset()
+        a, b = env.step(acts[t]), twin.step(acts[t])
+        for x, y in zip(a[:4], b[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        assert set(a[4]) == set(b[4])
+        for k in a[4]:
+            if k not in ("final_obs", "final_info"):
+                np.testing.assert_array_equal(np.asarray(a[4][k]), np.asarray(b[4][k]), err_msg=k)
+    np.testing.assert_array_equal(env.reset()[0], twin.reset()[0])
+
+
+def test_a_damaged_vector_env_pickle_is_refused():
+    import pickle
+
+    env = ScaraFaultVectorEnv(num_envs=2)
+    env.reset(seed=0)
+    state = env.__getstate__()
+    blob = bytearray(state["_core_state"])
+    blob[len(blob) // 2] ^= 0x04
+    with pytest.raises(ValueError, match="checksum"):
+        ScaraFaultVectorEnv.__new__(ScaraFaultVectorEnv).__setstate__({**state, "_core_state": bytes(blob)})
+    pickle.loads(pickle.dumps(env)).step(np.zeros(2, dtype=np.int64))  # the undamaged one loads

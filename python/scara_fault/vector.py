@@ -70,6 +70,11 @@ class ScaraFaultVectorEnv(VectorEnv):
     ``step`` or ``reset`` while the first is inside one gets a ``RuntimeError`` saying
     so (give each thread its own env; the kernel already uses every core).
 
+    It pickles and deep-copies mid-run (the kernel's sealed state of every sub-env, its
+    configuration and pending autoreset, the observation history, the seeding
+    generator): the copy continues bit for bit, on threads of its own. A batch that
+    refuses to step (after a panic or a failed reset) refuses to pickle until reset.
+
     ## Arguments
     | Parameter | Type | Default | Description |
     |---|---|---|---|
@@ -307,6 +312,29 @@ class ScaraFaultVectorEnv(VectorEnv):
         out: dict[str, Any] = {}
         self._add_truth(out)
         return {k: v for k, v in out.items() if not k.startswith("_")}
+
+    # ------------------------------------------------------------ pickling
+    # The output buffers are views into the kernel's memory: they are rebound, not
+    # copied. A pickle holds the kernel's sealed state (every sub-env, its
+    # configuration and pending autoreset), the observation history and the seeding
+    # generator, so an unpickled env continues bit for bit (on its own threads).
+    _VIEWS = ("_obs", "_final_obs", "_rew", "_term", "_trunc", "_terms", "_reset", "_truth")
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_core", *self._VIEWS)}
+        state["_core_state"] = self._core._state()
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        core = CoreBatch._from_state(state.pop("_core_state"), int(state["num_threads"]))
+        self.__dict__.update(state)
+        self._core = core
+        self.num_threads = int(core.threads)
+        out = core.outputs()
+        self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
+        self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
+        self._reset, self._truth = out["reset"], out["truth"]
 
     def close_extras(self, **kwargs: Any) -> None:
         self._closed = True

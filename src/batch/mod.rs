@@ -72,6 +72,16 @@ struct Slot {
     needs_reset: bool,
 }
 
+/// What [`BatchEnv::to_bytes`] saves.
+#[derive(Serialize, Deserialize)]
+struct BatchState {
+    max_steps: u64,
+    autoreset: Autoreset,
+    truth_every_step: bool,
+    lanes: bool,
+    slots: Vec<(Vec<u8>, bool)>,
+}
+
 /// The batched environment.
 pub struct BatchEnv {
     slots: Vec<Slot>,
@@ -418,6 +428,49 @@ impl BatchEnv {
             self.poisoned = None;
         }
         Ok(())
+    }
+
+    /// The batch's state: every sub-env's ([`Env::to_bytes`], its configuration
+    /// included) and whether it resets at its next step, the step limit, the
+    /// autoreset mode and whether the truth is written every step; sealed like a single
+    /// env's state. The thread count is not part of it (a restored batch takes its
+    /// own). A poisoned batch (a panic, or a reset that failed part-way) is refused:
+    /// reset it first.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        if let Some(e) = &self.poisoned {
+            return Err(Error::Invalid(format!("cannot save a batch that refuses to step ({e})")));
+        }
+        let state = BatchState {
+            max_steps: self.max_steps,
+            autoreset: self.autoreset,
+            truth_every_step: self.truth_every_step,
+            lanes: self.lanes,
+            slots: self.slots.iter().map(|s| (s.env.to_bytes(), s.needs_reset)).collect(),
+        };
+        Ok(crate::codec::encode(&state))
+    }
+
+    /// Restore a batch saved with [`BatchEnv::to_bytes`] on `num_threads` threads:
+    /// every sub-env as [`Env::from_bytes`] restores it (checked the same way), their
+    /// observations written to [`Outputs::obs`] as the last step left them. A state
+    /// whose sub-envs disagree on the role is refused with [`Error::State`].
+    pub fn from_bytes(bytes: &[u8], num_threads: usize) -> Result<Self> {
+        let state: BatchState = crate::codec::decode(bytes)?;
+        let envs = state.slots.iter().map(|(b, _)| Env::from_bytes(b)).collect::<Result<Vec<Env>>>()?;
+        let first = envs.first().ok_or_else(|| Error::State("a saved batch with no sub-envs".into()))?;
+        let role = first.config().role;
+        if let Some(i) = envs.iter().position(|e| e.config().role != role) {
+            return Err(Error::State(format!("sub-env {i} of the saved batch has another role than sub-env 0")));
+        }
+        let mut batch = Self::new(*first.config(), envs.len(), num_threads, state.max_steps, state.autoreset)?;
+        batch.truth_every_step = state.truth_every_step;
+        batch.lanes = state.lanes;
+        for (i, (env, (_, needs_reset))) in envs.into_iter().zip(&state.slots).enumerate() {
+            batch.slots[i] = Slot { env, needs_reset: *needs_reset };
+            batch.slots[i].env.write_obs(batch.out.row(i).obs);
+        }
+        batch.refresh_truth();
+        Ok(batch)
     }
 
     /// Write the ground truth of every sub-env into [`Outputs::truth`] now.

@@ -3,7 +3,7 @@
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyBytes, PyDict};
 
 use super::convert::{batch_action_values, parse_faults};
 use super::env::build_config;
@@ -74,6 +74,25 @@ impl CoreBatch {
             BatchEnv::new(cfg, num_envs as usize, num_threads as usize, max_episode_steps as u64, mode)
                 .map_err(to_py_err)
         })?;
+        Ok(Self { inner })
+    }
+
+    /// The batch's state as sealed bytes ([`BatchEnv::to_bytes`]): every sub-env,
+    /// its configuration and its pending autoreset.
+    fn _state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyBytes>> {
+        let blob = guarded(|| self.inner.to_bytes().map_err(to_py_err))?;
+        Ok(PyBytes::new(py, &blob))
+    }
+
+    /// Rebuild from [`CoreBatch::_state`]'s bytes on `num_threads` threads.
+    #[staticmethod]
+    fn _from_state(state: &[u8], num_threads: i64) -> PyResult<Self> {
+        if !(1..=1024).contains(&num_threads) {
+            return Err(PyValueError::new_err(format!(
+                "num_threads = {num_threads} is out of range: must be in [1, 1024]"
+            )));
+        }
+        let inner = guarded(|| BatchEnv::from_bytes(state, num_threads as usize).map_err(to_py_err))?;
         Ok(Self { inner })
     }
 
