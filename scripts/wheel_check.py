@@ -9,7 +9,8 @@ every registered id; Gymnasium's ``check_env`` for every role; ``make_vec`` with
 Gymnasium's vector wrappers; ``scara-fault benchmark`` writing its tables without
 matplotlib.
 
-Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy``): SB3's
+Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy`` and
+``pufferlib-core``, the latter without its dependencies: it pins another torch): SB3's
 ``check_env`` for every role; a few thousand steps of SB3 PPO on the supervisor and the
 isolator and SAC on the controller; TorchRL ``GymEnv(id)`` with ``check_env_specs`` for
 every role; ``RecordVideo`` writing a file.
@@ -24,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROLES = ("supervisor", "isolator", "controller")
 # README shell lines that need something a plain install does not have, or take long.
@@ -216,6 +218,29 @@ def clients() -> None:
         rate = 64 * 1100 / (time.perf_counter() - t0)
         assert td.batch_size == (64, 1100) and int(td["next", "done"].sum()) == 128, td
         print(f"    {env_id}: ok, {rate:,.0f} env steps/s")
+    step("PufferLib 3 (pufferlib-core): GymnasiumPufferEnv, Serial and Multiprocessing backends")
+    import pufferlib.emulation
+    import pufferlib.vector
+
+    def puffer(env_id: str) -> Any:
+        def creator(buf: Any = None, seed: Any = None) -> Any:
+            import scara_fault  # noqa: F401 - a worker process starts fresh
+
+            return pufferlib.emulation.GymnasiumPufferEnv(env=gym.make(f"scara_fault:{env_id}"), buf=buf, seed=seed)
+
+        return creator
+
+    # PufferLib's emulation cannot unpack MultiBinary actions (its struct view fails):
+    # the isolator goes through its MultiDiscrete id.
+    for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
+        for backend, kw in ((pufferlib.vector.Serial, {}), (pufferlib.vector.Multiprocessing, {"num_workers": 2})):
+            vec = pufferlib.vector.make(puffer(env_id), backend=backend, num_envs=4, **kw)
+            obs, _ = vec.reset(seed=0)
+            for _ in range(100):
+                obs, rew, term, trunc, _ = vec.step(vec.action_space.sample())
+            assert obs.shape[0] == 4 and np.isfinite(obs).all() and np.isfinite(rew).all()
+            vec.close()
+        print(f"    {env_id}: ok")
     step("RecordVideo writes a file")
     from gymnasium.wrappers import RecordVideo
 

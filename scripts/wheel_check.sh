@@ -14,4 +14,7 @@ cd "$work"
 PATH="$work/venv/bin:$PATH" "$work/venv/bin/python" "$repo/scripts/wheel_check.py" core "$repo/README.md" "$repo"/docs/*.md
 # The clients, pinned to the versions the project is tested with.
 $pip install --quiet -r "$repo/requirements-train.txt" -r "$repo/requirements-clients.txt"
+# PufferLib 3 pins torch==2.9.0; its emulation and vector layers run on the train extra's
+# torch, so it goes in without its dependencies (requirements-puffer.txt lists what they import).
+$pip install --quiet --no-deps -r "$repo/requirements-puffer.txt"
 PATH="$work/venv/bin:$PATH" MPLBACKEND=Agg "$work/venv/bin/python" "$repo/scripts/wheel_check.py" clients
