@@ -164,6 +164,32 @@ def test_benchmark_writes_csv_markdown_and_plots(tmp_path):
     assert "analytic-adaptive" in (tmp_path / "summary.md").read_text()
 
 
+def test_the_tradeoff_figure_has_a_curve_per_suite(tmp_path, monkeypatch):
+    """Every suite gets its fixed-threshold curve (from that suite's own noftc run, traced),
+    keyed like the summaries, with the detection rate beside the false alarms and delay."""
+    import scara_fault.plots as plots
+
+    got: dict = {}
+    real = plots.benchmark_plots
+
+    def spy(out, summaries, episodes, curves):
+        got.update(curves)
+        return real(out, summaries, episodes, curves)
+
+    monkeypatch.setattr(plots, "benchmark_plots", spy)
+    summaries, _ = run_benchmark(
+        ["analytic-adaptive"], suites=("paper", "paper-v2"), out=tmp_path, tradeoff_thresholds=(0.01, 0.05, 0.2)
+    )
+    assert sorted(got) == sorted({s.suite for s in summaries}) == ["paper-v2", "paper-v3"]
+    for suite, curve in got.items():
+        c = np.array(curve)
+        assert c.shape == (3, 4) and np.all((0 <= c[:, 3]) & (c[:, 3] <= 1)), suite
+        traces: list = []
+        eps = evaluate("noftc", suite, peak_trace=traces)
+        np.testing.assert_array_equal(c, np.array(tradeoff_from_traces(eps, traces, (0.01, 0.05, 0.2))))
+    assert (tmp_path / "tradeoff.png").stat().st_size > 10_000
+
+
 def test_tradeoff_from_one_noftc_run_is_the_curve_of_one_run_per_threshold():
     # Until it engages, a fixed-threshold supervisor's episode is the never-engaging one
     # bit for bit, so one traced run of noftc gives every threshold's outcome.

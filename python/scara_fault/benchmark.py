@@ -463,22 +463,27 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 
 def tradeoff_curve(
     suite: str | Suite, thresholds: Sequence[float], role: ScoredRole = "supervisor", num_envs: int = 128
-) -> list[tuple[float, float, float]]:
-    """``(threshold, false_alarm_rate, mean_delay)`` of the fixed-threshold analytic FTC,
+) -> list[tuple[float, float, float, float]]:
+    """``(threshold, false_alarm_rate, mean_delay, detection_rate)`` of the fixed-threshold analytic FTC,
     one run of the suite per threshold (any role; for the supervisor role
     :func:`tradeoff_from_traces` gives the same numbers from one run of ``noftc``)."""
     out = []
     for thr in thresholds:
         s = summarize(evaluate(f"analytic-fixed:{thr}", suite, role=role, num_envs=num_envs), resamples=10)
-        out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
+        out.append(_curve_point(thr, s))
     return out
+
+
+def _curve_point(thr: float, s: Summary) -> tuple[float, float, float, float]:
+    m = s.metrics
+    return float(thr), m["false_alarm_rate"][0], m["mean_delay"][0], m["detection_rate"][0]
 
 
 def tradeoff_from_traces(
     episodes: Sequence[EpisodeMetrics],
     traces: Sequence[tuple[np.ndarray, np.ndarray]],
     thresholds: Sequence[float],
-) -> list[tuple[float, float, float]]:
+) -> list[tuple[float, float, float, float]]:
     """:func:`tradeoff_curve` (supervisor role) from one run of a policy that never
     engages (``evaluate("noftc", ..., peak_trace=traces)``): until a supervisor engages,
     its episode is bit for bit the one that never engages, so the fixed-threshold
@@ -497,8 +502,7 @@ def tradeoff_from_traces(
             # tradeoff_curve (the other fields stay noftc's and are not read here).
             delay = eng - m.activation if o == "detected" else np.nan
             engaged.append(replace(m, engage_time=eng, outcome=o, delay=delay))
-        s = summarize(engaged, resamples=10)
-        out.append((float(thr), s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]))
+        out.append(_curve_point(thr, summarize(engaged, resamples=10)))
     return out
 
 
@@ -549,12 +553,13 @@ def run_benchmark(
         bar = tqdm(total=total, unit="episode", desc="benchmark")
     summaries: list[Summary] = []
     episodes: list[EpisodeMetrics] = []
-    # The trade-off curve (supervisor role) from the traces of the one run of "noftc" on
-    # the first suite: the benchmark's own if it has one, else one more run.
+    # The trade-off curves (supervisor role: one per suite) from the traces of the one
+    # run of "noftc" per suite: the benchmark's own if it has one, else one more run.
+    # Other roles: one run per threshold, on the first suite only.
     curve_wanted = out is not None and plots and bool(tradeoff_thresholds)
     traced = curve_wanted and role == "supervisor"
-    traces: list[tuple[np.ndarray, np.ndarray]] = []
-    noftc_eps: list[EpisodeMetrics] = []
+    traces: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    noftc_eps: dict[str, list[EpisodeMetrics]] = {}
     try:
         for suite in suites:
             for policy in policies:
@@ -565,7 +570,7 @@ def run_benchmark(
                         bar.update(n - done[0])
                     done[0] = n
 
-                trace = traced and suite == suites[0] and policy == "noftc" and not noftc_eps
+                trace = traced and policy == "noftc" and suite not in noftc_eps
                 eps = evaluate(
                     policy,
                     suite,
@@ -573,14 +578,16 @@ def run_benchmark(
                     num_envs=num_envs,
                     progress=tick,
                     vecnormalize=vecnormalize,
-                    peak_trace=traces if trace else None,
+                    peak_trace=traces.setdefault(suite, []) if trace else None,
                 )
                 if trace:
-                    noftc_eps = eps
+                    noftc_eps[suite] = eps
                 episodes.extend(eps)
                 summaries.append(summarize(eps))
-        if traced and not noftc_eps:
-            noftc_eps = evaluate("noftc", suites[0], role=role, num_envs=num_envs, peak_trace=traces)
+        for suite in suites if traced else ():
+            if suite not in noftc_eps:
+                traces[suite] = []
+                noftc_eps[suite] = evaluate("noftc", suite, role=role, num_envs=num_envs, peak_trace=traces[suite])
     finally:
         if bar is not None:
             bar.close()
@@ -608,14 +615,18 @@ def run_benchmark(
             for f in tmp.iterdir():  # the tables land first: a failing plot cannot lose them
                 os.replace(f, out / f.name)
             if plots:
-                curve = None
+                curves: dict[str, list[tuple[float, float, float, float]]] = {}
                 if tradeoff_thresholds and traced:
-                    curve = tradeoff_from_traces(noftc_eps, traces, tradeoff_thresholds)
+                    curves = {
+                        get_suite(s).id: tradeoff_from_traces(noftc_eps[s], traces[s], tradeoff_thresholds)
+                        for s in suites
+                    }
                 elif tradeoff_thresholds:
-                    curve = tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs)
+                    first = get_suite(suites[0]).id
+                    curves = {first: tradeoff_curve(suites[0], tradeoff_thresholds, role, num_envs)}
                 from scara_fault.plots import benchmark_plots
 
-                benchmark_plots(tmp, summaries, episodes, curve)
+                benchmark_plots(tmp, summaries, episodes, curves)
                 for f in tmp.iterdir():
                     os.replace(f, out / f.name)
         finally:

@@ -5,7 +5,7 @@ seconds throughout and keeps its legend off the data."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,14 +31,16 @@ def benchmark_plots(
     out: Path,
     summaries: Sequence[Summary],
     episodes: Sequence[EpisodeMetrics],
-    curve: Sequence[tuple[float, float, float]] | None,
+    curves: Mapping[str, Sequence[tuple[float, float, float, float]]] | None,
 ) -> list[Path]:
-    """Write the figures into ``out``; returns their paths."""
+    """Write the figures into ``out``; returns their paths. ``curves``: per suite, the
+    fixed-threshold analytic FTC's ``(threshold, false_alarm_rate, mean_delay,
+    detection_rate)`` (:func:`scara_fault.benchmark.tradeoff_curve`)."""
     plt = _pyplot()
     suites = list(dict.fromkeys(s.suite for s in summaries))
     written = [_scores(plt, out, summaries, suites), _delays(plt, out, episodes, suites)]
-    if curve:
-        written.append(_tradeoff(plt, out, summaries, curve, suites[0]))
+    if curves:
+        written.append(_tradeoff(plt, out, summaries, curves))
     return written
 
 
@@ -96,32 +98,66 @@ def _npol(eps: Sequence[EpisodeMetrics]) -> int:
 
 
 def _tradeoff(
-    plt: Any, out: Path, summaries: Sequence[Summary], curve: Sequence[tuple[float, float, float]], suite: str
+    plt: Any, out: Path, summaries: Sequence[Summary], curves: Mapping[str, Sequence[tuple[float, float, float, float]]]
 ) -> Path:
-    fig, ax = plt.subplots(figsize=(6.8, 4.0))
-    c = np.array(curve, dtype=np.float64)
-    ax.plot(c[:, 1], c[:, 2], "o-", color="grey", label="analytic FTC, fixed threshold (labels: rad/s)")
-    placed: list[tuple[float, float]] = []
-    span = (max(np.ptp(c[:, 1]), 1e-9), max(np.ptp(c[:, 2]), 1e-9))
-    for thr, fa, dl in curve:  # label a point only where it does not overprint another label
-        if all(abs(fa - x) / span[0] > 0.06 or abs(dl - y) / span[1] > 0.08 for x, y in placed):
-            ax.annotate(f"{thr:g}", (fa, dl), textcoords="offset points", xytext=(4, 4), fontsize=7, color="dimgrey")
-            placed.append((fa, dl))
-    never = []
-    for s in summaries:
-        if s.suite != suite:
-            continue
-        fa, dl = s.metrics["false_alarm_rate"][0], s.metrics["mean_delay"][0]
-        if np.isfinite(dl):
-            ax.plot(fa, dl, "*", ms=11, label=s.policy)
-        else:
-            never.append(s.policy)
-    ax.set_xlabel("false-alarm rate (healthy episodes)")
-    ax.set_ylabel("mean detection delay (s)")
-    ax.set_title(f"{suite}: false alarms vs detection delay", fontsize=9)
-    ax.grid(alpha=0.3)
-    note = f"not drawn (never detects, no delay): {', '.join(never)}" if never else None
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, title=note, title_fontsize=6)
+    """One column per suite: detection rate (top) and mean detection delay (bottom)
+    against the false-alarm rate, the fixed-threshold analytic FTC as a curve over its
+    thresholds (labelled in rad/s), every policy a point with its 95 % CIs."""
+    suites = list(curves)
+    fig, axes = plt.subplots(2, len(suites), figsize=(4.4 * len(suites) + 1.8, 6.6), squeeze=False, sharex="col")
+    markers = "*sDP^vXo"
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    policies = list(dict.fromkeys(s.policy for s in summaries))
+    for col, suite in enumerate(suites):
+        c = np.array(curves[suite], dtype=np.float64)
+        ss = {s.policy: s for s in summaries if s.suite == suite}
+        for k, (top, key, label) in enumerate(
+            ((True, 3, "detection rate (faulty episodes)"), (False, 2, "mean detection delay (s)"))
+        ):
+            ax = axes[k, col]
+            ax.plot(c[:, 1], c[:, key], "o-", color="grey", ms=4, label="analytic FTC, fixed threshold")
+            placed: list[tuple[float, float]] = []
+            span = (max(np.ptp(c[:, 1]), 1e-3), max(np.ptp(c[:, key]), 1e-3))
+            for row in c:  # label a point only where it does not overprint another label
+                fa, y = row[1], row[key]
+                if np.isfinite(y) and all(
+                    abs(fa - x) / span[0] > 0.08 or abs(y - v) / span[1] > 0.1 for x, v in placed
+                ):
+                    ax.annotate(
+                        f"{row[0]:g}", (fa, y), textcoords="offset points", xytext=(4, 3), fontsize=6, color="dimgrey"
+                    )
+                    placed.append((fa, y))
+            for i, pol in enumerate(policies):
+                s = ss.get(pol)
+                if s is None:
+                    continue
+                fa = s.metrics["false_alarm_rate"]
+                y = s.metrics["detection_rate" if top else "mean_delay"]
+                if not np.isfinite(y[0]):
+                    continue  # never detects: no delay to draw
+                ax.errorbar(
+                    fa[0], y[0], xerr=[[fa[0] - fa[1]], [fa[2] - fa[0]]], yerr=[[y[0] - y[1]], [y[2] - y[0]]],
+                    fmt=markers[i % len(markers)], color=colors[i % len(colors)], ms=7, capsize=2, lw=0.8, label=pol,
+                )  # fmt: skip
+            ax.set_ylabel(label, fontsize=8)
+            ax.grid(alpha=0.3)
+            if top:
+                ax.set_ylim(-0.03, 1.03)
+            else:
+                ax.set_xlabel("false-alarm rate (healthy episodes)", fontsize=8)
+        first = next(iter(ss.values()), None)
+        title = f"{suite} ({first.episodes} episodes)" if first else suite
+        axes[0, col].set_title(title, fontsize=9)
+    seen: dict[str, Any] = {}
+    for ax in axes.ravel():  # every policy once, whichever panel drew it
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(lab, h)
+    labels = ["analytic FTC, fixed threshold", *(p for p in policies if p in seen)]
+    handles = [seen[lab] for lab in labels if lab in seen]
+    labels = [lab for lab in labels if lab in seen]
+    fig.legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 0.95), frameon=False,
+               title="policies at their own operating point;\nCIs: 95 % bootstrap", title_fontsize=7)  # fmt: skip
+    fig.suptitle("false alarms against detection, per suite (fixed-threshold labels: rad/s)", fontsize=10)
     fig.tight_layout()
     path = out / "tradeoff.png"
     fig.savefig(path, dpi=120, bbox_inches="tight")
