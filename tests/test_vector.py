@@ -300,3 +300,31 @@ def test_a_damaged_vector_env_pickle_is_refused():
     with pytest.raises(ValueError, match="checksum"):
         ScaraFaultVectorEnv.__new__(ScaraFaultVectorEnv).__setstate__({**state, "_core_state": bytes(blob)})
     pickle.loads(pickle.dumps(env)).step(np.zeros(2, dtype=np.int64))  # the undamaged one loads
+
+
+@pytest.mark.parametrize("role", ["supervisor", "isolator", "controller"])
+def test_ground_truth_all_gives_the_single_envs_info_key_for_key(role):
+    """``ground_truth="all"``: every key of the single env's info, with its values,
+    through resets, a false alarm (engaging before any fault) and a faulty episode."""
+    single = ScaraFaultEnv(role=role)
+    vec = ScaraFaultVectorEnv(num_envs=2, role=role, ground_truth="all", max_episode_steps=120)
+    act = {"supervisor": lambda t: int(t >= 20), "isolator": lambda t: [int(t >= 20), 0, 0],
+           "controller": lambda t: [0.1, -0.2, 0.0]}[role]  # fmt: skip
+    for opts in ({"healthy": True}, {"faults": [{"kind": "viscous", "joint": 0, "magnitude": 4.0, "onset": 0.1}]}):
+        _, info = single.reset(seed=9, options=opts)
+        _, vinfo = vec.reset(seed=9, options=opts)
+        seen_false_alarm = False
+        for t in range(-1, 60):
+            if t >= 0:
+                a = act(t)
+                *_, info = single.step(a)
+                *_, vinfo = vec.step(np.array([a, a]))
+            keys = {k for k in vinfo if not k.startswith("_")}
+            assert keys == set(info), set(info) ^ keys
+            for k, v in info.items():
+                np.testing.assert_array_equal(np.asarray(vinfo[k][0]), np.asarray(v), err_msg=f"{k} at step {t}")
+                assert vinfo["_" + k].all()
+            seen_false_alarm |= bool(info["false_alarm"])
+        assert seen_false_alarm == (role != "controller" and "healthy" in opts)
+    with pytest.raises(ValueError, match="ground_truth"):
+        ScaraFaultVectorEnv(num_envs=1, ground_truth="some")

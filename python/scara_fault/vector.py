@@ -9,14 +9,29 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from scara_fault._core import MAX_ENVS, REWARD_TERMS, TRUTH_FIELDS, CoreBatch
+from scara_fault._core import INFO_FIELDS, MAX_ENVS, REWARD_TERMS, TRUTH_FIELDS, CoreBatch
 from scara_fault.env import check_isolator_action, check_onsets, check_role, make_spaces, parse_options, seed_error
 
 __all__ = ["ScaraFaultVectorEnv"]
 
 _TERMS: tuple[str, ...] = tuple(REWARD_TERMS)
+
+
 # The kernel's ground-truth columns by name (``_core.TRUTH_FIELDS``: name, first and
 # last column, kind); flags become booleans and ints int64, as in the single env.
+def _info_columns() -> tuple[tuple[str, int, int, tuple[int, ...], str], ...]:
+    """Every info key's columns in ``CoreBatch.write_info``'s rows: ``(name, start,
+    stop, shape, kind)`` in ``INFO_FIELDS`` order (the single env's info table)."""
+    cols, at = [], 0
+    for name, kind, shape, _batch, _doc in INFO_FIELDS:
+        n = int(np.prod(shape)) if shape else 1
+        cols.append((name, at, at + n, tuple(shape), kind))
+        at += n
+    return tuple(cols)
+
+
+_INFO_COLS = _info_columns()
+_INFO_LEN = _INFO_COLS[-1][2]
 _TRUTH: tuple[tuple[str, slice | int, str], ...] = tuple(
     (name, start if stop - start == 1 else slice(start, stop), kind) for name, start, stop, kind in TRUTH_FIELDS
 )
@@ -83,7 +98,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     | ``max_episode_steps`` | int or None | 500 | native truncation (None: never) |
     | ``autoreset_mode`` | ``AutoresetMode`` or str | ``NEXT_STEP`` | also ``SAME_STEP`` and ``DISABLED`` |
     | ``num_threads`` | int or None | available cores | worker threads, capped at ``num_envs`` |
-    | ``ground_truth`` | bool | False | add the ground truth to ``info`` every step |
+    | ``ground_truth`` | bool or str | False | ground truth in ``info`` every step (``"all"``: every info key) |
     | ``history`` | int | 1 | observe the last ``history`` observations, newest first (as the single env) |
     | ``isolator_action`` | str | ``"multi_binary"`` | or ``"multi_discrete"`` (as the single env) |
     | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
@@ -103,8 +118,12 @@ class ScaraFaultVectorEnv(VectorEnv):
     ``_torque`` / ``_kinematic``, ``engage_time``, ``engaged``, ``engaged_joints``,
     ``fault_joints``, ``time``, ``true_fault_torque``, ``estimated_fault_torque``,
     ``tracking_sq``, ``isolated_joint``, ``isolated_category``, ``isolation_time``,
-    ``diverged``; event times ``+inf`` until they happen). ``ground_truth()`` returns
-    the same on demand. With ``SAME_STEP``, ``final_obs`` (object array) and
+    ``diverged``; event times ``+inf`` until they happen). With ``ground_truth="all"``
+    the info holds every key of the single env's info (its reward terms,
+    ``false_alarm``, ``faults``, ``healthy``, the residuals, thresholds, states and
+    references...), each an array over the sub-envs of that key's values: the same
+    keys and values as ``ScaraFault-v0`` stepped alone. ``ground_truth()`` returns the
+    truth keys on demand. With ``SAME_STEP``, ``final_obs`` (object array) and
     ``final_info`` appear when an episode ended.
     """
 
@@ -119,7 +138,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         max_episode_steps: int | None = 500,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         num_threads: int | None = None,
-        ground_truth: bool = False,
+        ground_truth: bool | Literal["all"] = False,
         copy: bool = True,
         render_mode: str | None = None,
         history: int = 1,
@@ -153,7 +172,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         self._horizon = None if not max_episode_steps else max_episode_steps * float(self._core.period)
         self.num_threads = int(self._core.threads)
         self.copy = bool(copy)
+        if ground_truth not in (True, False, "all") or isinstance(ground_truth, (np.ndarray, list)):
+            raise ValueError(f"ground_truth = {ground_truth!r}: expected True, False or 'all'")
         self.ground_truth_in_info = bool(ground_truth)
+        # Every info key (ground_truth="all"): written on demand into this buffer.
+        self._info_all = np.zeros((num_envs, _INFO_LEN)) if ground_truth == "all" else None
         self.render_mode = None
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         d = int(self._core.obs_dim)
@@ -167,8 +190,8 @@ class ScaraFaultVectorEnv(VectorEnv):
         out = self._core.outputs()
         self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
         self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
-        self._reset, self._truth = out["reset"], out["truth"]
-        self._core.set_truth_every_step(self.ground_truth_in_info)
+        self._reset, self._truth, self._false_alarm = out["reset"], out["truth"], out["false_alarm"]
+        self._core.set_truth_every_step(self.ground_truth_in_info and self._info_all is None)
         self._all = np.ones(n, dtype=np.bool_)
         # The last ``history`` observations per sub-env, newest first (history = 1: none).
         self._hist = np.zeros((n, self.history, d)) if self.history > 1 else None
@@ -215,7 +238,9 @@ class ScaraFaultVectorEnv(VectorEnv):
             rows = self._all if mask is None else mask
             self._hist[rows] = self._obs[rows][:, None, :]
         info: dict[str, Any] = {}
-        if self.ground_truth_in_info:
+        if self._info_all is not None:
+            self._add_all(info, np.zeros(self.num_envs, dtype=np.bool_), terms=None)
+        elif self.ground_truth_in_info:
             self._add_truth(info)
         obs = self._stacked()
         return (obs.copy() if self.copy else obs), info
@@ -252,7 +277,9 @@ class ScaraFaultVectorEnv(VectorEnv):
             hist[:, 0] = self._obs
             if reset.any():  # the first observation of a new episode fills its history
                 hist[reset] = self._obs[reset][:, None, :]
-        if truth:
+        if self._info_all is not None:
+            self._add_all(info, self._false_alarm.copy(), terms)
+        elif truth:
             self._add_truth(info, fetch=False)
         obs = self._stacked()
         if c:
@@ -318,7 +345,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     # copied. A pickle holds the kernel's sealed state (every sub-env, its
     # configuration and pending autoreset), the observation history and the seeding
     # generator, so an unpickled env continues bit for bit (on its own threads).
-    _VIEWS = ("_obs", "_final_obs", "_rew", "_term", "_trunc", "_terms", "_reset", "_truth")
+    _VIEWS = ("_obs", "_final_obs", "_rew", "_term", "_trunc", "_terms", "_reset", "_truth", "_false_alarm")
 
     def __getstate__(self) -> dict[str, Any]:
         state = {k: v for k, v in self.__dict__.items() if k not in ("_core", *self._VIEWS)}
@@ -334,7 +361,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         out = core.outputs()
         self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
         self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
-        self._reset, self._truth = out["reset"], out["truth"]
+        self._reset, self._truth, self._false_alarm = out["reset"], out["truth"], out["false_alarm"]
 
     def close_extras(self, **kwargs: Any) -> None:
         self._closed = True
@@ -362,6 +389,24 @@ class ScaraFaultVectorEnv(VectorEnv):
     def autoreset_mode(self) -> AutoresetMode:
         """The autoreset mode (as Gymnasium's own vector envs expose it)."""
         return self.metadata["autoreset_mode"]
+
+    def _add_all(self, info: dict[str, Any], false_alarm: np.ndarray, terms: np.ndarray | None) -> None:
+        """``ground_truth="all"``: every key of the single env's info (the reward terms
+        of ``terms``, zeros after a reset, then ``false_alarm`` and the info table)."""
+        buf = self._info_all
+        assert buf is not None
+        self._core.write_info(buf)
+        if terms is None:
+            for name in _TERMS:  # a reset's info: no step, no reward
+                info[name] = np.zeros(self.num_envs)
+                info["_" + name] = self._all
+        info["false_alarm"] = false_alarm
+        for name, start, stop, shape, kind in _INFO_COLS:
+            v = buf[:, start:stop].reshape((self.num_envs, *shape)) if shape else buf[:, start].copy()
+            info[name] = v > 0.5 if kind == "flag" else v.astype(np.int64) if kind == "int" else v.copy()
+        for name in list(info):
+            if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
+                info["_" + name] = self._all
 
     def _add_truth(self, info: dict[str, Any], fetch: bool = True, truth: np.ndarray | None = None) -> None:
         """Add the ground truth to ``info``: the kernel's truth buffer (refreshed first

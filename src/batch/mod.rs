@@ -473,6 +473,19 @@ impl BatchEnv {
         Ok(batch)
     }
 
+    /// Write every info value of every sub-env (the single env's info table,
+    /// [`crate::info::INFO_LEN`] floats per sub-env, row after row) into `out`: what the
+    /// vector env's `ground_truth="all"` reports. `out` must hold `len() * INFO_LEN`
+    /// floats.
+    pub fn write_info(&self, out: &mut [f64]) -> Result<()> {
+        let w = crate::info::INFO_LEN;
+        check_len("info buffer", Some(out.len()), self.len() * w)?;
+        for (slot, row) in self.slots.iter().zip(out.chunks_exact_mut(w)) {
+            crate::info::write_info(&slot.env, row, false);
+        }
+        Ok(())
+    }
+
     /// Write the ground truth of every sub-env into [`Outputs::truth`] now.
     pub fn refresh_truth(&mut self) {
         for (i, slot) in self.slots.iter().enumerate() {
@@ -640,6 +653,7 @@ fn step_slot(slot: &mut Slot, action: Action, max_steps: u64, autoreset: Autores
         row.terminated[0] = false;
         row.truncated[0] = false;
         row.terms.fill(0.0);
+        row.false_alarm[0] = false;
         row.reset[0] = true;
         return;
     }
@@ -664,6 +678,7 @@ fn finish_slot(slot: &mut Slot, out: StepOutcome, max_steps: u64, autoreset: Aut
     row.terminated[0] = terminated;
     row.truncated[0] = truncated;
     row.terms.copy_from_slice(&out.reward.to_array());
+    row.false_alarm[0] = out.false_alarm;
     row.reset[0] = false;
     if terminated || truncated {
         match autoreset {

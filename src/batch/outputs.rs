@@ -133,6 +133,7 @@ outputs! { d;
     terminated: bool, 1, "`N` terminated flags.";
     truncated: bool, 1, "`N` truncated flags.";
     terms: f64, super::TERMS_DIM, "`N x TERMS_DIM` reward terms (`RewardTerms::NAMES`).";
+    false_alarm: bool, 1, "`N` flags: this step engaged before any fault began (the single env's `info[\"false_alarm\"]`).";
     reset: bool, 1, "`N` flags: the sub-env was reset during this call (NEXT_STEP) or its episode ended and it was reset (SAME_STEP).";
     final_obs: f64, d, "`N x obs_dim` final observations (written for SAME_STEP ends only).";
     truth: f64, super::TRUTH_DIM, "`N x TRUTH_DIM` ground truth (written every step when enabled, else on demand).";

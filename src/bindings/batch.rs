@@ -1,6 +1,6 @@
 //! `CoreBatch`: the batched kernel behind `scara_fault.ScaraFaultVectorEnv`.
 
-use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1};
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray2};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
@@ -212,6 +212,16 @@ impl CoreBatch {
             }
         });
         err.map_or(Ok(d), Err)
+    }
+
+    /// Write every info value of every sub-env into `out`, a C-contiguous float64
+    /// array of `num_envs x INFO_LEN` (the single env's info table row by row,
+    /// `INFO_FIELDS` order): the vector env's `ground_truth="all"`.
+    fn write_info(&self, mut out: PyReadwriteArray2<'_, f64>) -> PyResult<()> {
+        let buf = out
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("the info buffer must be a C-contiguous float64 array"))?;
+        self.inner.write_info(buf).map_err(to_py_err)
     }
 
     /// Write the ground truth of every sub-env into the `truth` buffer now.
