@@ -9,7 +9,7 @@ every registered id; Gymnasium's ``check_env`` for every role; ``make_vec`` with
 Gymnasium's vector wrappers; ``scara-fault benchmark`` writing its tables without
 matplotlib.
 
-Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy`` and
+Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy skrl`` and
 ``pufferlib-core``, the latter without its dependencies: it pins another torch): SB3's
 ``check_env`` for every role; a few thousand steps of SB3 PPO on the supervisor and the
 isolator and SAC on the controller; TorchRL ``GymEnv(id)`` with ``check_env_specs`` for
@@ -218,6 +218,23 @@ def clients() -> None:
         rate = 64 * 1100 / (time.perf_counter() - t0)
         assert td.batch_size == (64, 1100) and int(td["next", "done"].sum()) == 128, td
         print(f"    {env_id}: ok, {rate:,.0f} env steps/s")
+    step("skrl: its Gymnasium wrapper over the native vector env, every role, across episode ends")
+    import torch
+    from skrl.envs.wrappers.torch import wrap_env
+
+    for env_id, shape, sample in (
+        ("ScaraFault-v0", (8, 1), lambda: torch.randint(0, 2, (8, 1))),
+        ("ScaraFaultIsolatorMD-v0", (8, 1), lambda: torch.randint(0, 2, (8, 3))),
+        ("ScaraFaultController-v0", (8, 1), lambda: 3.0 * torch.randn(8, 3)),  # unclipped Gaussian samples
+    ):
+        env = wrap_env(gym.make_vec(env_id, num_envs=8, max_episode_steps=60), wrapper="gymnasium")
+        obs, _ = env.reset()
+        ends = 0
+        for _ in range(150):
+            obs, rew, term, trunc, _ = env.step(sample())
+            ends += int((term | trunc).sum())
+        assert tuple(rew.shape) == shape and torch.isfinite(obs).all() and ends >= 16, (env_id, ends)
+        print(f"    {env_id}: ok ({ends} episode ends)")
     step("PufferLib 3 (pufferlib-core): GymnasiumPufferEnv, Serial and Multiprocessing backends")
     import pufferlib.emulation
     import pufferlib.vector

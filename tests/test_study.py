@@ -158,6 +158,14 @@ def test_report_writes_markdown_and_plots(tmp_path, monkeypatch):
     text = path.read_text()
     assert "Detection vs fault magnitude" in text and "RMSE improvement" in text
     assert "False-alarm rate (over healthy episodes) vs" in text
+    # One section (and panel) per uncertainty parameter the study varies, with its unit;
+    # a policy that never engages is named once instead of drawn at 0.
+    from scara_fault.report import _UNITS
+
+    res = read_results(tmp_path).to_pydict()
+    varied = [k for k in _UNITS if k in res and len(set(res[k])) > 1]
+    assert varied and all(f"vs {k} ({_UNITS[k]})" in text for k in varied)
+    assert "Never engaged in any episode (false-alarm rate 0 throughout): noftc." in text
     for png in ("detection_vs_magnitude.png", "false_alarms_vs_uncertainty.png", "rmse_improvement.png"):
         assert (tmp_path / png).stat().st_size > 1000
     # Without matplotlib: the same tables, no plots, a warning that says why.

@@ -23,10 +23,29 @@ _UNCERTAINTY = (
 )
 
 
+#: Units of the uncertainty columns, for axis labels and table headers.
+_UNITS = {
+    "mass_mismatch": "relative",
+    "length_mismatch": "relative",
+    "payload_max": "kg",
+    "friction_viscous": "N m s/rad",
+    "friction_coulomb": "N m",
+    "disturbance": "N m",
+    "noise_q": "rad",
+    "noise_qd": "rad/s",
+}
+
+
 def _bins(x: np.ndarray, n: int = 6) -> np.ndarray:
+    """Bin edges for ``x``: one bin per value when it takes at most ``n`` values (a
+    ``choice``), geometric for log-spread data, else ``n`` equal bins."""
     x = x[np.isfinite(x)]
     if x.size == 0 or x.min() == x.max():
         return np.array([x.min() if x.size else 0.0, (x.max() if x.size else 0.0) + 1e-12])
+    u = np.unique(x)
+    if u.size <= n:  # discrete: edges half-way between the values
+        mid = 0.5 * (u[:-1] + u[1:])
+        return np.concatenate([[u[0]], mid, [u[-1]]])
     lo, hi = float(x.min()), float(x.max())
     if lo > 0 and hi / lo > 10 and np.median(x) < lo + 0.25 * (hi - lo):  # log-spread (loguniform): geometric bins
         return np.geomspace(x.min(), x.max(), n + 1)
@@ -43,7 +62,25 @@ def _rate_by_bin(x: np.ndarray, hit: np.ndarray, edges: np.ndarray) -> list[tupl
         m = _in_bin(x, lo, hi, edges)
         geometric = edges[0] > 0 and np.allclose(edges[1:] / edges[:-1], edges[1] / edges[0])
         centre = float(np.sqrt(lo * hi)) if geometric and len(edges) > 2 else 0.5 * (lo + hi)
+        if m.any() and np.unique(x[m]).size == 1:  # a discrete value: its own position
+            centre = float(x[m][0])
         out.append((centre, float(hit[m].mean()) if m.any() else float("nan"), int(m.sum())))
+    return out
+
+
+def _mean_by_bin(x: np.ndarray, v: np.ndarray, edges: np.ndarray) -> list[tuple[float, float, int, float, float]]:
+    """Per bin: ``(centre, mean of v, count, ci_low, ci_high)``, the CI a 95 %
+    percentile bootstrap of the mean (1000 resamples, seeded; NaN for an empty bin)."""
+    rng = np.random.default_rng(0)
+    out = []
+    for (c, mean, k), (lo, hi) in zip(_rate_by_bin(x, v, edges), zip(edges[:-1], edges[1:], strict=True), strict=True):
+        vals = v[_in_bin(x, lo, hi, edges)]
+        if vals.size:
+            boots = vals[rng.integers(0, vals.size, size=(1000, vals.size))].mean(axis=1)
+            ci = np.percentile(boots, [2.5, 97.5])
+            out.append((c, mean, k, float(ci[0]), float(ci[1])))
+        else:
+            out.append((c, mean, k, float("nan"), float("nan")))
     return out
 
 
@@ -148,7 +185,9 @@ def make_report(out: str | Path, *, plots: bool = True) -> Path:
         "| policy | kind | magnitude scale | episodes | detection probability [95 % Wilson] | mean delay (s) |",
         "|---|---|---|---|---|---|",
     ]
-    edges = _bins(cols["magnitude_scale"][faulty])
+    # As many bins as keep about 10 episodes per kind, policy and bin (at most 6).
+    per_kind = int(np.sum(faulty & (cols["policy"] == policies[0]))) / max(1, len(kinds))
+    edges = _bins(cols["magnitude_scale"][faulty], n=int(np.clip(per_kind // 10, 2, 6)))
     drawn = [p for p in policies if np.any((cols["policy"] == p) & faulty & (cols["outcome"] == "detected"))]
     series: dict[str, list[tuple[str, float, Any, list[int], Any]]] = {p: [] for p in drawn}
     for pol in drawn or policies[:1]:
@@ -158,50 +197,75 @@ def make_report(out: str | Path, *, plots: bool = True) -> Path:
             det = cols["outcome"][m] == "detected"
             rates = _rate_by_bin(x, det, edges)
             hits = [int(np.sum(det & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
-            delays = _rate_by_bin(x[det], cols["delay"][m][det], edges) if det.any() else []
-            for (c, r, k), h, d in zip(rates, hits, delays or [(0, float("nan"), 0)] * len(rates), strict=True):
+            delays = _mean_by_bin(x[det], cols["delay"][m][det], edges) if det.any() else []
+            for (c, r, k), h, d in zip(
+                rates, hits, delays or [(0, float("nan"), 0, 0.0, 0.0)] * len(rates), strict=True
+            ):
                 lo, hi = wilson(h, k)
                 lines.append(f"| {pol} | {kind} | {c:.2f} | {k} | {r:.3f} [{lo:.2f}, {hi:.2f}] | {d[1]:.3f} |")
             if pol in series:
-                offset = 1.0 + 0.012 * (i - len(kinds) / 2)  # side by side, not on top of each other
+                offset = 1.0 + 0.03 * (i - (len(kinds) - 1) / 2)  # side by side, not on top of each other
                 series[pol].append((kind, offset, rates, hits, delays))
     if plt is not None:
         _detection_figure(plt, out, policies, drawn, series, edges)
 
-    # 2. False-alarm rate vs the most varied uncertainty parameter.
-    spread = {k: float(np.ptp(cols[k])) / (abs(float(np.mean(cols[k]))) + 1e-12) for k in _UNCERTAINTY if k in cols}
-    unc = max(spread, key=lambda k: spread[k]) if spread else "mass_mismatch"
+    # 2. False-alarm rate vs every uncertainty parameter the study varies.
+    varied = [k for k in _UNCERTAINTY if k in cols and np.unique(cols[k][np.isfinite(cols[k])]).size > 1]
+    varied = varied or [k for k in ("mass_mismatch",) if k in cols]
     fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
-    edges = _bins(cols[unc])
-    lines += [
-        "",
-        f"## False-alarm rate (over healthy episodes) vs {unc}",
-        "",
-        f"| policy | {unc} | healthy episodes | false-alarm rate |",
-        "|---|---|---|---|",
-    ]
-    fa_series = []
-    for i, pol in enumerate(policies):
-        m = (cols["policy"] == pol) & cols["healthy"]
-        x = cols[unc][m]
-        rates = _rate_by_bin(x, fa[m], edges)
-        hits = [int(np.sum(fa[m] & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    healthy_all = cols["healthy"]
+    # A policy that never engages in any episode (noftc by construction) has a rate of 0
+    # everywhere: said once, not drawn over the others. One that engages but never in a
+    # healthy episode is drawn: its 0 and the Wilson bound say what the episodes resolve.
+    engaged_any = np.isin(cols["outcome"], ("detected", "premature", "false_alarm"))
+    engages = [p for p in policies if np.any((cols["policy"] == p) & engaged_any)]
+    silent = [p for p in policies if p not in engages]
+    fa_panels = []
+    for unc in varied:
+        unit = _UNITS.get(unc, "")
+        edges = _bins(cols[unc])
         lines += [
-            f"| {pol} | {c:.4g} | {k} | {r:.3f} [{wilson(h, k)[0]:.3f}, {wilson(h, k)[1]:.3f}] |"
-            for (c, r, k), h in zip(rates, hits, strict=True)
+            "",
+            f"## False-alarm rate (over healthy episodes) vs {unc} ({unit})",
+            "",
+            f"| policy | {unc} ({unit}) | healthy episodes | false-alarm rate [95 % Wilson] |",
+            "|---|---|---|---|",
         ]
-        fa_series.append((f"{pol} ({int(m.sum())} healthy)", 1.0 + 0.015 * (i - len(policies) / 2), rates, hits))
+        fa_series = []
+        for i, pol in enumerate(policies):
+            m = (cols["policy"] == pol) & healthy_all
+            x = cols[unc][m]
+            rates = _rate_by_bin(x, fa[m], edges)
+            hits = [
+                int(np.sum(fa[m] & _in_bin(x, lo, hi, edges))) for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+            ]
+            lines += [
+                f"| {pol} | {c:.4g} | {k} | {r:.3f} [{wilson(h, k)[0]:.3f}, {wilson(h, k)[1]:.3f}] |"
+                for (c, r, k), h in zip(rates, hits, strict=True)
+            ]
+            if pol in engages:
+                label = f"{pol} ({int(m.sum())} healthy)"
+                fa_series.append((label, 1.0 + 0.03 * (i - (len(policies) - 1) / 2), rates, hits))
+        fa_panels.append((unc, unit, edges, fa_series))
+    if silent:
+        lines += ["", f"Never engaged in any episode (false-alarm rate 0 throughout): {', '.join(silent)}."]
     if plt is not None:
-        fig, ax = plt.subplots(figsize=(6.4, 4))
-        for label, offset, rates, hits in fa_series:
-            _rate_plot(ax, rates, hits, label, offset)
-        if _geometric(edges):
-            _log_ticks(ax, edges)
-        ax.set_xlabel(f"{unc} (bins of the sampled values)")
-        ax.set_ylabel("false-alarm rate, healthy episodes\n(95 % Wilson; hollow: < 10 episodes)")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+        fig, axes = plt.subplots(1, len(fa_panels), figsize=(5.2 * len(fa_panels) + 1.6, 3.9), squeeze=False)
+        for ax, (unc, unit, edges, fa_series) in zip(axes[0], fa_panels, strict=True):
+            for label, offset, rates, hits in fa_series:
+                _rate_plot(ax, rates, hits, label, offset)
+            if _geometric(edges):
+                _log_ticks(ax, edges)
+            ax.set_xlabel(f"{unc} ({unit})")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+        axes[0][0].set_ylabel("false-alarm rate, healthy episodes\n(95 % Wilson; hollow: < 10 episodes)")
+        title = f"never engage, not drawn: {', '.join(silent)}" if silent else None
+        if any(p[3] for p in fa_panels):
+            axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False,
+                               title=title, title_fontsize=7)  # fmt: skip
+        elif title:
+            axes[0][-1].set_title(title, fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "false_alarms_vs_uncertainty.png", dpi=120, bbox_inches="tight")
         plt.close(fig)
@@ -269,7 +333,16 @@ def _detection_figure(
             _rate_plot(axes[0][col], rates, hits, kind, offset)
             if delays:
                 ok = [d for d in delays if d[2] >= 3]
-                axes[1][col].plot([d[0] * offset for d in ok], [d[1] for d in ok], "o-", ms=4, label=kind)
+                axes[1][col].errorbar(
+                    [d[0] * offset for d in ok],
+                    [d[1] for d in ok],
+                    yerr=np.array([[d[1] - d[3] for d in ok], [d[4] - d[1] for d in ok]]).reshape(2, -1),
+                    fmt="o-",
+                    ms=4,
+                    capsize=2,
+                    lw=1.0,
+                    label=kind,
+                )
     for col, pol in enumerate(drawn or policies[:1]):
         axes[0][col].set_title(f"{pol}", fontsize=9)
         axes[0][col].set_ylim(-0.02, 1.02)
@@ -279,7 +352,7 @@ def _detection_figure(
         for ax in (axes[0][col], axes[1][col]):
             ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("detection probability\n(95 % Wilson; hollow: < 10 episodes)")
-    axes[1][0].set_ylabel("mean detection delay (s)\n(bins with >= 3 detections)")
+    axes[1][0].set_ylabel("mean detection delay (s), 95 % bootstrap CI\n(bins with >= 3 detections)")
     never = [p for p in policies if p not in drawn]
     title = f"never detects, not drawn: {', '.join(never)}" if never else None
     axes[0][-1].legend(
