@@ -37,7 +37,7 @@ True
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -187,18 +187,13 @@ def difference_ci(
     (``x``: runs x episodes, ``y``: its own runs x the same episodes; a deterministic
     baseline has one run), paired: each resample scores both on the same episodes,
     and draws each policy's runs on its own."""
-    _check_options(resamples, confidence, healthy_weight)
-    sx, sy, h = _pair(x, y, healthy)
-    rng = np.random.default_rng(seed)
-    px = _aggregate(run_scores(sx, h, healthy_weight), aggregate)
-    py = _aggregate(run_scores(sy, h, healthy_weight), aggregate)
-    blocks = _episode_blocks(h, sx.shape[1], resamples, rng)
-    boots = []
-    for vx, vy in zip(
-        _resampled(sx, h, blocks, healthy_weight), _resampled(sy, h, blocks, healthy_weight), strict=True
-    ):
-        boots.append(_aggregate(_runs(vx, rng), aggregate) - _aggregate(_runs(vy, rng), aggregate))
-    return _interval(float(px - py), np.concatenate(boots), confidence)
+    if aggregate not in AGGREGATES:
+        raise ValueError(f"aggregate = {aggregate!r}: expected one of {list(AGGREGATES)}")
+
+    def diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _aggregate(a, aggregate) - _aggregate(b, aggregate)
+
+    return _paired(x, y, healthy, diff, resamples, seed, confidence, healthy_weight)
 
 
 def improvement_probability(
@@ -215,16 +210,28 @@ def improvement_probability(
     probability of improvement over one task: ``P(X > Y) + P(X = Y) / 2`` over every
     pair of runs), with the paired two-level bootstrap of :func:`difference_ci`. Against
     a deterministic baseline (one run) it is the fraction of ``x``'s seeds that beat it."""
+    return _paired(x, y, healthy, _improvement, resamples, seed, confidence, healthy_weight)
+
+
+def _paired(
+    x: np.ndarray,
+    y: np.ndarray,
+    healthy: np.ndarray | None,
+    stat: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    resamples: int,
+    seed: int,
+    confidence: float,
+    healthy_weight: float,
+) -> Estimate:
+    """``stat`` of two policies' run scores (rows: resamples, columns: runs), on the
+    same resampled episodes for both, each policy's runs drawn on its own."""
     _check_options(resamples, confidence, healthy_weight)
     sx, sy, h = _pair(x, y, healthy)
     rng = np.random.default_rng(seed)
-    point = float(_improvement(run_scores(sx, h, healthy_weight)[None], run_scores(sy, h, healthy_weight)[None])[0])
+    point = float(stat(run_scores(sx, h, healthy_weight)[None], run_scores(sy, h, healthy_weight)[None])[0])
     blocks = _episode_blocks(h, sx.shape[1], resamples, rng)
-    boots = []
-    for vx, vy in zip(
-        _resampled(sx, h, blocks, healthy_weight), _resampled(sy, h, blocks, healthy_weight), strict=True
-    ):
-        boots.append(_improvement(_runs(vx, rng), _runs(vy, rng)))
+    pairs = zip(_resampled(sx, h, blocks, healthy_weight), _resampled(sy, h, blocks, healthy_weight), strict=True)
+    boots = [stat(_runs(vx, rng), _runs(vy, rng)) for vx, vy in pairs]
     return _interval(point, np.concatenate(boots), confidence)
 
 

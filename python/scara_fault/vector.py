@@ -17,8 +17,6 @@ __all__ = ["ScaraFaultVectorEnv"]
 _TERMS: tuple[str, ...] = tuple(REWARD_TERMS)
 
 
-# The kernel's ground-truth columns by name (``_core.TRUTH_FIELDS``: name, first and
-# last column, kind); flags become booleans and ints int64, as in the single env.
 def _info_columns() -> tuple[tuple[str, int, int, tuple[int, ...], str], ...]:
     """Every info key's columns in ``CoreBatch.write_info``'s rows: ``(name, start,
     stop, shape, kind)`` in ``INFO_FIELDS`` order (the single env's info table)."""
@@ -32,6 +30,8 @@ def _info_columns() -> tuple[tuple[str, int, int, tuple[int, ...], str], ...]:
 
 _INFO_COLS = _info_columns()
 _INFO_LEN = _INFO_COLS[-1][2]
+# The kernel's ground-truth columns by name (``_core.TRUTH_FIELDS``: name, first and
+# last column, kind); flags become booleans and ints int64, as in the single env.
 _TRUTH: tuple[tuple[str, slice | int, str], ...] = tuple(
     (name, start if stop - start == 1 else slice(start, stop), kind) for name, start, stop, kind in TRUTH_FIELDS
 )
@@ -186,11 +186,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         n = num_envs
-        # The kernel's output buffers, bound once (read-only views, written in place).
-        out = self._core.outputs()
-        self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
-        self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
-        self._reset, self._truth, self._false_alarm = out["reset"], out["truth"], out["false_alarm"]
+        self._bind_views()
         self._core.set_truth_every_step(self.ground_truth_in_info and self._info_all is None)
         self._all = np.ones(n, dtype=np.bool_)
         # The last ``history`` observations per sub-env, newest first (history = 1: none).
@@ -358,7 +354,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.__dict__.update(state)
         self._core = core
         self.num_threads = int(core.threads)
-        out = core.outputs()
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """The kernel's output buffers, bound once (read-only views, written in place)."""
+        out = self._core.outputs()
         self._obs, self._final_obs, self._rew = out["obs"], out["final_obs"], out["reward"]
         self._term, self._trunc, self._terms = out["terminated"], out["truncated"], out["terms"]
         self._reset, self._truth, self._false_alarm = out["reset"], out["truth"], out["false_alarm"]
