@@ -38,6 +38,7 @@ SKIP = {
     "my_pkg": "a placeholder module",
     "mass_mismatch": "100000 episodes (the small study is run instead)",
     "--suite hard --out": "the same command as the standard one, for two suites",
+    "--out docs/results": "the results page's regeneration (minutes; the benchmark runs in the quickstart's command)",
 }
 
 
