@@ -76,16 +76,21 @@ def core(pages: list[Path]) -> None:
     for where, block in readme_blocks(pages, "python"):
         step(f"python snippet: {where}")
         exec(compile(block, where, "exec"), {"__name__": "__readme__"})
-    for _, block in readme_blocks(pages, "sh"):
+    ran: set[str] = set()
+    for where, block in readme_blocks(pages, "sh"):
         for line in block.splitlines():
             cmd = line.split("#")[0].strip()
             if not cmd.startswith("scara-fault "):
                 continue
+            if cmd in ran:  # the README and a page show the same command: run it once
+                step(f"command already run: {cmd} ({where})")
+                continue
+            ran.add(cmd)
             why = next((w for k, w in SKIP.items() if k in cmd), None)
             if why:
-                step(f"README command skipped ({why}): {cmd}")
+                step(f"command skipped ({why}): {cmd} ({where})")
                 continue
-            step(f"README command: {cmd}")
+            step(f"command: {cmd} ({where})")
             t0 = time.perf_counter()
             subprocess.run(shlex.split(cmd), check=True)
             print(f"    ok in {time.perf_counter() - t0:.1f} s")
