@@ -18,6 +18,7 @@ every role; ``RecordVideo`` writing a file.
 
 from __future__ import annotations
 
+import functools
 import re
 import shlex
 import subprocess
@@ -172,6 +173,15 @@ def core(pages: list[Path]) -> None:
         venv.close()
 
 
+def _puffer_env(env_id: str, buf: Any = None, seed: Any = None) -> Any:
+    """PufferLib's emulation of ``env_id`` (at module level: the Multiprocessing backend
+    pickles its creator for worker processes that start fresh, with the id prefixed)."""
+    import gymnasium as gym
+    import pufferlib.emulation
+
+    return pufferlib.emulation.GymnasiumPufferEnv(env=gym.make(f"scara_fault:{env_id}"), buf=buf, seed=seed)
+
+
 def clients() -> None:
     import gymnasium as gym
     import numpy as np
@@ -242,22 +252,13 @@ def clients() -> None:
         assert tuple(rew.shape) == shape and torch.isfinite(obs).all() and ends >= 16, (env_id, ends)
         print(f"    {env_id}: ok ({ends} episode ends)")
     step("PufferLib 3 (pufferlib-core): GymnasiumPufferEnv, Serial and Multiprocessing backends")
-    import pufferlib.emulation
     import pufferlib.vector
-
-    def puffer(env_id: str) -> Any:
-        def creator(buf: Any = None, seed: Any = None) -> Any:
-            import scara_fault  # noqa: F401 - a worker process starts fresh
-
-            return pufferlib.emulation.GymnasiumPufferEnv(env=gym.make(f"scara_fault:{env_id}"), buf=buf, seed=seed)
-
-        return creator
 
     # PufferLib's emulation cannot unpack MultiBinary actions (its struct view fails):
     # the isolator goes through its MultiDiscrete id.
     for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
         for backend, kw in ((pufferlib.vector.Serial, {}), (pufferlib.vector.Multiprocessing, {"num_workers": 2})):
-            vec = pufferlib.vector.make(puffer(env_id), backend=backend, num_envs=4, **kw)
+            vec = pufferlib.vector.make(functools.partial(_puffer_env, env_id), backend=backend, num_envs=4, **kw)
             obs, _ = vec.reset(seed=0)
             for _ in range(100):
                 obs, rew, term, trunc, _ = vec.step(vec.action_space.sample())
