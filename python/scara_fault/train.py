@@ -187,6 +187,8 @@ def train(
     extra: dict[str, Any] = {"history": np.int64(history)} | ({"prior": np.str_(prior)} if prior else {})
     export_sb3(model, out / "policy.npz", role, norm=venv, extra=extra)
     ppo_hyper = {k: v for k, v in hyper.items() if k != "num_envs"} if algo in ("ppo", "recurrent-ppo") else {}
+    if algo == "recurrent-ppo":  # what _model gives it: sequences need larger minibatches
+        ppo_hyper["batch_size"] = max(1024, hyper["batch_size"])
     meta = {
         "algo": algo,
         "role": role,
