@@ -187,8 +187,6 @@ def difference_ci(
     (``x``: runs x episodes, ``y``: its own runs x the same episodes; a deterministic
     baseline has one run), paired: each resample scores both on the same episodes,
     and draws each policy's runs on its own."""
-    if aggregate not in AGGREGATES:
-        raise ValueError(f"aggregate = {aggregate!r}: expected one of {list(AGGREGATES)}")
 
     def diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return _aggregate(a, aggregate) - _aggregate(b, aggregate)

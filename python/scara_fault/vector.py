@@ -404,6 +404,11 @@ class ScaraFaultVectorEnv(VectorEnv):
         for name, start, stop, shape, kind in _INFO_COLS:
             v = buf[:, start:stop].reshape((self.num_envs, *shape)) if shape else buf[:, start].copy()
             info[name] = v > 0.5 if kind == "flag" else v.astype(np.int64) if kind == "int" else v.copy()
+        self._mask_all(info)
+
+    def _mask_all(self, info: dict[str, Any]) -> None:
+        """Every key of ``info`` but the reward terms (masked by the step) and the final
+        entries gets its ``_key`` mask: all sub-envs."""
         for name in list(info):
             if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
                 info["_" + name] = self._all
@@ -420,6 +425,4 @@ class ScaraFaultVectorEnv(VectorEnv):
         for name, cols, kind in _TRUTH:
             v = t[:, cols]
             info[name] = v > 0.5 if kind == "flag" else v.astype(np.int64) if kind == "int" else v
-        for name in list(info):
-            if not name.startswith("_") and name not in _TERMS and name not in ("final_obs", "final_info"):
-                info["_" + name] = self._all
+        self._mask_all(info)
