@@ -31,6 +31,8 @@ nav:
       - Layout: development.md
       - Changelog: changelog.md
       - Citation: citation.md
+extra_css:
+  - stylesheets/math.css
 hooks:
   - docs/hooks.py
 markdown_extensions:
@@ -40,6 +42,9 @@ markdown_extensions:
       permalink: true
   - pymdownx.highlight
   - pymdownx.superfences
+  # $...$ and $$...$$; docs/hooks.py turns them into MathML at build time (no JavaScript).
+  - pymdownx.arithmatex:
+      generic: true
   - pymdownx.snippets:
       base_path: ["."]
       check_paths: true
@@ -60,6 +65,8 @@ plugins:
             separate_signature: true
             members_order: source
             filters: ["!^_"]
+            extensions: [docs/griffe_ext.py:DropBuiltinDocstrings]
 exclude_docs: |
   hooks.py
+  griffe_ext.py
   results/summary.md

@@ -1,6 +1,6 @@
 """scara-fault: a fault-tolerant-control RL environment on a Rust kernel.
 
-``import scara_fault`` registers ``ScaraFault-v0`` with Gymnasium::
+``import scara_fault`` registers ``ScaraFault-v0`` with Gymnasium:
 
     import gymnasium as gym
     import scara_fault
