@@ -13,7 +13,12 @@ Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy skrl`` 
 ``pufferlib-core``, the latter without its dependencies: it pins another torch): SB3's
 ``check_env`` for every role; a few thousand steps of SB3 PPO on the supervisor and the
 isolator and SAC on the controller; TorchRL ``GymEnv(id)`` with ``check_env_specs`` for
-every role; ``RecordVideo`` writing a file.
+every role; skrl and PufferLib over the native vector env; Tianshou 2's PPO (its own
+vector env, collector and trainer) on every role; ``RecordVideo`` writing a file.
+
+Stage ``rllib`` (last: ``ray[rllib]`` pins gymnasium 1.2.2, so the wheel also runs on
+that Gymnasium): RLlib's PPO, one training iteration per role, its env runner a Ray
+worker process that makes the env from the module-prefixed id alone.
 """
 
 from __future__ import annotations
@@ -182,6 +187,96 @@ def _puffer_env(env_id: str, buf: Any = None, seed: Any = None) -> Any:
     return pufferlib.emulation.GymnasiumPufferEnv(env=gym.make(f"scara_fault:{env_id}"), buf=buf, seed=seed)
 
 
+def _tianshou(env_id: str) -> None:
+    """Tianshou 2's PPO on one id (its DummyVectorEnv, Collector and on-policy trainer):
+    Discrete, MultiDiscrete through Tianshou's own ``MultiDiscreteToDiscrete``, or Box
+    with unclipped Gaussian samples (no action scaling or bounding: the env clips)."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from tianshou.algorithm import PPO
+    from tianshou.algorithm.modelfree.reinforce import DiscreteActorPolicy, ProbabilisticActorPolicy
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+    from tianshou.data import Collector, CollectStats, VectorReplayBuffer
+    from tianshou.env import DummyVectorEnv, MultiDiscreteToDiscrete
+    from tianshou.trainer import OnPolicyTrainerParams
+    from tianshou.utils.net.common import Net
+    from tianshou.utils.net.continuous import ContinuousActorProbabilistic, ContinuousCritic
+    from tianshou.utils.net.discrete import DiscreteActor, DiscreteCritic
+    from torch.distributions import Independent, Normal
+
+    def make() -> gym.Env:
+        env = gym.make(env_id, max_episode_steps=100)
+        return MultiDiscreteToDiscrete(env) if isinstance(env.action_space, gym.spaces.MultiDiscrete) else env
+
+    env = make()
+    shape = env.observation_space.shape
+    torch.manual_seed(0)
+    policy: Any
+    space = env.action_space
+    if isinstance(space, gym.spaces.Discrete):
+        actor = DiscreteActor(preprocess_net=Net(state_shape=shape, hidden_sizes=[64]), action_shape=int(space.n))
+        critic: Any = DiscreteCritic(preprocess_net=Net(state_shape=shape, hidden_sizes=[64]))
+        policy = DiscreteActorPolicy(actor=actor, dist_fn=torch.distributions.Categorical, action_space=space)
+    else:
+        net = Net(state_shape=shape, hidden_sizes=[64])
+        cont = ContinuousActorProbabilistic(preprocess_net=net, action_shape=space.shape, unbounded=True)
+        critic = ContinuousCritic(preprocess_net=Net(state_shape=shape, hidden_sizes=[64]))
+        policy = ProbabilisticActorPolicy(
+            actor=cont,
+            dist_fn=lambda loc_scale: Independent(Normal(*loc_scale), 1),
+            action_space=space,
+            action_scaling=False,
+            action_bound_method=None,
+        )
+    algo = PPO(policy=policy, critic=critic, optim=AdamOptimizerFactory(lr=3e-4))
+    train_envs = DummyVectorEnv([make for _ in range(4)])
+    train_envs.seed(0)
+    result = algo.run_training(
+        OnPolicyTrainerParams(
+            training_collector=Collector[CollectStats](algo, train_envs, VectorReplayBuffer(2048, 4)),
+            test_collector=Collector[CollectStats](algo, DummyVectorEnv([make for _ in range(2)])),
+            max_epochs=1,
+            epoch_num_steps=1600,
+            collection_step_num_env_steps=800,
+            update_step_num_repetitions=2,
+            test_step_num_episodes=2,
+            batch_size=256,
+            test_in_training=False,
+            show_progress=False,
+            verbose=False,
+        )
+    )
+    assert np.isfinite(result.best_reward), result
+    print(f"    {env_id}: Tianshou PPO ok (1,600 steps; best test return {result.best_reward:.1f})")
+
+
+def rllib() -> None:
+    import gymnasium as gym
+    import ray
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    step(f"RLlib PPO on every role, env runners in Ray workers, module-prefixed ids (gymnasium {gym.__version__})")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
+            t0 = time.perf_counter()
+            config = (
+                PPOConfig()
+                .environment(f"scara_fault:{env_id}", env_config={"max_episode_steps": 100})
+                .env_runners(num_env_runners=1, num_envs_per_env_runner=2)
+                .training(train_batch_size_per_learner=400, minibatch_size=100, num_epochs=1)
+            )
+            algo = config.build_algo()
+            result = algo.train()
+            algo.stop()
+            ret = result["env_runners"]["episode_return_mean"]
+            assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 400 and ret == ret, result["env_runners"]
+            print(f"    {env_id}: ok (one iteration, episode return {ret:.1f}, {time.perf_counter() - t0:.1f} s)")
+    finally:
+        ray.shutdown()
+
+
 def clients() -> None:
     import gymnasium as gym
     import numpy as np
@@ -265,6 +360,9 @@ def clients() -> None:
             assert obs.shape[0] == 4 and np.isfinite(obs).all() and np.isfinite(rew).all()
             vec.close()
         print(f"    {env_id}: ok")
+    step("Tianshou 2: PPO on every role (the isolator through MultiDiscreteToDiscrete)")
+    for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
+        _tianshou(env_id)
     step("RecordVideo writes a file")
     from gymnasium.wrappers import RecordVideo
 
@@ -283,5 +381,5 @@ def clients() -> None:
 
 if __name__ == "__main__":
     stage, pages = sys.argv[1], [Path(a) for a in sys.argv[2:]]
-    {"core": lambda: core(pages), "clients": clients}[stage]()
+    {"core": lambda: core(pages), "clients": clients, "rllib": rllib}[stage]()
     step(f"stage {stage}: all checks passed")

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Build the wheel, install it into a clean venv (no checkout on the path) and run
-# scripts/wheel_check.py: first with the wheel alone, then with SB3, TorchRL and moviepy.
+# scripts/wheel_check.py: first with the wheel alone, then with SB3, TorchRL, skrl, Tianshou,
+# PufferLib and moviepy, last with RLlib (which pins an older Gymnasium).
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 work="$(mktemp -d)"
@@ -18,3 +19,6 @@ $pip install --quiet -r "$repo/requirements-train.txt" -r "$repo/requirements-cl
 # torch, so it goes in without its dependencies (requirements-puffer.txt lists what they import).
 $pip install --quiet --no-deps -r "$repo/requirements-puffer.txt"
 PATH="$work/venv/bin:$PATH" MPLBACKEND=Agg "$work/venv/bin/python" "$repo/scripts/wheel_check.py" clients
+# RLlib last: ray[rllib] pins gymnasium 1.2.2 (so this stage also runs the wheel on it).
+$pip install --quiet -r "$repo/requirements-rllib.txt"
+PATH="$work/venv/bin:$PATH" "$work/venv/bin/python" "$repo/scripts/wheel_check.py" rllib
