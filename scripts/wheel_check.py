@@ -13,7 +13,9 @@ Stage ``clients`` (after ``pip install stable-baselines3 torchrl moviepy skrl`` 
 ``pufferlib-core``, the latter without its dependencies: it pins another torch): SB3's
 ``check_env`` for every role; a few thousand steps of SB3 PPO on the supervisor and the
 isolator and SAC on the controller; TorchRL ``GymEnv(id)`` with ``check_env_specs`` for
-every role; skrl and PufferLib over the native vector env; Tianshou 2's PPO (its own
+every role; skrl and PufferLib over the native vector env; a CleanRL-style PPO
+(``scripts/cleanrl_style_ppo.py``) in a fresh process that knows only ``--env-id``,
+sending raw Gaussian samples; Tianshou 2's PPO (its own
 vector env, collector and trainer) on every role; ``RecordVideo`` writing a file.
 
 Stage ``rllib`` (last: ``ray[rllib]`` pins gymnasium 1.2.2, so the wheel also runs on
@@ -360,6 +362,12 @@ def clients() -> None:
             assert obs.shape[0] == 4 and np.isfinite(obs).all() and np.isfinite(rew).all()
             vec.close()
         print(f"    {env_id}: ok")
+    step("CleanRL-style PPO: a fresh process with --env-id only, raw Gaussian samples to the controller")
+    script = Path(__file__).resolve().parent / "cleanrl_style_ppo.py"
+    for env_id in ("scara_fault:ScaraFault-v0", "scara_fault:ScaraFaultController-v0"):
+        res = subprocess.run([sys.executable, str(script), "--env-id", env_id], capture_output=True, text=True)
+        assert res.returncode == 0 and "cleanrl-style ok" in res.stdout, res.stdout + res.stderr
+        print("    " + res.stdout.strip().splitlines()[-1])
     step("Tianshou 2: PPO on every role (the isolator through MultiDiscreteToDiscrete)")
     for env_id in ("ScaraFault-v0", "ScaraFaultIsolatorMD-v0", "ScaraFaultController-v0"):
         _tianshou(env_id)
