@@ -213,3 +213,96 @@ def test_results_do_not_depend_on_batching(tmp_path, policies):
     for col in ("engage_time", "outcome", "episode_return", "rmse_q1", "delay", "bank_joint"):
         x, y = ta.column(col).to_pylist(), tb.column(col).to_pylist()
         assert [repr(v) for v in x] == [repr(v) for v in y], col
+
+
+# --- [env]: every kernel option is a study key, typed and range-checked by the kernel ---
+
+ENV_SPEC = "[study]\nepisodes = 4\nchunk_size = 4\nnum_envs = 4\nmax_episode_steps = 400\n[env]\n"
+
+
+def _toml(default: str) -> str:
+    """The kernel table's displayed default as a TOML value."""
+    return default.replace("(", "[").replace(")", "]").replace("True", "true").replace("False", "false")
+
+
+def test_every_kernel_option_is_a_study_key_or_set_elsewhere():
+    """The [env] schema is generated from the kernel's table: a key added there is a
+    study key with no edit to study.py (each non-owned key, at its default, is
+    accepted; each owned one is refused with the section that sets it)."""
+    from scara_fault._core import CONFIG_KINDS, CONFIG_TABLE
+    from scara_fault.study import ENV_OWNED
+
+    assert set(ENV_OWNED) <= set(CONFIG_KINDS), set(ENV_OWNED) - set(CONFIG_KINDS)  # no stale entry
+    accepted = 0
+    for key, default, _, _ in CONFIG_TABLE:
+        if key in ENV_OWNED:
+            with pytest.raises(SpecError, match=f"^env.{key}: set by {ENV_OWNED[key].split(' ')[0]}"):
+                parse_spec(f"{ENV_SPEC}{key} = 1\n")
+            continue
+        text = f"{ENV_SPEC}{key} = {_toml(default)}\n"
+        spec = parse_spec(text)
+        assert key in spec.params["env"], key
+        accepted += 1
+    assert accepted >= 40, accepted
+
+
+@pytest.mark.parametrize(
+    "line, kernel_kwargs",
+    [
+        ("threshold_safety = 1e9", {"threshold_safety": 1e9}),
+        ("dt = {uniform = [0.001, 0.5]}", {"dt": 0.5}),
+        ("kp = [1.0, 2.0]", {"kp": [1.0, 2.0]}),
+        ('threshold = {choice = ["adaptive", "nope"]}', {"threshold": "nope"}),
+        ("observer_gamma = [20.0, 30.0, 20.0]", {"observer_gamma": [20.0, 30.0, 20.0]}),
+    ],
+)
+def test_env_options_are_refused_with_the_kernels_own_message(line, kernel_kwargs):
+    from scara_fault._core import CoreEnv
+
+    with pytest.raises((ValueError, TypeError)) as kernel:
+        CoreEnv(role="supervisor", preset="randomized", **kernel_kwargs)
+    key = line.split(" ")[0]
+    with pytest.raises(SpecError) as spec:
+        parse_spec(ENV_SPEC + line + "\n")
+    assert str(spec.value) == f"env.{key}: {kernel.value}"
+
+
+def test_env_option_types_and_distributions():
+    with pytest.raises(SpecError, match="^env.kp: a vec3 option takes a constant, not a distribution"):
+        parse_spec(ENV_SPEC + "kp = {uniform = [1.0, 2.0]}\n")
+    with pytest.raises(SpecError, match="^env.threshold_safety: expected a float"):
+        parse_spec(ENV_SPEC + 'threshold_safety = "high"\n')
+    with pytest.raises(SpecError, match="^env.nope: unknown key"):
+        parse_spec(ENV_SPEC + "nope = 1\n")
+    # The horizon check sees the shortest step the options allow.
+    with pytest.raises(SpecError, match="episodes end at 2 s"):
+        parse_spec(ENV_SPEC + "dt = {choice = [0.001, 0.0005]}\n")
+
+
+def test_env_options_are_drawn_per_episode_and_reach_the_kernel():
+    from scara_fault.study import run_chunk, sample_episode
+
+    base = parse_spec(ENV_SPEC)
+    varied = parse_spec(ENV_SPEC + "threshold_safety = {uniform = [0.8, 1.2]}\n")
+    deaf = parse_spec(
+        ENV_SPEC + "threshold_safety = 1e5\nthreshold_floor = 1e3\nkinematic_floor = 1e3\ntorque_floor = 1e5\n"
+    )
+    # A spec without [env] draws exactly what it did (its episodes and digest are pinned
+    # by tests/fingerprints.json); the [env] draws come after every other draw.
+    assert "env" not in base.params
+    for i in range(4):
+        a, b = sample_episode(base, i), sample_episode(varied, i)
+        assert {k: v for k, v in b["row"].items() if k != "threshold_safety"} == a["row"]
+        assert 0.8 <= b["env"]["threshold_safety"] == b["row"]["threshold_safety"] <= 1.2
+    rows = run_chunk(deaf, 0)
+    assert {r["outcome"] for r in rows} <= {"correct", "missed"}, "thresholds raised by [env] never alarm"
+    assert any(r["outcome"] == "detected" for r in run_chunk(base, 0) if r["policy"] == "analytic-adaptive")
+
+
+def test_report_draws_the_env_options_a_study_varies(tmp_path):
+    from scara_fault.report import make_report
+
+    text = spec_text(48, 48) + "\n[env]\nthreshold_safety = {uniform = [0.8, 1.2]}\ntorque_floor = {choice = [0.05, 0.1]}\n"
+    run_study(parse_spec(text), tmp_path, progress=False)
+    report = make_report(tmp_path, plots=False).read_text()
+    assert "vs threshold_safety (-)" in report and "vs torque_floor (N m)" in report

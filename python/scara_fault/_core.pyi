@@ -9,6 +9,7 @@ from typing_extensions import Self
 __all__ = [
     "BUILD",
     "CONFIG_KEYS",
+    "CONFIG_KINDS",
     "CONFIG_TABLE",
     "ENV_SIZE_BYTES",
     "FAULT_KINDS",
@@ -62,6 +63,9 @@ CONFIG_KEYS: list[str]
 #: Per config key: ``(key, default in the randomized preset, default comes from the
 #: preset, description)``, in the kernel's order.
 CONFIG_TABLE: list[tuple[str, str, bool, str]]
+#: Per config key, its value's type: ``float``, ``int``, ``bool``, ``str``, ``vec3`` (a
+#: float or 3 floats), ``pair`` (low, high), ``kinds`` or ``profiles`` (lists of names).
+CONFIG_KINDS: dict[str, str]
 ISOLATED_CATEGORIES: list[str]
 #: Per role: ``doc``, ``obs_dim``, ``obs_fields`` (``(name, start, stop, unit,
 #: description)`` per field) and ``action_space`` (``kind``: Gymnasium's class name,

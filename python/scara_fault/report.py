@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from scara_fault.study import read_results
+from scara_fault._core import CONFIG_KINDS, CONFIG_TABLE
+from scara_fault.study import ENV_OWNED, read_results
 
 __all__ = ["make_report"]
 
@@ -34,6 +36,14 @@ _UNITS = {
     "noise_q": "rad",
     "noise_qd": "rad/s",
 }
+
+
+def _kernel_unit(key: str) -> str:
+    """A kernel option's unit, from its description in the kernel's config table (the
+    last short parenthesis, as in "physics step (s)"); "-" for a pure number."""
+    doc = next(d for k, _, _, d in CONFIG_TABLE if k == key)
+    units = [u for u in re.findall(r"\(([^()]{1,24})\)", doc) if not re.search(r"\b(below|above|the|or|role)\b|=", u)]
+    return units[-1] if units else "-"
 
 
 def _bins(x: np.ndarray, n: int = 6) -> np.ndarray:
@@ -209,8 +219,12 @@ def make_report(out: str | Path, *, plots: bool = True) -> Path:
     if plt is not None:
         _detection_figure(plt, out, policies, drawn, series, edges)
 
-    # 2. False-alarm rate vs every uncertainty parameter the study varies.
-    varied = [k for k in _UNCERTAINTY if k in cols and np.unique(cols[k][np.isfinite(cols[k])]).size > 1]
+    # 2. False-alarm rate vs every uncertainty parameter the study varies, and every
+    #    numeric kernel option its [env] section draws.
+    numeric = [k for k in _UNCERTAINTY if k in cols] + sorted(
+        k for k, kind in CONFIG_KINDS.items() if kind in ("float", "int") and k not in ENV_OWNED and k in cols
+    )
+    varied = [k for k in numeric if np.unique(cols[k][np.isfinite(cols[k])]).size > 1]
     varied = varied or [k for k in ("mass_mismatch",) if k in cols]
     fa = cols["outcome"] == "false_alarm"  # healthy episodes only (faulty ones end "premature")
     healthy_all = cols["healthy"]
@@ -222,7 +236,7 @@ def make_report(out: str | Path, *, plots: bool = True) -> Path:
     silent = [p for p in policies if p not in engages]
     fa_panels = []
     for unc in varied:
-        unit = _UNITS.get(unc, "")
+        unit = _UNITS.get(unc) or _kernel_unit(unc)
         edges = _bins(cols[unc])
         lines += [
             "",

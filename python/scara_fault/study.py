@@ -62,6 +62,18 @@ Spec (all sections optional except ``[study]``; a value is a constant or one of
 
     [reference]
     random = true
+
+    [env]                    # any other kernel option (scara_fault.CONFIG_TABLE), its range the kernel's
+    threshold_safety = {uniform = [0.8, 1.2]}
+    kp = [100.0, 100.0, 150.0]
+
+The ``[env]`` section is generated from the kernel's config table: every option not
+set by another section (``[study]`` holds ``role`` and ``preset``, ``[plant]`` and
+``[uncertainty]`` the scenario box, ``[faults]`` the sampler's fault keys,
+``[reference]`` the reference) is a key, typed by the table (a scalar option takes a
+constant or a distribution, a list-valued one a constant) and range-checked by the
+kernel itself when the spec is read, so an option added to the kernel is a study key
+with no edit here. Drawn ``[env]`` values are columns of the results.
 """
 
 from __future__ import annotations
@@ -79,7 +91,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault._core import FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, fault_magnitude
+from scara_fault._core import CONFIG_KINDS, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv, fault_magnitude
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -146,7 +158,40 @@ _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     },
     "reference": {"random": ("bool", None)},
 }
+#: The kernel options another section sets (so ``[env]`` refuses them), with where.
+ENV_OWNED: dict[str, str] = {
+    "role": "study.role",
+    "preset": "study.preset",
+    "mass_mismatch": "plant.mass_mismatch",
+    "length_mismatch": "plant.length_mismatch",
+    "payload": "plant.payload_max",
+    "friction_viscous": "uncertainty.friction_viscous",
+    "friction_coulomb": "uncertainty.friction_coulomb",
+    "disturbance": "uncertainty.disturbance",
+    "noise_q": "uncertainty.noise_q",
+    "noise_qd": "uncertainty.noise_qd",
+    "random_reference": "reference.random",
+    # The study draws each episode's faults itself ([faults]) and passes them explicitly.
+    "healthy_prob": "faults.healthy_prob",
+    "fault_kinds": "faults.kind",
+    "fault_profiles": "faults.profile",
+    "magnitude_scale": "faults.magnitude_scale",
+    "onset": "faults.onset",
+    "max_faults": "faults (one fault per faulty episode)",
+    "extra_fault_prob": "faults (one fault per faulty episode)",
+}
+#: Kernel value types that take a distribution (the others take a constant).
+_SCALAR_KINDS = ("float", "int", "bool", "str")
+#: The ``[env]`` section's schema, generated from the kernel's config table.
+_ENV_SCHEMA: dict[str, tuple[str, Any]] = {k: (kind, None) for k, kind in CONFIG_KINDS.items() if k not in ENV_OWNED}
+_SCHEMA["env"] = _ENV_SCHEMA
 _DISTS = ("uniform", "loguniform", "choice")
+_WANT = {
+    "vec3": "a float or 3 floats",
+    "pair": "[low, high]",
+    "kinds": "a list of fault kinds",
+    "profiles": "a list of fault profiles",
+}
 _STUDY_DEFAULTS: dict[str, Any] = {
     "name": "study",
     "seed": 0,
@@ -179,6 +224,8 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
 
 
 def _type_ok(kind: str, v: Any) -> bool:
+    if kind not in _SCALAR_KINDS + ("list[str]",):  # an [env] list value: the kernel checks its items
+        return isinstance(v, (int, float, list)) and not isinstance(v, bool)
     if kind == "float":
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
     if kind == "int":
@@ -192,7 +239,8 @@ def _type_ok(kind: str, v: Any) -> bool:
 
 def _check_scalar(path: str, kind: str, check: Any, v: Any) -> None:
     if not _type_ok(kind, v):
-        raise SpecError(f"{path}: expected a {kind}, got {type(v).__name__} {v!r}")
+        want = _WANT.get(kind, f"a {kind}")
+        raise SpecError(f"{path}: expected {want}, got {type(v).__name__} {v!r}")
     if isinstance(check, tuple) and len(check) == 2 and kind in ("float", "int") and not isinstance(check[0], str):
         lo, hi = check
         if (lo is not None and v < lo) or (hi is not None and v > hi):
@@ -203,6 +251,8 @@ def _check_scalar(path: str, kind: str, check: Any, v: Any) -> None:
 
 
 def _check_value(path: str, kind: str, check: Any, v: Any) -> None:
+    if isinstance(v, dict) and kind not in _SCALAR_KINDS:
+        raise SpecError(f"{path}: a {kind} option takes a constant, not a distribution")
     if isinstance(v, dict):
         if len(v) != 1 or next(iter(v)) not in _DISTS:
             raise SpecError(
@@ -271,10 +321,14 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
         raise SpecError("study.episodes: required (the number of episodes)")
     study = dict(_STUDY_DEFAULTS)
     params = {s: dict(v) for s, v in _DEFAULTS.items()}
+    if raw.get("env"):  # only a spec with [env] options has the section (older digests stay)
+        params["env"] = {}
     for section, table in raw.items():
         schema = _SCHEMA[section]
         for key, value in table.items():
             path = f"{section}.{key}"
+            if section == "env" and key in ENV_OWNED:
+                raise SpecError(f"{path}: set by {ENV_OWNED[key]}, not [env]")
             if key not in schema:
                 raise SpecError(f"{path}: unknown key; allowed: {list(schema)}")
             kind, check = schema[key]
@@ -311,7 +365,9 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
             f"study.chunk_size: {study['episodes']} episodes in chunks of {study['chunk_size']} make {chunks} "
             "chunks; at most 100000 (raise chunk_size)"
         )
-    period = _period(study["preset"], study["role"])
+    if "env" in params:
+        _check_env(study, params["env"])
+    period = _period(study["preset"], study["role"], params.get("env"))
     horizon = study["max_episode_steps"] * period
     latest = _upper(params["faults"]["onset"])
     if latest >= horizon:
@@ -423,11 +479,38 @@ def _changed_inputs(was: dict[str, Any], now: dict[str, Any]) -> list[str]:
     return changed
 
 
-def _period(preset: str, role: str) -> float:
-    """Seconds per env step of the kernel's preset."""
-    from scara_fault._core import CoreEnv
+def _candidates(v: Any) -> list[Any]:
+    """The values a spec value can take that decide whether the kernel accepts it: a
+    constant, a range's two ends, every choice."""
+    if not isinstance(v, dict):
+        return [v]
+    ((_, arg),) = v.items()
+    return list(arg)
 
-    return float(CoreEnv(role=role, preset=preset).period)
+
+def _check_env(study: dict[str, Any], env: dict[str, Any]) -> None:
+    """The kernel's own checks of the ``[env]`` options (one home for every range): each
+    value an option can take, with the others at their first, builds a kernel env."""
+    base = {k: _candidates(v)[0] for k, v in env.items()}
+    for key, v in env.items():
+        for x in _candidates(v):
+            try:
+                CoreEnv(role=study["role"], preset=study["preset"], **{**base, key: x})
+            except (ValueError, TypeError) as exc:
+                raise SpecError(f"env.{key}: {exc}") from None
+
+
+def _period(preset: str, role: str, env: dict[str, Any] | None = None) -> float:
+    """Seconds per env step of the kernel's preset: with ``[env]`` options, the shortest
+    over the values ``dt`` and ``frame_skip`` can take (the episodes' shortest horizon)."""
+    env = env or {}
+    first = {k: _candidates(v)[0] for k, v in env.items()}
+    periods = []
+    for dt in _candidates(env["dt"]) if "dt" in env else [None]:
+        for fs in _candidates(env["frame_skip"]) if "frame_skip" in env else [None]:
+            kw = {**first, **({"dt": dt} if dt is not None else {}), **({"frame_skip": fs} if fs is not None else {})}
+            periods.append(float(CoreEnv(role=role, preset=preset, **kw).period))
+    return min(periods)
 
 
 def _upper(v: Any) -> float:
@@ -518,6 +601,13 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
         "random_reference": row["random_reference"],
         "role": spec.study["role"],
     }
+    # [env] options last, so that a spec without them draws exactly what it always drew.
+    for key in sorted(p.get("env", {})):
+        vkind = CONFIG_KINDS[key]
+        value = _draw(rng, p["env"][key], integer=vkind == "int")
+        env[key] = value
+        if vkind in _SCALAR_KINDS:
+            row[key] = float(value) if vkind == "float" else value
     faults = (
         [] if healthy else [{"kind": kind, "joint": joint, "magnitude": magnitude, "onset": onset, "profile": profile}]
     )

@@ -126,6 +126,10 @@ pub struct ConfigKey {
     pub from_preset: bool,
     /// The default in the `randomized` preset, as the docs show it.
     pub default: fn(&EnvConfig) -> String,
+    /// The value's type, from the converter that reads it: `float`, `int`, `bool`,
+    /// `str`, `vec3` (a float or 3 floats), `pair` (low, high), `kinds` or `profiles`
+    /// (lists of names). Study specs type-check their `[env]` keys with it.
+    pub kind: &'static str,
 }
 
 macro_rules! config_keys {
@@ -134,13 +138,14 @@ macro_rules! config_keys {
         /// binding's setters, `_core.CONFIG_KEYS` and the docs' kernel-option table are
         /// all generated from this one table.
         pub const CONFIG_TABLE: &[ConfigKey] = &[
-            ConfigKey { key: "role", doc: "agent role: one of scara_fault.ROLES", from_preset: false, default: |c| format!("{:?}", c.role.name()) },
-            ConfigKey { key: "preset", doc: "scenario distribution: \"randomized\" or \"paper\"", from_preset: false, default: |_| "\"randomized\"".into() },
+            ConfigKey { key: "role", doc: "agent role: one of scara_fault.ROLES", from_preset: false, default: |c| format!("{:?}", c.role.name()), kind: "str" },
+            ConfigKey { key: "preset", doc: "scenario distribution: \"randomized\" or \"paper\"", from_preset: false, default: |_| "\"randomized\"".into(), kind: "str" },
             $(ConfigKey {
                 key: $key,
                 doc: $doc,
                 from_preset: config_keys!(@preset $($field).+),
                 default: |c| { let v = &c.$($field).+; config_keys!(@show v $($wrap)?) },
+                kind: config_keys!(@kind $conv),
             },)*
         ];
 
@@ -154,6 +159,15 @@ macro_rules! config_keys {
     };
     (@preset sampler . $($rest:ident).+) => { true };
     (@preset $($rest:ident).+) => { false };
+    (@kind float) => { "float" };
+    (@kind count) => { "int" };
+    (@kind boolean) => { "bool" };
+    (@kind scalar_or_vec3) => { "vec3" };
+    (@kind pair) => { "pair" };
+    (@kind kind_mask) => { "kinds" };
+    (@kind profile_mask) => { "profiles" };
+    (@kind threshold_kind) => { "str" };
+    (@kind reward_mode) => { "str" };
     (@show $v:ident) => { Show::show($v) };
     (@show $v:ident $wrap:ident) => { Show::show(&$wrap(*$v)) };
 }
@@ -164,7 +178,7 @@ config_keys! {
     "kp": scalar_or_vec3 => sim.control.kp, "computed-torque position gain magnitude (the paper's Kp = -kp), float or 3 floats, in (0, 1e6]";
     "kd": scalar_or_vec3 => sim.control.kd, "computed-torque velocity gain magnitude, float or 3 floats, in (0, 1e6]";
     "tau_max": scalar_or_vec3 => sim.control.tau_max, "actuator torque limit (N m, N m, N), in (0, 1e9]";
-    "max_speed": float => sim.max_speed, "joint speed above which the episode ends as diverged";
+    "max_speed": float => sim.max_speed, "joint speed (rad/s, m/s) above which the episode ends as diverged";
     "l1": float => sampler.nominal.l1, "nominal link 1 length (m), in [1e-3, 100]";
     "l2": float => sampler.nominal.l2, "nominal link 2 length (m), in [1e-3, 100]";
     "l3": float => sampler.nominal.l3, "nominal stroke of the prismatic joint (m), >= 0.4 for the default reference";
@@ -181,7 +195,7 @@ config_keys! {
     "dead_zone": float => sim.observer.dead_zone, "dead zone on abs(e0) below which adaptation pauses (rad/s)";
     "threshold": threshold_kind => sim.threshold.kind, "which velocity threshold raises the alarm: \"adaptive\" or \"fixed\"";
     "fixed_threshold": scalar_or_vec3 => sim.threshold.fixed, "fixed threshold (rad/s, rad/s, m/s), float or 3 floats";
-    "threshold_rho": float => sim.threshold.rho, "initial value rho of the adaptive threshold (bound on the initial residual)";
+    "threshold_rho": float => sim.threshold.rho, "initial value rho of the adaptive threshold, a bound on the initial residual (rad/s)";
     "threshold_safety": float => sim.threshold.safety, "safety factor of the bounds (below 1 the no-false-alarm guarantee is given up)";
     "threshold_noise_sigmas": float => sim.threshold.noise_sigmas, "noise allowance in stationary standard deviations (6: design false-alarm probability 2e-9 per test)";
     "threshold_floor": float => sim.threshold.floor, "floor of the velocity threshold (rad/s)";

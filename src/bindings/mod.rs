@@ -155,6 +155,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let table =
         env::CONFIG_TABLE.iter().map(|k| (k.key, (k.default)(&defaults), k.from_preset, k.doc)).collect::<Vec<_>>();
     m.add("CONFIG_TABLE", table)?;
+    m.add("CONFIG_KINDS", env::CONFIG_TABLE.iter().map(|k| (k.key, k.kind)).collect::<std::collections::BTreeMap<_, _>>())?;
     // Index = `Decision::category_code` (info["isolated_category"]).
     m.add("ISOLATED_CATEGORIES", crate::isolation::CATEGORY_NAMES.to_vec())?;
     m.add("ROLES", roles(m.py())?)?;
