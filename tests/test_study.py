@@ -267,6 +267,23 @@ def test_env_options_are_refused_with_the_kernels_own_message(line, kernel_kwarg
     assert str(spec.value) == f"env.{key}: {kernel.value}"
 
 
+def test_the_study_sections_are_range_checked_by_the_kernel_too():
+    """plant/uncertainty/faults keys with a kernel option take the kernel's range (one
+    home), and the plant box is checked at its upper corner together."""
+    with pytest.raises(SpecError, match=r"^uncertainty.noise_qd: noise_qd = 200 is out of range: must be in"):
+        parse_spec("[study]\nepisodes = 4\n[uncertainty]\nnoise_qd = 200.0\n")
+    # A payload the default gains cannot hold clear of the end stops (a study used to
+    # accept up to 10 kg and fail when it ran); stiffer gains in [env] make it valid.
+    with pytest.raises(SpecError, match=r"^plant.payload_max: kp\[2\] = 100: .* use kp\[2\] >= "):
+        parse_spec("[study]\nepisodes = 4\n[plant]\npayload_max = 0.3\n")
+    parse_spec("[study]\nepisodes = 4\n[plant]\npayload_max = 0.3\n[env]\nkp = [100.0, 100.0, 1000.0]\n")
+    with pytest.raises(SpecError, match=r"^plant/uncertainty \(every range at its upper end\): kp\[2\]"):
+        parse_spec(
+            "[study]\nepisodes = 4\n[plant]\nmass_mismatch = {uniform = [0.0, 0.15]}\n"
+            "payload_max = {uniform = [0.0, 0.1]}\n"
+        )
+
+
 def test_env_option_types_and_distributions():
     with pytest.raises(SpecError, match="^env.kp: a vec3 option takes a constant, not a distribution"):
         parse_spec(ENV_SPEC + "kp = {uniform = [1.0, 2.0]}\n")
@@ -302,7 +319,8 @@ def test_env_options_are_drawn_per_episode_and_reach_the_kernel():
 def test_report_draws_the_env_options_a_study_varies(tmp_path):
     from scara_fault.report import make_report
 
-    text = spec_text(48, 48) + "\n[env]\nthreshold_safety = {uniform = [0.8, 1.2]}\ntorque_floor = {choice = [0.05, 0.1]}\n"
+    env = "\n[env]\nthreshold_safety = {uniform = [0.8, 1.2]}\ntorque_floor = {choice = [0.05, 0.1]}\n"
+    text = spec_text(48, 48) + env
     run_study(parse_spec(text), tmp_path, progress=False)
     report = make_report(tmp_path, plots=False).read_text()
     assert "vs threshold_safety (-)" in report and "vs torque_floor (N m)" in report

@@ -136,24 +136,26 @@ _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "num_envs": ("int", (1, 100_000)),
         "vecnormalize": ("str", ("load", "ignore")),
     },
+    # The ranges of the keys with a kernel twin (ENV_OWNED) are the kernel's: checked by
+    # building a kernel env with each value a key can take (_check_twins).
     "plant": {
-        "mass_mismatch": ("float", (0.0, 0.5)),
-        "length_mismatch": ("float", (0.0, 0.5)),
-        "payload_max": ("float", (0.0, 10.0)),
+        "mass_mismatch": ("float", None),
+        "length_mismatch": ("float", None),
+        "payload_max": ("float", None),
     },
     "uncertainty": {
-        "friction_viscous": ("float", (0.0, 100.0)),
-        "friction_coulomb": ("float", (0.0, 100.0)),
-        "disturbance": ("float", (0.0, 100.0)),
-        "noise_q": ("float", (0.0, 1.0)),
-        "noise_qd": ("float", (0.0, 10.0)),
+        "friction_viscous": ("float", None),
+        "friction_coulomb": ("float", None),
+        "disturbance": ("float", None),
+        "noise_q": ("float", None),
+        "noise_qd": ("float", None),
     },
     "faults": {
-        "healthy_prob": ("float", (0.0, 1.0)),
+        "healthy_prob": ("float", None),
         "kind": ("str", tuple(FAULT_KINDS)),
         "joint": ("int", (0, 2)),
-        "magnitude_scale": ("float", (0.0, 100.0)),
-        "onset": ("float", (0.0, 1e6)),
+        "magnitude_scale": ("float", None),
+        "onset": ("float", None),
         "profile": ("str", tuple(FAULT_PROFILES)),
     },
     "reference": {"random": ("bool", None)},
@@ -180,6 +182,21 @@ ENV_OWNED: dict[str, str] = {
     "max_faults": "faults (one fault per faulty episode)",
     "extra_fault_prob": "faults (one fault per faulty episode)",
 }
+#: Spec key -> its kernel option (the inverse of ENV_OWNED).
+_TWINS: dict[str, str] = {v: k for k, v in ENV_OWNED.items() if "." in v and not v.startswith("study.")}
+
+
+def _twin_value(kernel_key: str, x: Any) -> Any:
+    """A spec value as its kernel option takes it."""
+    if kernel_key == "payload":
+        return (0.0, x)
+    if kernel_key in ("magnitude_scale", "onset"):
+        return (x, x)
+    if kernel_key in ("fault_kinds", "fault_profiles"):
+        return [x]
+    return x
+
+
 #: Kernel value types that take a distribution (the others take a constant).
 _SCALAR_KINDS = ("float", "int", "bool", "str")
 #: The ``[env]`` section's schema, generated from the kernel's config table.
@@ -367,6 +384,7 @@ def parse_spec(text: str, *, check_policies: bool = True) -> StudySpec:
         )
     if "env" in params:
         _check_env(study, params["env"])
+    _check_twins(study, params)
     period = _period(study["preset"], study["role"], params.get("env"))
     horizon = study["max_episode_steps"] * period
     latest = _upper(params["faults"]["onset"])
@@ -498,6 +516,30 @@ def _check_env(study: dict[str, Any], env: dict[str, Any]) -> None:
                 CoreEnv(role=study["role"], preset=study["preset"], **{**base, key: x})
             except (ValueError, TypeError) as exc:
                 raise SpecError(f"env.{key}: {exc}") from None
+
+
+def _check_twins(study: dict[str, Any], params: dict[str, dict[str, Any]]) -> None:
+    """The kernel's checks of the keys with a kernel option (``plant``, ``uncertainty``,
+    ``faults.healthy_prob``...): each value a key can take, then the plant box at every
+    range's upper end together (the end-stop clearance depends on them jointly)."""
+    env = {k: _candidates(v)[0] for k, v in params.get("env", {}).items()}
+    corner = {}
+    for section in ("plant", "uncertainty", "faults", "reference"):
+        for key, v in params[section].items():
+            twin = _TWINS.get(f"{section}.{key}")
+            if twin is None:
+                continue
+            for x in _candidates(v):
+                try:
+                    CoreEnv(role=study["role"], preset=study["preset"], **{**env, twin: _twin_value(twin, x)})
+                except (ValueError, TypeError) as exc:
+                    raise SpecError(f"{section}.{key}: {exc}") from None
+            if section in ("plant", "uncertainty"):
+                corner[twin] = _twin_value(twin, _upper(v))
+    try:
+        CoreEnv(role=study["role"], preset=study["preset"], **{**env, **corner})
+    except (ValueError, TypeError) as exc:
+        raise SpecError(f"plant/uncertainty (every range at its upper end): {exc}") from None
 
 
 def _period(preset: str, role: str, env: dict[str, Any] | None = None) -> float:
