@@ -157,6 +157,40 @@ def core(pages: list[Path]) -> None:
     )
     res = subprocess.run([sys.executable, "-c", fresh], capture_output=True, text=True, check=True)
     assert "fresh ok" in res.stdout, res.stdout + res.stderr
+    step("the native vector env pickles mid-episode and continues bit for bit")
+    import copy
+    import pickle
+
+    venv = gym.make_vec("ScaraFault-v0", num_envs=4)
+    venv.reset(seed=5)
+    for _ in range(30):
+        venv.step(np.zeros(4, dtype=np.int64))
+    twin = pickle.loads(pickle.dumps(venv))
+    deep = copy.deepcopy(venv)
+    for _ in range(120):
+        a = np.ones(4, dtype=np.int64)
+        outs = [v.step(a) for v in (venv, twin, deep)]
+        for o in outs[1:]:
+            assert all(np.array_equal(x, y) for x, y in zip(outs[0][:4], o[:4], strict=True))
+    step("info parity: the native vector env with ground_truth='all' reports the single env's keys and values")
+    single = gym.make("ScaraFault-v0")
+    _, sinfo = single.reset(seed=11)
+    *_, sinfo = single.step(0)
+    allv = gym.make_vec("ScaraFault-v0", num_envs=1, ground_truth="all")
+    allv.reset(seed=11)
+    *_, vinfo = allv.step(np.zeros(1, dtype=np.int64))
+    missing = sorted(set(sinfo) - set(vinfo))
+    assert not missing, missing
+    for k, v in sinfo.items():
+        assert np.array_equal(np.asarray(vinfo[k])[0], np.asarray(v), equal_nan=True), k
+    print(f"    {len(sinfo)} keys, equal values")
+    step("--suite standard-v1 stays loadable")
+    res = subprocess.run(
+        ["scara-fault", "benchmark", "--suite", "standard-v1", "--policy", "noftc", "--out", "v1", "--quiet"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0 and Path("v1", "summary.md").is_file(), res.stderr
     step("Gymnasium's own SyncVectorEnv stacks the info of every id")
     for env_id in scara_fault.ENV_IDS:
         sync = gym.make_vec(env_id, num_envs=3, vectorization_mode="sync")
