@@ -395,3 +395,20 @@ def test_policies_rolled_out_together_are_each_policys_own_rollout(role):
     outcomes = [(a["outcome"], b["outcome"]) for a, b in zip(together[0], together[2], strict=True)]
     assert ("detected", "missed") in outcomes and ("correct", "correct") in outcomes, outcomes
     env.close()
+
+
+def test_random_policy_blocks_draw_what_step_by_step_draws_give():
+    """RandomPolicy draws each stream's doubles in blocks: the actions equal the ones
+    drawn a step at a time, across a block boundary, for every role."""
+    from scara_fault.policies import RandomPolicy
+
+    for role, width in (("supervisor", None), ("isolator", 3), ("controller", 3)):
+        pol = RandomPolicy(seed=4, role=role, engage_prob=0.3)
+        pol.reset_episodes([11, 12, 13])
+        streams = [np.random.default_rng([4, s]) for s in (11, 12, 13)]
+        obs = np.zeros((3, 48 if role == "isolator" else 46 if role == "supervisor" else 34))
+        for _ in range(RandomPolicy._BLOCK + 5):
+            action, _ = pol.predict(obs)
+            u = np.stack([g.random(() if width is None else (width,)) for g in streams])
+            want = (u < 0.3).astype(action.dtype) if role != "controller" else (2.0 * u - 1.0).astype(np.float32)
+            np.testing.assert_array_equal(action, want)

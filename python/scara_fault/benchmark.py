@@ -36,7 +36,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -356,6 +356,26 @@ def sensitivity_table(episodes: Sequence[EpisodeMetrics]) -> str:
     return "\n".join(lines)
 
 
+def _paired_draws(
+    seed: int, resamples: int, nh: int, nf: int, cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The resampled healthy and faulty indices of :func:`paired_differences`, drawn as
+    they always were (healthy then faulty, resample by resample, from ``seed``): every
+    policy of a suite gets the same ones, so they are drawn once per class sizes."""
+    key = (seed, resamples, nh, nf)
+    if key not in cache:
+        rng = np.random.default_rng(seed)
+        ih = np.empty((resamples, nh), dtype=np.int64)
+        jf = np.empty((resamples, nf), dtype=np.int64)
+        for r in range(resamples):
+            if nh:
+                ih[r] = rng.integers(0, nh, nh)
+            if nf:
+                jf[r] = rng.integers(0, nf, nf)
+        cache[key] = (ih, jf)
+    return cache[key]
+
+
 def paired_differences(
     episodes: Sequence[EpisodeMetrics],
     reference: str = "analytic-adaptive",
@@ -368,6 +388,7 @@ def paired_differences(
     composite weighs them, and the same resampled episodes for both policies: the
     episode-to-episode variation both share cancels)."""
     by: dict[tuple[str, str], dict[int, EpisodeMetrics]] = {}
+    draws: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
     for e in episodes:
         by.setdefault((e.suite, e.policy), {})[e.index] = e
     out = []
@@ -379,16 +400,11 @@ def paired_differences(
         healthy = np.array([eps[i].healthy for i in idx])
         d = np.array([eps[i].score - ref[i].score for i in idx])
         dh, df = d[healthy], d[~healthy]
-        rng = np.random.default_rng(seed)
-        boots = np.array(
-            [
-                composite(
-                    dh[rng.integers(0, dh.size, dh.size)] if dh.size else dh,
-                    df[rng.integers(0, df.size, df.size)] if df.size else df,
-                )
-                for _ in range(resamples)
-            ]
-        )
+        ih, jf = _paired_draws(seed, resamples, dh.size, df.size, draws)
+        if dh.size and df.size:
+            boots = 0.5 * dh[ih].mean(axis=1) + 0.5 * df[jf].mean(axis=1)
+        else:
+            boots = dh[ih].mean(axis=1) if dh.size else df[jf].mean(axis=1)
         lo, hi = np.percentile(boots, [2.5, 97.5])
         out.append((suite, pol, composite(dh, df), float(lo), float(hi)))
     return out
@@ -596,7 +612,8 @@ def run_benchmark(
         out.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
         try:
-            (tmp / "episodes.csv").write_text(_csv_text([asdict(e) for e in episodes]))
+            names = [f.name for f in fields(EpisodeMetrics)]  # flat fields: no asdict deep copy
+            (tmp / "episodes.csv").write_text(_csv_text([{k: getattr(e, k) for k in names} for e in episodes]))
             rows = []
             for summary in summaries:
                 row: dict[str, Any] = {"suite": summary.suite, "policy": summary.policy, "episodes": summary.episodes}

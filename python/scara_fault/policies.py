@@ -252,18 +252,33 @@ class RandomPolicy:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self._streams: list[np.random.Generator] | None = None
+        self._block: np.ndarray | None = None
+        self._at = 0
         self._space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    #: Steps of each stream drawn at once (a stream's doubles are one sequence, so a
+    #: block of draws equals the draws one step at a time, bit for bit).
+    _BLOCK = 256
 
     def reset_episodes(self, episode_seeds: Any) -> None:
         """One stream per sub-env from here on, seeded by ``(seed, episode seed)``."""
         base = [] if self.seed is None else [int(self.seed)]
         self._streams = [np.random.default_rng([*base, int(s)]) for s in episode_seeds]
+        self._block = None
+        self._at = 0
 
     def _uniform(self, shape: tuple[int, ...]) -> np.ndarray:
         streams = self._streams
         if streams is None or not shape or shape[0] != len(streams):
             return self.rng.random(shape)
-        return np.stack([g.random(shape[1:]) for g in streams])
+        block = self._block
+        if block is None or self._at == block.shape[1] or block.shape[2:] != shape[1:]:
+            if block is not None and self._at < block.shape[1]:
+                raise RuntimeError("RandomPolicy: the action shape changed within an episode batch")
+            block = self._block = np.stack([g.random((self._BLOCK, *shape[1:])) for g in streams])
+            self._at = 0
+        self._at += 1
+        return block[:, self._at - 1]
 
     def predict(
         self,
