@@ -164,7 +164,7 @@ impl EnvConfig {
         self.sim.validate()?;
         self.sampler.validate()?;
         self.reward.validate()?;
-        if self.role == Role::Controller && self.reward.mode == RewardMode::Score {
+        if !self.role.supervising() && self.reward.mode == RewardMode::Score {
             return Err(Error::Invalid(
                 "reward_mode = \"score\" scores supervising roles (supervisor, isolator); the controller role's objective is the tracking reward".into(),
             ));

@@ -136,7 +136,7 @@ impl Action {
 }
 
 macro_rules! roles {
-    ($($variant:ident => $name:literal, $fields:ident, $space:expr, $doc:literal;)*) => {
+    ($($variant:ident => $name:literal, $fields:ident, $space:expr, supervising: $sup:literal, $doc:literal;)*) => {
         /// What the agent controls.
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
         pub enum Role { $(#[doc = $doc] $variant,)* }
@@ -159,16 +159,21 @@ macro_rules! roles {
 
             /// The action space.
             pub const fn action_space(self) -> ActionSpace { match self { $(Role::$variant => $space,)* } }
+
+            /// Whether the agent decides when (and where) accommodation engages: such a
+            /// role is scored by the benchmark (detection, delay, false alarms) and may
+            /// take `reward_mode = "score"`; the others act on the torque.
+            pub const fn supervising(self) -> bool { match self { $(Role::$variant => $sup,)* } }
         }
     };
 }
 
 roles! {
-    Supervisor => "supervisor", SUPERVISOR_FIELDS, ActionSpace::Discrete { n: 2 },
+    Supervisor => "supervisor", SUPERVISOR_FIELDS, ActionSpace::Discrete { n: 2 }, supervising: true,
         "The kernel's controller tracks the reference and the observer runs; the agent decides when accommodation (the adaptive laws + eq. 17) engages: 0 = keep monitoring, 1 = engage (latched until reset).";
-    Isolator => "isolator", ISOLATOR_FIELDS, ActionSpace::MultiBinary { n: 3 },
+    Isolator => "isolator", ISOLATOR_FIELDS, ActionSpace::MultiBinary { n: 3 }, supervising: true,
         "As the supervisor, but the action names the faulty joint(s): accommodation engages on the named joints; the set replaces the previous one each step.";
-    Controller => "controller", CONTROLLER_FIELDS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 },
+    Controller => "controller", CONTROLLER_FIELDS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 }, supervising: false,
         "The agent adds a normalised torque correction (scaled by action_scale) to the nominal controller; the adaptive laws start at the kernel's alarm so that the observer's fault estimates are observable.";
 }
 

@@ -150,3 +150,32 @@ def test_config_keys_defaults_and_docs_come_from_the_kernel_table():
     # And the kernel accepts exactly these keys.
     with pytest.raises(TypeError, match="unexpected keyword argument 'gain_q'"):
         CoreEnv(gain_q=1.0)
+
+
+def test_supervising_roles_come_from_the_role_table():
+    """Which roles the benchmark scores, studies run and reward_mode="score" takes: the
+    kernel's role table, read by every Python branch that needs it."""
+    from scara_fault.layout import SUPERVISING_ROLES
+    from scara_fault.study import SpecError, parse_spec
+
+    assert SUPERVISING_ROLES == tuple(r for r in ROLES if ROLES[r]["supervising"]) == ("supervisor", "isolator")
+    for role in ROLES:
+        supervising = role in SUPERVISING_ROLES
+        if supervising:
+            gym.make("ScaraFault-v0", role=role, reward_mode="score").reset(seed=0)
+            parse_spec(f'[study]\nepisodes = 1\nrole = "{role}"\n')
+        else:
+            with pytest.raises(ValueError, match="reward_mode"):
+                gym.make("ScaraFault-v0", role=role, reward_mode="score")
+            with pytest.raises(SpecError, match="study.role"):
+                parse_spec(f'[study]\nepisodes = 1\nrole = "{role}"\n')
+    # No Python module spells the supervising roles out instead of reading the table.
+    import re
+    from pathlib import Path
+
+    import scara_fault
+
+    pkg = Path(scara_fault.__file__).parent
+    literal = re.compile(r"""\(\s*["']supervisor["'],\s*["']isolator["']\s*\)""")
+    offenders = [p.name for p in pkg.glob("*.py") if literal.search(p.read_text())]
+    assert not offenders, offenders

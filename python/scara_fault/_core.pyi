@@ -67,7 +67,8 @@ CONFIG_TABLE: list[tuple[str, str, bool, str]]
 #: float or 3 floats), ``pair`` (low, high), ``kinds`` or ``profiles`` (lists of names).
 CONFIG_KINDS: dict[str, str]
 ISOLATED_CATEGORIES: list[str]
-#: Per role: ``doc``, ``obs_dim``, ``obs_fields`` (``(name, start, stop, unit,
+#: Per role: ``doc``, ``obs_dim``, ``supervising`` (the agent decides when accommodation
+#: engages: scored by the benchmark), ``obs_fields`` (``(name, start, stop, unit,
 #: description)`` per field) and ``action_space`` (``kind``: Gymnasium's class name,
 #: its arguments ``n`` or ``low``/``high``/``shape``, ``width``, ``allowed``).
 ROLES: dict[str, dict[str, Any]]

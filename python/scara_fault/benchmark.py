@@ -42,6 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from scara_fault.layout import ROLES
 from scara_fault.registry import (
     BASELINES,
     DEFAULT_FIXED_THRESHOLD,
@@ -121,8 +122,8 @@ def evaluate(
     fields (``outcome``, ``score``, ...) then describe the kernel's own alarm, which
     starts the adaptive laws in that role, not the agent.
     """
-    if role not in ("supervisor", "isolator", "controller"):
-        raise ValueError(f"role = {role!r}: expected 'supervisor', 'isolator' or 'controller'")
+    if role not in ROLES:
+        raise ValueError(f"role = {role!r}: expected one of {list(ROLES)}")
     check_count(num_envs, "num_envs", MAX_ENVS)
     if history is None:
         history = policy_history(policy)

@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from scara_fault.benchmark import BASELINES, markdown_table, run_benchmark
+from scara_fault.layout import SUPERVISING_ROLES
 from scara_fault.policies import PRIORS
 from scara_fault.suites import SUITE_IDS, SUITES
 from scara_fault.train import ALGO_ROLES
@@ -217,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"{', '.join(SUITES)} (the newest version) or a versioned id ({', '.join(SUITE_IDS)}); "
         "repeatable (default: standard)",
     )
-    b.add_argument("--role", default="supervisor", choices=("supervisor", "isolator"))
+    b.add_argument("--role", default="supervisor", choices=SUPERVISING_ROLES)
     b.add_argument("--out", default=None, type=_folder, help="folder for CSV, Markdown and plots")
     b.add_argument("--num-envs", type=_count, default=128)
     b.add_argument(

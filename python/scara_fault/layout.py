@@ -21,6 +21,7 @@ from scara_fault._core import ROLES as _ROLES
 __all__ = [
     "ObsField",
     "ROLES",
+    "SUPERVISING_ROLES",
     "action_space_spec",
     "obs_fields",
     "obs_slice",
@@ -31,6 +32,9 @@ __all__ = [
 
 #: The roles, in the kernel's order.
 ROLES: tuple[str, ...] = tuple(_ROLES)
+#: The roles whose agent decides when (and where) accommodation engages: the benchmark
+#: scores them and they may take ``reward_mode="score"`` (the kernel's role table).
+SUPERVISING_ROLES: tuple[str, ...] = tuple(r for r in _ROLES if _ROLES[r]["supervising"])
 _JOINTS = ("q1", "q2", "q3")
 # Fields whose entries are never negative, and 0/1 flags.
 _NON_NEGATIVE = {"threshold", "kinematic_threshold", "torque_threshold"}

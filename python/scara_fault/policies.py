@@ -12,7 +12,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from scara_fault.layout import ROLES, obs_slice
+from scara_fault.layout import ROLES, SUPERVISING_ROLES, obs_slice
 
 __all__ = ["PRIORS", "AnalyticFTC", "AnalyticOr", "NoFTC", "RandomPolicy"]
 
@@ -110,7 +110,7 @@ class AnalyticFTC:
         roles): the ``CoreBatch.rollout`` policy name and its fixed threshold. Rollouts
         (:func:`scara_fault.rollout.rollout_batch`) then run whole episodes in the
         kernel; a test compares both on the same episodes."""
-        if self.role not in ("supervisor", "isolator"):
+        if self.role not in SUPERVISING_ROLES:
             return None
         if self.threshold == "calibrated":
             return ("analytic_calibrated", tuple(float(x) for x in self.scales.ravel()))

@@ -24,6 +24,7 @@ from gymnasium.vector import AutoresetMode
 from threadpoolctl import threadpool_limits
 
 from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, ISOLATED_CATEGORIES, MAX_POLICIES, TRUTH_FIELDS
+from scara_fault.layout import action_space_spec
 from scara_fault.vector import ScaraFaultVectorEnv
 
 __all__ = [
@@ -86,10 +87,11 @@ def episode_score(healthy: bool, outcome: str, delay: float, scale: float = DELA
 
 def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:
     a = np.asarray(a)
-    want = (n,) if role == "supervisor" else (n, 3)
+    space = action_space_spec(role)
+    want = (n,) if space["kind"] == "Discrete" else (n, space["width"])
     if a.shape != want:
         raise ValueError(f"policy {name!r} returned actions of shape {a.shape}; the {role} role needs {want}")
-    if role == "controller":
+    if space["kind"] == "Box":
         if a.dtype.kind not in "biuf" or not np.all(np.isfinite(a)):
             raise ValueError(f"policy {name!r} returned non-finite or non-numeric controller actions")
         return a.astype(np.float64)

@@ -92,6 +92,7 @@ from typing import Any
 import numpy as np
 
 from scara_fault._core import CONFIG_KINDS, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv, fault_magnitude
+from scara_fault.layout import SUPERVISING_ROLES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -130,7 +131,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "seed": ("int", (0, 2**32 - 1)),
         "chunk_size": ("int", (1, 1_000_000)),
         "policies": ("list[str]", None),
-        "role": ("str", ("supervisor", "isolator")),
+        "role": ("str", SUPERVISING_ROLES),
         "max_episode_steps": ("int", (1, 100_000)),
         "preset": ("str", ("randomized", "paper")),
         "num_envs": ("int", (1, 100_000)),

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from scara_fault.layout import SUPERVISING_ROLES
 from scara_fault.policies import PRIORS
 from scara_fault.suites import EVAL_SEED_BASE
 
@@ -128,7 +129,7 @@ def train(
         isinstance(torch_threads, bool) or not isinstance(torch_threads, int) or not 1 <= torch_threads <= 256
     ):
         raise ValueError(f"torch_threads = {torch_threads!r}: expected None or an int in [1, 256]")
-    engages = role in ("supervisor", "isolator") and algo in ("ppo", "recurrent-ppo")
+    engages = role in SUPERVISING_ROLES and algo in ("ppo", "recurrent-ppo")
     if initial_action_bias is None and engages:
         initial_action_bias = ENGAGE_BIAS  # the default applies where there is an engage logit
     if initial_action_bias is not None:

@@ -111,7 +111,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     dicts, ``[]`` = healthy).
 
     ## Info
-    A dict of arrays, each with its boolean ``_key`` mask: the four reward terms (masked
+    A dict of arrays, each with its boolean ``_key`` mask: the five reward terms of ``REWARD_TERMS`` (masked
     out for sub-envs that were autoreset in this call); with ``ground_truth=True`` also
     the ground truth, under the same keys and with the same values as the single env's
     info (``fault_active``, ``fault_onset``, ``alarm_time``, ``alarm_time_velocity`` /

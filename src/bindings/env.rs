@@ -309,7 +309,7 @@ impl CoreEnv {
         self.env.config().role.obs_dim()
     }
 
-    /// `"supervisor"` or `"controller"`.
+    /// The role's name, one of `scara_fault.ROLES`.
     #[getter]
     fn role(&self) -> &'static str {
         self.env.config().role.name()

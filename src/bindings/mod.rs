@@ -72,6 +72,7 @@ fn roles(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
         d.set_item("doc", role.doc())?;
         d.set_item("obs_fields", rows)?;
         d.set_item("obs_dim", role.obs_dim())?;
+        d.set_item("supervising", role.supervising())?;
         let space = role.action_space();
         let a = PyDict::new(py);
         a.set_item("kind", space.kind())?;
@@ -155,7 +156,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let table =
         env::CONFIG_TABLE.iter().map(|k| (k.key, (k.default)(&defaults), k.from_preset, k.doc)).collect::<Vec<_>>();
     m.add("CONFIG_TABLE", table)?;
-    m.add("CONFIG_KINDS", env::CONFIG_TABLE.iter().map(|k| (k.key, k.kind)).collect::<std::collections::BTreeMap<_, _>>())?;
+    m.add(
+        "CONFIG_KINDS",
+        env::CONFIG_TABLE.iter().map(|k| (k.key, k.kind)).collect::<std::collections::BTreeMap<_, _>>(),
+    )?;
     // Index = `Decision::category_code` (info["isolated_category"]).
     m.add("ISOLATED_CATEGORIES", crate::isolation::CATEGORY_NAMES.to_vec())?;
     m.add("ROLES", roles(m.py())?)?;
