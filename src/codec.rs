@@ -53,9 +53,12 @@ pub fn unseal(bytes: &[u8]) -> Result<&[u8]> {
 }
 
 /// `value` serialised with postcard and sealed (what `Env::to_bytes` and
-/// `Sim::to_bytes` save).
-pub(crate) fn encode<T: serde::Serialize>(value: &T) -> Vec<u8> {
-    seal(&postcard::to_stdvec(value).unwrap_or_default())
+/// `Sim::to_bytes` save); a value postcard cannot encode is an [`Error::State`] (none of
+/// the kernel's states is one, but an error is not turned into an empty state).
+pub(crate) fn encode<T: serde::Serialize>(value: &T) -> Result<Vec<u8>> {
+    postcard::to_stdvec(value)
+        .map(|body| seal(&body))
+        .map_err(|e| Error::State(format!("cannot encode the state: {e}")))
 }
 
 /// The value of a state saved with [`encode`]: unsealed, then decoded; either failure

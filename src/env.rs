@@ -541,7 +541,7 @@ impl Env {
 
     /// Serialise the whole environment (bit-exact, including the RNG), sealed with a
     /// format tag and a checksum ([`crate::codec::seal`]).
-    pub fn to_bytes(&self) -> Vec<u8> {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
         crate::codec::encode(self)
     }
 

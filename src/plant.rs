@@ -103,18 +103,6 @@ impl Terms {
         self.v + self.g
     }
 
-    /// Element-wise absolute value of `M⁻¹`, applied to a non-negative vector:
-    /// `|M⁻¹| x`. Used to propagate torque bounds into acceleration bounds.
-    #[inline]
-    pub fn abs_solve(&self, x: &Vector3<f64>) -> Vector3<f64> {
-        let d = self.inv_det.abs();
-        Vector3::new(
-            (self.m22.abs() * x[0] + self.m12.abs() * x[1]) * d,
-            (self.m11.abs() * x[1] + self.m12.abs() * x[0]) * d,
-            x[2] * self.inv_m33,
-        )
-    }
-
     /// The full mass matrix.
     pub fn mass_matrix(&self) -> Matrix3<f64> {
         Matrix3::new(self.m11, self.m12, 0.0, self.m12, self.m22, 0.0, 0.0, 0.0, self.m33)

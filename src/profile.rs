@@ -192,7 +192,7 @@ mod tests {
                 let y = b.step_period_profiled(&cmd, &mut rb, &mut prof);
                 assert_eq!(x, y);
             }
-            assert_eq!(a.to_bytes(), b.to_bytes(), "engage {engage}");
+            assert_eq!(a.to_bytes().unwrap(), b.to_bytes().unwrap(), "engage {engage}");
             assert_eq!(prof.steps(), 200 * SimConfig::default().frame_skip as u64);
             let stages = prof.finish();
             assert!(stages.iter().all(|s| s.ns_per_step.is_finite() && s.ns_per_step >= 0.0), "{stages:?}");
@@ -218,7 +218,7 @@ mod tests {
             assert_eq!(x, y);
         }
         for ((sa, _), (sb, _)) in a.iter().zip(&b) {
-            assert_eq!(sa.to_bytes(), sb.to_bytes());
+            assert_eq!(sa.to_bytes().unwrap(), sb.to_bytes().unwrap());
         }
         assert_eq!(prof.steps(), 4 * 300 * SimConfig::default().frame_skip as u64);
     }

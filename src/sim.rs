@@ -1075,7 +1075,7 @@ impl Sim {
 
     /// Serialise the whole state (bit-exact), sealed with a format tag and a checksum
     /// ([`crate::codec::seal`]).
-    pub fn to_bytes(&self) -> Vec<u8> {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
         crate::codec::encode(self)
     }
 

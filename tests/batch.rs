@@ -412,7 +412,7 @@ fn a_sub_env_diverging_mid_period_leaves_its_group_the_bits_of_the_scalar_step()
         }
         ends = mid.len();
         assert!(mid.iter().any(|&k| k != 0), "no sub-env diverged inside a period (lanes={lanes}): {mid:?}");
-        states.push((0..n).map(|i| b.env(i).unwrap().to_bytes()).collect::<Vec<_>>());
+        states.push((0..n).map(|i| b.env(i).unwrap().to_bytes().unwrap()).collect::<Vec<_>>());
     }
     assert!(ends >= 3, "only {ends} divergences");
     for (i, (on, off)) in states[0].iter().zip(&states[1]).enumerate() {

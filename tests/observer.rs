@@ -139,7 +139,7 @@ fn state_roundtrip_continues_bit_identically() {
     for i in 0..150 {
         a.step(scara_fault::Action::Engage(i > 100)).unwrap();
     }
-    let mut b = Env::from_bytes(&a.to_bytes()).unwrap();
+    let mut b = Env::from_bytes(&a.to_bytes().unwrap()).unwrap();
     let mut c = a.clone();
     let mut oa = [0.0; scara_fault::Role::Supervisor.obs_dim()];
     let mut ob = [0.0; scara_fault::Role::Supervisor.obs_dim()];

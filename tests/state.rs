@@ -31,7 +31,7 @@ fn damaged_states_are_refused_or_step_finitely() {
         // The payload under the checksum (a damaged sealed state never gets this far:
         // `every_damaged_sealed_state_is_refused`); damaged and sealed again, it tests
         // the checks that decoding and restoring make.
-        let blob = unseal(&env.to_bytes()).unwrap().to_vec();
+        let blob = unseal(&env.to_bytes().unwrap()).unwrap().to_vec();
         for _ in 0..1500 {
             let mut b = blob.clone();
             for _ in 0..1 + rng.next() % 3 {
@@ -75,7 +75,7 @@ fn an_intact_state_round_trips_bit_for_bit() {
     for _ in 0..80 {
         env.step(actions(Role::Isolator)).unwrap();
     }
-    let mut twin = Env::from_bytes(&env.to_bytes()).unwrap();
+    let mut twin = Env::from_bytes(&env.to_bytes().unwrap()).unwrap();
     let (mut a, mut b) = ([0.0; MAX_OBS], [0.0; MAX_OBS]);
     for _ in 0..50 {
         env.step(actions(Role::Isolator)).unwrap();
@@ -106,7 +106,7 @@ fn every_state_the_kernel_reaches_restores() {
                 };
                 let out = env.step(a).unwrap();
                 if k % 37 == 0 || out.termination.is_some() {
-                    if let Err(e) = Env::from_bytes(&env.to_bytes()) {
+                    if let Err(e) = Env::from_bytes(&env.to_bytes().unwrap()) {
                         panic!("{role:?} episode {episode} step {k}: {e}");
                     }
                 }
@@ -125,7 +125,7 @@ fn every_damaged_sealed_state_is_refused() {
     for _ in 0..60 {
         env.step(Action::Engage(false)).unwrap();
     }
-    let blob = env.to_bytes();
+    let blob = env.to_bytes().unwrap();
     let mut rng = Mix(3);
     for _ in 0..2000 {
         let mut b = blob.clone();
@@ -145,7 +145,7 @@ fn an_even_rng_state_is_refused() {
     let mut env = Env::new(EnvConfig::default()).unwrap();
     env.reset(Some(9), None, Some(false)).unwrap();
     env.step(Action::Engage(false)).unwrap();
-    let payload = unseal(&env.to_bytes()).unwrap().to_vec();
+    let payload = unseal(&env.to_bytes().unwrap()).unwrap().to_vec();
     let varint_start = |end: usize| {
         let mut s = end - 1;
         while s > 0 && payload[s - 1] & 0x80 != 0 {

@@ -445,9 +445,9 @@ impl BatchEnv {
             autoreset: self.autoreset,
             truth_every_step: self.truth_every_step,
             lanes: self.lanes,
-            slots: self.slots.iter().map(|s| (s.env.to_bytes(), s.needs_reset)).collect(),
+            slots: self.slots.iter().map(|s| Ok((s.env.to_bytes()?, s.needs_reset))).collect::<Result<_>>()?,
         };
-        Ok(crate::codec::encode(&state))
+        crate::codec::encode(&state)
     }
 
     /// Restore a batch saved with [`BatchEnv::to_bytes`] on `num_threads` threads:

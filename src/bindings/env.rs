@@ -448,7 +448,7 @@ impl CoreEnv {
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
         let ctor = slf.get_type().getattr("_from_state")?;
-        let blob = slf.borrow().env.to_bytes();
+        let blob = slf.borrow().env.to_bytes().map_err(to_py_err)?;
         Ok((ctor, (PyBytes::new(py, &blob),)))
     }
 

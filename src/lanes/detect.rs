@@ -387,7 +387,7 @@ mod tests {
                     let rep = sim.step_period(&cmds[i], rng);
                     assert!(rep == reps[i], "group {group} period {period} sim {i}: the reports differ");
                     assert!(
-                        sim.to_bytes() == lanes[i].0.to_bytes(),
+                        sim.to_bytes().unwrap() == lanes[i].0.to_bytes().unwrap(),
                         "group {group} period {period} sim {i}: the states differ"
                     );
                 }
