@@ -11,11 +11,11 @@
 every 100k steps with their normalisation). Supervising roles (``supervisor``,
 ``isolator``) train on ``reward="score"`` with healthy and faulty episodes 50/50 and
 ``history`` stacked observations; the controller on the tracking reward (its objective);
-all in a suite's env configuration (``standard-v2`` by default), never on its episodes.
+all in a suite's env configuration (``standard-v3`` by default), never on its episodes.
 
 ``evaluate`` scores every checkpoint on half of the *validation* split of its training
 suite (the learning curve; seeds disjoint from training and test), then on the test
-suites ``standard-v2`` and ``hard-v2`` every run's final model and, as
+suites ``standard-v3`` and ``hard-v3`` every run's final model and, as
 ``<recipe> (val-best)``, the checkpoint of each seed that scored best on validation,
 next to the analytic counterpart of its role and NoFTC. Each recipe's result is kept in
 ``runs/rl/eval/<recipe>.json`` (``evaluate --only NAME`` recomputes one, and several
@@ -53,29 +53,39 @@ from typing import Any
 import numpy as np
 
 ROOT = Path("runs/rl")
-SUITES = ("standard-v2", "hard-v2")
+SUITES = ("standard-v3", "hard-v3")
 SUPERVISING = ("supervisor", "isolator")
 BASELINES = ("analytic-adaptive", "analytic-calibrated", "noftc")
 CONTROL_METRICS = ("rmse_q1", "rmse_q2", "rmse_q3", "healthy_rmse_q1", "healthy_rmse_q2", "healthy_rmse_q3", "return")
 
 
 def recipe_name(
-    algo: str, role: str, suite: str, history: int, steps: int, lr: str = "constant", prior: str | None = None
+    algo: str,
+    role: str,
+    suite: str,
+    history: int,
+    steps: int,
+    lr: str = "constant",
+    prior: str | None = None,
+    recipe: str = "default",
 ) -> str:
     """``ppo-score-standard-v2-h8-2000k-lin`` for the PPO supervisor (the first recipe's
     name), ``ppo-or-analytic-...`` for it on the analytic prior,
-    ``<algo>-<role>-<suite>-h<history>-<k>k[-lin]`` otherwise."""
+    ``<algo>-<role>-<suite>-h<history>-<k>k[-lin][-fast]`` otherwise."""
     head = "ppo-score" if (algo, role) == ("ppo", "supervisor") else f"{algo}-{role}"
     if prior:
         head = f"{algo}-or-{prior}"
-    return f"{head}-{suite}-h{history}-{steps // 1000}k" + ("-lin" if lr == "linear" else "")
+    tail = ("-lin" if lr == "linear" else "") + ("" if recipe == "default" else f"-{recipe}")
+    return f"{head}-{suite}-h{history}-{steps // 1000}k" + tail
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     from scara_fault.train import train
 
     for seed in args.seed:
-        name = recipe_name(args.algo, args.role, args.suite, args.history, args.timesteps, args.lr_schedule, args.prior)
+        name = recipe_name(
+            args.algo, args.role, args.suite, args.history, args.timesteps, args.lr_schedule, args.prior, args.recipe
+        )
         if args.initial_action_bias is not None:
             name += f"-bias{args.initial_action_bias:g}"
         out = ROOT / f"{name}-s{seed}"
@@ -84,16 +94,18 @@ def cmd_train(args: argparse.Namespace) -> None:
             role=args.role,
             timesteps=args.timesteps,
             seed=seed,
-            num_envs=16,
+            num_envs=16 if args.recipe == "default" else None,  # the fast recipe's own count
             out=out,
             tensorboard=False,
-            checkpoint_every=100_000,
+            # About ten checkpoints a run (at least every 100k steps): the validation curve.
+            checkpoint_every=args.checkpoint_every or max(100_000, args.timesteps // 10),
             reward="score" if args.role in SUPERVISING else "tracking",
             suite=args.suite,
             history=args.history,
             lr_schedule=args.lr_schedule,
             prior=args.prior,
             initial_action_bias=args.initial_action_bias,
+            recipe=args.recipe,
         )
         print(f"trained {out}", flush=True)
 
@@ -513,10 +525,12 @@ def main() -> None:
     t.add_argument("--algo", default="ppo", help="ppo, recurrent-ppo, dqn (supervisor), sac, td3 (controller)")
     t.add_argument("--timesteps", type=int, default=1_000_000)
     t.add_argument("--history", type=int, default=8)
-    t.add_argument("--suite", default="standard-v2", help="the env configuration to train in")
+    t.add_argument("--suite", default="standard-v3", help="the env configuration to train in")
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"))
     t.add_argument("--prior", default=None, choices=("analytic",), help="supervisor: a residual on the analytic FTC")
     t.add_argument("--initial-action-bias", type=float, default=None, help="isolator: the joints' initial logit")
+    t.add_argument("--recipe", default="default", choices=("default", "fast"), help="PPO: scara_fault.train.RECIPES")
+    t.add_argument("--checkpoint-every", type=int, default=None, help="default: timesteps / 10, at least 100k")
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
