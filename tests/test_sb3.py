@@ -253,6 +253,9 @@ def test_rl_agents_statistics():
     np.testing.assert_allclose(one["suites"]["s"]["x"]["minus_guaranteed"], x["minus_guaranteed"], rtol=1e-12)
     assert rl.recipe_name("ppo", "supervisor", "hard-v2", 8, 2_000_000, "linear") == "ppo-score-hard-v2-h8-2000k-lin"
     assert rl.recipe_name("sac", "controller", "standard-v2", 1, 500_000) == "sac-controller-standard-v2-h1-500k"
+    assert rl.recipe_name("ppo", "supervisor", "standard-v3", 8, 10_000_000, recipe="fast") == (
+        "ppo-score-standard-v3-h8-10000k-fast"
+    )
 
 
 def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
