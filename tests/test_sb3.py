@@ -314,6 +314,9 @@ def test_training_from_defaults_does_not_collapse_to_always_engage(tmp_path, rol
     meta = json.loads((out / "train.json").read_text())
     assert meta["initial_action_bias"] == ENGAGE_BIAS and meta["recipe"] == "fast" and meta["num_envs"] == 256
     assert meta["torch_threads"] == 1 and meta["hyperparameters"]["batch_size"] == 4096
+    from scara_fault.study import kernel_build
+
+    assert meta["scara_fault_version"] == scara_fault.__version__ and meta["kernel_build"] == kernel_build()
     eps = evaluate(str(out / "policy.npz"), get_suite("standard-v2", split="validation"), role=role)
     healthy = [e for e in eps if e.healthy]
     alarms = np.mean([e.outcome == "false_alarm" for e in healthy])

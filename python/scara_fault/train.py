@@ -23,6 +23,7 @@ import numpy as np
 
 from scara_fault.layout import SUPERVISING_ROLES
 from scara_fault.policies import PRIORS
+from scara_fault.study import kernel_build
 from scara_fault.suites import EVAL_SEED_BASE
 
 __all__ = ["ALGOS", "ALGO_ROLES", "ENGAGE_BIAS", "RECIPES", "train"]
@@ -46,6 +47,12 @@ RECIPES: dict[str, dict[str, int]] = {
     "default": {"num_envs": 16, "n_steps": 256, "batch_size": 256, "n_epochs": 10},
     "fast": {"num_envs": 256, "n_steps": 64, "batch_size": 4096, "n_epochs": 4},
 }
+
+
+def _version() -> str:
+    from scara_fault import __version__
+
+    return __version__
 
 
 def train(
@@ -208,6 +215,9 @@ def train(
         "torch_threads": torch_threads,
         "env_kwargs": env_kwargs,
         "train_seconds": round(seconds, 1),
+        # What trained it: the package and the kernel build (the native module's sha256).
+        "scara_fault_version": _version(),
+        "kernel_build": kernel_build(),
     }
     (out / "train.json").write_text(json.dumps(meta, indent=2) + "\n")
     venv.close()
