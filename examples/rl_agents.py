@@ -132,8 +132,20 @@ def _metrics(policy: Any, suite: Any, role: str, history: int, **kw: Any) -> lis
     return evaluate(policy, suite, role=role, history=history, **kw)
 
 
-def _healthy_mask(suite: Any) -> np.ndarray:
-    return np.array([not e.faults for e in suite.episodes])
+_MASKS: dict[tuple[Any, ...], np.ndarray] = {}
+
+
+def _healthy_mask(suite: Any, role: str) -> np.ndarray:
+    """The benchmark's classes of the suite's episodes (score v3: a drawn fault that never
+    acts makes the episode healthy, ``EpisodeMetrics.healthy``) as the guaranteed
+    baseline's episodes have them: one mask shared by every row of a suite, so that the
+    baselines' composites are the benchmark's own and the differences are paired. (A
+    policy's own inert set can differ in a few episodes: 2 of 1428 for one seed on
+    hard-v3.)"""
+    key = (suite.id, suite.split, len(suite.episodes), role)
+    if key not in _MASKS:
+        _MASKS[key] = np.array([m.healthy for m in _metrics("analytic-adaptive", suite, role, 1)])
+    return _MASKS[key]
 
 
 def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> dict[str, Any]:
@@ -208,7 +220,7 @@ def validation_half(suite: str) -> Any:
 def validation_baseline(suite: str, role: str) -> float:
     """The analytic counterpart's curve value on :func:`validation_half` (once per suite and role)."""
     half = validation_half(suite)
-    return _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half), role)
+    return _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half, role), role)
 
 
 def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[dict[int, list[float]], list[Path]]:
@@ -218,7 +230,7 @@ def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[d
 
     role, algo = m.get("role", "supervisor"), m.get("algo", "ppo")
     half = validation_half(m["suite"])
-    healthy = _healthy_mask(half)
+    healthy = _healthy_mask(half, role)
     curve: dict[int, list[float]] = {}
     best: list[Path] = []
     for p in paths:
@@ -262,7 +274,7 @@ def evaluate_recipe(name: str, paths: list[Path], m: dict[str, Any]) -> dict[str
         info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
         for sid in SUITES:
             suite = get_suite(sid)
-            healthy = _healthy_mask(suite)
+            healthy = _healthy_mask(suite, role)
             for label, files in ((name, [p / "model.zip" for p in paths]), (f"{name} (val-best)", best)):
                 ms = [_metrics(str(f), suite, role, m["history"], vecnormalize="load") for f in files]
                 if role in SUPERVISING:
@@ -279,8 +291,8 @@ def evaluate_baselines(roles: set[str]) -> dict[str, Any]:
     out: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
     for sid in SUITES:
         suite = get_suite(sid)
-        healthy = _healthy_mask(suite)
         for role in sorted(roles):
+            healthy = _healthy_mask(suite, role)
             for base in BASELINES:
                 ms = [_metrics(base, suite, role, 1)]
                 if role == "controller":
