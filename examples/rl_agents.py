@@ -52,9 +52,11 @@ from typing import Any
 
 import numpy as np
 
+from scara_fault.layout import SUPERVISING_ROLES
+
 ROOT = Path("runs/rl")
 SUITES = ("standard-v3", "hard-v3")
-SUPERVISING = ("supervisor", "isolator")
+SUPERVISING = SUPERVISING_ROLES  # the kernel's role table
 BASELINES = ("analytic-adaptive", "analytic-calibrated", "noftc")
 CONTROL_METRICS = ("rmse_q1", "rmse_q2", "rmse_q3", "healthy_rmse_q1", "healthy_rmse_q2", "healthy_rmse_q3", "return")
 
@@ -132,7 +134,16 @@ def _metrics(policy: Any, suite: Any, role: str, history: int, **kw: Any) -> lis
     return evaluate(policy, suite, role=role, history=history, **kw)
 
 
-_MASKS: dict[tuple[Any, ...], np.ndarray] = {}
+_GUARANTEED: dict[tuple[Any, ...], list[Any]] = {}
+
+
+def _guaranteed(suite: Any, role: str) -> list[Any]:
+    """The guaranteed baseline's episodes on ``suite`` in ``role``, evaluated once (its
+    row, its validation value and every row's class mask come from them)."""
+    key = (suite.id, suite.split, len(suite.episodes), role)
+    if key not in _GUARANTEED:
+        _GUARANTEED[key] = _metrics("analytic-adaptive", suite, role, 1)
+    return _GUARANTEED[key]
 
 
 def _healthy_mask(suite: Any, role: str) -> np.ndarray:
@@ -142,10 +153,7 @@ def _healthy_mask(suite: Any, role: str) -> np.ndarray:
     baselines' composites are the benchmark's own and the differences are paired. (A
     policy's own inert set can differ in a few episodes: 2 of 1428 for one seed on
     hard-v3.)"""
-    key = (suite.id, suite.split, len(suite.episodes), role)
-    if key not in _MASKS:
-        _MASKS[key] = np.array([m.healthy for m in _metrics("analytic-adaptive", suite, role, 1)])
-    return _MASKS[key]
+    return np.array([m.healthy for m in _guaranteed(suite, role)])
 
 
 def supervising_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> dict[str, Any]:
@@ -220,7 +228,7 @@ def validation_half(suite: str) -> Any:
 def validation_baseline(suite: str, role: str) -> float:
     """The analytic counterpart's curve value on :func:`validation_half` (once per suite and role)."""
     half = validation_half(suite)
-    return _curve_value(_metrics("analytic-adaptive", half, role, 1), _healthy_mask(half, role), role)
+    return _curve_value(_guaranteed(half, role), _healthy_mask(half, role), role)
 
 
 def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[dict[int, list[float]], list[Path]]:
@@ -294,7 +302,7 @@ def evaluate_baselines(roles: set[str]) -> dict[str, Any]:
         for role in sorted(roles):
             healthy = _healthy_mask(suite, role)
             for base in BASELINES:
-                ms = [_metrics(base, suite, role, 1)]
+                ms = [_guaranteed(suite, role) if base == "analytic-adaptive" else _metrics(base, suite, role, 1)]
                 if role == "controller":
                     out["controller"].setdefault(sid, {})[base] = controller_row(ms, healthy)
                 else:

@@ -631,19 +631,13 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
         fault_onset_spec=float("nan") if healthy else onset,
         fault_profile="" if healthy else profile,
     )
-    env = {
-        "preset": spec.study["preset"],
-        "mass_mismatch": row["mass_mismatch"],
-        "length_mismatch": row["length_mismatch"],
-        "payload": (0.0, row["payload_max"]),
-        "friction_viscous": row["friction_viscous"],
-        "friction_coulomb": row["friction_coulomb"],
-        "disturbance": row["disturbance"],
-        "noise_q": row["noise_q"],
-        "noise_qd": row["noise_qd"],
-        "random_reference": row["random_reference"],
-        "role": spec.study["role"],
-    }
+    # The drawn scenario box as kernel options, through the one spec-key -> option map.
+    env: dict[str, Any] = {"preset": spec.study["preset"], "role": spec.study["role"]}
+    for section in ("plant", "uncertainty"):
+        for key in p[section]:
+            twin = _TWINS[f"{section}.{key}"]
+            env[twin] = _twin_value(twin, row[key])
+    env["random_reference"] = row["random_reference"]
     # [env] options last, so that a spec without them draws exactly what it always drew.
     for key in sorted(p.get("env", {})):
         vkind = CONFIG_KINDS[key]
