@@ -3,9 +3,10 @@
 //!
 //! Fault classes are a joint `j` times a category: actuator `A_j` (the applied torque
 //! differs from the command), component `C_j` (an extra state-dependent joint force)
-//! or sensor `S_j` (the measured state differs from the true one). Each test below
-//! excludes classes whose structure cannot explain what the residuals show; a class is
-//! never re-admitted, and the decision is the one class left, or *undecided*.
+//! or sensor `S_j` (the measured state differs from the true one). The joint is found
+//! by exclusion: a test refutes the joints whose structure cannot explain what the
+//! residuals show, a joint is never re-admitted, and the decision is the one joint left
+//! (or *undecided*). The category on it is a model comparison.
 //!
 //! 1. **Which joint** (dynamic classes). A non-adapting nominal velocity observer gives
 //!    the torque-space residual `ζ = γ ∘ (M_n ε)`, a filtered estimate of
@@ -14,19 +15,29 @@
 //!    uncertainty box) and `F` the fault torque. A fault on joint `j` alone has
 //!    `F = F_j e_j`, so every other row `k` obeys `|ζ_k| <= W̄_k + Σ_l |E_kl| W̄_l +
 //!    |E_kj| F̄_j`; the hypothesis "joint `j`" is excluded when a row breaks its bound.
-//! 2. **Which category** on the joint left. Two recursive least-squares fits of
-//!    `ζ_j` on filtered regressors of each category's fault structure: actuator
-//!    `[τ_j, 1]` (gain, bias, lock), component `[q'_j, sgn(q'_j), cos q_j]` (viscous,
-//!    Coulomb/Stribeck, misbalance). After a settling time a fit whose residual leaves
-//!    the uncertainty bound excludes its category.
 //!    When every joint hypothesis is refuted (also one isolated earlier, once a second
 //!    joint shows a fault) no single class explains the data: undecided, for good.
+//! 2. **Which category** on the joint left. Recursive least-squares fits of `ζ_j`
+//!    (memory [`FIT_MEMORY`], from [`FIT_DELAY`] after the first alarm) on filtered
+//!    regressors of each category's fault structure: actuator `[τ_j, 1]` (gain, bias,
+//!    lock) on the held torque and again on the nominal torque `τ0_j`, component
+//!    `[q'_j, sgn(q'_j), cos q_j]` (viscous, Coulomb/Stribeck, misbalance). After
+//!    [`SETTLE_TIME`] a category is named when its fit's residual is below
+//!    [`COMPARE_RATIO`] times the other's (the actuator fit on the held torque *and* on
+//!    `τ0`: under accommodation the held torque carries the fault estimate, so it fits
+//!    a component fault's torque too); neither clearly better, undecided. This is a
+//!    statistical choice, not a guarantee: the worst-case exclusion of a category by
+//!    the uncertainty bound that it replaces rarely fired for faults near the
+//!    detectable size, and when it did, it refuted the true category of time-varying
+//!    profiles as often as the wrong one. Its rates are measured on the suites
+//!    (docs/theory.md, scripts/isolation_limits.py for what the data allow at best).
 //! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
-//!    sensor fault on `j` ([`crate::threshold::KinematicObserver`]): it decides `S_j`. So does a
-//!    *rough* velocity residual on one joint: its second difference above the noise
-//!    limit at most steps of a 50 ms window, which velocity-sensor noise produces and
-//!    a fault of the dynamics (a change of acceleration, smooth but at switching
-//!    instants) cannot.
+//!    sensor fault on `j` ([`crate::threshold::KinematicObserver`]): it decides `S_j`,
+//!    for good. So does a *rough* velocity residual on one joint (its second
+//!    difference above the noise limit at most steps of a 50 ms window, which
+//!    velocity-sensor noise produces), unless the category fits name a dynamic class
+//!    on that joint: under accommodation a fault of the dynamics can make the velocity
+//!    chatter too, but a noisy reading leaves neither fit clearly better.
 
 #![allow(clippy::needless_range_loop)] // small fixed-size numeric loops read best indexed
 
@@ -43,26 +54,27 @@ pub const BOUND_CAP: f64 = 1e12;
 /// Time after the first alarm before the category fits take data (s): three time
 /// constants of the residual filters, so that the fault-free past is forgotten.
 pub const FIT_DELAY: f64 = 0.15;
-/// Time after the fits start before they may exclude (s).
+/// Time after the fits start before their comparison may name a category (s).
 pub const SETTLE_TIME: f64 = 0.3;
 /// Memory of the category fits (s): the forgetting factor is `1 - dt / FIT_MEMORY`.
 pub const FIT_MEMORY: f64 = 3.0;
 /// Time constant (s) of the fraction of steps at which the velocity residual's second
 /// difference exceeds its healthy limit.
 pub const ROUGHNESS_WINDOW: f64 = 0.05;
-/// Floor (rad/s) of that limit (above the discretisation's step-to-step changes).
-pub const ROUGHNESS_FLOOR: f64 = 0.01;
+/// Floor (rad/s) of that limit: above the discretisation's step-to-step changes and
+/// the chatter a fault of the dynamics can cause under accommodation (0.01 named a
+/// velocity sensor in 13 of 230 detected non-sensor faults of standard-v3's validation
+/// split; the sensor-noise faults' second differences, sqrt 6 times at least 0.05
+/// rad/s, stay far above it).
+pub const ROUGHNESS_FLOOR: f64 = 0.03;
 /// Fraction of rough steps that marks a velocity-sensor fault.
 pub const ROUGHNESS_FRACTION: f64 = 0.5;
-/// Relative tolerance of the category fits: the filtered regressors and `ζ` sample a
-/// changing fault torque half a step apart, and the fits track drifting parameters
-/// with a lag.
-pub const FIT_TOLERANCE: f64 = 0.05;
-/// The class left is named only while its own fit stays within this fraction of the
-/// exclusion bound (a positive confirmation, not just the other class's refutation).
-pub const CONFIRM_FRACTION: f64 = 0.5;
-/// Time constant of the fits' residual statistic (an exponentially weighted RMS) (s).
-pub const RESIDUAL_WINDOW: f64 = 0.1;
+/// A category is named when its fit's residual (the root of the weighted residual sum
+/// of squares) is below this fraction of the other category's. Chosen on the
+/// validation splits only: the largest of 0.2, 0.3, 0.35, 0.4 and 0.5 whose share of
+/// wrong categories among detected non-sensor faults stays at most 0.05 on both
+/// `standard-v3` and `hard-v3` (0.048 and 0.033 at 0.4; 0.057 and 0.052 at 0.5).
+pub const COMPARE_RATIO: f64 = 0.4;
 
 /// The bank's answer.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -107,15 +119,26 @@ struct Rls<const N: usize> {
     p: [[f64; N]; N],
     #[serde(with = "arr")]
     r: [f64; N],
+    /// The weighted sum of `y²`.
+    yy: f64,
 }
 
 impl<const N: usize> Rls<N> {
     fn new() -> Self {
-        Self { theta: [0.0; N], p: [[0.0; N]; N], r: [0.0; N] }
+        Self { theta: [0.0; N], p: [[0.0; N]; N], r: [0.0; N], yy: 0.0 }
     }
 
-    fn predict(&self, phi: &[f64; N]) -> f64 {
-        self.theta.iter().zip(phi).map(|(t, x)| t * x).sum()
+    /// The weighted residual sum of squares at the current parameters,
+    /// `Σ w (y - θᵀφ)² = yy - 2 θᵀr + θᵀRθ` (never negative).
+    fn ssr(&self) -> f64 {
+        let mut s = self.yy;
+        for i in 0..N {
+            s -= 2.0 * self.theta[i] * self.r[i];
+            for k in 0..N {
+                s += self.theta[i] * self.p[i][k] * self.theta[k];
+            }
+        }
+        s.max(0.0)
     }
 
     fn update(&mut self, phi: &[f64; N], y: f64, forget: f64) {
@@ -127,6 +150,7 @@ impl<const N: usize> Rls<N> {
             self.r[i] = forget * self.r[i] + phi[i] * y;
             trace += self.p[i][i];
         }
+        self.yy = forget * self.yy + y * y;
         // Solve (R + ridge I) θ = r: R is a sum of outer products (positive
         // semi-definite), so with the ridge it is positive definite and L D Lᵀ needs
         // no pivoting (one division per parameter).
@@ -229,6 +253,9 @@ pub struct BankInput<'a> {
     pub noise_gain: &'a Vector3<f64>,
     /// Held torque of the step.
     pub tau: &'a Vector3<f64>,
+    /// The nominal computed torque `τ0` in it (before accommodation and any
+    /// correction): the actuator fit's regressor as if no fault were compensated.
+    pub tau0: &'a Vector3<f64>,
     /// Measured position and velocity at the end of the step.
     pub q: &'a Vector3<f64>,
     /// See `q`.
@@ -259,9 +286,13 @@ pub(crate) struct Filters {
     pub(crate) u_bar2: Vector3<f64>,
     pub(crate) init: Vector3<f64>,
     pub(crate) bound: Vector3<f64>,
-    pub(crate) phi_a1: [[f64; 2]; 3],
+    /// Filtered `[τ_j, 1, τ0_j]` per joint (first stage, then second).
+    pub(crate) phi_a1: [[f64; 3]; 3],
+    /// Filtered `[q'_j, sgn q'_j, cos q_j]` per joint (first stage, then second).
     pub(crate) phi_c1: [[f64; 3]; 3],
-    pub(crate) phi_a: [[f64; 2]; 3],
+    /// See `phi_a1`.
+    pub(crate) phi_a: [[f64; 3]; 3],
+    /// See `phi_c1`.
     pub(crate) phi_c: [[f64; 3]; 3],
 }
 
@@ -272,11 +303,9 @@ pub struct IsolationBank {
     pub(crate) filters: Filters,
     fit_a: [Rls<2>; 3],
     fit_c: [Rls<3>; 3],
-    fit_ms: [[f64; 2]; 3],
-    fit_good: [[bool; 2]; 3],
+    fit_n: [Rls<2>; 3],
     start: Option<f64>,
     joint_out: [bool; 3],
-    cat_out: [[bool; 2]; 3],
     decision: Decision,
 }
 
@@ -296,18 +325,16 @@ impl IsolationBank {
                 u_bar2: Vector3::zeros(),
                 init: Vector3::repeat(1.0),
                 bound: Vector3::repeat(floor),
-                phi_a1: [[0.0; 2]; 3],
+                phi_a1: [[0.0; 3]; 3],
                 phi_c1: [[0.0; 3]; 3],
-                phi_a: [[0.0; 2]; 3],
+                phi_a: [[0.0; 3]; 3],
                 phi_c: [[0.0; 3]; 3],
             },
             fit_a: [Rls::new(); 3],
             fit_c: [Rls::new(); 3],
-            fit_ms: [[0.0; 2]; 3],
-            fit_good: [[false; 2]; 3],
+            fit_n: [Rls::new(); 3],
             start: None,
             joint_out: [false; 3],
-            cat_out: [[false; 2]; 3],
             decision: Decision::default(),
         }
     }
@@ -354,8 +381,8 @@ impl IsolationBank {
         self.update_tests(inp, e, kinematic_alarm);
     }
 
-    /// The part of [`IsolationBank::update`] after the filters: the exclusion tests,
-    /// the category fits and the decision, once started.
+    /// The part of [`IsolationBank::update`] after the filters: the joint exclusion
+    /// tests, the category fits and the decision, once started.
     pub(crate) fn update_tests(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3], kinematic_alarm: [bool; 3]) {
         let dt = inp.dt;
         let Some(t0) = self.start else { return };
@@ -391,39 +418,57 @@ impl IsolationBank {
                 continue;
             }
             let y = z[j];
-            // A-posteriori residuals: with seconds of data in the fit one sample has
-            // little leverage, and an ill-conditioned fit's extrapolation spikes (the
-            // a-priori residual when the trajectory enters a new region) do not count.
-            self.fit_a[j].update(&self.filters.phi_a[j], y, forget);
+            let [tau, one, tau0] = self.filters.phi_a[j];
+            self.fit_a[j].update(&[tau, one], y, forget);
             self.fit_c[j].update(&self.filters.phi_c[j], y, forget);
-            let ra = y - self.fit_a[j].predict(&self.filters.phi_a[j]);
-            let rc = y - self.fit_c[j].predict(&self.filters.phi_c[j]);
-            let kw = dt / RESIDUAL_WINDOW;
-            self.fit_ms[j][0] += kw * (ra * ra - self.fit_ms[j][0]);
-            self.fit_ms[j][1] += kw * (rc * rc - self.fit_ms[j][1]);
-            if settled {
-                let allow = base(j) + (e[j][j] + FIT_TOLERANCE) * y.abs();
-                for c in 0..2 {
-                    let rms = self.fit_ms[j][c].sqrt();
-                    if rms > allow {
-                        self.cat_out[j][c] = true;
-                    }
-                    self.fit_good[j][c] = rms <= CONFIRM_FRACTION * allow;
-                }
-            }
+            self.fit_n[j].update(&[tau0, one], y, forget);
         }
         let rough = [0, 1, 2].map(|j| self.filters.rough[j] > ROUGHNESS_FRACTION);
-        self.decide(inp.t, kinematic_alarm, rough);
+        self.decide(inp.t, settled, kinematic_alarm, rough);
     }
 
-    fn decide(&mut self, t: f64, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
-        let d = &mut self.decision;
-        // Sensor evidence settles it: a kinematic crossing (position sensor) or a rough
-        // velocity residual (velocity sensor) on exactly one joint.
+    /// The model comparison on joint `j` (see [`COMPARE_RATIO`]): the category whose fit
+    /// explains `ζ_j` clearly better than the other's, if one does. The actuator fit
+    /// regresses on the held torque, which under accommodation carries the fault
+    /// estimate (and so a component fault's torque too); it is named only if the fit on
+    /// the nominal torque `τ0` (no compensation in it) also beats the component fit.
+    /// The component fit must beat that nominal fit.
+    fn compare(&self, j: usize) -> Option<FaultClass> {
+        let (sa, sc, sn) = (self.fit_a[j].ssr(), self.fit_c[j].ssr(), self.fit_n[j].ssr());
+        let r2 = COMPARE_RATIO * COMPARE_RATIO;
+        let actuator = sa < r2 * sc && sn < sc;
+        let component = sc < r2 * sn;
+        match (actuator, component) {
+            (true, false) => Some(FaultClass::Actuator),
+            (false, true) => Some(FaultClass::Component),
+            _ => None,
+        }
+    }
+
+    fn decide(&mut self, t: f64, settled: bool, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
+        // Sensor evidence: a kinematic crossing (position sensor) on exactly one joint
+        // settles it, for good. A rough velocity residual (velocity sensor) on one joint
+        // decides it too, unless the torque fits name a dynamic class on that joint: a
+        // fault of the dynamics under accommodation can make the velocity chatter, while
+        // a noisy velocity reading leaves neither fit clearly better.
         let kin: Vec3Mask = kinematic_alarm.into();
         let rough: Vec3Mask = rough.into();
-        if let Some(j) = kin.single().or_else(|| if kin.count() == 0 { rough.single() } else { None }) {
-            if d.category != Some(FaultClass::Sensor) {
+        let d = self.decision;
+        let dynamic_on = |j: usize| settled && !self.joint_out[j] && self.compare(j).is_some();
+        let sensor = if let Some(j) = kin.single() {
+            Some((j, true))
+        } else if d.category == Some(FaultClass::Sensor) && d.position_sensor {
+            return;
+        } else {
+            let velocity = if kin.count() == 0 { rough.single() } else { None };
+            velocity
+                .or(if d.category == Some(FaultClass::Sensor) { d.joint } else { None })
+                .filter(|&j| !dynamic_on(j))
+                .map(|j| (j, false))
+        };
+        let d = &mut self.decision;
+        if let Some((j, position)) = sensor {
+            if d.category != Some(FaultClass::Sensor) || d.joint != Some(j) {
                 if d.joint != Some(j) {
                     d.joint_time = Some(t);
                 }
@@ -431,10 +476,7 @@ impl IsolationBank {
                 d.category = Some(FaultClass::Sensor);
                 d.category_time = Some(t);
             }
-            d.position_sensor |= kin.single() == Some(j);
-            return;
-        }
-        if d.category == Some(FaultClass::Sensor) {
+            d.position_sensor |= position;
             return;
         }
         let left: Vec3Mask = [!self.joint_out[0], !self.joint_out[1], !self.joint_out[2]].into();
@@ -452,16 +494,12 @@ impl IsolationBank {
             }
         }
         let Some(j) = d.joint else { return };
-        // The category is the one dynamic class left; once both are excluded no class of
-        // the bank explains the data (a time-varying profile, several faults) and the
-        // answer goes back to undecided rather than keep a refuted class.
-        let [a_out, c_out] = self.cat_out[j];
-        let [a_good, c_good] = self.fit_good[j];
-        let now = match (a_out, c_out) {
-            (false, true) if a_good => Some(FaultClass::Actuator),
-            (true, false) if c_good => Some(FaultClass::Component),
-            _ => None,
-        };
+        // The category is the one the model comparison picks; while neither fit is
+        // clearly better (a time-varying profile, several faults, a fault structure both
+        // fit alike) the answer is undecided, and it goes back to undecided rather than
+        // keep a class the data stop supporting.
+        let now = if settled { self.compare(j) } else { None };
+        let d = &mut self.decision;
         if now != d.category {
             d.category = now;
             d.category_time = now.map(|_| t);
@@ -520,9 +558,9 @@ impl Filters {
             self.init[j] *= 1.0 - k;
             let init = inp.noise_sigmas * inp.gamma[j] * rows[j] * self.init[j];
             self.bound[j] = self.u_bar2[j] + noise + init + inp.torque_floor;
-            let pa = [inp.tau[j], 1.0];
+            let pa = [inp.tau[j], 1.0, inp.tau0[j]];
             let pc = [inp.qd[j], smooth_sign(inp.qd[j]), cos_q[j]];
-            for i in 0..2 {
+            for i in 0..3 {
                 self.phi_a1[j][i] += k * (pa[i] - self.phi_a1[j][i]);
                 self.phi_a[j][i] += b * (self.phi_a1[j][i] - self.phi_a[j][i]);
             }
@@ -582,5 +620,34 @@ mod tests {
             two.update(&phi, 2.0 * phi[0] - 0.5, 1.0 - 1e-3 / 3.0);
         }
         assert!((two.theta[0] - 2.0).abs() < 1e-6 && (two.theta[1] + 0.5).abs() < 1e-6, "{:?}", two.theta);
+    }
+
+    /// The residual sum of squares from the normal equations is the weighted sum of the
+    /// squared residuals at the fitted parameters, computed directly.
+    #[test]
+    fn rls_residual_sum_of_squares_matches_the_direct_sum() {
+        let forget = 1.0 - 1e-3 / 3.0;
+        let mut fit = Rls::<2>::new();
+        let data: Vec<([f64; 2], f64)> = (0..4000)
+            .map(|i| {
+                let t = i as f64 * 1e-3;
+                let phi = [(3.0 * t).sin() * 5.0, 1.0];
+                (phi, 1.5 * phi[0] + 0.3 + 0.2 * (17.0 * t).cos())
+            })
+            .collect();
+        for (phi, y) in &data {
+            fit.update(phi, *y, forget);
+        }
+        let n = data.len();
+        let direct: f64 = data
+            .iter()
+            .enumerate()
+            .map(|(i, (phi, y))| {
+                let r = y - fit.theta[0] * phi[0] - fit.theta[1] * phi[1];
+                forget.powi((n - 1 - i) as i32) * r * r
+            })
+            .sum();
+        assert!(direct > 1.0, "the data leave a residual: {direct}");
+        assert!((fit.ssr() - direct).abs() < 1e-6 * direct, "{} vs {direct}", fit.ssr());
     }
 }

@@ -664,7 +664,7 @@ impl Sim {
         // The bank's input, for its filters (unless they ran in lanes) and its tests
         // (once started: `m`'s bounds are read only then).
         if filters || self.bank.active() {
-            let (tau, c) = (p.tau, self.bank_consts());
+            let (tau, tau0, c) = (p.tau, self.tau0, self.bank_consts());
             let input = BankInput {
                 t,
                 dt: c.dt,
@@ -679,6 +679,7 @@ impl Sim {
                 torque_floor: c.torque_floor,
                 noise_gain: &c.noise_gain,
                 tau: &tau,
+                tau0: &tau0,
                 q: &self.q_m,
                 qd: &self.qd_m,
             };
@@ -922,6 +923,7 @@ impl Sim {
                 let st = BankStep {
                     side: &side,
                     tau: tau.each_ref(),
+                    tau0: [&s0.tau0, &s1.tau0, &s2.tau0, &s3.tau0],
                     q: [&s0.q_m, &s1.q_m, &s2.q_m, &s3.q_m],
                     qd: [&s0.qd_m, &s1.qd_m, &s2.qd_m, &s3.qd_m],
                 };

@@ -63,7 +63,7 @@ fn golden_sim_trajectories() {
         }
         h.f(sim.alarm().time.unwrap_or(-1.0));
     }
-    check("sim", h.0, 0x5090_6866_a9aa_a2d6);
+    check("sim", h.0, 0x76fa_1e50_5618_8ae8);
 }
 
 /// Env steps of every role (sampled scenarios and resets), observations and rewards hashed.

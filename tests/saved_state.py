@@ -4,7 +4,7 @@
 
 import zlib
 
-TAG = b"SFS\x03"  # format 3: faults record when they first acted
+TAG = b"SFS\x04"  # format 4: the isolation bank keeps a third category fit
 
 
 def seal(payload: bytes) -> bytes:

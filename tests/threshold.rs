@@ -271,3 +271,32 @@ fn the_bank_never_names_a_wrong_joint_on_single_dynamic_faults_under_uncertainty
     // the other rows by enough to exclude their hypotheses).
     assert!(named >= 18, "only {named} of 36 episodes isolated a joint");
 }
+
+#[test]
+fn the_category_comparison_names_actuator_and_component_faults_and_keeps_velocity_noise_a_sensor_fault() {
+    // The exact plant, abrupt faults at the upper end of their sampled range, the
+    // category as the bank has it at the end of the episode.
+    let category = |kind: FaultKind, mag: f64, joint: usize| {
+        let d = *run(&[Fault::abrupt(kind, joint, mag, 1.0)], false, 5, true).decision();
+        assert!(d.joint.is_none_or(|j| j == joint), "{kind:?} on {joint}: joint {:?}", d.joint);
+        d.joint.and(d.category)
+    };
+    for joint in 0..3 {
+        for (kind, mag) in [(FaultKind::Viscous, 6.0), (FaultKind::Coulomb, 4.0), (FaultKind::ActuatorGain, 0.6)] {
+            assert_eq!(category(kind, mag, joint), Some(kind.class()), "{kind:?} on {joint}");
+        }
+        // A noisy velocity reading leaves neither torque fit clearly better: it stays
+        // a velocity-sensor fault.
+        assert_eq!(category(FaultKind::SensorNoise, 0.1, joint), Some(FaultClass::Sensor), "noise on {joint}");
+    }
+    for joint in 0..2 {
+        for (kind, mag) in [(FaultKind::Misbalance, 4.0), (FaultKind::ActuatorBias, 4.0)] {
+            assert_eq!(category(kind, mag, joint), Some(kind.class()), "{kind:?} on {joint}");
+        }
+    }
+    // On the prismatic joint a misbalance and a bias are the same constant force: no
+    // comparison can tell them apart, and the bank says so.
+    for kind in [FaultKind::Misbalance, FaultKind::ActuatorBias] {
+        assert_eq!(category(kind, 4.0, 2), None, "{kind:?} on the prismatic joint");
+    }
+}

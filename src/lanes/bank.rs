@@ -117,6 +117,8 @@ pub(crate) struct BankStep<'a> {
     pub side: &'a BankSideX4,
     /// Held torques.
     pub tau: [&'a Vector3<f64>; 4],
+    /// The nominal computed torques in them.
+    pub tau0: [&'a Vector3<f64>; 4],
     /// Measured positions and velocities at the end of the step.
     pub q: [&'a Vector3<f64>; 4],
     /// See `q`.
@@ -151,7 +153,7 @@ impl FiltersX4 {
             b.bound = Vector3::new(x.bound[0].0[i], x.bound[1].0[i], x.bound[2].0[i]);
             if all {
                 b.rough = Vector3::new(x.rough[0].0[i], x.rough[1].0[i], x.rough[2].0[i]);
-                b.phi_a = [0, 1, 2].map(|j| [0, 1].map(|k| x.phi_a[j][k].0[i]));
+                b.phi_a = [0, 1, 2].map(|j| [0, 1, 2].map(|k| x.phi_a[j][k].0[i]));
                 b.phi_c = [0, 1, 2].map(|j| [0, 1, 2].map(|k| x.phi_c[j][k].0[i]));
             }
         }
@@ -226,9 +228,9 @@ struct StateL<L> {
     u_bar2: V3<L>,
     init: V3<L>,
     bound: V3<L>,
-    phi_a1: [[L; 2]; 3],
+    phi_a1: [[L; 3]; 3],
     phi_c1: [[L; 3]; 3],
-    phi_a: [[L; 2]; 3],
+    phi_a: [[L; 3]; 3],
     phi_c: [[L; 3]; 3],
 }
 
@@ -247,17 +249,15 @@ fn gather<L: Lane>(f: [&Filters; 4]) -> StateL<L> {
         u_bar2: gather3::<L>(f.map(|x| &x.u_bar2)),
         init: gather3::<L>(f.map(|x| &x.init)),
         bound: gather3::<L>(f.map(|x| &x.bound)),
-        phi_a1: [[L::splat(0.0); 2]; 3],
+        phi_a1: [[L::splat(0.0); 3]; 3],
         phi_c1: [[L::splat(0.0); 3]; 3],
-        phi_a: [[L::splat(0.0); 2]; 3],
+        phi_a: [[L::splat(0.0); 3]; 3],
         phi_c: [[L::splat(0.0); 3]; 3],
     };
     for j in 0..3 {
-        for i in 0..2 {
+        for i in 0..3 {
             x.phi_a1[j][i] = L::load(f.map(|b| b.phi_a1[j][i]));
             x.phi_a[j][i] = L::load(f.map(|b| b.phi_a[j][i]));
-        }
-        for i in 0..3 {
             x.phi_c1[j][i] = L::load(f.map(|b| b.phi_c1[j][i]));
             x.phi_c[j][i] = L::load(f.map(|b| b.phi_c[j][i]));
         }
@@ -271,14 +271,12 @@ fn scatter(s: &StateL<F64x4>, f: [&mut Filters; 4], commit: [bool; 4]) {
     let (v_hat, eps, y, eps_prev2) = (st3(&s.v_hat), st3(&s.eps), st3(&s.y), st3(&s.eps_prev2));
     let (rough, zeta, u_bar, u_bar2) = (st3(&s.rough), st3(&s.zeta), st3(&s.u_bar), st3(&s.u_bar2));
     let (init, bound) = (st3(&s.init), st3(&s.bound));
-    let (mut phi_a1, mut phi_a) = ([[[0.0; 4]; 2]; 3], [[[0.0; 4]; 2]; 3]);
+    let (mut phi_a1, mut phi_a) = ([[[0.0; 4]; 3]; 3], [[[0.0; 4]; 3]; 3]);
     let (mut phi_c1, mut phi_c) = ([[[0.0; 4]; 3]; 3], [[[0.0; 4]; 3]; 3]);
     for j in 0..3 {
-        for k in 0..2 {
+        for k in 0..3 {
             phi_a1[j][k] = s.phi_a1[j][k].0;
             phi_a[j][k] = s.phi_a[j][k].0;
-        }
-        for k in 0..3 {
             phi_c1[j][k] = s.phi_c1[j][k].0;
             phi_c[j][k] = s.phi_c[j][k].0;
         }
@@ -298,9 +296,9 @@ fn scatter(s: &StateL<F64x4>, f: [&mut Filters; 4], commit: [bool; 4]) {
         x.u_bar2 = v(&u_bar2);
         x.init = v(&init);
         x.bound = v(&bound);
-        x.phi_a1 = [0, 1, 2].map(|j| [0, 1].map(|k| phi_a1[j][k][i]));
+        x.phi_a1 = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_a1[j][k][i]));
         x.phi_c1 = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_c1[j][k][i]));
-        x.phi_a = [0, 1, 2].map(|j| [0, 1].map(|k| phi_a[j][k][i]));
+        x.phi_a = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_a[j][k][i]));
         x.phi_c = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_c[j][k][i]));
     }
 }
@@ -369,6 +367,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
     let w1 = [ld::<L>(&side.w1[0]), ld::<L>(&side.w1[1]), ld::<L>(&side.w1[2])];
     let w = [sup(w0[0], w1[0]), sup(w0[1], w1[1]), sup(w0[2], w1[2])];
     let tau = gather3::<L>(s.tau);
+    let tau0 = gather3::<L>(s.tau0);
     let e = &side.e;
     let (z, e) = (L::splat(0.0), [ld::<L>(&e[0]), ld::<L>(&e[1]), ld::<L>(&e[2]), ld::<L>(&e[3]), ld::<L>(&e[4])]);
     let coupling = [[e[0], e[1], z], [e[2], e[3], z], [z, z, e[4]]];
@@ -391,9 +390,9 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
         x.init[j] = st(init_state);
         let init = ld::<L>(&c.sigmas_gamma[j]) * rows[j] * init_state;
         x.bound[j] = st(u_bar2 + noise + init + floor);
-        let pa = [tau[j], one];
+        let pa = [tau[j], one, tau0[j]];
         let pc = [qd[j], smooth_sign(qd[j]), cos_q[j]];
-        for i in 0..2 {
+        for i in 0..3 {
             let p1 = ld::<L>(&x.phi_a1[j][i]);
             let p1 = p1 + k * (pa[i] - p1);
             x.phi_a1[j][i] = st(p1);
@@ -487,6 +486,7 @@ mod tests {
                     }
                 });
                 let tau = [0; 4].map(|_| Vector3::new(u(-40.0, 40.0), u(-40.0, 40.0), u(-60.0, 60.0)));
+                let tau0 = [0; 4].map(|_| Vector3::new(u(-40.0, 40.0), u(-40.0, 40.0), u(-60.0, 60.0)));
                 let held_terms = [0, 1, 2, 3].map(|i| dynamics[i].terms(&q[(i + 1) % 4], &qd[(i + 2) % 4]));
                 let mut side = BankSideX4::default();
                 let start = start_bounds_lanes(&lanes, held_terms.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
@@ -510,12 +510,19 @@ mod tests {
                         torque_floor: floor,
                         noise_gain: &gains[i],
                         tau: &tau[i],
+                        tau0: &tau0[i],
                         q: &q[i],
                         qd: &qd[i],
                     };
                     scalar[i].update(&inp, &m.coupling);
                 }
-                let st = BankStep { side: &side, tau: tau.each_ref(), q: q.each_ref(), qd: qd.each_ref() };
+                let st = BankStep {
+                    side: &side,
+                    tau: tau.each_ref(),
+                    tau0: tau0.each_ref(),
+                    q: q.each_ref(),
+                    qd: qd.each_ref(),
+                };
                 held.step(&c, st);
                 let mut plain_state = gather::<F64x4>(plain.each_ref());
                 held_generic::<F64x4>(&c, &mut plain_state, st);
