@@ -41,7 +41,7 @@
 
 #![allow(clippy::needless_range_loop)] // small fixed-size numeric loops read best indexed
 
-use nalgebra::Vector3;
+use nalgebra::{SMatrix, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::faults::{smooth_sign, FaultClass};
@@ -108,118 +108,47 @@ impl Decision {
     }
 }
 
-/// Exponentially weighted least squares, `N` parameters (no allocation): the
-/// weighted normal equations `R θ = r` are accumulated and solved each step (small
-/// ridge term for directions the data have not excited yet).
+/// Exponentially weighted least squares, `N` parameters (no allocation): the weighted
+/// normal equations `R θ = r` and `Σ w y²` are accumulated each step and solved only
+/// when the fit is read ([`Rls::ssr`]), by nalgebra's Cholesky with a small ridge for
+/// directions the data have not excited yet.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 struct Rls<const N: usize> {
-    #[serde(with = "arr")]
-    theta: [f64; N],
-    #[serde(with = "mat")]
-    p: [[f64; N]; N],
-    #[serde(with = "arr")]
-    r: [f64; N],
+    p: SMatrix<f64, N, N>,
+    r: SVector<f64, N>,
     /// The weighted sum of `y²`.
     yy: f64,
 }
 
 impl<const N: usize> Rls<N> {
     fn new() -> Self {
-        Self { theta: [0.0; N], p: [[0.0; N]; N], r: [0.0; N], yy: 0.0 }
+        Self { p: SMatrix::zeros(), r: SVector::zeros(), yy: 0.0 }
     }
 
-    /// The weighted residual sum of squares at the current parameters,
-    /// `Σ w (y - θᵀφ)² = yy - 2 θᵀr + θᵀRθ` (never negative).
-    fn ssr(&self) -> f64 {
-        let mut s = self.yy;
-        for i in 0..N {
-            s -= 2.0 * self.theta[i] * self.r[i];
-            for k in 0..N {
-                s += self.theta[i] * self.p[i][k] * self.theta[k];
-            }
-        }
-        s.max(0.0)
-    }
-
-    fn update(&mut self, phi: &[f64; N], y: f64, forget: f64) {
-        let mut trace = 0.0;
-        for i in 0..N {
-            for k in 0..N {
-                self.p[i][k] = forget * self.p[i][k] + phi[i] * phi[k];
-            }
-            self.r[i] = forget * self.r[i] + phi[i] * y;
-            trace += self.p[i][i];
-        }
+    fn update(&mut self, phi: &SVector<f64, N>, y: f64, forget: f64) {
+        self.p = self.p * forget + phi * phi.transpose();
+        self.r = self.r * forget + phi * y;
         self.yy = forget * self.yy + y * y;
-        // Solve (R + ridge I) θ = r: R is a sum of outer products (positive
-        // semi-definite), so with the ridge it is positive definite and L D Lᵀ needs
-        // no pivoting (one division per parameter).
-        let ridge = 1e-9 * trace + 1e-12;
-        let mut l = [[0.0; N]; N];
-        let mut dd = [0.0; N];
-        let mut inv_d = [0.0; N];
-        for j in 0..N {
-            let mut d = self.p[j][j] + ridge;
-            for k in 0..j {
-                d -= l[j][k] * l[j][k] * dd[k];
-            }
-            if d.is_nan() || d <= 1e-300 {
-                return;
-            }
-            dd[j] = d;
-            inv_d[j] = 1.0 / d;
-            for i in j + 1..N {
-                let mut a = self.p[i][j];
-                for k in 0..j {
-                    a -= l[i][k] * l[j][k] * dd[k];
-                }
-                l[i][j] = a * inv_d[j];
-            }
-        }
-        let mut x = self.r;
-        for i in 0..N {
-            for k in 0..i {
-                x[i] -= l[i][k] * x[k];
-            }
-        }
-        for i in (0..N).rev() {
-            x[i] *= inv_d[i];
-            for k in i + 1..N {
-                x[i] -= l[k][i] * x[k];
-            }
-        }
-        if x.iter().all(|v| v.is_finite()) {
-            self.theta = x;
-        }
     }
-}
 
-mod arr {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-    pub fn serialize<S: Serializer, const N: usize>(a: &[f64; N], s: S) -> Result<S::Ok, S::Error> {
-        a.as_slice().serialize(s)
+    /// The parameters: `(R + ridge I) θ = r` (`R` is a sum of outer products, positive
+    /// semi-definite, so with the ridge it is positive definite); `None` when the
+    /// solve fails or gives a non-finite value (no data, an absurd scale).
+    fn solve(&self) -> Option<SVector<f64, N>> {
+        let ridge = 1e-9 * self.p.trace() + 1e-12;
+        let a = self.p + SMatrix::<f64, N, N>::identity() * ridge;
+        let theta = a.cholesky()?.solve(&self.r);
+        theta.iter().all(|v| v.is_finite()).then_some(theta)
     }
-    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
-        let v = Vec::<f64>::deserialize(d)?;
-        v.try_into().map_err(|_| serde::de::Error::custom("wrong array length"))
-    }
-}
 
-mod mat {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-    pub fn serialize<S: Serializer, const N: usize>(a: &[[f64; N]; N], s: S) -> Result<S::Ok, S::Error> {
-        a.iter().flat_map(|r| r.iter().copied()).collect::<Vec<f64>>().serialize(s)
-    }
-    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[[f64; N]; N], D::Error> {
-        let v = Vec::<f64>::deserialize(d)?;
-        if v.len() != N * N {
-            return Err(serde::de::Error::custom("wrong matrix size"));
+    /// The weighted residual sum of squares at the fitted parameters,
+    /// `Σ w (y - θᵀφ)² = Σ w y² - 2 θᵀr + θᵀRθ` (never negative); a fit that cannot be
+    /// solved explains nothing (`Σ w y²`).
+    fn ssr(&self) -> f64 {
+        match self.solve() {
+            Some(t) => (self.yy - 2.0 * t.dot(&self.r) + t.dot(&(self.p * t))).max(0.0),
+            None => self.yy,
         }
-        let mut m = [[0.0; N]; N];
-        for (i, x) in v.into_iter().enumerate() {
-            m[i / N][i % N] = x;
-        }
-        Ok(m)
     }
 }
 
@@ -419,9 +348,9 @@ impl IsolationBank {
             }
             let y = z[j];
             let [tau, one, tau0] = self.filters.phi_a[j];
-            self.fit_a[j].update(&[tau, one], y, forget);
-            self.fit_c[j].update(&self.filters.phi_c[j], y, forget);
-            self.fit_n[j].update(&[tau0, one], y, forget);
+            self.fit_a[j].update(&SVector::from([tau, one]), y, forget);
+            self.fit_c[j].update(&SVector::from(self.filters.phi_c[j]), y, forget);
+            self.fit_n[j].update(&SVector::from([tau0, one]), y, forget);
         }
         let rough = [0, 1, 2].map(|j| self.filters.rough[j] > ROUGHNESS_FRACTION);
         self.decide(inp.t, settled, kinematic_alarm, rough);
@@ -597,6 +526,7 @@ impl Vec3Mask {
 #[cfg(test)]
 mod tests {
     use super::Rls;
+    use nalgebra::SVector;
 
     /// The fit recovers exact parameters from noise-free data, also from correlated
     /// regressors (the component fit's `q'` and `sgn q'` while the speed keeps its sign).
@@ -609,17 +539,19 @@ mod tests {
             let v = 0.5 + 0.3 * (2.0 * t).sin();
             let phi = [v, super::smooth_sign(v), (0.8 * t).cos()];
             let y: f64 = truth.iter().zip(&phi).map(|(a, b)| a * b).sum();
-            fit.update(&phi, y, 1.0 - 1e-3 / 3.0);
+            fit.update(&SVector::from(phi), y, 1.0 - 1e-3 / 3.0);
         }
-        for (a, b) in fit.theta.iter().zip(&truth) {
-            assert!((a - b).abs() < 1e-4, "{:?} vs {truth:?}", fit.theta);
+        let theta = fit.solve().unwrap();
+        for (a, b) in theta.iter().zip(&truth) {
+            assert!((a - b).abs() < 1e-4, "{theta:?} vs {truth:?}");
         }
         let mut two = Rls::<2>::new();
         for i in 0..3000 {
             let phi = [(i as f64 * 0.01).sin() * 10.0, 1.0];
-            two.update(&phi, 2.0 * phi[0] - 0.5, 1.0 - 1e-3 / 3.0);
+            two.update(&SVector::from(phi), 2.0 * phi[0] - 0.5, 1.0 - 1e-3 / 3.0);
         }
-        assert!((two.theta[0] - 2.0).abs() < 1e-6 && (two.theta[1] + 0.5).abs() < 1e-6, "{:?}", two.theta);
+        let theta = two.solve().unwrap();
+        assert!((theta[0] - 2.0).abs() < 1e-6 && (theta[1] + 0.5).abs() < 1e-6, "{theta:?}");
     }
 
     /// The residual sum of squares from the normal equations is the weighted sum of the
@@ -636,14 +568,15 @@ mod tests {
             })
             .collect();
         for (phi, y) in &data {
-            fit.update(phi, *y, forget);
+            fit.update(&SVector::from(*phi), *y, forget);
         }
+        let theta = fit.solve().unwrap();
         let n = data.len();
         let direct: f64 = data
             .iter()
             .enumerate()
             .map(|(i, (phi, y))| {
-                let r = y - fit.theta[0] * phi[0] - fit.theta[1] * phi[1];
+                let r = y - theta[0] * phi[0] - theta[1] * phi[1];
                 forget.powi((n - 1 - i) as i32) * r * r
             })
             .sum();
