@@ -86,14 +86,14 @@ lint: setup
 	cargo clippy --quiet --all-targets -- -D warnings
 	cargo clippy --quiet --features python -- -D warnings
 	RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --quiet
-	$(VENV)/bin/ruff check python tests examples benchmarks scripts docs
-	$(VENV)/bin/ruff format --check python tests examples benchmarks scripts docs
+	$(VENV)/bin/ruff check python tests examples experiments benchmarks scripts docs
+	$(VENV)/bin/ruff format --check python tests examples experiments benchmarks scripts docs
 	$(VENV)/bin/python -m mypy -p scara_fault
 	$(VENV)/bin/python -m mypy.stubtest scara_fault._core
 
 fmt:
 	cargo fmt
-	$(VENV)/bin/ruff format python tests examples benchmarks
+	$(VENV)/bin/ruff format python tests examples experiments benchmarks
 
 clean:
 	rm -rf target $(VENV) $(OUT)

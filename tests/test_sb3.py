@@ -133,7 +133,7 @@ def test_ppo_isolator_recipe_runs(tmp_path):
 
 
 def test_score_reward_recipe_with_history_runs(tmp_path):
-    """The RL supervisor recipe of examples/rl_agents.py: PPO on the score reward,
+    """The RL supervisor recipe of experiments/rl_agents.py: PPO on the score reward,
     healthy/faulty 50/50, stacked observations, a suite's env configuration."""
     out = train(
         "ppo",
@@ -221,7 +221,7 @@ def _rl_agents():
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "rl_agents.py"
+    path = Path(__file__).resolve().parents[1] / "experiments" / "rl_agents.py"
     spec = importlib.util.spec_from_file_location("rl_agents", path)
     rl = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rl)
@@ -229,7 +229,7 @@ def _rl_agents():
 
 
 def test_rl_agents_statistics():
-    """examples/rl_agents.py's rows and paired differences, from scara_fault.stats."""
+    """experiments/rl_agents.py's rows and paired differences, from scara_fault.stats."""
     rl = _rl_agents()
     healthy = np.array([True, True, False, False, False, False])
     scores = np.array([100.0, 0.0, 100.0, 50.0, 50.0, 0.0])
@@ -277,7 +277,7 @@ def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
         assert np.isnan(b.engage_time) or a.engage_time <= b.engage_time
     zipped = evaluate(str(out / "model.zip"), "paper", vecnormalize="load")
     np.testing.assert_array_equal([e.engage_time for e in zipped], [e.engage_time for e in ours])
-    # A checkpoint scored by examples/rl_agents.py (curves, selection) keeps its prior.
+    # A checkpoint scored by experiments/rl_agents.py (curves, selection) keeps its prior.
     import shutil
 
     ckpt = out / "checkpoints"

@@ -313,7 +313,7 @@ def healthy_medians(env_kwargs: dict[str, Any], seeds: Any, steps: int = 500) ->
     the diagonal coupling bound ``Ē_jj`` (``e_diag``, every 10th step), the kinematic
     threshold (``kinematic``), ``|q'|`` (``speed``) and ``|tau|`` (``tau``), what the
     guaranteed-detectable fault sizes are computed from (``scripts/guaranteed_sizes.py``,
-    ``examples/claims.py``)."""
+    ``experiments/claims.py``)."""
     env = gym.make("ScaraFault-v0", **env_kwargs)
     base: Any = env.unwrapped  # the ScaraFaultEnv, whose kernel reports the coupling bound
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}

@@ -1,11 +1,11 @@
 """Train RL agents of every role with several seeds and set them against the analytic FTC.
 
-    python examples/rl_agents.py train --seed 0 --seed 1000 --seed 2000                 # PPO supervisor
-    python examples/rl_agents.py train --role isolator --seed 0 --seed 1000 --seed 2000
-    python examples/rl_agents.py train --role controller --algo sac --seed 0 --seed 1000 --seed 2000
-    python examples/rl_agents.py train --algo recurrent-ppo --history 1 --seed 0 ...   # LSTM memory
-    python examples/rl_agents.py train --prior analytic --seed 0 ...   # a residual on the analytic FTC
-    python examples/rl_agents.py evaluate
+    python experiments/rl_agents.py train --seed 0 --seed 1000 --seed 2000                 # PPO supervisor
+    python experiments/rl_agents.py train --role isolator --seed 0 --seed 1000 --seed 2000
+    python experiments/rl_agents.py train --role controller --algo sac --seed 0 --seed 1000 --seed 2000
+    python experiments/rl_agents.py train --algo recurrent-ppo --history 1 --seed 0 ...   # LSTM memory
+    python experiments/rl_agents.py train --prior analytic --seed 0 ...   # a residual on the analytic FTC
+    python experiments/rl_agents.py evaluate
 
 ``train`` runs a recipe once per seed into ``runs/rl/<recipe>-s<seed>/`` (checkpoints
 every 100k steps with their normalisation). Supervising roles (``supervisor``,

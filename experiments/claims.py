@@ -1,7 +1,7 @@
 """Recompute the fault-diagnosis figures quoted in the README and docs/theory.md (each
 printed with its source).
 
-python examples/claims.py            # about 2 minutes on 2 cores
+python experiments/claims.py            # about 2 minutes on 2 cores
 """
 
 from __future__ import annotations
