@@ -33,7 +33,8 @@
 //!    (docs/theory.md, scripts/isolation_limits.py for what the data allow at best).
 //! 3. **Sensors.** A kinematic-residual crossing on joint `j` can only come from a
 //!    sensor fault on `j` ([`crate::threshold::KinematicObserver`]): it decides `S_j`,
-//!    for good. So does a *rough* velocity residual on one joint (its second
+//!    and the decision stands (a later crossing on another single joint moves it
+//!    there). So does a *rough* velocity residual on one joint (its second
 //!    difference above the noise limit at most steps of a 50 ms window, which
 //!    velocity-sensor noise produces), unless the category fits name a dynamic class
 //!    on that joint: under accommodation a fault of the dynamics can make the velocity
@@ -376,7 +377,7 @@ impl IsolationBank {
 
     fn decide(&mut self, t: f64, settled: bool, kinematic_alarm: [bool; 3], rough: [bool; 3]) {
         // Sensor evidence: a kinematic crossing (position sensor) on exactly one joint
-        // settles it, for good. A rough velocity residual (velocity sensor) on one joint
+        // settles it (a later crossing on another single joint moves it). A rough velocity residual (velocity sensor) on one joint
         // decides it too, unless the torque fits name a dynamic class on that joint: a
         // fault of the dynamics under accommodation can make the velocity chatter, while
         // a noisy velocity reading leaves neither fit clearly better.
@@ -492,8 +493,6 @@ impl Filters {
             for i in 0..3 {
                 self.phi_a1[j][i] += k * (pa[i] - self.phi_a1[j][i]);
                 self.phi_a[j][i] += b * (self.phi_a1[j][i] - self.phi_a[j][i]);
-            }
-            for i in 0..3 {
                 self.phi_c1[j][i] += k * (pc[i] - self.phi_c1[j][i]);
                 self.phi_c[j][i] += b * (self.phi_c1[j][i] - self.phi_c[j][i]);
             }

@@ -398,8 +398,6 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
             x.phi_a1[j][i] = st(p1);
             let p = ld::<L>(&x.phi_a[j][i]);
             x.phi_a[j][i] = st(p + b * (p1 - p));
-        }
-        for i in 0..3 {
             let p1 = ld::<L>(&x.phi_c1[j][i]);
             let p1 = p1 + k * (pc[i] - p1);
             x.phi_c1[j][i] = st(p1);
