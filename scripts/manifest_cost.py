@@ -16,7 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from scara_fault.study import _append_journal, _write_manifest, parse_spec
+from scara_fault.study import parse_spec
+from scara_fault.study.storage import _append_journal, _write_manifest
 
 
 def entry(c: int, digest: str) -> dict:

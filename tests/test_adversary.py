@@ -26,13 +26,13 @@ from scara_fault.study import (
     SpecError,
     StudyInputsChangedError,
     StudyIntegrityError,
-    _append_journal,
     code_in_spec,
     parse_spec,
     read_results,
     run_study,
     verify_study,
 )
+from scara_fault.study.storage import _append_journal
 
 SUPERVISOR = packaged_models()["ppo-supervisor-standard"]
 OTHER_SUPERVISOR = packaged_models()["ppo-or-analytic-standard"]
@@ -227,11 +227,13 @@ def test_the_cli_study_names_the_flag(tmp_path, capsys, monkeypatch):
 
 # ----------------------------------------------------------- 6. an append-only manifest
 def test_committing_a_chunk_never_rewrites_the_manifest(tmp_path, monkeypatch):
-    import scara_fault.study as study
+    import scara_fault.study.runner as runner
+    import scara_fault.study.storage as storage
 
     writes = []
-    real = study._write_manifest
-    monkeypatch.setattr(study, "_write_manifest", lambda *a: (writes.append(1), real(*a)))
+    real = storage._write_manifest
+    for module in (runner, storage):  # the runner's and the storage's calls
+        monkeypatch.setattr(module, "_write_manifest", lambda *a: (writes.append(1), real(*a)))
     run_study(parse_spec(spec_text(40, 4)), tmp_path / "s", progress=False)  # 10 chunks
     assert len(writes) == 2, "the full manifest is written at the start and the end only"
     assert not (tmp_path / "s" / "manifest.journal").exists()

@@ -227,7 +227,7 @@ def _toml(default: str) -> str:
 
 def test_every_kernel_option_is_a_study_key_or_set_elsewhere():
     """The [env] schema is generated from the kernel's table: a key added there is a
-    study key with no edit to study.py (each non-owned key, at its default, is
+    study key with no edit to the study package (each non-owned key, at its default, is
     accepted; each owned one is refused with the section that sets it)."""
     from scara_fault._core import CONFIG_KINDS, CONFIG_TABLE
     from scara_fault.study import ENV_OWNED

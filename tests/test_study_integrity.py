@@ -147,7 +147,7 @@ def test_report_refuses_an_incomplete_folder(study):
 HOLD = """
 import sys, time
 from pathlib import Path
-from scara_fault.study import _Folder
+from scara_fault.study.storage import _Folder
 f = _Folder(Path(sys.argv[1]))
 print("held", flush=True)
 time.sleep(60)
