@@ -69,7 +69,7 @@ wheel-check: setup
 
 ## Criterion benchmarks of the kernel step alone (no Python).
 bench-kernel:
-	cargo bench --bench kernel
+	cargo bench --features internals --bench kernel
 
 ## cargo test (no Python needed) and pytest.
 test: setup test-rust test-python
@@ -84,6 +84,7 @@ test-python:
 lint: setup
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings
+	cargo clippy --quiet --all-targets --features internals -- -D warnings
 	cargo clippy --quiet --features python -- -D warnings
 	RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --quiet
 	$(VENV)/bin/ruff check python tests examples experiments benchmarks scripts docs

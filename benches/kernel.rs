@@ -45,7 +45,7 @@ fn kernel(c: &mut Criterion) {
     });
     let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
     let p = PlantX4 {
-        dynamics: DynamicsX4::new(arms.each_ref()),
+        dynamics: DynamicsX4::gather(arms.each_ref()),
         drive: [0, 1, 2].map(|j| F64x4::splat(tau[j])),
         viscous: [0, 1, 2].map(|j| lane(&|_| unc.viscous[j])),
         coulomb: [0, 1, 2].map(|j| lane(&|_| unc.coulomb[j])),

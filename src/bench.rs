@@ -1,6 +1,6 @@
 //! Throughput workloads for `make bench` and the examples, timed inside Rust so that
 //! no FFI call sits in the measured loop: physics steps per second of each
-//! [`BenchKind`], and where a step's time goes ([`stage_profile`]).
+//! `BenchKind`, and where a step's time goes (`stage_profile`).
 
 use std::time::Instant;
 
@@ -11,10 +11,11 @@ use crate::env::{Env, EnvConfig, EnvRng};
 use crate::error::{Error, Result};
 use crate::faults::{Fault, FaultKind, FaultSet};
 use crate::plant::{apply_stops, rk4_step, ArmParams, State};
-use crate::profile::{Lap, Laps, NoLaps, Stage, StageProfile};
+use crate::profile::{Lap, StageProfile, StageTime};
 use crate::role::Action;
 use crate::scenario::{SamplerConfig, Scenario};
 use crate::sim::{Command, Sim, SimConfig};
+use crate::sim::{Laps, NoLaps};
 
 /// What a physics step includes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -129,7 +130,7 @@ pub struct StageReport {
     /// counter's cost taken off: the profiled run's extra time per physics step over
     /// the unprofiled one, shared equally by the stages (one counter read each); a
     /// stage is at least 0.
-    pub stages: Vec<Stage>,
+    pub stages: Vec<StageTime>,
     /// Nanoseconds per physics step of the same workload without the counter.
     pub unprofiled_ns: f64,
     /// Nanoseconds per physics step with it.
@@ -156,8 +157,11 @@ pub fn stage_profile(kind: BenchKind, steps: u64, lanes: bool) -> Result<StageRe
     let mut prof = StageProfile::new();
     let profiled_ns = profile_run(kind, periods, lanes, &mut Lap::new(&mut prof));
     let per_read = (profiled_ns - unprofiled_ns).max(0.0) / crate::profile::STAGES.len() as f64;
-    let stages =
-        prof.finish().into_iter().map(|s| Stage { ns_per_step: (s.ns_per_step - per_read).max(0.0), ..s }).collect();
+    let stages = prof
+        .finish()
+        .into_iter()
+        .map(|s| StageTime { ns_per_step: (s.ns_per_step - per_read).max(0.0), ..s })
+        .collect();
     Ok(StageReport { stages, unprofiled_ns, profiled_ns })
 }
 

@@ -13,7 +13,8 @@ use crate::faults::{FaultClass, FaultSet};
 use crate::obs::ObsField;
 use crate::role::{Action, Role};
 use crate::scenario::{SamplerConfig, Scenario, STOP_MARGIN};
-use crate::sim::{ratio, Command, PeriodReport, Sim, SimConfig, Termination};
+use crate::sim::{Command, PeriodReport, Sim, SimConfig, Termination};
+use crate::threshold::ratio;
 
 /// The per-environment random number generator (PCG, 128-bit state; serialisable).
 pub type EnvRng = Pcg64Mcg;
@@ -474,8 +475,8 @@ impl Env {
                 ObsField::VelocityError => s.qd_measured() - vr,
                 ObsField::KinematicResidual => *s.kinematic_residual(),
                 ObsField::KinematicThreshold => *s.kinematic_threshold(),
-                ObsField::TorqueResidual => *s.bank().torque_residual(),
-                ObsField::TorqueThreshold => *s.bank().torque_threshold(),
+                ObsField::TorqueResidual => s.bank().torque_residual(),
+                ObsField::TorqueThreshold => s.bank().torque_threshold(),
                 ObsField::PeakResidual => last.peak_residual,
                 ObsField::PeakRatio => last.peak_ratio,
                 ObsField::PeakTorqueRatio => last.peak_torque_ratio,

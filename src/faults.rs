@@ -9,7 +9,7 @@
 //! |---|---|---|
 //! | component | `viscous` | force `b a q'_j` |
 //! | component | `coulomb` | force `b a sgn_s(q'_j)` (smoothed sign, see [`smooth_sign`]) |
-//! | component | `stribeck` | force `b (a + 0.5 a exp(-(q'_j/0.1)²)) sgn_s(q'_j)` |
+//! | component | `stribeck` | force `b (a + 0.5 a exp(-(q'_j/v_s)²)) sgn_s(q'_j)`, `v_s` = [`STRIBECK_VELOCITY`] = 0.1 |
 //! | component | `misbalance` | force `b a cos(q_j)` (revolute), `b a` (prismatic) |
 //! | actuator | `actuator_gain` | applied torque `(1 - b a) tau_j`, `-1 < a < 1` (the paper's `f = a tau`) |
 //! | actuator | `actuator_bias` | applied torque `tau_j + b a` |
@@ -35,11 +35,15 @@ pub const MAX_FAULTS: usize = 4;
 /// Velocity (rad/s or m/s) below which Coulomb-type friction is smoothed.
 pub const COULOMB_SMOOTHING: f64 = 0.01;
 
+/// The Stribeck velocity `v_s` (rad/s or m/s): the width of a Stribeck fault's bump
+/// `0.5 a exp(-(q'/v_s)²)` above its Coulomb level.
+pub const STRIBECK_VELOCITY: f64 = 0.1;
+
 /// The smoothed sign `v / sqrt(v² + eps²)` with `eps = COULOMB_SMOOTHING`: odd,
 /// monotone, `±1` far from zero, slope `1/eps` at zero (no chattering).
-#[inline]
-pub fn smooth_sign(v: f64) -> f64 {
-    v / (v * v + COULOMB_SMOOTHING * COULOMB_SMOOTHING).sqrt()
+#[inline(always)]
+pub fn smooth_sign<R: crate::math::Real>(v: R) -> R {
+    v.div((v * v + R::splat(COULOMB_SMOOTHING * COULOMB_SMOOTHING)).sqrt())
 }
 
 /// Which part of the system a fault affects.
@@ -322,6 +326,30 @@ impl Fault {
         }
     }
 
+    /// A bound of `|d force / d q'_j|` of this fault's force on its joint over every
+    /// speed, with `beta <= 1` (what [`crate::plant::substeps`] needs): `|a|` viscous,
+    /// `|a| / eps` Coulomb (the smoothed sign's slope at zero), `1.5 |a| / eps +
+    /// 0.5 |a| / v_s` Stribeck (the bump's own slope, `0.5 |a| (2 / v_s) max s e^{-s²}`,
+    /// is below `0.429 |a| / v_s`), zero for a misbalance (no speed in it) and for every
+    /// class that adds no force (named, as in `Fault::force`).
+    pub fn damping_bound(&self) -> f64 {
+        let a = self.magnitude.abs();
+        match self.kind {
+            FaultKind::Viscous => a,
+            FaultKind::Coulomb => a / COULOMB_SMOOTHING,
+            FaultKind::Stribeck => 1.5 * a / COULOMB_SMOOTHING + (0.5 / STRIBECK_VELOCITY) * a,
+            FaultKind::Misbalance
+            | FaultKind::ActuatorGain
+            | FaultKind::ActuatorBias
+            | FaultKind::ActuatorLock
+            | FaultKind::ActuatorSaturation
+            | FaultKind::SensorBias
+            | FaultKind::SensorDrift
+            | FaultKind::SensorStuck
+            | FaultKind::SensorNoise => 0.0,
+        }
+    }
+
     /// The component force this fault adds on its joint (zero for other classes).
     #[inline]
     fn force(&self, q: f64, qd: f64) -> f64 {
@@ -330,7 +358,7 @@ impl Fault {
             FaultKind::Viscous => a * qd,
             FaultKind::Coulomb => a * smooth_sign(qd),
             FaultKind::Stribeck => {
-                let s = qd / 0.1;
+                let s = qd / STRIBECK_VELOCITY;
                 (a + 0.5 * a * math::exp(-s * s)) * smooth_sign(qd)
             }
             FaultKind::Misbalance => {
@@ -461,6 +489,15 @@ impl FaultSet {
             }
         }
         m
+    }
+
+    /// Per joint, the sum of the faults' [`Fault::damping_bound`]s (onset or not).
+    pub fn damping_bound(&self) -> Vector3<f64> {
+        let mut d = Vector3::zeros();
+        for f in self.iter() {
+            d[f.joint] += f.damping_bound();
+        }
+        d
     }
 
     /// Sum of component forces at `(t, q, q')`.

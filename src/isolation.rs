@@ -46,7 +46,7 @@ use nalgebra::{SMatrix, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::faults::{smooth_sign, FaultClass};
-use crate::math::{self, hypot};
+use crate::math::{self, hypot, Real, Store, V3};
 use crate::plant::Terms;
 
 /// Largest value any bound takes (absurd configurations give infinite bounds; the cap
@@ -203,27 +203,108 @@ pub fn noise_gain(noise_sigmas: f64, gamma: &Vector3<f64>, torque_filter: f64, d
 /// The bank's filters: its nominal velocity observer, the torque-space residual and
 /// its healthy bound, the roughness statistic and the category fits' regressors. They
 /// run from the first step on, whether the bank is started or not
-/// ([`Filters::update`]; [`crate::lanes`] steps four of them at once, bit for bit).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Filters {
-    pub(crate) v_hat: Vector3<f64>,
-    pub(crate) eps: Vector3<f64>,
-    pub(crate) y: Vector3<f64>,
-    pub(crate) eps_prev2: Vector3<f64>,
-    pub(crate) rough: Vector3<f64>,
-    pub(crate) zeta: Vector3<f64>,
-    pub(crate) u_bar: Vector3<f64>,
-    pub(crate) u_bar2: Vector3<f64>,
-    pub(crate) init: Vector3<f64>,
-    pub(crate) bound: Vector3<f64>,
+/// ([`Filters::update`]). Generic over its storage (`f64`: one bank; `F64x4`: four
+/// banks in lanes, [`crate::lanes`]), stepped by the one kernel [`Filters::step3`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Filters<S = f64> {
+    pub(crate) v_hat: V3<S>,
+    pub(crate) eps: V3<S>,
+    pub(crate) y: V3<S>,
+    pub(crate) eps_prev2: V3<S>,
+    pub(crate) rough: V3<S>,
+    pub(crate) zeta: V3<S>,
+    pub(crate) u_bar: V3<S>,
+    pub(crate) u_bar2: V3<S>,
+    pub(crate) init: V3<S>,
+    pub(crate) bound: V3<S>,
     /// Filtered `[τ_j, 1, τ0_j]` per joint (first stage, then second).
-    pub(crate) phi_a1: [[f64; 3]; 3],
+    pub(crate) phi_a1: [[S; 3]; 3],
     /// Filtered `[q'_j, sgn q'_j, cos q_j]` per joint (first stage, then second).
-    pub(crate) phi_c1: [[f64; 3]; 3],
+    pub(crate) phi_c1: [[S; 3]; 3],
     /// See `phi_a1`.
-    pub(crate) phi_a: [[f64; 3]; 3],
+    pub(crate) phi_a: [[S; 3]; 3],
     /// See `phi_c1`.
-    pub(crate) phi_c: [[f64; 3]; 3],
+    pub(crate) phi_c: [[S; 3]; 3],
+}
+
+/// One episode's constants of the bank's filters as they are configured:
+/// [`Sim`](crate::Sim) builds them in one place and keeps the [`FilterConsts`] formed
+/// from them, for its scalar bank and for the lanes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct BankConsts {
+    /// Physics step (s).
+    pub dt: f64,
+    /// Observer gains `γ`.
+    pub gamma: Vector3<f64>,
+    /// Velocity-noise std per joint.
+    pub noise_qd: Vector3<f64>,
+    /// Noise factor `k`.
+    pub noise_sigmas: f64,
+    /// Rate `β` of the second filter stage (1/s).
+    pub torque_filter: f64,
+    /// Floor of the torque threshold.
+    pub torque_floor: f64,
+    /// The noise term's gain per joint.
+    pub noise_gain: Vector3<f64>,
+}
+
+/// The filters' per-episode constants as the kernel takes them (products formed once:
+/// the same bits as forming them every step).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct FilterConsts<S = f64> {
+    pub(crate) gamma: V3<S>,
+    /// `γ_j dt`.
+    pub(crate) gamma_dt: V3<S>,
+    /// `k γ_j` (noise factor times gain).
+    pub(crate) sigmas_gamma: V3<S>,
+    /// The roughness limit `k sqrt 6 σ_j + floor`.
+    pub(crate) limit: V3<S>,
+    pub(crate) noise_qd: V3<S>,
+    pub(crate) noise_gain: V3<S>,
+    /// `β dt`.
+    pub(crate) b: S,
+    pub(crate) floor: S,
+}
+
+impl FilterConsts {
+    /// One episode's constants.
+    pub(crate) fn new(c: &BankConsts) -> Self {
+        let joint = |f: &dyn Fn(usize) -> f64| [f(0), f(1), f(2)];
+        Self {
+            gamma: c.gamma.into(),
+            gamma_dt: joint(&|j| c.gamma[j] * c.dt),
+            sigmas_gamma: joint(&|j| c.noise_sigmas * c.gamma[j]),
+            limit: joint(&|j| c.noise_sigmas * 6f64.sqrt() * c.noise_qd[j] + ROUGHNESS_FLOOR),
+            noise_qd: c.noise_qd.into(),
+            noise_gain: c.noise_gain.into(),
+            b: c.torque_filter * c.dt,
+            floor: c.torque_floor,
+        }
+    }
+}
+
+/// What the filters read of one physics step (in the kernel's arithmetic `R`).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct FilterInput<R> {
+    /// `M11`, `M12`, `M22`, `M33` of the nominal terms at the measured state.
+    pub(crate) m: [R; 4],
+    /// Their `θb`, `sin q2` and `cos q2`.
+    pub(crate) k: R,
+    pub(crate) s2: R,
+    pub(crate) c2: R,
+    /// Nominal accelerations at the start and the end of the step (held torque).
+    pub(crate) a0: V3<R>,
+    pub(crate) a1: V3<R>,
+    /// Torque-error bound `W` (larger of both ends of the step).
+    pub(crate) w: V3<R>,
+    /// The coupling bound's entries `[0][0]`, `[0][1]`, `[1][0]`, `[1][1]`, `[2][2]`.
+    pub(crate) e: [R; 5],
+    /// Held torque and the nominal computed torque in it.
+    pub(crate) tau: V3<R>,
+    pub(crate) tau0: V3<R>,
+    /// `cos q1` and the velocity, measured at the end of the step.
+    pub(crate) cos_q1: R,
+    pub(crate) qd: V3<R>,
 }
 
 /// The isolation bank's state (the filters first: the serialised layout is that of
@@ -245,16 +326,16 @@ impl IsolationBank {
     pub fn new(qd: &Vector3<f64>, floor: f64) -> Self {
         Self {
             filters: Filters {
-                v_hat: *qd,
-                eps: Vector3::zeros(),
-                y: Vector3::zeros(),
-                eps_prev2: Vector3::zeros(),
-                rough: Vector3::zeros(),
-                zeta: Vector3::zeros(),
-                u_bar: Vector3::zeros(),
-                u_bar2: Vector3::zeros(),
-                init: Vector3::repeat(1.0),
-                bound: Vector3::repeat(floor),
+                v_hat: (*qd).into(),
+                eps: [0.0; 3],
+                y: [0.0; 3],
+                eps_prev2: [0.0; 3],
+                rough: [0.0; 3],
+                zeta: [0.0; 3],
+                u_bar: [0.0; 3],
+                u_bar2: [0.0; 3],
+                init: [1.0; 3],
+                bound: [floor; 3],
                 phi_a1: [[0.0; 3]; 3],
                 phi_c1: [[0.0; 3]; 3],
                 phi_a: [[0.0; 3]; 3],
@@ -280,15 +361,15 @@ impl IsolationBank {
     }
 
     /// The torque-space residual `ζ` (N m, N m, N).
-    pub fn torque_residual(&self) -> &Vector3<f64> {
-        &self.filters.zeta
+    pub fn torque_residual(&self) -> Vector3<f64> {
+        self.filters.zeta.into()
     }
 
     /// The healthy bound of each row of `ζ` (N m, N m, N): while the plant is inside
     /// the uncertainty box and fault-free, `|ζ_j|` stays below it (the torque-space
     /// detection threshold).
-    pub fn torque_threshold(&self) -> &Vector3<f64> {
-        &self.filters.bound
+    pub fn torque_threshold(&self) -> Vector3<f64> {
+        self.filters.bound.into()
     }
 
     /// Joints whose single-joint hypothesis has been excluded.
@@ -438,63 +519,136 @@ impl IsolationBank {
 }
 
 impl Filters {
-    /// One physics step of the filters (`e`: as [`IsolationBank::update`]).
+    /// One physics step of the filters (`e`: as [`IsolationBank::update`]), their
+    /// constants formed from `inp`.
     pub(crate) fn update(&mut self, inp: &BankInput<'_>, e: &[[f64; 3]; 3]) {
-        let dt = inp.dt;
+        let c = FilterConsts::new(&BankConsts {
+            dt: inp.dt,
+            gamma: *inp.gamma,
+            noise_qd: *inp.noise_qd,
+            noise_sigmas: inp.noise_sigmas,
+            torque_filter: inp.torque_filter,
+            torque_floor: inp.torque_floor,
+            noise_gain: *inp.noise_gain,
+        });
+        self.update_with(&c, inp, e);
+    }
+
+    /// [`Filters::update`] with the episode's constants `c` formed once by the caller
+    /// (they must be those of `inp`: [`Sim`](crate::Sim) keeps them).
+    #[inline]
+    pub(crate) fn update_with(&mut self, c: &FilterConsts, inp: &BankInput<'_>, e: &[[f64; 3]; 3]) {
+        let t = inp.terms;
+        let input = FilterInput {
+            m: [t.m11, t.m12, t.m22, t.m33],
+            k: t.k,
+            s2: t.s2,
+            // cos q2 at the measured state is in the terms already (the same bits).
+            c2: t.c2,
+            a0: (*inp.a0).into(),
+            a1: (*inp.a1).into(),
+            w: (*inp.w).into(),
+            e: [e[0][0], e[0][1], e[1][0], e[1][1], e[2][2]],
+            tau: (*inp.tau).into(),
+            tau0: (*inp.tau0).into(),
+            cos_q1: math::cos(inp.q[0]),
+            qd: (*inp.qd).into(),
+        };
+        self.step3(inp.dt, c, &input);
+    }
+}
+
+impl<S: Copy> Filters<S> {
+    /// One physics step of the filters: the one source for one bank (`S = R = f64`) and
+    /// for four in lanes (`S = F64x4` in memory, `R` a lane type; each field loaded once
+    /// and stored once: sixty lane values do not fit in registers).
+    #[inline(always)]
+    pub(crate) fn step3<R: Real>(&mut self, dt: f64, c: &FilterConsts<S>, s: &FilterInput<R>)
+    where
+        S: Store<R>,
+    {
+        let [m11, m12, m22, m33] = s.m;
+        let qd = s.qd;
+        let (zero, one) = (R::splat(0.0), R::splat(1.0));
+        let eps_prev = [self.eps[0].get(), self.eps[1].get(), self.eps[2].get()];
         // Nominal, never-adapting velocity observer (trapezoid, as the detector).
         // ζ = γ M ε + y with y' = -γ y - γ Ṁ ε is the unit-gain first-order filter of
-        // M (a_n - a_t), exactly, also while M changes with q2.
-        let mdot_eps = inp.terms.mdot_mul(inp.qd[1], &self.eps);
+        // M (a_n - a_t), exactly, also while M changes with q2. Ṁ ε (Terms::mdot_mul):
+        let r = -s.k * s.s2 * qd[1];
+        let mdot_eps = [r * (eps_prev[0] * 2.0 + eps_prev[1]), r * eps_prev[0], zero];
+        let mut y = [zero; 3];
         for j in 0..3 {
-            self.y[j] -= inp.gamma[j] * dt * (self.y[j] + mdot_eps[j]);
+            let y0 = self.y[j].get();
+            y[j] = y0 - c.gamma_dt[j].get() * (y0 + mdot_eps[j]);
+            self.y[j].set(y[j]);
         }
-        self.v_hat += ((inp.a0 + inp.a1) * 0.5 - inp.gamma.component_mul(&self.eps)) * dt;
-        let eps_prev = self.eps;
-        self.eps = self.v_hat - inp.qd;
+        let mut eps = [zero; 3];
+        for j in 0..3 {
+            let v_hat = self.v_hat[j].get() + ((s.a0[j] + s.a1[j]) * 0.5 - c.gamma[j].get() * eps_prev[j]) * dt;
+            self.v_hat[j].set(v_hat);
+            eps[j] = v_hat - qd[j];
+            self.eps[j].set(eps[j]);
+        }
         // Roughness of the velocity residual: its second difference is dt times the
         // change of the acceleration error (small but at switching instants) plus the
         // second difference of the velocity noise. A velocity-sensor noise fault makes
         // it large at most steps; no fault of the dynamics can.
         let kr = dt / ROUGHNESS_WINDOW;
         for j in 0..3 {
-            let d2 = (self.eps[j] - 2.0 * eps_prev[j] + self.eps_prev2[j]).abs();
-            let limit = inp.noise_sigmas * 6f64.sqrt() * inp.noise_qd[j] + ROUGHNESS_FLOOR;
-            let hit = if d2 > limit { 1.0 } else { 0.0 };
-            self.rough[j] += kr * (hit - self.rough[j]);
+            let d2 = (eps[j] - eps_prev[j] * 2.0 + self.eps_prev2[j].get()).abs();
+            let hit = d2.select_gt(c.limit[j].get(), one, zero);
+            let rough = self.rough[j].get();
+            self.rough[j].set(rough + (hit - rough) * kr);
+            self.eps_prev2[j].set(eps_prev[j]);
         }
-        self.eps_prev2 = eps_prev;
-        let zeta_raw = inp.terms.mul(&self.eps).component_mul(inp.gamma) + self.y;
+        // γ ∘ (M ε) + y, and the noise std of each row of M ε.
+        let me = [m11 * eps[0] + m12 * eps[1], m12 * eps[0] + m22 * eps[1], m33 * eps[2]];
         // The second filter stage (rate β) passes slow fault torques and cuts the white
         // velocity noise that ζ carries as -γ M n; its noise term is k times the std of
         // what remains, plus a small floor for the discretisation.
-        let b = inp.torque_filter * dt;
-        let m = inp.terms;
-        let sv = inp.noise_qd;
-        let rows = [hypot(m.m11 * sv[0], m.m12 * sv[1]), hypot(m.m12 * sv[0], m.m22 * sv[1]), m.m33 * sv[2]];
-        // cos q2 at the measured state is in the terms already (the same bits).
-        let cos_q = [math::cos(inp.q[0]), inp.terms.c2, 1.0];
+        let b = c.b.get();
+        let sv = [c.noise_qd[0].get(), c.noise_qd[1].get(), c.noise_qd[2].get()];
+        let rows = [hypot(m11 * sv[0], m12 * sv[1]), hypot(m12 * sv[0], m22 * sv[1]), m33 * sv[2]];
+        let cos_q = [s.cos_q1, s.c2, one];
+        let e = s.e;
+        let coupling = [[e[0], e[1], zero], [e[2], e[3], zero], [zero, zero, e[4]]];
+        let (w, floor) = (s.w, c.floor.get());
         for j in 0..3 {
-            let k = inp.gamma[j] * dt;
-            self.zeta[j] += b * (zeta_raw[j] - self.zeta[j]);
+            let k = c.gamma_dt[j].get();
+            let zeta_raw = me[j] * c.gamma[j].get() + y[j];
+            let zeta = self.zeta[j].get();
+            self.zeta[j].set(zeta + b * (zeta_raw - zeta));
             // Healthy bound of row j: |(I + E) w|_j <= W_j + Σ_l |E_jl| W_l, filtered like ζ.
             // `min` with the cap first also maps a NaN (0 * inf for an absurd plant) to
             // the cap (`math::min` keeps its first operand unless the second is smaller).
-            let u = math::min(BOUND_CAP, inp.w[j] + (0..3).map(|l| e[j][l] * inp.w[l]).sum::<f64>());
-            self.u_bar[j] += k * (u - self.u_bar[j]);
-            self.u_bar2[j] += b * (self.u_bar[j] - self.u_bar2[j]);
-            let noise = inp.noise_gain[j] * rows[j];
+            let sum = coupling[j][0] * w[0] + coupling[j][1] * w[1] + coupling[j][2] * w[2];
+            let u = R::splat(BOUND_CAP).min(w[j] + sum);
+            let u_bar = self.u_bar[j].get();
+            let u_bar = u_bar + k * (u - u_bar);
+            self.u_bar[j].set(u_bar);
+            let u_bar2 = self.u_bar2[j].get();
+            let u_bar2 = u_bar2 + b * (u_bar - u_bar2);
+            self.u_bar2[j].set(u_bar2);
+            let noise = c.noise_gain[j].get() * rows[j];
             // The observer starts at the first (noisy) velocity measurement: that
             // initial error decays at rate γ (the `rho` term of the torque residual).
-            self.init[j] *= 1.0 - k;
-            let init = inp.noise_sigmas * inp.gamma[j] * rows[j] * self.init[j];
-            self.bound[j] = self.u_bar2[j] + noise + init + inp.torque_floor;
-            let pa = [inp.tau[j], 1.0, inp.tau0[j]];
-            let pc = [inp.qd[j], smooth_sign(inp.qd[j]), cos_q[j]];
+            let init_state = self.init[j].get() * (one - k);
+            self.init[j].set(init_state);
+            let init = c.sigmas_gamma[j].get() * rows[j] * init_state;
+            self.bound[j].set(u_bar2 + noise + init + floor);
+            let pa = [s.tau[j], one, s.tau0[j]];
+            let pc = [qd[j], smooth_sign(qd[j]), cos_q[j]];
             for i in 0..3 {
-                self.phi_a1[j][i] += k * (pa[i] - self.phi_a1[j][i]);
-                self.phi_a[j][i] += b * (self.phi_a1[j][i] - self.phi_a[j][i]);
-                self.phi_c1[j][i] += k * (pc[i] - self.phi_c1[j][i]);
-                self.phi_c[j][i] += b * (self.phi_c1[j][i] - self.phi_c[j][i]);
+                let p1 = self.phi_a1[j][i].get();
+                let p1 = p1 + k * (pa[i] - p1);
+                self.phi_a1[j][i].set(p1);
+                let p = self.phi_a[j][i].get();
+                self.phi_a[j][i].set(p + b * (p1 - p));
+                let p1 = self.phi_c1[j][i].get();
+                let p1 = p1 + k * (pc[i] - p1);
+                self.phi_c1[j][i].set(p1);
+                let p = self.phi_c[j][i].get();
+                self.phi_c[j][i].set(p + b * (p1 - p));
             }
         }
     }

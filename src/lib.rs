@@ -41,7 +41,6 @@
 //! | [`threshold`] | the uncertainty bound and the adaptive / kinematic thresholds |
 //! | [`isolation`] | the isolation bank |
 //! | [`control`] | computed torque, accommodation, saturation |
-//! | [`lanes`] | four sub-envs at once: `f64` lanes, lane trigonometry, the plant's RK4 in lanes |
 //! | [`math`] | deterministic `sin`/`cos`/`exp` and the normal sampler (no platform libm) |
 //! | [`sim`] | one simulation: physics step, control period, alarms |
 //! | [`role`], [`obs`], [`info`] | the role table, the observation fields, the info table |
@@ -49,6 +48,9 @@
 //! | [`batch`] | many envs in one call, their output buffers, the worker pool |
 
 pub mod batch;
+/// The throughput workloads `make bench` and the examples time (through the bindings'
+/// `_core.bench_physics` / `_core.bench_stages`). Not a stable API.
+#[doc(hidden)]
 pub mod bench;
 pub mod codec;
 pub mod control;
@@ -57,7 +59,13 @@ mod error;
 pub mod faults;
 pub mod info;
 pub mod isolation;
+// Four sub-envs at once: the lane types and the lanes' drivers of the kernels. Not part
+// of the API: public only with the `internals` feature (the criterion bench times the
+// lane plant).
+#[cfg(feature = "internals")]
 pub mod lanes;
+#[cfg(not(feature = "internals"))]
+mod lanes;
 pub mod math;
 pub mod obs;
 pub mod observer;

@@ -12,6 +12,7 @@
 //! torque is held constant over the step), which keeps the healthy residual of an
 //! exact model at the 1e-6 rad/s level.
 
+use crate::math::Real;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -175,7 +176,7 @@ impl Observer {
     }
 
     /// RBF activations at `(q, q')` (unused entries are left at zero). The six grids'
-    /// twelve exponentials are taken together, in SIMD lanes ([`crate::lanes::exp`]:
+    /// twelve exponentials are taken together, in SIMD lanes (`lanes::exp`:
     /// the bits of [`crate::math::exp`]).
     #[inline]
     pub fn basis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Basis {
@@ -212,8 +213,8 @@ impl Observer {
     /// The model acceleration `M⁻¹ (tau - diag(H) tau - V - G - f̂)`.
     #[inline]
     pub fn model_accel(&self, terms: &Terms, tau: &Vector3<f64>, f_hat: &Vector3<f64>) -> Vector3<f64> {
-        let applied = tau - self.h.component_mul(tau);
-        terms.solve(&(applied - terms.bias() - f_hat))
+        let bias = terms.bias3();
+        terms.solve3(&[0, 1, 2].map(|j| model_force(tau[j], self.h[j], bias[j], f_hat[j]))).into()
     }
 
     /// Advance `v̂` over one step of `dt` given the model accelerations at the start
@@ -221,8 +222,9 @@ impl Observer {
     /// the start. Returns nothing; read [`Observer::v_hat`].
     #[inline]
     pub fn integrate(&mut self, dt: f64, g0: &Vector3<f64>, g1: &Vector3<f64>, e0: &Vector3<f64>) {
-        let inj = self.cfg.gamma.component_mul(e0);
-        self.v_hat += ((g0 + g1) * 0.5 - inj) * dt;
+        for j in 0..3 {
+            self.v_hat[j] = observer_step(self.v_hat[j], self.cfg.gamma[j], e0[j], g0[j], g1[j], dt);
+        }
     }
 
     /// One step of the adaptive laws with projection, given the residual `e0`, the
@@ -340,4 +342,19 @@ impl Grid {
             }
         }
     }
+}
+
+/// The net force of one joint the observer's model sees: the applied torque
+/// `τ - H τ` (actuator-fault estimate `H`) minus `V + G` and the network's `f̂`
+/// ([`Observer::model_accel`] solves it with `M`; the one source, also for the lanes).
+#[inline(always)]
+pub(crate) fn model_force<R: Real>(tau: R, h: R, bias: R, f_hat: R) -> R {
+    (tau - h * tau - bias) - f_hat
+}
+
+/// One trapezoidal step of one joint of the observer: `v̂ + ((g0 + g1)/2 - γ e0) dt`
+/// ([`Observer::integrate`], and the lanes).
+#[inline(always)]
+pub(crate) fn observer_step<R: Real>(v_hat: R, gamma: R, e_prev: R, g0: R, g1: R, dt: f64) -> R {
+    v_hat + ((g0 + g1) * 0.5 - gamma * e_prev) * dt
 }

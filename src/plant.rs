@@ -11,6 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, Error, Result};
+use crate::math::{add3, scale3, Real, V3};
 
 /// Physical parameters of the arm. `Default` gives the paper's values.
 ///
@@ -48,46 +49,67 @@ impl Default for ArmParams {
 
 /// The dynamics evaluated at one state: the 2x2 + 1x1 block-diagonal mass matrix,
 /// the Coriolis/centripetal vector `V` and gravity `G`. Solving with it costs a handful
-/// of flops because `M` is inverted in closed form.
+/// of flops because `M` is inverted in closed form. Generic over the arithmetic
+/// ([`Real`]: `f64` for one arm, the lane types of `lanes` for four at once).
 #[derive(Clone, Copy, Debug, Default)]
-pub struct Terms {
+pub struct Terms<R = f64> {
     /// `M11`.
-    pub m11: f64,
+    pub m11: R,
     /// `M12 = M21`.
-    pub m12: f64,
+    pub m12: R,
     /// `M22`.
-    pub m22: f64,
+    pub m22: R,
     /// `M33 = m3`.
-    pub m33: f64,
+    pub m33: R,
     /// `V(q, q')`.
-    pub v: Vector3<f64>,
+    pub v: V3<R>,
     /// `G(q)`.
-    pub g: Vector3<f64>,
+    pub g: V3<R>,
     /// `sin q2` at the state the terms were evaluated at.
-    pub s2: f64,
+    pub s2: R,
     /// `cos q2` at the state the terms were evaluated at.
-    pub c2: f64,
+    pub c2: R,
     /// `θb = l1 l2 (m2/2 + m3)`: `dM11/dq2 = -2 θb sin q2`, `dM12/dq2 = -θb sin q2`.
-    pub k: f64,
-    pub(crate) inv_det: f64,
-    pub(crate) inv_m33: f64,
+    pub k: R,
+    pub(crate) inv_det: R,
+    pub(crate) inv_m33: R,
+}
+
+impl<R: Real> Terms<R> {
+    /// `M⁻¹ x`.
+    #[inline(always)]
+    pub fn solve3(&self, x: &V3<R>) -> V3<R> {
+        [
+            (self.m22 * x[0] - self.m12 * x[1]) * self.inv_det,
+            (self.m11 * x[1] - self.m12 * x[0]) * self.inv_det,
+            x[2] * self.inv_m33,
+        ]
+    }
+
+    /// `M x`.
+    #[inline(always)]
+    pub fn mul3(&self, x: &V3<R>) -> V3<R> {
+        [self.m11 * x[0] + self.m12 * x[1], self.m12 * x[0] + self.m22 * x[1], self.m33 * x[2]]
+    }
+
+    /// `V + G`.
+    #[inline(always)]
+    pub fn bias3(&self) -> V3<R> {
+        add3(&self.v, &self.g)
+    }
 }
 
 impl Terms {
     /// `M⁻¹ x`.
     #[inline]
     pub fn solve(&self, x: &Vector3<f64>) -> Vector3<f64> {
-        Vector3::new(
-            (self.m22 * x[0] - self.m12 * x[1]) * self.inv_det,
-            (self.m11 * x[1] - self.m12 * x[0]) * self.inv_det,
-            x[2] * self.inv_m33,
-        )
+        self.solve3(&(*x).into()).into()
     }
 
     /// `M x`.
     #[inline]
     pub fn mul(&self, x: &Vector3<f64>) -> Vector3<f64> {
-        Vector3::new(self.m11 * x[0] + self.m12 * x[1], self.m12 * x[0] + self.m22 * x[1], self.m33 * x[2])
+        self.mul3(&(*x).into()).into()
     }
 
     /// `(dM/dt) x` for joint-2 speed `qd2`.
@@ -100,7 +122,7 @@ impl Terms {
     /// `V + G`.
     #[inline]
     pub fn bias(&self) -> Vector3<f64> {
-        self.v + self.g
+        self.bias3().into()
     }
 
     /// The full mass matrix.
@@ -167,7 +189,7 @@ impl ArmParams {
 
     /// The Coriolis/centripetal vector `V(q, q')`.
     pub fn coriolis(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Vector3<f64> {
-        self.terms(q, qd).v
+        self.terms(q, qd).v.into()
     }
 
     /// The gravity vector `G(q) = [0, 0, -m3 g]`.
@@ -198,39 +220,57 @@ impl ArmParams {
 
 /// The state-independent constants of an arm's dynamics ([`ArmParams::dynamics`]):
 /// `M11 = (θa + θc) + 2 θb cos q2`, `M12 = θc + θb cos q2`, `M22 = θc`, `M33 = m3`,
-/// `h = θb sin q2`, `G3 = -m3 g`.
+/// `h = θb sin q2`, `G3 = -m3 g`. Generic over the arithmetic as [`Terms`] (four arms'
+/// constants in lanes: `Dynamics<F64x4>`).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Dynamics {
-    pub(crate) ac: f64,
-    pub(crate) b: f64,
-    pub(crate) c: f64,
-    pub(crate) k: f64,
-    pub(crate) m3: f64,
-    pub(crate) inv_m3: f64,
-    pub(crate) g3: f64,
+pub struct Dynamics<R = f64> {
+    pub(crate) ac: R,
+    pub(crate) b: R,
+    pub(crate) c: R,
+    pub(crate) k: R,
+    pub(crate) m3: R,
+    pub(crate) inv_m3: R,
+    pub(crate) g3: R,
+}
+
+impl<R: Real> Dynamics<R> {
+    /// `M`, `V` and `G` at `(q, q')`: the one source of the terms, for one arm and for
+    /// four in lanes.
+    #[inline(always)]
+    pub fn terms3(&self, q: &V3<R>, qd: &V3<R>) -> Terms<R> {
+        let (s2, c2) = q[1].sin_cos();
+        let (b, c, k) = (self.b, self.c, self.k);
+        let m11 = self.ac + b * c2;
+        let m12 = c + k * c2;
+        let m22 = c;
+        let h = k * s2;
+        let zero = R::splat(0.0);
+        let v = [-h * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], zero];
+        let g = [zero, zero, self.g3];
+        let inv_det = R::splat(1.0).div(m11 * m22 - m12 * m12);
+        Terms { m11, m12, m22, m33: self.m3, v, g, s2, c2, k, inv_det, inv_m33: self.inv_m3 }
+    }
+
+    /// `q'' = M⁻¹ (tau - V - G)` for a net generalised force `tau`.
+    #[inline(always)]
+    pub fn forward_dynamics3(&self, q: &V3<R>, qd: &V3<R>, tau: &V3<R>) -> V3<R> {
+        let t = self.terms3(q, qd);
+        let bias = t.bias3();
+        t.solve3(&[tau[0] - bias[0], tau[1] - bias[1], tau[2] - bias[2]])
+    }
 }
 
 impl Dynamics {
     /// `M`, `V` and `G` at `(q, q')`.
     #[inline]
     pub fn terms(&self, q: &Vector3<f64>, qd: &Vector3<f64>) -> Terms {
-        let (s2, c2) = crate::math::sin_cos(q[1]);
-        let (b, c, k) = (self.b, self.c, self.k);
-        let m11 = self.ac + b * c2;
-        let m12 = c + k * c2;
-        let m22 = c;
-        let h = k * s2;
-        let v = Vector3::new(-h * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], 0.0);
-        let g = Vector3::new(0.0, 0.0, self.g3);
-        let inv_det = 1.0 / (m11 * m22 - m12 * m12);
-        Terms { m11, m12, m22, m33: self.m3, v, g, s2, c2, k, inv_det, inv_m33: self.inv_m3 }
+        self.terms3(&(*q).into(), &(*qd).into())
     }
 
     /// `q'' = M⁻¹ (tau - V - G)` for a net generalised force `tau`.
     #[inline]
     pub fn forward_dynamics(&self, q: &Vector3<f64>, qd: &Vector3<f64>, tau: &Vector3<f64>) -> Vector3<f64> {
-        let t = self.terms(q, qd);
-        t.solve(&(tau - t.bias()))
+        self.forward_dynamics3(&(*q).into(), &(*qd).into(), &(*tau).into()).into()
     }
 }
 
@@ -250,29 +290,123 @@ impl State {
     }
 }
 
-/// One classical RK4 step of `q'' = accel(t, q, q')` over `dt`.
+/// The acceleration an RK4 step integrates: `q''` at stage offset `s` (0, dt/2 or dt)
+/// and stage state `(q, q')`. A trait rather than a closure, so that the lane step's
+/// implementation is inlined into its AVX2 function.
+pub trait Accel<R> {
+    /// `q''` at stage offset `s` and state `(q, q')`.
+    fn accel(&mut self, s: f64, q: &V3<R>, qd: &V3<R>) -> V3<R>;
+}
+
+/// One classical RK4 step of `q'' = a.accel(s, q, q')` over `dt` from `(q, q')`: the one
+/// source of the integrator, for one arm ([`rk4_step`]) and four in lanes.
+#[inline(always)]
+pub fn rk4<R: Real, A: Accel<R>>(q: &V3<R>, qd: &V3<R>, dt: f64, a: &mut A) -> (V3<R>, V3<R>) {
+    let h2 = 0.5 * dt;
+    let k1v = a.accel(0.0, q, qd);
+    let k1q = *qd;
+    let q2 = add3(q, &scale3(&k1q, h2));
+    let v2 = add3(qd, &scale3(&k1v, h2));
+    let k2v = a.accel(h2, &q2, &v2);
+    let q3 = add3(q, &scale3(&v2, h2));
+    let v3 = add3(qd, &scale3(&k2v, h2));
+    let k3v = a.accel(h2, &q3, &v3);
+    let q4 = add3(q, &scale3(&v3, dt));
+    let v4 = add3(qd, &scale3(&k3v, dt));
+    let k4v = a.accel(dt, &q4, &v4);
+    let w = dt / 6.0;
+    let dq = scale3(&add3(&add3(&add3(&k1q, &scale3(&v2, 2.0)), &scale3(&v3, 2.0)), &v4), w);
+    let dv = scale3(&add3(&add3(&add3(&k1v, &scale3(&k2v, 2.0)), &scale3(&k3v, 2.0)), &k4v), w);
+    (add3(q, &dq), add3(qd, &dv))
+}
+
+/// A closure over `Vector3`s as an [`Accel`] of `f64`.
+struct ClosureAccel<F>(F);
+
+impl<F: FnMut(f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>> Accel<f64> for ClosureAccel<F> {
+    #[inline(always)]
+    fn accel(&mut self, s: f64, q: &V3<f64>, qd: &V3<f64>) -> V3<f64> {
+        (self.0)(s, &(*q).into(), &(*qd).into()).into()
+    }
+}
+
+/// One classical RK4 step of `q'' = accel(t, q, q')` over `dt` ([`rk4`]).
 ///
 /// `accel` receives the stage time offset in `[0, dt]` and the stage state; the
 /// caller closes over a zero-order-hold torque and any state-dependent forces.
 #[inline]
-pub fn rk4_step<F>(s: &State, dt: f64, mut accel: F) -> State
+pub fn rk4_step<F>(s: &State, dt: f64, accel: F) -> State
 where
     F: FnMut(f64, &Vector3<f64>, &Vector3<f64>) -> Vector3<f64>,
 {
-    let h2 = 0.5 * dt;
-    let k1v = accel(0.0, &s.q, &s.qd);
-    let k1q = s.qd;
-    let q2 = s.q + k1q * h2;
-    let v2 = s.qd + k1v * h2;
-    let k2v = accel(h2, &q2, &v2);
-    let q3 = s.q + v2 * h2;
-    let v3 = s.qd + k2v * h2;
-    let k3v = accel(h2, &q3, &v3);
-    let q4 = s.q + v3 * dt;
-    let v4 = s.qd + k3v * dt;
-    let k4v = accel(dt, &q4, &v4);
-    let w = dt / 6.0;
-    State { q: s.q + (k1q + v2 * 2.0 + v3 * 2.0 + v4) * w, qd: s.qd + (k1v + k2v * 2.0 + k3v * 2.0 + k4v) * w }
+    let (q, qd) = rk4(&s.q.into(), &s.qd.into(), dt, &mut ClosureAccel(accel));
+    State { q: q.into(), qd: qd.into() }
+}
+
+/// The largest `|lambda| dt` one RK4 step of the plant is given, `lambda` a bound of
+/// the friction's stiffness ([`substeps`]). Past about 2.5, RK4 decays a stiff mode far
+/// too slowly (its factor is 0.65 at 2.5 against `exp(-2.5)` = 0.08) and is unstable
+/// past 2.785: a smoothed Coulomb or Stribeck friction then makes the velocity chatter
+/// about zero while the position creeps, so the two disagree. With the conservative
+/// bound of [`substeps`], position and velocity start to disagree between 3 and 5
+/// (tests/physics.rs, `stiff_friction_keeps_position_and_velocity_consistent`); 2.0
+/// keeps a factor of 1.5 to 2.5 from there.
+pub const RK4_MAX_STIFFNESS: f64 = 2.0;
+
+/// The most RK4 sub-steps one physics step is split into ([`substeps`]): a scenario whose
+/// friction needs more at its `dt` is refused ([`substeps`]' error).
+pub const MAX_SUBSTEPS: u32 = 256;
+
+/// How many equal RK4 sub-steps a physics step of `dt` needs so that the friction's
+/// stiffness times the sub-step stays at most [`RK4_MAX_STIFFNESS`] (1 when it already
+/// does). `damping[j]` bounds the slope `d f_j / d q'_j` of joint `j`'s friction force,
+/// `inertia` the inertia's smallest eigenvalues ([`Dynamics::min_inertia`]); the
+/// linearised friction's eigenvalues `M^{-1} D` are then at most
+/// `max(d1, d2) / inertia[0]` (revolute joints) and `d3 / inertia[1]` (the decoupled
+/// prismatic joint). More than [`MAX_SUBSTEPS`] is an error naming the joint and what
+/// to lower.
+///
+/// ```
+/// use scara_fault::plant::{substeps, ArmParams};
+/// use nalgebra::Vector3;
+/// let inertia = ArmParams::default().dynamics().min_inertia();
+/// assert_eq!(substeps(&Vector3::zeros(), inertia, 1e-3).unwrap(), 1);
+/// assert!(substeps(&Vector3::new(0.0, 400.0, 0.0), inertia, 1e-3).unwrap() > 1);
+/// assert!(substeps(&Vector3::new(0.0, 1e9, 0.0), inertia, 1e-3).is_err());
+/// ```
+pub fn substeps(damping: &Vector3<f64>, inertia: [f64; 2], dt: f64) -> Result<u32> {
+    let per_joint = [damping[0] / inertia[0], damping[1] / inertia[0], damping[2] / inertia[1]];
+    let lambda = per_joint[0].max(per_joint[1]).max(per_joint[2]);
+    let n = (lambda * dt / RK4_MAX_STIFFNESS).ceil();
+    if n.is_nan() || n <= 1.0 {
+        return Ok(1);
+    }
+    if n > f64::from(MAX_SUBSTEPS) {
+        let j = (0..3).max_by(|&a, &b| per_joint[a].total_cmp(&per_joint[b])).unwrap_or(0);
+        return Err(Error::Invalid(format!(
+            "the friction on joint {} is too stiff to integrate: its slope {:.4} over the \
+             inertia gives {:.4} /s, which needs {n} RK4 sub-steps of dt = {dt} s (at most \
+             {MAX_SUBSTEPS}); lower the Coulomb, Stribeck or viscous fault's magnitude on that \
+             joint, friction_coulomb / friction_viscous, or dt",
+            j + 1,
+            damping[j],
+            per_joint[j],
+        )));
+    }
+    Ok(n as u32)
+}
+
+impl Dynamics<f64> {
+    /// Lower bounds of the inertia's smallest eigenvalue over every configuration:
+    /// `[revolute block, prismatic joint]`. The revolute block's determinant is a concave
+    /// quadratic in `cos q2` (smallest at `cos q2 = +-1`) and its trace at most
+    /// `a + c + |b|`, so `lambda_min >= det_min / trace_max`; the prismatic joint's
+    /// inertia is `m3`.
+    pub fn min_inertia(&self) -> [f64; 2] {
+        let det = |c2: f64| (self.ac + self.b * c2) * self.c - (self.c + self.k * c2).powi(2);
+        let det_min = det(1.0).min(det(-1.0));
+        [det_min / (self.ac + self.c + self.b.abs()), self.m3]
+    }
 }
 
 /// Enforce the prismatic joint's end stops `0 <= q3 <= l3` (perfectly inelastic).

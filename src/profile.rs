@@ -31,23 +31,13 @@ use std::time::Instant;
 
 use rand::Rng;
 
-use crate::sim::{Command, PeriodReport, Sim};
+use crate::sim::{Command, Laps, PeriodReport, Sim};
 
-/// The stages of a physics step, in the order they run, with what each holds.
-pub const STAGES: [(&str, &str); 8] = [
-    ("control", "engagement, computed-torque controller, saturation, actuator faults, disturbance"),
-    ("start bounds", "torque- and acceleration-error bounds at the measured state and the held torque"),
-    ("plant", "RK4 of the true arm with friction and component faults"),
-    ("sensors", "end stops, reference, divergence check, measurement noise, sensor faults"),
-    ("model side", "nominal dynamics at the measured state, its bounds and the coupling bound"),
-    ("detection", "observer (and adaptive laws), kinematic residual, thresholds, alarms"),
-    ("isolation", "isolation bank: filters, exclusion tests, fits, torque alarm"),
-    ("report", "the period's tracking error and residual peaks"),
-];
+pub use crate::sim::{Stage, STAGES};
 
 /// One stage's share of a profiled run.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Stage {
+pub struct StageTime {
     /// The stage's name ([`STAGES`]).
     pub name: &'static str,
     /// Mean nanoseconds per physics step.
@@ -85,26 +75,6 @@ fn ticks() -> u64 {
     }
 }
 
-/// Where a stepping function marks the end of each stage ([`STAGES`]):
-/// [`NoLaps`] (the normal path: nothing, inlined away) or a [`Lap`] that charges the
-/// ticks since the previous mark to the stage.
-pub(crate) trait Laps {
-    /// The stage `stage` ends now.
-    fn lap(&mut self, stage: usize);
-    /// `n` physics steps (of as many sims) ended.
-    fn steps(&mut self, n: u64);
-}
-
-/// [`Laps`] that does nothing.
-pub(crate) struct NoLaps;
-
-impl Laps for NoLaps {
-    #[inline(always)]
-    fn lap(&mut self, _stage: usize) {}
-    #[inline(always)]
-    fn steps(&mut self, _n: u64) {}
-}
-
 /// [`Laps`] into a [`StageProfile`], the counter read at each mark.
 pub(crate) struct Lap<'a> {
     prof: &'a mut StageProfile,
@@ -120,9 +90,9 @@ impl<'a> Lap<'a> {
 
 impl Laps for Lap<'_> {
     #[inline(always)]
-    fn lap(&mut self, stage: usize) {
+    fn lap(&mut self, stage: Stage) {
         let now = ticks();
-        self.prof.ticks[stage] += now.wrapping_sub(self.last);
+        self.prof.ticks[stage as usize] += now.wrapping_sub(self.last);
         self.last = now;
     }
     #[inline(always)]
@@ -145,13 +115,13 @@ impl StageProfile {
     /// The stages' mean nanoseconds per physics step, the counter's reads included:
     /// ticks converted at the rate of the counter against the wall clock since
     /// [`StageProfile::new`].
-    pub fn finish(&self) -> Vec<Stage> {
+    pub fn finish(&self) -> Vec<StageTime> {
         let ns_per_tick = self.start.elapsed().as_nanos() as f64 / ticks().wrapping_sub(self.start_ticks).max(1) as f64;
         let steps = self.steps.max(1) as f64;
         STAGES
             .iter()
             .zip(self.ticks)
-            .map(|(&(name, _), t)| Stage { name, ns_per_step: t as f64 / steps * ns_per_tick })
+            .map(|(&(name, _), t)| StageTime { name, ns_per_step: t as f64 / steps * ns_per_tick })
             .collect()
     }
 }

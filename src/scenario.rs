@@ -95,6 +95,12 @@ impl Uncertainty {
         f
     }
 
+    /// A bound of the slope `d f_j / d q'_j` of the unmodelled friction per joint
+    /// (`viscous + coulomb / COULOMB_SMOOTHING`, the smoothed sign's steepest slope).
+    pub fn damping_bound(&self) -> Vector3<f64> {
+        self.viscous.abs() + self.coulomb.abs() / crate::faults::COULOMB_SMOOTHING
+    }
+
     /// True when the plant has unmodelled friction.
     pub fn has_friction(&self) -> bool {
         self.viscous.iter().chain(self.coulomb.iter()).any(|&c| c != 0.0)

@@ -26,7 +26,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
-use crate::math::{max, min};
+use crate::math::{max, min, Real, V3};
 use crate::plant::{ArmParams, Terms};
 use crate::scenario::UncertaintyBounds;
 
@@ -164,21 +164,124 @@ pub fn plant_box(model: &ArmParams, b: &UncertaintyBounds) -> (ArmParams, ArmPar
 }
 
 /// A bound on the acceleration error `eta = a_n - a_t` (and on the torque error
-/// behind it) that holds for every true plant in the uncertainty box.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ModelBound {
-    pub(crate) dtheta: [f64; 4],
-    pub(crate) grad: [[f64; 5]; 4],
-    pub(crate) dp_lo: [f64; 5],
-    pub(crate) dp_hi: [f64; 5],
-    pub(crate) rem: [f64; 4],
-    pub(crate) theta_lo: [f64; 4],
-    pub(crate) theta_hi: [f64; 4],
-    pub(crate) det0_lo: f64,
-    pub(crate) viscous: Vector3<f64>,
-    pub(crate) coulomb: Vector3<f64>,
-    pub(crate) disturbance: Vector3<f64>,
-    pub(crate) g: f64,
+/// behind it) that holds for every true plant in the uncertainty box. Its per-episode
+/// constants are generic over the arithmetic ([`Real`]: `f64` for one sub-env,
+/// `ModelBound<F64x4>` for four in lanes), and so is every bound computed from them: one
+/// source for the scalar step and the lanes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModelBound<R = f64> {
+    pub(crate) dtheta: [R; 4],
+    pub(crate) grad: [[R; 5]; 4],
+    pub(crate) dp_lo: [R; 5],
+    pub(crate) dp_hi: [R; 5],
+    pub(crate) rem: [R; 4],
+    pub(crate) theta_lo: [R; 4],
+    pub(crate) theta_hi: [R; 4],
+    pub(crate) det0_lo: R,
+    pub(crate) viscous: V3<R>,
+    pub(crate) coulomb: V3<R>,
+    pub(crate) disturbance: V3<R>,
+    pub(crate) g: R,
+}
+
+impl<R: Real> ModelBound<R> {
+    /// [`ModelBound::linear_bound`] for `y = (y0, y1, y2, 0)` (every call of the
+    /// kernel: `θd = m3` enters through the prismatic joint only), using the zeros of
+    /// `∂θ/∂p`: `θa` does not depend on `l2`, `θb` and `θc` not on `m1`, `θc` not on `l1`.
+    #[inline(always)]
+    pub(crate) fn linear_bound3(&self, y0: R, y1: R, y2: R) -> R {
+        let g = &self.grad;
+        let c = [
+            y0 * g[0][0],
+            y0 * g[0][1] + y1 * g[1][1] + y2 * g[2][1],
+            y0 * g[0][2] + y1 * g[1][2] + y2 * g[2][2],
+            y0 * g[0][3] + y1 * g[1][3],
+            y1 * g[1][4] + y2 * g[2][4],
+        ];
+        let mut hi = R::splat(0.0);
+        let mut lo = R::splat(0.0);
+        for ((&ck, &dl), &dh) in c.iter().zip(&self.dp_lo).zip(&self.dp_hi) {
+            let (a, b) = (ck * dl, ck * dh);
+            hi = hi + a.max(b);
+            lo = lo + a.min(b);
+        }
+        let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
+        let rem = a0 * self.rem[0] + a1 * self.rem[1] + a2 * self.rem[2];
+        let elem = a0 * self.dtheta[0] + a1 * self.dtheta[1] + a2 * self.dtheta[2];
+        // `elem` first: where the linearised bound is NaN (`inf * 0` of an overflowed
+        // state) the element-wise one comes out, as with `f64::min` ([`min`]).
+        elem.min(hi.max(-lo) + rem)
+    }
+
+    /// [`ModelBound::torque_bound`]: `(W, a_n)`.
+    #[inline(always)]
+    pub(crate) fn torque_bound3(&self, t: &Terms<R>, tau: &V3<R>, qd: &V3<R>) -> (V3<R>, V3<R>) {
+        let bias = t.bias3();
+        let a = t.solve3(&[tau[0] - bias[0], tau[1] - bias[1], tau[2] - bias[2]]);
+        let (s, c) = (t.s2, t.c2);
+        let yb1 = c * 2.0 * a[0] + c * a[1] - s * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]);
+        let yb2 = c * a[0] + s * qd[0] * qd[0];
+        let (u0, u1, u2) = (self.unmodelled(qd, 0), self.unmodelled(qd, 1), self.unmodelled(qd, 2));
+        let sum = a[0] + a[1];
+        let w = [
+            self.linear_bound3(a[0], yb1, sum) + u0,
+            self.linear_bound3(R::splat(0.0), yb2, sum) + u1,
+            (a[2] - self.g).abs() * self.dtheta[3] + u2,
+        ];
+        (w, a)
+    }
+
+    /// The friction and disturbance bound of joint `j` at speed `qd[j]`.
+    #[inline(always)]
+    fn unmodelled(&self, qd: &V3<R>, j: usize) -> R {
+        self.viscous[j] * qd[j].abs() + self.coulomb[j] + self.disturbance[j]
+    }
+
+    /// `1 / (det0_lo + θb,lo² sin² q2)`: the floor of `1 / det M_t` over the box at `q2`
+    /// (given by its sine), which [`ModelBound::inverse_bound`] and
+    /// [`ModelBound::coupling_bound`] both take.
+    #[inline(always)]
+    pub(crate) fn inv_det_floor(&self, s: R) -> R {
+        let tl1 = self.theta_lo[1];
+        R::splat(1.0).div(self.det0_lo + tl1 * tl1 * s * s)
+    }
+
+    /// [`ModelBound::inverse_bound`] given [`ModelBound::inv_det_floor`] at `q2` and `cos q2`.
+    #[inline(always)]
+    pub(crate) fn inverse_bound3(&self, inv_det: R, c: R) -> [R; 4] {
+        let (tl, th) = (&self.theta_lo, &self.theta_hi);
+        let (bl, bh) = (tl[1] * c, th[1] * c);
+        let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
+        let n11 = th[2] * inv_det;
+        let n12 = (th[2] + bc_hi).abs().max((tl[2] + bc_lo).abs()) * inv_det;
+        let n22 = (th[0] + th[2] + bc_hi * 2.0) * inv_det;
+        [n11, n12, n22, R::splat(1.0).div(tl[3])]
+    }
+
+    /// [`ModelBound::eta_from_torque`] given [`ModelBound::inv_det_floor`] at `q2` and `cos q2`.
+    #[inline(always)]
+    pub(crate) fn eta_from_torque3(&self, inv_det: R, c: R, w: &V3<R>) -> V3<R> {
+        let [n11, n12, n22, n33] = self.inverse_bound3(inv_det, c);
+        [n11 * w[0] + n12 * w[1], n12 * w[0] + n22 * w[1], n33 * w[2]]
+    }
+
+    /// [`ModelBound::coupling_bound`] given [`ModelBound::inv_det_floor`] at the terms'
+    /// `q2`: entries `[0][0]`, `[0][1]`, `[1][0]`, `[1][1]` and `[2][2]` (the others are
+    /// zero).
+    #[inline(always)]
+    pub(crate) fn coupling_bound3(&self, inv_det: R, t: &Terms<R>) -> [R; 5] {
+        let d = &self.dtheta;
+        let c = t.c2;
+        let (m11, m12, m22) = (t.m11, t.m12, t.m22);
+        let d11 = d[0] + c.abs() * 2.0 * d[1] + d[2];
+        let d12 = c.abs() * d[1] + d[2];
+        let second = d11 * d[2] + d12 * d12;
+        let e00 = self.linear_bound3(-m22, c * (m12 - m22 * 2.0), m12 - m22) + second;
+        let e01 = self.linear_bound3(m12, c * (m12 * 2.0 - m11), m12 - m11);
+        let e10 = self.linear_bound3(R::splat(0.0), -c * m22, m12 - m22);
+        let e11 = self.linear_bound3(R::splat(0.0), c * m12, m12 - m11) + second;
+        [e00 * inv_det, e01 * inv_det, e10 * inv_det, e11 * inv_det, d[3].div(self.theta_lo[3])]
+    }
 }
 
 impl ModelBound {
@@ -226,9 +329,9 @@ impl ModelBound {
             theta_lo: tlo,
             theta_hi: thi,
             det0_lo: det_floor(&lo),
-            viscous: bounds.viscous,
-            coulomb: bounds.coulomb,
-            disturbance: bounds.disturbance,
+            viscous: bounds.viscous.into(),
+            coulomb: bounds.coulomb.into(),
+            disturbance: bounds.disturbance.into(),
             g: model.g,
         }
     }
@@ -257,65 +360,19 @@ impl ModelBound {
         min(elem, max(hi, -lo) + rem)
     }
 
-    /// [`ModelBound::linear_bound`] for `y = (y0, y1, y2, 0)` (every call of the
-    /// kernel: `θd = m3` enters through the prismatic joint only), using the zeros of
-    /// `∂θ/∂p`: `θa` does not depend on `l2`, `θb` and `θc` not on `m1`, `θc` not on `l1`.
-    #[inline]
-    pub(crate) fn linear_bound3(&self, y0: f64, y1: f64, y2: f64) -> f64 {
-        let g = &self.grad;
-        let c = [
-            y0 * g[0][0],
-            y0 * g[0][1] + y1 * g[1][1] + y2 * g[2][1],
-            y0 * g[0][2] + y1 * g[1][2] + y2 * g[2][2],
-            y0 * g[0][3] + y1 * g[1][3],
-            y1 * g[1][4] + y2 * g[2][4],
-        ];
-        let mut hi = 0.0;
-        let mut lo = 0.0;
-        for ((&ck, &dl), &dh) in c.iter().zip(&self.dp_lo).zip(&self.dp_hi) {
-            let (a, b) = (ck * dl, ck * dh);
-            hi += max(a, b);
-            lo += min(a, b);
-        }
-        let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
-        let rem = a0 * self.rem[0] + a1 * self.rem[1] + a2 * self.rem[2];
-        let elem = a0 * self.dtheta[0] + a1 * self.dtheta[1] + a2 * self.dtheta[2];
-        // `elem` first: where the linearised bound is NaN (`inf * 0` of an overflowed
-        // state) the element-wise one comes out, as with `f64::min` ([`min`]).
-        min(elem, max(hi, -lo) + rem)
-    }
-
     /// Bound `W` on the torque error `|Y(q, q', a_n) Δθ + f + d|` per joint, and the
     /// nominal acceleration `a_n`, at the (measured) state of `terms` with torque `tau`.
     #[inline]
     pub fn torque_bound(&self, t: &Terms, tau: &Vector3<f64>, qd: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-        let a = t.solve(&(tau - t.bias()));
-        let (s, c) = (t.s2, t.c2);
-        let d = &self.dtheta;
-        let yb1 = 2.0 * c * a[0] + c * a[1] - s * (2.0 * qd[0] * qd[1] + qd[1] * qd[1]);
-        let yb2 = c * a[0] + s * qd[0] * qd[0];
-        let unm = |j: usize| self.viscous[j] * qd[j].abs() + self.coulomb[j] + self.disturbance[j];
-        let sum = a[0] + a[1];
-        let w = Vector3::new(
-            self.linear_bound3(a[0], yb1, sum) + unm(0),
-            self.linear_bound3(0.0, yb2, sum) + unm(1),
-            (a[2] - self.g).abs() * d[3] + unm(2),
-        );
-        (w, a)
+        let (w, a) = self.torque_bound3(t, &(*tau).into(), &(*qd).into());
+        (w.into(), a.into())
     }
 
     /// Element-wise bounds `(n11, n12, n22, n33)` of `|M_t⁻¹|` over the box at `q2`
     /// (given by its sine and cosine).
     #[inline]
     pub fn inverse_bound(&self, s: f64, c: f64) -> [f64; 4] {
-        let (tl, th) = (&self.theta_lo, &self.theta_hi);
-        let inv_det = 1.0 / (self.det0_lo + tl[1] * tl[1] * s * s);
-        let (bl, bh) = (tl[1] * c, th[1] * c);
-        let (bc_lo, bc_hi) = (min(bl, bh), max(bl, bh));
-        let n11 = th[2] * inv_det;
-        let n12 = max((th[2] + bc_hi).abs(), (tl[2] + bc_lo).abs()) * inv_det;
-        let n22 = (th[0] + th[2] + 2.0 * bc_hi) * inv_det;
-        [n11, n12, n22, 1.0 / tl[3]]
+        self.inverse_bound3(self.inv_det_floor(s), c)
     }
 
     /// Element-wise bounds of `|E|`, `E = (M_n - M_t) M_t⁻¹`, over the box at the
@@ -325,19 +382,7 @@ impl ModelBound {
     /// `|ΔM| |M_t⁻¹|` bound loses.
     #[inline]
     pub fn coupling_bound(&self, t: &Terms) -> [[f64; 3]; 3] {
-        let d = &self.dtheta;
-        let (s, c) = (t.s2, t.c2);
-        let tl = &self.theta_lo;
-        let inv_det = 1.0 / (self.det0_lo + tl[1] * tl[1] * s * s);
-        let (m11, m12, m22) = (t.m11, t.m12, t.m22);
-        let d11 = d[0] + 2.0 * c.abs() * d[1] + d[2];
-        let d12 = c.abs() * d[1] + d[2];
-        let second = d11 * d[2] + d12 * d12;
-        let e00 = self.linear_bound3(-m22, c * (m12 - 2.0 * m22), m12 - m22) + second;
-        let e01 = self.linear_bound3(m12, c * (2.0 * m12 - m11), m12 - m11);
-        let e10 = self.linear_bound3(0.0, -c * m22, m12 - m22);
-        let e11 = self.linear_bound3(0.0, c * m12, m12 - m11) + second;
-        [[e00 * inv_det, e01 * inv_det, 0.0], [e10 * inv_det, e11 * inv_det, 0.0], [0.0, 0.0, d[3] / tl[3]]]
+        coupling_matrix(self.coupling_bound3(self.inv_det_floor(t.s2), t))
     }
 
     /// The bound `eta_bar` on `|a_n - a_t|` per joint at the state of `terms`.
@@ -350,9 +395,23 @@ impl ModelBound {
     /// `eta_bar` from a torque-error bound `w` ([`ModelBound::torque_bound`]) at `q2` of `terms`.
     #[inline]
     pub fn eta_from_torque(&self, w: &Vector3<f64>, t: &Terms) -> Vector3<f64> {
-        let [n11, n12, n22, n33] = self.inverse_bound(t.s2, t.c2);
-        Vector3::new(n11 * w[0] + n12 * w[1], n12 * w[0] + n22 * w[1], n33 * w[2])
+        self.eta_from_torque3(self.inv_det_floor(t.s2), t.c2, &(*w).into()).into()
     }
+
+    /// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`] at the same
+    /// terms, the floor of `1 / det M_t` they share taken once (as the lanes do).
+    #[inline]
+    pub(crate) fn eta_and_coupling(&self, w: &Vector3<f64>, t: &Terms) -> (Vector3<f64>, [[f64; 3]; 3]) {
+        let inv_det = self.inv_det_floor(t.s2);
+        let eta = self.eta_from_torque3(inv_det, t.c2, &(*w).into()).into();
+        (eta, coupling_matrix(self.coupling_bound3(inv_det, t)))
+    }
+}
+
+/// The coupling bound's matrix from its five nonzero entries ([`ModelBound::coupling_bound3`]).
+#[inline(always)]
+fn coupling_matrix([e00, e01, e10, e11, e22]: [f64; 5]) -> [[f64; 3]; 3] {
+    [[e00, e01, 0.0], [e10, e11, 0.0], [0.0, 0.0, e22]]
 }
 
 /// Stationary standard deviation of the velocity residual `e0` under white velocity
@@ -406,17 +465,86 @@ impl AdaptiveThreshold {
     #[inline]
     pub fn update(&mut self, eta: &Vector3<f64>) {
         for j in 0..3 {
-            // The cap first: `math::min` then also maps a NaN to the cap.
-            let e = min(crate::isolation::BOUND_CAP, eta[j]);
-            self.filt[j] = min(crate::isolation::BOUND_CAP, self.decay[j] * self.filt[j] + e * self.dt);
+            self.filt[j] = threshold_filter_step(self.filt[j], self.decay[j], eta[j], self.dt);
         }
     }
 
     /// The threshold value.
     #[inline]
     pub fn value(&self) -> Vector3<f64> {
-        self.filt * self.safety + self.offset
+        Vector3::from([0, 1, 2].map(|j| threshold_value(self.filt[j], self.safety, self.offset[j])))
     }
+}
+
+/// One step of joint `j`'s adaptive-threshold filter `e_{k+1} = (1 - γ dt) e_k + dt η_k`
+/// (`decay = 1 - γ dt`, `eta` the larger of `η̄` at both ends of the step), capped: the
+/// one source for [`AdaptiveThreshold::update`] and the lanes.
+#[inline(always)]
+pub(crate) fn threshold_filter_step<R: Real>(filt: R, decay: R, eta: R, dt: R) -> R {
+    // The cap first: `math::min` then also maps a NaN to the cap.
+    let cap = R::splat(crate::isolation::BOUND_CAP);
+    let e = cap.min(eta);
+    cap.min(decay * filt + e * dt)
+}
+
+/// The adaptive threshold's value from its filter state: `filt safety + offset`
+/// ([`AdaptiveThreshold::value`], and the lanes).
+#[inline(always)]
+pub(crate) fn threshold_value<R: Real>(filt: R, safety: R, offset: R) -> R {
+    filt * safety + offset
+}
+
+/// `x / thr`, `inf` for a positive `x` over a zero (or NaN) threshold, else 0 (a zero
+/// threshold with a zero residual has not been crossed; never NaN for `x >= 0`): a
+/// residual's ratio to its threshold (the period's peak ratios, scalar and in lanes).
+#[inline(always)]
+pub(crate) fn ratio<R: Real>(x: R, thr: R) -> R {
+    let zero = R::splat(0.0);
+    thr.select_gt(zero, x.div(thr), x.select_gt(zero, R::splat(f64::INFINITY), zero))
+}
+
+/// One joint of the kinematic observer: estimate, residual, integration-error filter
+/// and initial term.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct KinematicJoint<R> {
+    pub(crate) q_hat: R,
+    pub(crate) r: R,
+    pub(crate) filt: R,
+    pub(crate) init: R,
+}
+
+/// One step of one joint of the kinematic observer ([`KinematicObserver::update`], and
+/// the lanes with every sensor trusted): velocities measured before (`v0`) and after
+/// (`v1`), model accelerations `a0`, `a1` at both ends, the new measured position
+/// `q_m`, the correction gain `ldt = L dt`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn kinematic_step<R: Real>(
+    x: KinematicJoint<R>,
+    ldt: R,
+    trust: bool,
+    dt: f64,
+    v0: R,
+    v1: R,
+    a0: R,
+    a1: R,
+    q_m: R,
+) -> KinematicJoint<R> {
+    let (k, half) = (dt * dt / 12.0, 0.5 * dt);
+    let keep = R::splat(1.0) - ldt;
+    let corr = if trust { ldt * x.r } else { R::splat(0.0) };
+    let q_hat = x.q_hat + (((v0 + v1) * half - (a1 - a0) * k) + corr);
+    // Integration error of the part of the velocity the model does not predict: at
+    // most half a step times its change when it is monotone.
+    let miss = ((v1 - v0) - (a0 + a1) * half).abs();
+    let filt = R::splat(crate::isolation::BOUND_CAP).min(keep * x.filt + miss * half);
+    KinematicJoint { q_hat, r: q_m - q_hat, filt, init: x.init * keep }
+}
+
+/// The kinematic threshold of one joint from its state: `filt safety + init + offset`.
+#[inline(always)]
+pub(crate) fn kinematic_threshold<R: Real>(filt: R, safety: R, init: R, offset: R) -> R {
+    filt * safety + init + offset
 }
 
 /// The kinematic observer `q̂` of the measured position from the measured velocity,
@@ -470,16 +598,10 @@ impl KinematicObserver {
         q_m: &Vector3<f64>,
         trust: [bool; 3],
     ) {
-        let k = dt * dt / 12.0;
         for j in 0..3 {
-            let corr = if trust[j] { self.ldt * self.r[j] } else { 0.0 };
-            self.q_hat[j] += 0.5 * dt * (v0[j] + v1[j]) - k * (a1[j] - a0[j]) + corr;
-            // Integration error of the part of the velocity the model does not
-            // predict: at most half a step times its change when it is monotone.
-            let miss = (v1[j] - v0[j] - 0.5 * dt * (a0[j] + a1[j])).abs();
-            self.filt[j] = min(crate::isolation::BOUND_CAP, (1.0 - self.ldt) * self.filt[j] + 0.5 * dt * miss);
-            self.init[j] *= 1.0 - self.ldt;
-            self.r[j] = q_m[j] - self.q_hat[j];
+            let x = KinematicJoint { q_hat: self.q_hat[j], r: self.r[j], filt: self.filt[j], init: self.init[j] };
+            let x = kinematic_step(x, self.ldt, trust[j], dt, v0[j], v1[j], a0[j], a1[j], q_m[j]);
+            (self.q_hat[j], self.r[j], self.filt[j], self.init[j]) = (x.q_hat, x.r, x.filt, x.init);
         }
     }
 
@@ -498,7 +620,7 @@ impl KinematicObserver {
     /// The threshold `r_bar`.
     #[inline]
     pub fn threshold(&self) -> Vector3<f64> {
-        self.filt * self.safety + self.init + self.offset
+        Vector3::from([0, 1, 2].map(|j| kinematic_threshold(self.filt[j], self.safety, self.init[j], self.offset[j])))
     }
 }
 

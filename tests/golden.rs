@@ -59,11 +59,50 @@ fn golden_sim_trajectories() {
             h.v(sim.f_hat());
             h.v(&sim.observer().h);
             h.v(sim.kinematic_residual());
-            h.v(sim.bank().torque_residual());
+            h.v(&sim.bank().torque_residual());
         }
         h.f(sim.alarm().time.unwrap_or(-1.0));
     }
-    check("sim", h.0, 0x76fa_1e50_5618_8ae8);
+    check("sim", h.0, 0x5f4e_ab91_00cc_4f99);
+}
+
+/// As [`golden_sim_trajectories`] at settings away from every default that enters the
+/// step's arithmetic (threshold safety and noise factor, floors, filter rate, kinematic
+/// gain, observer gains, step): a factor dropped from one code path cannot hide behind
+/// a default of 1 or 0 (removing `* safety` from the threshold's value passes the
+/// default-settings hash).
+#[test]
+fn golden_sim_trajectories_at_non_default_settings() {
+    let mut cfg = SimConfig { dt: 8e-4, frame_skip: 7, ..SimConfig::default() };
+    cfg.threshold.safety = 1.37;
+    cfg.threshold.noise_sigmas = 4.5;
+    cfg.threshold.floor = 0.0031;
+    cfg.threshold.rho = 0.02;
+    cfg.threshold.kinematic_gain = 35.0;
+    cfg.threshold.kinematic_floor = 2.5e-4;
+    cfg.threshold.torque_filter = 30.0;
+    cfg.threshold.torque_floor = 0.07;
+    cfg.observer.gamma = Vector3::new(25.0, 25.0, 15.0);
+    cfg.validate().unwrap();
+    let mut h = Fnv::new();
+    let mut rng = EnvRng::seed_from_u64(7);
+    for ep in 0..4 {
+        let sc = SamplerConfig::randomized().sample(&mut rng, Some(ep == 0));
+        let mut sim = Sim::new(cfg, sc, &mut rng).unwrap();
+        for k in 0..3000 {
+            let cmd = Command { engage: k >= 2000, ..Default::default() };
+            sim.physics_step(&cmd, &mut rng);
+            h.v(&sim.state().qd);
+            h.v(sim.residual());
+            h.v(sim.adaptive_threshold());
+            h.v(sim.kinematic_residual());
+            h.v(sim.kinematic_threshold());
+            h.v(&sim.bank().torque_residual());
+            h.v(&sim.bank().torque_threshold());
+        }
+        h.f(sim.alarm().time.unwrap_or(-1.0));
+    }
+    check("sim, non-default settings", h.0, 0xfc28_ae44_2f99_2e8d);
 }
 
 /// Env steps of every role (sampled scenarios and resets), observations and rewards hashed.

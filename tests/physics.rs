@@ -125,3 +125,83 @@ fn integrated_work_matches_energy_change() {
     let de = a.energy(&s.q, &s.qd) - e0;
     assert!((de - work).abs() < 1e-6 * (1.0 + work.abs()), "ΔE = {de}, work = {work}");
 }
+
+#[test]
+fn min_inertia_bounds_the_mass_matrix_from_below() {
+    let mut rng = EnvRng::seed_from_u64(11);
+    for _ in 0..200 {
+        let arm = ArmParams {
+            m1: rng.random_range(0.1..5.0),
+            m2: rng.random_range(0.1..5.0),
+            m3: rng.random_range(0.05..3.0),
+            l1: rng.random_range(0.2..1.0),
+            l2: rng.random_range(0.2..1.0),
+            ..ArmParams::default()
+        };
+        let [revolute, prismatic] = arm.dynamics().min_inertia();
+        assert!(revolute > 0.0 && prismatic == arm.m3);
+        for k in 0..=64 {
+            let q = Vector3::new(0.0, -std::f64::consts::PI + k as f64 * std::f64::consts::PI / 32.0, 0.1);
+            let m = arm.mass_matrix(&q);
+            let block = m.fixed_view::<2, 2>(0, 0).into_owned().symmetric_eigenvalues();
+            assert!(block.min() >= revolute * (1.0 - 1e-12), "lambda_min {} < bound {revolute}", block.min());
+        }
+    }
+}
+
+/// The plant's position and velocity agree under stiff friction: over every 0.1 s after
+/// the onset of a strong Coulomb or Stribeck fault (or from the start, with the plant's
+/// own unmodelled Coulomb friction that strong), the true position's change equals the
+/// integral of the true velocity. A single RK4 step over `dt` (no sub-steps) breaks this
+/// on the lighter links: the smoothed sign's slope makes the velocity chatter about zero
+/// while the position creeps (seen as q2 rising at +1.0 mrad/s while q2' averaged -2.6).
+#[test]
+fn stiff_friction_keeps_position_and_velocity_consistent() {
+    use scara_fault::{Command, Fault, FaultKind, FaultSet, SamplerConfig, Sim, SimConfig};
+    let cfg = SimConfig::default();
+    let dt = cfg.dt;
+    let mut worst: f64 = 0.0;
+    // `None`: no fault, the plant's own (unmodelled) Coulomb friction that strong, from
+    // the start (the sub-step count before any onset).
+    let cases = [(Some(FaultKind::Coulomb), 3.67), (Some(FaultKind::Coulomb), 10.0), (Some(FaultKind::Stribeck), 3.0)];
+    for (kind, magnitude) in cases.into_iter().chain([(None, 3.67)]) {
+        for joint in 0..3 {
+            for seed in 0..3u64 {
+                let mut rng = EnvRng::seed_from_u64(seed);
+                let mut scenario = SamplerConfig::randomized().sample(&mut rng, Some(false));
+                let onset = if kind.is_some() { 0.2 } else { 0.0 };
+                match kind {
+                    Some(kind) => {
+                        scenario.faults = FaultSet::new(&[Fault::abrupt(kind, joint, magnitude, onset)]).unwrap()
+                    }
+                    None => {
+                        scenario.faults = FaultSet::healthy();
+                        scenario.uncertainty.coulomb[joint] = magnitude;
+                    }
+                }
+                let mut sim = Sim::new(cfg, scenario, &mut rng).unwrap();
+                let mut states = Vec::new();
+                for _ in 0..2000 {
+                    sim.physics_step(&Command::default(), &mut rng);
+                    states.push(*sim.state());
+                }
+                let start = ((onset + 0.01) / dt) as usize;
+                for w in (start..states.len() - 100).step_by(100) {
+                    let integral: Vector3<f64> =
+                        (w..w + 100).map(|k| 0.5 * dt * (states[k].qd + states[k + 1].qd)).sum();
+                    let dq = states[w + 100].q - states[w].q;
+                    let gap = (dq - integral).abs().max();
+                    worst = worst.max(gap);
+                    assert!(
+                        gap < 2e-6,
+                        "{} {magnitude} on joint {joint}, seed {seed}, t {:.2} s: dq {dq:?} against the \
+                         integrated velocity {integral:?}",
+                        kind.map_or("unmodelled coulomb", |k| k.name()),
+                        w as f64 * dt
+                    );
+                }
+            }
+        }
+    }
+    println!("largest gap between dq and the integrated velocity over 0.1 s: {worst:.2e}");
+}

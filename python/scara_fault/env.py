@@ -31,6 +31,19 @@ _OPTION_KEYS = ("faults", "healthy")
 ISOLATOR_ACTIONS = ("multi_binary", "multi_discrete")
 
 
+#: The most observations ``history`` stacks.
+MAX_HISTORY = 64
+
+
+def check_count(value: Any, name: str, hi: int, extra: str = "") -> int:
+    """``value`` as an int in ``[1, hi]``, or a TypeError/ValueError naming ``name``."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if not 1 <= value <= hi:
+        raise ValueError(f"{name} = {value} is out of range: must be an integer in [1, {hi}]{extra}")
+    return int(value)
+
+
 def check_isolator_action(value: Any, role: str) -> str:
     """``isolator_action`` checked: one of :data:`ISOLATOR_ACTIONS`, and not the default
     only for the isolator role."""
@@ -95,8 +108,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     accommodation engages, the adaptive laws of the diagnosed class learn the fault
     and the controller switches to ``tau = (I - diag H)^-1 (tau0 + f_hat)``
     (Khireddine & Ouarhlent, eqs. 16-17, made consistent as in the README).
-    The plant is integrated with RK4 at ``dt`` (default 1 ms); one ``step`` is
-    ``frame_skip`` physics steps (default 10, i.e. 10 ms) with the action held.
+    The plant is integrated with RK4 at ``dt`` (default 1 ms), split into equal
+    sub-steps after the onset of a friction fault too stiff for one step
+    (``docs/theory.md``); one ``step`` is ``frame_skip`` physics steps (default 10, i.e. 10 ms) with the action held.
 
     ## Action Space
     ``role="supervisor"`` (default): ``Discrete(2)``. ``0`` = keep monitoring,
@@ -265,8 +279,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ) -> None:
         check_role(role, preset)
         self.isolator_action = check_isolator_action(isolator_action, role)
-        from scara_fault.vector import MAX_HISTORY, check_count
-
         self.history = check_count(history, "history", MAX_HISTORY)
         self._hist: np.ndarray | None = None
         for name, value in (("width", width), ("height", height)):

@@ -10,7 +10,16 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from scara_fault._core import INFO_FIELDS, MAX_ENVS, REWARD_TERMS, TRUTH_FIELDS, CoreBatch
-from scara_fault.env import check_isolator_action, check_onsets, check_role, make_spaces, parse_options, seed_error
+from scara_fault.env import (
+    MAX_HISTORY,
+    check_count,
+    check_isolator_action,
+    check_onsets,
+    check_role,
+    make_spaces,
+    parse_options,
+    seed_error,
+)
 
 __all__ = ["ScaraFaultVectorEnv"]
 
@@ -49,18 +58,7 @@ def _available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def check_count(value: Any, name: str, hi: int, extra: str = "") -> int:
-    """``value`` as an int in ``[1, hi]``, or a TypeError/ValueError naming ``name``."""
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if not 1 <= value <= hi:
-        raise ValueError(f"{name} = {value} is out of range: must be an integer in [1, {hi}]{extra}")
-    return int(value)
-
-
 MAX_THREADS = 1024
-#: The most observations ``history`` stacks.
-MAX_HISTORY = 64
 MAX_EPISODE_STEPS = 10**9
 
 

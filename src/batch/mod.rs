@@ -325,7 +325,7 @@ impl BatchEnv {
         self.truth_every_step = on;
     }
 
-    /// Step groups of four sub-envs with their plants in SIMD lanes ([`crate::lanes`];
+    /// Step groups of four sub-envs with their plants in SIMD lanes (`lanes`;
     /// on by default). The bits are the same either way; off is for measuring the gain.
     pub fn set_lanes(&mut self, on: bool) {
         self.lanes = on;

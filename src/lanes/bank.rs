@@ -11,9 +11,8 @@
 
 use nalgebra::Vector3;
 
-use super::{gather3, ld, sin_cos, st, sup, F64x4, Lane, V3};
-use crate::faults::COULOMB_SMOOTHING;
-use crate::isolation::{Filters, BOUND_CAP, ROUGHNESS_FLOOR, ROUGHNESS_WINDOW};
+use super::{gather3, ld, load3, sin_cos, sup, F64x4, Lane};
+use crate::isolation::{FilterConsts, FilterInput, Filters};
 
 #[cfg(target_arch = "x86_64")]
 use super::avx2::Avx;
@@ -23,57 +22,13 @@ use super::avx2::Avx;
 pub(crate) struct BankX4 {
     /// The physics step (the same in every lane).
     dt: f64,
-    gamma: [F64x4; 3],
-    /// `γ_j dt`.
-    gamma_dt: [F64x4; 3],
-    /// `k γ_j` (noise factor times gain).
-    sigmas_gamma: [F64x4; 3],
-    /// The roughness limit `k sqrt 6 σ_j + floor`.
-    limit: [F64x4; 3],
-    noise_qd: [F64x4; 3],
-    noise_gain: [F64x4; 3],
-    /// `β dt`.
-    b: F64x4,
-    floor: F64x4,
-}
-
-/// One episode's constants of the bank's filters: [`Sim`](crate::Sim) builds them in
-/// one place, for the scalar bank's input and for [`BankX4::gather`].
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct BankConsts {
-    /// Physics step (s).
-    pub dt: f64,
-    /// Observer gains `γ`.
-    pub gamma: Vector3<f64>,
-    /// Velocity-noise std per joint.
-    pub noise_qd: Vector3<f64>,
-    /// Noise factor `k`.
-    pub noise_sigmas: f64,
-    /// Rate `β` of the second filter stage (1/s).
-    pub torque_filter: f64,
-    /// Floor of the torque threshold.
-    pub torque_floor: f64,
-    /// The noise term's gain per joint.
-    pub noise_gain: Vector3<f64>,
+    c: FilterConsts<F64x4>,
 }
 
 impl BankX4 {
-    /// Gather four episodes' constants (their `dt` must agree).
-    pub(crate) fn gather(c: [BankConsts; 4]) -> Self {
-        let dt = c[0].dt;
-        let lane = |f: &dyn Fn(&BankConsts) -> f64| F64x4([f(&c[0]), f(&c[1]), f(&c[2]), f(&c[3])]);
-        let joint = |f: &dyn Fn(&BankConsts, usize) -> f64| [0, 1, 2].map(|j| lane(&|x| f(x, j)));
-        Self {
-            dt,
-            gamma: joint(&|x, j| x.gamma[j]),
-            gamma_dt: joint(&|x, j| x.gamma[j] * x.dt),
-            sigmas_gamma: joint(&|x, j| x.noise_sigmas * x.gamma[j]),
-            limit: joint(&|x, j| x.noise_sigmas * 6f64.sqrt() * x.noise_qd[j] + ROUGHNESS_FLOOR),
-            noise_qd: joint(&|x, j| x.noise_qd[j]),
-            noise_gain: joint(&|x, j| x.noise_gain[j]),
-            b: lane(&|x| x.torque_filter * x.dt),
-            floor: lane(&|x| x.torque_floor),
-        }
+    /// Gather four episodes' constants, formed at their physics step `dt`.
+    pub(crate) fn gather(dt: f64, c: [&FilterConsts; 4]) -> Self {
+        Self { dt, c: FilterConsts::gather(c) }
     }
 }
 
@@ -130,12 +85,12 @@ pub(crate) struct BankStep<'a> {
 /// transposes between four `Filters` and lanes cost more than the filters' arithmetic,
 /// so they are done once per period rather than once per physics step.
 #[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct FiltersX4(StateL<F64x4>);
+pub(crate) struct FiltersX4(Filters<F64x4>);
 
 impl FiltersX4 {
     /// The four banks' filter states.
     pub(crate) fn gather(f: [&Filters; 4]) -> Self {
-        Self(gather::<F64x4>(f))
+        Self(Filters::gather(f))
     }
 
     /// Write every field back to the four banks.
@@ -148,11 +103,12 @@ impl FiltersX4 {
     /// the fits' regressors too if `all` (a started bank's tests and fits).
     pub(crate) fn publish(&self, f: [&mut Filters; 4], all: bool) {
         let x = &self.0;
+        let v = |a: &[F64x4; 3], i: usize| [a[0].0[i], a[1].0[i], a[2].0[i]];
         for (i, b) in f.into_iter().enumerate() {
-            b.zeta = Vector3::new(x.zeta[0].0[i], x.zeta[1].0[i], x.zeta[2].0[i]);
-            b.bound = Vector3::new(x.bound[0].0[i], x.bound[1].0[i], x.bound[2].0[i]);
+            b.zeta = v(&x.zeta, i);
+            b.bound = v(&x.bound, i);
             if all {
-                b.rough = Vector3::new(x.rough[0].0[i], x.rough[1].0[i], x.rough[2].0[i]);
+                b.rough = v(&x.rough, i);
                 b.phi_a = [0, 1, 2].map(|j| [0, 1, 2].map(|k| x.phi_a[j][k].0[i]));
                 b.phi_c = [0, 1, 2].map(|j| [0, 1, 2].map(|k| x.phi_c[j][k].0[i]));
             }
@@ -174,7 +130,7 @@ impl FiltersX4 {
                 return unsafe { held_avx2(c, &mut self.0, s) };
             }
         }
-        held_generic::<F64x4>(c, &mut self.0, s)
+        step_generic::<F64x4>(c, &mut self.0, s)
     }
 }
 
@@ -200,217 +156,59 @@ fn filters_avx2(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn held_avx2(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
-    held_generic::<Avx>(c, x, s)
+fn held_avx2(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
+    step_generic::<Avx>(c, x, s)
 }
 
-/// `f64::sqrt(x² + y²)` ([`crate::math::hypot`]).
+/// Lane `i` of the state written to `f[i]` where `commit[i]`.
 #[inline(always)]
-fn hypot<L: Lane>(x: L, y: L) -> L {
-    (x * x + y * y).sqrt()
-}
-
-#[inline(always)]
-fn smooth_sign<L: Lane>(v: L) -> L {
-    v.div((v * v + L::splat(COULOMB_SMOOTHING * COULOMB_SMOOTHING)).sqrt())
-}
-
-/// The filter state of four banks in lanes.
-#[derive(Clone, Copy, Debug, Default)]
-struct StateL<L> {
-    v_hat: V3<L>,
-    eps: V3<L>,
-    y: V3<L>,
-    eps_prev2: V3<L>,
-    rough: V3<L>,
-    zeta: V3<L>,
-    u_bar: V3<L>,
-    u_bar2: V3<L>,
-    init: V3<L>,
-    bound: V3<L>,
-    phi_a1: [[L; 3]; 3],
-    phi_c1: [[L; 3]; 3],
-    phi_a: [[L; 3]; 3],
-    phi_c: [[L; 3]; 3],
-}
-
-#[inline(always)]
-fn gather<L: Lane>(f: [&Filters; 4]) -> StateL<L> {
-    // No closure calls a lane operation (a closure is compiled without the caller's
-    // AVX2, and its intrinsics become calls).
-    let mut x = StateL {
-        v_hat: gather3::<L>(f.map(|x| &x.v_hat)),
-        eps: gather3::<L>(f.map(|x| &x.eps)),
-        y: gather3::<L>(f.map(|x| &x.y)),
-        eps_prev2: gather3::<L>(f.map(|x| &x.eps_prev2)),
-        rough: gather3::<L>(f.map(|x| &x.rough)),
-        zeta: gather3::<L>(f.map(|x| &x.zeta)),
-        u_bar: gather3::<L>(f.map(|x| &x.u_bar)),
-        u_bar2: gather3::<L>(f.map(|x| &x.u_bar2)),
-        init: gather3::<L>(f.map(|x| &x.init)),
-        bound: gather3::<L>(f.map(|x| &x.bound)),
-        phi_a1: [[L::splat(0.0); 3]; 3],
-        phi_c1: [[L::splat(0.0); 3]; 3],
-        phi_a: [[L::splat(0.0); 3]; 3],
-        phi_c: [[L::splat(0.0); 3]; 3],
-    };
-    for j in 0..3 {
-        for i in 0..3 {
-            x.phi_a1[j][i] = L::load(f.map(|b| b.phi_a1[j][i]));
-            x.phi_a[j][i] = L::load(f.map(|b| b.phi_a[j][i]));
-            x.phi_c1[j][i] = L::load(f.map(|b| b.phi_c1[j][i]));
-            x.phi_c[j][i] = L::load(f.map(|b| b.phi_c[j][i]));
+fn scatter(s: &Filters<F64x4>, f: [&mut Filters; 4], commit: [bool; 4]) {
+    let one = s.scatter();
+    for ((x, new), keep) in f.into_iter().zip(one).zip(commit) {
+        if keep {
+            *x = new;
         }
-    }
-    x
-}
-
-#[inline(always)]
-fn scatter(s: &StateL<F64x4>, f: [&mut Filters; 4], commit: [bool; 4]) {
-    let st3 = |v: &V3<F64x4>| [v[0].0, v[1].0, v[2].0];
-    let (v_hat, eps, y, eps_prev2) = (st3(&s.v_hat), st3(&s.eps), st3(&s.y), st3(&s.eps_prev2));
-    let (rough, zeta, u_bar, u_bar2) = (st3(&s.rough), st3(&s.zeta), st3(&s.u_bar), st3(&s.u_bar2));
-    let (init, bound) = (st3(&s.init), st3(&s.bound));
-    let (mut phi_a1, mut phi_a) = ([[[0.0; 4]; 3]; 3], [[[0.0; 4]; 3]; 3]);
-    let (mut phi_c1, mut phi_c) = ([[[0.0; 4]; 3]; 3], [[[0.0; 4]; 3]; 3]);
-    for j in 0..3 {
-        for k in 0..3 {
-            phi_a1[j][k] = s.phi_a1[j][k].0;
-            phi_a[j][k] = s.phi_a[j][k].0;
-            phi_c1[j][k] = s.phi_c1[j][k].0;
-            phi_c[j][k] = s.phi_c[j][k].0;
-        }
-    }
-    for (i, x) in f.into_iter().enumerate() {
-        if !commit[i] {
-            continue;
-        }
-        let v = |a: &[[f64; 4]; 3]| Vector3::new(a[0][i], a[1][i], a[2][i]);
-        x.v_hat = v(&v_hat);
-        x.eps = v(&eps);
-        x.y = v(&y);
-        x.eps_prev2 = v(&eps_prev2);
-        x.rough = v(&rough);
-        x.zeta = v(&zeta);
-        x.u_bar = v(&u_bar);
-        x.u_bar2 = v(&u_bar2);
-        x.init = v(&init);
-        x.bound = v(&bound);
-        x.phi_a1 = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_a1[j][k][i]));
-        x.phi_c1 = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_c1[j][k][i]));
-        x.phi_a = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_a[j][k][i]));
-        x.phi_c = [0, 1, 2].map(|j| [0, 1, 2].map(|k| phi_c[j][k][i]));
     }
 }
 
 #[inline(always)]
 fn filters_generic<L: Lane>(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool; 4]) {
     let [f0, f1, f2, f3] = f;
-    let mut x = gather::<F64x4>([&*f0, &*f1, &*f2, &*f3]);
+    let mut x = Filters::gather([&*f0, &*f1, &*f2, &*f3]);
     step_generic::<L>(c, &mut x, s);
     scatter(&x, [f0, f1, f2, f3], commit);
 }
 
+/// [`Filters::step3`] on four lanes, on the state in memory, with the model side's
+/// lanes as they are.
 #[inline(always)]
-fn held_generic<L: Lane>(c: &BankX4, held: &mut StateL<F64x4>, s: BankStep<'_>) {
-    step_generic::<L>(c, held, s)
-}
-
-/// The filters' arithmetic (`Filters::update`) on four lanes, on the state in memory
-/// (each field loaded once and stored once: sixty lane values do not fit in registers,
-/// and a copy of the whole state in and out cost more than the arithmetic).
-#[inline(always)]
-fn step_generic<L: Lane>(c: &BankX4, x: &mut StateL<F64x4>, s: BankStep<'_>) {
-    let dt = c.dt;
+fn step_generic<L: Lane>(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
     let side = s.side;
-    let (m11, m12, m22, m33) = (ld::<L>(&side.m[0]), ld::<L>(&side.m[1]), ld::<L>(&side.m[2]), ld::<L>(&side.m[3]));
-    let c2 = ld::<L>(&side.c2);
-    let qd = gather3::<L>(s.qd);
-    let eps_prev = [ld::<L>(&x.eps[0]), ld::<L>(&x.eps[1]), ld::<L>(&x.eps[2])];
-    // Terms::mdot_mul(qd[1], eps).
-    let r = -ld::<L>(&side.k) * ld::<L>(&side.s2) * qd[1];
-    let mdot_eps = [r * (eps_prev[0] * 2.0 + eps_prev[1]), r * eps_prev[0], L::splat(0.0)];
-    let mut y = [L::splat(0.0); 3];
-    for j in 0..3 {
-        let y0 = ld::<L>(&x.y[j]);
-        y[j] = y0 - ld::<L>(&c.gamma_dt[j]) * (y0 + mdot_eps[j]);
-        x.y[j] = st(y[j]);
-    }
-    let a0 = [ld::<L>(&side.a0[0]), ld::<L>(&side.a0[1]), ld::<L>(&side.a0[2])];
-    let a1 = [ld::<L>(&side.a1[0]), ld::<L>(&side.a1[1]), ld::<L>(&side.a1[2])];
-    let mut eps = [L::splat(0.0); 3];
-    for j in 0..3 {
-        let gamma = ld::<L>(&c.gamma[j]);
-        let v_hat = ld::<L>(&x.v_hat[j]) + ((a0[j] + a1[j]) * 0.5 - gamma * eps_prev[j]) * dt;
-        x.v_hat[j] = st(v_hat);
-        eps[j] = v_hat - qd[j];
-        x.eps[j] = st(eps[j]);
-    }
-    let kr = dt / ROUGHNESS_WINDOW;
-    let (one, zero) = (L::splat(1.0), L::splat(0.0));
-    for j in 0..3 {
-        let d2 = (eps[j] - eps_prev[j] * 2.0 + ld::<L>(&x.eps_prev2[j])).abs();
-        let hit = d2.select_gt(ld::<L>(&c.limit[j]), one, zero);
-        let rough = ld::<L>(&x.rough[j]);
-        x.rough[j] = st(rough + (hit - rough) * kr);
-        x.eps_prev2[j] = st(eps_prev[j]);
-    }
-    // Terms::mul(eps) ∘ γ + y.
-    let me = [m11 * eps[0] + m12 * eps[1], m12 * eps[0] + m22 * eps[1], m33 * eps[2]];
-    let b = ld::<L>(&c.b);
-    let sv = [ld::<L>(&c.noise_qd[0]), ld::<L>(&c.noise_qd[1]), ld::<L>(&c.noise_qd[2])];
-    let rows = [hypot(m11 * sv[0], m12 * sv[1]), hypot(m12 * sv[0], m22 * sv[1]), m33 * sv[2]];
-    let cos_q = [sin_cos(L::load([s.q[0].x, s.q[1].x, s.q[2].x, s.q[3].x])).1, c2, one];
-    // W = W0 sup W1 and the coupling bound |E| (its zero entries too: 0 * inf is NaN,
-    // which `min` maps to the cap, as in the scalar code).
-    let w0 = [ld::<L>(&side.w0[0]), ld::<L>(&side.w0[1]), ld::<L>(&side.w0[2])];
-    let w1 = [ld::<L>(&side.w1[0]), ld::<L>(&side.w1[1]), ld::<L>(&side.w1[2])];
-    let w = [sup(w0[0], w1[0]), sup(w0[1], w1[1]), sup(w0[2], w1[2])];
-    let tau = gather3::<L>(s.tau);
-    let tau0 = gather3::<L>(s.tau0);
+    let w0 = load3::<L>(&side.w0);
+    let w1 = load3::<L>(&side.w1);
     let e = &side.e;
-    let (z, e) = (L::splat(0.0), [ld::<L>(&e[0]), ld::<L>(&e[1]), ld::<L>(&e[2]), ld::<L>(&e[3]), ld::<L>(&e[4])]);
-    let coupling = [[e[0], e[1], z], [e[2], e[3], z], [z, z, e[4]]];
-    let floor = ld::<L>(&c.floor);
-    for j in 0..3 {
-        let k = ld::<L>(&c.gamma_dt[j]);
-        let zeta_raw = me[j] * ld::<L>(&c.gamma[j]) + y[j];
-        let zeta = ld::<L>(&x.zeta[j]);
-        x.zeta[j] = st(zeta + b * (zeta_raw - zeta));
-        let sum = coupling[j][0] * w[0] + coupling[j][1] * w[1] + coupling[j][2] * w[2];
-        let u = L::splat(BOUND_CAP).min(w[j] + sum);
-        let u_bar = ld::<L>(&x.u_bar[j]);
-        let u_bar = u_bar + k * (u - u_bar);
-        x.u_bar[j] = st(u_bar);
-        let u_bar2 = ld::<L>(&x.u_bar2[j]);
-        let u_bar2 = u_bar2 + b * (u_bar - u_bar2);
-        x.u_bar2[j] = st(u_bar2);
-        let noise = ld::<L>(&c.noise_gain[j]) * rows[j];
-        let init_state = ld::<L>(&x.init[j]) * (one - k);
-        x.init[j] = st(init_state);
-        let init = ld::<L>(&c.sigmas_gamma[j]) * rows[j] * init_state;
-        x.bound[j] = st(u_bar2 + noise + init + floor);
-        let pa = [tau[j], one, tau0[j]];
-        let pc = [qd[j], smooth_sign(qd[j]), cos_q[j]];
-        for i in 0..3 {
-            let p1 = ld::<L>(&x.phi_a1[j][i]);
-            let p1 = p1 + k * (pa[i] - p1);
-            x.phi_a1[j][i] = st(p1);
-            let p = ld::<L>(&x.phi_a[j][i]);
-            x.phi_a[j][i] = st(p + b * (p1 - p));
-            let p1 = ld::<L>(&x.phi_c1[j][i]);
-            let p1 = p1 + k * (pc[i] - p1);
-            x.phi_c1[j][i] = st(p1);
-            let p = ld::<L>(&x.phi_c[j][i]);
-            x.phi_c[j][i] = st(p + b * (p1 - p));
-        }
-    }
+    let input = FilterInput {
+        m: [ld::<L>(&side.m[0]), ld::<L>(&side.m[1]), ld::<L>(&side.m[2]), ld::<L>(&side.m[3])],
+        k: ld::<L>(&side.k),
+        s2: ld::<L>(&side.s2),
+        c2: ld::<L>(&side.c2),
+        a0: load3::<L>(&side.a0),
+        a1: load3::<L>(&side.a1),
+        // W = W0 sup W1 (nalgebra's `sup`, as the scalar caller forms it).
+        w: [sup(w0[0], w1[0]), sup(w0[1], w1[1]), sup(w0[2], w1[2])],
+        e: [ld::<L>(&e[0]), ld::<L>(&e[1]), ld::<L>(&e[2]), ld::<L>(&e[3]), ld::<L>(&e[4])],
+        tau: gather3::<L>(s.tau),
+        tau0: gather3::<L>(s.tau0),
+        cos_q1: sin_cos(L::load([s.q[0].x, s.q[1].x, s.q[2].x, s.q[3].x])).1,
+        qd: gather3::<L>(s.qd),
+    };
+    x.step3::<L>(c.dt, &c.c, &input);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::isolation::{noise_gain, BankInput, IsolationBank};
+    use crate::isolation::{noise_gain, BankConsts, BankInput, IsolationBank};
     use crate::lanes::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
     use crate::scenario::UncertaintyBounds;
     use crate::threshold::ModelBound;
@@ -467,7 +265,8 @@ mod tests {
                 torque_floor: floor,
                 noise_gain: gains[i],
             });
-            let c = BankX4::gather(consts);
+            let f = consts.map(|x| FilterConsts::new(&x));
+            let c = BankX4::gather(dt, f.each_ref());
             let mut scalar =
                 [0; 4].map(|_| IsolationBank::new(&Vector3::new(u(-1.0, 1.0), u(-1.0, 1.0), 0.0), floor).filters);
             let mut held = FiltersX4::gather(scalar.each_ref());
@@ -522,8 +321,8 @@ mod tests {
                     qd: qd.each_ref(),
                 };
                 held.step(&c, st);
-                let mut plain_state = gather::<F64x4>(plain.each_ref());
-                held_generic::<F64x4>(&c, &mut plain_state, st);
+                let mut plain_state = Filters::gather(plain.each_ref());
+                step_generic::<F64x4>(&c, &mut plain_state, st);
                 let [p0, p1, p2, p3] = &mut plain;
                 scatter(&plain_state, [p0, p1, p2, p3], [true; 4]);
                 // From and to the banks, lane `step % 4` not committed (then caught up).

@@ -9,7 +9,7 @@
 
 use nalgebra::Vector3;
 
-use super::{gather3, ld, sin_cos, st, store3, BankSideX4, DynamicsX4, F64x4, Lane, V3};
+use super::{gather3, st, store3, BankSideX4, DynamicsX4, F64x4, Lane, V3};
 use crate::plant::{Dynamics, Terms};
 use crate::threshold::ModelBound;
 
@@ -21,39 +21,13 @@ use super::avx2::Avx;
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct BoundX4 {
     model: DynamicsX4,
-    dtheta: [F64x4; 4],
-    grad: [[F64x4; 5]; 4],
-    dp_lo: [F64x4; 5],
-    dp_hi: [F64x4; 5],
-    rem: [F64x4; 4],
-    theta_lo: [F64x4; 4],
-    theta_hi: [F64x4; 4],
-    det0_lo: F64x4,
-    viscous: [F64x4; 3],
-    coulomb: [F64x4; 3],
-    disturbance: [F64x4; 3],
-    g: F64x4,
+    bound: ModelBound<F64x4>,
 }
 
 impl BoundX4 {
     /// Gather four episodes' bounds and nominal models.
     pub(crate) fn gather(b: [&ModelBound; 4], model: [&Dynamics; 4]) -> Self {
-        let lane = |f: &dyn Fn(&ModelBound) -> f64| F64x4([f(b[0]), f(b[1]), f(b[2]), f(b[3])]);
-        Self {
-            model: DynamicsX4::new(model),
-            dtheta: [0, 1, 2, 3].map(|i| lane(&|m| m.dtheta[i])),
-            grad: [0, 1, 2, 3].map(|i| [0, 1, 2, 3, 4].map(|k| lane(&|m| m.grad[i][k]))),
-            dp_lo: [0, 1, 2, 3, 4].map(|k| lane(&|m| m.dp_lo[k])),
-            dp_hi: [0, 1, 2, 3, 4].map(|k| lane(&|m| m.dp_hi[k])),
-            rem: [0, 1, 2, 3].map(|i| lane(&|m| m.rem[i])),
-            theta_lo: [0, 1, 2, 3].map(|i| lane(&|m| m.theta_lo[i])),
-            theta_hi: [0, 1, 2, 3].map(|i| lane(&|m| m.theta_hi[i])),
-            det0_lo: lane(&|m| m.det0_lo),
-            viscous: [0, 1, 2].map(|j| lane(&|m| m.viscous[j])),
-            coulomb: [0, 1, 2].map(|j| lane(&|m| m.coulomb[j])),
-            disturbance: [0, 1, 2].map(|j| lane(&|m| m.disturbance[j])),
-            g: lane(&|m| m.g),
-        }
+        Self { model: DynamicsX4::gather(model), bound: ModelBound::gather(b) }
     }
 }
 
@@ -153,167 +127,6 @@ fn scatter3<L: Lane>(v: &V3<L>) -> [Vector3<f64>; 4] {
     ]
 }
 
-/// [`Terms`] in lanes.
-#[derive(Clone, Copy)]
-struct TermsL<L> {
-    m11: L,
-    m12: L,
-    m22: L,
-    m33: L,
-    v: V3<L>,
-    g: V3<L>,
-    s2: L,
-    c2: L,
-    k: L,
-    inv_det: L,
-    inv_m33: L,
-}
-
-#[inline(always)]
-fn gather_terms<L: Lane>(t: [&Terms; 4]) -> TermsL<L> {
-    TermsL {
-        m11: L::load([t[0].m11, t[1].m11, t[2].m11, t[3].m11]),
-        m12: L::load([t[0].m12, t[1].m12, t[2].m12, t[3].m12]),
-        m22: L::load([t[0].m22, t[1].m22, t[2].m22, t[3].m22]),
-        m33: L::load([t[0].m33, t[1].m33, t[2].m33, t[3].m33]),
-        v: gather3([&t[0].v, &t[1].v, &t[2].v, &t[3].v]),
-        g: gather3([&t[0].g, &t[1].g, &t[2].g, &t[3].g]),
-        s2: L::load([t[0].s2, t[1].s2, t[2].s2, t[3].s2]),
-        c2: L::load([t[0].c2, t[1].c2, t[2].c2, t[3].c2]),
-        k: L::load([t[0].k, t[1].k, t[2].k, t[3].k]),
-        inv_det: L::load([t[0].inv_det, t[1].inv_det, t[2].inv_det, t[3].inv_det]),
-        inv_m33: L::load([t[0].inv_m33, t[1].inv_m33, t[2].inv_m33, t[3].inv_m33]),
-    }
-}
-
-#[inline(always)]
-fn scatter_terms<L: Lane>(t: &TermsL<L>) -> [Terms; 4] {
-    let (m11, m12, m22, m33) = (t.m11.store(), t.m12.store(), t.m22.store(), t.m33.store());
-    let (s2, c2, k) = (t.s2.store(), t.c2.store(), t.k.store());
-    let (inv_det, inv_m33) = (t.inv_det.store(), t.inv_m33.store());
-    let (v, g) = (scatter3(&t.v), scatter3(&t.g));
-    let one = |i: usize| Terms {
-        m11: m11[i],
-        m12: m12[i],
-        m22: m22[i],
-        m33: m33[i],
-        v: v[i],
-        g: g[i],
-        s2: s2[i],
-        c2: c2[i],
-        k: k[i],
-        inv_det: inv_det[i],
-        inv_m33: inv_m33[i],
-    };
-    [one(0), one(1), one(2), one(3)]
-}
-
-/// [`Dynamics::terms`] in lanes.
-#[inline(always)]
-fn terms<L: Lane>(d: &DynamicsX4, q: &V3<L>, qd: &V3<L>) -> TermsL<L> {
-    let (s2, c2) = sin_cos(q[1]);
-    let (b, c, k) = (ld::<L>(&d.b), ld::<L>(&d.c), ld::<L>(&d.k));
-    let m11 = ld::<L>(&d.ac) + b * c2;
-    let m12 = c + k * c2;
-    let m22 = c;
-    let h = k * s2;
-    let zero = L::splat(0.0);
-    let v = [-h * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]), h * qd[0] * qd[0], zero];
-    let g = [zero, zero, ld::<L>(&d.g3)];
-    let inv_det = L::splat(1.0).div(m11 * m22 - m12 * m12);
-    TermsL { m11, m12, m22, m33: ld::<L>(&d.m3), v, g, s2, c2, k, inv_det, inv_m33: ld::<L>(&d.inv_m3) }
-}
-
-/// [`ModelBound::linear_bound3`] in lanes.
-#[inline(always)]
-fn linear_bound3<L: Lane>(b: &BoundX4, y0: L, y1: L, y2: L) -> L {
-    let g = &b.grad;
-    let c = [
-        y0 * ld::<L>(&g[0][0]),
-        y0 * ld::<L>(&g[0][1]) + y1 * ld::<L>(&g[1][1]) + y2 * ld::<L>(&g[2][1]),
-        y0 * ld::<L>(&g[0][2]) + y1 * ld::<L>(&g[1][2]) + y2 * ld::<L>(&g[2][2]),
-        y0 * ld::<L>(&g[0][3]) + y1 * ld::<L>(&g[1][3]),
-        y1 * ld::<L>(&g[1][4]) + y2 * ld::<L>(&g[2][4]),
-    ];
-    let mut hi = L::splat(0.0);
-    let mut lo = L::splat(0.0);
-    for ((&ck, dl), dh) in c.iter().zip(&b.dp_lo).zip(&b.dp_hi) {
-        let (a, bb) = (ck * ld::<L>(dl), ck * ld::<L>(dh));
-        hi = hi + a.max(bb);
-        lo = lo + a.min(bb);
-    }
-    let (a0, a1, a2) = (y0.abs(), y1.abs(), y2.abs());
-    let rem = a0 * ld::<L>(&b.rem[0]) + a1 * ld::<L>(&b.rem[1]) + a2 * ld::<L>(&b.rem[2]);
-    let elem = a0 * ld::<L>(&b.dtheta[0]) + a1 * ld::<L>(&b.dtheta[1]) + a2 * ld::<L>(&b.dtheta[2]);
-    elem.min(hi.max(-lo) + rem)
-}
-
-/// [`ModelBound::torque_bound`] in lanes: `(W, a_n)`.
-#[inline(always)]
-fn torque_bound<L: Lane>(b: &BoundX4, t: &TermsL<L>, tau: &V3<L>, qd: &V3<L>) -> (V3<L>, V3<L>) {
-    let x = [tau[0] - (t.v[0] + t.g[0]), tau[1] - (t.v[1] + t.g[1]), tau[2] - (t.v[2] + t.g[2])];
-    let a = [(t.m22 * x[0] - t.m12 * x[1]) * t.inv_det, (t.m11 * x[1] - t.m12 * x[0]) * t.inv_det, x[2] * t.inv_m33];
-    let (s, c) = (t.s2, t.c2);
-    let yb1 = c * 2.0 * a[0] + c * a[1] - s * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]);
-    let yb2 = c * a[0] + s * qd[0] * qd[0];
-    let (u0, u1, u2) = (unmodelled(b, qd, 0), unmodelled(b, qd, 1), unmodelled(b, qd, 2));
-    let sum = a[0] + a[1];
-    let w = [
-        linear_bound3(b, a[0], yb1, sum) + u0,
-        linear_bound3(b, L::splat(0.0), yb2, sum) + u1,
-        (a[2] - ld::<L>(&b.g)).abs() * ld::<L>(&b.dtheta[3]) + u2,
-    ];
-    (w, a)
-}
-
-/// The friction and disturbance bound of joint `j` at speed `qd[j]` (no closure: it would
-/// be compiled without the caller's AVX2).
-#[inline(always)]
-fn unmodelled<L: Lane>(b: &BoundX4, qd: &V3<L>, j: usize) -> L {
-    ld::<L>(&b.viscous[j]) * qd[j].abs() + ld::<L>(&b.coulomb[j]) + ld::<L>(&b.disturbance[j])
-}
-
-/// `1 / (det0_lo + θb,lo² sin² q2)`, the reciprocal both [`ModelBound::inverse_bound`]
-/// and [`ModelBound::coupling_bound`] take.
-#[inline(always)]
-fn inv_det_floor<L: Lane>(b: &BoundX4, s: L) -> L {
-    let tl1 = ld::<L>(&b.theta_lo[1]);
-    L::splat(1.0).div(ld::<L>(&b.det0_lo) + tl1 * tl1 * s * s)
-}
-
-/// [`ModelBound::eta_from_torque`] in lanes, given [`inv_det_floor`] at the terms' `q2`.
-#[inline(always)]
-fn eta_from_torque<L: Lane>(b: &BoundX4, inv_det: L, c: L, w: &V3<L>) -> V3<L> {
-    let (tl, th) = (&b.theta_lo, &b.theta_hi);
-    let (bl, bh) = (ld::<L>(&tl[1]) * c, ld::<L>(&th[1]) * c);
-    let (bc_lo, bc_hi) = (bl.min(bh), bl.max(bh));
-    let th2 = ld::<L>(&th[2]);
-    let n11 = th2 * inv_det;
-    let n12 = (th2 + bc_hi).abs().max((ld::<L>(&tl[2]) + bc_lo).abs()) * inv_det;
-    let n22 = (ld::<L>(&th[0]) + th2 + bc_hi * 2.0) * inv_det;
-    let n33 = L::splat(1.0).div(ld::<L>(&tl[3]));
-    [n11 * w[0] + n12 * w[1], n12 * w[0] + n22 * w[1], n33 * w[2]]
-}
-
-/// [`ModelBound::coupling_bound`] in lanes (entries `[0][2]`, `[1][2]`, `[2][0]`,
-/// `[2][1]` are zero and not returned), given [`inv_det_floor`] at the terms' `q2`.
-#[inline(always)]
-fn coupling_bound<L: Lane>(b: &BoundX4, inv_det: L, t: &TermsL<L>) -> [L; 5] {
-    let d = &b.dtheta;
-    let (d0, d1, d2) = (ld::<L>(&d[0]), ld::<L>(&d[1]), ld::<L>(&d[2]));
-    let c = t.c2;
-    let (m11, m12, m22) = (t.m11, t.m12, t.m22);
-    let d11 = d0 + c.abs() * 2.0 * d1 + d2;
-    let d12 = c.abs() * d1 + d2;
-    let second = d11 * d2 + d12 * d12;
-    let e00 = linear_bound3(b, -m22, c * (m12 - m22 * 2.0), m12 - m22) + second;
-    let e01 = linear_bound3(b, m12, c * (m12 * 2.0 - m11), m12 - m11);
-    let e10 = linear_bound3(b, L::splat(0.0), -c * m22, m12 - m22);
-    let e11 = linear_bound3(b, L::splat(0.0), c * m12, m12 - m11) + second;
-    let e22 = ld::<L>(&d[3]).div(ld::<L>(&b.theta_lo[3]));
-    [e00 * inv_det, e01 * inv_det, e10 * inv_det, e11 * inv_det, e22]
-}
-
 #[inline(always)]
 fn start_generic<L: Lane>(
     b: &BoundX4,
@@ -322,11 +135,12 @@ fn start_generic<L: Lane>(
     qd: [&Vector3<f64>; 4],
     side: &mut BankSideX4,
 ) -> [[Vector3<f64>; 3]; 4] {
-    let t = gather_terms::<L>(terms);
+    let t = Terms::<L>::gather_lanes(terms);
     let (tau, qd) = (gather3::<L>(tau), gather3::<L>(qd));
-    let (w, a) = torque_bound(b, &t, &tau, &qd);
+    let bound = b.bound.load::<L>();
+    let (w, a) = bound.torque_bound3(&t, &tau, &qd);
     (side.w0, side.a0) = (store3(&w), store3(&a));
-    let eta = eta_from_torque(b, inv_det_floor(b, t.s2), t.c2, &w);
+    let eta = bound.eta_from_torque3(bound.inv_det_floor(t.s2), t.c2, &w);
     side.eta0 = store3(&eta);
     let (w, a, eta) = (scatter3(&w), scatter3(&a), scatter3(&eta));
     [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
@@ -342,11 +156,12 @@ fn measured_generic<L: Lane>(
     side: &mut BankSideX4,
 ) {
     let (q, qd, tau) = (gather3::<L>(q), gather3::<L>(qd), gather3::<L>(tau));
-    let t = terms(&b.model, &q, &qd);
-    let (w, a) = torque_bound(b, &t, &tau, &qd);
-    let inv_det = inv_det_floor(b, t.s2);
-    let eta = eta_from_torque(b, inv_det, t.c2, &w);
-    let e = coupling_bound(b, inv_det, &t);
+    let t = b.model.load::<L>().terms3(&q, &qd);
+    let bound = b.bound.load::<L>();
+    let (w, a) = bound.torque_bound3(&t, &tau, &qd);
+    let inv_det = bound.inv_det_floor(t.s2);
+    let eta = bound.eta_from_torque3(inv_det, t.c2, &w);
+    let e = bound.coupling_bound3(inv_det, &t);
     (side.w1, side.a1) = (store3(&w), store3(&a));
     side.e = [st(e[0]), st(e[1]), st(e[2]), st(e[3]), st(e[4])];
     side.m = [st(t.m11), st(t.m12), st(t.m22), st(t.m33)];
@@ -355,7 +170,7 @@ fn measured_generic<L: Lane>(
     side.bias = [st(t.v[0] + t.g[0]), st(t.v[1] + t.g[1]), st(t.v[2] + t.g[2])];
     (side.inv_det, side.inv_m33) = (st(t.inv_det), st(t.inv_m33));
     (side.tau, side.qd) = (store3(&tau), store3(&qd));
-    let terms = scatter_terms(&t);
+    let terms = t.scatter();
     for (m, t) in out.iter_mut().zip(terms) {
         m.terms = t;
     }
@@ -377,6 +192,7 @@ impl BankSideX4 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::math::Real;
     use crate::scenario::UncertaintyBounds;
     use rand::{RngExt, SeedableRng};
 

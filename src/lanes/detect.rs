@@ -15,54 +15,64 @@
 use nalgebra::Vector3;
 
 use super::{gather3, ld, load3, st, store3, sup, BankSideX4, F64x4, FiltersX4, Lane};
-use crate::isolation::BOUND_CAP;
-use crate::sim::PeriodReport;
+use crate::math::V3;
+use crate::observer::{model_force, observer_step};
+use crate::threshold::{
+    kinematic_step, kinematic_threshold, ratio, threshold_filter_step, threshold_value, KinematicJoint,
+};
 
 #[cfg(target_arch = "x86_64")]
 use super::avx2::Avx;
 
 /// What a detecting physics step changes of one sub-env's observer, kinematic
-/// observer and thresholds (the fields [`DetectX4`] holds in lanes).
+/// observer and thresholds (the fields [`DetectX4`] holds in lanes: `S = F64x4`).
 #[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct DetectState {
+pub(crate) struct DetectState<S = f64> {
     /// Observer velocity estimate `v̂`.
-    pub v_hat: Vector3<f64>,
+    pub v_hat: V3<S>,
     /// Velocity residual `e0 = v̂ - q'_m`.
-    pub e0: Vector3<f64>,
+    pub e0: V3<S>,
     /// The adaptive threshold's filter state.
-    pub filt: Vector3<f64>,
+    pub filt: V3<S>,
     /// The kinematic observer's estimate `q̂`, residual `r`, filter and initial term.
-    pub q_hat: Vector3<f64>,
-    pub r: Vector3<f64>,
-    pub kfilt: Vector3<f64>,
-    pub init: Vector3<f64>,
+    pub q_hat: V3<S>,
+    pub r: V3<S>,
+    pub kfilt: V3<S>,
+    pub init: V3<S>,
     /// The adaptive threshold's value and the kinematic threshold.
-    pub thr: Vector3<f64>,
-    pub kin_thr: Vector3<f64>,
+    pub thr: V3<S>,
+    pub kin_thr: V3<S>,
 }
 
 /// One sub-env's constants of a detecting step (fixed while its observer does not
 /// adapt: its fault estimates `H` and `f̂` are held).
 #[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct DetectConsts {
-    /// The physics step (the observer's and the kinematic observer's).
-    pub dt: f64,
+pub(crate) struct DetectConsts<S = f64> {
     /// Observer gains `γ`.
-    pub gamma: Vector3<f64>,
+    pub gamma: V3<S>,
     /// The held actuator-fault estimate `H` and network output `f̂`.
-    pub h: Vector3<f64>,
-    pub f_hat: Vector3<f64>,
+    pub h: V3<S>,
+    pub f_hat: V3<S>,
     /// The adaptive threshold's step, decay, safety factor and offset.
-    pub thr_dt: f64,
-    pub decay: Vector3<f64>,
-    pub safety: f64,
-    pub offset: Vector3<f64>,
+    pub thr_dt: S,
+    pub decay: V3<S>,
+    pub safety: S,
+    pub offset: V3<S>,
     /// The kinematic observer's `L dt`, safety factor and offset.
-    pub ldt: f64,
-    pub kin_safety: f64,
-    pub kin_offset: Vector3<f64>,
+    pub ldt: S,
+    pub kin_safety: S,
+    pub kin_offset: V3<S>,
     /// The fixed threshold.
-    pub fixed: Vector3<f64>,
+    pub fixed: V3<S>,
+}
+
+/// The period's residual peaks (`Sim::accumulate`'s maxima, kept in its period report).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Peaks<S = f64> {
+    pub residual: V3<S>,
+    pub ratio: V3<S>,
+    pub kinematic: V3<S>,
+    pub torque: V3<S>,
 }
 
 /// Which joints' residuals are above their thresholds after one step of one sub-env.
@@ -108,102 +118,28 @@ pub(crate) struct DetectStep<'a> {
 /// held in lanes.
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct DetectX4 {
+    /// The physics step (the same in every lane).
     dt: f64,
-    gamma: [F64x4; 3],
-    h: [F64x4; 3],
-    f_hat: [F64x4; 3],
-    thr_dt: F64x4,
-    decay: [F64x4; 3],
-    safety: F64x4,
-    offset: [F64x4; 3],
-    ldt: F64x4,
-    kin_safety: F64x4,
-    kin_offset: [F64x4; 3],
-    fixed: [F64x4; 3],
-    v_hat: [F64x4; 3],
-    e0: [F64x4; 3],
-    filt: [F64x4; 3],
-    q_hat: [F64x4; 3],
-    r: [F64x4; 3],
-    kfilt: [F64x4; 3],
-    init: [F64x4; 3],
-    thr: [F64x4; 3],
-    kin_thr: [F64x4; 3],
-    peak_residual: [F64x4; 3],
-    peak_ratio: [F64x4; 3],
-    peak_kinematic: [F64x4; 3],
-    peak_torque: [F64x4; 3],
-}
-
-/// Joint `j` of four vectors as one memory lane value.
-#[inline(always)]
-fn lane3(v: [&Vector3<f64>; 4]) -> [F64x4; 3] {
-    [0, 1, 2].map(|j| F64x4([v[0][j], v[1][j], v[2][j], v[3][j]]))
-}
-
-#[inline(always)]
-fn lane1(v: [f64; 4]) -> F64x4 {
-    F64x4(v)
-}
-
-/// Lane `i` of three joint lanes.
-#[inline(always)]
-fn get3(v: &[F64x4; 3], i: usize) -> Vector3<f64> {
-    Vector3::new(v[0].0[i], v[1].0[i], v[2].0[i])
+    c: DetectConsts<F64x4>,
+    s: DetectState<F64x4>,
+    p: Peaks<F64x4>,
 }
 
 impl DetectX4 {
-    /// Four sub-envs' states, constants (all four with the same `dt`) and period
-    /// reports so far.
-    pub(crate) fn gather(s: [DetectState; 4], c: [DetectConsts; 4], rep: [&PeriodReport; 4]) -> Self {
+    /// Four sub-envs' states, constants (all four with physics step `dt`) and their
+    /// period's peaks so far.
+    pub(crate) fn gather(dt: f64, s: [DetectState; 4], c: [DetectConsts; 4], p: [Peaks; 4]) -> Self {
         Self {
-            dt: c[0].dt,
-            gamma: lane3(c.each_ref().map(|c| &c.gamma)),
-            h: lane3(c.each_ref().map(|c| &c.h)),
-            f_hat: lane3(c.each_ref().map(|c| &c.f_hat)),
-            thr_dt: lane1(c.map(|c| c.thr_dt)),
-            decay: lane3(c.each_ref().map(|c| &c.decay)),
-            safety: lane1(c.map(|c| c.safety)),
-            offset: lane3(c.each_ref().map(|c| &c.offset)),
-            ldt: lane1(c.map(|c| c.ldt)),
-            kin_safety: lane1(c.map(|c| c.kin_safety)),
-            kin_offset: lane3(c.each_ref().map(|c| &c.kin_offset)),
-            fixed: lane3(c.each_ref().map(|c| &c.fixed)),
-            v_hat: lane3(s.each_ref().map(|s| &s.v_hat)),
-            e0: lane3(s.each_ref().map(|s| &s.e0)),
-            filt: lane3(s.each_ref().map(|s| &s.filt)),
-            q_hat: lane3(s.each_ref().map(|s| &s.q_hat)),
-            r: lane3(s.each_ref().map(|s| &s.r)),
-            kfilt: lane3(s.each_ref().map(|s| &s.kfilt)),
-            init: lane3(s.each_ref().map(|s| &s.init)),
-            thr: lane3(s.each_ref().map(|s| &s.thr)),
-            kin_thr: lane3(s.each_ref().map(|s| &s.kin_thr)),
-            peak_residual: lane3(rep.map(|r| &r.peak_residual)),
-            peak_ratio: lane3(rep.map(|r| &r.peak_ratio)),
-            peak_kinematic: lane3(rep.map(|r| &r.peak_kinematic_ratio)),
-            peak_torque: lane3(rep.map(|r| &r.peak_torque_ratio)),
+            dt,
+            c: DetectConsts::gather(c.each_ref()),
+            s: DetectState::gather(s.each_ref()),
+            p: Peaks::gather(p.each_ref()),
         }
     }
 
-    /// The four states, and the peaks into the four period reports.
-    pub(crate) fn scatter(&self, rep: [&mut PeriodReport; 4]) -> [DetectState; 4] {
-        for (i, r) in rep.into_iter().enumerate() {
-            r.peak_residual = get3(&self.peak_residual, i);
-            r.peak_ratio = get3(&self.peak_ratio, i);
-            r.peak_kinematic_ratio = get3(&self.peak_kinematic, i);
-            r.peak_torque_ratio = get3(&self.peak_torque, i);
-        }
-        [0, 1, 2, 3].map(|i| DetectState {
-            v_hat: get3(&self.v_hat, i),
-            e0: get3(&self.e0, i),
-            filt: get3(&self.filt, i),
-            q_hat: get3(&self.q_hat, i),
-            r: get3(&self.r, i),
-            kfilt: get3(&self.kfilt, i),
-            init: get3(&self.init, i),
-            thr: get3(&self.thr, i),
-            kin_thr: get3(&self.kin_thr, i),
-        })
+    /// The four states and their period's peaks.
+    pub(crate) fn scatter(&self) -> ([DetectState; 4], [Peaks; 4]) {
+        (self.s.scatter(), self.p.scatter())
     }
 
     /// One detecting step of the four sub-envs: what each one's residuals crossed, or
@@ -246,24 +182,16 @@ fn peaks_avx2(x: &mut DetectX4, filters: &FiltersX4) {
     peaks_generic::<Avx>(x, filters)
 }
 
-/// `Sim`'s `ratio(x, thr)`: `x / thr`, `inf` for a positive `x` over a zero (or NaN)
-/// threshold, else 0.
-#[inline(always)]
-fn ratio<L: Lane>(x: L, thr: L) -> L {
-    let zero = L::splat(0.0);
-    thr.select_gt(zero, x.div(thr), x.select_gt(zero, L::splat(f64::INFINITY), zero))
-}
-
 #[inline(always)]
 fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX4> {
     let side = s.side;
     let dt = x.dt;
     // Observer::model_accel at the measured state with the held estimates.
     let tau = load3::<L>(&side.tau);
-    let (h, f_hat, bias) = (load3::<L>(&x.h), load3::<L>(&x.f_hat), load3::<L>(&side.bias));
+    let (h, f_hat, bias) = (load3::<L>(&x.c.h), load3::<L>(&x.c.f_hat), load3::<L>(&side.bias));
     let mut y = [L::splat(0.0); 3];
     for j in 0..3 {
-        y[j] = (tau[j] - h[j] * tau[j] - bias[j]) - f_hat[j];
+        y[j] = model_force(tau[j], h[j], bias[j], f_hat[j]);
     }
     let (m11, m12, m22) = (ld::<L>(&side.m[0]), ld::<L>(&side.m[1]), ld::<L>(&side.m[2]));
     let (inv_det, inv_m33) = (ld::<L>(&side.inv_det), ld::<L>(&side.inv_m33));
@@ -271,60 +199,56 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
     // Observer::integrate, then the residual.
     let g0 = gather3::<L>(s.g0);
     let qd = load3::<L>(&side.qd);
-    let e_prev = load3::<L>(&x.e0);
+    let e_prev = load3::<L>(&x.s.e0);
     let mut v_hat = [L::splat(0.0); 3];
     let mut e0 = [L::splat(0.0); 3];
     for j in 0..3 {
-        let inj = ld::<L>(&x.gamma[j]) * e_prev[j];
-        v_hat[j] = ld::<L>(&x.v_hat[j]) + ((g0[j] + g1[j]) * 0.5 - inj) * dt;
+        v_hat[j] = observer_step(ld::<L>(&x.s.v_hat[j]), ld::<L>(&x.c.gamma[j]), e_prev[j], g0[j], g1[j], dt);
         e0[j] = v_hat[j] - qd[j];
     }
     if !(e0[0].all_finite() && e0[1].all_finite() && e0[2].all_finite()) {
         return None;
     }
     // KinematicObserver::update with every sensor trusted.
-    let k = dt * dt / 12.0;
-    let half = 0.5 * dt;
     let v0 = gather3::<L>(s.qd_prev);
     let q_m = gather3::<L>(s.q_raw);
     let (a0, a1) = (load3::<L>(&side.a0), load3::<L>(&side.a1));
-    let ldt = ld::<L>(&x.ldt);
-    let keep = L::splat(1.0) - ldt;
-    let cap = L::splat(BOUND_CAP);
+    let ldt = ld::<L>(&x.c.ldt);
     let mut r = [L::splat(0.0); 3];
     let mut kfilt = [L::splat(0.0); 3];
     let mut init = [L::splat(0.0); 3];
     for j in 0..3 {
-        let corr = ldt * ld::<L>(&x.r[j]);
-        let q_hat = ld::<L>(&x.q_hat[j]) + (((qd[j] + v0[j]) * half - (a1[j] - a0[j]) * k) + corr);
-        // `v0 + v1` as the scalar code adds them (addition commutes bit for bit).
-        let miss = ((qd[j] - v0[j]) - (a0[j] + a1[j]) * half).abs();
-        kfilt[j] = cap.min(keep * ld::<L>(&x.kfilt[j]) + miss * half);
-        init[j] = ld::<L>(&x.init[j]) * keep;
-        r[j] = q_m[j] - q_hat;
-        x.q_hat[j] = st(q_hat);
+        let k = KinematicJoint {
+            q_hat: ld::<L>(&x.s.q_hat[j]),
+            r: ld::<L>(&x.s.r[j]),
+            filt: ld::<L>(&x.s.kfilt[j]),
+            init: ld::<L>(&x.s.init[j]),
+        };
+        let k = kinematic_step(k, ldt, true, dt, v0[j], qd[j], a0[j], a1[j], q_m[j]);
+        (r[j], kfilt[j], init[j]) = (k.r, k.filt, k.init);
+        x.s.q_hat[j] = st(k.q_hat);
     }
     // AdaptiveThreshold::update and value, KinematicObserver::threshold.
     let (eta0, eta1) = (load3::<L>(&side.eta0), load3::<L>(&side.eta1));
-    let (thr_dt, safety, kin_safety) = (ld::<L>(&x.thr_dt), ld::<L>(&x.safety), ld::<L>(&x.kin_safety));
+    let (thr_dt, safety, kin_safety) = (ld::<L>(&x.c.thr_dt), ld::<L>(&x.c.safety), ld::<L>(&x.c.kin_safety));
     let mut thr = [L::splat(0.0); 3];
     let mut kin_thr = [L::splat(0.0); 3];
     for j in 0..3 {
-        let e = cap.min(sup(eta0[j], eta1[j]));
-        let filt = cap.min(ld::<L>(&x.decay[j]) * ld::<L>(&x.filt[j]) + e * thr_dt);
-        x.filt[j] = st(filt);
-        thr[j] = filt * safety + ld::<L>(&x.offset[j]);
-        kin_thr[j] = kfilt[j] * kin_safety + init[j] + ld::<L>(&x.kin_offset[j]);
+        let filt = threshold_filter_step(ld::<L>(&x.s.filt[j]), ld::<L>(&x.c.decay[j]), sup(eta0[j], eta1[j]), thr_dt);
+        x.s.filt[j] = st(filt);
+        thr[j] = threshold_value(filt, safety, ld::<L>(&x.c.offset[j]));
+        kin_thr[j] = kinematic_threshold(kfilt[j], kin_safety, init[j], ld::<L>(&x.c.kin_offset[j]));
     }
     let mut c = CrossedX4::default();
     for j in 0..3 {
         let a = e0[j].abs();
         c.adaptive[j] = a.gt(thr[j]);
-        c.fixed[j] = a.gt(ld::<L>(&x.fixed[j]));
+        c.fixed[j] = a.gt(ld::<L>(&x.c.fixed[j]));
         c.kinematic[j] = r[j].abs().gt(kin_thr[j]);
     }
-    (x.v_hat, x.e0, x.r, x.kfilt, x.init) = (store3(&v_hat), store3(&e0), store3(&r), store3(&kfilt), store3(&init));
-    (x.thr, x.kin_thr) = (store3(&thr), store3(&kin_thr));
+    (x.s.v_hat, x.s.e0, x.s.r, x.s.kfilt, x.s.init) =
+        (store3(&v_hat), store3(&e0), store3(&r), store3(&kfilt), store3(&init));
+    (x.s.thr, x.s.kin_thr) = (store3(&thr), store3(&kin_thr));
     Some(c)
 }
 
@@ -332,13 +256,13 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
 fn peaks_generic<L: Lane>(x: &mut DetectX4, filters: &FiltersX4) {
     let (zeta, bound) = filters.torque();
     for j in 0..3 {
-        let r = ld::<L>(&x.e0[j]).abs();
-        x.peak_residual[j] = st(ld::<L>(&x.peak_residual[j]).max(r));
-        x.peak_ratio[j] = st(ld::<L>(&x.peak_ratio[j]).max(ratio(r, ld(&x.thr[j]))));
-        let k = ratio(ld::<L>(&x.r[j]).abs(), ld(&x.kin_thr[j]));
-        x.peak_kinematic[j] = st(ld::<L>(&x.peak_kinematic[j]).max(k));
+        let r = ld::<L>(&x.s.e0[j]).abs();
+        x.p.residual[j] = st(ld::<L>(&x.p.residual[j]).max(r));
+        x.p.ratio[j] = st(ld::<L>(&x.p.ratio[j]).max(ratio(r, ld(&x.s.thr[j]))));
+        let k = ratio(ld::<L>(&x.s.r[j]).abs(), ld(&x.s.kin_thr[j]));
+        x.p.kinematic[j] = st(ld::<L>(&x.p.kinematic[j]).max(k));
         let z = ratio(ld::<L>(&zeta[j]).abs(), ld(&bound[j]));
-        x.peak_torque[j] = st(ld::<L>(&x.peak_torque[j]).max(z));
+        x.p.torque[j] = st(ld::<L>(&x.p.torque[j]).max(z));
     }
 }
 
@@ -357,7 +281,7 @@ mod tests {
     #[test]
     fn four_sims_detecting_in_lanes_keep_the_bits_of_the_scalar_step() {
         let sampler = SamplerConfig { healthy_prob: 0.1, onset: (0.05, 0.6), ..SamplerConfig::randomized() };
-        let (mut alarms, mut mid_period, mut engaged, mut lane_periods) = (0, 0, 0, 0);
+        let (mut alarms, mut mid_period, mut engaged, mut lane_periods, mut substepped) = (0, 0, 0, 0, 0);
         for group in 0..40u64 {
             let mut draw = EnvRng::seed_from_u64(1000 + group);
             let mk = |i: u64, draw: &mut EnvRng| {
@@ -395,6 +319,7 @@ mod tests {
             for (sim, _) in &alone {
                 alarms += usize::from(sim.alarm().time.is_some());
                 engaged += usize::from(sim.engaged().0);
+                substepped += usize::from(sim.plant_substeps() > 1);
                 if let Some(t) = sim.adapt_time() {
                     let step = (t / sim.config().dt).round() as u64;
                     mid_period += usize::from(step % fs != 0);
@@ -402,8 +327,10 @@ mod tests {
             }
         }
         // The premises: the lanes ran, alarms were raised, adaptation started inside
-        // periods, engagement at their start.
+        // periods, engagement at their start, some plants took RK4 sub-steps (stiff
+        // friction after a fault: the group's plant went scalar).
         assert!(lane_periods > 1000, "{lane_periods} periods with every observer detecting");
+        assert!(substepped > 5, "{substepped} sims with sub-steps");
         assert!(
             alarms > 60 && mid_period > 20 && engaged > 20,
             "{alarms} alarms, {mid_period} mid-period starts, {engaged} engaged"

@@ -1,61 +1,81 @@
 //! Four sub-envs at once: a lane type of four `f64`, the trigonometry of [`math`] in
-//! lanes, the true plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]), the
-//! model side of four physics steps (`bounds`: the nominal terms at the measured
-//! state, both torque-error bounds, the acceleration-error bounds, the coupling bound
-//! of the isolation bank), the isolation bank's filters (`bank`: its nominal
-//! observer, the torque residual and its bound, the roughness statistic, the fits'
-//! regressors) and, while no observer adapts, the detection (`detect`: the observer's
-//! step, the kinematic observer, both adaptive thresholds, the residual tests of the
-//! alarms, the period's residual peaks); the bank's and the detection's state held in
-//! lanes over a control period. Each lane is bit-identical to the scalar code it
-//! mirrors (the same IEEE-754 operations in the same order; Rust never fuses a
-//! multiply and an add, so a vector unit rounds as the scalar one does).
+//! lanes, and the drivers that run the kernels on four sub-envs: the true
+//! plant's RK4 step for four arms (`plant`: [`rk4_plant_lanes`]), the model side of four
+//! physics steps (`bounds`: the nominal terms at the measured state, both torque-error
+//! bounds, the acceleration-error bounds, the coupling bound of the isolation bank), the
+//! isolation bank's filters (`bank`) and, while no observer adapts, the detection
+//! (`detect`: the observer's step, the kinematic observer, both adaptive thresholds, the
+//! residual tests of the alarms, the period's residual peaks); the bank's and the
+//! detection's state held in lanes over a control period.
+//!
+//! **One source.** None of the step's arithmetic is written here. Each kernel lives in
+//! its home module, generic over [`Real`] (which `f64` implements as well as the lane
+//! types): [`Dynamics::terms3`](crate::plant::Dynamics::terms3) and
+//! [`rk4`](crate::plant::rk4) in `plant`, the bounds of `ModelBound<R>` and the
+//! threshold and kinematic steps in `threshold`, the observer's step in `observer`, the
+//! bank's `Filters::step3` in `isolation` (docs/development.md lists them). The scalar
+//! step calls the `f64` instance and these drivers the lane instance, so each lane gives
+//! the scalar bits by construction (the same IEEE-754 operations in the same order; Rust
+//! never fuses a multiply and an add, so a vector unit rounds as the scalar one does).
+//! Structs kept in lanes between steps are generic over their storage (`F64x4` in
+//! memory, read and written through [`crate::math::Store`]); `lane_fields!` gathers
+//! and scatters them from one field list.
 //!
 //! [`BatchEnv`](crate::BatchEnv) steps groups of four consecutive sub-envs this way
 //! (`Env::step4_unchecked`, `Sim::step_period4`: each sub-env's physics step split at
 //! the plant, at the measurement and after the observer; the controller, the sensors,
 //! the adaptive laws, the alarms themselves and the bank's tests, fits and decision
-//! stay scalar). [`rk4_plant_lanes`] is tested bit for bit against
+//! stay scalar). The lane types are tested against `f64` operation by operation
+//! ([`sin_cos`], [`exp`], `sup`, `max`/`min`), [`rk4_plant_lanes`] against
 //! [`rk4_step`](crate::plant::rk4_step) with the closure [`Sim`](crate::Sim) uses,
-//! component faults included (their forces come from the scalar code at each stage),
-//! the bounds against `ModelBound`'s methods over random arms, boxes and states, the
-//! detection by four sims against four stepped alone through alarms and adaptation,
-//! and `tests/batch.rs` checks whole batches with the lanes on and off. Measured on this
-//! project's machine: the plant step of four arms 2.0-2.3x four scalar steps
-//! (`cargo bench --bench kernel -- plant_rk4_friction`), a whole batch step 1.47-1.61x
-//! the same batch with the lanes off (`cargo run --release --example lanes_gain -- 1024`
-//! and `-- 64`).
+//! the detection by four sims against four stepped alone through alarms and adaptation,
+//! and `tests/batch.rs` checks whole batches with the lanes on and off, at non-default
+//! settings too. Measured on this project's machine: the plant step of four arms
+//! 2.0-2.3x four scalar steps (`cargo bench --bench kernel -- plant_rk4_friction`), a
+//! whole batch step 1.36-1.51x the same batch with the lanes off (`cargo run --release
+//! --example lanes_gain -- 1024` and `-- 64`).
 //!
-//! The lane code is written once, generic over [`Lane`], and compiled for [`F64x4`]
-//! (plain arrays: any CPU; the compiler vectorises little of it) and, on x86-64, for an
-//! AVX2 register inside a `#[target_feature(enable = "avx2")]` function chosen at run
-//! time. Every helper is `#[inline(always)]` and there are no closures on the path: a
-//! closure is compiled on its own, without AVX2, and its intrinsics become calls.
+//! The lane instances are compiled for [`F64x4`] (plain arrays: any CPU; the compiler
+//! vectorises little of it) and, on x86-64, for an AVX2 register inside a
+//! `#[target_feature(enable = "avx2")]` function chosen at run time. Every kernel and
+//! helper is `#[inline(always)]` and there are no closures on the path: a closure is
+//! compiled on its own, without AVX2, and its intrinsics become calls.
 //!
-//! ```
-//! use scara_fault::lanes::F64x4;
-//! let x = F64x4([0.1, 1.0, -2.0, 100.0]);
-//! let (s, c) = scara_fault::lanes::sin_cos(x);
-//! for i in 0..4 {
-//!     assert_eq!((s.0[i], c.0[i]), scara_fault::math::sin_cos(x.0[i]));
-//! }
-//! ```
+//! Crate-internal (public only with the `internals` feature, for the criterion bench);
+//! the tests below check each lane function against its scalar source bit for bit.
 
 use std::ops::{Add, Mul, Neg, Sub};
 
 use nalgebra::Vector3;
 
+use crate::isolation::{FilterConsts, Filters};
 use crate::math;
+pub use crate::math::Real;
+use crate::math::Store;
+use crate::plant::{Dynamics, Terms};
+use crate::threshold::ModelBound;
+
+/// A lane value kept in memory between steps.
+impl<L: Lane> Store<L> for F64x4 {
+    #[inline(always)]
+    fn get(&self) -> L {
+        L::load(self.0)
+    }
+    #[inline(always)]
+    fn set(&mut self, v: L) {
+        self.0 = v.store();
+    }
+}
 
 mod bank;
 mod bounds;
 mod detect;
 mod plant;
 
-pub(crate) use bank::{bank_filters_lanes, BankConsts, BankSideX4, BankStep, BankX4, FiltersX4};
+pub(crate) use bank::{bank_filters_lanes, BankSideX4, BankStep, BankX4, FiltersX4};
 pub(crate) use bounds::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
-pub(crate) use detect::{Crossed, DetectConsts, DetectState, DetectStep, DetectX4};
-pub use plant::{rk4_plant_lanes, ComponentForces, DynamicsX4, PlantX4};
+pub(crate) use detect::{Crossed, DetectConsts, DetectState, DetectStep, DetectX4, Peaks};
+pub use plant::{rk4_plant_lanes, DynamicsX4, PlantX4};
 
 /// Four `f64` lanes (element-wise arithmetic).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -120,35 +140,17 @@ impl Neg for F64x4 {
     }
 }
 
-/// What the lane kernels need of a four-lane type: IEEE-754 arithmetic lane by lane,
-/// a blend, and the bit operations of the trigonometric quadrant. Implemented by
-/// [`F64x4`] (plain arrays, any CPU) and, on x86-64, by an AVX2 register (used only
-/// after run-time detection); one generic source, so both give the same bits.
-pub trait Lane:
-    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Mul<f64, Output = Self> + Neg<Output = Self>
-{
-    /// All lanes `x`.
-    fn splat(x: f64) -> Self;
+/// What the lane kernels need of a four-lane type beyond [`Real`]: moving four values
+/// in and out, a blend by a mask, and the bit operations of the trigonometric quadrant.
+/// Implemented by [`F64x4`] (plain arrays, any CPU) and, on x86-64, by an AVX2 register
+/// (used only after run-time detection); one generic source, so both give the same bits.
+pub trait Lane: Real {
     /// From four values.
     fn load(x: [f64; 4]) -> Self;
     /// To four values.
     fn store(self) -> [f64; 4];
-    /// Lane-wise division.
-    fn div(self, o: Self) -> Self;
-    /// Lane-wise square root.
-    fn sqrt(self) -> Self;
-    /// Lane-wise [`crate::math::max`] (`o` where `o > self`, else `self`).
-    fn max(self, o: Self) -> Self;
-    /// Lane-wise [`crate::math::min`] (`o` where `o < self`, else `self`).
-    fn min(self, o: Self) -> Self;
-    /// Lane-wise absolute value (the sign bit cleared).
-    fn abs(self) -> Self;
     /// Lane `i` of `a` where `mask[i]`, else of `b`.
     fn select(mask: [bool; 4], a: Self, b: Self) -> Self;
-    /// Lane `i` of `a` where `self[i] > o[i]` (false where either is NaN), else of `b`.
-    fn select_gt(self, o: Self, a: Self, b: Self) -> Self;
-    /// Lane `i` of `a` where `self[i] >= o[i]` (false where either is NaN), else of `b`.
-    fn select_ge(self, o: Self, a: Self, b: Self) -> Self;
     /// The sine and cosine from the kernel values `s`, `c` of the reduced argument and
     /// `t = x 2/pi + 1.5 2^52` (whose low bits are the quadrant).
     fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self);
@@ -165,18 +167,10 @@ pub trait Lane:
     fn pow2_round(self) -> Self;
 }
 
-impl Lane for F64x4 {
+impl Real for F64x4 {
     #[inline(always)]
     fn splat(x: f64) -> Self {
         F64x4([x; 4])
-    }
-    #[inline(always)]
-    fn load(x: [f64; 4]) -> Self {
-        F64x4(x)
-    }
-    #[inline(always)]
-    fn store(self) -> [f64; 4] {
-        self.0
     }
     #[inline(always)]
     fn div(self, o: Self) -> Self {
@@ -199,16 +193,31 @@ impl Lane for F64x4 {
         self.map(f64::abs)
     }
     #[inline(always)]
-    fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
-        F64x4([0, 1, 2, 3].map(|i| if mask[i] { a.0[i] } else { b.0[i] }))
-    }
-    #[inline(always)]
     fn select_gt(self, o: Self, a: Self, b: Self) -> Self {
         F64x4([0, 1, 2, 3].map(|i| if self.0[i] > o.0[i] { a.0[i] } else { b.0[i] }))
     }
     #[inline(always)]
     fn select_ge(self, o: Self, a: Self, b: Self) -> Self {
         F64x4([0, 1, 2, 3].map(|i| if self.0[i] >= o.0[i] { a.0[i] } else { b.0[i] }))
+    }
+    #[inline(always)]
+    fn sin_cos(self) -> (Self, Self) {
+        sin_cos(self)
+    }
+}
+
+impl Lane for F64x4 {
+    #[inline(always)]
+    fn load(x: [f64; 4]) -> Self {
+        F64x4(x)
+    }
+    #[inline(always)]
+    fn store(self) -> [f64; 4] {
+        self.0
+    }
+    #[inline(always)]
+    fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
+        F64x4([0, 1, 2, 3].map(|i| if mask[i] { a.0[i] } else { b.0[i] }))
     }
     #[inline(always)]
     fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self) {
@@ -252,6 +261,7 @@ pub(crate) mod avx2 {
     //! into functions compiled with `#[target_feature(enable = "avx2")]`, which are
     //! called only after `is_x86_feature_detected!("avx2")`.
     use super::Lane;
+    use crate::math::Real;
     use std::arch::x86_64::*;
     use std::ops::{Add, Mul, Neg, Sub};
 
@@ -296,20 +306,10 @@ pub(crate) mod avx2 {
         }
     }
 
-    impl Lane for Avx {
+    impl Real for Avx {
         #[inline(always)]
         fn splat(x: f64) -> Self {
             Avx(unsafe { _mm256_set1_pd(x) })
-        }
-        #[inline(always)]
-        fn load(x: [f64; 4]) -> Self {
-            Avx(unsafe { _mm256_loadu_pd(x.as_ptr()) })
-        }
-        #[inline(always)]
-        fn store(self) -> [f64; 4] {
-            let mut out = [0.0; 4];
-            unsafe { _mm256_storeu_pd(out.as_mut_ptr(), self.0) };
-            out
         }
         #[inline(always)]
         fn div(self, o: Self) -> Self {
@@ -334,14 +334,6 @@ pub(crate) mod avx2 {
             Avx(unsafe { _mm256_andnot_pd(_mm256_set1_pd(-0.0), self.0) })
         }
         #[inline(always)]
-        fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
-            let m = [-(mask[0] as i64), -(mask[1] as i64), -(mask[2] as i64), -(mask[3] as i64)];
-            unsafe {
-                let m = _mm256_castsi256_pd(_mm256_set_epi64x(m[3], m[2], m[1], m[0]));
-                Avx(_mm256_blendv_pd(b.0, a.0, m))
-            }
-        }
-        #[inline(always)]
         fn select_gt(self, o: Self, a: Self, b: Self) -> Self {
             // Ordered compare: false where either is NaN, as the scalar `>`.
             unsafe { Avx(_mm256_blendv_pd(b.0, a.0, _mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0))) }
@@ -349,6 +341,31 @@ pub(crate) mod avx2 {
         #[inline(always)]
         fn select_ge(self, o: Self, a: Self, b: Self) -> Self {
             unsafe { Avx(_mm256_blendv_pd(b.0, a.0, _mm256_cmp_pd::<_CMP_GE_OQ>(self.0, o.0))) }
+        }
+        #[inline(always)]
+        fn sin_cos(self) -> (Self, Self) {
+            super::sin_cos(self)
+        }
+    }
+
+    impl Lane for Avx {
+        #[inline(always)]
+        fn load(x: [f64; 4]) -> Self {
+            Avx(unsafe { _mm256_loadu_pd(x.as_ptr()) })
+        }
+        #[inline(always)]
+        fn store(self) -> [f64; 4] {
+            let mut out = [0.0; 4];
+            unsafe { _mm256_storeu_pd(out.as_mut_ptr(), self.0) };
+            out
+        }
+        #[inline(always)]
+        fn select(mask: [bool; 4], a: Self, b: Self) -> Self {
+            let m = [-(mask[0] as i64), -(mask[1] as i64), -(mask[2] as i64), -(mask[3] as i64)];
+            unsafe {
+                let m = _mm256_castsi256_pd(_mm256_set_epi64x(m[3], m[2], m[1], m[0]));
+                Avx(_mm256_blendv_pd(b.0, a.0, m))
+            }
         }
         #[inline(always)]
         fn quadrant(s: Self, c: Self, t: Self) -> (Self, Self) {
@@ -427,15 +444,6 @@ pub fn sin_cos<L: Lane>(x: L) -> (L, L) {
 }
 
 /// `e^x` per lane, bit-identical to [`math::exp`] lane by lane.
-///
-/// ```
-/// use scara_fault::lanes::F64x4;
-/// let x = F64x4([-0.3, 2.0, -40.0, 800.0]);
-/// let e = scara_fault::lanes::exp(x);
-/// for i in 0..4 {
-///     assert_eq!(e.0[i].to_bits(), scara_fault::math::exp(x.0[i]).to_bits());
-/// }
-/// ```
 #[inline(always)]
 pub fn exp<L: Lane>(x: L) -> L {
     if !x.all_within(math::EXP_FAST_LO, math::EXP_FAST_HI) {
@@ -529,10 +537,225 @@ fn kernel_cos<L: Lane>(x: L) -> L {
     w + (((one - w) - hz) + z * r)
 }
 
+/// A field of a struct generic over its arithmetic in its lane form: [`F64x4`] or an
+/// array of such (`[F64x4; 3]`, `[[F64x4; 5]; 4]`), with its `f64` form (`One`) and its
+/// form in a lane type (`In<L>`). What [`lane_fields!`] builds on.
+pub(crate) trait Soa: Copy {
+    /// The field of one sub-env.
+    type One: Copy;
+    /// The field in lane type `L`.
+    type In<L: Lane>: Copy;
+    /// Four sub-envs' fields, lane `i` from `x[i]`.
+    fn gather(x: [&Self::One; 4]) -> Self;
+    /// Into lane type `L`.
+    fn load<L: Lane>(&self) -> Self::In<L>;
+    /// Four sub-envs' fields straight into lane type `L`.
+    fn gather_lanes<L: Lane>(x: [&Self::One; 4]) -> Self::In<L>;
+    /// Lane `i` as the `i`-th sub-env's field.
+    fn scatter<L: Lane>(v: &Self::In<L>) -> [Self::One; 4];
+    /// Zeros in lane type `L`.
+    fn zero<L: Lane>() -> Self::In<L>;
+}
+
+impl Soa for F64x4 {
+    type One = f64;
+    type In<L: Lane> = L;
+    #[inline(always)]
+    fn gather(x: [&f64; 4]) -> Self {
+        F64x4([*x[0], *x[1], *x[2], *x[3]])
+    }
+    #[inline(always)]
+    fn load<L: Lane>(&self) -> L {
+        L::load(self.0)
+    }
+    #[inline(always)]
+    fn gather_lanes<L: Lane>(x: [&f64; 4]) -> L {
+        L::load([*x[0], *x[1], *x[2], *x[3]])
+    }
+    #[inline(always)]
+    fn scatter<L: Lane>(v: &L) -> [f64; 4] {
+        v.store()
+    }
+    #[inline(always)]
+    fn zero<L: Lane>() -> L {
+        L::splat(0.0)
+    }
+}
+
+impl<T: Soa, const N: usize> Soa for [T; N] {
+    type One = [T::One; N];
+    type In<L: Lane> = [T::In<L>; N];
+    #[inline(always)]
+    fn gather(x: [&Self::One; 4]) -> Self {
+        let mut out = [T::gather([&x[0][0], &x[1][0], &x[2][0], &x[3][0]]); N];
+        for k in 1..N {
+            out[k] = T::gather([&x[0][k], &x[1][k], &x[2][k], &x[3][k]]);
+        }
+        out
+    }
+    #[inline(always)]
+    fn load<L: Lane>(&self) -> Self::In<L> {
+        let mut out = [T::zero::<L>(); N];
+        for k in 0..N {
+            out[k] = self[k].load::<L>();
+        }
+        out
+    }
+    #[inline(always)]
+    fn gather_lanes<L: Lane>(x: [&Self::One; 4]) -> Self::In<L> {
+        let mut out = [T::zero::<L>(); N];
+        for k in 0..N {
+            out[k] = T::gather_lanes::<L>([&x[0][k], &x[1][k], &x[2][k], &x[3][k]]);
+        }
+        out
+    }
+    #[inline(always)]
+    fn scatter<L: Lane>(v: &Self::In<L>) -> [Self::One; 4] {
+        let first = T::scatter::<L>(&v[0]);
+        let mut out = [[first[0]; N], [first[1]; N], [first[2]; N], [first[3]; N]];
+        for k in 1..N {
+            let s = T::scatter::<L>(&v[k]);
+            for i in 0..4 {
+                out[i][k] = s[i];
+            }
+        }
+        out
+    }
+    #[inline(always)]
+    fn zero<L: Lane>() -> Self::In<L> {
+        [T::zero::<L>(); N]
+    }
+}
+
+/// For a struct generic over its arithmetic, from its one field list: `gather` (four
+/// `f64` structs into one of [`F64x4`], kept across steps), `load` (that into a lane
+/// type), `gather_lanes` (four `f64` structs straight into a lane type) and `scatter`
+/// (a lane struct back into four), field by field through [`Soa`]. No closure on the
+/// lane path: it would be compiled without the caller's AVX2.
+macro_rules! lane_fields {
+    ($ty:ident { $($f:ident: $t:ty),* $(,)? }) => {
+        impl $ty<$crate::lanes::F64x4> {
+            /// Four structs' fields, lane `i` from `x[i]`.
+            pub fn gather(x: [&$ty<f64>; 4]) -> Self {
+                $ty { $($f: <$t as Soa>::gather([&x[0].$f, &x[1].$f, &x[2].$f, &x[3].$f]),)* }
+            }
+
+            /// The fields in lane type `L`.
+            #[inline(always)]
+            #[allow(dead_code)]
+            pub(crate) fn load<L: $crate::lanes::Lane>(&self) -> $ty<L> {
+                $ty { $($f: <$t as Soa>::load::<L>(&self.$f),)* }
+            }
+        }
+
+        impl<L: $crate::lanes::Lane> $ty<L> {
+            /// Four structs' fields in lane type `L`, lane `i` from `x[i]`.
+            #[inline(always)]
+            #[allow(dead_code)]
+            pub(crate) fn gather_lanes(x: [&$ty<f64>; 4]) -> Self {
+                $ty { $($f: <$t as Soa>::gather_lanes::<L>([&x[0].$f, &x[1].$f, &x[2].$f, &x[3].$f]),)* }
+            }
+
+            /// Lane `i` as the `i`-th `f64` struct.
+            #[inline(always)]
+            #[allow(dead_code)]
+            pub(crate) fn scatter(&self) -> [$ty<f64>; 4] {
+                $(let $f = <$t as Soa>::scatter::<L>(&self.$f);)*
+                [
+                    $ty { $($f: $f[0],)* },
+                    $ty { $($f: $f[1],)* },
+                    $ty { $($f: $f[2],)* },
+                    $ty { $($f: $f[3],)* },
+                ]
+            }
+        }
+    };
+}
+
+lane_fields!(Dynamics { ac: F64x4, b: F64x4, c: F64x4, k: F64x4, m3: F64x4, inv_m3: F64x4, g3: F64x4 });
+lane_fields!(ModelBound {
+    dtheta: [F64x4; 4],
+    grad: [[F64x4; 5]; 4],
+    dp_lo: [F64x4; 5],
+    dp_hi: [F64x4; 5],
+    rem: [F64x4; 4],
+    theta_lo: [F64x4; 4],
+    theta_hi: [F64x4; 4],
+    det0_lo: F64x4,
+    viscous: Vec3x4,
+    coulomb: Vec3x4,
+    disturbance: Vec3x4,
+    g: F64x4,
+});
+lane_fields!(Filters {
+    v_hat: Vec3x4,
+    eps: Vec3x4,
+    y: Vec3x4,
+    eps_prev2: Vec3x4,
+    rough: Vec3x4,
+    zeta: Vec3x4,
+    u_bar: Vec3x4,
+    u_bar2: Vec3x4,
+    init: Vec3x4,
+    bound: Vec3x4,
+    phi_a1: [Vec3x4; 3],
+    phi_c1: [Vec3x4; 3],
+    phi_a: [Vec3x4; 3],
+    phi_c: [Vec3x4; 3],
+});
+lane_fields!(FilterConsts {
+    gamma: Vec3x4,
+    gamma_dt: Vec3x4,
+    sigmas_gamma: Vec3x4,
+    limit: Vec3x4,
+    noise_qd: Vec3x4,
+    noise_gain: Vec3x4,
+    b: F64x4,
+    floor: F64x4,
+});
+lane_fields!(DetectState {
+    v_hat: Vec3x4,
+    e0: Vec3x4,
+    filt: Vec3x4,
+    q_hat: Vec3x4,
+    r: Vec3x4,
+    kfilt: Vec3x4,
+    init: Vec3x4,
+    thr: Vec3x4,
+    kin_thr: Vec3x4,
+});
+lane_fields!(DetectConsts {
+    gamma: Vec3x4,
+    h: Vec3x4,
+    f_hat: Vec3x4,
+    thr_dt: F64x4,
+    decay: Vec3x4,
+    safety: F64x4,
+    offset: Vec3x4,
+    ldt: F64x4,
+    kin_safety: F64x4,
+    kin_offset: Vec3x4,
+    fixed: Vec3x4,
+});
+lane_fields!(Peaks { residual: Vec3x4, ratio: Vec3x4, kinematic: Vec3x4, torque: Vec3x4 });
+lane_fields!(Terms {
+    m11: F64x4,
+    m12: F64x4,
+    m22: F64x4,
+    m33: F64x4,
+    v: Vec3x4,
+    g: Vec3x4,
+    s2: F64x4,
+    c2: F64x4,
+    k: F64x4,
+    inv_det: F64x4,
+    inv_m33: F64x4,
+});
+
 /// Three joints of four lanes.
 pub type Vec3x4 = [F64x4; 3];
 
-pub(crate) type V3<L> = [L; 3];
+pub(crate) use crate::math::V3;
 
 /// A lane value from its memory form.
 #[inline(always)]
@@ -574,16 +797,6 @@ pub(crate) fn sup<L: Lane>(a: L, b: L) -> L {
 #[inline(always)]
 pub(crate) fn load3<L: Lane>(v: &Vec3x4) -> V3<L> {
     [L::load(v[0].0), L::load(v[1].0), L::load(v[2].0)]
-}
-
-#[inline(always)]
-pub(crate) fn add3<L: Lane>(a: &V3<L>, b: &V3<L>) -> V3<L> {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-#[inline(always)]
-pub(crate) fn scale3<L: Lane>(a: &V3<L>, k: f64) -> V3<L> {
-    [a[0] * k, a[1] * k, a[2] * k]
 }
 
 /// [`sup`] in AVX2 lanes (for the tests).

@@ -3,40 +3,15 @@
 
 use nalgebra::Vector3;
 
-use super::{add3, load3, scale3, sin_cos, F64x4, Lane, Vec3x4, V3};
-use crate::faults::COULOMB_SMOOTHING;
-use crate::plant::{Dynamics, State};
+use super::{load3, F64x4, Lane, Vec3x4, V3};
+use crate::faults::smooth_sign;
+use crate::plant::{rk4, Accel, Dynamics, State};
 
 #[cfg(target_arch = "x86_64")]
 use super::avx2;
 
-/// Four arms' dynamics constants (lane `i` is arm `i`).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct DynamicsX4 {
-    pub(super) ac: F64x4,
-    pub(super) b: F64x4,
-    pub(super) c: F64x4,
-    pub(super) k: F64x4,
-    pub(super) m3: F64x4,
-    pub(super) inv_m3: F64x4,
-    pub(super) g3: F64x4,
-}
-
-impl DynamicsX4 {
-    /// Gather four arms' constants.
-    pub fn new(arms: [&Dynamics; 4]) -> Self {
-        let lane = |f: fn(&Dynamics) -> f64| F64x4(arms.map(f));
-        Self {
-            ac: lane(|d| d.ac),
-            b: lane(|d| d.b),
-            c: lane(|d| d.c),
-            k: lane(|d| d.k),
-            m3: lane(|d| d.m3),
-            inv_m3: lane(|d| d.inv_m3),
-            g3: lane(|d| d.g3),
-        }
-    }
-}
+/// Four arms' dynamics constants (lane `i` is arm `i`; [`Dynamics::gather`]).
+pub type DynamicsX4 = Dynamics<F64x4>;
 
 /// Four arms' plant inputs over one physics step: the held drive `tau_app - d` and the
 /// unmodelled friction (zero in a lane without friction).
@@ -67,7 +42,7 @@ impl PlantX4 {
     pub(crate) fn gather(dynamics: [&Dynamics; 4], uncertainty: [&crate::scenario::Uncertainty; 4]) -> Self {
         let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
         Self {
-            dynamics: DynamicsX4::new(dynamics),
+            dynamics: DynamicsX4::gather(dynamics),
             drive: [F64x4::default(); 3],
             viscous: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].viscous[j])),
             coulomb: [0, 1, 2].map(|j| lane(&|i| uncertainty[i].coulomb[j])),
@@ -86,12 +61,7 @@ impl PlantX4 {
 /// [`PlantX4`] in lane type `L`.
 #[derive(Clone, Copy)]
 struct Plant<L> {
-    ac: L,
-    b: L,
-    c: L,
-    k: L,
-    inv_m3: L,
-    g3: L,
+    dynamics: Dynamics<L>,
     drive: V3<L>,
     viscous: V3<L>,
     coulomb: V3<L>,
@@ -102,37 +72,14 @@ struct Plant<L> {
 impl<L: Lane> Plant<L> {
     #[inline(always)]
     fn new(p: &PlantX4) -> Self {
-        let d = &p.dynamics;
         Self {
-            ac: L::load(d.ac.0),
-            b: L::load(d.b.0),
-            c: L::load(d.c.0),
-            k: L::load(d.k.0),
-            inv_m3: L::load(d.inv_m3.0),
-            g3: L::load(d.g3.0),
+            dynamics: p.dynamics.load(),
             drive: load3(&p.drive),
             viscous: load3(&p.viscous),
             coulomb: load3(&p.coulomb),
             friction: p.friction,
             component: p.component,
         }
-    }
-
-    /// [`Dynamics::forward_dynamics`] in lanes: `q'' = M⁻¹ (tau - V - G)`.
-    #[inline(always)]
-    fn forward_dynamics(&self, q: &V3<L>, qd: &V3<L>, tau: &V3<L>) -> V3<L> {
-        let (s2, c2) = sin_cos(q[1]);
-        let m11 = self.ac + self.b * c2;
-        let m12 = self.c + self.k * c2;
-        let m22 = self.c;
-        let h = self.k * s2;
-        let zero = L::splat(0.0);
-        // V + G with the scalar code's `+ 0` (it maps -0 to +0, and the bits must agree).
-        let v0 = -h * (qd[0] * 2.0 * qd[1] + qd[1] * qd[1]);
-        let bias = [v0 + zero, h * qd[0] * qd[0] + zero, zero + self.g3];
-        let inv_det = L::splat(1.0).div(m11 * m22 - m12 * m12);
-        let x = [tau[0] - bias[0], tau[1] - bias[1], tau[2] - bias[2]];
-        [(m22 * x[0] - m12 * x[1]) * inv_det, (m11 * x[1] - m12 * x[0]) * inv_det, x[2] * self.inv_m3]
     }
 
     /// The acceleration at stage offset `s`: the drive minus the component forces and
@@ -150,11 +97,23 @@ impl<L: Lane> Plant<L> {
         let mut tau = self.drive;
         for j in 0..3 {
             let v = qd[j];
-            let sign = v.div((v * v + L::splat(COULOMB_SMOOTHING * COULOMB_SMOOTHING)).sqrt());
-            let fr = self.viscous[j] * v + self.coulomb[j] * sign;
+            let fr = self.viscous[j] * v + self.coulomb[j] * smooth_sign(v);
             tau[j] = tau[j] - L::select(self.friction, comp[j] + fr, comp[j]);
         }
-        self.forward_dynamics(q, qd, &tau)
+        self.dynamics.forward_dynamics3(q, qd, &tau)
+    }
+}
+
+/// The plant and the scalar component forces: what [`rk4`] integrates in lanes.
+struct Stage<'a, L> {
+    plant: Plant<L>,
+    forces: ComponentForces<'a>,
+}
+
+impl<L: Lane> Accel<L> for Stage<'_, L> {
+    #[inline(always)]
+    fn accel(&mut self, s: f64, q: &V3<L>, qd: &V3<L>) -> V3<L> {
+        self.plant.accel(q, qd, s, self.forces)
     }
 }
 
@@ -202,28 +161,13 @@ fn rk4_avx2(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -
 
 #[inline(always)]
 fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    let p = Plant::<L>::new(p);
+    let mut stage = Stage { plant: Plant::<L>::new(p), forces };
     let (mut q, mut qd) = ([L::splat(0.0); 3], [L::splat(0.0); 3]);
     for j in 0..3 {
         q[j] = L::load([s[0].q[j], s[1].q[j], s[2].q[j], s[3].q[j]]);
         qd[j] = L::load([s[0].qd[j], s[1].qd[j], s[2].qd[j], s[3].qd[j]]);
     }
-    let h2 = 0.5 * dt;
-    let k1v = p.accel(&q, &qd, 0.0, forces);
-    let k1q = qd;
-    let q2 = add3(&q, &scale3(&k1q, h2));
-    let v2 = add3(&qd, &scale3(&k1v, h2));
-    let k2v = p.accel(&q2, &v2, h2, forces);
-    let q3 = add3(&q, &scale3(&v2, h2));
-    let v3 = add3(&qd, &scale3(&k2v, h2));
-    let k3v = p.accel(&q3, &v3, h2, forces);
-    let q4 = add3(&q, &scale3(&v3, dt));
-    let v4 = add3(&qd, &scale3(&k3v, dt));
-    let k4v = p.accel(&q4, &v4, dt, forces);
-    let w = dt / 6.0;
-    let dq = scale3(&add3(&add3(&add3(&k1q, &scale3(&v2, 2.0)), &scale3(&v3, 2.0)), &v4), w);
-    let dv = scale3(&add3(&add3(&add3(&k1v, &scale3(&k2v, 2.0)), &scale3(&k3v, 2.0)), &k4v), w);
-    let (qn, vn) = (add3(&q, &dq), add3(&qd, &dv));
+    let (qn, vn) = rk4(&q, &qd, dt, &mut stage);
     let (qn, vn) = ([qn[0].store(), qn[1].store(), qn[2].store()], [vn[0].store(), vn[1].store(), vn[2].store()]);
     [0, 1, 2, 3].map(|i| State {
         q: Vector3::new(qn[0][i], qn[1][i], qn[2][i]),
@@ -277,7 +221,7 @@ mod tests {
             let drive = [0; 4].map(|_| Vector3::new(u(-20.0, 20.0), u(-20.0, 20.0), u(-30.0, 30.0)));
             let lane = |f: &dyn Fn(usize) -> f64| F64x4([0, 1, 2, 3].map(f));
             let p = PlantX4 {
-                dynamics: DynamicsX4::new(dynamics.each_ref()),
+                dynamics: DynamicsX4::gather(dynamics.each_ref()),
                 drive: [0, 1, 2].map(|j| lane(&|i| drive[i][j])),
                 viscous: [0, 1, 2].map(|j| lane(&|i| unc[i].viscous[j])),
                 coulomb: [0, 1, 2].map(|j| lane(&|i| unc[i].coulomb[j])),

@@ -29,17 +29,19 @@
 
 mod normal;
 mod phasor;
+mod real;
 mod ziggurat_tables;
 
 pub(crate) use phasor::Phasor3;
 
 pub use normal::standard_normal;
+pub use real::{add3, scale3, Real, Store, V3};
 
 /// The larger of `a` and `b` in one compare-select (x86's `maxsd`): `b` where `b > a`,
 /// else `a`. It is [`f64::max`] bit for bit but where `a` is NaN (then NaN comes out;
 /// `f64::max` gives `b`) and for `+0` against `-0` (Rust leaves that choice open to
 /// both); `f64::max`'s NaN fix-up costs several dependent instructions on x86-64
-/// without AVX, which the bounds pay a dozen times per call. [`crate::lanes`]' `max`
+/// without AVX, which the bounds pay a dozen times per call. `lanes`' `max`
 /// is this one lane by lane.
 ///
 /// ```
@@ -256,8 +258,8 @@ pub fn exp(x: f64) -> f64 {
 }
 
 /// `sqrt(x² + y²)` for the moderate magnitudes of the kernel (no overflow guard).
-#[inline]
-pub fn hypot(x: f64, y: f64) -> f64 {
+#[inline(always)]
+pub fn hypot<R: Real>(x: R, y: R) -> R {
     (x * x + y * y).sqrt()
 }
 

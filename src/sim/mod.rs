@@ -12,17 +12,20 @@ use std::cell::Cell;
 use crate::control::{accommodate, saturate, ControlConfig};
 use crate::error::{positive, Error, Result};
 use crate::faults::FaultClass;
-use crate::isolation::{BankInput, Decision, IsolationBank};
-use crate::lanes::{
-    bank_filters_lanes, BankSideX4, BankStep, Crossed, DetectConsts, DetectState, DetectStep, DetectX4, FiltersX4,
-    Measured,
-};
+use crate::isolation::{BankConsts, BankInput, Decision, FilterConsts, IsolationBank};
+use crate::lanes::{Crossed, DetectConsts, DetectState, Measured};
 use crate::math::{max, Phasor3};
 use crate::observer::{Observer, ObserverConfig};
-use crate::plant::{apply_stops, rk4_step, Dynamics, State, Terms};
-use crate::profile::{Laps, NoLaps};
+use crate::plant::{self, apply_stops, rk4_step, Dynamics, State, Terms};
 use crate::scenario::Scenario;
+use crate::threshold::ratio;
 use crate::threshold::{AdaptiveThreshold, KinematicObserver, ThresholdConfig, ThresholdKind};
+
+mod lanes;
+mod stage;
+
+pub(crate) use stage::{Laps, NoLaps};
+pub use stage::{Stage, STAGES};
 
 /// Settings of the simulation loop. `Default`: 1 ms physics steps, 10 per control
 /// period, and the defaults of the parts.
@@ -183,9 +186,15 @@ pub struct Sim {
     plant_dyn: Dynamics,
     #[serde(skip)]
     model_dyn: Dynamics,
-    /// The isolation bank's noise gain (a function of the configuration; rebuilt).
+    /// The constants of the bank's filters (a function of the configuration and the
+    /// scenario's noise bounds; rebuilt, not saved).
     #[serde(skip)]
-    bank_noise: Vector3<f64>,
+    filter_consts: FilterConsts,
+    /// RK4 sub-steps per physics step before and after the first component fault's
+    /// onset ([`plant::substeps`] of the friction's stiffness; a function of the
+    /// scenario, rebuilt).
+    #[serde(skip)]
+    substeps: [u32; 2],
     f_hat: Vector3<f64>,
     e0: Vector3<f64>,
     thr: Vector3<f64>,
@@ -219,8 +228,19 @@ pub(crate) struct PlantStep {
     eta0: Vector3<f64>,
 }
 
-fn bank_noise_gain(cfg: &SimConfig) -> Vector3<f64> {
-    crate::isolation::noise_gain(cfg.threshold.noise_sigmas, &cfg.observer.gamma, cfg.threshold.torque_filter, cfg.dt)
+/// The constants of the bank's filters of a simulation of `scenario` under `cfg`: where
+/// each comes from is known here only (the scalar bank and [`crate::lanes`] take them).
+fn bank_consts(cfg: &SimConfig, scenario: &Scenario) -> BankConsts {
+    let t = &cfg.threshold;
+    BankConsts {
+        dt: cfg.dt,
+        gamma: cfg.observer.gamma,
+        noise_qd: scenario.bounds.noise_qd,
+        noise_sigmas: t.noise_sigmas,
+        torque_filter: t.torque_filter,
+        torque_floor: t.torque_floor,
+        noise_gain: crate::isolation::noise_gain(t.noise_sigmas, &cfg.observer.gamma, t.torque_filter, cfg.dt),
+    }
 }
 
 fn placeholder_terms() -> Terms {
@@ -246,7 +266,8 @@ impl Sim {
         let threshold =
             AdaptiveThreshold::new(&cfg.threshold, &scenario.model, &scenario.bounds, &cfg.observer.gamma, cfg.dt);
         let kinematic = KinematicObserver::new(&cfg.threshold, &scenario.bounds, cfg.dt, &state.q);
-        let bank_noise = bank_noise_gain(&cfg);
+        let filter_consts = FilterConsts::new(&bank_consts(&cfg, &scenario));
+        let substeps = plant_substeps(&scenario, cfg.dt)?;
         let ref_phase = scenario.reference.phasor(cfg.dt);
         let dist_phase = Phasor3::new(&scenario.uncertainty.disturbance_omega, cfg.dt);
         let mut sim = Self {
@@ -271,7 +292,8 @@ impl Sim {
             terms: placeholder_terms(),
             plant_dyn: scenario.plant.dynamics(),
             model_dyn: scenario.model.dynamics(),
-            bank_noise,
+            filter_consts,
+            substeps,
             f_hat: Vector3::zeros(),
             e0: Vector3::zeros(),
             thr: Vector3::zeros(),
@@ -363,7 +385,7 @@ impl Sim {
     }
 
     /// [`Sim::physics_step`], marking the end of each of its stages but the period's
-    /// report ([`crate::profile::STAGES`]) in `laps`: the one place that says what a
+    /// report ([`Stage`]) in `laps`: the one place that says what a
     /// physics step runs, in which order ([`Sim::step_period4`] runs the same for four).
     #[inline(always)]
     fn physics_step_laps<R: Rng + ?Sized, L: Laps>(&mut self, cmd: &Command, rng: &mut R, laps: &mut L) {
@@ -373,23 +395,23 @@ impl Sim {
         if !self.physics_begin_control(cmd, &mut p) {
             return;
         }
-        laps.lap(0);
+        laps.lap(Stage::Control);
         self.start_bounds(&mut p);
-        laps.lap(1);
+        laps.lap(Stage::StartBounds);
         let next;
         (next, p.acted) = self.plant_step(&p);
-        laps.lap(2);
+        laps.lap(Stage::Plant);
         // The rest, given the plant's state at the step's end (before the end stops).
         let Some(qd_prev) = self.physics_end_measure(&p, next, rng) else { return };
-        laps.lap(3);
+        laps.lap(Stage::Sensors);
         let m = self.measured(&p.tau);
-        laps.lap(4);
+        laps.lap(Stage::ModelSide);
         let kin_now = self.observe_detect(&p, &m, &qd_prev);
-        laps.lap(5);
+        laps.lap(Stage::Detection);
         if let Some(kin_now) = kin_now {
             self.observe_isolate(cmd, &p, &m, kin_now, true);
         }
-        laps.lap(6);
+        laps.lap(Stage::Isolation);
     }
 
     /// The torque-error and acceleration-error bounds at the start of the step (at the
@@ -447,7 +469,9 @@ impl Sim {
     }
 
     /// The true plant over the step (RK4 with the drive held, end stops not applied)
-    /// and the fault slots whose component force acted in it (bit `i`: slot `i`).
+    /// and the fault slots whose component force acted in it (bit `i`: slot `i`). A
+    /// step whose friction is stiff for RK4 at `dt` is split into
+    /// [`Sim::plant_substeps`] equal RK4 steps (one step: the classical RK4 over `dt`).
     #[inline]
     pub(crate) fn plant_step(&self, p: &PlantStep) -> (State, u8) {
         let (t0, dt) = (self.t, self.cfg.dt);
@@ -457,14 +481,31 @@ impl Sim {
         let friction = unc.has_friction();
         let drive = p.drive;
         let acted = Cell::new(0u8);
-        let next = rk4_step(&self.state, dt, |s, q, qd| {
-            let mut f = faults.component_force_noting(t0 + s, q, qd, &acted);
-            if friction {
-                f += unc.friction(qd);
-            }
-            plant.forward_dynamics(q, qd, &(drive - f))
-        });
+        let n = self.plant_substeps();
+        let h = dt / f64::from(n);
+        let mut next = self.state;
+        for k in 0..n {
+            let tk = t0 + f64::from(k) * h;
+            next = rk4_step(&next, h, |s, q, qd| {
+                let mut f = faults.component_force_noting(tk + s, q, qd, &acted);
+                if friction {
+                    f += unc.friction(qd);
+                }
+                plant.forward_dynamics(q, qd, &(drive - f))
+            });
+        }
         (next, acted.get())
+    }
+
+    /// The RK4 sub-steps of the coming physics step: the scenario's count before any
+    /// component fault's onset, the count with every component fault after.
+    #[inline]
+    pub(crate) fn plant_substeps(&self) -> u32 {
+        if self.substeps[1] > self.substeps[0] && self.component_forces_possible() {
+            self.substeps[1]
+        } else {
+            self.substeps[0]
+        }
     }
 
     /// Whether a component fault has its onset before the coming step's end (its forces
@@ -513,8 +554,8 @@ impl Sim {
         let bound = self.threshold.bound();
         let terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         let (w, a) = bound.torque_bound(&terms, tau, &self.qd_m);
-        let eta = bound.eta_from_torque(&w, &terms);
-        Measured { terms, w, a, eta, coupling: bound.coupling_bound(&terms) }
+        let (eta, coupling) = bound.eta_and_coupling(&w, &terms);
+        Measured { terms, w, a, eta, coupling }
     }
 
     /// The last part of a physics step, given the model side `m` at the measured
@@ -603,27 +644,27 @@ impl Sim {
     fn detect_state(&self) -> DetectState {
         let (th, k) = (&self.threshold, &self.kinematic);
         DetectState {
-            v_hat: self.observer.v_hat,
-            e0: self.e0,
-            filt: th.filt,
-            q_hat: k.q_hat,
-            r: k.r,
-            kfilt: k.filt,
-            init: k.init,
-            thr: self.thr,
-            kin_thr: self.kin_thr,
+            v_hat: self.observer.v_hat.into(),
+            e0: self.e0.into(),
+            filt: th.filt.into(),
+            q_hat: k.q_hat.into(),
+            r: k.r.into(),
+            kfilt: k.filt.into(),
+            init: k.init.into(),
+            thr: self.thr.into(),
+            kin_thr: self.kin_thr.into(),
         }
     }
 
     /// Take back what [`DetectX4`] held.
     #[inline]
     fn set_detect_state(&mut self, s: &DetectState) {
-        self.observer.v_hat = s.v_hat;
-        self.e0 = s.e0;
-        self.threshold.filt = s.filt;
+        self.observer.v_hat = s.v_hat.into();
+        self.e0 = s.e0.into();
+        self.threshold.filt = s.filt.into();
         let k = &mut self.kinematic;
-        (k.q_hat, k.r, k.filt, k.init) = (s.q_hat, s.r, s.kfilt, s.init);
-        (self.thr, self.kin_thr) = (s.thr, s.kin_thr);
+        (k.q_hat, k.r, k.filt, k.init) = (s.q_hat.into(), s.r.into(), s.kfilt.into(), s.init.into());
+        (self.thr, self.kin_thr) = (s.thr.into(), s.kin_thr.into());
     }
 
     /// The constants of this simulation's detecting steps (while it
@@ -632,18 +673,17 @@ impl Sim {
     fn detect_consts(&self) -> DetectConsts {
         let (th, k) = (&self.threshold, &self.kinematic);
         DetectConsts {
-            dt: self.cfg.dt,
-            gamma: self.observer.config().gamma,
-            h: self.observer.h,
-            f_hat: self.f_hat,
+            gamma: self.observer.config().gamma.into(),
+            h: self.observer.h.into(),
+            f_hat: self.f_hat.into(),
             thr_dt: th.dt,
-            decay: th.decay,
+            decay: th.decay.into(),
             safety: th.safety,
-            offset: th.offset,
+            offset: th.offset.into(),
             ldt: k.ldt,
             kin_safety: k.safety,
-            kin_offset: k.offset,
-            fixed: self.cfg.threshold.fixed,
+            kin_offset: k.offset.into(),
+            fixed: self.cfg.threshold.fixed.into(),
         }
     }
 
@@ -664,31 +704,32 @@ impl Sim {
         // The bank's input, for its filters (unless they ran in lanes) and its tests
         // (once started: `m`'s bounds are read only then).
         if filters || self.bank.active() {
-            let (tau, tau0, c) = (p.tau, self.tau0, self.bank_consts());
+            let (tau, tau0, th) = (p.tau, self.tau0, &self.cfg.threshold);
+            let noise_gain: Vector3<f64> = self.filter_consts.noise_gain.into();
             let input = BankInput {
                 t,
-                dt: c.dt,
-                gamma: &c.gamma,
+                dt: self.cfg.dt,
+                gamma: &self.cfg.observer.gamma,
                 terms: &self.terms,
                 a0: &p.a0,
                 a1: &m.a,
                 w: &p.w0.sup(&m.w),
-                noise_qd: &c.noise_qd,
-                noise_sigmas: c.noise_sigmas,
-                torque_filter: c.torque_filter,
-                torque_floor: c.torque_floor,
-                noise_gain: &c.noise_gain,
+                noise_qd: &self.scenario.bounds.noise_qd,
+                noise_sigmas: th.noise_sigmas,
+                torque_filter: th.torque_filter,
+                torque_floor: th.torque_floor,
+                noise_gain: &noise_gain,
                 tau: &tau,
                 tau0: &tau0,
                 q: &self.q_m,
                 qd: &self.qd_m,
             };
             if filters {
-                self.bank.filters.update(&input, &m.coupling);
+                self.bank.filters.update_with(&self.filter_consts, &input, &m.coupling);
             }
             self.bank.update_tests(&input, &m.coupling, kin_now);
         }
-        let (z, zb) = (*self.bank.torque_residual(), *self.bank.torque_threshold());
+        let (z, zb) = (self.bank.torque_residual(), self.bank.torque_threshold());
         raise(&mut self.alarm_torque, t, |j| z[j].abs() > zb[j]);
         if self.alarm_torque.time == Some(t) {
             // The bank starts on the torque alarm too; give it this step's data.
@@ -696,21 +737,6 @@ impl Sim {
         }
         if cmd.adapt_on_alarm && !self.observer.adapting && self.alarm_time().is_some() {
             self.start_adaptation();
-        }
-    }
-
-    /// The constants of this simulation's bank filters: where each comes from is known
-    /// here only (the scalar bank's input and [`crate::lanes::BankX4`] both take them).
-    #[inline]
-    fn bank_consts(&self) -> crate::lanes::BankConsts {
-        crate::lanes::BankConsts {
-            dt: self.cfg.dt,
-            gamma: self.cfg.observer.gamma,
-            noise_qd: self.scenario.bounds.noise_qd,
-            noise_sigmas: self.cfg.threshold.noise_sigmas,
-            torque_filter: self.cfg.threshold.torque_filter,
-            torque_floor: self.cfg.threshold.torque_floor,
-            noise_gain: self.bank_noise,
         }
     }
 
@@ -735,7 +761,7 @@ impl Sim {
     }
 
     /// [`Sim::step_period`], marking the end of each stage of its physics steps
-    /// ([`crate::profile::STAGES`]) in `laps`.
+    /// ([`Stage`]) in `laps`.
     #[inline]
     pub(crate) fn step_period_laps<R: Rng + ?Sized, L: Laps>(
         &mut self,
@@ -753,272 +779,11 @@ impl Sim {
             }
             done += 1;
             self.accumulate(&mut rep);
-            laps.lap(7);
+            laps.lap(Stage::Report);
             laps.steps(1);
         }
         self.finish_period(&mut rep, done);
         rep
-    }
-
-    /// [`Sim::step_period`] of four simulations with the same `frame_skip` at once:
-    /// whenever all four run, their bounds at the start of a physics step, their plants
-    /// (component-fault forces from the scalar code, per lane and stage), their model
-    /// side at the measured state, their bank filters and (while no observer adapts)
-    /// their detection are stepped together in SIMD lanes ([`crate::lanes`]);
-    /// each simulation's bits are those of [`Sim::step_period`] (the same operations on
-    /// its own state, in the same order).
-    pub(crate) fn step_period4<R: Rng + ?Sized>(
-        sims: [&mut Sim; 4],
-        cmds: [&Command; 4],
-        rngs: [&mut R; 4],
-    ) -> [PeriodReport; 4] {
-        Self::step_period4_laps(sims, cmds, rngs, &mut NoLaps)
-    }
-
-    /// [`Sim::step_period4`], marking the end of each stage of the four sims' physics
-    /// step ([`crate::profile::STAGES`]) in `laps` (the per-period gathers into lanes
-    /// count in the first step's control, the write-back of the bank filters at the
-    /// period's end in its last report).
-    #[inline]
-    pub(crate) fn step_period4_laps<R: Rng + ?Sized, L: Laps>(
-        mut sims: [&mut Sim; 4],
-        cmds: [&Command; 4],
-        rngs: [&mut R; 4],
-        laps: &mut L,
-    ) -> [PeriodReport; 4] {
-        let mut reps = [PeriodReport::default(); 4];
-        let mut done = [0usize; 4];
-        let mut active = [true; 4];
-        let frame_skip = sims[0].cfg.frame_skip;
-        let dt = sims[0].cfg.dt;
-        debug_assert!(sims.iter().all(|s| s.cfg.frame_skip == frame_skip && s.cfg.dt == dt));
-        // The per-episode constants in lanes once per period (no reset inside a period).
-        let mut plant = crate::lanes::PlantX4::gather(
-            [0, 1, 2, 3].map(|i| &sims[i].plant_dyn),
-            [0, 1, 2, 3].map(|i| &sims[i].scenario.uncertainty),
-        );
-        let bounds = crate::lanes::BoundX4::gather(
-            [0, 1, 2, 3].map(|i| sims[i].threshold.bound()),
-            [0, 1, 2, 3].map(|i| &sims[i].model_dyn),
-        );
-        let bank = crate::lanes::BankX4::gather([0, 1, 2, 3].map(|i| sims[i].bank_consts()));
-        // The four banks' filter states in lanes while every step runs in lanes (written
-        // back to the banks before a scalar step and at the end of the period).
-        let mut held: Option<FiltersX4> = None;
-        // The four detection states and the period's peaks in lanes while every step's
-        // detection runs in lanes (written back likewise, and as soon as an observer
-        // adapts or a position sensor is distrusted: scalar code reads them then).
-        let mut det: Option<DetectX4> = None;
-        // The model side of the current step in lanes, for the bank filters.
-        let mut side = BankSideX4::default();
-        let mut measured = [Measured::default(); 4];
-        // Every field a step reads is written in it first (the control part, then the
-        // bounds): held over the period rather than zeroed per step.
-        let mut steps = [PlantStep::default(); 4];
-        for _ in 0..frame_skip {
-            let mut pending: [Option<&mut PlantStep>; 4] = [None, None, None, None];
-            for (i, (slot, p)) in pending.iter_mut().zip(steps.iter_mut()).enumerate() {
-                if active[i] && sims[i].physics_begin_control(cmds[i], p) {
-                    *slot = Some(p);
-                }
-            }
-            laps.lap(0);
-            let mut next = [State::default(); 4];
-            if let [Some(p0), Some(p1), Some(p2), Some(p3)] = &mut pending {
-                let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                let start = crate::lanes::start_bounds_lanes(
-                    &bounds,
-                    view.map(|s| &s.terms),
-                    [&p0.tau, &p1.tau, &p2.tau, &p3.tau],
-                    view.map(|s| &s.qd_m),
-                    &mut side,
-                );
-                for (p, [w, a, eta]) in [p0, p1, p2, p3].into_iter().zip(start) {
-                    (p.w0, p.a0, p.eta0) = (w, a, eta);
-                }
-                laps.lap(1);
-                plant.set_step(
-                    [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.drive)),
-                    view.map(Sim::component_forces_possible),
-                );
-                let acted = [(); 4].map(|_| Cell::new(0u8));
-                let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
-                    view[i].scenario.faults.component_force_noting(view[i].t + s, q, qd, &acted[i])
-                };
-                next = crate::lanes::rk4_plant_lanes(&plant, &view.map(|s| s.state), dt, &forces);
-                for (p, a) in pending.iter_mut().zip(&acted) {
-                    if let Some(p) = p {
-                        p.acted = a.get();
-                    }
-                }
-            } else {
-                for i in 0..4 {
-                    if let Some(p) = &mut pending[i] {
-                        sims[i].start_bounds(p);
-                        (next[i], p.acted) = sims[i].plant_step(p);
-                    }
-                }
-            }
-            laps.lap(2);
-            let mut qd_prev: [Option<Vector3<f64>>; 4] = [None; 4];
-            for i in 0..4 {
-                if let (true, Some(p)) = (active[i], &pending[i]) {
-                    qd_prev[i] = sims[i].physics_end_measure(p, next[i], &mut *rngs[i]);
-                }
-            }
-            laps.lap(3);
-            // All four measured (so all four pending): their model sides in lanes, the
-            // observers and alarms one by one, the bank filters of the four in lanes
-            // (skipped by a sub-env that diverged in its observer), the rest one by one.
-            let lanes = qd_prev.iter().all(Option::is_some);
-            // Whether this step's residual peaks are taken in lanes (its detection ran
-            // there and the bank filters are held).
-            let mut lane_peaks = false;
-            if lanes {
-                let tau = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(Vector3::zeros(), |p| p.tau));
-                {
-                    let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                    let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
-                    crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured, &mut side);
-                }
-                laps.lap(4);
-                let mut kin: [Option<[bool; 3]>; 4] = [None; 4];
-                let crossed = if sims.iter().all(|s| s.detects_in_lanes()) {
-                    let d = det.get_or_insert_with(|| {
-                        let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                        let [r0, r1, r2, r3] = &reps;
-                        DetectX4::gather(view.map(Sim::detect_state), view.map(Sim::detect_consts), [r0, r1, r2, r3])
-                    });
-                    let zero = Vector3::zeros();
-                    let g0 = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(&zero, |p| &p.g0));
-                    let v0 = [0, 1, 2, 3].map(|i| qd_prev[i].as_ref().unwrap_or(&zero));
-                    let q_raw = [&sims[0].q_raw, &sims[1].q_raw, &sims[2].q_raw, &sims[3].q_raw];
-                    d.step(DetectStep { side: &side, g0, qd_prev: v0, q_raw })
-                } else {
-                    None
-                };
-                if let Some(c) = crossed {
-                    for i in 0..4 {
-                        let c = c.env(i);
-                        sims[i].terms = measured[i].terms;
-                        sims[i].raise_alarms(&c);
-                        kin[i] = Some(c.kinematic);
-                    }
-                } else {
-                    // Some observer adapts, trusts no sensor or diverged: the scalar
-                    // detection, from and to the sims' own state.
-                    if let Some(d) = det.take() {
-                        put_back(&d, &mut sims, &mut reps);
-                    }
-                    for i in 0..4 {
-                        side.measured_rest(i, &mut measured[i]);
-                        if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
-                            kin[i] = sims[i].observe_detect(p, &measured[i], v);
-                        }
-                    }
-                }
-                laps.lap(5);
-                let commit = kin.map(|k| k.is_some());
-                let [s0, s1, s2, s3] = &mut sims;
-                let st = BankStep {
-                    side: &side,
-                    tau: tau.each_ref(),
-                    tau0: [&s0.tau0, &s1.tau0, &s2.tau0, &s3.tau0],
-                    q: [&s0.q_m, &s1.q_m, &s2.q_m, &s3.q_m],
-                    qd: [&s0.qd_m, &s1.qd_m, &s2.qd_m, &s3.qd_m],
-                };
-                if commit == [true; 4] {
-                    let held = held.get_or_insert_with(|| {
-                        FiltersX4::gather([&s0.bank.filters, &s1.bank.filters, &s2.bank.filters, &s3.bank.filters])
-                    });
-                    held.step(&bank, st);
-                    let all = s0.bank.active() || s1.bank.active() || s2.bank.active() || s3.bank.active();
-                    let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
-                    held.publish(f, all);
-                } else {
-                    // Rare (a sub-env diverged in its observer): from and to the banks.
-                    if let Some(h) = held.take() {
-                        h.scatter([
-                            &mut s0.bank.filters,
-                            &mut s1.bank.filters,
-                            &mut s2.bank.filters,
-                            &mut s3.bank.filters,
-                        ]);
-                    }
-                    let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
-                    bank_filters_lanes(&bank, f, st, commit);
-                }
-                for i in 0..4 {
-                    if let (Some(p), Some(k)) = (&pending[i], kin[i]) {
-                        if crossed.is_some() && sims[i].bank.active() {
-                            // A started bank's tests read the bounds (the scalar
-                            // detection has taken them already).
-                            side.measured_rest(i, &mut measured[i]);
-                        }
-                        sims[i].observe_isolate(cmds[i], p, &measured[i], k, false);
-                    }
-                }
-                lane_peaks = crossed.is_some();
-            } else {
-                // The scalar bank filters read and write the banks' own state. (A
-                // profile charges this rare branch's model side and detection to the
-                // isolation stage: one mark after it.)
-                if let Some(d) = det.take() {
-                    put_back(&d, &mut sims, &mut reps);
-                }
-                if let Some(h) = held.take() {
-                    let [s0, s1, s2, s3] = &mut sims;
-                    h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
-                }
-                for i in 0..4 {
-                    if let (Some(p), Some(v)) = (&pending[i], &qd_prev[i]) {
-                        measured[i] = sims[i].measured(&p.tau);
-                        sims[i].physics_end_observe(cmds[i], p, &measured[i], v);
-                    }
-                }
-            }
-            laps.lap(6);
-            for i in 0..4 {
-                if !active[i] {
-                    continue;
-                }
-                if sims[i].termination.is_some() {
-                    reps[i].termination = sims[i].termination;
-                    active[i] = false;
-                    continue;
-                }
-                done[i] += 1;
-                laps.steps(1);
-                if lane_peaks {
-                    sims[i].accumulate_track(&mut reps[i]);
-                } else {
-                    sims[i].accumulate(&mut reps[i]);
-                }
-            }
-            if let (true, Some(d), Some(h)) = (lane_peaks, &mut det, &held) {
-                d.peaks(h);
-            }
-            if let Some(d) = det.take_if(|_| !sims.iter().all(|s| s.detects_in_lanes())) {
-                // An observer started adapting: the next step's control and sensors
-                // read its state.
-                put_back(&d, &mut sims, &mut reps);
-            }
-            laps.lap(7);
-            if !active.iter().any(|&a| a) {
-                break;
-            }
-        }
-        if let Some(h) = held.take() {
-            let [s0, s1, s2, s3] = &mut sims;
-            h.scatter([&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters]);
-        }
-        if let Some(d) = det.take() {
-            put_back(&d, &mut sims, &mut reps);
-        }
-        for i in 0..4 {
-            sims[i].finish_period(&mut reps[i], done[i]);
-        }
-        reps
     }
 
     /// Add the physics step that just ended to the period's report.
@@ -1137,33 +902,21 @@ impl Sim {
             self.ref_phase.set_step(omega, self.cfg.dt);
         }
         self.dist_phase.set_step(&self.scenario.uncertainty.disturbance_omega, self.cfg.dt);
-        self.bank_noise = bank_noise_gain(&self.cfg);
+        self.filter_consts = FilterConsts::new(&bank_consts(&self.cfg, &self.scenario));
+        self.substeps = plant_substeps(&self.scenario, self.cfg.dt)?;
         self.terms = self.model_dyn.terms(&self.q_m, &self.qd_m);
         Ok(())
     }
 }
 
-/// Write the detection states and peaks `d` held in lanes back to four sims and their
-/// period reports.
-#[inline]
-fn put_back(d: &DetectX4, sims: &mut [&mut Sim; 4], reps: &mut [PeriodReport; 4]) {
-    let [r0, r1, r2, r3] = reps;
-    for (s, st) in sims.iter_mut().zip(d.scatter([r0, r1, r2, r3])) {
-        s.set_detect_state(&st);
-    }
-}
-
-/// `x / thr` for `x >= 0`, `thr >= 0`: 0 when both are 0 (a zero threshold with a zero
-/// residual has not been crossed), never NaN.
-#[inline]
-pub(crate) fn ratio(x: f64, thr: f64) -> f64 {
-    if thr > 0.0 {
-        x / thr
-    } else if x > 0.0 {
-        f64::INFINITY
-    } else {
-        0.0
-    }
+/// [`Sim`]'s RK4 sub-steps per physics step for `scenario` at `dt`: `[before, after]`
+/// the first component fault's onset ([`plant::substeps`] of the unmodelled friction's
+/// stiffness, plus the component faults' after).
+fn plant_substeps(scenario: &Scenario, dt: f64) -> Result<[u32; 2]> {
+    let inertia = scenario.plant.dynamics().min_inertia();
+    let before = scenario.uncertainty.damping_bound();
+    let after = before + scenario.faults.damping_bound();
+    Ok([plant::substeps(&before, inertia, dt)?, plant::substeps(&after, inertia, dt)?])
 }
 
 /// The earliest of the times that are set.
