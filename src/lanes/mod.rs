@@ -429,46 +429,27 @@ pub(crate) mod avx2 {
     }
 }
 
-/// `(sin x, cos x)` per lane, bit-identical to [`math::sin_cos`] lane by lane.
+/// `(sin x, cos x)` per lane, bit-identical to [`math::sin_cos`] lane by lane (the same
+/// [`math::reduce`] and kernels; the quadrant by bit operations instead of a branch).
 #[inline(always)]
 pub fn sin_cos<L: Lane>(x: L) -> (L, L) {
     if !x.trig_fast() {
         // Rare: a huge, infinite or NaN argument takes the scalar path's fallback.
         return scalar_sin_cos(x);
     }
-    let t = x * std::f64::consts::FRAC_2_PI + L::splat(math::ROUND_MAGIC);
-    let n = t - L::splat(math::ROUND_MAGIC);
-    let r = ((x - n * math::PIO2_1) - n * math::PIO2_2) - n * math::PIO2_3;
-    let r = r - n * math::PIO2_3T;
-    L::quadrant(kernel_sin(r), kernel_cos(r), t)
+    let (r, t) = math::reduce(x);
+    L::quadrant(math::kernel_sin(r), math::kernel_cos(r), t)
 }
 
-/// `e^x` per lane, bit-identical to [`math::exp`] lane by lane.
+/// `e^x` per lane, bit-identical to [`math::exp`] lane by lane (the same
+/// [`math::exp_parts`], scaled by a normal `2^k`).
 #[inline(always)]
 pub fn exp<L: Lane>(x: L) -> L {
     if !x.all_within(math::EXP_FAST_LO, math::EXP_FAST_HI) {
         // Rare: an argument near or past under/overflow, or NaN: the scalar function.
         return scalar_exp(x);
     }
-    let c = &math::INV_FACT;
-    let t = x * math::LOG2_E + L::splat(math::ROUND_MAGIC);
-    let kf = t - L::splat(math::ROUND_MAGIC);
-    let r = (x - kf * math::LN2_HI) - kf * math::LN2_LO;
-    let r2 = r * r;
-    let r4 = r2 * r2;
-    let r8 = r4 * r4;
-    let p01 = L::splat(c[0]) + r;
-    let p23 = L::splat(c[2]) + r * c[3];
-    let p45 = L::splat(c[4]) + r * c[5];
-    let p67 = L::splat(c[6]) + r * c[7];
-    let p89 = L::splat(c[8]) + r * c[9];
-    let pab = L::splat(c[10]) + r * c[11];
-    let pcd = L::splat(c[12]) + r * c[13];
-    let p0_3 = p01 + r2 * p23;
-    let p4_7 = p45 + r2 * p67;
-    let p8_b = p89 + r2 * pab;
-    let p8_d = p8_b + r4 * pcd;
-    let p = p0_3 + r4 * p4_7 + r8 * p8_d;
+    let (p, t) = math::exp_parts(x);
     p * t.pow2_round()
 }
 
@@ -515,26 +496,6 @@ fn scalar_sin_cos<L: Lane>(x: L) -> (L, L) {
         (sin[i], cos[i]) = math::sin_cos(x[i]);
     }
     (L::load(sin), L::load(cos))
-}
-
-#[inline(always)]
-fn kernel_sin<L: Lane>(x: L) -> L {
-    use math::{S1, S2, S3, S4, S5, S6};
-    let z = x * x;
-    let r = L::splat(S2) + z * (L::splat(S3) + z * (L::splat(S4) + z * (L::splat(S5) + z * S6)));
-    x + z * x * (L::splat(S1) + z * r)
-}
-
-#[inline(always)]
-fn kernel_cos<L: Lane>(x: L) -> L {
-    use math::{C1, C2, C3, C4, C5, C6};
-    let z = x * x;
-    let r =
-        z * (L::splat(C1) + z * (L::splat(C2) + z * (L::splat(C3) + z * (L::splat(C4) + z * (L::splat(C5) + z * C6)))));
-    let hz = z * 0.5;
-    let one = L::splat(1.0);
-    let w = one - hz;
-    w + (((one - w) - hz) + z * r)
 }
 
 /// A field of a struct generic over its arithmetic in its lane form: [`F64x4`] or an

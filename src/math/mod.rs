@@ -105,37 +105,49 @@ pub(crate) const C4: f64 = -2.755_731_435_139_066_330_35e-07;
 pub(crate) const C5: f64 = 2.087_572_321_298_174_827_90e-09;
 pub(crate) const C6: f64 = -1.135_964_755_778_819_482_65e-11;
 
-/// Reduce `x` to `r` in about `[-pi/4, pi/4]` with `x = n pi/2 + r`; returns `(r, n mod 4)`.
+/// Reduce `x` to `r` in about `[-pi/4, pi/4]` with `x = n pi/2 + r`; returns `(r, t)`,
+/// `t = x 2/pi + ROUND_MAGIC`, whose low mantissa bits hold `n` (the quadrant). Written
+/// once for `f64` and the lanes (as are the two kernels and [`exp_parts`]).
 #[inline(always)]
-fn reduce(x: f64) -> (f64, u64) {
-    let t = x * std::f64::consts::FRAC_2_PI + ROUND_MAGIC;
-    let q = t.to_bits() & 3;
-    let n = t - ROUND_MAGIC;
+pub(crate) fn reduce<R: Real>(x: R) -> (R, R) {
+    let t = x * std::f64::consts::FRAC_2_PI + R::splat(ROUND_MAGIC);
+    let n = t - R::splat(ROUND_MAGIC);
     let r = ((x - n * PIO2_1) - n * PIO2_2) - n * PIO2_3;
-    (r - n * PIO2_3T, q)
+    (r - n * PIO2_3T, t)
 }
 
+/// `(r, n mod 4)` of [`reduce`].
 #[inline(always)]
-fn kernel_sin(x: f64) -> f64 {
-    let z = x * x;
-    let r = S2 + z * (S3 + z * (S4 + z * (S5 + z * S6)));
-    x + z * x * (S1 + z * r)
+fn reduce_quadrant(x: f64) -> (f64, u64) {
+    let (r, t) = reduce(x);
+    (r, t.to_bits() & 3)
 }
 
+/// fdlibm's `__kernel_sin` on `[-pi/4, pi/4]`.
 #[inline(always)]
-fn kernel_cos(x: f64) -> f64 {
+pub(crate) fn kernel_sin<R: Real>(x: R) -> R {
     let z = x * x;
-    let r = z * (C1 + z * (C2 + z * (C3 + z * (C4 + z * (C5 + z * C6)))));
-    let hz = 0.5 * z;
-    let w = 1.0 - hz;
-    w + (((1.0 - w) - hz) + z * r)
+    let r = R::splat(S2) + z * (R::splat(S3) + z * (R::splat(S4) + z * (R::splat(S5) + z * S6)));
+    x + z * x * (R::splat(S1) + z * r)
+}
+
+/// fdlibm's `__kernel_cos` on `[-pi/4, pi/4]`.
+#[inline(always)]
+pub(crate) fn kernel_cos<R: Real>(x: R) -> R {
+    let z = x * x;
+    let r =
+        z * (R::splat(C1) + z * (R::splat(C2) + z * (R::splat(C3) + z * (R::splat(C4) + z * (R::splat(C5) + z * C6)))));
+    let hz = z * 0.5;
+    let one = R::splat(1.0);
+    let w = one - hz;
+    w + (((one - w) - hz) + z * r)
 }
 
 /// `(sin x, cos x)`.
 #[inline(always)]
 pub fn sin_cos(x: f64) -> (f64, f64) {
     if x.abs() <= TRIG_FAST_MAX {
-        let (r, q) = reduce(x);
+        let (r, q) = reduce_quadrant(x);
         let (s, c) = (kernel_sin(r), kernel_cos(r));
         match q {
             0 => (s, c),
@@ -153,7 +165,7 @@ pub fn sin_cos(x: f64) -> (f64, f64) {
 #[inline(always)]
 pub fn sin(x: f64) -> f64 {
     if x.abs() <= TRIG_FAST_MAX {
-        let (r, q) = reduce(x);
+        let (r, q) = reduce_quadrant(x);
         match q {
             0 => kernel_sin(r),
             1 => kernel_cos(r),
@@ -169,7 +181,7 @@ pub fn sin(x: f64) -> f64 {
 #[inline(always)]
 pub fn cos(x: f64) -> f64 {
     if x.abs() <= TRIG_FAST_MAX {
-        let (r, q) = reduce(x);
+        let (r, q) = reduce_quadrant(x);
         match q {
             0 => kernel_cos(r),
             1 => -kernel_sin(r),
@@ -211,6 +223,32 @@ const EXP_MAX: f64 = 709.782_712_893_384;
 /// Below this `exp` underflows to zero.
 const EXP_MIN: f64 = -745.133_219_101_941_1;
 
+/// [`exp`]'s main path before its scaling: `(p, t)` with `e^x = p 2^k`, `t = x log2 e +
+/// ROUND_MAGIC` holding `k = round(x log2 e)` in its low bits. `r = x - k ln 2` by
+/// Cody-Waite in two parts, then the Taylor series to `r^13 / 13!` (truncation < 2e-18
+/// for `|r| <= ln2/2`) by Estrin's scheme.
+#[inline(always)]
+pub(crate) fn exp_parts<R: Real>(x: R) -> (R, R) {
+    let t = x * LOG2_E + R::splat(ROUND_MAGIC);
+    let kf = t - R::splat(ROUND_MAGIC);
+    let r = (x - kf * LN2_HI) - kf * LN2_LO;
+    let (r2, c) = (r * r, &INV_FACT);
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let p01 = R::splat(c[0]) + r;
+    let p23 = R::splat(c[2]) + r * c[3];
+    let p45 = R::splat(c[4]) + r * c[5];
+    let p67 = R::splat(c[6]) + r * c[7];
+    let p89 = R::splat(c[8]) + r * c[9];
+    let pab = R::splat(c[10]) + r * c[11];
+    let pcd = R::splat(c[12]) + r * c[13];
+    let p0_3 = p01 + r2 * p23;
+    let p4_7 = p45 + r2 * p67;
+    let p8_b = p89 + r2 * pab;
+    let p8_d = p8_b + r4 * pcd;
+    (p0_3 + r4 * p4_7 + r8 * p8_d, t)
+}
+
 /// `e^x`.
 #[inline(always)]
 pub fn exp(x: f64) -> f64 {
@@ -223,27 +261,8 @@ pub fn exp(x: f64) -> f64 {
     if x > EXP_MAX {
         return f64::INFINITY;
     }
-    let t = x * LOG2_E + ROUND_MAGIC;
+    let (p, t) = exp_parts(x);
     let k = (t.to_bits() as i64 as i32) as i64; // the low 32 bits hold round(x log2 e)
-    let kf = t - ROUND_MAGIC;
-    let r = (x - kf * LN2_HI) - kf * LN2_LO;
-    // Taylor series to r^13 / 13! (truncation < 2e-18 for |r| <= ln2/2), Estrin's scheme.
-    let r2 = r * r;
-    let r4 = r2 * r2;
-    let r8 = r4 * r4;
-    let c = &INV_FACT;
-    let p01 = c[0] + r;
-    let p23 = c[2] + r * c[3];
-    let p45 = c[4] + r * c[5];
-    let p67 = c[6] + r * c[7];
-    let p89 = c[8] + r * c[9];
-    let pab = c[10] + r * c[11];
-    let pcd = c[12] + r * c[13];
-    let p0_3 = p01 + r2 * p23;
-    let p4_7 = p45 + r2 * p67;
-    let p8_b = p89 + r2 * pab;
-    let p8_d = p8_b + r4 * pcd;
-    let p = p0_3 + r4 * p4_7 + r8 * p8_d;
     if k >= -1021 {
         // 2^k as a normal number (k <= 1024 here; 2^1024 is represented as 2 * 2^1023).
         if k <= 1023 {
