@@ -5,7 +5,7 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;
 use rand::SeedableRng;
-use scara_fault::lanes::{rk4_plant_lanes, DynamicsX4, F64x4, PlantX4};
+use scara_fault::lanes::{dispatch, rk4_plant_lanes, DynamicsX4, F64x4, Lane, LaneFn, PlantX4};
 use scara_fault::plant::rk4_step;
 use scara_fault::scenario::Uncertainty;
 use scara_fault::{
@@ -13,6 +13,17 @@ use scara_fault::{
     SimConfig, State,
 };
 use std::hint::black_box;
+
+/// One RK4 step of four arms without component forces, in the lanes `dispatch` picks.
+struct Rk4<'a>(&'a PlantX4, &'a [State; 4]);
+
+impl LaneFn for Rk4<'_> {
+    type Out = [State; 4];
+    #[inline(always)]
+    fn call<L: Lane>(self) -> [State; 4] {
+        rk4_plant_lanes::<L>(self.0, self.1, 1e-3, &|_, _, _, _| Vector3::zeros())
+    }
+}
 
 fn kernel(c: &mut Criterion) {
     let arm = ArmParams::default().dynamics();
@@ -55,7 +66,7 @@ fn kernel(c: &mut Criterion) {
     let mut four = [s; 4];
     c.bench_function("plant_rk4_friction_x4_lanes", |b| {
         b.iter(|| {
-            four = rk4_plant_lanes(black_box(&p), &four, 1e-3, &|_, _, _, _| Vector3::zeros());
+            four = dispatch(Rk4(black_box(&p), &four));
         })
     });
 

@@ -14,9 +14,6 @@ use nalgebra::Vector3;
 use super::{gather3, ld, load3, sin_cos, sup, F64x4, Lane};
 use crate::isolation::{FilterConsts, FilterInput, Filters};
 
-#[cfg(target_arch = "x86_64")]
-use super::avx2::Avx;
-
 /// Four episodes' constants of the bank's filters (lane `i` is episode `i`).
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct BankX4 {
@@ -121,43 +118,22 @@ impl FiltersX4 {
     }
 
     /// One physics step of the four filters (every lane: the four sub-envs all reached
-    /// their bank).
-    pub(crate) fn step(&mut self, c: &BankX4, s: BankStep<'_>) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 (checked just above).
-                return unsafe { held_avx2(c, &mut self.0, s) };
-            }
-        }
-        step_generic::<F64x4>(c, &mut self.0, s)
+    /// their bank), in lanes `L`.
+    #[inline(always)]
+    pub(crate) fn step<L: Lane>(&mut self, c: &BankX4, s: BankStep<'_>) {
+        filters_step::<L>(c, &mut self.0, s)
     }
 }
 
-/// One physics step of four sub-envs' bank filters from and to their `Filters`; lane
-/// `i`'s new state is written to `f[i]` only where `commit[i]` (a sub-env that diverged
-/// in this step's observer skips its bank, as in the scalar step).
-pub(crate) fn bank_filters_lanes(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool; 4]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { filters_avx2(c, f, s, commit) };
-        }
-    }
-    filters_generic::<F64x4>(c, f, s, commit)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn filters_avx2(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool; 4]) {
-    filters_generic::<Avx>(c, f, s, commit)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn held_avx2(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
-    step_generic::<Avx>(c, x, s)
+/// One physics step of four sub-envs' bank filters from and to their `Filters`, in
+/// lanes `L`; lane `i`'s new state is written to `f[i]` only where `commit[i]` (a
+/// sub-env that diverged in this step's observer skips its bank, as in the scalar step).
+#[inline(always)]
+pub(crate) fn bank_filters_lanes<L: Lane>(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool; 4]) {
+    let [f0, f1, f2, f3] = f;
+    let mut x = Filters::gather([&*f0, &*f1, &*f2, &*f3]);
+    filters_step::<L>(c, &mut x, s);
+    scatter(&x, [f0, f1, f2, f3], commit);
 }
 
 /// Lane `i` of the state written to `f[i]` where `commit[i]`.
@@ -171,18 +147,10 @@ fn scatter(s: &Filters<F64x4>, f: [&mut Filters; 4], commit: [bool; 4]) {
     }
 }
 
-#[inline(always)]
-fn filters_generic<L: Lane>(c: &BankX4, f: [&mut Filters; 4], s: BankStep<'_>, commit: [bool; 4]) {
-    let [f0, f1, f2, f3] = f;
-    let mut x = Filters::gather([&*f0, &*f1, &*f2, &*f3]);
-    step_generic::<L>(c, &mut x, s);
-    scatter(&x, [f0, f1, f2, f3], commit);
-}
-
 /// [`Filters::step3`] on four lanes, on the state in memory, with the model side's
 /// lanes as they are.
 #[inline(always)]
-fn step_generic<L: Lane>(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
+fn filters_step<L: Lane>(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
     let side = s.side;
     let w0 = load3::<L>(&side.w0);
     let w1 = load3::<L>(&side.w1);
@@ -209,7 +177,7 @@ fn step_generic<L: Lane>(c: &BankX4, x: &mut Filters<F64x4>, s: BankStep<'_>) {
 mod tests {
     use super::*;
     use crate::isolation::{noise_gain, BankConsts, BankInput, IsolationBank};
-    use crate::lanes::{measured_lanes, start_bounds_lanes, BoundX4, Measured};
+    use crate::lanes::{dispatch, measured_lanes, start_bounds_lanes, BoundX4, LaneFn, Measured};
     use crate::scenario::UncertaintyBounds;
     use crate::threshold::ModelBound;
     use rand::{RngExt, SeedableRng};
@@ -233,6 +201,24 @@ mod tests {
     /// taken from the lanes that feed it in the kernel.
     #[test]
     fn lane_bank_filters_are_the_scalar_filters_bit_for_bit() {
+        /// One step of the held filters and of the filters from and to the banks, in
+        /// lanes `L`.
+        struct Both<'a> {
+            c: &'a BankX4,
+            st: BankStep<'a>,
+            held: &'a mut FiltersX4,
+            full: [&'a mut Filters; 4],
+            commit: [bool; 4],
+        }
+        impl LaneFn for Both<'_> {
+            type Out = ();
+            #[inline(always)]
+            fn call<L: Lane>(self) {
+                self.held.step::<L>(self.c, self.st);
+                bank_filters_lanes::<L>(self.c, self.full, self.st, self.commit);
+            }
+        }
+
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
         let mut u = move |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
         let dt = 1e-3;
@@ -286,9 +272,15 @@ mod tests {
                 let tau0 = [0; 4].map(|_| Vector3::new(u(-40.0, 40.0), u(-40.0, 40.0), u(-60.0, 60.0)));
                 let held_terms = [0, 1, 2, 3].map(|i| dynamics[i].terms(&q[(i + 1) % 4], &qd[(i + 2) % 4]));
                 let mut side = BankSideX4::default();
-                let start = start_bounds_lanes(&lanes, held_terms.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
+                let start = start_bounds_lanes::<F64x4>(
+                    &lanes,
+                    held_terms.each_ref(),
+                    tau.each_ref(),
+                    qd.each_ref(),
+                    &mut side,
+                );
                 let mut meas = [Measured::default(); 4];
-                measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
+                measured_lanes::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
                 for i in 0..4 {
                     side.measured_rest(i, &mut meas[i]);
                     let [w0, a0, _] = &start[i];
@@ -320,9 +312,8 @@ mod tests {
                     q: q.each_ref(),
                     qd: qd.each_ref(),
                 };
-                held.step(&c, st);
                 let mut plain_state = Filters::gather(plain.each_ref());
-                step_generic::<F64x4>(&c, &mut plain_state, st);
+                filters_step::<F64x4>(&c, &mut plain_state, st);
                 let [p0, p1, p2, p3] = &mut plain;
                 scatter(&plain_state, [p0, p1, p2, p3], [true; 4]);
                 // From and to the banks, lane `step % 4` not committed (then caught up).
@@ -330,7 +321,7 @@ mod tests {
                 let commit = [0, 1, 2, 3].map(|i| i != skip);
                 let before = full[skip];
                 let [f0, f1, f2, f3] = &mut full;
-                bank_filters_lanes(&c, [f0, f1, f2, f3], st, commit);
+                dispatch(Both { c: &c, st, held: &mut held, full: [f0, f1, f2, f3], commit });
                 assert_eq!(bits(&full[skip]), bits(&before), "round {round}, step {step}: an uncommitted lane moved");
                 full[skip] = scalar[skip];
                 let mut out = [scalar[0]; 4];

@@ -13,9 +13,6 @@ use super::{gather3, st, store3, BankSideX4, DynamicsX4, F64x4, Lane, V3};
 use crate::plant::{Dynamics, Terms};
 use crate::threshold::ModelBound;
 
-#[cfg(target_arch = "x86_64")]
-use super::avx2::Avx;
-
 /// Four episodes' model bounds and nominal dynamics (per-episode constants, lane `i`
 /// is episode `i`).
 #[derive(Clone, Copy, Debug, Default)]
@@ -47,74 +44,6 @@ pub(crate) struct Measured {
     pub coupling: [[f64; 3]; 3],
 }
 
-/// [`ModelBound::torque_bound`] and [`ModelBound::eta_from_torque`] of four sub-envs at
-/// the terms they hold, their held torques and measured velocities: `(W, a_n, η̄)` per
-/// lane.
-pub(crate) fn start_bounds_lanes(
-    b: &BoundX4,
-    terms: [&Terms; 4],
-    tau: [&Vector3<f64>; 4],
-    qd: [&Vector3<f64>; 4],
-    side: &mut BankSideX4,
-) -> [[Vector3<f64>; 3]; 4] {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { start_avx2(b, terms, tau, qd, side) };
-        }
-    }
-    start_generic::<F64x4>(b, terms, tau, qd, side)
-}
-
-/// [`Dynamics::terms`] of the nominal models at four measured states, then at those
-/// terms [`ModelBound::torque_bound`] (with the held torques),
-/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`]: the terms into
-/// `out` (in place: no copy of the four results), everything into `side`'s lanes
-/// ([`BankSideX4::measured_rest`] gives a lane's bounds as a [`Measured`]).
-pub(crate) fn measured_lanes(
-    b: &BoundX4,
-    q: [&Vector3<f64>; 4],
-    qd: [&Vector3<f64>; 4],
-    tau: [&Vector3<f64>; 4],
-    out: &mut [Measured; 4],
-    side: &mut BankSideX4,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { measured_avx2(b, q, qd, tau, out, side) };
-        }
-    }
-    measured_generic::<F64x4>(b, q, qd, tau, out, side)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn start_avx2(
-    b: &BoundX4,
-    terms: [&Terms; 4],
-    tau: [&Vector3<f64>; 4],
-    qd: [&Vector3<f64>; 4],
-    side: &mut BankSideX4,
-) -> [[Vector3<f64>; 3]; 4] {
-    start_generic::<Avx>(b, terms, tau, qd, side)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn measured_avx2(
-    b: &BoundX4,
-    q: [&Vector3<f64>; 4],
-    qd: [&Vector3<f64>; 4],
-    tau: [&Vector3<f64>; 4],
-    out: &mut [Measured; 4],
-    side: &mut BankSideX4,
-) {
-    measured_generic::<Avx>(b, q, qd, tau, out, side)
-}
-
 /// Four vectors from three joint lanes.
 #[inline(always)]
 fn scatter3<L: Lane>(v: &V3<L>) -> [Vector3<f64>; 4] {
@@ -127,8 +56,11 @@ fn scatter3<L: Lane>(v: &V3<L>) -> [Vector3<f64>; 4] {
     ]
 }
 
+/// [`ModelBound::torque_bound`] and [`ModelBound::eta_from_torque`] of four sub-envs at
+/// the terms they hold, their held torques and measured velocities: `(W, a_n, η̄)` per
+/// lane, in lanes `L`.
 #[inline(always)]
-fn start_generic<L: Lane>(
+pub(crate) fn start_bounds_lanes<L: Lane>(
     b: &BoundX4,
     terms: [&Terms; 4],
     tau: [&Vector3<f64>; 4],
@@ -146,8 +78,13 @@ fn start_generic<L: Lane>(
     [[w[0], a[0], eta[0]], [w[1], a[1], eta[1]], [w[2], a[2], eta[2]], [w[3], a[3], eta[3]]]
 }
 
+/// [`Dynamics::terms`] of the nominal models at four measured states, then at those
+/// terms [`ModelBound::torque_bound`] (with the held torques),
+/// [`ModelBound::eta_from_torque`] and [`ModelBound::coupling_bound`]: the terms into
+/// `out` (in place: no copy of the four results), everything into `side`'s lanes
+/// ([`BankSideX4::measured_rest`] gives a lane's bounds as a [`Measured`]).
 #[inline(always)]
-fn measured_generic<L: Lane>(
+pub(crate) fn measured_lanes<L: Lane>(
     b: &BoundX4,
     q: [&Vector3<f64>; 4],
     qd: [&Vector3<f64>; 4],
@@ -192,6 +129,7 @@ impl BankSideX4 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lanes::{dispatch, LaneFn};
     use crate::math::Real;
     use crate::scenario::UncertaintyBounds;
     use rand::{RngExt, SeedableRng};
@@ -204,6 +142,32 @@ mod tests {
         let mut v = vec![t.m11, t.m12, t.m22, t.m33, t.s2, t.c2, t.k, t.inv_det, t.inv_m33];
         v.extend(t.v.iter().chain(t.g.iter()));
         bits(&v)
+    }
+
+    /// [`start_bounds_lanes`] and [`measured_lanes`] in lanes `L`, with the measured
+    /// lanes' bounds read back.
+    #[derive(Clone, Copy)]
+    struct Both<'a> {
+        b: &'a BoundX4,
+        held: [&'a Terms; 4],
+        q: [&'a Vector3<f64>; 4],
+        qd: [&'a Vector3<f64>; 4],
+        tau: [&'a Vector3<f64>; 4],
+    }
+
+    impl LaneFn for Both<'_> {
+        type Out = ([[Vector3<f64>; 3]; 4], [Measured; 4]);
+        #[inline(always)]
+        fn call<L: Lane>(self) -> Self::Out {
+            let mut side = BankSideX4::default();
+            let start = start_bounds_lanes::<L>(self.b, self.held, self.tau, self.qd, &mut side);
+            let mut meas = [Measured::default(); 4];
+            measured_lanes::<L>(self.b, self.q, self.qd, self.tau, &mut meas, &mut side);
+            for (i, m) in meas.iter_mut().enumerate() {
+                side.measured_rest(i, m);
+            }
+            (start, meas)
+        }
     }
 
     /// Every lane of [`start_bounds_lanes`] and [`measured_lanes`] (plain arrays and,
@@ -238,18 +202,9 @@ mod tests {
             });
             let held = [0, 1, 2, 3].map(|i| dynamics[i].terms(&q[(i + 1) % 4], &qd[(i + 2) % 4]));
             let lanes = BoundX4::gather(bounds.each_ref(), dynamics.each_ref());
-            let mut side = BankSideX4::default();
-            let start = start_bounds_lanes(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
-            let start_plain = start_generic::<F64x4>(&lanes, held.each_ref(), tau.each_ref(), qd.each_ref(), &mut side);
-            let (mut meas, mut meas_plain) = ([Measured::default(); 4], [Measured::default(); 4]);
-            let mut side_plain = BankSideX4::default();
-            measured_lanes(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas, &mut side);
-            let plain = &mut side_plain;
-            measured_generic::<F64x4>(&lanes, q.each_ref(), qd.each_ref(), tau.each_ref(), &mut meas_plain, plain);
-            for i in 0..4 {
-                side.measured_rest(i, &mut meas[i]);
-                side_plain.measured_rest(i, &mut meas_plain[i]);
-            }
+            let both =
+                Both { b: &lanes, held: held.each_ref(), q: q.each_ref(), qd: qd.each_ref(), tau: tau.each_ref() };
+            let ((start, meas), (start_plain, meas_plain)) = (dispatch(both), both.call::<F64x4>());
             for i in 0..4 {
                 let bd = &bounds[i];
                 let (w0, a0) = bd.torque_bound(&held[i], &tau[i], &qd[i]);
@@ -312,6 +267,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn max_min_avx2(x: [f64; 4], y: [f64; 4]) -> ([f64; 4], [f64; 4]) {
+        use crate::lanes::avx2::Avx;
         let (a, b) = (Avx::load(x), Avx::load(y));
         (a.max(b).store(), a.min(b).store())
     }

@@ -21,9 +21,6 @@ use crate::threshold::{
     kinematic_step, kinematic_threshold, ratio, threshold_filter_step, threshold_value, KinematicJoint,
 };
 
-#[cfg(target_arch = "x86_64")]
-use super::avx2::Avx;
-
 /// What a detecting physics step changes of one sub-env's observer, kinematic
 /// observer and thresholds (the fields [`DetectX4`] holds in lanes: `S = F64x4`).
 #[derive(Clone, Copy, Debug, Default)]
@@ -142,48 +139,33 @@ impl DetectX4 {
         (self.s.scatter(), self.p.scatter())
     }
 
-    /// One detecting step of the four sub-envs: what each one's residuals crossed, or
-    /// `None` (and the state untouched) if a residual came out non-finite (the
-    /// scalar step then runs, and ends that sub-env).
-    pub(crate) fn step(&mut self, s: DetectStep<'_>) -> Option<CrossedX4> {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 (checked just above).
-                return unsafe { step_avx2(self, s) };
-            }
-        }
-        step_generic::<F64x4>(self, s)
+    /// One detecting step of the four sub-envs in lanes `L`: what each one's residuals
+    /// crossed, or `None` (and the state untouched) if a residual came out non-finite
+    /// (the scalar step then runs, and ends that sub-env).
+    #[inline(always)]
+    pub(crate) fn step<L: Lane>(&mut self, s: DetectStep<'_>) -> Option<CrossedX4> {
+        detect_step::<L>(self, s)
     }
 
     /// The period's residual peaks after a step (`Sim::accumulate`'s maxima), with the
-    /// torque residuals and bounds of the four banks' filters.
-    pub(crate) fn peaks(&mut self, filters: &FiltersX4) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 (checked just above).
-                return unsafe { peaks_avx2(self, filters) };
-            }
+    /// torque residuals and bounds of the four banks' filters, in lanes `L`.
+    #[inline(always)]
+    pub(crate) fn peaks<L: Lane>(&mut self, filters: &FiltersX4) {
+        let (zeta, bound) = filters.torque();
+        for j in 0..3 {
+            let r = ld::<L>(&self.s.e0[j]).abs();
+            self.p.residual[j] = st(ld::<L>(&self.p.residual[j]).max(r));
+            self.p.ratio[j] = st(ld::<L>(&self.p.ratio[j]).max(ratio(r, ld(&self.s.thr[j]))));
+            let k = ratio(ld::<L>(&self.s.r[j]).abs(), ld(&self.s.kin_thr[j]));
+            self.p.kinematic[j] = st(ld::<L>(&self.p.kinematic[j]).max(k));
+            let z = ratio(ld::<L>(&zeta[j]).abs(), ld(&bound[j]));
+            self.p.torque[j] = st(ld::<L>(&self.p.torque[j]).max(z));
         }
-        peaks_generic::<F64x4>(self, filters)
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn step_avx2(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX4> {
-    step_generic::<Avx>(x, s)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn peaks_avx2(x: &mut DetectX4, filters: &FiltersX4) {
-    peaks_generic::<Avx>(x, filters)
-}
-
 #[inline(always)]
-fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX4> {
+fn detect_step<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX4> {
     let side = s.side;
     let dt = x.dt;
     // Observer::model_accel at the measured state with the held estimates.
@@ -250,20 +232,6 @@ fn step_generic<L: Lane>(x: &mut DetectX4, s: DetectStep<'_>) -> Option<CrossedX
         (store3(&v_hat), store3(&e0), store3(&r), store3(&kfilt), store3(&init));
     (x.s.thr, x.s.kin_thr) = (store3(&thr), store3(&kin_thr));
     Some(c)
-}
-
-#[inline(always)]
-fn peaks_generic<L: Lane>(x: &mut DetectX4, filters: &FiltersX4) {
-    let (zeta, bound) = filters.torque();
-    for j in 0..3 {
-        let r = ld::<L>(&x.s.e0[j]).abs();
-        x.p.residual[j] = st(ld::<L>(&x.p.residual[j]).max(r));
-        x.p.ratio[j] = st(ld::<L>(&x.p.ratio[j]).max(ratio(r, ld(&x.s.thr[j]))));
-        let k = ratio(ld::<L>(&x.s.r[j]).abs(), ld(&x.s.kin_thr[j]));
-        x.p.kinematic[j] = st(ld::<L>(&x.p.kinematic[j]).max(k));
-        let z = ratio(ld::<L>(&zeta[j]).abs(), ld(&bound[j]));
-        x.p.torque[j] = st(ld::<L>(&x.p.torque[j]).max(z));
-    }
 }
 
 #[cfg(test)]

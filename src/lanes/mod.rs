@@ -36,10 +36,15 @@
 //! --example lanes_gain -- 1024` and `-- 64`).
 //!
 //! The lane instances are compiled for [`F64x4`] (plain arrays: any CPU; the compiler
-//! vectorises little of it) and, on x86-64, for an AVX2 register inside a
-//! `#[target_feature(enable = "avx2")]` function chosen at run time. Every kernel and
-//! helper is `#[inline(always)]` and there are no closures on the path: a closure is
-//! compiled on its own, without AVX2, and its intrinsics become calls.
+//! vectorises little of it) and, on x86-64, for an AVX2 register. The choice is made
+//! once per call of a whole piece of work ([`dispatch`] of a [`LaneFn`]: the lanes
+//! driver's control period, `exp12`), whose body is then compiled inside one
+//! `#[target_feature(enable = "avx2")]` function: the drivers and kernels here are
+//! generic over [`Lane`] and `#[inline(always)]`, with no per-kernel dispatch (one
+//! per kernel call cost 1542.7M instructions where one per period costs 1427.6M,
+//! callgrind of `examples/batch_profile 1024 20480`). There are no closures on the
+//! lane path: a closure is compiled on its own, without AVX2, and its intrinsics become
+//! calls.
 //!
 //! Crate-internal (public only with the `internals` feature, for the criterion bench);
 //! the tests below check each lane function against its scalar source bit for bit.
@@ -430,7 +435,7 @@ pub(crate) mod avx2 {
 }
 
 /// `(sin x, cos x)` per lane, bit-identical to [`math::sin_cos`] lane by lane (the same
-/// [`math::reduce`] and kernels; the quadrant by bit operations instead of a branch).
+/// `math::reduce` and kernels; the quadrant by bit operations instead of a branch).
 #[inline(always)]
 pub fn sin_cos<L: Lane>(x: L) -> (L, L) {
     if !x.trig_fast() {
@@ -442,7 +447,7 @@ pub fn sin_cos<L: Lane>(x: L) -> (L, L) {
 }
 
 /// `e^x` per lane, bit-identical to [`math::exp`] lane by lane (the same
-/// [`math::exp_parts`], scaled by a normal `2^k`).
+/// `math::exp_parts`, scaled by a normal `2^k`).
 #[inline(always)]
 pub fn exp<L: Lane>(x: L) -> L {
     if !x.all_within(math::EXP_FAST_LO, math::EXP_FAST_HI) {
@@ -460,31 +465,55 @@ fn scalar_exp<L: Lane>(x: L) -> L {
     L::load([math::exp(x[0]), math::exp(x[1]), math::exp(x[2]), math::exp(x[3])])
 }
 
-/// [`exp`] of twelve values (three AVX2 lanes where the CPU has them).
+/// Work generic over the lane type, run by [`dispatch`] with the fastest one the CPU
+/// has. `call` is `#[inline(always)]` in every implementation, so that all the lane
+/// arithmetic it reaches is compiled inside [`dispatch`]'s AVX2 function.
+pub trait LaneFn {
+    /// What the work returns.
+    type Out;
+    /// Do the work in lane type `L`.
+    fn call<L: Lane>(self) -> Self::Out;
+}
+
+/// Run `f` in AVX2 lanes where the CPU has them (checked once per call: the lanes
+/// driver dispatches once per control period), else in [`F64x4`]. Both give the same
+/// bits.
 #[inline]
-pub(crate) fn exp12(x: [f64; 12]) -> [f64; 12] {
+pub fn dispatch<F: LaneFn>(f: F) -> F::Out {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { exp12_avx2(&x) };
+            return unsafe { dispatch_avx2(f) };
         }
     }
-    exp12_generic::<F64x4>(&x)
+    f.call::<F64x4>()
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn exp12_avx2(x: &[f64; 12]) -> [f64; 12] {
-    exp12_generic::<avx2::Avx>(x)
+fn dispatch_avx2<F: LaneFn>(f: F) -> F::Out {
+    f.call::<avx2::Avx>()
 }
 
-#[inline(always)]
-fn exp12_generic<L: Lane>(x: &[f64; 12]) -> [f64; 12] {
-    let a = exp(L::load([x[0], x[1], x[2], x[3]])).store();
-    let b = exp(L::load([x[4], x[5], x[6], x[7]])).store();
-    let c = exp(L::load([x[8], x[9], x[10], x[11]])).store();
-    [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3]]
+/// [`exp`] of twelve values (three AVX2 lanes where the CPU has them).
+#[inline]
+pub(crate) fn exp12(x: [f64; 12]) -> [f64; 12] {
+    dispatch(Exp12(x))
+}
+
+struct Exp12([f64; 12]);
+
+impl LaneFn for Exp12 {
+    type Out = [f64; 12];
+    #[inline(always)]
+    fn call<L: Lane>(self) -> [f64; 12] {
+        let x = self.0;
+        let a = exp(L::load([x[0], x[1], x[2], x[3]])).store();
+        let b = exp(L::load([x[4], x[5], x[6], x[7]])).store();
+        let c = exp(L::load([x[8], x[9], x[10], x[11]])).store();
+        [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3], c[0], c[1], c[2], c[3]]
+    }
 }
 
 #[cold]
@@ -812,7 +841,7 @@ mod tests {
             }
             let want = x.map(|v| math::exp(v).to_bits());
             assert_eq!(exp12(x).map(f64::to_bits), want, "x = {x:?}");
-            assert_eq!(exp12_generic::<F64x4>(&x).map(f64::to_bits), want, "plain lanes, x = {x:?}");
+            assert_eq!(Exp12(x).call::<F64x4>().map(f64::to_bits), want, "plain lanes, x = {x:?}");
         }
     }
 

@@ -7,9 +7,6 @@ use super::{load3, F64x4, Lane, Vec3x4, V3};
 use crate::faults::smooth_sign;
 use crate::plant::{rk4, Accel, Dynamics, State};
 
-#[cfg(target_arch = "x86_64")]
-use super::avx2;
-
 /// Four arms' dynamics constants (lane `i` is arm `i`; [`Dynamics::gather`]).
 pub type DynamicsX4 = Dynamics<F64x4>;
 
@@ -141,26 +138,10 @@ fn component_lanes(
 /// [`rk4_step`](crate::plant::rk4_step) with `Sim`'s closure (component forces, plus
 /// friction where the plant has it, subtracted from the drive; the component forces of
 /// the lanes flagged in [`PlantX4::component`] from `forces`, scalar). End stops are the
-/// caller's ([`apply_stops`](crate::plant::apply_stops) per lane).
-pub fn rk4_plant_lanes(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rk4_avx2(p, s, dt, forces) };
-        }
-    }
-    rk4_generic::<F64x4>(p, s, dt, forces)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn rk4_avx2(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
-    rk4_generic::<avx2::Avx>(p, s, dt, forces)
-}
-
+/// caller's ([`apply_stops`](crate::plant::apply_stops) per lane). In lanes `L` (run it
+/// through [`dispatch`](super::dispatch) for AVX2).
 #[inline(always)]
-fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
+pub fn rk4_plant_lanes<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentForces<'_>) -> [State; 4] {
     let mut stage = Stage { plant: Plant::<L>::new(p), forces };
     let (mut q, mut qd) = ([L::splat(0.0); 3], [L::splat(0.0); 3]);
     for j in 0..3 {
@@ -178,6 +159,22 @@ fn rk4_generic<L: Lane>(p: &PlantX4, s: &[State; 4], dt: f64, forces: ComponentF
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lanes::{dispatch, LaneFn};
+
+    /// [`rk4_plant_lanes`] at 1 ms in lanes `L`.
+    struct Rk4<'a> {
+        p: &'a PlantX4,
+        s: &'a [State; 4],
+        forces: ComponentForces<'a>,
+    }
+
+    impl LaneFn for Rk4<'_> {
+        type Out = [State; 4];
+        #[inline(always)]
+        fn call<L: Lane>(self) -> [State; 4] {
+            rk4_plant_lanes::<L>(self.p, self.s, 1e-3, self.forces)
+        }
+    }
     use crate::faults::{Fault, FaultKind, FaultSet};
     use crate::plant::{rk4_step, ArmParams};
     use crate::scenario::Uncertainty;
@@ -229,8 +226,8 @@ mod tests {
                 component,
             };
             let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| faults[i].component_force(s, q, qd);
-            let got = rk4_plant_lanes(&p, &states, 1e-3, &forces);
-            let baseline = rk4_generic::<F64x4>(&p, &states, 1e-3, &forces);
+            let got = dispatch(Rk4 { p: &p, s: &states, forces: &forces });
+            let baseline = rk4_plant_lanes::<F64x4>(&p, &states, 1e-3, &forces);
             for i in 0..4 {
                 // The closure of `Sim::physics_step`.
                 let want = rk4_step(&states[i], 1e-3, |s, q, qd| {

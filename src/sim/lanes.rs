@@ -10,7 +10,9 @@ use rand::Rng;
 
 use super::stage::{Laps, NoLaps, Stage};
 use super::{Command, PeriodReport, PlantStep, Sim};
-use crate::lanes::{bank_filters_lanes, BankSideX4, BankStep, DetectStep, DetectX4, FiltersX4, Measured, Peaks};
+use crate::lanes::{
+    bank_filters_lanes, BankSideX4, BankStep, DetectStep, DetectX4, FiltersX4, Lane, LaneFn, Measured, Peaks,
+};
 use crate::plant::State;
 
 impl Sim {
@@ -32,14 +34,45 @@ impl Sim {
     /// [`Sim::step_period4`], marking the end of each stage of the four sims' physics
     /// step ([`Stage`]) in `laps` (the per-period gathers into lanes
     /// count in the first step's control, the write-back of the bank filters at the
-    /// period's end in its last report).
+    /// period's end in its last report). The lane type is chosen once per period
+    /// ([`crate::lanes::dispatch`]: AVX2 where the CPU has it).
     #[inline]
-    pub(crate) fn step_period4_laps<R: Rng + ?Sized, L: Laps>(
-        mut sims: [&mut Sim; 4],
+    pub(crate) fn step_period4_laps<R: Rng + ?Sized, P: Laps>(
+        sims: [&mut Sim; 4],
         cmds: [&Command; 4],
         rngs: [&mut R; 4],
-        laps: &mut L,
+        laps: &mut P,
     ) -> [PeriodReport; 4] {
+        crate::lanes::dispatch(Period { sims, cmds, rngs, laps })
+    }
+}
+
+/// The arguments of one [`Sim::step_period4_laps`], run in the lane type
+/// [`crate::lanes::dispatch`] picks.
+struct Period<'a, 'b, R: ?Sized, P> {
+    sims: [&'a mut Sim; 4],
+    cmds: [&'a Command; 4],
+    rngs: [&'a mut R; 4],
+    laps: &'b mut P,
+}
+
+impl<R: Rng + ?Sized, P: Laps> LaneFn for Period<'_, '_, R, P> {
+    type Out = [PeriodReport; 4];
+    #[inline(always)]
+    fn call<V: Lane>(self) -> [PeriodReport; 4] {
+        period::<V, R, P>(self.sims, self.cmds, self.rngs, self.laps)
+    }
+}
+
+/// The body of [`Sim::step_period4_laps`] in lanes `V`.
+#[inline(always)]
+fn period<V: Lane, R: Rng + ?Sized, P: Laps>(
+    mut sims: [&mut Sim; 4],
+    cmds: [&Command; 4],
+    rngs: [&mut R; 4],
+    laps: &mut P,
+) -> [PeriodReport; 4] {
+    {
         let mut reps = [PeriodReport::default(); 4];
         let mut done = [0usize; 4];
         let mut active = [true; 4];
@@ -80,7 +113,7 @@ impl Sim {
             let mut next = [State::default(); 4];
             if let [Some(p0), Some(p1), Some(p2), Some(p3)] = &mut pending {
                 let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
-                let start = crate::lanes::start_bounds_lanes(
+                let start = crate::lanes::start_bounds_lanes::<V>(
                     &bounds,
                     view.map(|s| &s.terms),
                     [&p0.tau, &p1.tau, &p2.tau, &p3.tau],
@@ -99,7 +132,7 @@ impl Sim {
                 let forces = |i: usize, s: f64, q: &Vector3<f64>, qd: &Vector3<f64>| {
                     view[i].scenario.faults.component_force_noting(view[i].t + s, q, qd, &acted[i])
                 };
-                next = crate::lanes::rk4_plant_lanes(&plant, &view.map(|s| s.state), dt, &forces);
+                next = crate::lanes::rk4_plant_lanes::<V>(&plant, &view.map(|s| s.state), dt, &forces);
                 for (i, (p, a)) in pending.iter_mut().zip(&acted).enumerate() {
                     if let Some(p) = p {
                         p.acted = a.get();
@@ -138,7 +171,7 @@ impl Sim {
                 {
                     let view = [&*sims[0], &*sims[1], &*sims[2], &*sims[3]];
                     let (q, qd) = (view.map(|s| &s.q_m), view.map(|s| &s.qd_m));
-                    crate::lanes::measured_lanes(&bounds, q, qd, tau.each_ref(), &mut measured, &mut side);
+                    crate::lanes::measured_lanes::<V>(&bounds, q, qd, tau.each_ref(), &mut measured, &mut side);
                 }
                 laps.lap(Stage::ModelSide);
                 let mut kin: [Option<[bool; 3]>; 4] = [None; 4];
@@ -156,7 +189,7 @@ impl Sim {
                     let g0 = [0, 1, 2, 3].map(|i| pending[i].as_ref().map_or(&zero, |p| &p.g0));
                     let v0 = [0, 1, 2, 3].map(|i| qd_prev[i].as_ref().unwrap_or(&zero));
                     let q_raw = [&sims[0].q_raw, &sims[1].q_raw, &sims[2].q_raw, &sims[3].q_raw];
-                    d.step(DetectStep { side: &side, g0, qd_prev: v0, q_raw })
+                    d.step::<V>(DetectStep { side: &side, g0, qd_prev: v0, q_raw })
                 } else {
                     None
                 };
@@ -194,7 +227,7 @@ impl Sim {
                     let held = held.get_or_insert_with(|| {
                         FiltersX4::gather([&s0.bank.filters, &s1.bank.filters, &s2.bank.filters, &s3.bank.filters])
                     });
-                    held.step(&bank, st);
+                    held.step::<V>(&bank, st);
                     let all = s0.bank.active() || s1.bank.active() || s2.bank.active() || s3.bank.active();
                     let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
                     held.publish(f, all);
@@ -209,7 +242,7 @@ impl Sim {
                         ]);
                     }
                     let f = [&mut s0.bank.filters, &mut s1.bank.filters, &mut s2.bank.filters, &mut s3.bank.filters];
-                    bank_filters_lanes(&bank, f, st, commit);
+                    bank_filters_lanes::<V>(&bank, f, st, commit);
                 }
                 for i in 0..4 {
                     if let (Some(p), Some(k)) = (&pending[i], kin[i]) {
@@ -259,7 +292,7 @@ impl Sim {
                 }
             }
             if let (true, Some(d), Some(h)) = (lane_peaks, &mut det, &held) {
-                d.peaks(h);
+                d.peaks::<V>(h);
             }
             if let Some(d) = det.take_if(|_| !sims.iter().all(|s| s.detects_in_lanes())) {
                 // An observer started adapting: the next step's control and sensors
