@@ -6,6 +6,7 @@
     python experiments/rl_agents.py train --algo recurrent-ppo --history 1 --seed 0 ...   # LSTM memory
     python experiments/rl_agents.py train --prior analytic --seed 0 ...   # a residual on the analytic FTC
     python experiments/rl_agents.py evaluate
+    python experiments/rl_agents.py rescore    # results/rl-v3's final models, this kernel
 
 ``train`` runs a recipe once per seed into ``runs/rl/<recipe>-s<seed>/`` (checkpoints
 every 100k steps with their normalisation). Supervising roles (``supervisor``,
@@ -501,6 +502,46 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
     fig.savefig(path, dpi=120)
 
 
+def cmd_rescore(args: argparse.Namespace) -> None:
+    """The committed final models of a results folder (``<results>/models/<recipe>-s<seed>.npz``,
+    each with its ``train/<recipe>-s<seed>.json``) and both classical baselines scored
+    again on the test suites with the installed kernel, with the same statistics as
+    ``evaluate``; writes ``<results>/rescored.md`` and ``rescored.json.gz`` (the
+    folder's ``results.json.gz`` stays the record of the kernel that trained the
+    models). The validation-selected checkpoints are not committed, so their rows are
+    not re-scored."""
+    import gzip
+
+    from scara_fault import __version__
+    from scara_fault.suites import get_suite
+
+    src = Path(args.results)
+    recipes: dict[str, list[Path]] = {}
+    for path in sorted(src.glob("models/*-s*.npz"), key=lambda q: int(q.stem.rsplit("-s", 1)[1])):
+        recipes.setdefault(path.stem.rsplit("-s", 1)[0], []).append(path)
+    if not recipes:
+        raise SystemExit(f"no <recipe>-s<seed>.npz under {src / 'models'}")
+    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}, "scara_fault_version": __version__}
+    for key, rows in evaluate_baselines({"supervisor"}).items():
+        for sid, row in rows.items():
+            results[key].setdefault(sid, {}).update(row)
+    for name, files in recipes.items():
+        meta = [json.loads((src / "train" / f"{f.stem}.json").read_text()) for f in files]
+        role, history = meta[0].get("role", "supervisor"), meta[0]["history"]
+        if role not in SUPERVISING or any((m.get("role", "supervisor"), m["history"]) != (role, history) for m in meta):
+            raise SystemExit(f"{name}: rescore handles supervising roles with one role and history per recipe")
+        info = {"role": role, "algo": meta[0].get("algo", "ppo"), "timesteps": meta[0]["timesteps"]}
+        for sid in SUITES:
+            suite = get_suite(sid)
+            ms = [_metrics(str(f), suite, role, history) for f in files]
+            results["suites"][sid][name] = {**supervising_row(ms, _healthy_mask(suite, role), role), **info}
+        print(f"rescored {name} ({len(files)} seeds)", flush=True)
+    add_paired_differences(results)
+    (src / "rescored.json.gz").write_bytes(gzip.compress(json.dumps(results).encode(), mtime=0))
+    (src / "rescored.md").write_text(f"Scored with scara-fault {__version__}.\n\n" + markdown(results) + "\n")
+    print(markdown(results))
+
+
 def cmd_ship(args: argparse.Namespace) -> None:
     """Export the checkpoint of ``recipe`` that scored best on the validation split (over
     every seed) as a torch-free ``policy.npz`` in ``out``, with its ``train.json`` and
@@ -555,6 +596,9 @@ def main() -> None:
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
     e.set_defaults(func=cmd_evaluate)
+    r = sub.add_parser("rescore", help="the committed final models and the baselines again, with this kernel")
+    r.add_argument("--results", default="results/rl-v3", help="a folder with models/ and train/")
+    r.set_defaults(func=cmd_rescore)
     sh = sub.add_parser(
         "ship", help="export a recipe's validation-best checkpoint (to python/scara_fault/models/NAME to ship it)"
     )
