@@ -258,6 +258,57 @@ def test_rl_agents_statistics():
     )
 
 
+def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monkeypatch):
+    """``rl_agents.py rescore``: every committed model of a recipe (ordered by seed
+    number), scored with its train.json's role and history, the paired differences, and
+    the report with the version; a recipe whose seeds disagree is refused. (The scoring
+    itself is the benchmark's, tested elsewhere: stood in for here.)"""
+    import argparse
+    import gzip
+
+    import scara_fault.suites as suites
+
+    rl = _rl_agents()
+    (tmp_path / "models").mkdir()
+    (tmp_path / "train").mkdir()
+    for seed in (1000, 0, 200):
+        (tmp_path / "models" / f"r-s{seed}.npz").write_bytes(b"")
+        meta = {"role": "supervisor", "history": 8, "timesteps": 10, "algo": "ppo"}
+        (tmp_path / "train" / f"r-s{seed}.json").write_text(json.dumps(meta))
+
+    class Episode:  # what the rows read of an EpisodeMetrics
+        def __init__(self, score: float) -> None:
+            self.score = score
+
+    healthy = np.array([True, False])
+    seen = []
+
+    def metrics(policy, suite, role, history, **kw):
+        seen.append((os.path.basename(policy), suite, role, history))
+        return [Episode(100.0), Episode(10.0 * len(seen))]
+
+    def baselines(roles):
+        row = {**rl.supervising_row([[Episode(100.0), Episode(0.0)]], healthy, "supervisor"), "role": "supervisor"}
+        return {"suites": {sid: {"analytic-adaptive": row} for sid in rl.SUITES}, "controller": {}, "curves": {}}
+
+    monkeypatch.setattr(rl, "_metrics", metrics)
+    monkeypatch.setattr(rl, "_healthy_mask", lambda suite, role: healthy)
+    monkeypatch.setattr(rl, "evaluate_baselines", baselines)
+    monkeypatch.setattr(suites, "get_suite", lambda sid: sid)
+    rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
+    assert seen[:3] == [(f"r-s{s}.npz", rl.SUITES[0], "supervisor", 8) for s in (0, 200, 1000)]
+    out = json.loads(gzip.decompress((tmp_path / "rescored.json.gz").read_bytes()))
+    assert out["scara_fault_version"] == scara_fault.__version__
+    row = out["suites"][rl.SUITES[0]]["r"]
+    assert row["runs"] == 3 and row["per_seed"] == [55.0, 60.0, 65.0]
+    assert row["minus_guaranteed"][0] == pytest.approx(60.0 - 50.0)
+    report = (tmp_path / "rescored.md").read_text()
+    assert report.startswith(f"Scored with scara-fault {scara_fault.__version__}") and "| r |" in report
+    (tmp_path / "train" / "r-s200.json").write_text(json.dumps({"role": "supervisor", "history": 4, "timesteps": 10}))
+    with pytest.raises(SystemExit, match="one role and history"):
+        rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
+
+
 def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
     """``train(prior="analytic")``: the env engages when the analytic FTC or the agent
     does; the files record it, so the benchmark loads an AnalyticOr that engages no
