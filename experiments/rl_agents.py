@@ -337,6 +337,14 @@ def add_paired_differences(results: dict[str, Any]) -> None:
                 r[f"improvement_over_{key}"] = tuple(improvement_probability(x, y, healthy))
 
 
+def _merge(results: dict[str, Any], part: dict[str, Any]) -> None:
+    """Add the rows and curves of one evaluated part (a recipe, the baselines) to ``results``."""
+    for key in ("suites", "controller"):
+        for sid, rows in part[key].items():
+            results[key].setdefault(sid, {}).update(rows)
+    results["curves"].update(part["curves"])
+
+
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate the recipes without a cached result (``runs/rl/eval/<recipe>.json``;
     ``--only`` re-evaluates the named ones, and only them: several can run side by
@@ -364,10 +372,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         base_file.write_text(json.dumps(base) + "\n")
     results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}}
     for part in [base] + [json.loads((cache / f"{n}.json").read_text()) for n in recipes]:
-        for key in ("suites", "controller"):
-            for sid, rows in part[key].items():
-                results[key].setdefault(sid, {}).update(rows)
-        results["curves"].update(part["curves"])
+        _merge(results, part)
     add_paired_differences(results)
     (ROOT / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (ROOT / "results.md").write_text(markdown(results) + "\n")
@@ -521,25 +526,30 @@ def cmd_rescore(args: argparse.Namespace) -> None:
         recipes.setdefault(path.stem.rsplit("-s", 1)[0], []).append(path)
     if not recipes:
         raise SystemExit(f"no <recipe>-s<seed>.npz under {src / 'models'}")
-    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}, "scara_fault_version": __version__}
-    for key, rows in evaluate_baselines({"supervisor"}).items():
-        for sid, row in rows.items():
-            results[key].setdefault(sid, {}).update(row)
+    metas: dict[str, dict[str, Any]] = {}
     for name, files in recipes.items():
         meta = [json.loads((src / "train" / f"{f.stem}.json").read_text()) for f in files]
         role, history = meta[0].get("role", "supervisor"), meta[0]["history"]
         if role not in SUPERVISING or any((m.get("role", "supervisor"), m["history"]) != (role, history) for m in meta):
             raise SystemExit(f"{name}: rescore handles supervising roles with one role and history per recipe")
-        info = {"role": role, "algo": meta[0].get("algo", "ppo"), "timesteps": meta[0]["timesteps"]}
+        metas[name] = meta[0]
+    results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}, "scara_fault_version": __version__}
+    # The baselines of every role a recipe has (their rows are what the differences pair with).
+    _merge(results, evaluate_baselines({m.get("role", "supervisor") for m in metas.values()} | {"supervisor"}))
+    for name, files in recipes.items():
+        m = metas[name]
+        role = m.get("role", "supervisor")
+        info = {"role": role, "algo": m.get("algo", "ppo"), "timesteps": m["timesteps"]}
         for sid in SUITES:
             suite = get_suite(sid)
-            ms = [_metrics(str(f), suite, role, history) for f in files]
+            ms = [_metrics(str(f), suite, role, m["history"]) for f in files]
             results["suites"][sid][name] = {**supervising_row(ms, _healthy_mask(suite, role), role), **info}
         print(f"rescored {name} ({len(files)} seeds)", flush=True)
     add_paired_differences(results)
     (src / "rescored.json.gz").write_bytes(gzip.compress(json.dumps(results).encode(), mtime=0))
-    (src / "rescored.md").write_text(f"Scored with scara-fault {__version__}.\n\n" + markdown(results) + "\n")
-    print(markdown(results))
+    report = markdown(results)
+    (src / "rescored.md").write_text(f"Scored with scara-fault {__version__}.\n\n{report}\n")
+    print(report)
 
 
 def cmd_ship(args: argparse.Namespace) -> None:

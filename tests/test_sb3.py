@@ -288,6 +288,7 @@ def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monk
         return [Episode(100.0), Episode(10.0 * len(seen))]
 
     def baselines(roles):
+        assert roles == {"supervisor"}  # the recipes' roles, whose baselines the rows pair with
         row = {**rl.supervising_row([[Episode(100.0), Episode(0.0)]], healthy, "supervisor"), "role": "supervisor"}
         return {"suites": {sid: {"analytic-adaptive": row} for sid in rl.SUITES}, "controller": {}, "curves": {}}
 
