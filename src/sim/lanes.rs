@@ -117,7 +117,7 @@ fn period<V: Lane, R: Rng + ?Sized, P: Laps>(
         laps.lap(Stage::Plant);
         let mut qd_prev: [Option<Vector3<f64>>; 4] = [None; 4];
         for i in 0..4 {
-            if active[i] && pending[i] {
+            if pending[i] {
                 qd_prev[i] = sims[i].physics_end_measure(&x.steps[i], next[i], &mut *rngs[i]);
             }
         }
