@@ -5,6 +5,7 @@
     python experiments/rl_agents.py train --role controller --algo sac --seed 0 --seed 1000 --seed 2000
     python experiments/rl_agents.py train --algo recurrent-ppo --history 1 --seed 0 ...   # LSTM memory
     python experiments/rl_agents.py train --prior analytic --seed 0 ...   # a residual on the analytic FTC
+    python experiments/rl_agents.py train --role controller --prior analytic --recipe fast --seed 0 ...   # on eq. 17
     python experiments/rl_agents.py evaluate
     python experiments/rl_agents.py rescore    # results/rl-v3's final models, this kernel
 
@@ -74,10 +75,11 @@ def recipe_name(
 ) -> str:
     """``ppo-score-standard-v2-h8-2000k-lin`` for the PPO supervisor (the first recipe's
     name), ``ppo-or-analytic-...`` for it on the analytic prior,
-    ``<algo>-<role>-<suite>-h<history>-<k>k[-lin][-fast]`` otherwise."""
+    ``<algo>-<role>-<suite>-h<history>-<k>k[-lin][-fast]`` otherwise
+    (``<algo>-<role>-plus-analytic-...`` for another role on the prior)."""
     head = "ppo-score" if (algo, role) == ("ppo", "supervisor") else f"{algo}-{role}"
     if prior:
-        head = f"{algo}-or-{prior}"
+        head = f"{algo}-or-{prior}" if role == "supervisor" else f"{head}-plus-{prior}"
     tail = ("-lin" if lr == "linear" else "") + ("" if recipe == "default" else f"-{recipe}")
     return f"{head}-{suite}-h{history}-{steps // 1000}k" + tail
 
@@ -598,7 +600,12 @@ def main() -> None:
     t.add_argument("--history", type=int, default=8)
     t.add_argument("--suite", default="standard-v3", help="the env configuration to train in")
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"))
-    t.add_argument("--prior", default=None, choices=("analytic",), help="supervisor: a residual on the analytic FTC")
+    t.add_argument(
+        "--prior",
+        default=None,
+        choices=("analytic",),
+        help="a residual on the analytic FTC (supervisor: OR; controller: eq. 17 plus a small correction)",
+    )
     t.add_argument("--initial-action-bias", type=float, default=None, help="isolator: the joints' initial logit")
     t.add_argument("--recipe", default="default", choices=("default", "fast"), help="PPO: scara_fault.train.RECIPES")
     t.add_argument("--checkpoint-every", type=int, default=None, help="default: timesteps / 10, at least 100k")

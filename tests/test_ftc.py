@@ -82,3 +82,52 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "NoFTC / AnalyticFTC" in out.stdout and "analytic-adaptive" in out.stdout
     assert (tmp_path / "paper_figure.png").stat().st_size > 10_000
     assert "analytic-adaptive" in (tmp_path / "demo_results.md").read_text()
+
+
+class _Constant:
+    """A policy that outputs one fixed correction."""
+
+    def __init__(self, value):
+        self.value = np.asarray(value, dtype=np.float32)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(obs)
+        return np.broadcast_to(self.value, (*obs.shape[:-1], 3)).copy(), state
+
+
+def test_controller_prior_is_eq17_plus_a_gated_small_residual():
+    """``AnalyticPlus``: a zero residual is the analytic FTC's correction bit for bit; a
+    residual acts only while the adaptive laws run, scaled by RESIDUAL_SCALE (clipped
+    to [-1, 1] first), the sum clipped to [-1, 1]; the prior reads the env's action scale."""
+    from scara_fault import AnalyticPlus
+    from scara_fault.layout import obs_slice
+    from scara_fault.policies import RESIDUAL_SCALE, with_prior
+
+    env = make(role="controller", action_scale=(10.0, 20.0, 5.0))
+    options = {"faults": [{"kind": "viscous", "joint": 1, "magnitude": 4.0, "onset": 0.3}]}
+    obs, _ = env.reset(seed=0, options=options)
+    base, zero, plus = (
+        AnalyticFTC(env),
+        AnalyticPlus(_Constant([0, 0, 0]), env),
+        AnalyticPlus(_Constant([3, -0.5, 0.5]), env),
+    )
+    adapting_seen = idle_seen = False
+    for _ in range(60):
+        want, _ = base.predict(obs)
+        np.testing.assert_array_equal(zero.predict(obs)[0], want)
+        got, _ = plus.predict(obs)
+        if obs[obs_slice("controller", "adapting")] > 0.5:
+            adapting_seen = True
+            expect = np.clip(want + RESIDUAL_SCALE * np.array([1.0, -0.5, 0.5]), -1, 1).astype(np.float32)
+            np.testing.assert_array_equal(got, expect)
+        else:
+            idle_seen = True
+            np.testing.assert_array_equal(got, want)
+        obs, *_ = env.step(got)
+    assert adapting_seen and idle_seen
+    # The action scale comes from the env: eq. 17's correction normalised by it.
+    assert np.array_equal(plus.prior.action_scale, [10.0, 20.0, 5.0])
+    batch = np.stack([obs, obs])
+    np.testing.assert_array_equal(plus.predict(batch)[0], np.stack([plus.predict(obs)[0]] * 2))
+    with pytest.raises(ValueError, match=r"prior = 'analytic' in role 'isolator'.*'supervisor', 'controller'"):
+        with_prior(_Constant([0, 0, 0]), "analytic", "isolator")

@@ -310,6 +310,33 @@ def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monk
         rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
 
 
+def test_controller_on_the_analytic_prior_is_eq17_until_the_alarm(tmp_path):
+    """``train(role="controller", prior="analytic")``: the executed correction is eq.
+    17's plus a residual that acts only while the adaptive laws run; the files record
+    the prior, so the benchmark loads an AnalyticPlus (from the .npz and the .zip alike)
+    whose healthy episodes without an alarm track exactly as the analytic FTC's."""
+    from scara_fault import AnalyticPlus
+    from scara_fault.registry import load_policy
+
+    out = train(
+        "ppo", role="controller", timesteps=1024, num_envs=4, seed=3, out=tmp_path / "c", tensorboard=False,
+        history=2, prior="analytic",
+    )  # fmt: skip
+    assert json.loads((out / "train.json").read_text())["prior"] == "analytic"
+    assert isinstance(load_policy(str(out / "policy.npz"), "controller")[1], AnalyticPlus)
+    ours = evaluate(str(out / "policy.npz"), "paper", role="controller", history=2)
+    base = evaluate("analytic-adaptive", "paper", role="controller")
+    quiet = [i for i, b in enumerate(base) if b.healthy and np.isnan(b.engage_time)]
+    assert quiet, "the paper suite has healthy episodes without an alarm"
+    for i in quiet:
+        assert ours[i].episode_return == base[i].episode_return
+    assert any(a.episode_return != b.episode_return for a, b in zip(ours, base, strict=True))
+    # The .zip runs in float32 torch, the .npz in float64 NumPy: close, not equal.
+    assert isinstance(load_policy(str(out / "model.zip"), "controller", vecnormalize="load")[1], AnalyticPlus)
+    zipped = evaluate(str(out / "model.zip"), "paper", role="controller", vecnormalize="load")
+    np.testing.assert_allclose([e.episode_return for e in zipped], [e.episode_return for e in ours], rtol=1e-3)
+
+
 def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
     """``train(prior="analytic")``: the env engages when the analytic FTC or the agent
     does; the files record it, so the benchmark loads an AnalyticOr that engages no
@@ -338,7 +365,7 @@ def test_analytic_prior_recipe_only_adds_engagements(tmp_path):
     shutil.copy(out / "vecnormalize.pkl", ckpt / "ppo_vecnormalize_1024_steps.pkl")
     pol = _rl_agents()._as_policy_dir(ckpt / "ppo_1024_steps.zip", ckpt / "ppo_vecnormalize_1024_steps.pkl", tmp_path)
     assert isinstance(load_policy(str(pol), vecnormalize="load")[1], AnalyticOr)
-    with pytest.raises(ValueError, match="prior = 'analytic': expected None or one of"):
+    with pytest.raises(ValueError, match="prior = 'analytic' in role 'isolator': expected None or one of"):
         train("ppo", role="isolator", prior="analytic", timesteps=10, out=tmp_path / "bad")
     with pytest.raises(ValueError, match="is a 'supervisor' policy, not a 'isolator' one"):
         load_policy(str(out / "policy.npz"), "isolator")

@@ -17,7 +17,7 @@ import gymnasium
 
 from scara_fault._core import FAULT_KINDS, FAULT_PROFILES, ISOLATED_CATEGORIES, PRESETS, ScaraArm, __version__
 from scara_fault.env import ScaraFaultEnv, decode_faults
-from scara_fault.policies import AnalyticFTC, AnalyticOr, NoFTC, RandomPolicy
+from scara_fault.policies import AnalyticFTC, AnalyticOr, AnalyticPlus, NoFTC, RandomPolicy
 from scara_fault.registry import load_policy, packaged_models
 from scara_fault.scenarios import PAPER_SCENARIOS
 from scara_fault.suites import HARD_ENV
@@ -32,6 +32,7 @@ __all__ = [
     "PRESETS",
     "AnalyticFTC",
     "AnalyticOr",
+    "AnalyticPlus",
     "NoFTC",
     "RandomPolicy",
     "ScaraArm",

@@ -293,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--prior",
         default=None,
         choices=list(PRIORS),
-        help="supervisor: engage when the analytic FTC or the agent does (a residual on the analytic FTC)",
+        help="a residual on the analytic FTC: a supervisor engages when the analytic FTC or the agent does; "
+        "a controller adds a small learned correction to eq. 17's once the adaptive laws run",
     )
     t.add_argument("--lr-schedule", default="constant", choices=("constant", "linear"), help="PPO learning rate")
     t.add_argument(

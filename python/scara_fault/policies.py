@@ -14,10 +14,28 @@ import numpy as np
 
 from scara_fault.layout import ROLES, SUPERVISING_ROLES, obs_slice
 
-__all__ = ["PRIORS", "AnalyticFTC", "AnalyticOr", "NoFTC", "RandomPolicy"]
+__all__ = [
+    "PRIORS",
+    "PRIOR_ROLES",
+    "RESIDUAL_SCALE",
+    "AnalyticFTC",
+    "AnalyticOr",
+    "AnalyticPlus",
+    "NoFTC",
+    "RandomPolicy",
+    "with_prior",
+]
 
-#: The priors a learned supervisor may be trained on top of (``scara-fault train --prior``).
+#: The priors a learned policy may be trained on top of (``scara-fault train --prior``).
 PRIORS = ("analytic",)
+#: The roles a prior applies to: the supervisor (:class:`AnalyticOr`) and the
+#: controller (:class:`AnalyticPlus`).
+PRIOR_ROLES = ("supervisor", "controller")
+#: A learned controller's share of the action on the analytic prior: its output
+#: (clipped to ``[-1, 1]``) times this is added to eq. 17's normalised correction, so
+#: the residual moves the torque by at most a fifth of ``action_scale`` (4 N m, 4 N m,
+#: 2 N at the defaults).
+RESIDUAL_SCALE = 0.2
 
 
 def _field(role: Any, name: str) -> Any:
@@ -172,9 +190,11 @@ class AnalyticOr:
     FTC (adaptive threshold) engages **or** when ``policy`` says so. The agent can only
     add engagements (earlier detections, faults the threshold misses), never withdraw
     the analytic FTC's; ``scara-fault train --prior analytic`` trains it that way (the
-    OR sits in the env, below the observation normalisation), and a model file trained
-    so records it (``prior`` in ``policy.npz``, ``train.json``), so loading it gives this
-    wrapper. Supervisor role only. ``policy``'s recurrent state, if any, is passed through.
+    OR sits in the env, below the observation normalisation, through :meth:`combine`),
+    and a model file trained so records it (``prior`` in ``policy.npz``,
+    ``train.json``), so loading it gives this wrapper. Supervisor role only.
+    ``policy``'s recurrent state, if any, is passed through; ``policy=None`` gives only
+    :meth:`combine` (what training uses).
     """
 
     role = "supervisor"
@@ -183,6 +203,13 @@ class AnalyticOr:
         self.policy = policy
         self.prior = AnalyticFTC(None, role="supervisor", threshold="adaptive")
         self.name = name or getattr(policy, "name", type(policy).__name__)
+
+    def combine(self, observation: np.ndarray, learned: Any) -> Any:
+        """The executed action: the analytic FTC's engagement on ``observation`` OR
+        the agent's ``learned`` one."""
+        prior, _ = self.prior.predict(observation)
+        both = np.maximum(np.asarray(learned).astype(np.int64).reshape(np.shape(prior)), prior)
+        return int(both) if both.ndim == 0 else both
 
     def predict(
         self,
@@ -194,9 +221,76 @@ class AnalyticOr:
         learned, state = self.policy.predict(
             observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        prior, _ = self.prior.predict(observation)
-        both = np.maximum(np.asarray(learned).astype(np.int64).reshape(np.shape(prior)), prior)
-        return (int(both) if both.ndim == 0 else both), state
+        return self.combine(observation, learned), state
+
+
+class AnalyticPlus:
+    """A learned controller as a residual on eq. 17: the executed correction is the
+    analytic FTC's (``(I - diag H)^-1 (tau0 + f_hat) - tau0``, normalised by the
+    action scale) plus :data:`RESIDUAL_SCALE` times ``policy``'s output (clipped to
+    ``[-1, 1]``), the sum clipped to ``[-1, 1]``; the residual acts only while the
+    adaptive laws run (the observation's ``adapting``: after the kernel's alarm), so
+    before it the action is the analytic FTC's (zero). A policy that outputs 0 is the
+    analytic FTC exactly. ``scara-fault train --role controller --prior analytic``
+    trains it that way (through :meth:`combine`, below the observation
+    normalisation), and the model files record it, so loading one gives this wrapper.
+    Controller role only; ``env`` (or ``action_scale``) gives the prior its action
+    scale as for :class:`AnalyticFTC`; ``policy=None`` gives only :meth:`combine`.
+    """
+
+    role = "controller"
+
+    def __init__(
+        self,
+        policy: Any,
+        env: Any = None,
+        *,
+        name: str | None = None,
+        action_scale: np.ndarray | tuple[float, float, float] | None = None,
+    ) -> None:
+        self.policy = policy
+        self.prior = AnalyticFTC(env, role="controller", action_scale=action_scale)
+        self.name = name or getattr(policy, "name", type(policy).__name__)
+
+    def combine(self, observation: np.ndarray, learned: Any) -> np.ndarray:
+        """The executed correction on ``observation`` given the agent's ``learned`` one."""
+        base, _ = self.prior.predict(observation)
+        adapting = np.asarray(observation)[..., _field("controller", "adapting")] > 0.5
+        residual = np.clip(np.asarray(learned, dtype=np.float64).reshape(base.shape), -1.0, 1.0)
+        residual = np.where(adapting[..., None], RESIDUAL_SCALE * residual, 0.0)
+        return np.clip(base + residual, -1.0, 1.0).astype(np.float32)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        learned, state = self.policy.predict(
+            observation, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        return self.combine(observation, learned), state
+
+
+def with_prior(
+    policy: Any,
+    prior: str,
+    role: str,
+    env: Any = None,
+    name: str | None = None,
+    action_scale: np.ndarray | tuple[float, float, float] | None = None,
+) -> Any:
+    """``policy`` on ``prior`` in ``role``: :class:`AnalyticOr` (supervisor) or
+    :class:`AnalyticPlus` (controller, its action scale from ``env`` or
+    ``action_scale``); a clear error for another prior or role."""
+    if prior not in PRIORS or role not in PRIOR_ROLES:
+        raise ValueError(
+            f"prior = {prior!r} in role {role!r}: expected one of {list(PRIORS)}, for the roles {list(PRIOR_ROLES)}"
+        )
+    if role == "supervisor":
+        return AnalyticOr(policy, name=name)
+    return AnalyticPlus(policy, env, name=name, action_scale=action_scale)
 
 
 class NoFTC:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault.policies import PRIORS, AnalyticFTC, AnalyticOr, NoFTC, RandomPolicy
+from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy, with_prior
 
 __all__ = [
     "BASELINES",
@@ -123,7 +123,8 @@ def policy_history(spec: Any) -> int:
 
 def policy_prior(spec: Any) -> str | None:
     """The prior a policy file was trained on top of (``"analytic"``:
-    :class:`scara_fault.AnalyticOr`), or None."""
+    :class:`scara_fault.AnalyticOr` for a supervisor, :class:`scara_fault.AnalyticPlus`
+    for a controller), or None."""
     prior = _training_record(spec, "prior", None)
     return None if prior is None else str(prior)
 
@@ -311,9 +312,10 @@ def load_policy(
         prior = policy_prior(spec)
         if prior is None:
             return label, pol
-        if prior not in PRIORS or role != "supervisor":
-            raise ValueError(f"{spec}: trained on prior {prior!r}, which runs as a 'supervisor' only, not {role!r}")
-        return label, AnalyticOr(pol, name=label)
+        try:
+            return label, with_prior(pol, prior, role, env, name=label)
+        except ValueError as exc:
+            raise ValueError(f"{spec}: trained on prior {prior!r}: {exc}") from exc
     if ":" in spec:
         check_policy_spec(spec, role)
         module, _, attr = spec.partition(":")

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from scara_fault.layout import SUPERVISING_ROLES
-from scara_fault.policies import PRIORS
+from scara_fault.policies import PRIOR_ROLES, PRIORS
 from scara_fault.study import kernel_build
 from scara_fault.suites import EVAL_SEED_BASE
 
@@ -85,9 +85,13 @@ def train(
     score (``reward_mode="score"``) and draws healthy and faulty episodes 50/50, the
     score's weighting (``healthy_prob`` in ``env_kwargs`` overrides that); the
     controller's objective is the tracking reward, so it trains with ``"tracking"`` only.
-    ``prior="analytic"`` (supervisor) trains a residual on the analytic FTC: the env
-    engages when the analytic FTC or the agent does (:class:`scara_fault.AnalyticOr`),
-    and the files record it, so the benchmark runs the same combination.
+    ``prior="analytic"`` trains a residual on the analytic FTC: a supervisor's env
+    engages when the analytic FTC or the agent does (:class:`scara_fault.AnalyticOr`);
+    a controller's correction is eq. 17's plus the agent's output times
+    :data:`scara_fault.policies.RESIDUAL_SCALE`, the latter only while the adaptive
+    laws run (:class:`scara_fault.AnalyticPlus`: SB3's initial mean output is near 0,
+    so training starts at the analytic FTC). The files record the prior, so the
+    benchmark runs the same combination.
     ``initial_action_bias`` (supervisor and isolator, PPO/RecurrentPPO) starts the
     engage logit (the supervisor's; each joint's for the isolator) at that value;
     ``None`` (default): :data:`ENGAGE_BIAS` (-5, engage with probability 0.7 % per step)
@@ -123,8 +127,11 @@ def train(
             f"algo = {algo!r} cannot train the {role!r} role ({kind} actions): {algo!r} trains "
             f"{list(ALGO_ROLES[algo])}; every role: 'ppo' or 'recurrent-ppo'"
         )
-    if prior is not None and (prior not in PRIORS or role != "supervisor"):
-        raise ValueError(f"prior = {prior!r}: expected None or one of {list(PRIORS)}, for the supervisor role")
+    if prior is not None and (prior not in PRIORS or role not in PRIOR_ROLES):
+        raise ValueError(
+            f"prior = {prior!r} in role {role!r}: expected None or one of {list(PRIORS)}, "
+            f"for the roles {list(PRIOR_ROLES)}"
+        )
     if recipe not in RECIPES:
         raise ValueError(f"recipe = {recipe!r}: expected one of {list(RECIPES)}")
     hyper = RECIPES[recipe]
@@ -175,7 +182,7 @@ def train(
     raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, history=history, **env_kwargs)
     raw.seed(seed)
     if prior is not None:
-        raw = _or_analytic(raw)
+        raw = _on_prior(raw, prior, role, env_kwargs.get("action_scale"))
     venv = VecNormalize(VecMonitor(raw), norm_obs=True, norm_reward=True, clip_obs=10.0)
     tb = str(out / "tb") if tensorboard else None
     model = _model(algo, venv, seed, tb, verbose, lr_schedule, hyper)
@@ -321,18 +328,20 @@ def _float_actions(buffer: Any) -> None:
     buffer._get_samples = _get_samples
 
 
-def _or_analytic(venv: Any) -> Any:
-    """``venv`` whose executed supervisor action is the agent's OR the analytic FTC's
-    (:class:`scara_fault.AnalyticOr`), decided on the raw observation (the class is
-    built here: stable-baselines3 is an optional dependency)."""
+def _on_prior(venv: Any, prior: str, role: str, action_scale: Any = None) -> Any:
+    """``venv`` whose executed action is the agent's combined with the analytic FTC's
+    on the raw observation (:func:`scara_fault.policies.with_prior`'s ``combine``: the
+    supervisor's OR, the controller's eq. 17 plus a residual); the class is built here
+    since stable-baselines3 is an optional dependency."""
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    from scara_fault.policies import AnalyticFTC
+    from scara_fault.policies import with_prior
 
-    class OrAnalytic(VecEnvWrapper):
+    combined = with_prior(None, prior, role, action_scale=action_scale)
+
+    class OnPrior(VecEnvWrapper):
         def __init__(self, venv: Any) -> None:
             super().__init__(venv)
-            self.prior = AnalyticFTC(None, role="supervisor", threshold="adaptive")
             self.obs: Any = None
 
         def reset(self) -> Any:
@@ -340,12 +349,11 @@ def _or_analytic(venv: Any) -> Any:
             return self.obs
 
         def step_async(self, actions: Any) -> None:
-            prior, _ = self.prior.predict(self.obs)
-            self.venv.step_async(np.maximum(np.asarray(actions).astype(np.int64).reshape(-1), prior))
+            self.venv.step_async(combined.combine(self.obs, actions))
 
         def step_wait(self) -> Any:
             obs, rew, dones, infos = self.venv.step_wait()
             self.obs = obs
             return obs, rew, dones, infos
 
-    return OrAnalytic(venv)
+    return OnPrior(venv)
