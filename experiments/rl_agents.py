@@ -61,6 +61,8 @@ SUITES = ("standard-v3", "hard-v3")
 SUPERVISING = SUPERVISING_ROLES  # the kernel's role table
 BASELINES = ("analytic-adaptive", "analytic-calibrated", "noftc")
 CONTROL_METRICS = ("rmse_q1", "rmse_q2", "rmse_q3", "healthy_rmse_q1", "healthy_rmse_q2", "healthy_rmse_q3", "return")
+#: The controller metrics compared with the analytic controller episode by episode.
+PAIRED_CONTROL_METRICS = ("return", "rmse_q1", "rmse_q2", "rmse_q3")
 
 
 def recipe_name(
@@ -196,7 +198,34 @@ def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]
         sub = [np.array([getattr(m, field) for m in r])[mask] for r in runs]
         row[key] = tuple(bootstrap_ci(np.stack(sub)))
         row[f"{key}_per_seed"] = [float(s.mean()) for s in sub]
+        if key in PAIRED_CONTROL_METRICS:  # per episode, for the paired differences
+            row[f"{key}_values"] = [s.tolist() for s in sub]
     return row
+
+
+def add_controller_differences(results: dict[str, Any]) -> None:
+    """Each learned controller against the analytic one (eq. 17; in this role the
+    calibrated rule is the same controller, since the adaptive laws start at the
+    kernel's alarm either way): per metric of ``PAIRED_CONTROL_METRICS`` its mean minus
+    the analytic controller's on the same episodes (paired; episodes and seeds
+    resampled) and the probability that one of its seeds does better (a higher return,
+    a lower RMSE)."""
+    from scara_fault.stats import difference_ci, improvement_probability
+
+    for row in results.get("controller", {}).values():
+        ref = row.get("analytic-adaptive")
+        if ref is None:
+            continue
+        for name, r in row.items():
+            if name in BASELINES:
+                continue
+            for key in PAIRED_CONTROL_METRICS:
+                if f"{key}_values" not in r or f"{key}_values" not in ref:
+                    continue
+                x, y = np.array(r[f"{key}_values"]), np.array(ref[f"{key}_values"])
+                r[f"{key}_minus_analytic"] = tuple(difference_ci(x, y))
+                better = (x, y) if key == "return" else (-x, -y)  # lower RMSE is better
+                r[f"{key}_improvement"] = tuple(improvement_probability(*better))
 
 
 def _as_policy_dir(zip_path: Path, pkl_path: Path, tmp: Path) -> Path:
@@ -376,6 +405,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     for part in [base] + [json.loads((cache / f"{n}.json").read_text()) for n in recipes]:
         _merge(results, part)
     add_paired_differences(results)
+    add_controller_differences(results)
     (ROOT / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (ROOT / "results.md").write_text(markdown(results) + "\n")
     plot_curves(results, ROOT / "curve.png")
@@ -416,15 +446,19 @@ def markdown(results: dict[str, Any]) -> str:
         rows += [
             "",
             "| suite | controller | runs | post-fault RMSE q1 (rad) | q2 (rad) | q3 (m) "
-            "| healthy RMSE q1 (rad) | mean return | diverged |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| healthy RMSE q1 (rad) | mean return | return minus eq. 17, paired | P(better return) than eq. 17 "
+            "| post-fault RMSE q1 / q2 / q3 minus eq. 17, paired | diverged |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for sid, row in results["controller"].items():
             for name, r in row.items():
+                rmse_diff = " / ".join(_ci(r.get(f"rmse_q{j}_minus_analytic"), "{:+.4f}") for j in (1, 2, 3))
                 rows.append(
                     f"| {sid} | {name} | {r['runs']} | {_ci(r['rmse_q1'], '{:.4f}')} | {_ci(r['rmse_q2'], '{:.4f}')} "
                     f"| {_ci(r['rmse_q3'], '{:.4f}')} | {_ci(r['healthy_rmse_q1'], '{:.5f}')} "
-                    f"| {_ci(r['return'])} | {', '.join(map(str, r['diverged']))} |"
+                    f"| {_ci(r['return'])} | {_ci(r.get('return_minus_analytic'), '{:+.1f}')} "
+                    f"| {_ci(r.get('return_improvement'), '{:.2f}')} "
+                    f"| {rmse_diff if 'rmse_q1_minus_analytic' in r else '-'} | {', '.join(map(str, r['diverged']))} |"
                 )
     return "\n".join(rows)
 
@@ -532,8 +566,8 @@ def cmd_rescore(args: argparse.Namespace) -> None:
     for name, files in recipes.items():
         meta = [json.loads((src / "train" / f"{f.stem}.json").read_text()) for f in files]
         role, history = meta[0].get("role", "supervisor"), meta[0]["history"]
-        if role not in SUPERVISING or any((m.get("role", "supervisor"), m["history"]) != (role, history) for m in meta):
-            raise SystemExit(f"{name}: rescore handles supervising roles with one role and history per recipe")
+        if any((m.get("role", "supervisor"), m["history"]) != (role, history) for m in meta):
+            raise SystemExit(f"{name}: rescore needs one role and history per recipe")
         metas[name] = meta[0]
     results: dict[str, Any] = {"suites": {}, "controller": {}, "curves": {}, "scara_fault_version": __version__}
     # The baselines of every role a recipe has (their rows are what the differences pair with).
@@ -545,9 +579,14 @@ def cmd_rescore(args: argparse.Namespace) -> None:
         for sid in SUITES:
             suite = get_suite(sid)
             ms = [_metrics(str(f), suite, role, m["history"]) for f in files]
-            results["suites"][sid][name] = {**supervising_row(ms, _healthy_mask(suite, role), role), **info}
+            healthy = _healthy_mask(suite, role)
+            if role in SUPERVISING:
+                results["suites"][sid][name] = {**supervising_row(ms, healthy, role), **info}
+            else:
+                results["controller"][sid][name] = {**controller_row(ms, healthy), **info}
         print(f"rescored {name} ({len(files)} seeds)", flush=True)
     add_paired_differences(results)
+    add_controller_differences(results)
     (src / "rescored.json.gz").write_bytes(gzip.compress(json.dumps(results).encode(), mtime=0))
     report = markdown(results)
     (src / "rescored.md").write_text(f"Scored with scara-fault {__version__}.\n\n{report}\n")

@@ -310,6 +310,38 @@ def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monk
         rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
 
 
+def test_learned_controllers_are_paired_with_eq17_episode_by_episode():
+    """rl_agents: a controller row's return and post-fault RMSE minus the analytic
+    controller's, paired over the shared episodes and the seeds; a higher return and a
+    lower RMSE count as better; copies of the baseline differ by exactly 0."""
+    from types import SimpleNamespace
+
+    rl = _rl_agents()
+    rng = np.random.default_rng(0)
+    healthy = np.arange(40) % 2 == 0
+
+    def runs(shift):
+        out = []
+        for _ in range(3):
+            ret, rmse = rng.normal(-100.0, 5.0, 40) + shift, rng.uniform(0.01, 0.02, 40) - shift * 1e-4
+            fields = {"episode_return": ret, "diverged": np.zeros(40, bool)}
+            fields |= {f"rmse_q{j}": rmse for j in (1, 2, 3)}
+            out.append([SimpleNamespace(**{k: v[i] for k, v in fields.items()}) for i in range(40)])
+        return out
+
+    base = rl.controller_row(runs(0.0)[:1], healthy)
+    copy = {k: v for k, v in base.items()}
+    better = rl.controller_row(runs(20.0), healthy)
+    results = {"controller": {"s": {"analytic-adaptive": base, "copy": copy, "better": better}}}
+    rl.add_controller_differences(results)
+    assert "return_minus_analytic" not in base
+    assert copy["return_minus_analytic"] == (0.0, 0.0, 0.0)
+    lo = better["return_minus_analytic"][1]
+    assert lo > 0 and better["return_improvement"][0] == 1.0
+    assert better["rmse_q1_minus_analytic"][2] < 0 and better["rmse_q1_improvement"][0] == 1.0
+    assert "return minus eq. 17" in rl.markdown({"suites": {}, **results})
+
+
 def test_controller_on_the_analytic_prior_is_eq17_until_the_alarm(tmp_path):
     """``train(role="controller", prior="analytic")``: the executed correction is eq.
     17's plus a residual that acts only while the adaptive laws run; the files record
