@@ -163,3 +163,10 @@ def test_every_packaged_model_loads_by_name_and_acts(capsys):
     assert main(["models"]) == 0
     listed = capsys.readouterr().out
     assert all(name in listed for name in models)
+    # Provenance: the recorded seed is the selected run's, and the file names its role.
+    import json
+
+    for name, path in models.items():
+        meta = json.loads(path.with_name("train.json").read_text())
+        assert meta["seed"] == int(meta["selected"]["run"].rsplit("-s", 1)[1]), name
+        assert meta["role"] == policy_role(name), name
