@@ -123,19 +123,29 @@ def test_cli_version_and_packaged_examples(tmp_path, capsys):
 def test_the_stage_profile_covers_the_step_and_refuses_kinds_without_stages():
     from scara_fault import _core
 
-    stages, unprofiled, profiled = _core.bench_stages("detecting", 20_000)
+    def measured(lanes: bool) -> tuple[list, float]:
+        """The stages and their sum over the unprofiled step: the best of three tries
+        (a competing process can preempt either timing)."""
+        tries = []
+        for _ in range(3):
+            stages, unprofiled, profiled = _core.bench_stages("detecting", 20_000, lanes=lanes)
+            assert all(ns >= 0.0 and np.isfinite(ns) for _, _, ns in stages)
+            assert unprofiled > 0 and profiled > 0
+            tries.append((stages, sum(ns for _, _, ns in stages) / unprofiled))
+            if 0.5 < tries[-1][1] < 1.5:
+                break
+        return min(tries, key=lambda t: abs(np.log(t[1])))
+
+    stages, ratio = measured(lanes=False)
     names = [name for name, _, _ in stages]
     assert names == ["control", "start bounds", "plant", "sensors", "model side", "detection", "isolation", "report"]
-    assert all(ns >= 0.0 and np.isfinite(ns) for _, _, ns in stages)
-    assert unprofiled > 0 and profiled > 0
     # The stages add up to about the unprofiled step (the counter's cost taken off;
     # what runs between periods is in neither): generous bounds for a busy machine.
-    total = sum(ns for _, _, ns in stages)
-    assert 0.5 * unprofiled < total < 1.5 * unprofiled, (total, unprofiled)
+    assert 0.5 < ratio < 1.5, ratio
     # Four sims in lanes (the vector env's stepping): the same stages, per sub-env step.
-    lane_stages, lane_unprofiled, _ = _core.bench_stages("detecting", 20_000, lanes=True)
+    lane_stages, lane_ratio = measured(lanes=True)
     assert [name for name, _, _ in lane_stages] == names
-    assert 0.5 * lane_unprofiled < sum(ns for _, _, ns in lane_stages) < 1.5 * lane_unprofiled
+    assert 0.5 < lane_ratio < 1.5, lane_ratio
     for kind, match in (("plant", "kind = Plant has no stages"), ("nope", "unknown bench kind")):
         with pytest.raises(ValueError, match=match):
             _core.bench_stages(kind, 10)
