@@ -256,6 +256,10 @@ def test_rl_agents_statistics():
     assert rl.recipe_name("ppo", "supervisor", "standard-v3", 8, 10_000_000, recipe="fast") == (
         "ppo-score-standard-v3-h8-10000k-fast"
     )
+    # A controller on the prior has its own name (not the supervisor prior's).
+    assert rl.recipe_name("ppo", "controller", "standard-v3", 8, 10_000_000, prior="analytic", recipe="fast") == (
+        "ppo-controller-plus-analytic-standard-v3-h8-10000k-fast"
+    )
 
 
 def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monkeypatch):
@@ -308,6 +312,52 @@ def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monk
     (tmp_path / "train" / "r-s200.json").write_text(json.dumps({"role": "supervisor", "history": 4, "timesteps": 10}))
     with pytest.raises(SystemExit, match="one role and history"):
         rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
+
+
+def test_rl_agents_rescore_scores_controller_recipes_against_eq17(tmp_path, monkeypatch):
+    """``rescore`` on a controller recipe: its rows go to the controller table, paired
+    with the analytic controller (the scoring stood in for, as above)."""
+    import argparse
+    from types import SimpleNamespace
+
+    import scara_fault.suites as suites
+
+    rl = _rl_agents()
+    (tmp_path / "models").mkdir()
+    (tmp_path / "train").mkdir()
+    for seed in (0, 1000):
+        (tmp_path / "models" / f"c-s{seed}.npz").write_bytes(b"")
+        meta = {"role": "controller", "history": 8, "timesteps": 10, "algo": "ppo"}
+        (tmp_path / "train" / f"c-s{seed}.json").write_text(json.dumps(meta))
+    healthy = np.array([True, False, False])
+
+    def episodes(ret):
+        return [SimpleNamespace(episode_return=r, diverged=False, rmse_q1=0.1, rmse_q2=0.1, rmse_q3=0.1) for r in ret]
+
+    def baselines(roles):
+        assert roles == {"supervisor", "controller"}
+        row = rl.controller_row([episodes([-10.0, -20.0, -30.0])], healthy)
+        return {
+            "suites": {sid: {} for sid in rl.SUITES},
+            "controller": {sid: {"analytic-adaptive": row} for sid in rl.SUITES},
+            "curves": {},
+        }
+
+    monkeypatch.setattr(rl, "_metrics", lambda policy, suite, role, history, **kw: episodes([-11.0, -22.0, -33.0]))
+    monkeypatch.setattr(rl, "_healthy_mask", lambda suite, role: healthy)
+    monkeypatch.setattr(rl, "evaluate_baselines", baselines)
+    monkeypatch.setattr(suites, "get_suite", lambda sid: sid)
+    rl.cmd_rescore(argparse.Namespace(results=str(tmp_path)))
+    out = json.loads(gzip_read(tmp_path / "rescored.json.gz"))
+    row = out["controller"][rl.SUITES[0]]["c"]
+    assert row["runs"] == 2 and row["return_minus_analytic"][0] == pytest.approx(-2.0)
+    assert "| c | 2 |" in (tmp_path / "rescored.md").read_text()
+
+
+def gzip_read(path):
+    import gzip
+
+    return gzip.decompress(path.read_bytes())
 
 
 def test_learned_controllers_are_paired_with_eq17_episode_by_episode():
