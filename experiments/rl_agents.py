@@ -504,8 +504,8 @@ def plot_curves(results: dict[str, Any], path: Path) -> None:
 
 def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
     """rliable performance profiles: the fraction of faulty episodes (pooled over runs)
-    scoring above tau, with its stratified-bootstrap band, per suite; the baselines and
-    the ``top`` recipes by composite score."""
+    scoring above tau, with its stratified-bootstrap band, per suite; the ``top``
+    supervising recipes by composite score and the baselines of their roles."""
     plt = _pyplot()
     try:
         from rliable import library as rly
@@ -519,11 +519,14 @@ def plot_profiles(results: dict[str, Any], path: Path, top: int = 4) -> None:
     fig, axes = plt.subplots(1, len(results["suites"]), figsize=(6 * len(results["suites"]), 4.2), squeeze=False)
     for ax, (sid, row) in zip(axes[0], results["suites"].items(), strict=True):
         recipes = sorted(
-            (n for n, r in row.items() if r["runs"] > 1 and r.get("role", "supervisor") == "supervisor"),
+            (n for n, r in row.items() if r["runs"] > 1),
             key=lambda n: row[n]["composite"][0],
             reverse=True,
         )[:top]
-        names = [n for n in row if n in BASELINES or n in recipes]
+        # The baselines of the roles the recipes shown have (the supervisor's without any).
+        roles = {row[n].get("role", "supervisor") for n in recipes} or {"supervisor"}
+        own = {b if r == "supervisor" else f"{b} ({r})" for b in BASELINES for r in roles}
+        names = [n for n in row if n in own or n in recipes]
         scores = {n: np.array(row[n]["scores"])[:, ~np.array(row[n]["healthy"])] for n in names}
         profiles, cis = rly.create_performance_profile(scores, taus, reps=500)
         plot_utils.plot_performance_profiles(
