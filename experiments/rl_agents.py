@@ -95,6 +95,8 @@ def cmd_train(args: argparse.Namespace) -> None:
         )
         if args.initial_action_bias is not None:
             name += f"-bias{args.initial_action_bias:g}"
+        if args.initial_log_std is not None:
+            name += f"-logstd{args.initial_log_std:g}"
         out = ROOT / f"{name}-s{seed}"
         train(
             args.algo,
@@ -112,6 +114,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             lr_schedule=args.lr_schedule,
             prior=args.prior,
             initial_action_bias=args.initial_action_bias,
+            initial_log_std=args.initial_log_std,
             recipe=args.recipe,
         )
         print(f"trained {out}", flush=True)
@@ -649,6 +652,7 @@ def main() -> None:
         help="a residual on the analytic FTC (supervisor: OR; controller: eq. 17 plus a small correction)",
     )
     t.add_argument("--initial-action-bias", type=float, default=None, help="isolator: the joints' initial logit")
+    t.add_argument("--initial-log-std", type=float, default=None, help="controller: the Gaussian's initial log std")
     t.add_argument("--recipe", default="default", choices=("default", "fast"), help="PPO: scara_fault.train.RECIPES")
     t.add_argument("--checkpoint-every", type=int, default=None, help="default: timesteps / 10, at least 100k")
     t.set_defaults(func=cmd_train)

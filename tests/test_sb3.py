@@ -413,6 +413,20 @@ def test_controller_on_the_analytic_prior_is_eq17_until_the_alarm(tmp_path):
     for i in quiet:
         assert ours[i].episode_return == base[i].episode_return
     assert any(a.episode_return != b.episode_return for a, b in zip(ours, base, strict=True))
+    # --initial-log-std starts the controller's Gaussian narrower (recorded; one PPO
+    # update of 1024 steps moves it little).
+    narrow = train(
+        "ppo", role="controller", timesteps=1024, num_envs=4, seed=3, out=tmp_path / "n", tensorboard=False,
+        history=2, prior="analytic", initial_log_std=-2.0,
+    )  # fmt: skip
+    assert json.loads((narrow / "train.json").read_text())["initial_log_std"] == -2.0
+    from stable_baselines3 import PPO
+
+    log_std = PPO.load(narrow / "model.zip", device="cpu").policy.log_std.detach().numpy()
+    assert np.all(np.abs(log_std + 2.0) < 0.1), log_std
+    for bad, match in (({"role": "supervisor"}, "sets the Gaussian policy"), ({"initial_log_std": 5.0}, r"\[-10, 2\]")):
+        with pytest.raises(ValueError, match=match):
+            train("ppo", **{"role": "controller", "initial_log_std": -2.0, "timesteps": 10, **bad}, out=tmp_path / "x")
     # The .zip runs in float32 torch, the .npz in float64 NumPy: close, not equal.
     assert isinstance(load_policy(str(out / "model.zip"), "controller", vecnormalize="load")[1], AnalyticPlus)
     zipped = evaluate(str(out / "model.zip"), "paper", role="controller", vecnormalize="load")

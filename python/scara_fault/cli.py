@@ -88,6 +88,7 @@ def _train(args: argparse.Namespace) -> int:
         lr_schedule=args.lr_schedule,
         prior=args.prior,
         initial_action_bias=args.initial_action_bias,
+        initial_log_std=args.initial_log_std,
         recipe=args.recipe,
         torch_threads=args.torch_threads,
     )
@@ -302,6 +303,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="supervisor/isolator (PPO): initial engage logit (default -5: engage rarely at first; 0: p = 1/2)",
+    )
+    t.add_argument(
+        "--initial-log-std",
+        type=float,
+        default=None,
+        help="controller (PPO): initial log standard deviation of the Gaussian policy (default: SB3's 0)",
     )
     t.add_argument("--out", default="runs/supervisor", type=_folder)
     t.add_argument("--no-tensorboard", action="store_true")

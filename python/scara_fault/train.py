@@ -75,6 +75,7 @@ def train(
     initial_action_bias: float | None = None,
     recipe: str = "default",
     torch_threads: int | None = 1,
+    initial_log_std: float | None = None,
     **env_kwargs: Any,
 ) -> Path:
     """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
@@ -99,6 +100,9 @@ def train(
     initialisation) the policy engages with probability 1/2 per step, so in the first
     steps of every training episode, and the healthy return ("never engage") is never
     seen: such runs collapse to "always engage".
+    ``initial_log_std`` (controller, PPO/RecurrentPPO) starts the Gaussian policy's log
+    standard deviation at that value instead of SB3's 0 (a standard deviation of 1 on
+    ``[-1, 1]`` actions); ``None`` leaves it.
 
     ``recipe`` picks the PPO hyperparameters (:data:`RECIPES`) and, unless
     ``num_envs`` is given, the sub-env count: ``"default"`` (16 sub-envs, 256 steps per
@@ -154,6 +158,14 @@ def train(
             )
         if not np.isfinite(initial_action_bias) or abs(initial_action_bias) > 20:
             raise ValueError(f"initial_action_bias = {initial_action_bias!r}: expected a finite value in [-20, 20]")
+    if initial_log_std is not None:
+        if role != "controller" or algo not in ("ppo", "recurrent-ppo"):
+            raise ValueError(
+                "initial_log_std sets the Gaussian policy of a PPO/RecurrentPPO controller; "
+                f"got role = {role!r}, algo = {algo!r}"
+            )
+        if not np.isfinite(initial_log_std) or not -10.0 <= initial_log_std <= 2.0:
+            raise ValueError(f"initial_log_std = {initial_log_std!r}: expected a finite value in [-10, 2]")
     if reward == "score" and role == "controller":
         raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
     if lr_schedule == "linear" and algo not in ("ppo", "recurrent-ppo"):
@@ -188,6 +200,11 @@ def train(
     model = _model(algo, venv, seed, tb, verbose, lr_schedule, hyper)
     if initial_action_bias is not None:
         _set_engage_bias(model, role, float(initial_action_bias))
+    if initial_log_std is not None:
+        import torch
+
+        with torch.no_grad():
+            model.policy.log_std.fill_(float(initial_log_std))
     ckpt = CheckpointCallback(
         save_freq=max(checkpoint_every // num_envs, 1),
         save_path=str(out / "checkpoints"),
@@ -217,6 +234,7 @@ def train(
         "lr_schedule": lr_schedule,
         "prior": prior,
         "initial_action_bias": initial_action_bias,
+        "initial_log_std": initial_log_std,
         "recipe": recipe,
         "hyperparameters": ppo_hyper,
         "torch_threads": torch_threads,
