@@ -185,7 +185,30 @@ class AnalyticFTC:
         return np.clip(correction / self.action_scale, -1.0, 1.0).astype(np.float32), state
 
 
-class AnalyticOr:
+class _OnPrior:
+    """A learned policy run on the analytic FTC: ``predict`` asks ``self.policy`` and
+    executes :meth:`combine` of the observation and its action (the subclasses say how
+    the two combine); ``policy``'s recurrent state, if any, is passed through."""
+
+    policy: Any
+
+    def combine(self, observation: np.ndarray, learned: Any) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        learned, state = self.policy.predict(
+            observation, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        return self.combine(observation, learned), state
+
+
+class AnalyticOr(_OnPrior):
     """A learned supervisor as a residual on the analytic FTC: engage when the analytic
     FTC (adaptive threshold) engages **or** when ``policy`` says so. The agent can only
     add engagements (earlier detections, faults the threshold misses), never withdraw
@@ -211,20 +234,8 @@ class AnalyticOr:
         both = np.maximum(np.asarray(learned).astype(np.int64).reshape(np.shape(prior)), prior)
         return int(both) if both.ndim == 0 else both
 
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[Any, Any]:
-        learned, state = self.policy.predict(
-            observation, state=state, episode_start=episode_start, deterministic=deterministic
-        )
-        return self.combine(observation, learned), state
 
-
-class AnalyticPlus:
+class AnalyticPlus(_OnPrior):
     """A learned controller as a residual on eq. 17: the executed correction is the
     analytic FTC's (``(I - diag H)^-1 (tau0 + f_hat) - tau0``, normalised by the
     action scale) plus :data:`RESIDUAL_SCALE` times ``policy``'s output (clipped to
@@ -259,18 +270,6 @@ class AnalyticPlus:
         residual = np.clip(np.asarray(learned, dtype=np.float64).reshape(base.shape), -1.0, 1.0)
         residual = np.where(adapting[..., None], RESIDUAL_SCALE * residual, 0.0)
         return np.clip(base + residual, -1.0, 1.0).astype(np.float32)
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[Any, Any]:
-        learned, state = self.policy.predict(
-            observation, state=state, episode_start=episode_start, deterministic=deterministic
-        )
-        return self.combine(observation, learned), state
 
 
 def with_prior(
