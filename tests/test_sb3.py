@@ -424,7 +424,12 @@ def test_controller_on_the_analytic_prior_is_eq17_until_the_alarm(tmp_path):
 
     log_std = PPO.load(narrow / "model.zip", device="cpu").policy.log_std.detach().numpy()
     assert np.all(np.abs(log_std + 2.0) < 0.1), log_std
-    for bad, match in (({"role": "supervisor"}, "sets the Gaussian policy"), ({"initial_log_std": 5.0}, r"\[-10, 2\]")):
+    bad_cases = (
+        ({"role": "supervisor"}, "sets the Gaussian policy"),
+        ({"initial_log_std": 5.0}, r"\[-10, 2\]"),
+        ({"initial_log_std": "-2"}, r"initial_log_std = '-2': expected a finite value"),
+    )
+    for bad, match in bad_cases:
         with pytest.raises(ValueError, match=match):
             train("ppo", **{"role": "controller", "initial_log_std": -2.0, "timesteps": 10, **bad}, out=tmp_path / "x")
     # The .zip runs in float32 torch, the .npz in float64 NumPy: close, not equal.

@@ -156,7 +156,7 @@ def train(
                 "initial_action_bias sets the engage logits of a PPO/RecurrentPPO supervisor or isolator; "
                 f"got role = {role!r}, algo = {algo!r}"
             )
-        if not np.isfinite(initial_action_bias) or abs(initial_action_bias) > 20:
+        if not _is_number(initial_action_bias) or not np.isfinite(initial_action_bias) or abs(initial_action_bias) > 20:
             raise ValueError(f"initial_action_bias = {initial_action_bias!r}: expected a finite value in [-20, 20]")
     if initial_log_std is not None:
         if role != "controller" or algo not in ("ppo", "recurrent-ppo"):
@@ -164,7 +164,7 @@ def train(
                 "initial_log_std sets the Gaussian policy of a PPO/RecurrentPPO controller; "
                 f"got role = {role!r}, algo = {algo!r}"
             )
-        if not np.isfinite(initial_log_std) or not -10.0 <= initial_log_std <= 2.0:
+        if not _is_number(initial_log_std) or not np.isfinite(initial_log_std) or not -10.0 <= initial_log_std <= 2.0:
             raise ValueError(f"initial_log_std = {initial_log_std!r}: expected a finite value in [-10, 2]")
     if reward == "score" and role == "controller":
         raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
@@ -247,6 +247,11 @@ def train(
     (out / "train.json").write_text(json.dumps(meta, indent=2) + "\n")
     venv.close()
     return out
+
+
+def _is_number(x: Any) -> bool:
+    """A real number (an int or float, NumPy's included), not a bool."""
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool | np.bool_)
 
 
 def _set_engage_bias(model: Any, role: str, bias: float) -> None:
