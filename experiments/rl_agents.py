@@ -206,6 +206,15 @@ def controller_row(runs: list[list[Any]], healthy: np.ndarray) -> dict[str, Any]
     return row
 
 
+def recipe_row(runs: list[list[Any]], healthy: np.ndarray, role: str) -> tuple[str, dict[str, Any]]:
+    """A learned recipe's row and the table it belongs in: ``"suites"`` for a
+    supervising role (:func:`supervising_row`), ``"controller"`` otherwise
+    (:func:`controller_row`)."""
+    if role in SUPERVISING:
+        return "suites", supervising_row(runs, healthy, role)
+    return "controller", controller_row(runs, healthy)
+
+
 def add_controller_differences(results: dict[str, Any]) -> None:
     """Each learned controller against the analytic one (eq. 17; in this role the
     calibrated rule is the same controller, since the adaptive laws start at the
@@ -320,10 +329,8 @@ def evaluate_recipe(name: str, paths: list[Path], m: dict[str, Any]) -> dict[str
             healthy = _healthy_mask(suite, role)
             for label, files in ((name, [p / "model.zip" for p in paths]), (f"{name} (val-best)", best)):
                 ms = [_metrics(str(f), suite, role, m["history"], vecnormalize="load") for f in files]
-                if role in SUPERVISING:
-                    out["suites"].setdefault(sid, {})[label] = {**supervising_row(ms, healthy, role), **info}
-                else:
-                    out["controller"].setdefault(sid, {})[label] = {**controller_row(ms, healthy), **info}
+                table, row = recipe_row(ms, healthy, role)
+                out[table].setdefault(sid, {})[label] = {**row, **info}
     return out
 
 
@@ -585,11 +592,8 @@ def cmd_rescore(args: argparse.Namespace) -> None:
         for sid in SUITES:
             suite = get_suite(sid)
             ms = [_metrics(str(f), suite, role, m["history"]) for f in files]
-            healthy = _healthy_mask(suite, role)
-            if role in SUPERVISING:
-                results["suites"][sid][name] = {**supervising_row(ms, healthy, role), **info}
-            else:
-                results["controller"][sid][name] = {**controller_row(ms, healthy), **info}
+            table, row = recipe_row(ms, _healthy_mask(suite, role), role)
+            results[table][sid][name] = {**row, **info}
         print(f"rescored {name} ({len(files)} seeds)", flush=True)
     add_paired_differences(results)
     add_controller_differences(results)

@@ -23,6 +23,7 @@ __all__ = [
     "AnalyticPlus",
     "NoFTC",
     "RandomPolicy",
+    "check_prior",
     "with_prior",
 ]
 
@@ -190,7 +191,9 @@ class _OnPrior:
     executes :meth:`combine` of the observation and its action (the subclasses say how
     the two combine); ``policy``'s recurrent state, if any, is passed through."""
 
-    policy: Any
+    def __init__(self, policy: Any, name: str | None) -> None:
+        self.policy = policy
+        self.name = name or getattr(policy, "name", type(policy).__name__)
 
     def combine(self, observation: np.ndarray, learned: Any) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -223,9 +226,8 @@ class AnalyticOr(_OnPrior):
     role = "supervisor"
 
     def __init__(self, policy: Any, name: str | None = None) -> None:
-        self.policy = policy
+        super().__init__(policy, name)
         self.prior = AnalyticFTC(None, role="supervisor", threshold="adaptive")
-        self.name = name or getattr(policy, "name", type(policy).__name__)
 
     def combine(self, observation: np.ndarray, learned: Any) -> Any:
         """The executed action: the analytic FTC's engagement on ``observation`` OR
@@ -259,9 +261,8 @@ class AnalyticPlus(_OnPrior):
         name: str | None = None,
         action_scale: np.ndarray | tuple[float, float, float] | None = None,
     ) -> None:
-        self.policy = policy
+        super().__init__(policy, name)
         self.prior = AnalyticFTC(env, role="controller", action_scale=action_scale)
-        self.name = name or getattr(policy, "name", type(policy).__name__)
 
     def combine(self, observation: np.ndarray, learned: Any) -> np.ndarray:
         """The executed correction on ``observation`` given the agent's ``learned`` one."""
@@ -270,6 +271,16 @@ class AnalyticPlus(_OnPrior):
         residual = np.clip(np.asarray(learned, dtype=np.float64).reshape(base.shape), -1.0, 1.0)
         residual = np.where(adapting[..., None], RESIDUAL_SCALE * residual, 0.0)
         return np.clip(base + residual, -1.0, 1.0).astype(np.float32)
+
+
+def check_prior(prior: str | None, role: str) -> None:
+    """A ValueError unless ``prior`` is None or one of :data:`PRIORS` in one of
+    :data:`PRIOR_ROLES` (what training and loading a model file both check)."""
+    if prior is not None and (prior not in PRIORS or role not in PRIOR_ROLES):
+        raise ValueError(
+            f"prior = {prior!r} in role {role!r}: expected None or one of {list(PRIORS)}, "
+            f"for the roles {list(PRIOR_ROLES)}"
+        )
 
 
 def with_prior(
@@ -282,11 +293,8 @@ def with_prior(
 ) -> Any:
     """``policy`` on ``prior`` in ``role``: :class:`AnalyticOr` (supervisor) or
     :class:`AnalyticPlus` (controller, its action scale from ``env`` or
-    ``action_scale``); a clear error for another prior or role."""
-    if prior not in PRIORS or role not in PRIOR_ROLES:
-        raise ValueError(
-            f"prior = {prior!r} in role {role!r}: expected one of {list(PRIORS)}, for the roles {list(PRIOR_ROLES)}"
-        )
+    ``action_scale``); a clear error for another prior or role (:func:`check_prior`)."""
+    check_prior(prior, role)
     if role == "supervisor":
         return AnalyticOr(policy, name=name)
     return AnalyticPlus(policy, env, name=name, action_scale=action_scale)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from scara_fault.layout import SUPERVISING_ROLES
-from scara_fault.policies import PRIOR_ROLES, PRIORS
+from scara_fault.policies import check_prior
 from scara_fault.study import kernel_build
 from scara_fault.suites import EVAL_SEED_BASE
 
@@ -131,11 +131,7 @@ def train(
             f"algo = {algo!r} cannot train the {role!r} role ({kind} actions): {algo!r} trains "
             f"{list(ALGO_ROLES[algo])}; every role: 'ppo' or 'recurrent-ppo'"
         )
-    if prior is not None and (prior not in PRIORS or role not in PRIOR_ROLES):
-        raise ValueError(
-            f"prior = {prior!r} in role {role!r}: expected None or one of {list(PRIORS)}, "
-            f"for the roles {list(PRIOR_ROLES)}"
-        )
+    check_prior(prior, role)
     if recipe not in RECIPES:
         raise ValueError(f"recipe = {recipe!r}: expected one of {list(RECIPES)}")
     hyper = RECIPES[recipe]
