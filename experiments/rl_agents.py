@@ -97,6 +97,8 @@ def cmd_train(args: argparse.Namespace) -> None:
             name += f"-bias{args.initial_action_bias:g}"
         if args.initial_log_std is not None:
             name += f"-logstd{args.initial_log_std:g}"
+        if args.observation != "diagnostic":
+            name += f"-{args.observation}"
         out = ROOT / f"{name}-s{seed}"
         train(
             args.algo,
@@ -116,6 +118,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             initial_action_bias=args.initial_action_bias,
             initial_log_std=args.initial_log_std,
             recipe=args.recipe,
+            observation=args.observation,
         )
         print(f"trained {out}", flush=True)
 
@@ -609,6 +612,7 @@ def cmd_ship(args: argparse.Namespace) -> None:
     what was selected. Reads the validation curve from ``runs/rl/eval/<recipe>.json``."""
     from scara_fault.mlp import export_sb3
     from scara_fault.registry import _load_sb3
+    from scara_fault.train import export_record
 
     recipes, meta = _recipes()
     paths, m = recipes[args.recipe], meta[args.recipe]
@@ -622,9 +626,7 @@ def cmd_ship(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     own = json.loads((run / "train.json").read_text())  # the selected seed's provenance, not the first seed's
-    extra: dict[str, Any] = {"history": np.int64(own["history"])}
-    if own.get("prior"):
-        extra["prior"] = np.str_(own["prior"])
+    extra = export_record(own["history"], own.get("prior"), own.get("observation", "diagnostic"))
     export_sb3(loaded.model, out / "policy.npz", own.get("role", "supervisor"), norm=loaded.norm, extra=extra)
     selected = {
         "run": run.name,
@@ -658,6 +660,12 @@ def main() -> None:
     t.add_argument("--initial-action-bias", type=float, default=None, help="isolator: the joints' initial logit")
     t.add_argument("--initial-log-std", type=float, default=None, help="controller: the Gaussian's initial log std")
     t.add_argument("--recipe", default="default", choices=("default", "fast"), help="PPO: scara_fault.train.RECIPES")
+    t.add_argument(
+        "--observation",
+        default="diagnostic",
+        choices=("diagnostic", "measurements"),
+        help="measurements: RL alone (no residuals, thresholds or diagnosis; no prior)",
+    )
     t.add_argument("--checkpoint-every", type=int, default=None, help="default: timesteps / 10, at least 100k")
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")

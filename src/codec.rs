@@ -14,7 +14,7 @@
 use crate::error::{Error, Result};
 
 /// The first bytes of every saved state of this format (`SFS` and the format number).
-pub const MAGIC: [u8; 4] = *b"SFS\x04";
+pub const MAGIC: [u8; 4] = *b"SFS\x05";
 
 /// `MAGIC`, `payload`, then the CRC-32 (IEEE, little-endian) of everything before it.
 pub fn seal(payload: &[u8]) -> Vec<u8> {

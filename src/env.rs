@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{in_range, positive_at_most, Error, Result, MAX_SETTING};
 use crate::faults::{FaultClass, FaultSet};
-use crate::obs::ObsField;
+use crate::obs::{ObsField, Observation};
 use crate::role::{Action, Role};
 use crate::scenario::{SamplerConfig, Scenario, STOP_MARGIN};
 use crate::sim::{Command, PeriodReport, Sim, SimConfig, Termination};
@@ -137,6 +137,9 @@ impl RewardConfig {
 pub struct EnvConfig {
     /// Agent role.
     pub role: Role,
+    /// What the agent observes (default [`Observation::Diagnostic`]); the episodes do
+    /// not depend on it.
+    pub observation: Observation,
     /// Simulation loop.
     pub sim: SimConfig,
     /// Scenario distribution.
@@ -151,6 +154,7 @@ impl Default for EnvConfig {
     fn default() -> Self {
         Self {
             role: Role::Supervisor,
+            observation: Observation::Diagnostic,
             sim: SimConfig::default(),
             sampler: SamplerConfig::default(),
             reward: RewardConfig::default(),
@@ -160,6 +164,16 @@ impl Default for EnvConfig {
 }
 
 impl EnvConfig {
+    /// The fields of the agent's observation, in order.
+    pub fn obs_fields(&self) -> &'static [ObsField] {
+        self.role.obs_fields_in(self.observation)
+    }
+
+    /// Length of the agent's observation vector.
+    pub fn obs_dim(&self) -> usize {
+        self.role.obs_dim_in(self.observation)
+    }
+
     /// Check every field.
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
@@ -447,7 +461,7 @@ impl Env {
         StepOutcome { reward, report, termination: report.termination, false_alarm }
     }
 
-    /// Write the observation (length [`Role::obs_dim`]) into `out`. Entries are
+    /// Write the observation (length [`EnvConfig::obs_dim`]) into `out`. Entries are
     /// clipped to `±OBS_BOUND` so that they always lie in the observation space.
     pub fn write_obs(&self, out: &mut [f64]) {
         self.write_obs_raw(out, &self.last);
@@ -462,12 +476,12 @@ impl Env {
 
     fn write_obs_raw(&self, out: &mut [f64], last: &PeriodReport) {
         let s = &self.sim;
-        let (qr, vr, _) = s.reference_now();
+        let (qr, vr, ar) = s.reference_now();
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let mask = |m: [bool; 3]| nalgebra::Vector3::new(flag(m[0]), flag(m[1]), flag(m[2]));
         let d = s.decision();
         let mut at = 0;
-        for &field in self.cfg.role.obs_fields() {
+        for &field in self.cfg.obs_fields() {
             let v: Vector3<f64> = match field {
                 ObsField::Residual => *s.residual(),
                 ObsField::Threshold => *s.adaptive_threshold(),
@@ -491,6 +505,12 @@ impl Env {
                 ObsField::HEstimate => s.observer().h,
                 ObsField::FHat => *s.f_hat(),
                 ObsField::NominalTorque => *s.nominal_torque_now(),
+                ObsField::MeasuredPosition => *s.q_measured(),
+                ObsField::MeasuredVelocity => *s.qd_measured(),
+                ObsField::ReferencePosition => qr,
+                ObsField::ReferenceVelocity => vr,
+                ObsField::ReferenceAcceleration => ar,
+                ObsField::CommandedTorque => *s.commanded_torque(),
                 ObsField::Engaged => {
                     out[at] = flag(s.engaged().0);
                     at += 1;

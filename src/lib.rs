@@ -86,6 +86,7 @@ pub use batch::{
 pub use env::{Env, EnvConfig, EnvRng, StepOutcome};
 pub use error::{Error, Result};
 pub use faults::{Fault, FaultKind, FaultSet, Profile};
+pub use obs::{ObsField, Observation};
 pub use plant::{ArmParams, State};
 pub use profile::StageProfile;
 pub use role::{Action, ActionSpace, Role};

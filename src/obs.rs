@@ -49,8 +49,54 @@ obs_fields! {
     FHat => "f_hat", 3, "N m, N m, N", "component-fault estimate f_hat of the RBF networks";
     NominalTorque => "nominal_torque", 3, "N m, N m, N", "nominal computed torque tau0 (eq. 16)";
     Adapting => "adapting", 1, "0/1", "the adaptive laws run";
+    MeasuredPosition => "measured_position", 3, "rad, rad, m", "measured joint position q_measured (with the sensor faults and noise)";
+    MeasuredVelocity => "measured_velocity", 3, "rad/s, rad/s, m/s", "measured joint velocity q'_measured";
+    ReferencePosition => "reference_position", 3, "rad, rad, m", "reference position q_d";
+    ReferenceVelocity => "reference_velocity", 3, "rad/s, rad/s, m/s", "reference velocity q_d'";
+    ReferenceAcceleration => "reference_acceleration", 3, "rad/s^2, rad/s^2, m/s^2", "reference acceleration q_d''";
+    CommandedTorque => "commanded_torque", 3, "N m, N m, N", "torque the controller commanded in the last physics step (within tau_max; before any actuator fault acts on it)";
 }
 
+/// Which observation an env gives its agent (config key `observation`). The episodes,
+/// rewards and infos do not depend on it: only what the agent reads does.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Observation {
+    /// The observer's residuals and thresholds, the last step's peaks and the isolation
+    /// bank's diagnosis (the controller: the adaptive laws' estimates): what the analytic
+    /// FTC reads.
+    #[default]
+    Diagnostic,
+    /// Only the measurements, the reference and the commanded torque (and the agent's
+    /// own engagement): no observer, threshold or isolation output, so an agent detects
+    /// by itself ("RL alone"); the analytic FTC cannot run on it.
+    Measurements,
+}
+
+impl Observation {
+    /// Every variant, in declaration order.
+    pub const ALL: &'static [Observation] = &[Observation::Diagnostic, Observation::Measurements];
+
+    /// The name the config key takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Observation::Diagnostic => "diagnostic",
+            Observation::Measurements => "measurements",
+        }
+    }
+
+    /// Parse a name.
+    pub fn from_name(name: &str) -> Result<Self> {
+        Self::ALL.iter().copied().find(|o| o.name() == name).ok_or_else(|| Error::Unknown {
+            what: "observation",
+            given: name.into(),
+            expected: Self::ALL.iter().map(|o| o.name()).collect::<Vec<_>>().join(", "),
+        })
+    }
+}
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
 use ObsField::*;
 
 /// `&[...]` of the residuals and thresholds every role observes, then `$rest`.
@@ -93,6 +139,29 @@ pub(crate) const SUPERVISOR_FIELDS: &[ObsField] = with_diagnosis!(Engaged);
 pub(crate) const ISOLATOR_FIELDS: &[ObsField] = with_diagnosis!(EngagedJoints);
 /// The controller's observation.
 pub(crate) const CONTROLLER_FIELDS: &[ObsField] = with_residuals!(HEstimate, FHat, NominalTorque, Adapting);
+
+/// `&[...]` of what the arm's sensors and the trajectory generator give, then `$rest`
+/// (`observation = "measurements"`).
+macro_rules! measurements {
+    ($($rest:ident),*) => {
+        &[
+            MeasuredPosition,
+            MeasuredVelocity,
+            ReferencePosition,
+            ReferenceVelocity,
+            ReferenceAcceleration,
+            CommandedTorque,
+            $($rest),*
+        ]
+    };
+}
+
+/// The supervisor's observation without the observer (`observation = "measurements"`).
+pub(crate) const SUPERVISOR_MEASUREMENTS: &[ObsField] = measurements!(Engaged);
+/// The isolator's observation without the observer.
+pub(crate) const ISOLATOR_MEASUREMENTS: &[ObsField] = measurements!(EngagedJoints);
+/// The controller's observation without the observer.
+pub(crate) const CONTROLLER_MEASUREMENTS: &[ObsField] = measurements!();
 
 /// Number of entries of a list of fields.
 pub(crate) const fn obs_len(fields: &[ObsField]) -> usize {

@@ -10,7 +10,10 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Num, Result};
-use crate::obs::{obs_len, ObsField, CONTROLLER_FIELDS, ISOLATOR_FIELDS, SUPERVISOR_FIELDS};
+use crate::obs::{
+    obs_len, ObsField, Observation, CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS,
+    SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS,
+};
 
 /// A role's action space, in Gymnasium's terms.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -136,7 +139,7 @@ impl Action {
 }
 
 macro_rules! roles {
-    ($($variant:ident => $name:literal, $fields:ident, $space:expr, supervising: $sup:literal, $doc:literal;)*) => {
+    ($($variant:ident => $name:literal, $fields:ident, $raw:ident, $space:expr, supervising: $sup:literal, $doc:literal;)*) => {
         /// What the agent controls.
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
         pub enum Role { $(#[doc = $doc] $variant,)* }
@@ -151,11 +154,22 @@ macro_rules! roles {
             /// One-line description.
             pub fn doc(self) -> &'static str { match self { $(Role::$variant => $doc,)* } }
 
-            /// The fields of the role's observation, in order.
+            /// The fields of the role's default (`"diagnostic"`) observation, in order.
             pub fn obs_fields(self) -> &'static [ObsField] { match self { $(Role::$variant => $fields,)* } }
 
-            /// Length of the observation vector.
+            /// Length of the default observation vector.
             pub const fn obs_dim(self) -> usize { match self { $(Role::$variant => obs_len($fields),)* } }
+
+            /// The fields of the role's observation of kind `o`, in order.
+            pub const fn obs_fields_in(self, o: Observation) -> &'static [ObsField] {
+                match (self, o) {
+                    $((Role::$variant, Observation::Diagnostic) => $fields,
+                      (Role::$variant, Observation::Measurements) => $raw,)*
+                }
+            }
+
+            /// Length of the observation vector of kind `o`.
+            pub const fn obs_dim_in(self, o: Observation) -> usize { obs_len(self.obs_fields_in(o)) }
 
             /// The action space.
             pub const fn action_space(self) -> ActionSpace { match self { $(Role::$variant => $space,)* } }
@@ -169,11 +183,11 @@ macro_rules! roles {
 }
 
 roles! {
-    Supervisor => "supervisor", SUPERVISOR_FIELDS, ActionSpace::Discrete { n: 2 }, supervising: true,
+    Supervisor => "supervisor", SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS, ActionSpace::Discrete { n: 2 }, supervising: true,
         "The kernel's controller tracks the reference and the observer runs; the agent decides when accommodation (the adaptive laws + eq. 17) engages: 0 = keep monitoring, 1 = engage (latched until reset).";
-    Isolator => "isolator", ISOLATOR_FIELDS, ActionSpace::MultiBinary { n: 3 }, supervising: true,
+    Isolator => "isolator", ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS, ActionSpace::MultiBinary { n: 3 }, supervising: true,
         "As the supervisor, but the action names the faulty joint(s): accommodation engages on the named joints; the set replaces the previous one each step.";
-    Controller => "controller", CONTROLLER_FIELDS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 }, supervising: false,
+    Controller => "controller", CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 }, supervising: false,
         "The agent adds a normalised torque correction (scaled by action_scale) to the nominal controller; the adaptive laws start at the kernel's alarm so that the observer's fault estimates are observable.";
 }
 
@@ -182,9 +196,13 @@ pub const MAX_OBS: usize = {
     let mut m = 0;
     let mut i = 0;
     while i < Role::ALL.len() {
-        let d = Role::ALL[i].obs_dim();
-        if d > m {
-            m = d;
+        let mut k = 0;
+        while k < Observation::ALL.len() {
+            let d = Role::ALL[i].obs_dim_in(Observation::ALL[k]);
+            if d > m {
+                m = d;
+            }
+            k += 1;
         }
         i += 1;
     }
@@ -279,7 +297,20 @@ mod tests {
             assert_eq!(n, role.obs_dim());
             assert!(role.obs_dim() <= MAX_OBS && role.action_space().width() <= MAX_ACTION);
             assert_eq!(Role::from_name(role.name()).unwrap(), role);
+            for &o in Observation::ALL {
+                let n: usize = role.obs_fields_in(o).iter().map(|f| f.width()).sum();
+                assert_eq!(n, role.obs_dim_in(o));
+                assert!(role.obs_dim_in(o) <= MAX_OBS);
+                assert_eq!(Observation::from_name(o.name()).unwrap(), o);
+            }
+            assert_eq!(role.obs_fields_in(Observation::default()), role.obs_fields());
+            // "RL alone": no field of the observer, its thresholds or the bank.
+            let raw = role.obs_fields_in(Observation::Measurements);
+            assert!(raw
+                .iter()
+                .all(|f| !role.obs_fields().contains(f) || matches!(f, ObsField::Engaged | ObsField::EngagedJoints)));
         }
+        assert!(Observation::from_name("raw").is_err());
     }
 
     #[test]

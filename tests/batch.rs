@@ -17,7 +17,7 @@ fn action(role: Role, i: usize, t: usize) -> Action {
 
 /// Reference: a single Env per sub-env, reset without a seed after each episode end.
 fn run_single(cfg: EnvConfig, seed: u64, i: usize, steps: usize, max_steps: u64, mode: Autoreset) -> Vec<u64> {
-    let d = cfg.role.obs_dim();
+    let d = cfg.obs_dim();
     let mut env = Env::new(cfg).unwrap();
     env.reset(Some(seed + i as u64), None, None).unwrap();
     let mut obs = vec![0.0; d];
@@ -59,7 +59,7 @@ fn run_batch(
     mode: Autoreset,
     lanes: bool,
 ) -> Vec<Vec<u64>> {
-    let d = cfg.role.obs_dim();
+    let d = cfg.obs_dim();
     let mut b = BatchEnv::new(cfg, n, threads, max_steps, mode).unwrap();
     b.set_lanes(lanes);
     assert_eq!(b.threads(), threads.min(n));
@@ -100,6 +100,37 @@ fn sub_envs_match_single_envs_for_any_thread_count() {
                     );
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn measurement_observations_match_single_envs_and_leave_the_episodes_alone() {
+    use scara_fault::Observation;
+    for role in [Role::Supervisor, Role::Controller, Role::Isolator] {
+        let cfg = EnvConfig { role, observation: Observation::Measurements, ..Default::default() };
+        let (n, steps, max_steps) = (9, 60, 25);
+        let batch = run_batch(cfg, n, 2, 300, steps, max_steps, Autoreset::NextStep, true);
+        let diag = run_batch(
+            EnvConfig { observation: Observation::Diagnostic, ..cfg },
+            n,
+            2,
+            300,
+            steps,
+            max_steps,
+            Autoreset::NextStep,
+            true,
+        );
+        let (d, dd) = (cfg.obs_dim(), role.obs_dim());
+        assert!(d < dd, "{role:?}: the measurement observation is the smaller one");
+        for i in 0..n {
+            assert!(
+                batch[i] == run_single(cfg, 300, i, steps, max_steps, Autoreset::NextStep),
+                "{role:?}: sub-env {i}"
+            );
+            // The same rewards and episode ends: only what the agent reads differs.
+            let tail = |tr: &[u64], w: usize| tr.chunks(w + 2).map(|c| (c[w], c[w + 1])).collect::<Vec<_>>();
+            assert_eq!(tail(&batch[i], d), tail(&diag[i], dd), "{role:?}: sub-env {i}'s rewards");
         }
     }
 }

@@ -300,3 +300,55 @@ fn the_reference_a_sim_tracks_is_its_eval_to_rounding() {
     assert_eq!(sim.steps(), 30_000, "the healthy run went on to the end");
     assert!(worst > 0.0, "between anchors the values are rotated, not evaluated");
 }
+
+#[test]
+fn the_measurement_observation_is_the_sensors_reference_and_torque() {
+    use scara_fault::{Action, ObsField, Observation};
+    let diag = EnvConfig { role: Role::Isolator, ..Default::default() };
+    let raw = EnvConfig { observation: Observation::Measurements, ..diag };
+    let (mut a, mut b) = (Env::new(diag).unwrap(), Env::new(raw).unwrap());
+    a.reset(Some(21), None, Some(false)).unwrap();
+    b.reset(Some(21), None, Some(false)).unwrap();
+    let (mut oa, mut ob) = (vec![0.0; diag.obs_dim()], vec![0.0; raw.obs_dim()]);
+    let at = |cfg: &EnvConfig, field: ObsField| {
+        let mut offset = 0;
+        for &f in cfg.obs_fields() {
+            if f == field {
+                return offset;
+            }
+            offset += f.width();
+        }
+        panic!("{field:?} not in the observation")
+    };
+    for t in 0..150 {
+        let act = Action::Isolate([t > 80, false, t > 120]);
+        let (ra, rb) = (a.step(act).unwrap(), b.step(act).unwrap());
+        assert_eq!(ra.reward.total().to_bits(), rb.reward.total().to_bits());
+        a.write_obs(&mut oa);
+        b.write_obs(&mut ob);
+        let s = b.sim();
+        let (qr, vr, ar) = s.reference_now();
+        let fields = [
+            (ObsField::MeasuredPosition, *s.q_measured()),
+            (ObsField::MeasuredVelocity, *s.qd_measured()),
+            (ObsField::ReferencePosition, qr),
+            (ObsField::ReferenceVelocity, vr),
+            (ObsField::ReferenceAcceleration, ar),
+            (ObsField::CommandedTorque, *s.commanded_torque()),
+        ];
+        for (f, v) in fields {
+            let k = at(&raw, f);
+            assert_eq!(&ob[k..k + 3], v.as_slice(), "{f:?} at step {t}");
+        }
+        // The diagnostic observation's errors are these entries' differences, bit for bit.
+        let (pe, ve) = (at(&diag, ObsField::PositionError), at(&diag, ObsField::VelocityError));
+        let (mp, rp) = (at(&raw, ObsField::MeasuredPosition), at(&raw, ObsField::ReferencePosition));
+        let (mv, rv) = (at(&raw, ObsField::MeasuredVelocity), at(&raw, ObsField::ReferenceVelocity));
+        for j in 0..3 {
+            assert_eq!(oa[pe + j].to_bits(), (ob[mp + j] - ob[rp + j]).to_bits());
+            assert_eq!(oa[ve + j].to_bits(), (ob[mv + j] - ob[rv + j]).to_bits());
+        }
+        let (ea, eb) = (at(&diag, ObsField::EngagedJoints), at(&raw, ObsField::EngagedJoints));
+        assert_eq!(oa[ea..ea + 3], ob[eb..eb + 3]);
+    }
+}

@@ -4,7 +4,7 @@
 
 import zlib
 
-TAG = b"SFS\x04"  # format 4: the isolation bank keeps a third category fit
+TAG = b"SFS\x05"  # format 5: the config holds the observation kind (format 4: a third category fit)
 
 
 def seal(payload: bytes) -> bytes:

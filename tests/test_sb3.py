@@ -514,3 +514,43 @@ def test_train_refuses_bad_recipe_options(tmp_path):
         train("ppo", timesteps=10, out=tmp_path / "bad", initial_action_bias=float("nan"))
     with pytest.raises(ValueError, match="recipe = 'fast'"):
         train("sac", role="controller", timesteps=10, out=tmp_path / "bad", recipe="fast")
+
+
+def test_an_rl_alone_model_records_its_observation_and_runs_everywhere(tmp_path):
+    """observation="measurements": the files record it, and the benchmark, a study and
+    load_policy build that observation for the policy (the baselines beside it keep
+    theirs); a prior, which reads the residuals, is refused."""
+    from test_study import spec_text
+
+    from scara_fault.registry import policy_observation
+    from scara_fault.study import parse_spec, read_results, run_study
+
+    out = train(
+        "ppo",
+        timesteps=1024,
+        num_envs=4,
+        seed=6,
+        out=tmp_path / "raw",
+        tensorboard=False,
+        reward="score",
+        history=2,
+        observation="measurements",
+    )
+    meta = json.loads((out / "train.json").read_text())
+    assert meta["observation"] == "measurements" and "observation" not in meta["env_kwargs"]
+    npz = str(out / "policy.npz")
+    assert policy_observation(npz) == policy_observation(str(out / "model.zip")) == "measurements"
+    eps = evaluate(npz, "paper")
+    assert eps and all(0.0 <= e.score <= 100.0 for e in eps)
+    with pytest.raises(ValueError, match="observations of"):
+        evaluate(npz, "paper", observation="diagnostic")  # the wrong layout is refused, not scored
+    spec = spec_text(16, 8).replace(
+        'policies = ["analytic-adaptive", "noftc"]', f'policies = ["analytic-adaptive", "{npz}"]'
+    )
+    run_study(parse_spec(spec), tmp_path / "study", progress=False)
+    t = read_results(tmp_path / "study")
+    assert t.num_rows == 32 and len(set(t.column("policy").to_pylist())) == 2
+    with pytest.raises(ValueError, match="observation"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", prior="analytic", observation="measurements")
+    with pytest.raises(ValueError, match="observation"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", observation="raw")

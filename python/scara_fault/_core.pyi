@@ -69,8 +69,10 @@ CONFIG_KINDS: dict[str, str]
 ISOLATED_CATEGORIES: list[str]
 #: Per role: ``doc``, ``obs_dim``, ``supervising`` (the agent decides when accommodation
 #: engages: scored by the benchmark), ``obs_fields`` (``(name, start, stop, unit,
-#: description)`` per field) and ``action_space`` (``kind``: Gymnasium's class name,
-#: its arguments ``n`` or ``low``/``high``/``shape``, ``width``, ``allowed``).
+#: description)`` per field of the default observation), ``observations`` (the same
+#: rows per observation kind: ``"diagnostic"``, ``"measurements"``) and
+#: ``action_space`` (``kind``: Gymnasium's class name, its arguments ``n`` or
+#: ``low``/``high``/``shape``, ``width``, ``allowed``).
 ROLES: dict[str, dict[str, Any]]
 
 _Vec = npt.ArrayLike
@@ -126,6 +128,8 @@ class CoreEnv:
     @property
     def obs_dim(self) -> int: ...
     @property
+    def observation(self) -> str: ...
+    @property
     def role(self) -> str: ...
     @property
     def period(self) -> float: ...
@@ -162,6 +166,8 @@ class CoreBatch:
     def _from_state(state: bytes, num_threads: int) -> CoreBatch: ...
     @property
     def obs_dim(self) -> int: ...
+    @property
+    def observation(self) -> str: ...
     @property
     def period(self) -> float: ...
     @property

@@ -42,7 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from scara_fault.layout import ROLES
+from scara_fault.layout import ROLES, ObservationKind
 from scara_fault.registry import (
     BASELINES,
     DEFAULT_FIXED_THRESHOLD,
@@ -51,6 +51,7 @@ from scara_fault.registry import (
     load_policy,
     policy_history,
     policy_label,
+    policy_observation,
     unique_labels,
 )
 from scara_fault.rollout import (
@@ -106,13 +107,16 @@ def evaluate(
     vecnormalize: str | None = None,
     history: int | None = None,
     peak_trace: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    observation: ObservationKind | None = None,
 ) -> list[EpisodeMetrics]:
     """Run every episode of ``suite`` with ``policy``; one :class:`EpisodeMetrics` each.
 
     ``progress`` is an optional callable ``progress(episodes_done)``; ``vecnormalize``
     is passed to :func:`load_policy`; ``history`` is the env's (for a policy trained on
     stacked observations; the baselines read the newest one and do not care): by
-    default the one the policy file records (:func:`scara_fault.registry.policy_history`).
+    default the one the policy file records (:func:`scara_fault.registry.policy_history`);
+    ``observation`` likewise (:func:`scara_fault.registry.policy_observation`:
+    ``"measurements"`` for an "RL alone" policy; the episodes are the same).
     ``peak_trace``, a list, gets each episode's ``(times, peaks)`` trace (supervisor role;
     :func:`scara_fault.rollout.rollout_batch`, :func:`tradeoff_from_traces`).
 
@@ -127,6 +131,8 @@ def evaluate(
     check_count(num_envs, "num_envs", MAX_ENVS)
     if history is None:
         history = policy_history(policy)
+    if observation is None:
+        observation = policy_observation(policy)
     s = get_suite(suite) if isinstance(suite, str) else suite
     # As few batches as num_envs allows, of equal size: no sub-env steps a padding
     # episode (432 episodes at num_envs = 128 are 4 batches of 108, not 3 x 128 + 48 + 80 idle).
@@ -140,6 +146,7 @@ def evaluate(
         ground_truth=True,
         num_threads=num_threads,
         history=history,
+        observation=observation,
         **s.env_kwargs,
     )
     pname, pol = load_policy(

@@ -10,7 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv
-from scara_fault.layout import ROLES, action_space_spec, obs_bounds, obs_names, obs_table
+from scara_fault.layout import ROLES, action_space_spec, check_observation, obs_bounds, obs_names, obs_table
 
 __all__ = [
     "ScaraFaultEnv",
@@ -55,16 +55,23 @@ def check_isolator_action(value: Any, role: str) -> str:
 
 
 def make_spaces(
-    role: str, obs_dim: int | None = None, history: int = 1, isolator_action: str = "multi_binary"
+    role: str,
+    obs_dim: int | None = None,
+    history: int = 1,
+    isolator_action: str = "multi_binary",
+    observation: str = "diagnostic",
 ) -> tuple[spaces.Box, spaces.Space[Any]]:
-    """The single-env observation and action spaces of a role (from the kernel's layout),
-    the observation tiled ``history`` times (the last observations, newest first). The
+    """The single-env observation and action spaces of a role (from the kernel's layout
+    of ``observation``), the observation tiled ``history`` times (the last
+    observations, newest first). The
     isolator's ``MultiBinary(3)`` is ``MultiDiscrete([2, 2, 2])`` with
     ``isolator_action="multi_discrete"`` (the same 0/1 actions, for clients that refuse
     ``MultiBinary``: RLlib, skrl, Tianshou)."""
-    low, high = obs_bounds(role)
+    low, high = obs_bounds(role, observation)
     if obs_dim is not None and obs_dim != low.shape[0]:
-        raise RuntimeError(f"the kernel's {role} observation has {obs_dim} entries, its layout {low.shape[0]}")
+        raise RuntimeError(
+            f"the kernel's {role} {observation!r} observation has {obs_dim} entries, its layout {low.shape[0]}"
+        )
     a = action_space_spec(role)
     action: spaces.Space[Any]
     if a["kind"] == "Discrete":
@@ -154,6 +161,14 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
 
     {observation_tables}
 
+    ``observation="measurements"`` ("RL alone") replaces all of the above by what the
+    arm's sensors and the trajectory generator give, so that an agent must detect by
+    itself: no residual, threshold, peak or isolation entry (the episodes, rewards and
+    infos are the same as with the default ``"diagnostic"``). The analytic FTC and
+    the calibrated rule read the diagnostic entries and refuse such an env.
+
+    {measurement_tables}
+
     ## Rewards
     ``reward = tracking + false_alarm + delay + control + score``, each term in
     ``info`` (``reward_*``). With ``reward_mode="score"`` (supervising roles) only
@@ -203,6 +218,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
     | ``isolator_action`` | str    | ``"multi_binary"`` | the isolator's action space: ``MultiBinary(3)`` or ``"multi_discrete"``, ``MultiDiscrete([2, 2, 2])`` (the same 0/1 actions, for RLlib, skrl and Tianshou, which refuse ``MultiBinary``; id ``ScaraFaultIsolatorMD-v0``) |
+    | ``observation``    | str     | ``"diagnostic"`` | what the agent observes: ``"diagnostic"`` (the tables above) or ``"measurements"`` (measured positions and velocities, the reference and the commanded torque: "RL alone") |
     | ``history``        | int     | ``1``          | observe the last ``history`` observations (in ``[1, 64]``), newest first: ``obs[:n]`` is the current one, so field lookups (``obs_slice``) and the analytic FTC work unchanged; memory for memory-free policies |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
     | ``dt``             | float   | ``0.001``      | physics step (s), in [1e-6, 0.01] |
@@ -275,9 +291,11 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         height: int = 480,
         history: int = 1,
         isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
+        observation: Literal["diagnostic", "measurements"] = "diagnostic",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        self.observation = check_observation(observation)
         self.isolator_action = check_isolator_action(isolator_action, role)
         self.history = check_count(history, "history", MAX_HISTORY)
         self._hist: np.ndarray | None = None
@@ -307,6 +325,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             kd=kd,
             healthy_prob=healthy_prob,
             fault_kinds=fault_kinds,
+            observation=observation,
             **kernel_options,
         )
         self.role = role
@@ -315,7 +334,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         self.period = float(self._core.period)
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.period)}
         self.observation_space, self.action_space = make_spaces(
-            role, int(self._core.obs_dim), self.history, self.isolator_action
+            role, int(self._core.obs_dim), self.history, self.isolator_action, self.observation
         )
         self._seeded = False
         self._info: dict[str, Any] = {}
@@ -471,15 +490,17 @@ def kernel_options_table() -> str:
     return "\n".join(rows)
 
 
-def _observation_tables() -> str:
+def _observation_tables(observation: str = "diagnostic") -> str:
     parts = []
     for role in ROLES:
-        table = obs_table(role).replace("\n", "\n    ")
+        table = obs_table(role, observation).replace("\n", "\n    ")
         parts.append(f'``role="{role}"``:\n\n    {table}')
     return "\n\n    ".join(parts)
 
 
 if ScaraFaultEnv.__doc__ is not None:
-    ScaraFaultEnv.__doc__ = ScaraFaultEnv.__doc__.replace("{observation_tables}", _observation_tables()).replace(
-        "{kernel_options}", kernel_options_table().replace("\n", "\n    ")
+    ScaraFaultEnv.__doc__ = (
+        ScaraFaultEnv.__doc__.replace("{observation_tables}", _observation_tables())
+        .replace("{measurement_tables}", _observation_tables("measurements"))
+        .replace("{kernel_options}", kernel_options_table().replace("\n", "\n    "))
     )

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -19,10 +19,13 @@ from scara_fault._core import OBS_BOUND
 from scara_fault._core import ROLES as _ROLES
 
 __all__ = [
+    "OBSERVATIONS",
     "ObsField",
+    "ObservationKind",
     "ROLES",
     "SUPERVISING_ROLES",
     "action_space_spec",
+    "check_observation",
     "obs_fields",
     "obs_slice",
     "obs_names",
@@ -35,6 +38,13 @@ ROLES: tuple[str, ...] = tuple(_ROLES)
 #: The roles whose agent decides when (and where) accommodation engages: the benchmark
 #: scores them and they may take ``reward_mode="score"`` (the kernel's role table).
 SUPERVISING_ROLES: tuple[str, ...] = tuple(r for r in _ROLES if _ROLES[r]["supervising"])
+#: What an agent may observe (config key ``observation``): ``"diagnostic"`` (the
+#: default: the observer's residuals, thresholds and the isolation bank's diagnosis,
+#: which the analytic FTC reads) or ``"measurements"`` (measured positions and
+#: velocities, the reference and the commanded torque only: "RL alone").
+OBSERVATIONS: tuple[str, ...] = tuple(next(iter(_ROLES.values()))["observations"])
+#: The type of an ``observation`` argument.
+ObservationKind = Literal["diagnostic", "measurements"]
 _JOINTS = ("q1", "q2", "q3")
 # Fields whose entries are never negative, and 0/1 flags.
 _NON_NEGATIVE = {"threshold", "kinematic_threshold", "torque_threshold"}
@@ -63,41 +73,52 @@ def _check_role(role: str) -> str:
     return role
 
 
-@cache
-def obs_fields(role: str) -> tuple[ObsField, ...]:
-    """The fields of ``role``'s observation, in order."""
-    return tuple(ObsField(*row) for row in _ROLES[_check_role(role)]["obs_fields"])
+def check_observation(observation: object) -> ObservationKind:
+    """``observation`` checked: one of :data:`OBSERVATIONS`."""
+    if not isinstance(observation, str) or observation not in OBSERVATIONS:
+        raise ValueError(f"observation = {observation!r}: expected one of {list(OBSERVATIONS)}")
+    return cast(ObservationKind, observation)
 
 
 @cache
-def _by_name(role: str) -> dict[str, ObsField]:
-    return {f.name: f for f in obs_fields(role)}
+def obs_fields(role: str, observation: str = "diagnostic") -> tuple[ObsField, ...]:
+    """The fields of ``role``'s observation (of kind ``observation``), in order."""
+    rows = _ROLES[_check_role(role)]["observations"][check_observation(observation)]
+    return tuple(ObsField(*row) for row in rows)
 
 
-def obs_slice(role: str, name: str) -> slice | int:
+@cache
+def _by_name(role: str, observation: str) -> dict[str, ObsField]:
+    return {f.name: f for f in obs_fields(role, observation)}
+
+
+def obs_slice(role: str, name: str, observation: str = "diagnostic") -> slice | int:
     """Where field ``name`` sits in ``role``'s observation (an int for a single entry)."""
-    f = _by_name(role).get(name)
+    f = _by_name(role, observation).get(name)
     if f is None:
-        raise KeyError(f"role {role!r} has no observation field {name!r}; fields: {list(_by_name(role))}")
+        raise KeyError(
+            f"role {role!r} has no observation field {name!r} in its {observation!r} observation; "
+            f"fields: {list(_by_name(role, observation))}"
+        )
     return f.start if f.stop - f.start == 1 else f.slice
 
 
 @cache
-def obs_names(role: str) -> tuple[str, ...]:
+def obs_names(role: str, observation: str = "diagnostic") -> tuple[str, ...]:
     """One name per entry: ``residual_q1``, ..., ``engaged``."""
     out: list[str] = []
-    for f in obs_fields(role):
+    for f in obs_fields(role, observation):
         n = f.stop - f.start
         out.extend([f.name] if n == 1 else [f"{f.name}_{j}" for j in _JOINTS[:n]])
     return tuple(out)
 
 
-def obs_bounds(role: str) -> tuple[np.ndarray, np.ndarray]:
+def obs_bounds(role: str, observation: str = "diagnostic") -> tuple[np.ndarray, np.ndarray]:
     """``(low, high)`` of ``role``'s observation space."""
-    n = obs_fields(role)[-1].stop
+    n = obs_fields(role, observation)[-1].stop
     low = np.full(n, -OBS_BOUND)
     high = np.full(n, OBS_BOUND)
-    for f in obs_fields(role):
+    for f in obs_fields(role, observation):
         if f.unit == _FLAGS_UNIT:
             low[f.slice], high[f.slice] = 0.0, 1.0
         elif f.name in _NON_NEGATIVE or f.name.startswith(_NON_NEGATIVE_PREFIX):
@@ -105,10 +126,10 @@ def obs_bounds(role: str) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def obs_table(role: str) -> str:
+def obs_table(role: str, observation: str = "diagnostic") -> str:
     """A Markdown table of ``role``'s observation (for docstrings and docs)."""
     rows = ["| Num | Field | Per joint q1, q2, q3 | Unit |", "|---|---|---|---|"]
-    for f in obs_fields(role):
+    for f in obs_fields(role, observation):
         num = str(f.start) if f.stop - f.start == 1 else f"{f.start}-{f.stop - 1}"
         rows.append(f"| {num} | ``{f.name}`` | {f.doc} | {f.unit} |")
     return "\n".join(rows)

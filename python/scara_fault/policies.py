@@ -52,6 +52,16 @@ def _core_of(env: Any) -> Any:
     return core
 
 
+def _check_diagnostic(core: Any, who: str) -> None:
+    """A ValueError unless ``core`` (an env's kernel, or None) observes the diagnostic
+    entries ``who`` reads."""
+    if core is not None and core.observation != "diagnostic":
+        raise ValueError(
+            f"{who} reads the observer's residuals, thresholds and diagnosis (observation='diagnostic'); "
+            f"this env has observation={core.observation!r}, which has none of them"
+        )
+
+
 class AnalyticFTC:
     """The analytic fault-tolerant controller of the paper, as a policy.
 
@@ -77,7 +87,8 @@ class AnalyticFTC:
 
     Args:
         env: a ``ScaraFault-v0`` env (wrapped or not); role, action scale and fixed
-            threshold are read from it. ``None`` requires ``role``.
+            threshold are read from it; one with ``observation="measurements"`` is refused
+            (it has no residuals). ``None`` requires ``role``.
         threshold: ``"adaptive"`` (default), ``"calibrated"`` or ``"fixed"``.
         fixed_threshold: per-joint fixed threshold; default the env's (0.02).
         calibration: the calibrated thresholds (``threshold="calibrated"``): a
@@ -111,6 +122,7 @@ class AnalyticFTC:
         elif calibration is not None:
             raise ValueError(f"calibration= is for threshold = 'calibrated', not {threshold!r}")
         core = _core_of(env) if env is not None else None
+        _check_diagnostic(core, "AnalyticFTC")
         self.role = role or (core.role if core is not None else None)
         if self.role not in ROLES:
             raise ValueError(f"role = {self.role!r}: expected one of {list(ROLES)} (or pass env)")
@@ -295,6 +307,7 @@ def with_prior(
     :class:`AnalyticPlus` (controller, its action scale from ``env`` or
     ``action_scale``); a clear error for another prior or role (:func:`check_prior`)."""
     check_prior(prior, role)
+    _check_diagnostic(_core_of(env) if env is not None else None, f"prior = {prior!r}")
     if role == "supervisor":
         return AnalyticOr(policy, name=name)
     return AnalyticPlus(policy, env, name=name, action_scale=action_scale)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from scara_fault.layout import OBSERVATIONS, ObservationKind, check_observation
 from scara_fault.policies import AnalyticFTC, NoFTC, RandomPolicy, with_prior
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "check_policy_spec",
     "load_policy",
     "policy_history",
+    "policy_observation",
     "policy_prior",
     "policy_role",
     "policy_label",
@@ -119,6 +121,16 @@ def policy_history(spec: Any) -> int:
         return int(_training_record(spec, "history", 1))
     except (TypeError, ValueError):
         return 1
+
+
+def policy_observation(spec: Any) -> ObservationKind:
+    """The observation a policy file was trained on (``"diagnostic"`` unless it records
+    ``"measurements"``: see :data:`scara_fault.layout.OBSERVATIONS`)."""
+    value = _training_record(spec, "observation", "diagnostic")
+    try:
+        return check_observation(value)
+    except ValueError:
+        raise ValueError(f"{spec}: records observation = {value!r}, expected one of {list(OBSERVATIONS)}") from None
 
 
 def policy_prior(spec: Any) -> str | None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from scara_fault.layout import SUPERVISING_ROLES
+from scara_fault.layout import SUPERVISING_ROLES, check_observation
 from scara_fault.policies import check_prior
 from scara_fault.study import kernel_build
 from scara_fault.suites import EVAL_SEED_BASE
@@ -76,6 +76,7 @@ def train(
     recipe: str = "default",
     torch_threads: int | None = 1,
     initial_log_std: float | None = None,
+    observation: str = "diagnostic",
     **env_kwargs: Any,
 ) -> Path:
     """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
@@ -103,6 +104,10 @@ def train(
     ``initial_log_std`` (controller, PPO/RecurrentPPO) starts the Gaussian policy's log
     standard deviation at that value instead of SB3's 0 (a standard deviation of 1 on
     ``[-1, 1]`` actions); ``None`` leaves it.
+    ``observation="measurements"`` trains on the measurements, the reference and the
+    commanded torque only ("RL alone": no residual, threshold or diagnosis; no prior,
+    which reads them); the files record it, so the benchmark and studies build that
+    observation for the policy.
 
     ``recipe`` picks the PPO hyperparameters (:data:`RECIPES`) and, unless
     ``num_envs`` is given, the sub-env count: ``"default"`` (16 sub-envs, 256 steps per
@@ -132,6 +137,12 @@ def train(
             f"{list(ALGO_ROLES[algo])}; every role: 'ppo' or 'recurrent-ppo'"
         )
     check_prior(prior, role)
+    observation = check_observation(observation)
+    if prior is not None and observation != "diagnostic":
+        raise ValueError(
+            f"prior = {prior!r} reads the observer's residuals (observation='diagnostic'); "
+            f"observation = {observation!r} has none: train it without a prior"
+        )
     if recipe not in RECIPES:
         raise ValueError(f"recipe = {recipe!r}: expected one of {list(RECIPES)}")
     hyper = RECIPES[recipe]
@@ -187,7 +198,9 @@ def train(
         torch.set_num_threads(torch_threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    raw = ScaraFaultSB3VecEnv(num_envs, role=role, preset=preset, history=history, **env_kwargs)
+    raw = ScaraFaultSB3VecEnv(
+        num_envs, role=role, preset=preset, history=history, observation=observation, **env_kwargs
+    )
     raw.seed(seed)
     if prior is not None:
         raw = _on_prior(raw, prior, role, env_kwargs.get("action_scale"))
@@ -212,8 +225,7 @@ def train(
     seconds = time.perf_counter() - t0
     model.save(out / "model.zip")
     venv.save(str(out / "vecnormalize.pkl"))
-    extra: dict[str, Any] = {"history": np.int64(history)} | ({"prior": np.str_(prior)} if prior else {})
-    export_sb3(model, out / "policy.npz", role, norm=venv, extra=extra)
+    export_sb3(model, out / "policy.npz", role, norm=venv, extra=export_record(history, prior, observation))
     ppo_hyper = {k: v for k, v in hyper.items() if k != "num_envs"} if algo in ("ppo", "recurrent-ppo") else {}
     if algo == "recurrent-ppo":  # what _model gives it: sequences need larger minibatches
         ppo_hyper["batch_size"] = max(1024, hyper["batch_size"])
@@ -227,6 +239,7 @@ def train(
         "reward": reward,
         "suite": suite,
         "history": history,
+        "observation": observation,
         "lr_schedule": lr_schedule,
         "prior": prior,
         "initial_action_bias": initial_action_bias,
@@ -243,6 +256,17 @@ def train(
     (out / "train.json").write_text(json.dumps(meta, indent=2) + "\n")
     venv.close()
     return out
+
+
+def export_record(history: int, prior: str | None, observation: str = "diagnostic") -> dict[str, Any]:
+    """What a ``policy.npz`` records of how its policy observes and acts (read back by
+    :mod:`scara_fault.registry`): ``history``, and ``prior`` and ``observation`` when
+    they are not the defaults (None, ``"diagnostic"``)."""
+    return (
+        {"history": np.int64(history)}
+        | ({"prior": np.str_(prior)} if prior else {})
+        | ({"observation": np.str_(observation)} if observation != "diagnostic" else {})
+    )
 
 
 def _is_number(x: Any) -> bool:

@@ -20,6 +20,7 @@ from scara_fault.env import (
     parse_options,
     seed_error,
 )
+from scara_fault.layout import check_observation
 
 __all__ = ["ScaraFaultVectorEnv"]
 
@@ -99,6 +100,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     | ``ground_truth`` | bool or str | False | ground truth in ``info`` every step (``"all"``: every info key) |
     | ``history`` | int | 1 | observe the last ``history`` observations, newest first (as the single env) |
     | ``isolator_action`` | str | ``"multi_binary"`` | or ``"multi_discrete"`` (as the single env) |
+    | ``observation`` | str | ``"diagnostic"`` | or ``"measurements"`` ("RL alone", as the single env) |
     | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
 
     ## Reset
@@ -141,9 +143,12 @@ class ScaraFaultVectorEnv(VectorEnv):
         render_mode: str | None = None,
         history: int = 1,
         isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
+        observation: Literal["diagnostic", "measurements"] = "diagnostic",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        self.observation = check_observation(observation)
+        kernel_options = {**kernel_options, "observation": observation}
         self.isolator_action = check_isolator_action(isolator_action, role)
         self.history = check_count(history, "history", MAX_HISTORY)
         num_envs = check_count(num_envs, "num_envs", MAX_ENVS)
@@ -179,7 +184,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         d = int(self._core.obs_dim)
         self.single_observation_space, self.single_action_space = make_spaces(
-            role, d, self.history, self.isolator_action
+            role, d, self.history, self.isolator_action, self.observation
         )
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -287,18 +292,27 @@ class ScaraFaultVectorEnv(VectorEnv):
     def configure(self, configs: list[dict[str, Any] | None]) -> None:
         """Give each sub-env its own configuration from its next reset on: ``num_envs``
         entries, each ``None`` (keep) or a dict of ``ScaraFault-v0`` keyword arguments
-        (the role must stay the same). Validated before anything changes hands; a bad
-        entry raises a ValueError/TypeError naming ``configs[i]``."""
+        (the role must stay the same; ``observation`` is the vector env's unless an entry
+        names it, and must stay the same too). Validated before anything changes hands;
+        a bad entry raises a ValueError/TypeError naming ``configs[i]``."""
         if not isinstance(configs, (list, tuple)):
             raise TypeError(
                 f"configs must be a list of num_envs = {self.num_envs} entries, got {type(configs).__name__}"
             )
-        self._core.configure(list(configs))
+        self._core.configure([{"observation": self.observation, **c} if isinstance(c, dict) else c for c in configs])
 
     # The part of Gymnasium's vector API that reads sub-env attributes (SyncVectorEnv's
     # call / get_attr / set_attr; skrl renders through call("render")). The sub-envs
     # are native, so what can be read is what every sub-env shares.
-    _SHARED_ATTRS = ("observation_space", "action_space", "render_mode", "role", "history", "isolator_action")
+    _SHARED_ATTRS = (
+        "observation_space",
+        "action_space",
+        "render_mode",
+        "role",
+        "history",
+        "isolator_action",
+        "observation",
+    )
 
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """``name`` of every sub-env, as Gymnasium's ``SyncVectorEnv.get_attr``: one of

@@ -86,6 +86,8 @@ struct BatchState {
 pub struct BatchEnv {
     slots: Vec<Slot>,
     role: Role,
+    /// The agent's observation fields (`EnvConfig::obs_fields`).
+    obs_fields: &'static [crate::obs::ObsField],
     obs_dim: usize,
     max_steps: u64,
     autoreset: Autoreset,
@@ -278,7 +280,7 @@ impl BatchEnv {
             });
         }
         let proto = Env::new(cfg)?;
-        let out = Outputs::new(num_envs, cfg.role.obs_dim())?;
+        let out = Outputs::new(num_envs, cfg.obs_dim())?;
         let mut actions = Vec::new();
         actions.try_reserve_exact(num_envs).map_err(|_| Error::OutOfRange {
             name: "num_envs".into(),
@@ -299,7 +301,8 @@ impl BatchEnv {
         Ok(Self {
             slots,
             role: cfg.role,
-            obs_dim: cfg.role.obs_dim(),
+            obs_fields: cfg.obs_fields(),
+            obs_dim: cfg.obs_dim(),
             max_steps,
             autoreset,
             pool: (threads > 1).then(|| Pool::new(threads)),
@@ -351,6 +354,11 @@ impl BatchEnv {
         self.obs_dim
     }
 
+    /// What the agents observe (one layout for every sub-env).
+    pub fn observation(&self) -> crate::obs::Observation {
+        self.slots[0].env.config().observation
+    }
+
     /// Threads used (1 = serial).
     pub fn threads(&self) -> usize {
         self.pool.as_ref().map_or(1, Pool::threads)
@@ -369,6 +377,16 @@ impl BatchEnv {
             value: i as f64,
             allowed: format!("in [0, {n})"),
         })?;
+        let now = slot.env.config();
+        if (cfg.role, cfg.observation) != (now.role, now.observation) {
+            return Err(Error::Invalid(format!(
+                "cannot change the role or observation ({} / {}) to {} / {} by reconfiguring: every sub-env has one observation layout",
+                now.role.name(),
+                now.observation.name(),
+                cfg.role.name(),
+                cfg.observation.name()
+            )));
+        }
         slot.env.reconfigure(cfg)
     }
 
@@ -458,9 +476,11 @@ impl BatchEnv {
         let state: BatchState = crate::codec::decode(bytes)?;
         let envs = state.slots.iter().map(|(b, _)| Env::from_bytes(b)).collect::<Result<Vec<Env>>>()?;
         let first = envs.first().ok_or_else(|| Error::State("a saved batch with no sub-envs".into()))?;
-        let role = first.config().role;
-        if let Some(i) = envs.iter().position(|e| e.config().role != role) {
-            return Err(Error::State(format!("sub-env {i} of the saved batch has another role than sub-env 0")));
+        let view = |e: &Env| (e.config().role, e.config().observation);
+        if let Some(i) = envs.iter().position(|e| view(e) != view(first)) {
+            return Err(Error::State(format!(
+                "sub-env {i} of the saved batch has another role or observation than sub-env 0"
+            )));
         }
         let mut batch = Self::new(*first.config(), envs.len(), num_threads, state.max_steps, state.autoreset)?;
         batch.truth_every_step = state.truth_every_step;

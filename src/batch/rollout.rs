@@ -104,10 +104,10 @@ struct Layout {
 }
 
 impl Layout {
-    fn of(role: Role) -> Option<Self> {
+    fn of(fields: &[ObsField]) -> Option<Self> {
         let at = |field: ObsField| {
             let mut offset = 0;
-            for &f in role.obs_fields() {
+            for &f in fields {
                 if f == field {
                     return Some(offset);
                 }
@@ -246,12 +246,13 @@ impl BatchEnv {
                 allowed: format!("from 1 to {MAX_POLICIES} policies"),
             });
         }
-        let layout = Layout::of(role);
+        let layout = Layout::of(self.obs_fields);
         for &policy in policies {
             if policy != NativePolicy::Never && layout.is_none() {
                 return Err(Error::Invalid(format!(
-                    "native policy {policy:?} runs in the supervisor and isolator roles, not the {} role",
-                    role.name()
+                    "native policy {policy:?} reads the diagnostic observation of the supervisor and isolator roles, not the {} role's {:?} one",
+                    role.name(),
+                    self.observation().name()
                 )));
             }
             let values: &[f64] = match &policy {
@@ -296,7 +297,8 @@ impl BatchEnv {
         // Groups of four sub-envs per chunk (more per chunk only past the pool's limit).
         let size = n.div_ceil(super::pool::MAX_CHUNKS).next_multiple_of(4);
         let chunks = n.div_ceil(size);
-        let ctx = Ctx { policies, role, layout, n, max_steps, episode_max, lanes, post_after };
+        let obs_dim = self.obs_dim;
+        let ctx = Ctx { policies, role, layout, obs_dim, n, max_steps, episode_max, lanes, post_after };
         let job = move |c: usize| {
             let (start, stop) = (c * size, ((c + 1) * size).min(n));
             // Room for every fork of the chunk's groups, allocated once per chunk.
@@ -331,6 +333,7 @@ struct Ctx<'a> {
     policies: &'a [NativePolicy],
     role: Role,
     layout: Option<Layout>,
+    obs_dim: usize,
     n: usize,
     max_steps: u64,
     episode_max: u64,
@@ -378,7 +381,7 @@ impl Ctx<'_> {
         forks: &mut Vec<Env>,
     ) {
         let k = self.policies.len();
-        let d = self.role.obs_dim();
+        let d = self.obs_dim;
         let all: u16 = (1u16 << k) - 1;
         let mut branches: [Option<Branch>; MAX_BRANCHES] = [const { None }; MAX_BRANCHES];
         let mut count = 0;

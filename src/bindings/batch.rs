@@ -102,6 +102,12 @@ impl CoreBatch {
         self.inner.obs_dim()
     }
 
+    /// What the agents observe: `"diagnostic"` or `"measurements"`.
+    #[getter]
+    fn observation(&self) -> &'static str {
+        self.inner.observation().name()
+    }
+
     /// Control period of sub-env 0 (s); [`CoreBatch::configure`] may give others theirs.
     #[getter]
     fn period(&self) -> f64 {
@@ -273,6 +279,13 @@ impl CoreBatch {
                     "configs[{i}]: cannot change the role from {} to {} by reconfiguring",
                     self.inner.role().name(),
                     cfg.role.name()
+                )));
+            }
+            if cfg.observation != self.inner.observation() {
+                return Err(PyValueError::new_err(format!(
+                    "configs[{i}]: cannot change the observation from {:?} to {:?} by reconfiguring",
+                    self.inner.observation().name(),
+                    cfg.observation.name()
                 )));
             }
             cfgs.push((i, cfg));

@@ -10,7 +10,7 @@ use super::{guarded, to_py_err};
 use crate::env::RewardMode;
 use crate::info::{InfoKind, INFO_FIELDS, INFO_LEN};
 use crate::threshold::ThresholdKind;
-use crate::{Env, EnvConfig, FaultKind, Preset, Profile, Role, SamplerConfig, StepOutcome};
+use crate::{Env, EnvConfig, FaultKind, Observation, Preset, Profile, Role, SamplerConfig, StepOutcome};
 
 /// A config value as the docs show it (`0.02`, `(100, 100, 100)` shown as `100`).
 trait Show {
@@ -93,6 +93,16 @@ impl Show for RewardMode {
     }
 }
 
+fn observation(v: &Bound<'_, PyAny>, key: &str) -> PyResult<Observation> {
+    Observation::from_name(&string(v, key)?).map_err(to_py_err)
+}
+
+impl Show for Observation {
+    fn show(&self) -> String {
+        format!("\"{}\"", self.name())
+    }
+}
+
 fn threshold_kind(v: &Bound<'_, PyAny>, key: &str) -> PyResult<ThresholdKind> {
     ThresholdKind::from_name(&string(v, key)?).map_err(to_py_err)
 }
@@ -168,11 +178,13 @@ macro_rules! config_keys {
     (@kind profile_mask) => { "profiles" };
     (@kind threshold_kind) => { "str" };
     (@kind reward_mode) => { "str" };
+    (@kind observation) => { "str" };
     (@show $v:ident) => { Show::show($v) };
     (@show $v:ident $wrap:ident) => { Show::show(&$wrap(*$v)) };
 }
 
 config_keys! {
+    "observation": observation => observation, "what the agent observes: \"diagnostic\" (the observer's residuals, thresholds and diagnosis) or \"measurements\" (measured q and q', the reference and the commanded torque only: RL alone; no analytic baseline runs on it)";
     "dt": float => sim.dt, "physics step (s), in [1e-6, 0.01]";
     "frame_skip": count => sim.frame_skip, "physics steps per env step, >= 1";
     "kp": scalar_or_vec3 => sim.control.kp, "computed-torque position gain magnitude (the paper's Kp = -kp), float or 3 floats, in (0, 1e6]";
@@ -287,7 +299,7 @@ pub struct CoreEnv {
 }
 
 fn obs_array<'py>(py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
-    let n = env.config().role.obs_dim();
+    let n = env.config().obs_dim();
     let mut buf = [0.0f64; crate::role::MAX_OBS];
     env.write_obs(&mut buf[..n]);
     PyArray1::from_slice(py, &buf[..n])
@@ -306,7 +318,13 @@ impl CoreEnv {
     /// Observation length.
     #[getter]
     fn obs_dim(&self) -> usize {
-        self.env.config().role.obs_dim()
+        self.env.config().obs_dim()
+    }
+
+    /// What the agent observes: `"diagnostic"` or `"measurements"`.
+    #[getter]
+    fn observation(&self) -> &'static str {
+        self.env.config().observation.name()
     }
 
     /// The role's name, one of `scara_fault.ROLES`.

@@ -57,21 +57,27 @@ fn bench_stages(py: Python<'_>, kind: &str, steps: u64, lanes: bool) -> PyResult
 type StagesOut = (Vec<(&'static str, &'static str, f64)>, f64, f64);
 
 /// `ROLES`: for each role its description, observation fields
-/// `(name, start, stop, unit, doc)` and action space (Gymnasium class name and its
+/// `(name, start, stop, unit, doc)` (the default observation's, and per observation
+/// kind under `observations`) and action space (Gymnasium class name and its
 /// arguments).
 fn roles(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     let out = PyDict::new(py);
     for &role in crate::Role::ALL {
         let d = PyDict::new(py);
-        let mut at = 0;
-        let mut rows = Vec::new();
-        for f in role.obs_fields() {
-            rows.push((f.name(), at, at + f.width(), f.unit(), f.doc()));
-            at += f.width();
+        let views = PyDict::new(py);
+        for &o in crate::Observation::ALL {
+            let mut at = 0;
+            let mut rows = Vec::new();
+            for f in role.obs_fields_in(o) {
+                rows.push((f.name(), at, at + f.width(), f.unit(), f.doc()));
+                at += f.width();
+            }
+            views.set_item(o.name(), rows)?;
         }
         d.set_item("doc", role.doc())?;
-        d.set_item("obs_fields", rows)?;
+        d.set_item("obs_fields", views.get_item(crate::Observation::default().name())?)?;
         d.set_item("obs_dim", role.obs_dim())?;
+        d.set_item("observations", views)?;
         d.set_item("supervising", role.supervising())?;
         let space = role.action_space();
         let a = PyDict::new(py);

@@ -13,7 +13,7 @@ from typing import Any
 from scara_fault.study.spec import (
     SpecError,
     StudySpec,
-    _history_groups,
+    _view_groups,
     code_in_spec,
     load_spec,
     sample_episode,
@@ -40,8 +40,8 @@ else:  # pragma: no cover
 
 def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> list[dict[str, Any]]:
     """All rows of chunk ``chunk`` (deterministic: the same wherever it runs). Each
-    policy runs in an env with the observation history its file records (as the
-    benchmark does), the policies of one history together."""
+    policy runs in an env with the observation history and kind its file records (as
+    the benchmark does), the policies of one such view together."""
     from scara_fault.registry import load_policy
     from scara_fault.rollout import rollout_policies
     from scara_fault.vector import ScaraFaultVectorEnv
@@ -55,7 +55,7 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
     # Rows policy by policy, each in episode order; the policies of a batch run
     # together (the kernel's baselines share each episode while they agree).
     per_policy: list[list[dict[str, Any]]] = [[] for _ in s["policies"]]
-    for history, members in sorted(_history_groups(s["policies"]).items()):
+    for (history, observation), members in sorted(_view_groups(s["policies"]).items()):
         env = ScaraFaultVectorEnv(
             num_envs=n,
             role=s["role"],
@@ -65,6 +65,7 @@ def run_chunk(spec: StudySpec, chunk: int, num_threads: int | None = None) -> li
             ground_truth=True,
             num_threads=num_threads,
             history=history,
+            observation=observation,
         )
         try:
             pols = [load_policy(s["policies"][i], s["role"], env, vecnormalize=s.get("vecnormalize")) for i in members]
@@ -107,9 +108,14 @@ def _preflight(spec: StudySpec, allow_code: bool) -> None:
     from scara_fault.vector import ScaraFaultVectorEnv
 
     s = spec.study
-    for history, members in sorted(_history_groups(s["policies"]).items()):
+    for (history, observation), members in sorted(_view_groups(s["policies"]).items()):
         env = ScaraFaultVectorEnv(
-            num_envs=1, role=s["role"], preset=s["preset"], autoreset_mode="disabled", history=history
+            num_envs=1,
+            role=s["role"],
+            preset=s["preset"],
+            autoreset_mode="disabled",
+            history=history,
+            observation=observation,
         )
         try:
             obs, _ = env.reset(seed=0)

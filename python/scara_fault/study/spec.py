@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from scara_fault._core import CONFIG_KINDS, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv, fault_magnitude
-from scara_fault.layout import SUPERVISING_ROLES
+from scara_fault.layout import SUPERVISING_ROLES, ObservationKind
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -86,6 +86,8 @@ ENV_OWNED: dict[str, str] = {
     "onset": "faults.onset",
     "max_faults": "faults (one fault per faulty episode)",
     "extra_fault_prob": "faults (one fault per faulty episode)",
+    # Each policy's file says what it observes (policy_observation), as in the benchmark.
+    "observation": "study.policies (each model file records its observation)",
 }
 #: Spec key -> its kernel option (the inverse of ENV_OWNED).
 _TWINS: dict[str, str] = {v: k for k, v in ENV_OWNED.items() if "." in v and not v.startswith("study.")}
@@ -555,12 +557,13 @@ def sample_episode(spec: StudySpec, index: int) -> dict[str, Any]:
     return {"row": row, "env": env, "faults": faults}
 
 
-def _history_groups(policies: list[str]) -> dict[int, list[int]]:
-    """The policies' indices by the observation history their files record (the
-    baselines read the newest observation only: history 1)."""
-    from scara_fault.registry import policy_history
+def _view_groups(policies: list[str]) -> dict[tuple[int, ObservationKind], list[int]]:
+    """The policies' indices by what their files record they observe: the observation
+    history and kind (the baselines read the newest diagnostic observation only:
+    ``(1, "diagnostic")``)."""
+    from scara_fault.registry import policy_history, policy_observation
 
-    groups: dict[int, list[int]] = {}
+    groups: dict[tuple[int, ObservationKind], list[int]] = {}
     for i, p in enumerate(policies):
-        groups.setdefault(policy_history(p), []).append(i)
+        groups.setdefault((policy_history(p), policy_observation(p)), []).append(i)
     return groups
