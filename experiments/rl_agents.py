@@ -99,6 +99,11 @@ def cmd_train(args: argparse.Namespace) -> None:
             name += f"-logstd{args.initial_log_std:g}"
         if args.observation != "diagnostic":
             name += f"-{args.observation}"
+        if args.isolator_action != "multi_binary":
+            name += f"-{args.isolator_action.replace('_', '')}"
+        reward = args.reward or ("score" if args.role in SUPERVISING else "tracking")
+        if reward == "isolation_score":
+            name += "-isoreward"
         out = ROOT / f"{name}-s{seed}"
         train(
             args.algo,
@@ -110,7 +115,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             tensorboard=False,
             # About ten checkpoints a run (at least every 100k steps): the validation curve.
             checkpoint_every=args.checkpoint_every or max(100_000, args.timesteps // 10),
-            reward="score" if args.role in SUPERVISING else "tracking",
+            reward=reward,
             suite=args.suite,
             history=args.history,
             lr_schedule=args.lr_schedule,
@@ -119,6 +124,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             initial_log_std=args.initial_log_std,
             recipe=args.recipe,
             observation=args.observation,
+            isolator_action=args.isolator_action,
         )
         print(f"trained {out}", flush=True)
 
@@ -665,6 +671,18 @@ def main() -> None:
         default="diagnostic",
         choices=("diagnostic", "measurements"),
         help="measurements: RL alone (no residuals, thresholds or diagnosis; no prior)",
+    )
+    t.add_argument(
+        "--isolator-action",
+        default="multi_binary",
+        choices=("multi_binary", "joint_set"),
+        help="isolator: joint_set is one categorical over {none} and the 7 joint sets",
+    )
+    t.add_argument(
+        "--reward",
+        default=None,
+        choices=("score", "isolation_score", "tracking"),
+        help="default: score for the supervising roles, tracking for the controller",
     )
     t.add_argument("--checkpoint-every", type=int, default=None, help="default: timesteps / 10, at least 100k")
     t.set_defaults(func=cmd_train)

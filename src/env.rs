@@ -47,15 +47,26 @@ pub enum RewardMode {
     /// faulty episodes, so it does not tell the agent which one it is in. With healthy
     /// and faulty episodes drawn 50/50 the expected return is the composite score.
     Score,
+    /// The benchmark's isolation-aware score as the return (isolator role): the
+    /// `Score` mode's `S(t)` times 1 while the named joints are exactly the joints of
+    /// the faults that have acted so far (always, before any acted) and 0 otherwise,
+    /// paid as its change over each step; the return is the episode's `iso_score`, so
+    /// a detection pays only with the right joints named at the end.
+    IsolationScore,
 }
 
 impl RewardMode {
-    /// Parse `"tracking"` or `"score"`.
+    /// Parse `"tracking"`, `"score"` or `"isolation_score"`.
     pub fn from_name(name: &str) -> Result<Self> {
         match name {
             "tracking" => Ok(Self::Tracking),
             "score" => Ok(Self::Score),
-            _ => Err(Error::Unknown { what: "reward mode", given: name.into(), expected: "tracking, score".into() }),
+            "isolation_score" => Ok(Self::IsolationScore),
+            _ => Err(Error::Unknown {
+                what: "reward mode",
+                given: name.into(),
+                expected: "tracking, score, isolation_score".into(),
+            }),
         }
     }
 
@@ -64,6 +75,7 @@ impl RewardMode {
         match self {
             Self::Tracking => "tracking",
             Self::Score => "score",
+            Self::IsolationScore => "isolation_score",
         }
     }
 }
@@ -184,6 +196,12 @@ impl EnvConfig {
                 "reward_mode = \"score\" scores supervising roles (supervisor, isolator); the controller role's objective is the tracking reward".into(),
             ));
         }
+        if self.role != Role::Isolator && self.reward.mode == RewardMode::IsolationScore {
+            return Err(Error::Invalid(format!(
+                "reward_mode = \"isolation_score\" scores the joints an isolator names; the {} role names none (use \"score\" or \"tracking\")",
+                self.role.name()
+            )));
+        }
         for j in 0..3 {
             positive_at_most(&format!("action_scale[{j}]"), self.action_scale[j], MAX_SETTING)?;
         }
@@ -279,6 +297,9 @@ struct StepStart {
     onset: Option<f64>,
     /// The first fault activation before the period.
     acted: Option<f64>,
+    /// Whether the named joints were the acted faults' joints before the period
+    /// ([`RewardMode::IsolationScore`]).
+    named_right: bool,
 }
 
 /// The episode score so far (v3, [`RewardMode::Score`]) at time `t`: `engaged_at` the
@@ -425,12 +446,19 @@ impl Env {
             t_start: self.sim.time(),
             onset: self.sim.scenario().faults.first_onset(),
             acted: self.sim.scenario().faults.first_activation(),
+            named_right: self.named_right(),
         }
+    }
+
+    /// True while the joints accommodation is engaged on are exactly the joints of the
+    /// faults that have acted so far (none named and none acted included).
+    fn named_right(&self) -> bool {
+        self.sim.engaged_joints() == self.sim.scenario().faults.acted_joints()
     }
 
     /// The reward and the outcome of a period that ran from `start`.
     fn finish_step(&mut self, start: &StepStart, report: PeriodReport) -> StepOutcome {
-        let StepStart { effort, was_engaged, t_start, onset, acted, .. } = *start;
+        let StepStart { effort, was_engaged, t_start, onset, acted, named_right, .. } = *start;
         self.last = report;
         self.episode_steps += 1;
         let rw = &self.cfg.reward;
@@ -450,11 +478,17 @@ impl Env {
                 control: -rw.control * effort,
                 score: 0.0,
             },
-            RewardMode::Score => {
+            RewardMode::Score | RewardMode::IsolationScore => {
                 let te = engaged.then(|| engage_time.unwrap_or(t_start));
-                let before = score_so_far(t_start, te.filter(|_| was_engaged), acted, rw);
+                let mut before = score_so_far(t_start, te.filter(|_| was_engaged), acted, rw);
                 let now = self.sim.time();
-                let after = score_so_far(now, te, self.sim.scenario().faults.first_activation(), rw);
+                let mut after = score_so_far(now, te, self.sim.scenario().faults.first_activation(), rw);
+                if rw.mode == RewardMode::IsolationScore {
+                    // S(t) x [named == acted joints]: multiplying by 0 or 1 keeps the
+                    // Score mode's bits when the joints are right.
+                    before = if named_right { before } else { 0.0 };
+                    after = if self.named_right() { after } else { 0.0 };
+                }
                 RewardTerms { score: after - before, ..RewardTerms::default() }
             }
         };

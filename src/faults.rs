@@ -454,6 +454,17 @@ impl FaultSet {
         self.latches.map(|l| l.acted)
     }
 
+    /// The joints of the faults that have acted so far.
+    pub fn acted_joints(&self) -> [bool; 3] {
+        let mut out = [false; 3];
+        for (latch, fault) in self.latches.iter().zip(&self.faults) {
+            if let (Some(_), Some(f)) = (latch.acted, fault) {
+                out[f.joint] = true;
+            }
+        }
+        out
+    }
+
     /// The earliest time any fault acted, or `None` while none has.
     pub fn first_activation(&self) -> Option<f64> {
         self.latches.iter().filter_map(|l| l.acted).reduce(f64::min)

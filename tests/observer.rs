@@ -352,3 +352,34 @@ fn the_measurement_observation_is_the_sensors_reference_and_torque() {
         assert_eq!(oa[ea..ea + 3], ob[eb..eb + 3]);
     }
 }
+
+#[test]
+fn the_isolation_score_reward_pays_a_detection_only_with_the_right_joints() {
+    use scara_fault::env::RewardMode;
+    use scara_fault::Action;
+    let f = Fault { kind: FaultKind::Viscous, joint: 1, magnitude: 4.0, onset: 0.5, profile: Profile::Abrupt };
+    let ret = |mode: RewardMode, named: [bool; 3], faults: &[Fault]| {
+        let mut cfg = EnvConfig { role: Role::Isolator, ..Default::default() };
+        cfg.reward.mode = mode;
+        let mut e = Env::new(cfg).unwrap();
+        e.reset(Some(3), Some(FaultSet::new(faults).unwrap()), None).unwrap();
+        // Name `named` from 0.6 s on (after the onset), 500 steps of 10 ms.
+        (0..500)
+            .map(|t| e.step(Action::Isolate(if t >= 60 { named } else { [false; 3] })).unwrap().reward.total())
+            .sum::<f64>()
+    };
+    let right = [false, true, false];
+    let score = ret(RewardMode::Score, right, &[f]);
+    assert!(score > 50.0, "{score}");
+    assert!((ret(RewardMode::IsolationScore, right, &[f]) - score).abs() < 1e-9);
+    // The wrong joint, or a superset: the same detection pays nothing.
+    for named in [[true, false, false], [true, true, false]] {
+        assert!((ret(RewardMode::Score, named, &[f]) - score).abs() < 1e-9);
+        assert!(ret(RewardMode::IsolationScore, named, &[f]).abs() < 1e-9, "{named:?}");
+    }
+    // Healthy and never named: the full 100 in both modes.
+    assert!((ret(RewardMode::IsolationScore, [false; 3], &[]) - 100.0).abs() < 1e-9);
+    let mut cfg = EnvConfig::default();
+    cfg.reward.mode = RewardMode::IsolationScore;
+    assert!(Env::new(cfg).unwrap_err().to_string().contains("isolation_score"));
+}

@@ -4,6 +4,7 @@ import subprocess
 import sys
 import time
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -264,6 +265,43 @@ def test_score_reward_mode_returns_the_episode_score(role, policy):
     for m in metrics:
         if not m.diverged:
             assert m.episode_return == pytest.approx(m.score, abs=1e-6), (m.outcome, m.episode_return, m.score)
+
+
+class _NamesQ1:
+    """An isolator that names q1 once any peak ratio crossed 1 (and keeps it): the
+    analytic detection with the wrong joint for every fault not on q1."""
+
+    role = "isolator"
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        from scara_fault.layout import obs_slice
+
+        hit = (obs[:, obs_slice("isolator", "peak_ratio")] > 1.0).any(axis=1)
+        held = obs[:, obs_slice("isolator", "engaged_joints")][:, 0] > 0.5
+        out = np.zeros((len(obs), 3), dtype=np.int8)
+        out[:, 0] = hit | held
+        return out, state
+
+
+@pytest.mark.parametrize("policy", ["analytic-adaptive", _NamesQ1()])
+def test_isolation_score_reward_mode_returns_the_isolation_aware_score(policy):
+    """reward_mode="isolation_score": an isolator's return is its iso_score, episode by
+    episode: its score with exactly the faulty joints named at the end, 0 otherwise."""
+    import dataclasses
+
+    from scara_fault.suites import get_suite
+
+    s = get_suite("standard-v3")
+    s = dataclasses.replace(s, episodes=s.episodes[::4], env_kwargs={**s.env_kwargs, "reward_mode": "isolation_score"})
+    metrics = evaluate(policy, s, role="isolator", num_envs=64, name="p")
+    # Detections named right (return = score) and not (return 0 < score) both occur.
+    assert any(m.score > 0 and m.iso_score == m.score and not m.healthy for m in metrics)
+    assert any(m.score > 0 and m.iso_score == 0 for m in metrics)
+    for m in metrics:
+        if not m.diverged:
+            assert m.episode_return == pytest.approx(m.iso_score, abs=1e-6), (m.isolation, m.episode_return)
+    with pytest.raises(ValueError, match='reward_mode = "isolation_score".*supervisor'):
+        gym.make("ScaraFault-v0", reward_mode="isolation_score")
 
 
 def _same(a, b):

@@ -460,3 +460,40 @@ def test_the_multidiscrete_isolator_is_the_isolator_bit_for_bit():
         make(isolator_action="multi_discrete")
     with pytest.raises(ValueError, match="isolator_action = 'bits'"):
         make(role="isolator", isolator_action="bits")
+
+
+def test_the_joint_set_isolator_is_the_isolator_on_its_mask():
+    """isolator_action="joint_set": Discrete(8), action k acting as JOINT_SETS[k] does on
+    the MultiBinary isolator (observations, rewards, infos bit for bit), single and
+    vector env; a bad action names itself and the range."""
+    from scara_fault import ScaraFaultVectorEnv
+    from scara_fault.env import JOINT_SETS
+
+    assert JOINT_SETS.tolist()[:4] == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]] and JOINT_SETS[7].all()
+    js = gym.make("ScaraFault-v0", role="isolator", isolator_action="joint_set")
+    mb = gym.make("ScaraFaultIsolator-v0")
+    assert js.action_space == gym.spaces.Discrete(8)
+    check_env(js.unwrapped)
+    js.action_space.seed(4)
+    js.reset(seed=12, options={"healthy": False})
+    mb.reset(seed=12, options={"healthy": False})
+    for t in range(120):
+        k = 0 if t < 60 else int(js.action_space.sample())
+        (a, ra, ta, _, ia), (b, rb, tb, _, ib) = js.step(k), mb.step(JOINT_SETS[k])
+        assert np.array_equal(a, b) and ra == rb and ta == tb
+        assert all(np.array_equal(ia[key], ib[key]) for key in ia)
+    for bad, err in ((8, ValueError), (-1, ValueError), (1.0, TypeError), (np.array([[1]]), TypeError)):
+        with pytest.raises(err, match="action"):
+            js.step(bad)
+    v = ScaraFaultVectorEnv(3, role="isolator", isolator_action="joint_set")
+    w = ScaraFaultVectorEnv(3, role="isolator")
+    v.reset(seed=5)
+    w.reset(seed=5)
+    for t in range(40):
+        ks = np.array([t % 8, 0, 7])
+        (a, ra, *_), (b, rb, *_) = v.step(ks), w.step(JOINT_SETS[ks])
+        assert np.array_equal(a, b) and np.array_equal(ra, rb)
+    with pytest.raises(ValueError, match=r"actions = 9 is out of range"):
+        v.step(np.array([0, 9, 0]))
+    with pytest.raises(ValueError, match="isolator_action = 'joint_set' applies to role='isolator' only"):
+        make(isolator_action="joint_set")

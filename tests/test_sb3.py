@@ -554,3 +554,43 @@ def test_an_rl_alone_model_records_its_observation_and_runs_everywhere(tmp_path)
         train("ppo", timesteps=10, out=tmp_path / "bad", prior="analytic", observation="measurements")
     with pytest.raises(ValueError, match="observation"):
         train("ppo", timesteps=10, out=tmp_path / "bad", observation="raw")
+
+
+def test_a_joint_set_isolator_on_the_isolation_reward_trains_exports_and_evaluates(tmp_path):
+    """isolator_action="joint_set" + reward="isolation_score": the engage logits start at
+    the supervisor's rate (none at 0, each of the 7 sets at ENGAGE_BIAS - ln 7), the npz
+    names joints (output "joint_set") exactly as the zip does, in the default
+    MultiBinary env the benchmark builds."""
+    from scara_fault.mlp import load_npz
+    from scara_fault.train import ENGAGE_BIAS
+
+    out = train(
+        "ppo",
+        role="isolator",
+        timesteps=1024,
+        num_envs=4,
+        seed=7,
+        out=tmp_path / "js",
+        tensorboard=False,
+        reward="isolation_score",
+        isolator_action="joint_set",
+        history=2,
+    )
+    meta = json.loads((out / "train.json").read_text())
+    assert (meta["isolator_action"], meta["reward"]) == ("joint_set", "isolation_score")
+    assert meta["env_kwargs"]["reward_mode"] == "isolation_score"
+    npz = str(out / "policy.npz")
+    pol = load_npz(npz)
+    assert pol.output == "joint_set"
+    with np.load(npz) as z:
+        bias = z[f"b{int(z['layers']) - 1}"]
+    assert bias.shape == (8,) and abs(bias[0]) < 0.05
+    np.testing.assert_allclose(bias[1:], ENGAGE_BIAS - np.log(7.0), atol=0.05)
+    a = evaluate(npz, "paper", role="isolator")
+    b = evaluate(str(out / "model.zip"), "paper", role="isolator", vecnormalize="load")
+    assert [e.engage_time for e in a] == pytest.approx([e.engage_time for e in b], nan_ok=True)
+    assert [e.isolation for e in a] == [e.isolation for e in b]
+    with pytest.raises(ValueError, match="isolation_score"):
+        train("ppo", timesteps=10, out=tmp_path / "bad", reward="isolation_score")
+    with pytest.raises(ValueError, match="joint_set"):
+        train("sac", role="controller", timesteps=10, out=tmp_path / "bad", isolator_action="joint_set")

@@ -17,7 +17,9 @@ __all__ = [
     "SUPERVISOR_OBS_NAMES",
     "ISOLATOR_OBS_NAMES",
     "CONTROLLER_OBS_NAMES",
+    "JOINT_SETS",
     "decode_faults",
+    "joint_set_mask",
     "make_spaces",
 ]
 
@@ -28,7 +30,27 @@ CONTROLLER_OBS_NAMES: tuple[str, ...] = obs_names("controller")
 _OPTION_KEYS = ("faults", "healthy")
 
 
-ISOLATOR_ACTIONS = ("multi_binary", "multi_discrete")
+ISOLATOR_ACTIONS = ("multi_binary", "multi_discrete", "joint_set")
+
+#: ``isolator_action="joint_set"``: action ``k`` of ``Discrete(8)`` names the joints of
+#: row ``k`` (bit ``j`` of ``k`` is joint ``q{j+1}``: 0 names none, 1 = q1, 2 = q2,
+#: 3 = q1 and q2, ..., 7 = all three).
+JOINT_SETS = np.array([[(k >> j) & 1 for j in range(3)] for k in range(8)], dtype=np.int8)
+JOINT_SETS.setflags(write=False)
+
+
+def joint_set_mask(action: Any, name: str = "action") -> np.ndarray:
+    """The ``MultiBinary(3)`` rows of ``joint_set`` actions (an int, or an array of them,
+    each in ``[0, 7]``); a TypeError/ValueError naming ``name`` otherwise."""
+    a = np.asarray(action)
+    if a.dtype.kind not in "iu" or a.ndim > 1:
+        raise TypeError(
+            f"{name} must be an integer (or a 1-d array of them) in [0, 7], got {a.dtype} of shape {a.shape}"
+        )
+    if a.size and (a.min() < 0 or a.max() > 7):
+        bad = a.ravel()[np.flatnonzero((a.ravel() < 0) | (a.ravel() > 7))[0]]
+        raise ValueError(f"{name} = {bad} is out of range: a joint set of Discrete(8) is an integer in [0, 7]")
+    return JOINT_SETS[a]
 
 
 #: The most observations ``history`` stacks.
@@ -78,6 +100,8 @@ def make_spaces(
         action = spaces.Discrete(a["n"])
     elif a["kind"] == "MultiBinary" and isolator_action == "multi_discrete":
         action = spaces.MultiDiscrete([2] * a["n"])
+    elif a["kind"] == "MultiBinary" and isolator_action == "joint_set":
+        action = spaces.Discrete(2 ** a["n"])
     elif a["kind"] == "MultiBinary":
         action = spaces.MultiBinary(a["n"])
     elif a["kind"] == "Box":
@@ -217,7 +241,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``preset``         | str     | ``"randomized"`` | ``"paper"``: exact model, no uncertainty, one abrupt viscous/Coulomb/actuator fault per episode; ``"randomized"``: ±5 % masses, ±2 % lengths, payload, friction, disturbance, noise, the whole fault library, 25 % healthy episodes |
     | ``render_mode``    | str     | ``None``       | ``"rgb_array"``: top view with residual and fault indicators (an ``(height, width, 3)`` uint8 array); ``"human"``: the same in a matplotlib window at real time (the ``plot`` extra) |
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
-    | ``isolator_action`` | str    | ``"multi_binary"`` | the isolator's action space: ``MultiBinary(3)`` or ``"multi_discrete"``, ``MultiDiscrete([2, 2, 2])`` (the same 0/1 actions, for RLlib, skrl and Tianshou, which refuse ``MultiBinary``; id ``ScaraFaultIsolatorMD-v0``) |
+    | ``isolator_action`` | str    | ``"multi_binary"`` | the isolator's action space: ``MultiBinary(3)`` or ``"multi_discrete"``, ``MultiDiscrete([2, 2, 2])`` (the same 0/1 actions, for RLlib, skrl and Tianshou, which refuse ``MultiBinary``; id ``ScaraFaultIsolatorMD-v0``) or ``"joint_set"``, ``Discrete(8)``: one categorical choice of the named joints, ``k``'s bit ``j`` naming joint ``j`` (0: none, i.e. keep monitoring before the first engagement; ``scara_fault.env.JOINT_SETS``) |
     | ``observation``    | str     | ``"diagnostic"`` | what the agent observes: ``"diagnostic"`` (the tables above) or ``"measurements"`` (measured positions and velocities, the reference and the commanded torque: "RL alone") |
     | ``history``        | int     | ``1``          | observe the last ``history`` observations (in ``[1, 64]``), newest first: ``obs[:n]`` is the current one, so field lookups (``obs_slice``) and the analytic FTC work unchanged; memory for memory-free policies |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
@@ -290,7 +314,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         width: int = 640,
         height: int = 480,
         history: int = 1,
-        isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
+        isolator_action: Literal["multi_binary", "multi_discrete", "joint_set"] = "multi_binary",
         observation: Literal["diagnostic", "measurements"] = "diagnostic",
         **kernel_options: Any,
     ) -> None:
@@ -368,6 +392,8 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         return obs, dict(self._info)
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self.isolator_action == "joint_set":
+            action = joint_set_mask(action)
         obs, reward, terminated = self._core.step(action)
         if self._hist is not None:
             self._hist[1:] = self._hist[:-1]

@@ -33,8 +33,9 @@ _ACT: dict[str, Callable[[np.ndarray], np.ndarray]] = {"tanh": np.tanh, "relu": 
 #: How the network's last layer becomes an action: ``argmax`` (Discrete logits or DQN
 #: Q-values, supervisor), ``sign`` (MultiBinary logits, isolator), ``tanh`` (SAC and
 #: TD3 actors: squashed into [-1, 1]) or ``clip`` (a PPO Gaussian's mean, clipped to
-#: [-1, 1]; controller).
-OUTPUTS = ("argmax", "sign", "tanh", "clip")
+#: [-1, 1]; controller) or ``joint_set`` (the argmax of a ``Discrete(8)`` isolator's
+#: logits as the joints it names: :data:`scara_fault.env.JOINT_SETS`).
+OUTPUTS = ("argmax", "sign", "tanh", "clip", "joint_set")
 _DEFAULT_OUTPUT = {"supervisor": "argmax", "isolator": "sign", "controller": "clip"}
 
 
@@ -45,6 +46,10 @@ def _action(out: np.ndarray, output: str) -> Any:
         return np.tanh(out).astype(np.float32)
     if output == "clip":
         return np.clip(out, -1.0, 1.0).astype(np.float32)
+    if output == "joint_set":
+        from scara_fault.env import JOINT_SETS
+
+        return JOINT_SETS[np.argmax(out, axis=-1)]
     a = np.argmax(out, axis=-1)
     return int(a) if np.ndim(a) == 0 else a.astype(np.int64)
 
@@ -289,6 +294,8 @@ def export_sb3(model: Any, path: str | Path, role: str, norm: Any = None, extra:
     else:  # PPO/A2C/RecurrentPPO: the policy branch of mlp_extractor, then action_net
         layers, act = _linears(policy.mlp_extractor.policy_net)
         layers.append(policy.action_net)
+        if role == "isolator" and getattr(model.action_space, "n", None) == 8:
+            output = "joint_set"  # isolator_action="joint_set": the benchmark's env takes the mask
         lstm = getattr(policy, "lstm_actor", None)
         if lstm is not None:
             if lstm.num_layers != 1:

@@ -364,9 +364,14 @@ class _SB3Policy:
             obs = np.clip(
                 (obs - rms.mean) / np.sqrt(rms.var + self.norm.epsilon), -self.norm.clip_obs, self.norm.clip_obs
             )
-        return self.model.predict(
+        action, state = self.model.predict(
             obs.astype(np.float32), state=state, episode_start=episode_start, deterministic=deterministic
         )
+        if getattr(self.model.action_space, "n", None) == 8:  # an isolator on isolator_action="joint_set"
+            from scara_fault.env import JOINT_SETS
+
+            action = JOINT_SETS[np.asarray(action)]
+        return action, state
 
 
 #: The SB3 algorithms a ``.zip`` may hold, by the module of its saved policy class

@@ -37,7 +37,7 @@ ALGO_ROLES: dict[str, tuple[str, ...]] = {
     "td3": ("controller",),
 }
 ALGOS = tuple(ALGO_ROLES)
-REWARDS = ("tracking", "score")
+REWARDS = ("tracking", "score", "isolation_score")
 #: ``constant``: 3e-4 throughout; ``linear``: from 3e-4 down to 0 at the end (PPO only).
 LR_SCHEDULES = ("constant", "linear")
 #: The initial engage logit of PPO supervisors and isolators (:func:`train`).
@@ -77,6 +77,7 @@ def train(
     torch_threads: int | None = 1,
     initial_log_std: float | None = None,
     observation: str = "diagnostic",
+    isolator_action: str = "multi_binary",
     **env_kwargs: Any,
 ) -> Path:
     """Train an agent for ``role`` with ``algo`` (see ``ALGO_ROLES``); returns the output folder.
@@ -108,6 +109,13 @@ def train(
     commanded torque only ("RL alone": no residual, threshold or diagnosis; no prior,
     which reads them); the files record it, so the benchmark and studies build that
     observation for the policy.
+    ``isolator_action="joint_set"`` (isolator, PPO/RecurrentPPO) trains on ``Discrete(8)``:
+    *when* and *which* in one categorical (0: name no joint; ``k``: the joints of
+    :data:`scara_fault.env.JOINT_SETS` row ``k``), its engage logits started so that
+    some set is named with the supervisor's probability per step; the exports give the
+    mask, so the benchmark runs them in the default action space.
+    ``reward="isolation_score"`` (isolator) makes the return the benchmark's
+    isolation-aware score: a detection pays only with exactly the faulty joints named.
 
     ``recipe`` picks the PPO hyperparameters (:data:`RECIPES`) and, unless
     ``num_envs`` is given, the sub-env count: ``"default"`` (16 sub-envs, 256 steps per
@@ -175,10 +183,17 @@ def train(
             raise ValueError(f"initial_log_std = {initial_log_std!r}: expected a finite value in [-10, 2]")
     if reward == "score" and role == "controller":
         raise ValueError("reward = 'score' scores supervisors; the controller role trains on reward='tracking'")
+    if reward == "isolation_score" and role != "isolator":
+        raise ValueError(f"reward = 'isolation_score' scores the joints an isolator names, not the {role!r} role")
+    from scara_fault.env import check_isolator_action
+
+    isolator_action = check_isolator_action(isolator_action, role)
+    if isolator_action == "joint_set" and algo not in ("ppo", "recurrent-ppo"):
+        raise ValueError(f"isolator_action = 'joint_set' trains with 'ppo' or 'recurrent-ppo', not {algo!r}")
     if lr_schedule == "linear" and algo not in ("ppo", "recurrent-ppo"):
         raise ValueError(f"lr_schedule = 'linear' is a PPO recipe; algo = {algo!r} takes 'constant'")
-    if reward == "score":
-        env_kwargs = {"healthy_prob": 0.5, **env_kwargs, "reward_mode": "score"}
+    if reward in ("score", "isolation_score"):
+        env_kwargs = {"healthy_prob": 0.5, **env_kwargs, "reward_mode": reward}
     if not isinstance(timesteps, int) or timesteps < 1:
         raise ValueError(f"timesteps = {timesteps!r} must be a positive int")
     if not 0 <= seed < EVAL_SEED_BASE - num_envs:
@@ -199,7 +214,13 @@ def train(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw = ScaraFaultSB3VecEnv(
-        num_envs, role=role, preset=preset, history=history, observation=observation, **env_kwargs
+        num_envs,
+        role=role,
+        preset=preset,
+        history=history,
+        observation=observation,
+        **({"isolator_action": isolator_action} if role == "isolator" else {}),
+        **env_kwargs,
     )
     raw.seed(seed)
     if prior is not None:
@@ -240,6 +261,7 @@ def train(
         "suite": suite,
         "history": history,
         "observation": observation,
+        "isolator_action": isolator_action,
         "lr_schedule": lr_schedule,
         "prior": prior,
         "initial_action_bias": initial_action_bias,
@@ -278,13 +300,18 @@ def _set_engage_bias(model: Any, role: str, bias: float) -> None:
     """Start the engage logits at ``bias``: the supervisor's ``Discrete(2)`` head as
     logits ``[0, bias]`` (engage = action 1), the isolator's ``MultiBinary(3)`` head as
     ``bias`` per joint (a Bernoulli logit each), its ``MultiDiscrete([2, 2, 2])`` variant
-    as ``[0, bias]`` per joint."""
+    as ``[0, bias]`` per joint, its ``Discrete(8)`` (``joint_set``) variant as 0 for "none"
+    and ``bias - ln 7`` for each of the 7 sets (some set with the supervisor's
+    probability ``e^bias / (1 + e^bias)`` per step)."""
     import torch
 
     b = model.policy.action_net.bias
     with torch.no_grad():
         if b.numel() == 3:  # MultiBinary: one Bernoulli logit per joint
             b.fill_(bias)
+        elif b.numel() == 8:  # joint_set: (none, the 7 sets) at the supervisor's engage rate
+            b.fill_(bias - float(np.log(7.0)))
+            b[0] = 0.0
         else:  # categorical heads of two: (never, engage) per head
             b.zero_()
             b[1::2] = bias

@@ -16,6 +16,7 @@ from scara_fault.env import (
     check_isolator_action,
     check_onsets,
     check_role,
+    joint_set_mask,
     make_spaces,
     parse_options,
     seed_error,
@@ -99,7 +100,7 @@ class ScaraFaultVectorEnv(VectorEnv):
     | ``num_threads`` | int or None | available cores | worker threads, capped at ``num_envs`` |
     | ``ground_truth`` | bool or str | False | ground truth in ``info`` every step (``"all"``: every info key) |
     | ``history`` | int | 1 | observe the last ``history`` observations, newest first (as the single env) |
-    | ``isolator_action`` | str | ``"multi_binary"`` | or ``"multi_discrete"`` (as the single env) |
+    | ``isolator_action`` | str | ``"multi_binary"`` | or ``"multi_discrete"``, ``"joint_set"`` (as the single env) |
     | ``observation`` | str | ``"diagnostic"`` | or ``"measurements"`` ("RL alone", as the single env) |
     | ``copy`` | bool | True | return copies of the internal buffers (False: views, overwritten by the next call) |
 
@@ -142,7 +143,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         copy: bool = True,
         render_mode: str | None = None,
         history: int = 1,
-        isolator_action: Literal["multi_binary", "multi_discrete"] = "multi_binary",
+        isolator_action: Literal["multi_binary", "multi_discrete", "joint_set"] = "multi_binary",
         observation: Literal["diagnostic", "measurements"] = "diagnostic",
         **kernel_options: Any,
     ) -> None:
@@ -245,6 +246,8 @@ class ScaraFaultVectorEnv(VectorEnv):
         return (obs.copy() if self.copy else obs), info
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self.isolator_action == "joint_set":
+            actions = joint_set_mask(actions, "actions")
         try:
             self._core.step(actions)
         except RuntimeError as exc:

@@ -239,7 +239,7 @@ config_keys! {
     "reward_delay": float => reward.delay, "cost per second of a begun fault not yet accommodated";
     "reward_control": float => reward.control, "weight of the control-effort term (controller role)";
     "tracking_tol": scalar_or_vec3 => reward.tracking_tol, "tracking tolerance (rad, rad, m), in [1e-9, 1e6]";
-    "reward_mode": reward_mode => reward.mode, "\"tracking\" (the terms above) or \"score\" (the return is the benchmark's episode score; supervising roles)";
+    "reward_mode": reward_mode => reward.mode, "\"tracking\" (the terms above), \"score\" (the return is the benchmark's episode score; supervising roles) or \"isolation_score\" (its isolation-aware score: a detection pays only with exactly the faulty joints named; isolator role)";
     "score_horizon": float => reward.score_horizon, "episode length (s) over which the score mode pays a healthy episode's 100 (max_episode_steps x period)";
     "score_delay_scale": float => reward.score_delay_scale, "delay (s) at which a detection's score falls to 100/e";
     "action_scale": scalar_or_vec3 => action_scale, "torque per unit of normalised action (controller role)";
