@@ -648,6 +648,7 @@ def cmd_ship(args: argparse.Namespace) -> None:
 def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", default="runs/rl", help="the folder of the runs (train writes, evaluate and ship read)")
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train")
     t.add_argument("--seed", type=int, action="append", required=True)
@@ -699,6 +700,7 @@ def main() -> None:
     sh.add_argument("out")
     sh.set_defaults(func=cmd_ship)
     args = p.parse_args()
+    globals()["ROOT"] = Path(args.runs)  # every command reads the module's ROOT
     args.func(args)
 
 

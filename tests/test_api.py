@@ -158,7 +158,7 @@ def test_every_packaged_model_loads_by_name_and_acts(capsys):
     from scara_fault.registry import check_policy_spec, policy_history, policy_role
 
     models = scara_fault.packaged_models()
-    assert len(models) == 5 and all(p.is_file() for p in models.values())
+    assert len(models) == 8 and all(p.is_file() for p in models.values())
     for name, path in models.items():
         with np.load(path, allow_pickle=False) as z:
             role = str(z["role"])
@@ -180,3 +180,11 @@ def test_every_packaged_model_loads_by_name_and_acts(capsys):
         meta = json.loads(path.with_name("train.json").read_text())
         assert meta["seed"] == int(meta["selected"]["run"].rsplit("-s", 1)[1]), name
         assert meta["role"] == policy_role(name), name
+    # Every role has a model of the frozen protocol (5 seeds, v3 suites) whose record is
+    # whole: the selected seed's own training time, the package and kernel that trained it.
+    whole = {}
+    for name, path in models.items():
+        meta = json.loads(path.with_name("train.json").read_text())
+        if len(meta["selected"].get("seeds", [])) >= 5 and meta.get("train_seconds") and meta.get("kernel_build"):
+            whole.setdefault(meta["role"], []).append(name)
+    assert sorted(whole) == ["controller", "isolator", "supervisor"], whole

@@ -142,12 +142,13 @@ def _examples(args: argparse.Namespace) -> int:
 
 
 def _models(args: argparse.Namespace) -> int:
-    from scara_fault.registry import packaged_models, policy_history, policy_prior, policy_role
+    from scara_fault.registry import packaged_models, policy_history, policy_observation, policy_prior, policy_role
 
-    print("| name | role | history | prior | file |")
-    print("|---|---|---|---|---|")
+    print("| name | role | history | prior | observation | file |")
+    print("|---|---|---|---|---|---|")
     for name, path in packaged_models().items():
-        print(f"| {name} | {policy_role(name)} | {policy_history(name)} | {policy_prior(name) or '-'} | {path} |")
+        row = [policy_role(name), policy_history(name), policy_prior(name) or "-", policy_observation(name), path]
+        print(f"| {name} | " + " | ".join(str(x) for x in row) + " |")
     return 0
 
 
