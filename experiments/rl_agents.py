@@ -670,7 +670,7 @@ def main() -> None:
     t.add_argument(
         "--observation",
         default="diagnostic",
-        choices=("diagnostic", "measurements"),
+        choices=("diagnostic", "measurements", "measurements_and_errors"),
         help="measurements: RL alone (no residuals, thresholds or diagnosis; no prior)",
     )
     t.add_argument(

@@ -70,17 +70,23 @@ pub enum Observation {
     /// own engagement): no observer, threshold or isolation output, so an agent detects
     /// by itself ("RL alone"); the analytic FTC cannot run on it.
     Measurements,
+    /// [`Observation::Measurements`] plus the tracking errors `q - q_d` and
+    /// `q' - q_d'` (their differences, computed so that a network need not learn to
+    /// subtract two large inputs): still no model, observer or threshold.
+    MeasurementsAndErrors,
 }
 
 impl Observation {
     /// Every variant, in declaration order.
-    pub const ALL: &'static [Observation] = &[Observation::Diagnostic, Observation::Measurements];
+    pub const ALL: &'static [Observation] =
+        &[Observation::Diagnostic, Observation::Measurements, Observation::MeasurementsAndErrors];
 
     /// The name the config key takes.
     pub fn name(self) -> &'static str {
         match self {
             Observation::Diagnostic => "diagnostic",
             Observation::Measurements => "measurements",
+            Observation::MeasurementsAndErrors => "measurements_and_errors",
         }
     }
 
@@ -162,6 +168,12 @@ pub(crate) const SUPERVISOR_MEASUREMENTS: &[ObsField] = measurements!(Engaged);
 pub(crate) const ISOLATOR_MEASUREMENTS: &[ObsField] = measurements!(EngagedJoints);
 /// The controller's observation without the observer.
 pub(crate) const CONTROLLER_MEASUREMENTS: &[ObsField] = measurements!();
+/// The supervisor's observation without the observer, with the tracking errors.
+pub(crate) const SUPERVISOR_WITH_ERRORS: &[ObsField] = measurements!(PositionError, VelocityError, Engaged);
+/// The isolator's observation without the observer, with the tracking errors.
+pub(crate) const ISOLATOR_WITH_ERRORS: &[ObsField] = measurements!(PositionError, VelocityError, EngagedJoints);
+/// The controller's observation without the observer, with the tracking errors.
+pub(crate) const CONTROLLER_WITH_ERRORS: &[ObsField] = measurements!(PositionError, VelocityError);
 
 /// Number of entries of a list of fields.
 pub(crate) const fn obs_len(fields: &[ObsField]) -> usize {

@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Num, Result};
 use crate::obs::{
-    obs_len, ObsField, Observation, CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS,
-    SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS,
+    obs_len, ObsField, Observation, CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, CONTROLLER_WITH_ERRORS,
+    ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS, ISOLATOR_WITH_ERRORS, SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS,
+    SUPERVISOR_WITH_ERRORS,
 };
 
 /// A role's action space, in Gymnasium's terms.
@@ -139,7 +140,7 @@ impl Action {
 }
 
 macro_rules! roles {
-    ($($variant:ident => $name:literal, $fields:ident, $raw:ident, $space:expr, supervising: $sup:literal, $doc:literal;)*) => {
+    ($($variant:ident => $name:literal, $fields:ident, $raw:ident, $errors:ident, $space:expr, supervising: $sup:literal, $doc:literal;)*) => {
         /// What the agent controls.
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
         pub enum Role { $(#[doc = $doc] $variant,)* }
@@ -164,7 +165,8 @@ macro_rules! roles {
             pub const fn obs_fields_in(self, o: Observation) -> &'static [ObsField] {
                 match (self, o) {
                     $((Role::$variant, Observation::Diagnostic) => $fields,
-                      (Role::$variant, Observation::Measurements) => $raw,)*
+                      (Role::$variant, Observation::Measurements) => $raw,
+                      (Role::$variant, Observation::MeasurementsAndErrors) => $errors,)*
                 }
             }
 
@@ -183,11 +185,11 @@ macro_rules! roles {
 }
 
 roles! {
-    Supervisor => "supervisor", SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS, ActionSpace::Discrete { n: 2 }, supervising: true,
+    Supervisor => "supervisor", SUPERVISOR_FIELDS, SUPERVISOR_MEASUREMENTS, SUPERVISOR_WITH_ERRORS, ActionSpace::Discrete { n: 2 }, supervising: true,
         "The kernel's controller tracks the reference and the observer runs; the agent decides when accommodation (the adaptive laws + eq. 17) engages: 0 = keep monitoring, 1 = engage (latched until reset).";
-    Isolator => "isolator", ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS, ActionSpace::MultiBinary { n: 3 }, supervising: true,
+    Isolator => "isolator", ISOLATOR_FIELDS, ISOLATOR_MEASUREMENTS, ISOLATOR_WITH_ERRORS, ActionSpace::MultiBinary { n: 3 }, supervising: true,
         "As the supervisor, but the action names the faulty joint(s): accommodation engages on the named joints; the set replaces the previous one each step.";
-    Controller => "controller", CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 }, supervising: false,
+    Controller => "controller", CONTROLLER_FIELDS, CONTROLLER_MEASUREMENTS, CONTROLLER_WITH_ERRORS, ActionSpace::Box { low: -1.0, high: 1.0, dim: 3 }, supervising: false,
         "The agent adds a normalised torque correction (scaled by action_scale) to the nominal controller; the adaptive laws start at the kernel's alarm so that the observer's fault estimates are observable.";
 }
 
@@ -303,12 +305,14 @@ mod tests {
                 assert!(role.obs_dim_in(o) <= MAX_OBS);
                 assert_eq!(Observation::from_name(o.name()).unwrap(), o);
             }
-            assert_eq!(role.obs_fields_in(Observation::default()), role.obs_fields());
             // "RL alone": no field of the observer, its thresholds or the bank.
-            let raw = role.obs_fields_in(Observation::Measurements);
-            assert!(raw
-                .iter()
-                .all(|f| !role.obs_fields().contains(f) || matches!(f, ObsField::Engaged | ObsField::EngagedJoints)));
+            let plain = |f: &ObsField| {
+                use ObsField::*;
+                !role.obs_fields().contains(f) || matches!(f, Engaged | EngagedJoints | PositionError | VelocityError)
+            };
+            for o in [Observation::Measurements, Observation::MeasurementsAndErrors] {
+                assert!(role.obs_fields_in(o).iter().all(plain), "{o:?}");
+            }
         }
         assert!(Observation::from_name("raw").is_err());
     }

@@ -32,7 +32,11 @@ def _actions(role, t, n=None):
 
 @pytest.mark.parametrize("role", ["supervisor", "isolator", "controller"])
 def test_the_layout_has_no_observer_entry_and_comes_from_the_kernel(role):
-    assert OBSERVATIONS == ("diagnostic", "measurements")
+    assert OBSERVATIONS == ("diagnostic", "measurements", "measurements_and_errors")
+    plus = [f.name for f in obs_fields(role, "measurements_and_errors")]
+    assert [n for n in plus if n not in ("position_error", "velocity_error")] == [
+        f.name for f in obs_fields(role, "measurements")
+    ]
     names = [f.name for f in obs_fields(role, "measurements")]
     assert names[: len(RAW)] == list(RAW) and "commanded_torque" in names
     assert not set(names) & set(DIAGNOSTIC_ONLY)
@@ -77,6 +81,10 @@ def test_the_episodes_do_not_depend_on_what_the_agent_observes(role):
             obs_slice(role, "reference_position", "measurements"),
         )
         np.testing.assert_array_equal(od[obs_slice(role, "position_error")], om[mp] - om[rp])
+        oe, re_, *_ = out["measurements_and_errors"]
+        assert re_ == rd
+        for f in ("position_error", "velocity_error"):
+            np.testing.assert_array_equal(oe[obs_slice(role, f, "measurements_and_errors")], od[obs_slice(role, f)])
         obs = {"diagnostic": od, "measurements": om}
     assert np.isfinite(obs["measurements"]).all()
 

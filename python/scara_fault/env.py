@@ -10,7 +10,15 @@ import numpy as np
 from gymnasium import spaces
 
 from scara_fault._core import CONFIG_TABLE, FAULT_KIND_TABLE, FAULT_KINDS, FAULT_PROFILES, CoreEnv
-from scara_fault.layout import ROLES, action_space_spec, check_observation, obs_bounds, obs_names, obs_table
+from scara_fault.layout import (
+    ROLES,
+    ObservationKind,
+    action_space_spec,
+    check_observation,
+    obs_bounds,
+    obs_names,
+    obs_table,
+)
 
 __all__ = [
     "ScaraFaultEnv",
@@ -315,7 +323,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         height: int = 480,
         history: int = 1,
         isolator_action: Literal["multi_binary", "multi_discrete", "joint_set"] = "multi_binary",
-        observation: Literal["diagnostic", "measurements"] = "diagnostic",
+        observation: ObservationKind = "diagnostic",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)

@@ -41,10 +41,11 @@ SUPERVISING_ROLES: tuple[str, ...] = tuple(r for r in _ROLES if _ROLES[r]["super
 #: What an agent may observe (config key ``observation``): ``"diagnostic"`` (the
 #: default: the observer's residuals, thresholds and the isolation bank's diagnosis,
 #: which the analytic FTC reads) or ``"measurements"`` (measured positions and
-#: velocities, the reference and the commanded torque only: "RL alone").
+#: velocities, the reference and the commanded torque only: "RL alone") or
+#: ``"measurements_and_errors"`` (the same plus the tracking errors).
 OBSERVATIONS: tuple[str, ...] = tuple(next(iter(_ROLES.values()))["observations"])
 #: The type of an ``observation`` argument.
-ObservationKind = Literal["diagnostic", "measurements"]
+ObservationKind = Literal["diagnostic", "measurements", "measurements_and_errors"]
 _JOINTS = ("q1", "q2", "q3")
 # Fields whose entries are never negative, and 0/1 flags.
 _NON_NEGATIVE = {"threshold", "kinematic_threshold", "torque_threshold"}

@@ -241,6 +241,9 @@ def train(
         name_prefix=algo,
         save_vecnormalize=True,
     )
+    # The build that runs: read now, not after training (a rebuild meanwhile replaces
+    # the file on disk, not the module this process loaded).
+    build = kernel_build()
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps, callback=ckpt, progress_bar=False)
     seconds = time.perf_counter() - t0
@@ -273,7 +276,7 @@ def train(
         "train_seconds": round(seconds, 1),
         # What trained it: the package and the kernel build (the native module's sha256).
         "scara_fault_version": _version(),
-        "kernel_build": kernel_build(),
+        "kernel_build": build,
     }
     (out / "train.json").write_text(json.dumps(meta, indent=2) + "\n")
     venv.close()

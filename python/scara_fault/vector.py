@@ -21,7 +21,7 @@ from scara_fault.env import (
     parse_options,
     seed_error,
 )
-from scara_fault.layout import check_observation
+from scara_fault.layout import ObservationKind, check_observation
 
 __all__ = ["ScaraFaultVectorEnv"]
 
@@ -144,7 +144,7 @@ class ScaraFaultVectorEnv(VectorEnv):
         render_mode: str | None = None,
         history: int = 1,
         isolator_action: Literal["multi_binary", "multi_discrete", "joint_set"] = "multi_binary",
-        observation: Literal["diagnostic", "measurements"] = "diagnostic",
+        observation: ObservationKind = "diagnostic",
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)

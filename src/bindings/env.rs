@@ -184,7 +184,7 @@ macro_rules! config_keys {
 }
 
 config_keys! {
-    "observation": observation => observation, "what the agent observes: \"diagnostic\" (the observer's residuals, thresholds and diagnosis) or \"measurements\" (measured q and q', the reference and the commanded torque only: RL alone; no analytic baseline runs on it)";
+    "observation": observation => observation, "what the agent observes: \"diagnostic\" (the observer's residuals, thresholds and diagnosis), \"measurements\" (measured q and q', the reference and the commanded torque only: RL alone; no analytic baseline runs on it) or \"measurements_and_errors\" (the same plus q - q_d and q' - q_d')";
     "dt": float => sim.dt, "physics step (s), in [1e-6, 0.01]";
     "frame_skip": count => sim.frame_skip, "physics steps per env step, >= 1";
     "kp": scalar_or_vec3 => sim.control.kp, "computed-torque position gain magnitude (the paper's Kp = -kp), float or 3 floats, in (0, 1e6]";
