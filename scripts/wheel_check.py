@@ -74,9 +74,12 @@ def core(pages: list[Path]) -> None:
     assert "site-packages" in scara_fault.__file__, f"not the installed wheel: {scara_fault.__file__}"
     # README snippets and commands name the shipped models, which are in the wheel.
     assert sorted(scara_fault.packaged_models()) == [
+        "ppo-controller-plus-analytic-v3",
         "ppo-isolator-standard",
+        "ppo-isolator-v3",
         "ppo-or-analytic-hard",
         "ppo-or-analytic-standard",
+        "ppo-or-analytic-v3",
         "ppo-supervisor-standard",
         "sac-controller-standard",
     ], scara_fault.packaged_models()
