@@ -87,8 +87,8 @@ class AnalyticFTC:
 
     Args:
         env: a ``ScaraFault-v0`` env (wrapped or not); role, action scale and fixed
-            threshold are read from it; one with ``observation="measurements"`` is refused
-            (it has no residuals). ``None`` requires ``role``.
+            threshold are read from it; one whose ``observation`` is not ``"diagnostic"``
+            is refused (it has no residuals). ``None`` requires ``role``.
         threshold: ``"adaptive"`` (default), ``"calibrated"`` or ``"fixed"``.
         fixed_threshold: per-joint fixed threshold; default the env's (0.02).
         calibration: the calibrated thresholds (``threshold="calibrated"``): a

@@ -125,7 +125,7 @@ def policy_history(spec: Any) -> int:
 
 def policy_observation(spec: Any) -> ObservationKind:
     """The observation a policy file was trained on (``"diagnostic"`` unless it records
-    ``"measurements"``: see :data:`scara_fault.layout.OBSERVATIONS`)."""
+    another of :data:`scara_fault.layout.OBSERVATIONS`)."""
     value = _training_record(spec, "observation", "diagnostic")
     try:
         return check_observation(value)
