@@ -189,6 +189,25 @@ def test_spec_validation_imports_no_policy_module(tmp_path, monkeypatch):
     assert "booby_trap" not in sys.modules
 
 
+def test_a_model_recording_an_unknown_observation_is_a_spec_error_naming_it(tmp_path):
+    """A model file whose record cannot be read (here an observation the kernel does not
+    have) stops the study before its folder is claimed, naming the policy's index."""
+    from pathlib import Path
+
+    import scara_fault
+
+    src = Path(scara_fault.__file__).parent / "models" / "ppo-isolator-v3" / "policy.npz"
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **{**arrays, "observation": np.array("raw")})
+    text = spec_text().replace('policies = ["analytic-adaptive", "noftc"]', f'policies = ["noftc", "{bad}"]')
+    text = text.replace('name = "t"', 'name = "t"\nrole = "isolator"')
+    with pytest.raises(SpecError, match=r"^study.policies\[1\] = .*bad.npz.* records observation = 'raw'"):
+        run_study(parse_spec(text), tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
 def test_an_integer_uniform_includes_both_ends():
     from scara_fault.study import sample_episode
 

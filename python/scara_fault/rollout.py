@@ -15,6 +15,7 @@ episodes end ``false_alarm`` or ``correct``.
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -82,7 +83,8 @@ def episode_score(healthy: bool, outcome: str, delay: float, scale: float = DELA
     otherwise (the composite score averages healthy and faulty means)."""
     if healthy:
         return 100.0 if outcome == "correct" else 0.0
-    return float(100.0 * np.exp(-delay / scale)) if outcome == "detected" else 0.0
+    # The C library's exp (NumPy's depends on the CPU: AVX-512 rounds differently).
+    return 100.0 * math.exp(-delay / scale) if outcome == "detected" else 0.0
 
 
 def _check_actions(a: Any, role: str, n: int, name: str) -> np.ndarray:

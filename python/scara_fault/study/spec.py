@@ -503,7 +503,12 @@ def _draw(rng: np.random.Generator, v: Any, integer: bool = False) -> Any:
     if dist == "uniform":
         return float(rng.uniform(arg[0], arg[1])) if arg[1] > arg[0] else float(arg[0])
     if dist == "loguniform":
-        return float(np.exp(rng.uniform(np.log(arg[0]), np.log(arg[1])))) if arg[1] > arg[0] else float(arg[0])
+        # The C library's exp and log, not NumPy's: NumPy picks its implementation by the
+        # CPU (an AVX-512 one rounds differently in ~5 % of draws), and a study's episodes
+        # must not depend on the machine it runs on.
+        if arg[1] <= arg[0]:
+            return float(arg[0])
+        return math.exp(float(rng.uniform(math.log(arg[0]), math.log(arg[1]))))
     x = arg[int(rng.integers(0, len(arg)))]
     return x
 
@@ -565,5 +570,9 @@ def _view_groups(policies: list[str]) -> dict[tuple[int, ObservationKind], list[
 
     groups: dict[tuple[int, ObservationKind], list[int]] = {}
     for i, p in enumerate(policies):
-        groups.setdefault((policy_history(p), policy_observation(p)), []).append(i)
+        try:
+            view = (policy_history(p), policy_observation(p))
+        except (ValueError, TypeError, OSError) as exc:
+            raise SpecError(f"study.policies[{i}] = {p!r} cannot be read: {exc}") from None
+        groups.setdefault(view, []).append(i)
     return groups
