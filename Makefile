@@ -36,7 +36,7 @@ $(VENV)/.ray-installed: requirements-ray.txt
 build: $(VENV)/.built
 
 $(VENV)/.built: $(VENV)/.installed $(RUST_SRC)
-	$(VENV)/bin/maturin develop --release --quiet
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --quiet
 	touch $@
 
 ## The paper's scenario with AnalyticFTC vs NoFTC, the threshold study, one figure.

@@ -307,12 +307,35 @@ def validation_curve(paths: list[Path], m: dict[str, Any], tmp: Path) -> tuple[d
     return curve, best
 
 
-def _recipes() -> tuple[dict[str, list[Path]], dict[str, dict[str, Any]]]:
+#: The fewest finished seeds a recipe is evaluated with (the protocol's >= 5 per recipe).
+MIN_SEEDS = 5
+
+#: What may differ between the seeds of one recipe: the seed and what training measured.
+_PER_SEED = {"seed", "train_seconds", "selected", "kernel_build", "scara_fault_version"}
+
+
+def _recipes(min_seeds: int = MIN_SEEDS) -> tuple[dict[str, list[Path]], dict[str, dict[str, Any]]]:
+    """The finished runs (``model.zip`` and ``train.json``) by recipe. A recipe with
+    fewer than ``min_seeds`` finished seeds is left out with a message (a row of a
+    half-trained recipe would be read as the recipe's), and one whose seeds' records
+    disagree on anything but the seed and the measured time is refused."""
     runs = sorted(p for p in ROOT.glob("*-s*") if (p / "model.zip").exists() and (p / "train.json").exists())
     recipes: dict[str, list[Path]] = {}
     for r in runs:
         recipes.setdefault(r.name.rsplit("-s", 1)[0], []).append(r)
-    meta = {name: json.loads((paths[0] / "train.json").read_text()) for name, paths in recipes.items()}
+    meta: dict[str, dict[str, Any]] = {}
+    for name, paths in list(recipes.items()):
+        if len(paths) < min_seeds:
+            print(f"left out {name}: {len(paths)} finished seed(s), the protocol needs {min_seeds}", flush=True)
+            del recipes[name]
+            continue
+        records = [json.loads((p / "train.json").read_text()) for p in paths]
+        for p, rec in zip(paths[1:], records[1:], strict=True):
+            keys = (set(rec) | set(records[0])) - _PER_SEED
+            differ = sorted(k for k in keys if rec.get(k) != records[0].get(k))
+            if differ:
+                raise SystemExit(f"{p.name} and {paths[0].name} differ in {differ}: not one recipe")
+        meta[name] = records[0]
     return recipes, meta
 
 
@@ -399,9 +422,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate the recipes without a cached result (``runs/rl/eval/<recipe>.json``;
     ``--only`` re-evaluates the named ones, and only them: several can run side by
     side), then, unless ``--only`` was given, the baselines and the report."""
-    recipes, meta = _recipes()
+    recipes, meta = _recipes(args.min_seeds)
     if not recipes:
-        raise SystemExit("no trained runs under runs/rl: run `train` first")
+        raise SystemExit(f"no recipe with {args.min_seeds} finished seeds under {ROOT}: run `train` first")
     cache = ROOT / "eval"
     cache.mkdir(exist_ok=True)
     unknown = sorted(set(args.only or ()) - set(recipes))
@@ -621,6 +644,8 @@ def cmd_ship(args: argparse.Namespace) -> None:
     from scara_fault.train import export_record
 
     recipes, meta = _recipes()
+    if args.recipe not in recipes:
+        raise SystemExit(f"no recipe {args.recipe!r} with {MIN_SEEDS} finished seeds under {ROOT}")
     paths, m = recipes[args.recipe], meta[args.recipe]
     curve = json.loads((ROOT / "eval" / f"{args.recipe}.json").read_text())["curves"][args.recipe]["points"]
     value, steps, i = max((v, int(k), i) for k, vs in curve.items() for i, v in enumerate(vs))
@@ -689,6 +714,9 @@ def main() -> None:
     t.set_defaults(func=cmd_train)
     e = sub.add_parser("evaluate")
     e.add_argument("--only", action="append", help="(re-)evaluate only this recipe (repeatable), without the report")
+    e.add_argument(
+        "--min-seeds", type=int, default=MIN_SEEDS, help=f"leave out recipes with fewer finished seeds ({MIN_SEEDS})"
+    )
     e.set_defaults(func=cmd_evaluate)
     r = sub.add_parser("rescore", help="the committed final models and the baselines again, with this kernel")
     r.add_argument("--results", default="results/rl-v3", help="a folder with models/ and train/")

@@ -262,6 +262,34 @@ def test_rl_agents_statistics():
     )
 
 
+def test_rl_agents_evaluates_only_whole_recipes(tmp_path, monkeypatch, capsys):
+    """``evaluate`` and ``ship`` see a recipe only with its protocol's 5 finished seeds
+    (a half-trained recipe is left out, saying so), and refuse seeds whose records
+    disagree on anything but the seed and what training measured."""
+    rl = _rl_agents()
+    monkeypatch.setattr(rl, "ROOT", tmp_path)
+
+    def run(name: str, seed: int, **extra) -> None:
+        d = tmp_path / f"{name}-s{seed}"
+        d.mkdir()
+        (d / "model.zip").write_bytes(b"")
+        meta = {"role": "supervisor", "timesteps": 10, "seed": seed, "train_seconds": seed + 1.0, **extra}
+        (d / "train.json").write_text(json.dumps(meta))
+
+    for seed in range(5):
+        run("whole", seed)
+    for seed in range(3):
+        run("half", seed)
+    (tmp_path / "half-s9").mkdir()  # still training: no model.zip yet
+    recipes, meta = rl._recipes()
+    assert list(recipes) == ["whole"] and len(recipes["whole"]) == 5 and meta["whole"]["seed"] == 0
+    assert "left out half: 3 finished seed(s), the protocol needs 5" in capsys.readouterr().out
+    assert set(rl._recipes(min_seeds=3)[0]) == {"half", "whole"}
+    run("whole", 5, timesteps=20)
+    with pytest.raises(SystemExit, match=r"whole-s5 and whole-s0 differ in \['timesteps'\]"):
+        rl._recipes()
+
+
 def test_rl_agents_rescore_reads_the_folder_and_writes_the_report(tmp_path, monkeypatch):
     """``rl_agents.py rescore``: every committed model of a recipe (ordered by seed
     number), scored with its train.json's role and history, the paired differences, and

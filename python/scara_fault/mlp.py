@@ -294,7 +294,9 @@ def export_sb3(model: Any, path: str | Path, role: str, norm: Any = None, extra:
     else:  # PPO/A2C/RecurrentPPO: the policy branch of mlp_extractor, then action_net
         layers, act = _linears(policy.mlp_extractor.policy_net)
         layers.append(policy.action_net)
-        if role == "isolator" and getattr(model.action_space, "n", None) == 8:
+        from scara_fault.env import JOINT_SETS
+
+        if role == "isolator" and getattr(model.action_space, "n", None) == len(JOINT_SETS):
             output = "joint_set"  # isolator_action="joint_set": the benchmark's env takes the mask
         lstm = getattr(policy, "lstm_actor", None)
         if lstm is not None:

@@ -308,12 +308,15 @@ def _set_engage_bias(model: Any, role: str, bias: float) -> None:
     probability ``e^bias / (1 + e^bias)`` per step)."""
     import torch
 
+    from scara_fault.env import JOINT_SETS
+
     b = model.policy.action_net.bias
+    sets = len(JOINT_SETS)
     with torch.no_grad():
         if b.numel() == 3:  # MultiBinary: one Bernoulli logit per joint
             b.fill_(bias)
-        elif b.numel() == 8:  # joint_set: (none, the 7 sets) at the supervisor's engage rate
-            b.fill_(bias - float(np.log(7.0)))
+        elif b.numel() == sets:  # joint_set: (none, the 7 sets) at the supervisor's engage rate
+            b.fill_(bias - float(np.log(sets - 1.0)))
             b[0] = 0.0
         else:  # categorical heads of two: (never, engage) per head
             b.zero_()
