@@ -59,7 +59,7 @@ def h_after(kind: str, joint: int, magnitude: float, seconds: float = 20.0) -> f
     env = gym.make("ScaraFault-v0", preset="paper", max_episode_steps=int(seconds * 100))
     fault = {"kind": kind, "joint": joint, "magnitude": magnitude, "onset": 0.5}
     run_episode(env, AnalyticFTC(env), seed=0, options={"faults": [fault]})
-    return float(env.unwrapped._info["h_estimate"][joint])
+    return float(env.unwrapped.ground_truth()["h_estimate"][joint])
 
 
 def healthy_thresholds(episodes: int = 48) -> dict[str, np.ndarray]:

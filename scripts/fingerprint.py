@@ -44,7 +44,7 @@ def fingerprints() -> dict[str, str]:
         blob = json.dumps([study.sample_episode(spec, i) for i in range(300)], sort_keys=True, default=str)
         out["study_" + name] = hashlib.sha256(blob.encode()).hexdigest()[:12]
     for role in ("supervisor", "isolator", "controller"):
-        env = gym.make("ScaraFault-v0", role=role)
+        env = gym.make("ScaraFault-v0", role=role, ground_truth=True)
         obs, _ = env.reset(seed=5)
         h = hashlib.sha256(obs.tobytes())
         for t in range(500):

@@ -43,7 +43,7 @@ def _episodes(suite: str, split: str) -> list[tuple[str, str, int, dict[str, np.
     """(kind, category, joint, per-frame arrays after the alarm) of each detected single
     non-sensor fault."""
     s = get_suite(suite, split=split)
-    env = gym.make("ScaraFault-v0", **s.env_kwargs)
+    env = gym.make("ScaraFault-v0", **s.env_kwargs, ground_truth=True)
     _, policy = load_policy("analytic-adaptive", "supervisor", env=env)
     kinds = FAULT_KIND_TABLE
     out = []

@@ -176,7 +176,7 @@ def core(pages: list[Path]) -> None:
         for o in outs[1:]:
             assert all(np.array_equal(x, y) for x, y in zip(outs[0][:4], o[:4], strict=True))
     step("info parity: the native vector env with ground_truth='all' reports the single env's keys and values")
-    single = gym.make("ScaraFault-v0")
+    single = gym.make("ScaraFault-v0", ground_truth=True)
     _, sinfo = single.reset(seed=11)
     *_, sinfo = single.step(0)
     allv = gym.make_vec("ScaraFault-v0", num_envs=1, ground_truth="all")
@@ -196,7 +196,7 @@ def core(pages: list[Path]) -> None:
     assert res.returncode == 0 and Path("v1", "summary.md").is_file(), res.stderr
     step("Gymnasium's own SyncVectorEnv stacks the info of every id")
     for env_id in scara_fault.ENV_IDS:
-        sync = gym.make_vec(env_id, num_envs=3, vectorization_mode="sync")
+        sync = gym.make_vec(env_id, num_envs=3, vectorization_mode="sync", ground_truth=True)
         sync.reset(seed=0)
         for _ in range(5):
             *_, info = sync.step(sync.action_space.sample())

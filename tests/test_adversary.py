@@ -103,7 +103,7 @@ def test_magnitude_scale_at_its_limit_resets_at_every_seed():
 def test_a_small_kinematic_gain_still_detects_a_sensor_bias():
     # Below the accepted range the kinematic threshold was NaN and this was never detected.
     fault = [{"kind": "sensor_bias", "joint": 0, "magnitude": 0.05, "onset": 1.0}]
-    env = ScaraFaultEnv(kinematic_gain=0.01, noise_q=0.0, noise_qd=0.0)
+    env = ScaraFaultEnv(ground_truth=True, kinematic_gain=0.01, noise_q=0.0, noise_qd=0.0)
     obs, _ = env.reset(seed=1, options={"faults": fault})
     for _ in range(300):
         obs, _, term, trunc, info = env.step(0)

@@ -27,6 +27,7 @@ ISOLATOR_OBS = ROLES["isolator"]["obs_dim"]
 CONTROLLER_OBS = ROLES["controller"]["obs_dim"]
 
 make = functools.partial(gym.make, "ScaraFault-v0")
+full = functools.partial(gym.make, "ScaraFault-v0", ground_truth=True)  # info: every key
 
 
 def rollout(env, policy, seed, steps=200, options=None):
@@ -54,7 +55,7 @@ def test_check_env_passes_without_warnings(role, render_mode):
 
 
 def test_spaces_and_step_types(role):
-    env = make(role=role)
+    env = full(role=role)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
     dims = {"supervisor": SUPERVISOR_OBS, "isolator": ISOLATOR_OBS, "controller": CONTROLLER_OBS}
@@ -103,7 +104,7 @@ def test_unseeded_reset_continues_the_stream():
 
 @pytest.mark.parametrize("how", ["pickle", "deepcopy"])
 def test_copy_mid_episode_continues_bit_identically(role, how):
-    env = make(role=role, preset="randomized")
+    env = full(role=role, preset="randomized")
     obs, _ = env.reset(seed=7, options={"healthy": False})
     acts = {
         "supervisor": lambda i: int(i > 60),
@@ -123,7 +124,7 @@ def test_copy_mid_episode_continues_bit_identically(role, how):
 
 
 def test_options_force_faults_and_healthy():
-    env = make(preset="randomized")
+    env = full(preset="randomized")
     _, info = env.reset(seed=1, options={"faults": PAPER_SCENARIOS["combined"]})
     assert [f["kind"] for f in decode_faults(info["faults"])] == ["actuator_gain", "viscous", "coulomb"]
     assert info["fault_onset"] == 1.0
@@ -140,7 +141,7 @@ def test_options_force_faults_and_healthy():
 
 
 def test_false_alarm_is_charged_once_and_delay_accrues():
-    env = make(preset="paper")
+    env = full(preset="paper")
     env.reset(seed=0, options={"healthy": True})
     _, r, *_, info = env.step(1)
     assert info["false_alarm"] and info["reward_false_alarm"] == -100.0
@@ -166,7 +167,7 @@ def test_render_rgb_array_shows_fault_state():
 
 
 def test_divergence_terminates_with_reason_and_finite_obs():
-    env = make(dt=0.01, kp=1e5, kd=1e4, tau_max=1e9, initial_offset=0.1, observer_gamma=20.0, preset="paper")
+    env = full(dt=0.01, kp=1e5, kd=1e4, tau_max=1e9, initial_offset=0.1, observer_gamma=20.0, preset="paper")
     env.reset(seed=0, options={"healthy": True})
     for _ in range(100):
         obs, r, term, trunc, info = env.step(0)
@@ -410,10 +411,30 @@ def test_absurd_plants_never_give_a_nan_observation_in_the_vector_env(kwargs):
     venv.close()
 
 
+def test_the_default_info_is_the_reward_terms_and_ground_truth_gives_every_key(role):
+    """The default info holds the five reward terms (a cheap step, as the vector env's
+    default); ``ground_truth=True`` every key, and ``ground_truth()`` the same on demand.
+    Observations, rewards and the reward terms do not depend on it."""
+    slim, rich = make(role=role), full(role=role)
+    (o1, i1), (o2, i2) = slim.reset(seed=4), rich.reset(seed=4)
+    terms = {"reward_tracking", "reward_false_alarm", "reward_delay", "reward_control", "reward_score"}
+    assert set(i1) == terms and terms < set(i2) and np.array_equal(o1, o2)
+    slim.action_space.seed(0)
+    for _ in range(60):
+        a = slim.action_space.sample()
+        s1, s2 = slim.step(a), rich.step(a)
+        assert np.array_equal(s1[0], s2[0]) and s1[1:4] == s2[1:4] and set(s1[4]) == terms
+        assert all(s1[4][k] == s2[4][k] for k in terms)
+        truth = slim.unwrapped.ground_truth()
+        assert set(truth) == set(s2[4]) and all(np.array_equal(truth[k], s2[4][k]) for k in truth)
+    with pytest.raises(TypeError, match="ground_truth must be a bool"):
+        make(ground_truth="yes")
+
+
 def test_info_holds_numpy_values_that_stack(role):
     # NumPy scalars and fixed-shape arrays only (TorchRL, tree utilities and vector
     # wrappers stack them), the fault list included (decode_faults reads it).
-    env = make(role=role)
+    env = full(role=role)
     _, first = env.reset(seed=2)
     infos = [first] + [env.step(env.action_space.sample())[4] for _ in range(3)]
     for k, v in first.items():

@@ -63,7 +63,7 @@ def test_analytic_ftc_isolates_the_faulty_joint():
     for joint in range(3):
         options = {"faults": [{"kind": "viscous", "joint": joint, "magnitude": 4.0, "onset": 1.0}]}
         r = run_episode(env, AnalyticFTC(env), seed=0, options=options)
-        info = env.unwrapped._info
+        info = env.unwrapped.ground_truth()
         assert r.detection_delay is not None and r.detection_delay <= 0.05
         named = [j for j, e in enumerate(info["engaged_joints"]) if e]
         assert named == [joint], (joint, named)

@@ -60,7 +60,7 @@ def test_spaces_come_from_the_role_table(role):
 
 @pytest.mark.parametrize("role", list(ROLES))
 def test_info_is_the_kernel_table(role):
-    env = gym.make("ScaraFault-v0", role=role)
+    env = gym.make("ScaraFault-v0", ground_truth=True, role=role)
     _, info = env.reset(seed=3)
     assert set(info) == {f[0] for f in INFO_FIELDS} | _STEP_KEYS
     for name, kind, shape, _batch, _doc in INFO_FIELDS:
@@ -74,7 +74,7 @@ def test_vector_ground_truth_equals_the_single_env_info(role):
     """The vector env's ground truth is the table's batch rows, value for value."""
     n = 3
     venv = gym.make_vec("ScaraFault-v0", num_envs=n, role=role, ground_truth=True, max_episode_steps=1000)
-    envs = [gym.make("ScaraFault-v0", role=role, max_episode_steps=1000) for _ in range(n)]
+    envs = [gym.make("ScaraFault-v0", ground_truth=True, role=role, max_episode_steps=1000) for _ in range(n)]
     _, vinfo = venv.reset(seed=40)
     infos = [e.reset(seed=40 + i)[1] for i, e in enumerate(envs)]
     names = [f[0] for f in TRUTH_FIELDS]
@@ -109,7 +109,7 @@ def test_fault_kinds_come_from_the_kernel_table():
             with pytest.raises(ValueError, match="magnitude"):
                 CoreEnv().reset(faults=[{"kind": kind, "joint": 0, "magnitude": vmax + 1.0}])
     # Decoded faults carry the table's class.
-    env = gym.make("ScaraFault-v0")
+    env = gym.make("ScaraFault-v0", ground_truth=True)
     _, info = env.reset(seed=0, options={"faults": [{"kind": "sensor_drift", "joint": 2, "magnitude": 0.05}]})
     (f,) = scara_fault.decode_faults(info["faults"])
     assert f["class"] == FAULT_KIND_TABLE["sensor_drift"]["class"] == "sensor"

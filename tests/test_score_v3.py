@@ -16,7 +16,7 @@ from scara_fault.suites import Episode, get_suite
 
 
 def _run(faults, seed=11, steps=500, **kw):
-    env = gym.make("ScaraFault-v0", **kw)
+    env = gym.make("ScaraFault-v0", ground_truth=True, **kw)
     env.reset(seed=seed, options={"faults": faults})
     infos = []
     for _ in range(steps):
@@ -133,7 +133,7 @@ def test_the_score_reward_before_activation_does_not_tell_faulty_from_healthy():
     fault = {"kind": "viscous", "joint": 0, "magnitude": 4.0, "onset": 3.0}
     runs = []
     for faults in ([], [fault]):
-        env = gym.make("ScaraFault-v0", reward_mode="score")
+        env = gym.make("ScaraFault-v0", reward_mode="score", ground_truth=True)
         env.reset(seed=5, options={"faults": faults})
         rewards, times = [], []
         for _ in range(500):

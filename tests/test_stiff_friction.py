@@ -15,7 +15,7 @@ def test_the_standard_v3_reproducer_has_consistent_position_and_velocity():
     suite = get_suite("standard-v3", split="validation")
     (ep,) = [e for e in suite.episodes if e.seed == 2000401057]
     assert ep.faults[0]["kind"] == "coulomb" and ep.faults[0]["joint"] == 1
-    env = gym.make("ScaraFault-v0", **{**suite.env_kwargs, "frame_skip": 1}, max_episode_steps=2400)
+    env = gym.make("ScaraFault-v0", ground_truth=True, **{**suite.env_kwargs, "frame_skip": 1}, max_episode_steps=2400)
     env.reset(seed=ep.seed, options={"faults": list(ep.faults)})
     q, qd = [], []
     for _ in range(2400):

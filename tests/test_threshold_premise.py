@@ -70,7 +70,7 @@ def test_at_the_smallest_accepted_gain_healthy_episodes_stay_off_the_stops(box):
     episodes each, q3 never at a stop, no alarm."""
     kp3 = 50.0 if not box else 66.0
     kw = {**box, "healthy_prob": 1.0, "noise_q": 0.0, "noise_qd": 0.0, "kp": (100.0, 100.0, kp3)}
-    env = gym.make("ScaraFault-v0", **kw)
+    env = gym.make("ScaraFault-v0", ground_truth=True, **kw)
     for i in range(48):
         env.reset(seed=9_100_000 + i)
         for _ in range(500):
@@ -117,7 +117,7 @@ def test_the_mismatch_keys_act_plant_excess_widens_the_true_plant_and_quantizati
     readings change the observations of the same seed."""
 
     def mass_dev(**kw):
-        env = gym.make("ScaraFault-v0", healthy_prob=1.0, **kw)
+        env = gym.make("ScaraFault-v0", healthy_prob=1.0, ground_truth=True, **kw)
         devs = []
         for seed in range(200):
             _, info = env.reset(seed=seed)

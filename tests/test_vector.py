@@ -191,7 +191,7 @@ def test_info_vocabulary_is_the_single_envs():
     faults = [{"kind": "viscous", "joint": 1, "magnitude": 3.0, "onset": 0.3}]
     venv = ScaraFaultVectorEnv(num_envs=2, role="isolator", preset="paper", ground_truth=True)
     _, vinfo = venv.reset(seed=[4, 4], options={"faults_per_env": [faults, []]})
-    singles = [ScaraFaultEnv(role="isolator", preset="paper") for _ in range(2)]
+    singles = [ScaraFaultEnv(ground_truth=True, role="isolator", preset="paper") for _ in range(2)]
     sinfos = [e.reset(seed=4, options={"faults": f})[1] for e, f in zip(singles, (faults, []), strict=True)]
     for _ in range(60):
         a = np.array([[0, 1, 0], [0, 0, 0]])
@@ -306,7 +306,7 @@ def test_a_damaged_vector_env_pickle_is_refused():
 def test_ground_truth_all_gives_the_single_envs_info_key_for_key(role):
     """``ground_truth="all"``: every key of the single env's info, with its values,
     through resets, a false alarm (engaging before any fault) and a faulty episode."""
-    single = ScaraFaultEnv(role=role)
+    single = ScaraFaultEnv(ground_truth=True, role=role)
     vec = ScaraFaultVectorEnv(num_envs=2, role=role, ground_truth="all", max_episode_steps=120)
     act = {"supervisor": lambda t: int(t >= 20), "isolator": lambda t: [int(t >= 20), 0, 0],
            "controller": lambda t: [0.1, -0.2, 0.0]}[role]  # fmt: skip

@@ -145,7 +145,10 @@ class CoreEnv:
     ) -> npt.NDArray[np.float64]: ...
     def step(self, action: Any) -> tuple[npt.NDArray[np.float64], float, bool]:
         """One step with an action of the env's role: ``(obs, reward, terminated)``."""
-    def info(self) -> dict[str, Any]: ...
+    def info(self) -> dict[str, Any]:
+        """The last step's ground truth and diagnostics, with the reward terms."""
+    def reward_info(self) -> dict[str, Any]:
+        """The last step's reward terms (the env's default ``info``)."""
     def arm_lengths(self) -> tuple[float, float, float]: ...
     def coupling_bound(self) -> list[list[float]]:
         """``Ē >= |(M_n - M_t) M_t^-1|`` over the uncertainty box at the current state."""

@@ -55,9 +55,12 @@ def joint_set_mask(action: Any, name: str = "action") -> np.ndarray:
         raise TypeError(
             f"{name} must be an integer (or a 1-d array of them) in [0, 7], got {a.dtype} of shape {a.shape}"
         )
-    if a.size and (a.min() < 0 or a.max() > 7):
-        bad = a.ravel()[np.flatnonzero((a.ravel() < 0) | (a.ravel() > 7))[0]]
-        raise ValueError(f"{name} = {bad} is out of range: a joint set of Discrete(8) is an integer in [0, 7]")
+    hi = len(JOINT_SETS) - 1
+    if a.size and (a.min() < 0 or a.max() > hi):
+        bad = a.ravel()[np.flatnonzero((a.ravel() < 0) | (a.ravel() > hi))[0]]
+        raise ValueError(
+            f"{name} = {bad} is out of range: a joint set of Discrete({hi + 1}) is an integer in [0, {hi}]"
+        )
     return JOINT_SETS[a]
 
 
@@ -251,6 +254,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     | ``width``, ``height`` | int  | ``640``, ``480`` | frame size in pixels, in ``[16, 4096]`` |
     | ``isolator_action`` | str    | ``"multi_binary"`` | the isolator's action space: ``MultiBinary(3)`` or ``"multi_discrete"``, ``MultiDiscrete([2, 2, 2])`` (the same 0/1 actions, for RLlib, skrl and Tianshou, which refuse ``MultiBinary``; id ``ScaraFaultIsolatorMD-v0``) or ``"joint_set"``, ``Discrete(8)``: one categorical choice of the named joints, ``k``'s bit ``j`` naming joint ``j`` (0: none, i.e. keep monitoring before the first engagement; ``scara_fault.env.JOINT_SETS``) |
     | ``observation``    | str     | ``"diagnostic"`` | what the agent observes: ``"diagnostic"`` (the tables above), ``"measurements"`` (measured positions and velocities, the reference and the commanded torque: "RL alone") or ``"measurements_and_errors"`` (the same plus the tracking errors) |
+    | ``ground_truth``   | bool    | ``False``      | every ground-truth and diagnostic key in ``info`` (section Info); else the reward terms only |
     | ``history``        | int     | ``1``          | observe the last ``history`` observations (in ``[1, 64]``), newest first: ``obs[:n]`` is the current one, so field lookups (``obs_slice``) and the analytic FTC work unchanged; memory for memory-free policies |
     | ``frame_skip``     | int     | ``10``         | physics steps per ``step`` |
     | ``dt``             | float   | ``0.001``      | physics step (s), in [1e-6, 0.01] |
@@ -272,9 +276,15 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     uncertainty and reference are still drawn from the seed.
 
     ## Info
+    By default the five reward terms only (``reward_tracking``, ``reward_false_alarm``,
+    ``reward_delay``, ``reward_control``, ``reward_score``: ``reward`` is their sum), as
+    the vector env's default info and Gymnasium's MuJoCo envs: a cheap ``step``. With
+    ``ground_truth=True`` every key below, the same keys and values as the vector env's
+    info with ``ground_truth="all"``; ``env.unwrapped.ground_truth()`` returns them for
+    the last step on demand either way.
+
     NumPy scalars and fixed-shape arrays only (vector wrappers, TorchRL and tree
-    utilities stack them), the same keys and values as the vector env's info with
-    ``ground_truth=True``. The time of an event that has not happened is ``+inf``
+    utilities stack them). The time of an event that has not happened is ``+inf``
     (``fault_onset`` of a healthy episode, ``alarm_time`` before any alarm, ...).
     ``faults`` is fixed-shape too: one row ``[kind, joint, magnitude, onset, profile]``
     per fault slot (codes index ``FAULT_KINDS`` / ``FAULT_PROFILES``; unused slots have
@@ -324,9 +334,13 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         history: int = 1,
         isolator_action: Literal["multi_binary", "multi_discrete", "joint_set"] = "multi_binary",
         observation: ObservationKind = "diagnostic",
+        ground_truth: bool = False,
         **kernel_options: Any,
     ) -> None:
         check_role(role, preset)
+        if not isinstance(ground_truth, (bool, np.bool_)):
+            raise TypeError(f"ground_truth must be a bool, got {type(ground_truth).__name__}")
+        self.ground_truth_in_info = bool(ground_truth)
         self.observation = check_observation(observation)
         self.isolator_action = check_isolator_action(isolator_action, role)
         self.history = check_count(history, "history", MAX_HISTORY)
@@ -369,7 +383,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             role, int(self._core.obs_dim), self.history, self.isolator_action, self.observation
         )
         self._seeded = False
-        self._info: dict[str, Any] = {}
         self._viewer: Any = None
 
     # ------------------------------------------------------------------ API
@@ -394,10 +407,10 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         if self.history > 1:
             self._hist = np.tile(obs, (self.history, 1))
             obs = self._hist.ravel().copy()
-        self._info = self._core.info()
+        info = self._core.info() if self.ground_truth_in_info else self._core.reward_info()
         if self.render_mode == "human":
             self.render()
-        return obs, dict(self._info)
+        return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         if self.isolator_action == "joint_set":
@@ -407,10 +420,16 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             self._hist[1:] = self._hist[:-1]
             self._hist[0] = obs
             obs = self._hist.ravel().copy()
-        self._info = self._core.info()
+        info = self._core.info() if self.ground_truth_in_info else self._core.reward_info()
         if self.render_mode == "human":
             self.render()
-        return obs, float(reward), bool(terminated), False, dict(self._info)
+        return obs, float(reward), bool(terminated), False, info
+
+    def ground_truth(self) -> dict[str, Any]:
+        """Every info key of the last ``reset`` or ``step`` (what ``info`` holds with
+        ``ground_truth=True``), on demand: the default ``info`` holds the reward terms
+        only, which keeps ``step`` cheap. A new dict on every call."""
+        return self._core.info()
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -418,9 +437,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             return None
         from scara_fault.render import HumanViewer, render_frame
 
-        if not self._info:
-            self._info = self._core.info()
-        frame = render_frame(self._info, self._core.arm_lengths(), self.width, self.height)
+        frame = render_frame(self._core.info(), self._core.arm_lengths(), self.width, self.height)
         if self.render_mode == "rgb_array":
             return frame
         if self._viewer is None:
@@ -438,7 +455,6 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
-        self._info = {}
 
 
 def parse_options(

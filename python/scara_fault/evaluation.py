@@ -59,6 +59,13 @@ def _event(t: Any) -> float | None:
     return float(t) if np.isfinite(t) else None
 
 
+def _truth(env: gym.Env, info: dict[str, Any]) -> dict[str, Any]:
+    """Every info key of the step ``info`` came from: ``info`` itself with
+    ``ground_truth=True``, else the env's ``ground_truth()`` (the default info holds the
+    reward terms only)."""
+    return info if "time" in info else env.unwrapped.ground_truth()  # type: ignore[attr-defined]
+
+
 def run_episode(
     env: gym.Env,
     policy: Any,
@@ -69,7 +76,7 @@ def run_episode(
 ) -> EpisodeResult:
     """Roll out one episode of ``policy`` (anything with SB3-style ``predict``)."""
     obs, info = env.reset(seed=seed, options=options)
-    onset = _event(info["fault_onset"])
+    onset = _event(_truth(env, info)["fault_onset"])
     sq: list[np.ndarray] = []
     peaks: list[np.ndarray] = []
     ratios: list[np.ndarray] = []
@@ -81,6 +88,7 @@ def run_episode(
     while True:
         action, _ = policy.predict(obs, deterministic=True)
         obs, reward, terminated, truncated, info = env.step(action)
+        info = _truth(env, info)
         total += float(reward)
         steps += 1
         t = info["time"]
@@ -314,7 +322,7 @@ def healthy_medians(env_kwargs: dict[str, Any], seeds: Any, steps: int = 500) ->
     threshold (``kinematic``), ``|q'|`` (``speed``) and ``|tau|`` (``tau``), what the
     guaranteed-detectable fault sizes are computed from (``scripts/guaranteed_sizes.py``,
     ``experiments/claims.py``)."""
-    env = gym.make("ScaraFault-v0", **env_kwargs)
+    env = gym.make("ScaraFault-v0", **{**env_kwargs, "ground_truth": True})
     base: Any = env.unwrapped  # the ScaraFaultEnv, whose kernel reports the coupling bound
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("torque", "e_diag", "kinematic", "speed", "tau")}
     for seed in seeds:

@@ -403,6 +403,17 @@ impl CoreEnv {
         Ok((obs_array(py, &self.env), out.reward.total(), out.termination.is_some()))
     }
 
+    /// The last step's reward terms (`reward_tracking`, ...: `RewardTerms::NAMES`) as
+    /// NumPy scalars, the env's default `info` (the vector env's too).
+    fn reward_info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let keys = info_keys(py);
+        for (k, v) in keys.iter().zip(self.outcome.reward.to_array()) {
+            d.set_item(k.bind(py), np_scalar(py, v)?)?;
+        }
+        Ok(d)
+    }
+
     /// Ground truth and diagnostics of the last step (the kernel's info table,
     /// `_core.INFO_FIELDS`, plus the reward terms and `false_alarm`): NumPy scalars and
     /// fixed-shape arrays only (stackable by vector wrappers, TorchRL and tree
