@@ -14,7 +14,8 @@ time and by CPU time of this process (all its threads):
    arm, and EnvPool's MuJoCo ``Reacher-v5`` (when EnvPool is installed);
 5. whole episodes in the kernel (``rollout_batch`` of the analytic FTC through
    ``CoreBatch.rollout``): 2 threads vs 1, idle and loaded, and against the Python step
-   loop; a study's episodes/s (a 2000-episode cut of ``mass_mismatch``, both policies);
+   loop; a study's episodes/s (a 5000-episode cut of ``mass_mismatch``, both policies); the share of a
+   standard-suite benchmark run spent in its bootstrap;
 6. peak memory per sub-env at N = 100000;
 7. where a kernel physics step's time goes, stage by stage (``_core.bench_stages``),
    detecting and accommodating, and detecting with four sims in lanes as the vector env
@@ -210,6 +211,33 @@ def study_rate(episodes: int) -> float:
         t0 = time.perf_counter()
         run_study(load_spec(spec_path), Path(d) / "out", progress=False)
         return episodes / (time.perf_counter() - t0)
+
+
+def benchmark_statistics_share(suite: str) -> dict[str, float]:
+    """The share of a benchmark run (the baselines on ``suite``, tables only, as
+    ``scara-fault benchmark --no-plots``) spent in its statistics (``summarize``: the
+    bootstrap CIs of every row)."""
+    from scara_fault import benchmark
+
+    spent = [0.0]
+    inner = benchmark.summarize
+
+    def timed_summarize(*a, **k):
+        t = time.perf_counter()
+        try:
+            return inner(*a, **k)
+        finally:
+            spent[0] += time.perf_counter() - t
+
+    benchmark.summarize = timed_summarize
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            benchmark.run_benchmark(suites=(suite,), out=d, plots=False)
+            total = time.perf_counter() - t0
+    finally:
+        benchmark.summarize = inner
+    return {"seconds": total, "statistics_seconds": spent[0], "share": spent[0] / total}
 
 
 def rollout_rates(n: int, repeats: int, loaded_too: bool = True) -> dict[str, Rate]:
@@ -492,10 +520,20 @@ def main() -> None:
         "loop",
     )
 
-    study_eps = 200 if args.quick else 2000
+    study_eps = 200 if args.quick else 5000
     st = study_rate(study_eps)
     res["study_episodes_per_s"] = st
     rows.append((f"study: {study_eps} episodes of mass_mismatch, both policies, episodes/s", f"{st:.1f}", "-", "-"))
+    share = benchmark_statistics_share("paper" if args.quick else "standard")
+    res["benchmark_statistics_share"] = share
+    rows.append(
+        (
+            "standard-suite benchmark of the baselines (tables only): share of its run in the bootstrap",
+            f"{100 * share['share']:.1f} % of {share['seconds']:.1f} s",
+            "-",
+            "-",
+        )
+    )
 
     mem = memory_per_env(mem_n)
     res["memory_per_env_bytes"] = mem
