@@ -348,14 +348,15 @@ def clients() -> None:
         check_env_specs(env, seed=0)
         td = env.rollout(20)
         assert td.shape[-1] == 20, td.shape
-        # Every info entry, through TorchRL's own lazy reader (it infers the specs).
-        with_info = GymEnv(env_id)
+        # Every info entry (ground_truth=True), through TorchRL's own lazy reader (it
+        # infers the specs).
+        with_info = GymEnv(env_id, ground_truth=True)
         with_info.set_info_dict_reader(default_info_dict_reader())
         check_env_specs(with_info, seed=0)
         td = with_info.rollout(20)
         assert td["next", "alarm_time"].shape[0] == 20 and td["next", "engaged_joints"].shape == (20, 3)
         assert td["next", "faults"].shape == (20, 4, 5)
-        n = len(gym.make(env_id).reset(seed=0)[1])
+        n = len(gym.make(env_id, ground_truth=True).reset(seed=0)[1])
         print(f"    {env_id}: ok (all {n} info keys read by TorchRL)")
     step("TorchRL's fast recipe: GymWrapper over the native vector env, autoreset disabled")
     from torchrl.envs import GymWrapper
