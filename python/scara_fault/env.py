@@ -227,6 +227,12 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
       accommodation was not engaged)``;
     - ``reward_control = -0.01 * mean(action^2)`` (controller role).
 
+    A diverged episode terminates with no penalty, so its remaining steps pay no
+    tracking cost: a policy that diverges more often than another can have the better
+    tracking return with the worse tracking (compare the RMSE and
+    ``info["diverged"]``: the benchmark's RMSE columns and ``diverged`` per episode,
+    docs/rl.md's controller tables).
+
     ## Starting State
     The arm starts on the reference at ``t = 0`` plus a uniform offset of up to
     ``initial_offset`` per joint (0.01 in ``paper``, 0.02 in ``randomized``); the
