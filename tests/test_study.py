@@ -343,3 +343,15 @@ def test_report_draws_the_env_options_a_study_varies(tmp_path):
     run_study(parse_spec(text), tmp_path, progress=False)
     report = make_report(tmp_path, plots=False).read_text()
     assert "vs threshold_safety (-)" in report and "vs torque_floor (N m)" in report
+
+
+def test_the_kernel_build_is_read_once_per_process(tmp_path, monkeypatch):
+    """kernel_build() hashes the native module's file on its first call only: a rebuild
+    that replaces the file later (the .so of an editable install) does not change what
+    a running process records."""
+    import scara_fault.study.spec as spec_mod
+
+    first = spec_mod.kernel_build()
+    assert len(first) == 64 or first == "unknown"
+    monkeypatch.setattr(spec_mod, "_file_sha256", lambda path: "changed")
+    assert spec_mod.kernel_build() == first

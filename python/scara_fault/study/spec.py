@@ -3,6 +3,7 @@ and checking, the digests of its inputs, and the per-episode draws."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -363,9 +364,12 @@ def policy_digest(spec: str, vecnormalize: str | None = None) -> str:
     return f"module:{module}"
 
 
+@functools.cache
 def kernel_build() -> str:
     """The kernel build: the sha256 of the native module's file ("unknown" where the
-    module has no file)."""
+    module has no file), read once per process (the first call), so that a rebuild
+    that replaces the file while a process runs does not change what that process
+    records: the loaded module is the one it was started with."""
     from scara_fault import _core
 
     core = Path(_core.__file__) if getattr(_core, "__file__", None) else None
