@@ -313,7 +313,9 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
     ## Version History
     - v0: initial release. Observation layout and detection semantics changed with
       the valid threshold, the kinematic and torque residuals and the isolation bank
-      (benchmark suites ``-v2``).
+      (benchmark suites ``-v2``). After 0.5.0 (unreleased) the default ``info`` holds
+      the reward terms only (``ground_truth=True`` for every key); observations,
+      rewards and episodes are unchanged.
     """
 
     # "human" (a matplotlib window) is declared only where matplotlib is installed:
