@@ -415,7 +415,7 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
         if self.history > 1:
             self._hist = np.tile(obs, (self.history, 1))
             obs = self._hist.ravel().copy()
-        info = self._core.info() if self.ground_truth_in_info else self._core.reward_info()
+        info = self._step_info()
         if self.render_mode == "human":
             self.render()
         return obs, info
@@ -428,10 +428,15 @@ class ScaraFaultEnv(gym.Env[np.ndarray, Any]):
             self._hist[1:] = self._hist[:-1]
             self._hist[0] = obs
             obs = self._hist.ravel().copy()
-        info = self._core.info() if self.ground_truth_in_info else self._core.reward_info()
+        info = self._step_info()
         if self.render_mode == "human":
             self.render()
         return obs, float(reward), bool(terminated), False, info
+
+    def _step_info(self) -> dict[str, Any]:
+        """The info ``reset`` and ``step`` return: every key with ``ground_truth=True``,
+        else the reward terms."""
+        return self._core.info() if self.ground_truth_in_info else self._core.reward_info()
 
     def ground_truth(self) -> dict[str, Any]:
         """Every info key of the last ``reset`` or ``step`` (what ``info`` holds with

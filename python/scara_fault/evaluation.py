@@ -60,10 +60,11 @@ def _event(t: Any) -> float | None:
 
 
 def _truth(env: gym.Env, info: dict[str, Any]) -> dict[str, Any]:
-    """Every info key of the step ``info`` came from: ``info`` itself with
-    ``ground_truth=True``, else the env's ``ground_truth()`` (the default info holds the
-    reward terms only)."""
-    return info if "time" in info else env.unwrapped.ground_truth()  # type: ignore[attr-defined]
+    """Every info key of the step ``info`` came from: ``info`` itself when the env puts
+    them there (``ground_truth=True``), else the env's ``ground_truth()`` (the default
+    info holds the reward terms only)."""
+    base: Any = env.unwrapped
+    return info if getattr(base, "ground_truth_in_info", True) else base.ground_truth()
 
 
 def run_episode(

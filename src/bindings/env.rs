@@ -407,10 +407,7 @@ impl CoreEnv {
     /// NumPy scalars, the env's default `info` (the vector env's too).
     fn reward_info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        let keys = info_keys(py);
-        for (k, v) in keys.iter().zip(self.outcome.reward.to_array()) {
-            d.set_item(k.bind(py), np_scalar(py, v)?)?;
-        }
+        self.put_reward_terms(py, &d)?;
         Ok(d)
     }
 
@@ -420,13 +417,9 @@ impl CoreEnv {
     /// utilities), the time of an event that has not happened `+inf`.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
+        self.put_reward_terms(py, &d)?;
         let keys = info_keys(py);
-        let (reward_keys, rest) = keys.split_at(crate::env::RewardTerms::NAMES.len());
-        let (false_alarm_key, field_keys) = rest.split_at(1);
-        let r = &self.outcome.reward;
-        for (k, v) in reward_keys.iter().zip(r.to_array()) {
-            d.set_item(k.bind(py), np_scalar(py, v)?)?;
-        }
+        let (false_alarm_key, field_keys) = keys[crate::env::RewardTerms::NAMES.len()..].split_at(1);
         d.set_item(false_alarm_key[0].bind(py), np_scalar(py, self.outcome.false_alarm)?)?;
         let mut values = [0.0; INFO_LEN];
         crate::info::write_info(&self.env, &mut values, false);
@@ -486,6 +479,18 @@ impl CoreEnv {
     fn _from_state(state: &[u8]) -> PyResult<Self> {
         let env = guarded(|| Env::from_bytes(state).map_err(to_py_err))?;
         Ok(Self { env, outcome: StepOutcome::default(), poisoned: None })
+    }
+}
+
+impl CoreEnv {
+    /// The last step's reward terms into `d` under their interned keys (the first
+    /// [`RewardTerms::NAMES`](crate::env::RewardTerms::NAMES) of [`info_keys`]): the
+    /// default info's whole content and the start of the full one.
+    fn put_reward_terms(&self, py: Python<'_>, d: &Bound<'_, PyDict>) -> PyResult<()> {
+        for (k, v) in info_keys(py).iter().zip(self.outcome.reward.to_array()) {
+            d.set_item(k.bind(py), np_scalar(py, v)?)?;
+        }
+        Ok(())
     }
 }
 
